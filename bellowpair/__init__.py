@@ -1,0 +1,8 @@
+"""bellowpair: a soft hydraulic antagonistic pair, from the paper's equations to compiled C.
+
+Subpackages: :mod:`bellowpair.model` (the symbolic model), :mod:`bellowpair.codegen`
+(CasADi Functions to C), :mod:`bellowpair.compiled` (the extension built from generated/),
+:mod:`bellowpair.sim` (closed-loop simulation), :mod:`bellowpair.firmware_host` (the rig).
+"""
+
+__version__ = "0.1.0"

@@ -1,0 +1,146 @@
+"""The compiled controller, plant and stepper mapping: plain floats in, tuples of floats out.
+
+Thin Python over the extension ``bellowpair._bellowpair``, which is built from the committed
+C in ``generated/`` and needs no CasADi.  Each object binds its parameter vector and its
+input bounds (the validity envelope) once; the hot path is the bound method ``eval``::
+
+    ctl = Controller(PhysicalParams(), Gains.preset("simulation"))
+    U1, U2, F_hat_dot, F_tilde = ctl.eval(x, xdot, P1, P2, F_hat, x_star)
+
+Inputs outside the envelope or not finite raise :class:`~bellowpair.model.EnvelopeError`
+(a ``ValueError``) naming the input, its value and the allowed range.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+from . import _bellowpair
+from .codegen.fingerprint import model_source_hash
+from .codegen.registry import by_name
+from .model import (GAIN_PRESETS, Envelope, EnvelopeError, EvaluationError, Gains,
+                    PhysicalParams, param_vector)
+from .model.controller import LAWS
+
+__all__ = ["CompiledFunction", "Controller", "Plant", "Geometry", "Stepper",
+           "StaleExtensionWarning", "MODEL_HASH", "CASADI_VERSION"]
+
+MODEL_HASH = _bellowpair.MODEL_HASH
+CASADI_VERSION = _bellowpair.CASADI_VERSION
+
+
+class StaleExtensionWarning(UserWarning):
+    """The extension was generated from a model source other than the installed one."""
+
+
+if MODEL_HASH != model_source_hash():
+    warnings.warn(
+        "bellowpair's compiled extension was generated from a different model/codegen source "
+        f"(hash {MODEL_HASH[:12]}) than the one installed ({model_source_hash()[:12]}): run "
+        "`make generate` and reinstall (`make install`)", StaleExtensionWarning, stacklevel=2)
+
+
+class CompiledFunction:
+    """One generated function with bound parameters and envelope-checked inputs.
+
+    Parameters
+    ----------
+    name : str
+        Short name in the registry (``"controller"``, ``"plant"``, ...).
+    phys : PhysicalParams, optional
+        Physical parameters (paper defaults).
+    gains : Gains, optional
+        Tuning gains (the simulation preset by default).
+    envelope : Envelope, optional
+        Bounds for the inputs (``Envelope.from_params(phys)`` by default).
+    """
+
+    def __init__(self, name: str, phys: PhysicalParams | None = None,
+                 gains: Gains | None = None, envelope: Envelope | None = None):
+        self.phys = phys if phys is not None else PhysicalParams()
+        self.gains = gains if gains is not None else GAIN_PRESETS["simulation"]
+        self.envelope = envelope if envelope is not None else Envelope.from_params(self.phys)
+        self.spec = by_name(name)
+        bounds = []
+        has_params = False
+        for port in self.spec.inputs:
+            if port.bound == "params":
+                has_params = True
+                continue
+            b = self.envelope.bound(port.bound, port.unit)
+            bounds.append((port.name, port.unit, b.low, b.high, b.low_closed, b.high_closed))
+        params = param_vector(self.phys, self.gains) if has_params else None
+        self._f = _bellowpair.Function(name, params, bounds, EnvelopeError, EvaluationError)
+        #: The hot path: ``eval(*inputs) -> tuple`` of outputs, in registry order.
+        self.eval = self._f.eval
+        self.input_names = tuple(p.name for p in self.spec.inputs if p.bound != "params")
+        self.output_names = tuple(p.name for p in self.spec.outputs)
+
+    def __call__(self, *inputs) -> tuple:
+        return self._f.eval(*inputs)
+
+    def named(self, *inputs, **kw_inputs) -> dict:
+        """Evaluate with inputs by position or by name; outputs as ``{name: value}``."""
+        if kw_inputs:
+            missing = [n for n in self.input_names[len(inputs):] if n not in kw_inputs]
+            if missing:
+                raise TypeError(f"{self.spec.name}: missing inputs {missing}")
+            inputs = inputs + tuple(kw_inputs[n] for n in self.input_names[len(inputs):])
+        return dict(zip(self.output_names, self._f.eval(*inputs)))
+
+    @property
+    def params(self):
+        """The bound runtime parameter vector (``None`` if the function takes none)."""
+        return self._f.params
+
+
+class Controller(CompiledFunction):
+    """Observer (9) and control law: ``eval(x, xdot, P1, P2, F_hat, x_star)``
+    -> ``(U1, U2, F_hat_dot, F_tilde)`` in m^3/s, m^3/s, N/s, N.
+
+    ``law="matching"`` (shipped) is solved from the matching equations (17);
+    ``law="printed"`` is eq. (16) exactly as printed, for reproducing the paper.
+    """
+
+    def __init__(self, phys=None, gains=None, law: str = "matching", envelope=None):
+        if law not in LAWS:
+            raise ValueError(f"law = {law!r} is not known: expected one of {sorted(LAWS)}")
+        self.law = law
+        super().__init__("controller" if law == "matching" else "controller_printed",
+                         phys, gains, envelope)
+
+
+class Plant(CompiledFunction):
+    """Eq. (7): ``eval(x, p, P1, P2, U1, U2, F)`` -> ``(xdot, pdot, P1dot, P2dot)``."""
+
+    def __init__(self, phys=None, envelope=None):
+        super().__init__("plant", phys, None, envelope)
+
+
+class Geometry(CompiledFunction):
+    """``eval(x)`` -> ``(M, V1, V2, A1, A2)`` in kg, m^3, m^3, m^2, m^2."""
+
+    def __init__(self, phys=None, envelope=None):
+        super().__init__("geometry", phys, None, envelope)
+
+
+class Stepper:
+    """Remark 2's mapping from a flow rate to the next plunger target (positions in m)."""
+
+    def __init__(self):
+        self._min_jerk = CompiledFunction("stepper_min_jerk")
+        self._gain = CompiledFunction("stepper_gain")
+
+    def min_jerk(self, U: float, x_s0: float, t: float, T_f: float, S: float) -> float:
+        """Target whose minimum-jerk trajectory (duration ``T_f``) delivers ``U`` at ``t``."""
+        if not t < T_f:
+            raise EnvelopeError("t", float(t), 0.0, float(T_f), "s")
+        return self._min_jerk.eval(U, x_s0, t, T_f, S)[0]
+
+    def min_jerk_2dt(self, U: float, x_s0: float, dt: float, S: float) -> float:
+        """Remark 2's digital form, ``t = dt``, ``T_f = 2 dt``."""
+        return self._min_jerk.eval(U, x_s0, dt, 2.0 * dt, S)[0]
+
+    def gain(self, U: float, x_s0: float, k_U: float, dt: float, S: float) -> float:
+        """The experiments' form: ``x_s0 + k_U * (Remark 2 increment, T_f = 2 dt)``."""
+        return self._gain.eval(U, x_s0, k_U, dt, S)[0]

@@ -1,0 +1,34 @@
+"""The hash of the model source that produced ``generated/`` (no CasADi needed).
+
+It covers every ``.py`` file of the ``model`` and ``codegen`` packages, by relative path and
+content, so the compiled extension can tell whether it was generated from the source that is
+installed next to it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+__all__ = ["source_files", "model_source_hash"]
+
+
+def source_files() -> list:
+    """``[(relative_name, Path), ...]`` of the hashed files, sorted."""
+    from .. import codegen, model
+
+    files = []
+    for pkg in (model, codegen):
+        root = Path(pkg.__file__).resolve().parent
+        for path in sorted(root.glob("*.py")):
+            files.append((f"{root.name}/{path.name}", path))
+    return sorted(files)
+
+
+def model_source_hash() -> str:
+    """SHA-256 (hex) over the names and bytes of :func:`source_files`."""
+    digest = hashlib.sha256()
+    for name, path in source_files():
+        data = path.read_bytes()
+        digest.update(name.encode() + b"\0" + str(len(data)).encode() + b"\0" + data)
+    return digest.hexdigest()

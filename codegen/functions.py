@@ -1,0 +1,102 @@
+"""CasADi Functions built from the model, one per entry of :data:`registry.FUNCTIONS`.
+
+Only this module and :mod:`.generate` import CasADi.  The model supplies the expressions;
+this module only chooses symbols, substitutes ``p = M(x) xdot`` where an input is a measured
+velocity, and wraps the result in ``casadi.Function`` with the registry's port names.
+"""
+
+from __future__ import annotations
+
+from ..model import controller as ctl
+from ..model import plant, stepper
+from ..model.backend import casadi_backend
+from ..model.params import PARAM_LAYOUT, symbolic_params
+from .registry import FUNCTIONS, FunctionSpec
+
+__all__ = ["FUNCTION_OPTIONS", "build", "build_all"]
+
+#: Options of every generated Function (pinned: they change the emitted C).
+FUNCTION_OPTIONS = {"cse": True}
+
+_LAWS = {"controller": ctl.control_law, "controller_printed": ctl.control_law_printed}
+
+
+def _symbols(spec: FunctionSpec):
+    import casadi as ca
+
+    syms = {}
+    for port in spec.inputs:
+        if port.bound == "params":
+            syms[port.name] = ca.SX.sym(port.name, len(PARAM_LAYOUT))
+        else:
+            syms[port.name] = ca.SX.sym(port.name)
+    return syms
+
+
+def _controller(spec, s, be):
+    import casadi as ca
+
+    prm = symbolic_params(be, s["params"])
+    x, P1, P2, F_hat, x_star = s["x"], s["P1"], s["P2"], s["F_hat"], s["x_star"]
+    # The model is written in the momentum p; the controller measures the velocity.
+    p = be.sym("p")
+    U1, U2 = _LAWS[spec.name](x, p, P1, P2, F_hat, x_star, prm, be)
+    F_hat_dot = ctl.observer_rate(x, p, P1, P2, F_hat, prm, be)
+    F_tilde = ctl.force_estimate(F_hat, p, prm)
+    outs = ca.substitute([ca.SX(e) for e in (U1, U2, F_hat_dot, F_tilde)], [p],
+                         [plant.mass(x, prm, be) * s["xdot"]])
+    return list(outs)
+
+
+def _plant(spec, s, be):
+    prm = symbolic_params(be, s["params"])
+    return plant.dynamics(s["x"], s["p"], s["P1"], s["P2"], s["U1"], s["U2"], s["F"], prm, be)
+
+
+def _geometry(spec, s, be):
+    prm = symbolic_params(be, s["params"])
+    x = s["x"]
+    return [plant.mass(x, prm, be), *plant.volumes(x, prm, be), *plant.areas(x, prm, be)]
+
+
+def _stepper_min_jerk(spec, s, be):
+    return [stepper.stepper_target(s["U"], s["x_s0"], s["t"], s["T_f"], s["S"], be)]
+
+
+def _stepper_gain(spec, s, be):
+    return [stepper.stepper_target_gain(s["U"], s["x_s0"], s["k_U"], s["dt"], s["S"], be)]
+
+
+_BUILDERS = {
+    "controller": _controller,
+    "controller_printed": _controller,
+    "plant": _plant,
+    "geometry": _geometry,
+    "stepper_min_jerk": _stepper_min_jerk,
+    "stepper_gain": _stepper_gain,
+}
+
+
+def build(spec: FunctionSpec):
+    """The ``casadi.Function`` named ``spec.c_symbol`` with the registry's port names."""
+    import casadi as ca
+
+    be = casadi_backend()
+    syms = _symbols(spec)
+    outs = _BUILDERS[spec.name](spec, syms, be)
+    if len(outs) != len(spec.outputs):
+        raise RuntimeError(f"{spec.name}: built {len(outs)} outputs, registry lists "
+                           f"{len(spec.outputs)}")
+    return ca.Function(
+        spec.c_symbol,
+        [syms[p.name] for p in spec.inputs],
+        [ca.SX(o) for o in outs],
+        [p.name for p in spec.inputs],
+        [p.name for p in spec.outputs],
+        dict(FUNCTION_OPTIONS),
+    )
+
+
+def build_all():
+    """Every registered function, in registry order: ``{name: casadi.Function}``."""
+    return {spec.name: build(spec) for spec in FUNCTIONS}

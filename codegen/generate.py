@@ -1,0 +1,153 @@
+"""Emit the C of every registered function into ``generated/``, with a manifest.
+
+One place, pinned options, one pass: all functions are registered first
+(:func:`.functions.build_all`) and emitted by one ``casadi.CodeGenerator``.  Output is
+deterministic: no timestamps, no absolute paths, sorted JSON; running it twice gives
+byte-identical files.
+
+Files written:
+
+- ``bellowpair_gen.c`` / ``bellowpair_gen.h``: CasADi's code (never edited by hand);
+- ``bellowpair_registry.h``: a table of the functions for the extension (ours);
+- ``manifest.json``: symbols, ports, units, parameter layout, CasADi version, source hash.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from ..model.params import PARAM_LAYOUT, param_vector, PhysicalParams, GAIN_PRESETS
+from .fingerprint import model_source_hash, source_files
+from .functions import FUNCTION_OPTIONS, build_all
+from .registry import C_PREFIX, FUNCTIONS, GEN_BASENAME
+
+__all__ = ["CASADI_VERSION", "CODEGEN_OPTIONS", "generate", "manifest_of", "REQUIRED_FILES"]
+
+#: The CasADi version the committed C was generated with (it is written into the C header).
+CASADI_VERSION = "3.8.2"
+
+#: CodeGenerator options, pinned (unknown keys raise in CasADi, so typos cannot pass).
+CODEGEN_OPTIONS = {
+    "with_header": True,
+    "with_export": True,
+    "casadi_real": "double",
+    "casadi_int": "long long",
+    "include_math": True,
+    "main": False,
+    "mex": False,
+    "cpp": False,
+    "indent": 2,
+    "avoid_stack": False,
+    "codegen_scalars": False,
+    "verbose": False,
+}
+
+REQUIRED_FILES = (f"{GEN_BASENAME}.c", f"{GEN_BASENAME}.h", "bellowpair_registry.h",
+                  "manifest.json")
+
+
+class CasadiVersionError(RuntimeError):
+    """The installed CasADi is not the pinned one, so the output would differ."""
+
+
+def _check_casadi():
+    import casadi
+
+    if casadi.__version__ != CASADI_VERSION:
+        raise CasadiVersionError(
+            f"casadi {casadi.__version__} is installed but generated/ is pinned to "
+            f"{CASADI_VERSION}: install casadi=={CASADI_VERSION} (make install does)")
+    return casadi
+
+
+def _registry_header(model_hash: str) -> str:
+    lines = [
+        "/* bellowpair_registry.h: the generated functions, for the extension.",
+        " * Written by bellowpair.codegen.generate; do not edit. */",
+        "#ifndef BELLOWPAIR_REGISTRY_H",
+        "#define BELLOWPAIR_REGISTRY_H",
+        f'#include "{GEN_BASENAME}.h"',
+        f'#define BP_MODEL_HASH "{model_hash}"',
+        f'#define BP_CASADI_VERSION "{CASADI_VERSION}"',
+        f"#define BP_N_PARAMS {len(PARAM_LAYOUT)}",
+        f"#define BP_N_FUNCTIONS {len(FUNCTIONS)}",
+        "/* X(name, c_symbol, n_in, n_out, params_index or -1) */",
+        "#define BP_FUNCTION_TABLE(X) \\",
+    ]
+    for spec in FUNCTIONS:
+        params_index = next((i for i, p in enumerate(spec.inputs) if p.bound == "params"), -1)
+        lines.append(f"  X({spec.name}, {spec.c_symbol}, {len(spec.inputs)}, "
+                     f"{len(spec.outputs)}, {params_index}) \\")
+    lines += ["", "#endif", ""]
+    return "\n".join(lines)
+
+
+def manifest_of(functions: dict, model_hash: str, file_hashes: dict) -> dict:
+    """The manifest as a dict (JSON-ready, deterministic)."""
+    phys, gains = PhysicalParams(), GAIN_PRESETS["simulation"]
+    defaults = param_vector(phys, gains)
+    entries = []
+    for spec in FUNCTIONS:
+        f = functions[spec.name]
+        ports_in = []
+        for i, port in enumerate(spec.inputs):
+            ports_in.append({"name": port.name, "size": int(f.numel_in(i)), "unit": port.unit,
+                             "bound": port.bound, "doc": port.doc})
+        ports_out = [{"name": port.name, "size": int(f.numel_out(i)), "unit": port.unit,
+                      "doc": port.doc} for i, port in enumerate(spec.outputs)]
+        entries.append({
+            "name": spec.name,
+            "c_symbol": spec.c_symbol,
+            "doc": spec.doc,
+            "inputs": ports_in,
+            "outputs": ports_out,
+            "n_instructions": int(f.n_instructions()),
+        })
+    return {
+        "generator": "bellowpair.codegen.generate",
+        "casadi_version": CASADI_VERSION,
+        "codegen_options": CODEGEN_OPTIONS,
+        "function_options": FUNCTION_OPTIONS,
+        "c_prefix": C_PREFIX,
+        "model_hash": model_hash,
+        "model_hash_inputs": [name for name, _ in source_files()],
+        "param_layout": [
+            {"index": i, "name": name, "unit": unit, "owner": owner,
+             "default_simulation": defaults[i]}
+            for i, (name, unit, owner) in enumerate(PARAM_LAYOUT)
+        ],
+        "functions": entries,
+        "files": file_hashes,
+    }
+
+
+def generate(out_dir) -> dict:
+    """Generate everything into ``out_dir`` (replacing the files listed in REQUIRED_FILES).
+
+    Returns the manifest.
+    """
+    ca = _check_casadi()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    functions = build_all()
+    model_hash = model_source_hash()
+    with tempfile.TemporaryDirectory() as tmp:
+        # CasADi writes into the current directory when given a bare name; give it a path.
+        gen = ca.CodeGenerator(f"{GEN_BASENAME}.c", dict(CODEGEN_OPTIONS))
+        for spec in FUNCTIONS:
+            gen.add(functions[spec.name])
+        gen.generate(tmp + os.sep)
+        tmp = Path(tmp)
+        (tmp / "bellowpair_registry.h").write_text(_registry_header(model_hash))
+        file_hashes = {name: hashlib.sha256((tmp / name).read_bytes()).hexdigest()
+                       for name in REQUIRED_FILES if name != "manifest.json"}
+        manifest = manifest_of(functions, model_hash, file_hashes)
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+        for name in REQUIRED_FILES:
+            shutil.copyfile(tmp / name, out_dir / name)
+    return manifest

@@ -1,0 +1,139 @@
+"""The registry of generated functions: names, C symbols, ports, units and envelope bounds.
+
+Plain data, no CasADi: the runtime (:mod:`bellowpair.compiled`) reads the same registry to
+check inputs against the envelope and to name outputs, in environments without CasADi.
+One naming pattern: function ``NAME`` is the C symbol ``bp_NAME``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["Port", "FunctionSpec", "FUNCTIONS", "by_name", "C_PREFIX", "GEN_BASENAME"]
+
+C_PREFIX = "bp_"
+GEN_BASENAME = "bellowpair_gen"
+
+
+@dataclass(frozen=True)
+class Port:
+    """One input or output of a generated function.
+
+    ``bound`` is an envelope kind (see :meth:`bellowpair.model.Envelope.bound`): ``"x"``,
+    ``"pressure"``, ``"finite"``, ``"positive"``, or ``"params"`` for the runtime parameter
+    vector (size ``len(PARAM_LAYOUT)``).
+    """
+
+    name: str
+    unit: str
+    bound: str = "finite"
+    doc: str = ""
+
+
+@dataclass(frozen=True)
+class FunctionSpec:
+    name: str
+    doc: str
+    inputs: tuple
+    outputs: tuple
+
+    @property
+    def c_symbol(self) -> str:
+        return C_PREFIX + self.name
+
+
+_PARAMS = Port("params", "mixed (see param_layout)", "params", "runtime parameter vector")
+
+_CONTROLLER_IN = (
+    Port("x", "m", "x", "measured position"),
+    Port("xdot", "m/s", "finite", "measured velocity"),
+    Port("P1", "Pa", "pressure", "relative pressure in actuator 1"),
+    Port("P2", "Pa", "pressure", "relative pressure in actuator 2"),
+    Port("F_hat", "N", "finite", "observer state of eq. (9)"),
+    Port("x_star", "m", "x", "setpoint"),
+    _PARAMS,
+)
+_CONTROLLER_OUT = (
+    Port("U1", "m^3/s", doc="flow rate into actuator 1"),
+    Port("U2", "m^3/s", doc="flow rate into actuator 2"),
+    Port("F_hat_dot", "N/s", doc="time derivative of the observer state, eq. (9)"),
+    Port("F_tilde", "N", doc="force estimate F_hat + beta"),
+)
+
+FUNCTIONS = (
+    FunctionSpec(
+        "controller",
+        "Observer (9) and energy-shaping law solved from the matching equations (17).",
+        _CONTROLLER_IN, _CONTROLLER_OUT,
+    ),
+    FunctionSpec(
+        "controller_printed",
+        "Observer (9) and the control law of eq. (16) exactly as printed (reproduction only).",
+        _CONTROLLER_IN, _CONTROLLER_OUT,
+    ),
+    FunctionSpec(
+        "plant",
+        "Port-Hamiltonian plant, eq. (7), with an external force input.",
+        (
+            Port("x", "m", "x", "position"),
+            Port("p", "kg*m/s", "finite", "momentum M xdot"),
+            Port("P1", "Pa", "pressure", "relative pressure in actuator 1"),
+            Port("P2", "Pa", "pressure", "relative pressure in actuator 2"),
+            Port("U1", "m^3/s", "finite", "flow rate into actuator 1"),
+            Port("U2", "m^3/s", "finite", "flow rate into actuator 2"),
+            Port("F", "N", "finite", "external force (acts in -x)"),
+            _PARAMS,
+        ),
+        (
+            Port("xdot", "m/s"),
+            Port("pdot", "N"),
+            Port("P1dot", "Pa/s"),
+            Port("P2dot", "Pa/s"),
+        ),
+    ),
+    FunctionSpec(
+        "geometry",
+        "Volumes (3), areas A_j = dV_j/dx and mass (5) at a position.",
+        (Port("x", "m", "x", "position"), _PARAMS),
+        (
+            Port("M", "kg"),
+            Port("V1", "m^3"),
+            Port("V2", "m^3"),
+            Port("A1", "m^2"),
+            Port("A2", "m^2"),
+        ),
+    ),
+    FunctionSpec(
+        "stepper_min_jerk",
+        "Remark 2: plunger target whose minimum-jerk trajectory delivers U at time t.",
+        (
+            Port("U", "m^3/s", "finite", "flow rate"),
+            Port("x_s0", "m", "finite", "plunger position now"),
+            Port("t", "s", "positive", "time into the trajectory (dt in a digital loop)"),
+            Port("T_f", "s", "positive", "trajectory duration (t < T_f)"),
+            Port("S", "m^2", "positive", "syringe cross-section"),
+        ),
+        (Port("x_s_star", "m"),),
+    ),
+    FunctionSpec(
+        "stepper_gain",
+        "Section IV-B: x_s* = x_s0 + k_U * (Remark 2 increment for t = dt, T_f = 2 dt).",
+        (
+            Port("U", "m^3/s", "finite", "flow rate"),
+            Port("x_s0", "m", "finite", "plunger position now"),
+            Port("k_U", "1", "finite", "dimensionless gain (6 in the experiments)"),
+            Port("dt", "s", "positive", "sampling interval"),
+            Port("S", "m^2", "positive", "syringe cross-section"),
+        ),
+        (Port("x_s_star", "m"),),
+    ),
+)
+
+
+def by_name(name: str) -> FunctionSpec:
+    """The spec of a generated function by its short name (``"controller"``, ...)."""
+    for spec in FUNCTIONS:
+        if spec.name == name:
+            return spec
+    raise KeyError(f"generated function {name!r} is not known: expected one of "
+                   f"{[s.name for s in FUNCTIONS]}")

@@ -1,0 +1,192 @@
+"""Symbolic backends: the few functions the model's equations need, for CasADi and for sympy.
+
+Every equation in :mod:`bellowpair.model` is written once, as a function of its inputs and of a
+backend ``be``.  The same definition then evaluates on CasADi ``SX`` symbols (code generation,
+structural checks) and on sympy symbols (exact proofs).  CasADi and sympy are imported lazily so
+that the numeric parts of the package (parameters, envelope, the compiled extension) work in an
+environment that has neither.
+"""
+
+from __future__ import annotations
+
+import functools
+
+__all__ = ["Backend", "casadi_backend", "sympy_backend", "get_backend", "solve_linear",
+           "matvec"]
+
+
+class Backend:
+    """Interface of a symbolic backend.
+
+    Attributes
+    ----------
+    name : str
+        ``"casadi"`` or ``"sympy"``.
+    """
+
+    name = "abstract"
+
+    def sym(self, name: str, positive: bool = False):
+        """A new real scalar symbol (``positive`` is an assumption only sympy uses)."""
+        raise NotImplementedError
+
+    def rational(self, num: int, den: int):
+        """The number num/den: exact in sympy, a double in CasADi."""
+        raise NotImplementedError
+
+    def sqrt(self, z):
+        raise NotImplementedError
+
+    def exp(self, z):
+        raise NotImplementedError
+
+    def expm1(self, z):
+        """``exp(z) - 1``; numerically it must not cancel for small ``z`` (P/Γ0 is ~1e-5)."""
+        raise NotImplementedError
+
+    def sin(self, z):
+        raise NotImplementedError
+
+    def cos(self, z):
+        raise NotImplementedError
+
+    def tanh(self, z):
+        raise NotImplementedError
+
+    def diff(self, expr, var):
+        """Derivative of scalar ``expr`` with respect to the scalar symbol ``var``."""
+        raise NotImplementedError
+
+    def substitute(self, expr, var, value):
+        """``expr`` with the symbol ``var`` replaced by ``value``."""
+        raise NotImplementedError
+
+    def depends_on(self, expr, var) -> bool:
+        """Whether ``expr`` depends structurally on the symbol ``var``."""
+        raise NotImplementedError
+
+
+class _CasadiBackend(Backend):
+    name = "casadi"
+
+    def __init__(self):
+        import casadi
+
+        self.ca = casadi
+
+    def sym(self, name, positive=False):
+        return self.ca.SX.sym(name)
+
+    def rational(self, num, den):
+        return num / den
+
+    def sqrt(self, z):
+        return self.ca.sqrt(z)
+
+    def exp(self, z):
+        return self.ca.exp(z)
+
+    def expm1(self, z):
+        return self.ca.expm1(z)
+
+    def sin(self, z):
+        return self.ca.sin(z)
+
+    def cos(self, z):
+        return self.ca.cos(z)
+
+    def tanh(self, z):
+        return self.ca.tanh(z)
+
+    def diff(self, expr, var):
+        return self.ca.jacobian(self.ca.SX(expr), var)
+
+    def substitute(self, expr, var, value):
+        return self.ca.substitute(self.ca.SX(expr), var, self.ca.SX(value))
+
+    def depends_on(self, expr, var):
+        return bool(self.ca.depends_on(self.ca.SX(expr), var))
+
+
+class _SympyBackend(Backend):
+    name = "sympy"
+
+    def __init__(self):
+        import sympy
+
+        self.sp = sympy
+
+    def sym(self, name, positive=False):
+        return self.sp.Symbol(name, positive=True) if positive else self.sp.Symbol(name, real=True)
+
+    def rational(self, num, den):
+        return self.sp.Rational(num, den)
+
+    def sqrt(self, z):
+        return self.sp.sqrt(z)
+
+    def exp(self, z):
+        return self.sp.exp(z)
+
+    def expm1(self, z):
+        # Exactly exp(z) - 1: the proofs need the identity, not the rounding behaviour.
+        return self.sp.exp(z) - 1
+
+    def sin(self, z):
+        return self.sp.sin(z)
+
+    def cos(self, z):
+        return self.sp.cos(z)
+
+    def tanh(self, z):
+        return self.sp.tanh(z)
+
+    def diff(self, expr, var):
+        return self.sp.diff(expr, var)
+
+    def substitute(self, expr, var, value):
+        return self.sp.sympify(expr).subs(var, value)
+
+    def depends_on(self, expr, var):
+        return var in self.sp.sympify(expr).free_symbols
+
+
+@functools.lru_cache(maxsize=None)
+def casadi_backend() -> Backend:
+    """The CasADi ``SX`` backend (imports CasADi)."""
+    return _CasadiBackend()
+
+
+@functools.lru_cache(maxsize=None)
+def sympy_backend() -> Backend:
+    """The sympy backend (imports sympy)."""
+    return _SympyBackend()
+
+
+def get_backend(name: str) -> Backend:
+    """Backend by name: ``"casadi"`` or ``"sympy"``."""
+    if name == "casadi":
+        return casadi_backend()
+    if name == "sympy":
+        return sympy_backend()
+    raise ValueError(f"backend = {name!r} is not known: expected 'casadi' or 'sympy'")
+
+
+def solve_linear(expr, var, be: Backend):
+    """The value of ``var`` that makes ``expr`` zero, where ``expr`` is affine in ``var``.
+
+    Raises
+    ------
+    ValueError
+        If ``expr`` is not affine in ``var`` (its derivative still depends on ``var``).
+    """
+    slope = be.diff(expr, var)
+    if be.depends_on(slope, var):
+        raise ValueError(f"expression is not affine in {var}: cannot solve it linearly")
+    offset = be.substitute(expr, var, 0)
+    return -offset / slope
+
+
+def matvec(matrix, vector):
+    """``matrix @ vector`` for nested lists of scalars of either backend."""
+    return [sum((a * b for a, b in zip(row, vector)), 0) for row in matrix]

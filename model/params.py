@@ -1,0 +1,208 @@
+"""Physical parameters and tuning gains: frozen, typed, validated at construction.
+
+Defaults are the paper's Section IV-A values (SI units throughout).  The runtime parameter
+vector of the generated C functions is laid out by :data:`PARAM_LAYOUT`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, fields
+from types import SimpleNamespace
+
+from .errors import ParameterError, check
+
+__all__ = [
+    "PhysicalParams",
+    "Gains",
+    "GAIN_PRESETS",
+    "PARAM_LAYOUT",
+    "param_vector",
+    "symbolic_params",
+    "K0_of",
+]
+
+_L0_PAPER = 30e-3
+
+
+def K0_of(prm):
+    """Volume scaling factor of eq. (3), from Section IV-A: ``K0 = k0 L0^2/n_L (d_c/3 + D_s/2)``.
+
+    Evaluates on floats and on symbols alike.  With the paper's values it is 2.835e-6 m^3
+    (the paper rounds it to 2.8e-6).
+    """
+    return prm.k0 * prm.L0 ** 2 / prm.n_L * (prm.d_c / 3 + prm.D_s / 2)
+
+
+@dataclass(frozen=True)
+class PhysicalParams:
+    """Physical parameters of the antagonistic pair (Section II, values of Section IV-A).
+
+    Parameters
+    ----------
+    Gamma0 : float
+        Isothermal bulk modulus of the fluid, Pa.
+    rho : float
+        Fluid density, kg/m^3.
+    R : float
+        Damping of the transmission, N*s/m.
+    m : float
+        Payload mass, kg.
+    L0 : float
+        Length of the empty actuator, m.
+    V0 : float
+        Dead volume of each actuator, m^3.
+    n_L : float
+        Number of pouches per actuator (dimensionless).
+    D_s, d_c : float
+        Actuator geometry of eq. (2), m.
+    k0 : float
+        Scaling factor of eq. (2) (dimensionless); Section IV-A uses 1.05.
+    x0 : float
+        Initial contraction of actuator 2 (x = 0 there), m.  Paper: L0/8.
+    x_M : float
+        Maximum contraction of the actuators, m.  Paper: L0/4.
+    P_atm : float
+        Atmospheric pressure, Pa: relative pressures cannot go below -P_atm.
+    """
+
+    Gamma0: float = 2e9
+    rho: float = 1e3
+    R: float = 5.0
+    m: float = 0.25
+    L0: float = _L0_PAPER
+    V0: float = 1e-7
+    n_L: float = 3.0
+    D_s: float = 12e-3
+    d_c: float = 9e-3
+    k0: float = 1.05
+    x0: float = _L0_PAPER / 8
+    x_M: float = _L0_PAPER / 4
+    P_atm: float = 1e5
+
+    def __post_init__(self):
+        positive = {
+            "Gamma0": "Pa", "rho": "kg/m^3", "m": "kg", "L0": "m", "V0": "m^3",
+            "n_L": "", "D_s": "m", "d_c": "m", "k0": "", "x_M": "m", "P_atm": "Pa",
+        }
+        for name, unit in positive.items():
+            value = getattr(self, name)
+            check(f"PhysicalParams.{name}", value, _is_real(value) and value > 0,
+                  f"> 0 {unit}".rstrip())
+        # R = 0 is a legitimate (frictionless) model; the stability conditions then fail,
+        # which is for the verifier to report, not for the constructor to forbid.
+        check("PhysicalParams.R", self.R, _is_real(self.R) and self.R >= 0, ">= 0 N*s/m")
+        # Eq. (3) needs 0 < x + x0 < x_M for both square roots, so x0 must lie inside (0, x_M).
+        check("PhysicalParams.x0", self.x0, _is_real(self.x0) and 0 < self.x0 < self.x_M,
+              f"0 < x0 < x_M = {self.x_M!r} m")
+        # dV/ds of eq. (3) vanishes at s = 4 L0/9; beyond it A_j changes sign and the control
+        # law (which divides by A_j) breaks down.
+        check("PhysicalParams.x_M", self.x_M, self.x_M < 4 * self.L0 / 9,
+              f"x_M < 4*L0/9 = {4 * self.L0 / 9!r} m (A_j = dV_j/dx must keep its sign)")
+
+    @property
+    def K0(self) -> float:
+        """Volume scaling factor of eq. (3), m^3 (see :func:`K0_of`)."""
+        return K0_of(self)
+
+    def replace(self, **changes) -> "PhysicalParams":
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Tuning gains of the observer (9) and the energy-shaping law (14)-(16).
+
+    Parameters
+    ----------
+    k_p : float
+        Stiffness of the desired potential energy ``Omega_d = k_p (x* - x)^2 / 2``, N/m.
+    k_m : float
+        Ratio of desired to physical mass, ``M_d = k_m M`` (dimensionless).
+    k_i : float
+        Damping injected on the pressures, 1/s.
+    alpha : float
+        Observer gain, 1/s.
+
+    Notes
+    -----
+    Whether a set of gains makes the closed loop stable (Proposition 2) depends on the
+    physical parameters too; that is checked by the verifier, not here.
+    """
+
+    k_p: float
+    k_m: float
+    k_i: float
+    alpha: float
+
+    def __post_init__(self):
+        units = {"k_p": "N/m", "k_m": "", "k_i": "1/s", "alpha": "1/s"}
+        for name, unit in units.items():
+            value = getattr(self, name)
+            check(f"Gains.{name}", value, _is_real(value) and value > 0, f"> 0 {unit}".rstrip())
+
+    @classmethod
+    def preset(cls, name: str) -> "Gains":
+        """A named preset: ``"simulation"`` or ``"experiment"`` (Section IV)."""
+        try:
+            return GAIN_PRESETS[name]
+        except KeyError:
+            raise ParameterError("gains preset", name,
+                                 f"one of {sorted(GAIN_PRESETS)}") from None
+
+    def replace(self, **changes) -> "Gains":
+        """A copy with some gains changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+def _is_real(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+GAIN_PRESETS = {
+    # Section IV-A, "for illustrative purposes".
+    "simulation": Gains(k_p=1.0, k_m=2.0, k_i=10.0, alpha=10.0),
+    # Section IV-B, the experiments.
+    "experiment": Gains(k_p=4.0, k_m=4.0, k_i=10.0, alpha=10.0),
+}
+
+# The runtime parameter vector of every generated function that takes ``params``:
+# (name, unit, owner).  Order is part of the C interface (recorded in generated/manifest.json).
+PARAM_LAYOUT = tuple(
+    [(f.name, unit, "PhysicalParams") for f, unit in zip(
+        [f for f in fields(PhysicalParams) if f.name != "P_atm"],
+        ["Pa", "kg/m^3", "N*s/m", "kg", "m", "m^3", "1", "m", "m", "1", "m", "m"],
+    )]
+    + [("k_p", "N/m", "Gains"), ("k_m", "1", "Gains"), ("k_i", "1/s", "Gains"),
+       ("alpha", "1/s", "Gains")]
+)
+
+
+def param_vector(phys: PhysicalParams, gains: Gains) -> tuple:
+    """The runtime parameter vector, in the order of :data:`PARAM_LAYOUT`."""
+    values = []
+    for name, _unit, owner in PARAM_LAYOUT:
+        values.append(float(getattr(phys if owner == "PhysicalParams" else gains, name)))
+    return tuple(values)
+
+
+def symbolic_params(be, vector=None):
+    """Symbols for every entry of :data:`PARAM_LAYOUT`, as one namespace.
+
+    Parameters
+    ----------
+    be : Backend
+    vector : optional
+        For CasADi, an ``SX`` column of length ``len(PARAM_LAYOUT)`` whose entries become the
+        parameters; by default each parameter is its own symbol.
+
+    Returns
+    -------
+    prm : SimpleNamespace
+        Attributes named as the fields of :class:`PhysicalParams` and :class:`Gains`.
+    """
+    prm = SimpleNamespace()
+    for i, (name, _unit, _owner) in enumerate(PARAM_LAYOUT):
+        setattr(prm, name, vector[i] if vector is not None else be.sym(name, positive=True))
+    return prm
