@@ -8,7 +8,11 @@ setup(
             "bellowpair._bellowpair",
             sources=["bellowpair/_bellowpair.c", "generated/bellowpair_gen.c"],
             include_dirs=["generated"],
+            # The headers carry the function table and the model hash: a change must rebuild.
+            depends=["generated/bellowpair_gen.h", "generated/bellowpair_registry.h"],
             extra_compile_args=["-O2", "-Wall", "-Wextra", "-Wno-unused-parameter"],
         )
-    ]
+    ],
+    # Keep setuptools' intermediate files apart from the project's outputs in build/.
+    options={"build": {"build_base": "build/setuptools"}},
 )

@@ -21,7 +21,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from ..model.params import PARAM_LAYOUT, param_vector, PhysicalParams, GAIN_PRESETS
+from ..model.params import GAIN_PRESETS, PARAM_LAYOUT, PhysicalParams, param_vector
 from .fingerprint import model_source_hash, source_files
 from .functions import FUNCTION_OPTIONS, build_all
 from .registry import C_PREFIX, FUNCTIONS, GEN_BASENAME
@@ -149,5 +149,8 @@ def generate(out_dir) -> dict:
         manifest = manifest_of(functions, model_hash, file_hashes)
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
         for name in REQUIRED_FILES:
-            shutil.copyfile(tmp / name, out_dir / name)
+            # Leave identical files untouched, so their mtime does not trigger rebuilds.
+            target = out_dir / name
+            if not target.is_file() or target.read_bytes() != (tmp / name).read_bytes():
+                shutil.copyfile(tmp / name, target)
     return manifest

@@ -3,7 +3,7 @@
 #ifndef BELLOWPAIR_REGISTRY_H
 #define BELLOWPAIR_REGISTRY_H
 #include "bellowpair_gen.h"
-#define BP_MODEL_HASH "3b721db85e75e5c3b804d8e18fca00c1ec4654c3e3d194f4dacc6e58dd0468e5"
+#define BP_MODEL_HASH "bcc1268900a3bef57f46d9295f156567a9425067ed681088bd2b64fc781afdeb"
 #define BP_CASADI_VERSION "3.8.2"
 #define BP_N_PARAMS 16
 #define BP_N_FUNCTIONS 6

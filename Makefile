@@ -1,0 +1,44 @@
+# bellowpair: every target runs in the project's own virtualenv (.venv), created on demand.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+BP     := $(VENV)/bin/bellowpair
+STAMP  := $(VENV)/.installed
+# Anything that changes the installed package (the extension is built from generated/).
+SOURCES := pyproject.toml setup.py MANIFEST.in $(wildcard model/*.py codegen/*.py \
+           bellowpair/*.py bellowpair/*.c firmware_host/*.py generated/*)
+
+.PHONY: install generate generate-check simulate test demo clean distclean
+
+install: $(STAMP)
+
+$(STAMP): $(SOURCES)
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip "setuptools>=68" wheel
+	@rm -rf build/setuptools build/lib.* build/temp.* build/bdist.*
+	$(PY) -m pip install --quiet --no-build-isolation ".[test]"
+	@touch $@
+
+# Regenerate the C from model/ + codegen/, then rebuild the extension from it.
+generate: install
+	$(BP) generate --out generated
+	@$(MAKE) --no-print-directory install
+
+# Fail if the committed generated/ differs from a fresh generation.
+generate-check: install
+	$(BP) generate --check --out generated
+
+simulate: install
+	$(BP) simulate --out build/sim
+
+test: install
+	$(VENV)/bin/pytest
+
+demo: generate simulate
+
+clean:
+	rm -rf build dist *.egg-info .pytest_cache .hypothesis
+	rm -f $(STAMP)
+
+distclean: clean
+	rm -rf $(VENV)

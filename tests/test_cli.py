@@ -1,0 +1,74 @@
+"""The console script: help, generate --check, and clear errors for bad input."""
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+EXE = shutil.which("bellowpair", path=str(Path(sys.executable).parent))
+
+
+def run(*args, cwd=None):
+    return subprocess.run([EXE, *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def test_installed_package_is_what_tests_import(repo):
+    import bellowpair
+    import bellowpair.model
+
+    # The tests must exercise the installed artifact, not the source folders.
+    assert "site-packages" in Path(bellowpair.__file__).resolve().parts
+    assert not (repo / "bellowpair" / "model").exists()
+    assert Path(bellowpair.model.__file__).resolve().parent.name == "model"
+
+
+def test_help_lists_subcommands():
+    proc = run("--help")
+    assert proc.returncode == 0
+    for sub in ("generate", "simulate", "info"):
+        assert sub in proc.stdout
+    assert "SI" in proc.stdout
+
+
+def test_generate_check_passes_on_committed_tree(repo):
+    proc = run("generate", "--check", "--out", str(repo / "generated"))
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_generate_check_fails_on_edited_copy(repo, tmp_path):
+    shutil.copytree(repo / "generated", tmp_path / "g")
+    c_file = tmp_path / "g" / "bellowpair_gen.c"
+    c_file.write_text(c_file.read_text().replace("casadi_real a0", "casadi_real  a0", 1))
+    proc = run("generate", "--check", "--out", str(tmp_path / "g"))
+    assert proc.returncode == 1
+    assert "bellowpair_gen.c" in proc.stderr and "make generate" in proc.stderr
+
+
+def test_generate_writes_all_files(tmp_path):
+    proc = run("generate", "--out", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "bellowpair_gen.c", "bellowpair_gen.h", "bellowpair_registry.h", "manifest.json"]
+    assert "bp_controller" in proc.stdout
+
+
+def test_simulate_rejects_setpoint_outside_stroke(tmp_path):
+    proc = run("simulate", "--out", str(tmp_path), "--x-star", "0.01", "--forces", "F1")
+    assert proc.returncode == 2
+    assert "x_star = 0.01 m is outside the validity envelope" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_info_names_the_build():
+    proc = run("info")
+    assert proc.returncode == 0
+    assert "CasADi 3.8.2" in proc.stdout and "controller" in proc.stdout
+
+
+def test_extension_was_built_from_installed_model():
+    from bellowpair import compiled
+    from bellowpair.codegen.fingerprint import model_source_hash
+
+    assert compiled.MODEL_HASH == model_source_hash(), "stale extension: run make generate"

@@ -1,0 +1,108 @@
+"""sim: the closed loop of Section IV-A reproduces Fig. 2's equilibria; `bellowpair simulate`
+writes the CSVs, their metadata and the figure."""
+
+import csv
+import json
+import math
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from bellowpair import sim
+from bellowpair.model import EnvelopeError, ParameterError
+
+X_STAR = 1e-3
+EXPECTED_F_TILDE = {"F1": 0.0, "F2": 0.01, "F3": -0.01}  # Section IV-A, at equilibrium
+
+
+@pytest.fixture(scope="module")
+def sim_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim")
+    exe = shutil.which("bellowpair", path=str(__import__("pathlib").Path(sys.executable).parent))
+    proc = subprocess.run([exe, "simulate", "--out", str(out)], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    return out, proc.stdout
+
+
+def _read(path):
+    with path.open() as fh:
+        rows = list(csv.reader(fh))
+    return rows[0], np.array(rows[1:], dtype=float)
+
+
+@pytest.mark.parametrize("force", ["F1", "F2", "F3"])
+def test_equilibrium_matches_paper(sim_dir, force):
+    out, _ = sim_dir
+    header, data = _read(out / f"{force}.csv")
+    col = {name: data[:, i] for i, name in enumerate(header)}
+    assert data[-1, 0] == pytest.approx(20.0)
+    assert abs(col["x"][-1] - X_STAR) < 1e-6
+    assert abs(col["F_tilde"][-1] - EXPECTED_F_TILDE[force]) < 2e-4
+    # It really moved there from x = 0, and stayed inside the stroke.
+    assert col["x"][0] == 0.0 and np.all(np.abs(col["x"]) < 3.75e-3)
+
+
+@pytest.mark.parametrize("force", ["F1", "F2", "F3"])
+def test_csv_layout_and_metadata(sim_dir, force):
+    out, _ = sim_dir
+    header, data = _read(out / f"{force}.csv")
+    assert header == ["t", "x", "xdot", "P1", "P2", "F_hat", "F_tilde", "U1", "U2"]
+    assert np.all(np.isfinite(data))
+    assert np.max(np.diff(data[:, 0])) <= 0.010 + 1e-12
+    meta = json.loads((out / f"{force}.json").read_text())
+    solver = meta["solver"]
+    assert solver["method"] == "DOP853" and solver["rtol"] == 1e-10
+    assert set(solver["atol"]) == {"x", "p", "P1", "P2", "F_hat"}
+    assert meta["x_star_m"] == X_STAR and meta["law"] == "matching"
+    assert meta["gains"] == {"k_p": 1.0, "k_m": 2.0, "k_i": 10.0, "alpha": 10.0}
+    assert meta["units"]["P1"] == "Pa" and meta["csv"] == f"{force}.csv"
+
+
+def test_figure_and_table(sim_dir):
+    out, stdout = sim_dir
+    png = (out / "fig2.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+    lines = [l.split() for l in stdout.splitlines()]
+    table = {l[0]: l for l in lines if l and l[0] in EXPECTED_F_TILDE}
+    assert set(table) == {"F1", "F2", "F3"}
+    for force, row in table.items():
+        assert abs(float(row[1]) - X_STAR) < 1e-6            # final x
+        assert abs(float(row[3]) - EXPECTED_F_TILDE[force]) < 2e-4
+        assert 0 < float(row[4]) < 20                         # settled within the run
+
+
+def test_solution_independent_of_solver():
+    """Two different integrators at the stated tolerances agree: the result is the model's."""
+    cfg = dict(duration=5.0)
+    a = sim.simulate("F3", sim.SimConfig(method="DOP853", **cfg))
+    b = sim.simulate("F3", sim.SimConfig(method="Radau", rtol=1e-9, **cfg))
+    assert np.max(np.abs(a.columns["x"] - b.columns["x"])) < 1e-9
+    assert np.max(np.abs(a.columns["F_tilde"] - b.columns["F_tilde"])) < 1e-7
+
+
+def test_printed_law_is_selectable_and_different():
+    a = sim.simulate("F2", sim.SimConfig(duration=3.0))
+    b = sim.simulate("F2", sim.SimConfig(duration=3.0, law="printed"))
+    assert b.metadata["law"] == "printed"
+    assert np.max(np.abs(a.columns["U1"] - b.columns["U1"])) > 1e-3 * np.max(np.abs(a.columns["U1"]))
+
+
+def test_settling_time():
+    t = np.linspace(0, 10, 101)
+    x = 1e-3 * (1 - np.exp(-t))
+    ts = sim.settling_time(t, x, 1e-3)
+    assert ts == pytest.approx(-math.log(0.02), abs=0.1)
+    assert math.isnan(sim.settling_time(t, np.zeros_like(t), 1e-3))
+
+
+def test_bad_inputs_are_named():
+    with pytest.raises(EnvelopeError, match=r"x_star = 0.005 m is outside the validity envelope"):
+        sim.simulate("F1", sim.SimConfig(x_star=5e-3))
+    with pytest.raises(ValueError, match=r"force = 'F4' is not known"):
+        sim.simulate("F4")
+    with pytest.raises(ParameterError, match=r"SimConfig.duration = -1.0 .* > 0 s"):
+        sim.SimConfig(duration=-1.0)
