@@ -73,11 +73,12 @@ static void BPFunction_dealloc(BPFunction *self) {
     Py_TYPE(self)->tp_free((PyObject *)self);
 }
 
-static int BPFunction_set_params_from(BPFunction *self, PyObject *params) {
-    if (self->entry->params_index < 0) {
+static int BPFunction_set_params_from(BPFunction *self, const bp_entry *entry,
+                                      PyObject *params) {
+    if (entry->params_index < 0) {
         if (params != Py_None) {
             PyErr_Format(PyExc_ValueError, "%s takes no parameter vector; pass None",
-                         self->entry->name);
+                         entry->name);
             return -1;
         }
         return 0;
@@ -86,7 +87,7 @@ static int BPFunction_set_params_from(BPFunction *self, PyObject *params) {
     if (seq == NULL) return -1;
     if (PySequence_Fast_GET_SIZE(seq) != BP_N_PARAMS) {
         PyErr_Format(PyExc_ValueError, "params has %zd entries, %s needs %d",
-                     PySequence_Fast_GET_SIZE(seq), self->entry->name, BP_N_PARAMS);
+                     PySequence_Fast_GET_SIZE(seq), entry->name, BP_N_PARAMS);
         Py_DECREF(seq);
         return -1;
     }
@@ -118,6 +119,9 @@ static int BPFunction_init(BPFunction *self, PyObject *args, PyObject *kwds) {
     if (!PyArg_ParseTupleAndKeywords(args, kwds, "sOOOO", kwlist, &name, &params, &bounds,
                                      &env_err, &eval_err))
         return -1;
+    /* A failed (re-)initialisation must leave an object whose eval refuses to run, never one
+     * whose entry disagrees with its work arrays: entry is published only at the end. */
+    self->entry = NULL;
     const bp_entry *entry = NULL;
     for (size_t i = 0; i < sizeof(bp_table) / sizeof(bp_table[0]); i++)
         if (strcmp(bp_table[i].name, name) == 0) entry = &bp_table[i];
@@ -129,7 +133,6 @@ static int BPFunction_init(BPFunction *self, PyObject *args, PyObject *kwds) {
         PyErr_Format(PyExc_RuntimeError, "%s has too many ports for this wrapper", name);
         return -1;
     }
-    self->entry = entry;
     self->n_scalar = entry->n_in - (entry->params_index >= 0 ? 1 : 0);
     for (int i = 0; i < entry->n_in; i++) {
         casadi_int rows = (i == entry->params_index) ? BP_N_PARAMS : 1;
@@ -145,7 +148,7 @@ static int BPFunction_init(BPFunction *self, PyObject *args, PyObject *kwds) {
             return -1;
         }
     }
-    if (BPFunction_set_params_from(self, params) < 0) return -1;
+    if (BPFunction_set_params_from(self, entry, params) < 0) return -1;
 
     PyObject *seq = PySequence_Fast(bounds, "bounds must be a sequence");
     if (seq == NULL) return -1;
@@ -200,6 +203,7 @@ static int BPFunction_init(BPFunction *self, PyObject *args, PyObject *kwds) {
     for (int i = 0, k = 0; i < entry->n_in; i++)
         self->arg[i] = (i == entry->params_index) ? self->params : &self->in[k++];
     for (int i = 0; i < entry->n_out; i++) self->res[i] = &self->out[i];
+    self->entry = entry;
     return 0;
 fail:
     Py_DECREF(seq);

@@ -13,6 +13,7 @@ Inputs outside the envelope or not finite raise :class:`~bellowpair.model.Envelo
 
 from __future__ import annotations
 
+import math
 import warnings
 
 from . import _bellowpair
@@ -133,7 +134,8 @@ class Stepper:
 
     def min_jerk(self, U: float, x_s0: float, t: float, T_f: float, S: float) -> float:
         """Target whose minimum-jerk trajectory (duration ``T_f``) delivers ``U`` at ``t``."""
-        if not t < T_f:
+        # A bad T_f itself is named by the extension; here only the relation t < T_f.
+        if math.isfinite(T_f) and T_f > 0 and not t < T_f:
             raise EnvelopeError("t", float(t), 0.0, float(T_f), "s")
         return self._min_jerk.eval(U, x_s0, t, T_f, S)[0]
 
