@@ -108,8 +108,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="build/sim", help="output folder (default: build/sim)")
     s.add_argument("--forces", nargs="+", default=["F1", "F2", "F3"],
                    choices=["F1", "F2", "F3"], help="which external forces (default: all)")
-    s.add_argument("--law", default="matching", choices=["matching", "printed"],
-                   help="control law: solved from (17) (shipped) or eq. (16) as printed")
+    s.add_argument("--law", default="shipped", choices=["shipped", "matching", "printed"],
+                   help="control law: shipped (default, verified), matching (rows 3-4 of "
+                        "eq. (17) as printed) or printed (eq. (16) as printed)")
     s.add_argument("--gains", default="simulation", choices=["simulation", "experiment"],
                    help="gains preset (default: simulation)")
     s.add_argument("--x-star", type=float, default=1e-3, help="setpoint, m (default 0.001)")

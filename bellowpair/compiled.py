@@ -99,16 +99,19 @@ class Controller(CompiledFunction):
     """Observer (9) and control law: ``eval(x, xdot, P1, P2, F_hat, x_star)``
     -> ``(U1, U2, F_hat_dot, F_tilde)`` in m^3/s, m^3/s, N/s, N.
 
-    ``law="matching"`` (shipped) is solved from the matching equations (17);
-    ``law="printed"`` is eq. (16) exactly as printed, for reproducing the paper.
+    ``law`` is one of :data:`~bellowpair.model.controller.LAWS`: ``"shipped"`` (default,
+    the corrected law that ``make verify`` proves), ``"matching"`` (rows 3-4 of eq. (17) as
+    printed) or ``"printed"`` (eq. (16) exactly as printed, for reproducing the paper).
     """
 
-    def __init__(self, phys=None, gains=None, law: str = "matching", envelope=None):
+    FUNCTION_OF_LAW = {"shipped": "controller", "matching": "controller_matching",
+                       "printed": "controller_printed"}
+
+    def __init__(self, phys=None, gains=None, law: str = "shipped", envelope=None):
         if law not in LAWS:
             raise ValueError(f"law = {law!r} is not known: expected one of {sorted(LAWS)}")
         self.law = law
-        super().__init__("controller" if law == "matching" else "controller_printed",
-                         phys, gains, envelope)
+        super().__init__(self.FUNCTION_OF_LAW[law], phys, gains, envelope)
 
 
 class Plant(CompiledFunction):

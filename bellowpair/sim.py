@@ -55,12 +55,13 @@ class SimConfig:
     method, rtol, atol :
         ``solve_ivp`` settings; ``atol`` per state ``(x, p, P1, P2, F_hat)``.
     law : str
-        ``"matching"`` (shipped) or ``"printed"`` (eq. (16) as printed).
+        ``"shipped"`` (default), ``"matching"`` or ``"printed"`` (eq. (16) as printed); see
+        :data:`bellowpair.model.controller.LAWS`.
     """
 
     phys: PhysicalParams = field(default_factory=PhysicalParams)
     gains: Gains = field(default_factory=lambda: GAIN_PRESETS["simulation"])
-    law: str = "matching"
+    law: str = "shipped"
     x_star: float = 1e-3
     duration: float = 20.0
     output_dt: float = 0.005

@@ -18,7 +18,8 @@ __all__ = ["FUNCTION_OPTIONS", "build", "build_all"]
 #: Options of every generated Function (pinned: they change the emitted C).
 FUNCTION_OPTIONS = {"cse": True}
 
-_LAWS = {"controller": ctl.control_law, "controller_printed": ctl.control_law_printed}
+_LAWS = {"controller": ctl.control_law, "controller_matching": ctl.control_law_matching,
+         "controller_printed": ctl.control_law_printed}
 
 
 def _symbols(spec: FunctionSpec):
@@ -69,6 +70,7 @@ def _stepper_gain(spec, s, be):
 
 _BUILDERS = {
     "controller": _controller,
+    "controller_matching": _controller,
     "controller_printed": _controller,
     "plant": _plant,
     "geometry": _geometry,

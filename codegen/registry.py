@@ -63,7 +63,14 @@ _CONTROLLER_OUT = (
 FUNCTIONS = (
     FunctionSpec(
         "controller",
-        "Observer (9) and energy-shaping law solved from the matching equations (17).",
+        "Observer (9) and the shipped energy-shaping law: solved from the corrected closed "
+        "loop (eq. (13) with the observer feed-forward the verifier requires).",
+        _CONTROLLER_IN, _CONTROLLER_OUT,
+    ),
+    FunctionSpec(
+        "controller_matching",
+        "Observer (9) and the law solved from rows 3-4 of the matching equations (17) as "
+        "printed (no observer feed-forward).",
         _CONTROLLER_IN, _CONTROLLER_OUT,
     ),
     FunctionSpec(

@@ -36,6 +36,7 @@ extern "C" {
 #define casadi_f3 CASADI_PREFIX(f3)
 #define casadi_f4 CASADI_PREFIX(f4)
 #define casadi_f5 CASADI_PREFIX(f5)
+#define casadi_f6 CASADI_PREFIX(f6)
 #define casadi_s0 CASADI_PREFIX(s0)
 #define casadi_s1 CASADI_PREFIX(s1)
 #define casadi_sq CASADI_PREFIX(sq)
@@ -80,6 +81,288 @@ static const casadi_int casadi_s1[3] = {16, 1, 1};
 
 /* bp_controller:(x,xdot,P1,P2,F_hat,x_star,params[16])->(U1,U2,F_hat_dot,F_tilde) */
 static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
+  casadi_real a24, a25, a26, a27, a28;
+  a00=arg[6]? arg[6][0] : 0;
+  a01=6.;
+  a02=arg[6]? arg[6][11] : 0;
+  a03=arg[0]? arg[0][0] : 0;
+  a02=(a02-a03);
+  a04=arg[6]? arg[6][10] : 0;
+  a02=(a02-a04);
+  a05=(a01*a02);
+  a06=arg[6]? arg[6][4] : 0;
+  a05=(a05/a06);
+  a05=sqrt(a05);
+  a07=arg[6]? arg[6][9] : 0;
+  a08=casadi_sq(a06);
+  a07=(a07*a08);
+  a08=arg[6]? arg[6][6] : 0;
+  a07=(a07/a08);
+  a08=arg[6]? arg[6][8] : 0;
+  a09=3.;
+  a08=(a08/a09);
+  a09=arg[6]? arg[6][7] : 0;
+  a10=2.;
+  a09=(a09/a10);
+  a08=(a08+a09);
+  a07=(a07*a08);
+  a08=(2.*a06);
+  a09=(a07/a08);
+  a10=(a05*a09);
+  a11=6.6666666666666663e-01;
+  a02=(a02/a08);
+  a02=(a11-a02);
+  a02=(a07*a02);
+  a12=-6.;
+  a12=(a12/a06);
+  a13=(2.*a05);
+  a12=(a12/a13);
+  a14=(a02*a12);
+  a10=(a10+a14);
+  a14=(a00*a10);
+  a05=(a02*a05);
+  a15=arg[6]? arg[6][5] : 0;
+  a05=(a05+a15);
+  a14=(a14/a05);
+  a16=arg[1]? arg[1][0] : 0;
+  a17=(a14*a16);
+  a18=arg[6]? arg[6][15] : 0;
+  a19=arg[2]? arg[2][0] : 0;
+  a20=(a19/a00);
+  a21=exp(a20);
+  a22=-1.;
+  a21=(a21+a22);
+  a21=(a05*a21);
+  a14=(a14*a21);
+  a20=casadi_expm1(a20);
+  a20=(a00*a20);
+  a20=(a20-a19);
+  a20=(a20*a10);
+  a21=arg[6]? arg[6][3] : 0;
+  a23=arg[6]? arg[6][1] : 0;
+  a24=(a05*a23);
+  a21=(a21+a24);
+  a04=(a03+a04);
+  a08=(a04/a08);
+  a11=(a11-a08);
+  a07=(a07*a11);
+  a04=(a01*a04);
+  a04=(a04/a06);
+  a04=sqrt(a04);
+  a11=(a07*a04);
+  a11=(a11+a15);
+  a15=(a11*a23);
+  a21=(a21+a15);
+  a15=(a21*a16);
+  a08=casadi_sq(a15);
+  a24=(2.*a21);
+  a08=(a08/a24);
+  a08=(a08/a24);
+  a24=(a23*a10);
+  a01=(a01/a06);
+  a06=(2.*a04);
+  a01=(a01/a06);
+  a25=(a07*a01);
+  a04=(a04*a09);
+  a25=(a25-a04);
+  a23=(a23*a25);
+  a24=(a24+a23);
+  a24=(2.*a24);
+  a08=(a08*a24);
+  a20=(a20-a08);
+  a08=arg[3]? arg[3][0] : 0;
+  a24=(a08/a00);
+  a23=casadi_expm1(a24);
+  a23=(a00*a23);
+  a23=(a23-a08);
+  a23=(a23*a25);
+  a20=(a20+a23);
+  a23=arg[6]? arg[6][2] : 0;
+  a23=(a23*a16);
+  a20=(a20+a23);
+  a14=(a14-a20);
+  a14=(a18*a14);
+  a20=(a00*a25);
+  a20=(a20/a11);
+  a24=exp(a24);
+  a24=(a24+a22);
+  a24=(a11*a24);
+  a24=(a20*a24);
+  a22=arg[4]? arg[4][0] : 0;
+  a24=(a24-a22);
+  a23=(a18*a15);
+  a24=(a24+a23);
+  a18=(a18*a24);
+  a14=(a14+a18);
+  a18=(2.*a10);
+  a24=(a14/a18);
+  a04=1.;
+  a26=arg[6]? arg[6][13] : 0;
+  a27=(a09*a12);
+  a28=(a12*a09);
+  a13=(a12/a13);
+  a12=(2.*a12);
+  a13=(a13*a12);
+  a02=(a02*a13);
+  a28=(a28-a02);
+  a27=(a27+a28);
+  a27=(a19*a27);
+  a28=(a01*a09);
+  a06=(a01/a06);
+  a02=(2.*a01);
+  a06=(a06*a02);
+  a07=(a07*a06);
+  a28=(a28+a07);
+  a09=(a09*a01);
+  a28=(a28+a09);
+  a28=(a08*a28);
+  a27=(a27-a28);
+  a28=arg[6]? arg[6][12] : 0;
+  a28=(a28*a26);
+  a27=(a27+a28);
+  a27=(a26*a27);
+  a04=(a04+a27);
+  a18=(a04/a18);
+  a26=(a26*a21);
+  a15=(a15/a26);
+  a18=(a18*a15);
+  a26=arg[6]? arg[6][14] : 0;
+  a21=casadi_sq(a10);
+  a21=(a26/a21);
+  a27=5.0000000000000000e-01;
+  a19=(a19*a10);
+  a08=(a08*a25);
+  a19=(a19+a08);
+  a19=(a19-a22);
+  a08=arg[5]? arg[5][0] : 0;
+  a03=(a03-a08);
+  a28=(a28*a03);
+  a19=(a19+a28);
+  a19=(2.*a19);
+  a10=(a19*a10);
+  a10=(a27*a10);
+  a21=(a21*a10);
+  a18=(a18+a21);
+  a24=(a24-a18);
+  a17=(a17+a24);
+  a05=(a00/a05);
+  a17=(a17/a05);
+  if (res[0]!=0) res[0][0]=a17;
+  a20=(a20*a16);
+  a16=(2.*a25);
+  a17=(a14/a16);
+  a04=(a04/a16);
+  a04=(a04*a15);
+  a15=casadi_sq(a25);
+  a26=(a26/a15);
+  a19=(a19*a25);
+  a27=(a27*a19);
+  a26=(a26*a27);
+  a04=(a04+a26);
+  a17=(a17-a04);
+  a20=(a20+a17);
+  a00=(a00/a11);
+  a20=(a20/a00);
+  if (res[1]!=0) res[1][0]=a20;
+  if (res[2]!=0) res[2][0]=a14;
+  a22=(a22-a23);
+  if (res[3]!=0) res[3][0]=a22;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int bp_controller(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f0(arg, res, iw, w, mem);
+}
+
+CASADI_SYMBOL_EXPORT int bp_controller_checkout(void) {
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT void bp_controller_release(int mem) {
+}
+
+CASADI_SYMBOL_EXPORT void bp_controller_incref(void) {
+}
+
+CASADI_SYMBOL_EXPORT void bp_controller_decref(void) {
+}
+
+CASADI_SYMBOL_EXPORT casadi_int bp_controller_n_in(void) { return 7;}
+
+CASADI_SYMBOL_EXPORT casadi_int bp_controller_n_out(void) { return 4;}
+
+CASADI_SYMBOL_EXPORT casadi_real bp_controller_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* bp_controller_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "x";
+    case 1: return "xdot";
+    case 2: return "P1";
+    case 3: return "P2";
+    case 4: return "F_hat";
+    case 5: return "x_star";
+    case 6: return "params";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* bp_controller_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "U1";
+    case 1: return "U2";
+    case 2: return "F_hat_dot";
+    case 3: return "F_tilde";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* bp_controller_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    case 1: return casadi_s0;
+    case 2: return casadi_s0;
+    case 3: return casadi_s0;
+    case 4: return casadi_s0;
+    case 5: return casadi_s0;
+    case 6: return casadi_s1;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* bp_controller_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    case 1: return casadi_s0;
+    case 2: return casadi_s0;
+    case 3: return casadi_s0;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT int bp_controller_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 7;
+  if (sz_res) *sz_res = 4;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 0;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int bp_controller_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 7*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 4*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
+  return 0;
+}
+
+/* bp_controller_matching:(x,xdot,P1,P2,F_hat,x_star,params[16])->(U1,U2,F_hat_dot,F_tilde) */
+static int casadi_f1(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21;
   a00=1.;
@@ -268,34 +551,34 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   return 0;
 }
 
-CASADI_SYMBOL_EXPORT int bp_controller(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f0(arg, res, iw, w, mem);
+CASADI_SYMBOL_EXPORT int bp_controller_matching(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f1(arg, res, iw, w, mem);
 }
 
-CASADI_SYMBOL_EXPORT int bp_controller_checkout(void) {
+CASADI_SYMBOL_EXPORT int bp_controller_matching_checkout(void) {
   return 0;
 }
 
-CASADI_SYMBOL_EXPORT void bp_controller_release(int mem) {
+CASADI_SYMBOL_EXPORT void bp_controller_matching_release(int mem) {
 }
 
-CASADI_SYMBOL_EXPORT void bp_controller_incref(void) {
+CASADI_SYMBOL_EXPORT void bp_controller_matching_incref(void) {
 }
 
-CASADI_SYMBOL_EXPORT void bp_controller_decref(void) {
+CASADI_SYMBOL_EXPORT void bp_controller_matching_decref(void) {
 }
 
-CASADI_SYMBOL_EXPORT casadi_int bp_controller_n_in(void) { return 7;}
+CASADI_SYMBOL_EXPORT casadi_int bp_controller_matching_n_in(void) { return 7;}
 
-CASADI_SYMBOL_EXPORT casadi_int bp_controller_n_out(void) { return 4;}
+CASADI_SYMBOL_EXPORT casadi_int bp_controller_matching_n_out(void) { return 4;}
 
-CASADI_SYMBOL_EXPORT casadi_real bp_controller_default_in(casadi_int i) {
+CASADI_SYMBOL_EXPORT casadi_real bp_controller_matching_default_in(casadi_int i) {
   switch (i) {
     default: return 0;
   }
 }
 
-CASADI_SYMBOL_EXPORT const char* bp_controller_name_in(casadi_int i) {
+CASADI_SYMBOL_EXPORT const char* bp_controller_matching_name_in(casadi_int i) {
   switch (i) {
     case 0: return "x";
     case 1: return "xdot";
@@ -308,7 +591,7 @@ CASADI_SYMBOL_EXPORT const char* bp_controller_name_in(casadi_int i) {
   }
 }
 
-CASADI_SYMBOL_EXPORT const char* bp_controller_name_out(casadi_int i) {
+CASADI_SYMBOL_EXPORT const char* bp_controller_matching_name_out(casadi_int i) {
   switch (i) {
     case 0: return "U1";
     case 1: return "U2";
@@ -318,7 +601,7 @@ CASADI_SYMBOL_EXPORT const char* bp_controller_name_out(casadi_int i) {
   }
 }
 
-CASADI_SYMBOL_EXPORT const casadi_int* bp_controller_sparsity_in(casadi_int i) {
+CASADI_SYMBOL_EXPORT const casadi_int* bp_controller_matching_sparsity_in(casadi_int i) {
   switch (i) {
     case 0: return casadi_s0;
     case 1: return casadi_s0;
@@ -331,7 +614,7 @@ CASADI_SYMBOL_EXPORT const casadi_int* bp_controller_sparsity_in(casadi_int i) {
   }
 }
 
-CASADI_SYMBOL_EXPORT const casadi_int* bp_controller_sparsity_out(casadi_int i) {
+CASADI_SYMBOL_EXPORT const casadi_int* bp_controller_matching_sparsity_out(casadi_int i) {
   switch (i) {
     case 0: return casadi_s0;
     case 1: return casadi_s0;
@@ -341,7 +624,7 @@ CASADI_SYMBOL_EXPORT const casadi_int* bp_controller_sparsity_out(casadi_int i) 
   }
 }
 
-CASADI_SYMBOL_EXPORT int bp_controller_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+CASADI_SYMBOL_EXPORT int bp_controller_matching_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
   if (sz_arg) *sz_arg = 7;
   if (sz_res) *sz_res = 4;
   if (sz_iw) *sz_iw = 0;
@@ -349,7 +632,7 @@ CASADI_SYMBOL_EXPORT int bp_controller_work(casadi_int *sz_arg, casadi_int* sz_r
   return 0;
 }
 
-CASADI_SYMBOL_EXPORT int bp_controller_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+CASADI_SYMBOL_EXPORT int bp_controller_matching_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
   if (sz_arg) *sz_arg = 7*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 4*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
@@ -358,7 +641,7 @@ CASADI_SYMBOL_EXPORT int bp_controller_work_bytes(casadi_int *sz_arg, casadi_int
 }
 
 /* bp_controller_printed:(x,xdot,P1,P2,F_hat,x_star,params[16])->(U1,U2,F_hat_dot,F_tilde) */
-static int casadi_f1(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f2(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
   a00=6.;
@@ -540,7 +823,7 @@ static int casadi_f1(const casadi_real** arg, casadi_real** res, casadi_int* iw,
 }
 
 CASADI_SYMBOL_EXPORT int bp_controller_printed(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f1(arg, res, iw, w, mem);
+  return casadi_f2(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int bp_controller_printed_checkout(void) {
@@ -629,7 +912,7 @@ CASADI_SYMBOL_EXPORT int bp_controller_printed_work_bytes(casadi_int *sz_arg, ca
 }
 
 /* bp_plant:(x,p,P1,P2,U1,U2,F,params[16])->(xdot,pdot,P1dot,P2dot) */
-static int casadi_f2(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f3(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17;
   a00=arg[1]? arg[1][0] : 0;
@@ -756,7 +1039,7 @@ static int casadi_f2(const casadi_real** arg, casadi_real** res, casadi_int* iw,
 }
 
 CASADI_SYMBOL_EXPORT int bp_plant(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f2(arg, res, iw, w, mem);
+  return casadi_f3(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int bp_plant_checkout(void) {
@@ -847,7 +1130,7 @@ CASADI_SYMBOL_EXPORT int bp_plant_work_bytes(casadi_int *sz_arg, casadi_int* sz_
 }
 
 /* bp_geometry:(x,params[16])->(M,V1,V2,A1,A2) */
-static int casadi_f3(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f4(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13;
   a00=arg[1]? arg[1][3] : 0;
@@ -919,7 +1202,7 @@ static int casadi_f3(const casadi_real** arg, casadi_real** res, casadi_int* iw,
 }
 
 CASADI_SYMBOL_EXPORT int bp_geometry(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f3(arg, res, iw, w, mem);
+  return casadi_f4(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int bp_geometry_checkout(void) {
@@ -1000,7 +1283,7 @@ CASADI_SYMBOL_EXPORT int bp_geometry_work_bytes(casadi_int *sz_arg, casadi_int* 
 }
 
 /* bp_stepper_min_jerk:(U,x_s0,t,T_f,S)->(x_s_star) */
-static int casadi_f4(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f5(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3, a4, a5, a6, a7, a8;
   a0=arg[4]? arg[4][0] : 0;
   a1=arg[1]? arg[1][0] : 0;
@@ -1038,7 +1321,7 @@ static int casadi_f4(const casadi_real** arg, casadi_real** res, casadi_int* iw,
 }
 
 CASADI_SYMBOL_EXPORT int bp_stepper_min_jerk(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f4(arg, res, iw, w, mem);
+  return casadi_f5(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int bp_stepper_min_jerk_checkout(void) {
@@ -1117,7 +1400,7 @@ CASADI_SYMBOL_EXPORT int bp_stepper_min_jerk_work_bytes(casadi_int *sz_arg, casa
 }
 
 /* bp_stepper_gain:(U,x_s0,k_U,dt,S)->(x_s_star) */
-static int casadi_f5(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f6(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3, a4, a5, a6, a7, a8, a9;
   a0=arg[1]? arg[1][0] : 0;
   a1=arg[2]? arg[2][0] : 0;
@@ -1152,7 +1435,7 @@ static int casadi_f5(const casadi_real** arg, casadi_real** res, casadi_int* iw,
 }
 
 CASADI_SYMBOL_EXPORT int bp_stepper_gain(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f5(arg, res, iw, w, mem);
+  return casadi_f6(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int bp_stepper_gain_checkout(void) {

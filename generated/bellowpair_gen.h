@@ -35,6 +35,24 @@ int bp_controller_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int 
 #define bp_controller_SZ_RES 4
 #define bp_controller_SZ_IW 0
 #define bp_controller_SZ_W 0
+int bp_controller_matching(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int bp_controller_matching_checkout(void);
+void bp_controller_matching_release(int mem);
+void bp_controller_matching_incref(void);
+void bp_controller_matching_decref(void);
+casadi_int bp_controller_matching_n_in(void);
+casadi_int bp_controller_matching_n_out(void);
+casadi_real bp_controller_matching_default_in(casadi_int i);
+const char* bp_controller_matching_name_in(casadi_int i);
+const char* bp_controller_matching_name_out(casadi_int i);
+const casadi_int* bp_controller_matching_sparsity_in(casadi_int i);
+const casadi_int* bp_controller_matching_sparsity_out(casadi_int i);
+int bp_controller_matching_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int bp_controller_matching_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define bp_controller_matching_SZ_ARG 7
+#define bp_controller_matching_SZ_RES 4
+#define bp_controller_matching_SZ_IW 0
+#define bp_controller_matching_SZ_W 0
 int bp_controller_printed(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int bp_controller_printed_checkout(void);
 void bp_controller_printed_release(int mem);

@@ -3,13 +3,14 @@
 #ifndef BELLOWPAIR_REGISTRY_H
 #define BELLOWPAIR_REGISTRY_H
 #include "bellowpair_gen.h"
-#define BP_MODEL_HASH "bcc1268900a3bef57f46d9295f156567a9425067ed681088bd2b64fc781afdeb"
+#define BP_MODEL_HASH "517fab6e47e55efdd48798e13204fbe4b895774b9c4e7f9196ef443453617867"
 #define BP_CASADI_VERSION "3.8.2"
 #define BP_N_PARAMS 16
-#define BP_N_FUNCTIONS 6
+#define BP_N_FUNCTIONS 7
 /* X(name, c_symbol, n_in, n_out, params_index or -1) */
 #define BP_FUNCTION_TABLE(X) \
   X(controller, bp_controller, 7, 4, 6) \
+  X(controller_matching, bp_controller_matching, 7, 4, 6) \
   X(controller_printed, bp_controller_printed, 7, 4, 6) \
   X(plant, bp_plant, 8, 4, 7) \
   X(geometry, bp_geometry, 2, 5, 1) \

@@ -5,9 +5,13 @@ Conventions as in :mod:`bellowpair.model.plant`; ``prm`` additionally carries th
 the observer state (N) and ``x_star`` the setpoint (m).  Functions that differentiate need
 ``x, p, P1, P2`` (and ``U1, U2`` for the matching equations) to be symbols of ``be``.
 
-The shipped control law is :func:`control_law`: rows 3 and 4 of the matching equations (17)
-(open loop (7) = closed loop (13)) solved for ``U1, U2``.  The law as printed in eq. (16) is
-:func:`control_law_printed`, kept for reproduction and for the verifier to compare.
+Three control laws, all derived here except the printed one (see :data:`LAWS`):
+
+- :func:`control_law_matching`: rows 3 and 4 of the matching equations (17) (open loop (7) =
+  closed loop (13) as printed) solved for ``U1, U2``;
+- :func:`control_law` (shipped): the same rows solved against :func:`closed_loop`, eq. (13)
+  with the corrections the verifier finds necessary for Lemma 1 and Proposition 2;
+- :func:`control_law_printed`: eq. (16) exactly as printed, kept for reproduction.
 """
 
 from __future__ import annotations
@@ -25,14 +29,17 @@ __all__ = [
     "desired_hamiltonian",
     "s_matrix",
     "closed_loop",
+    "closed_loop_printed",
     "matching_residuals",
     "control_law",
+    "control_law_matching",
     "control_law_printed",
 ]
 
 #: The selectable control laws: name -> one-line description.
 LAWS = {
-    "matching": "rows 3-4 of the matching equations (17) solved for U1, U2 (shipped)",
+    "shipped": "solved from the corrected closed loop (observer feed-forward); default",
+    "matching": "rows 3-4 of the matching equations (17) as printed, solved for U1, U2",
     "printed": "eq. (16) exactly as printed in the paper (for reproduction)",
 }
 
@@ -99,8 +106,8 @@ def s_matrix(x, P1, P2, F_hat, x_star, prm, be):
     ]
 
 
-def closed_loop(x, p, P1, P2, F_hat, x_star, zeta, prm, be):
-    """Eq. (13) as printed: ``S grad H_d - (0, zeta, 0, 0)``.
+def closed_loop_printed(x, p, P1, P2, F_hat, x_star, zeta, prm, be):
+    """Eq. (13) exactly as printed: ``S grad H_d - (0, zeta, 0, 0)``.
 
     ``x, p, P1, P2`` must be symbols; ``F_hat`` is held fixed in the gradient, as in (13).
     """
@@ -110,29 +117,69 @@ def closed_loop(x, p, P1, P2, F_hat, x_star, zeta, prm, be):
     return [f - z for f, z in zip(flow, [0, zeta, 0, 0])]
 
 
-def matching_residuals(x, p, P1, P2, F_hat, x_star, U1, U2, F, prm, be):
-    """Eq. (17) as residuals: open loop (7) minus closed loop (13), row by row.
+def closed_loop(x, p, P1, P2, F_hat, x_star, zeta, F_hat_dot, prm, be):
+    """The closed loop the shipped law produces: eq. (13) with two corrections.
 
-    The estimation error in (13) is eq. (8), ``zeta = F_hat + beta - F``.
+    - ``+zeta`` in row 2: with ``zeta = F_hat + beta - F`` (eq. 8) the open loop's ``-F`` is
+      ``-F_hat - beta + zeta``, so (13)'s ``-zeta`` has the wrong sign.
+    - ``+F_hat_dot / (2 dvarsigma/dP_j)`` in rows 3-4: ``H_d`` depends on the observer state
+      through ``varsigma``, so ``dH_d/dt`` contains ``-varsigma dF_hat/dt``, which (13) leaves
+      out; these terms cancel it, so that Proposition 2's Lyapunov identity holds with
+      ``F_hat`` evolving.
+    """
+    H_d = desired_hamiltonian(x, p, P1, P2, F_hat, x_star, prm, be)
+    s = varsigma(x, P1, P2, F_hat, x_star, prm, be)
+    ds_dP1, ds_dP2 = gradient(s, [P1, P2], be)
+    flow = matvec(s_matrix(x, P1, P2, F_hat, x_star, prm, be),
+                  gradient(H_d, [x, p, P1, P2], be))
+    extra = [0, zeta, F_hat_dot / (2 * ds_dP1), F_hat_dot / (2 * ds_dP2)]
+    return [f + e for f, e in zip(flow, extra)]
+
+
+def matching_residuals(x, p, P1, P2, F_hat, x_star, U1, U2, F, prm, be, form="printed"):
+    """Open loop (7) minus closed loop, row by row: eq. (17) as residuals.
+
+    ``form="printed"`` compares with eq. (13) as printed (that is eq. (17));
+    ``form="shipped"`` with :func:`closed_loop`.  The estimation error is eq. (8),
+    ``zeta = F_hat + beta - F``.
     """
     open_loop = dynamics(x, p, P1, P2, U1, U2, F, prm, be)
-    closed = closed_loop(x, p, P1, P2, F_hat, x_star, estimation_error(F_hat, p, F, prm),
-                         prm, be)
+    zeta = estimation_error(F_hat, p, F, prm)
+    if form == "printed":
+        closed = closed_loop_printed(x, p, P1, P2, F_hat, x_star, zeta, prm, be)
+    elif form == "shipped":
+        closed = closed_loop(x, p, P1, P2, F_hat, x_star, zeta,
+                             observer_rate(x, p, P1, P2, F_hat, prm, be), prm, be)
+    else:
+        raise ValueError(f"form = {form!r} is not known: expected 'printed' or 'shipped'")
     return [o - c for o, c in zip(open_loop, closed)]
 
 
-def control_law(x, p, P1, P2, F_hat, x_star, prm, be):
-    """The shipped law: rows 3 and 4 of eq. (17) solved for ``(U1, U2)``, m^3/s.
-
-    Each row is affine in its own flow rate and free of the other one and of the unknown
-    force ``F``; :func:`~bellowpair.model.backend.solve_linear` checks the affinity.
-    """
+def _solve_rows_3_4(x, p, P1, P2, F_hat, x_star, prm, be, form):
     U1, U2, F = be.sym("U1"), be.sym("U2"), be.sym("F")
-    res = matching_residuals(x, p, P1, P2, F_hat, x_star, U1, U2, F, prm, be)
+    res = matching_residuals(x, p, P1, P2, F_hat, x_star, U1, U2, F, prm, be, form)
     for row, other in ((res[2], U2), (res[3], U1)):
         if be.depends_on(row, other) or be.depends_on(row, F):
             raise ValueError("matching rows 3-4 must involve only their own flow rate")
     return solve_linear(res[2], U1, be), solve_linear(res[3], U2, be)
+
+
+def control_law(x, p, P1, P2, F_hat, x_star, prm, be):
+    """The shipped law: rows 3-4 of open loop (7) = :func:`closed_loop`, solved for U1, U2.
+
+    It is the law of :func:`control_law_matching` plus ``V_j/Gamma0 * dF_hat/dt / (2 A_j)``:
+    feed-forward of the observer, so the pressures follow the force estimate.  m^3/s.
+    """
+    return _solve_rows_3_4(x, p, P1, P2, F_hat, x_star, prm, be, "shipped")
+
+
+def control_law_matching(x, p, P1, P2, F_hat, x_star, prm, be):
+    """Rows 3-4 of the matching equations (17), as printed, solved for ``(U1, U2)``, m^3/s.
+
+    Each row is affine in its own flow rate and free of the other one and of the unknown
+    force ``F``; :func:`~bellowpair.model.backend.solve_linear` checks the affinity.
+    """
+    return _solve_rows_3_4(x, p, P1, P2, F_hat, x_star, prm, be, "printed")
 
 
 def control_law_printed(x, p, P1, P2, F_hat, x_star, prm, be):

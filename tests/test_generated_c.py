@@ -188,6 +188,7 @@ def _stepper_gain_inputs(n, rng):
 #: Per registered function: ``(n, rng) -> {input name: array}`` inside the envelope.
 SAMPLERS = {
     "controller": _controller_inputs,
+    "controller_matching": _controller_inputs,
     "controller_printed": _controller_inputs,
     "plant": _plant_inputs,
     "geometry": _geometry_inputs,
@@ -492,6 +493,8 @@ def _compiled_cases():
     same = list
     return [
         ("controller", "controller", lambda: compiled.Controller().eval, same),
+        ("controller_matching", "controller_matching",
+         lambda: compiled.Controller(law="matching").eval, same),
         ("controller_printed", "controller_printed",
          lambda: compiled.Controller(law="printed").eval, same),
         ("plant", "plant", lambda: compiled.Plant().eval, same),
@@ -518,7 +521,8 @@ def test_extension_equals_casadi(casadi_functions, case):
                  f"extension, {case_id}")
 
 
-@pytest.mark.parametrize("law, name", [("matching", "controller"),
+@pytest.mark.parametrize("law, name", [("shipped", "controller"),
+                                       ("matching", "controller_matching"),
                                        ("printed", "controller_printed")])
 def test_controller_binds_law_and_params(law, name):
     ctl = compiled.Controller(law=law)
@@ -529,10 +533,11 @@ def test_controller_binds_law_and_params(law, name):
 
 
 def test_laws_differ():
-    """The two laws are different functions (the printed one is not silently the other)."""
+    """The laws are different functions (none is silently another)."""
     row = (1e-3, 0.05, 1e4, 2e4, 1.0, 0.0)
-    assert compiled.Controller(law="matching").eval(*row)[:2] != \
-        compiled.Controller(law="printed").eval(*row)[:2]
+    outs = {law: compiled.Controller(law=law).eval(*row)[:2]
+            for law in ("shipped", "matching", "printed")}
+    assert len(set(outs.values())) == 3, outs
 
 
 # --------------------------------------------------------------------------------------
@@ -611,7 +616,7 @@ def _not_finite(name, value, unit):
                  id="x_star-above"),
     pytest.param("x_star", X_LO, _outside("x_star", X_LO, X_LO, X_HI, "m"), id="x_star=-x0"),
 ])
-@pytest.mark.parametrize("law", ["matching", "printed"])
+@pytest.mark.parametrize("law", ["shipped", "matching", "printed"])
 def test_controller_refuses(law, name, value, pattern):
     inputs = dict(CONTROLLER_OK, **{name: value})
     with pytest.raises(EnvelopeError, match=pattern) as info:

@@ -29,6 +29,7 @@ def _exprs(be):
     dyn = plant.dynamics(x, p, P1, P2, U1, U2, F, prm, be)
     law = ctl.control_law(x, p, P1, P2, Fh, xs, prm, be)
     law_p = ctl.control_law_printed(x, p, P1, P2, Fh, xs, prm, be)
+    law_m = ctl.control_law_matching(x, p, P1, P2, Fh, xs, prm, be)
     exprs = {
         "V1": V1, "V2": V2, "A1": A1, "A2": A2, "M": plant.mass(x, prm, be),
         "H": plant.hamiltonian(x, p, P1, P2, prm, be),
@@ -37,6 +38,7 @@ def _exprs(be):
         "varsigma": ctl.varsigma(x, P1, P2, Fh, xs, prm, be),
         "H_d": ctl.desired_hamiltonian(x, p, P1, P2, Fh, xs, prm, be),
         "U1": law[0], "U2": law[1], "U1_printed": law_p[0], "U2_printed": law_p[1],
+        "U1_matching": law_m[0], "U2_matching": law_m[1],
     }
     return syms, prm, exprs
 
@@ -117,13 +119,15 @@ def test_eq3_approximates_eq1_eq2(phys):
         assert approx == pytest.approx(float(V(th)), rel=th ** 2)
 
 
-def test_law_satisfies_matching_rows_3_and_4(envelope, rng, phys, sim_gains):
+@pytest.mark.parametrize("law, form", [(ctl.control_law_matching, "printed"),
+                                       (ctl.control_law, "shipped")])
+def test_law_satisfies_its_matching_rows_3_and_4(envelope, rng, phys, sim_gains, law, form):
     be = casadi_backend()
     params = ca.SX.sym("params", len(PARAM_LAYOUT))
     prm = symbolic_params(be, params)
     x, p, P1, P2, Fh, xs, F = (be.sym(n) for n in ("x", "p", "P1", "P2", "F_hat", "x_star", "F"))
-    U1, U2 = ctl.control_law(x, p, P1, P2, Fh, xs, prm, be)
-    res = ctl.matching_residuals(x, p, P1, P2, Fh, xs, U1, U2, F, prm, be)
+    U1, U2 = law(x, p, P1, P2, Fh, xs, prm, be)
+    res = ctl.matching_residuals(x, p, P1, P2, Fh, xs, U1, U2, F, prm, be, form=form)
     V1, V2 = plant.volumes(x, prm, be)
     # Scale each residual (Pa/s) by Gamma0/V_j times the flow: the size of its terms.
     scale = [prm.Gamma0 / V1 * (ca.fabs(U1) + 1e-300), prm.Gamma0 / V2 * (ca.fabs(U2) + 1e-300)]
@@ -138,7 +142,7 @@ def test_law_satisfies_matching_rows_3_and_4(envelope, rng, phys, sim_gains):
 
 def test_printed_law_differs_by_the_factor_k_m(casadi_f, envelope, rng, phys, sim_gains):
     f, names = casadi_f
-    i1, i1p = names.index("U1"), names.index("U1_printed")
+    i1, i1p = names.index("U1_matching"), names.index("U1_printed")
     pts = _points(envelope, rng, 50)
     same = param_vector(phys, sim_gains.replace(k_m=1.0))
     differ = param_vector(phys, sim_gains)
@@ -149,6 +153,18 @@ def test_printed_law_differs_by_the_factor_k_m(casadi_f, envelope, rng, phys, si
         out = [float(v) for v in f(*row, differ)]
         diffs.append(abs(out[i1] - out[i1p]) / max(abs(out[i1]), 1e-30))
     assert max(diffs) > 1e-3  # with k_m = 2 the printed eq. (16) is a different law
+
+
+def test_shipped_law_is_matching_plus_observer_feed_forward(casadi_f, envelope, rng, phys,
+                                                           sim_gains):
+    f, names = casadi_f
+    vec = param_vector(phys, sim_gains)
+    for row in _points(envelope, rng, 50):
+        out = dict(zip(names, (float(v) for v in f(*row, vec))))
+        for j in "12":
+            feed = out[f"V{j}"] / phys.Gamma0 * out["F_hat_dot"] / (2 * out[f"A{j}"])
+            assert out[f"U{j}"] == pytest.approx(out[f"U{j}_matching"] + feed, rel=1e-9,
+                                                 abs=1e-9 * abs(feed))
 
 
 def test_eq6_equals_rows_3_4_of_eq7(envelope, rng, phys):

@@ -57,7 +57,7 @@ def test_csv_layout_and_metadata(sim_dir, force):
     solver = meta["solver"]
     assert solver["method"] == "DOP853" and solver["rtol"] == 1e-10
     assert set(solver["atol"]) == {"x", "p", "P1", "P2", "F_hat"}
-    assert meta["x_star_m"] == X_STAR and meta["law"] == "matching"
+    assert meta["x_star_m"] == X_STAR and meta["law"] == "shipped"
     assert meta["gains"] == {"k_p": 1.0, "k_m": 2.0, "k_i": 10.0, "alpha": 10.0}
     assert meta["units"]["P1"] == "Pa" and meta["csv"] == f"{force}.csv"
 
