@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import functools
 
-__all__ = ["Backend", "casadi_backend", "sympy_backend", "get_backend", "solve_linear",
-           "matvec"]
+__all__ = ["Backend", "casadi_backend", "sympy_backend", "sympy_generic_backend", "get_backend",
+           "solve_linear", "matvec"]
 
 
 class Backend:
@@ -64,6 +64,15 @@ class Backend:
     def depends_on(self, expr, var) -> bool:
         """Whether ``expr`` depends structurally on the symbol ``var``."""
         raise NotImplementedError
+
+    def generic_volumes(self, x):
+        """``None``, or ``(V1(x), V2(x))`` as unspecified functions of ``x``.
+
+        A backend that returns functions here makes eq. (3) generic, so that an identity
+        proven with it holds for *any* differentiable volumes (hence for eq. (3)), with far
+        smaller expressions.
+        """
+        return None
 
 
 class _CasadiBackend(Backend):
@@ -151,6 +160,13 @@ class _SympyBackend(Backend):
         return var in self.sp.sympify(expr).free_symbols
 
 
+class _SympyGenericGeometryBackend(_SympyBackend):
+    name = "sympy-generic"
+
+    def generic_volumes(self, x):
+        return self.sp.Function("V_1")(x), self.sp.Function("V_2")(x)
+
+
 @functools.lru_cache(maxsize=None)
 def casadi_backend() -> Backend:
     """The CasADi ``SX`` backend (imports CasADi)."""
@@ -161,6 +177,13 @@ def casadi_backend() -> Backend:
 def sympy_backend() -> Backend:
     """The sympy backend (imports sympy)."""
     return _SympyBackend()
+
+
+@functools.lru_cache(maxsize=None)
+def sympy_generic_backend() -> Backend:
+    """The sympy backend with unspecified volume functions ``V_1(x), V_2(x)`` (see
+    :meth:`Backend.generic_volumes`)."""
+    return _SympyGenericGeometryBackend()
 
 
 def get_backend(name: str) -> Backend:

@@ -34,6 +34,11 @@ __all__ = [
     "control_law",
     "control_law_matching",
     "control_law_printed",
+    "lyapunov_function",
+    "lyapunov_state",
+    "theta_printed",
+    "theta_shipped",
+    "theta_time_varying",
 ]
 
 #: The selectable control laws: name -> one-line description.
@@ -194,3 +199,41 @@ def control_law_printed(x, p, P1, P2, F_hat, x_star, prm, be):
     U2 = A2 * p / M - V2 / prm.Gamma0 * ((1 + prm.k_m * ds_dx) / (2 * A2) * p / M
                                          + prm.k_i / A2 * s)
     return U1, U2
+
+
+def lyapunov_function(x, p, P1, P2, F_hat, x_star, F, prm, be):
+    """Proposition 2's ``Psi = H_d + Upsilon`` with ``Upsilon = zeta^2/2`` (eq. (12)), J."""
+    zeta = estimation_error(F_hat, p, F, prm)
+    return desired_hamiltonian(x, p, P1, P2, F_hat, x_star, prm, be) + zeta ** 2 / 2
+
+
+def lyapunov_state(x, p, P1, P2, F_hat, x_star, F, prm, be):
+    """``x_bar = (p, zeta, varsigma)`` of eq. (20)."""
+    return [p, estimation_error(F_hat, p, F, prm), varsigma(x, P1, P2, F_hat, x_star, prm, be)]
+
+
+def _theta(x, prm, be, cross):
+    M = mass(x, prm, be)
+    return [
+        [(prm.R - prm.alpha * M) / (prm.k_m * M ** 2), cross, 0],
+        [cross, prm.alpha, 0],
+        [0, 0, 2 * prm.k_i],
+    ]
+
+
+def theta_printed(x, prm, be):
+    """Eq. (18): the matrix ``Theta`` of ``Psi dot = -x_bar^T Theta x_bar`` as printed."""
+    return _theta(x, prm, be, 1 / (2 * prm.k_m * mass(x, prm, be)))
+
+
+def theta_shipped(x, prm, be):
+    """``Theta`` for the shipped closed loop: eq. (18) with the off-diagonal sign flipped
+    (the ``+zeta`` of :func:`closed_loop` makes the cross term ``+p zeta/M_d``).  Its leading
+    principal minors, hence the stability conditions, are those of eq. (18)."""
+    return _theta(x, prm, be, -1 / (2 * prm.k_m * mass(x, prm, be)))
+
+
+def theta_time_varying(x, epsilon, prm, be):
+    """Eq. (21): Remark 3's ``Theta'`` for ``dF/dt = c xdot``, ``0 <= c <= epsilon``."""
+    M = mass(x, prm, be)
+    return _theta(x, prm, be, 1 / (2 * prm.k_m * M) + epsilon / (2 * M))

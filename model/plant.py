@@ -55,6 +55,9 @@ def volumes(x, prm, be):
     Actuator 2 is contracted by ``x + x0`` and actuator 1 by ``x_M - x - x0``; both square
     roots need ``-x0 < x < x_M - x0`` (the validity envelope).
     """
+    generic = be.generic_volumes(x)
+    if generic is not None:
+        return generic
     V1 = _bellow_volume(prm.x_M - x - prm.x0, prm, be)
     V2 = _bellow_volume(x + prm.x0, prm, be)
     return V1, V2

@@ -1,0 +1,254 @@
+"""verify: every exact check can fail — a deliberately wrong variant gives holds: false —
+and `bellowpair verify` writes the report and exits non-zero only for shipped failures."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from bellowpair.model import GAIN_PRESETS, PhysicalParams
+from bellowpair.model import controller as ctl
+from bellowpair.model import plant, stepper
+from bellowpair.verify import exact, structural
+
+
+def by_key(claims):
+    return {(c.id, c.subject): c for c in claims}
+
+
+# --- wrong variants -------------------------------------------------------------------
+
+def flipped_pressure_dynamics(x, xdot, U1, U2, prm, be):
+    P1dot, P2dot = plant.pressure_dynamics(x, xdot, U1, U2, prm, be)
+    A1, _ = plant.areas(x, prm, be)
+    V1, _ = plant.volumes(x, prm, be)
+    return P1dot + 2 * prm.Gamma0 * A1 * xdot / V1, P2dot  # sign of A_1 xdot flipped
+
+
+def observer_missing_alpha(x, p, P1, P2, F_hat, prm, be):
+    return ctl.observer_rate(x, p, P1, P2, F_hat, prm, be) + prm.alpha * F_hat - F_hat
+
+
+def dynamics_wrong_damping_sign(x, p, P1, P2, U1, U2, F, prm, be):
+    rows = plant.dynamics(x, p, P1, P2, U1, U2, F, prm, be)
+    return [rows[0], rows[1] + 2 * prm.R * p / plant.mass(x, prm, be), rows[2], rows[3]]
+
+
+def dynamics_extra_force(x, p, P1, P2, U1, U2, F, prm, be):
+    rows = plant.dynamics(x, p, P1, P2, U1, U2, F, prm, be)
+    return [rows[0], rows[1] + prm.k_p * prm.x0, rows[2], rows[3]]
+
+
+def s_matrix_broken_skew(x, P1, P2, F_hat, x_star, prm, be):
+    S = ctl.s_matrix(x, P1, P2, F_hat, x_star, prm, be)
+    S[2][1] = -S[2][1]
+    return S
+
+
+def s_matrix_missing_square(x, P1, P2, F_hat, x_star, prm, be):
+    S = ctl.s_matrix(x, P1, P2, F_hat, x_star, prm, be)
+    A1, _ = plant.areas(x, prm, be)
+    S[2][2] = -prm.k_i / A1
+    return S
+
+
+def theta_wrong_diagonal(x, prm, be):
+    T = ctl.theta_printed(x, prm, be)
+    T[1][1] = 2 * prm.alpha
+    return T
+
+
+def theta_tv_wrong_factor(x, epsilon, prm, be):
+    T = ctl.theta_time_varying(x, epsilon, prm, be)
+    extra = epsilon / (2 * plant.mass(x, prm, be))
+    T[0][1] = T[1][0] = T[0][1] + extra
+    return T
+
+
+def shipped_law_without_feed_forward(*args):
+    return ctl.control_law_matching(*args)
+
+
+# --- the model as it is: the verdicts the report relies on ------------------------------
+
+@pytest.fixture(scope="module")
+def verdicts():
+    claims = []
+    for check in exact.ALL_EXACT:
+        claims.extend(check())
+    return by_key(claims)
+
+
+def test_every_shipped_exact_claim_holds(verdicts):
+    shipped = {k: c for k, c in verdicts.items() if k[1] == "shipped"}
+    assert len(shipped) >= 8
+    assert all(c.holds for c in shipped.values()), [c.id for c in shipped.values() if not c.holds]
+
+
+@pytest.mark.parametrize("cid, holds", [
+    ("eq6.pressure_dynamics", True), ("eq10.zeta_dot", True), ("prop1.observer_error", True),
+    ("lemma1.row1", True), ("lemma1.row2", False), ("lemma1.row3", False),
+    ("lemma1.row4", False), ("eq17.row2", False), ("eq13.skew", True),
+    ("eq13.damping_psd", True), ("prop2.theta_pd", True), ("prop2.lyapunov_derivative", False),
+    ("prop2.equilibrium", False), ("prop2.varsigma_zero", False), ("prop2.global", False),
+    ("prop2.global.proviso", False), ("remark3.time_varying", True),
+    ("remark3.rearranged", True), ("remark3.proviso", False),
+    ("remark2.min_jerk_polynomial", False), ("remark2.stepper", False),
+    ("remark2.stepper_2dt", True),
+])
+def test_printed_verdicts(verdicts, cid, holds):
+    assert verdicts[(cid, "printed")].holds is holds
+
+
+def test_failing_printed_identities_come_with_state_and_correction(verdicts):
+    row2 = verdicts[("lemma1.row2", "printed")]
+    assert "2 zeta" in row2.detail and row2.correction and "+zeta" in row2.correction
+    assert row2.counterexample["residual"] == pytest.approx(2 * (0.02 - 10 * 2e-4 - 0.05))
+    lyap = verdicts[("prop2.lyapunov_derivative", "printed")]
+    assert "varsigma dF_hat/dt" in lyap.detail and lyap.correction
+    assert verdicts[("eq17.row2", "printed")].correction  # the correction itself verified
+
+
+def test_remark3_proviso_is_eps_not_half_eps(verdicts):
+    c = verdicts[("remark3.proviso", "printed")]
+    assert c.correction == "(R - alpha M) alpha > eps"
+
+
+# --- each exact check fed a wrong variant -------------------------------------------
+
+def test_eq6_detects_flipped_sign():
+    (c,) = exact.check_eq6(pressure_dynamics=flipped_pressure_dynamics)
+    assert not c.holds and c.counterexample
+
+
+def test_prop1_detects_missing_factor():
+    claims = exact.check_prop1(observer_rate=observer_missing_alpha)
+    assert claims and not any(c.holds for c in claims)
+
+
+def test_eq10_detects_wrong_dynamics():
+    (c,) = exact.check_eq10(dynamics=dynamics_wrong_damping_sign)
+    assert not c.holds
+
+
+def test_lemma1_detects_missing_feed_forward():
+    v = by_key(exact.check_lemma1(shipped_law=shipped_law_without_feed_forward))
+    assert not v[("lemma1.row3", "shipped")].holds and not v[("lemma1.row4", "shipped")].holds
+    assert v[("lemma1.row1", "shipped")].holds  # a row the variant does not touch
+
+
+def test_lemma1_printed_rows_hold_for_the_law_from_17():
+    v = by_key(exact.check_lemma1(printed_law=ctl.control_law_matching))
+    assert v[("lemma1.row3", "printed")].holds and v[("lemma1.row4", "printed")].holds
+
+
+def test_eq17_row2_detects_wrong_dynamics():
+    (c,) = exact.check_eq17_row2(dynamics=dynamics_wrong_damping_sign)
+    assert not c.holds and c.correction is None  # the usual correction no longer repairs it
+
+
+def test_skew_detects_broken_entry():
+    (c,) = exact.check_skew(s_matrix=s_matrix_broken_skew)
+    assert not c.holds and "(1, 2)" in c.detail
+
+
+def test_damping_detects_missing_square():
+    (c,) = exact.check_damping(s_matrix=s_matrix_missing_square)
+    assert not c.holds
+
+
+def test_theta_pd_detects_wrong_entry():
+    v = by_key(exact.check_theta_pd(theta_printed=theta_wrong_diagonal))
+    assert not v[("prop2.theta_pd", "printed")].holds
+    assert v[("prop2.theta_pd", "shipped")].holds
+
+
+@pytest.mark.parametrize("kwargs", [
+    {"shipped_law": shipped_law_without_feed_forward},
+    {"theta_shipped": ctl.theta_printed},
+    {"observer_rate": observer_missing_alpha},
+])
+def test_lyapunov_detects_wrong_variants(kwargs):
+    v = by_key(exact.check_lyapunov(**kwargs))
+    assert not v[("prop2.lyapunov_derivative", "shipped")].holds
+
+
+def test_equilibrium_detects_wrong_dynamics():
+    v = by_key(exact.check_equilibrium(dynamics=dynamics_extra_force))
+    assert not v[("prop2.equilibrium", "shipped")].holds
+
+
+def test_global_can_hold_for_a_strictly_monotone_varsigma():
+    def varsigma_cubic(x, P1, P2, F_hat, x_star, prm, be):
+        A1, A2 = plant.areas(x, prm, be)
+        return P1 * A1 + P2 * A2 + P1 ** 3 - F_hat + prm.k_p * prm.k_m * (x - x_star)
+    v = by_key(exact.check_global(varsigma=varsigma_cubic))
+    assert v[("prop2.global", "printed")].holds
+
+
+def test_remark3_detects_wrong_factor():
+    v = by_key(exact.check_remark3(theta_time_varying=theta_tv_wrong_factor))
+    assert not v[("remark3.time_varying", "printed")].holds
+
+
+def test_remark2_detects_wrong_shape():
+    v = by_key(exact.check_remark2(shape=stepper.min_jerk_shape_printed))
+    assert not v[("remark2.stepper", "shipped")].holds
+
+
+# --- CasADi-side checks ---------------------------------------------------------------
+
+def test_structural_skew_holds_and_detects():
+    assert structural.check_skew_structural()[0].holds
+    assert not structural.check_skew_structural(s_matrix=s_matrix_broken_skew)[0].holds
+
+
+def test_theta_minors_over_envelope():
+    phys = PhysicalParams()
+    assert structural.check_theta_minors(GAIN_PRESETS["simulation"], phys)[0].holds
+    bad = GAIN_PRESETS["simulation"].replace(alpha=25.0)  # alpha > R/M: negative damping
+    assert not structural.check_theta_minors(bad, phys)[0].holds
+
+
+def test_generated_c_evaluates_the_shipped_law():
+    (c,) = structural.check_generated_c(GAIN_PRESETS["simulation"], PhysicalParams(), n=40)
+    assert c.holds, c.detail
+
+
+# --- the command ----------------------------------------------------------------------
+
+EXE = Path(sys.executable).parent / "bellowpair"
+
+
+@pytest.mark.slow
+def test_verify_command_writes_report(tmp_path):
+    proc = subprocess.run([str(EXE), "verify", "--out", str(tmp_path)], capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    doc = json.loads((tmp_path / "verify.json").read_text())
+    assert set(doc) >= {"claims", "tuning", "margin"}
+    ids = {(c["id"], c["subject"]) for c in doc["claims"]}
+    for cid in ("eq6.pressure_dynamics", "prop1.observer_error", "lemma1.row1", "lemma1.row4",
+                "eq13.skew", "eq13.damping_psd", "prop2.theta_pd", "prop2.lyapunov_derivative",
+                "prop2.equilibrium", "prop2.global", "remark3.time_varying", "remark2.stepper",
+                "sec4.sim_tuning", "sec4.exp_tuning"):
+        assert any(i == cid for i, _ in ids), cid
+    for c in doc["claims"]:
+        assert c["subject"] in ("printed", "shipped")
+        assert c["method"] in ("exact", "structural", "numeric-sampled", "interval")
+        assert isinstance(c["holds"], bool) and c["statement"] and c["detail"]
+    assert all(c["holds"] for c in doc["claims"] if c["subject"] == "shipped")
+    md = (tmp_path / "verify.md").read_text()
+    assert "## Findings" in md and "Smallest correction found" in md
+    assert (tmp_path / "verify" / "tuning_region.png").read_bytes()[:4] == b"\x89PNG"
+    assert "claims in" in proc.stdout and "lemma1.row2" in proc.stdout
+
+
+@pytest.mark.slow
+def test_verify_command_fails_for_unstable_tuning(tmp_path):
+    proc = subprocess.run([str(EXE), "verify", "--out", str(tmp_path), "--alpha", "25"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 1
+    assert "tuning.stability" in proc.stderr
