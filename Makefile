@@ -8,7 +8,7 @@ STAMP  := $(VENV)/.installed
 SOURCES := pyproject.toml setup.py MANIFEST.in $(wildcard model/*.py codegen/*.py \
            bellowpair/*.py bellowpair/*.c bellowpair/verify/*.py firmware_host/*.py generated/*)
 
-.PHONY: install generate generate-check simulate test demo clean distclean
+.PHONY: install generate generate-check verify simulate test demo clean distclean
 
 install: $(STAMP)
 
@@ -28,13 +28,17 @@ generate: install
 generate-check: install
 	$(BP) generate --check --out generated
 
+# Machine-check Section III, as printed and as shipped; fails iff a shipped claim fails.
+verify: install
+	$(BP) verify --out build
+
 simulate: install
 	$(BP) simulate --out build/sim
 
 test: install
 	$(VENV)/bin/pytest
 
-demo: generate simulate
+demo: generate verify simulate
 
 clean:
 	rm -rf build dist *.egg-info .pytest_cache .hypothesis

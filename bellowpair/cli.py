@@ -15,13 +15,38 @@ from pathlib import Path
 __all__ = ["main", "build_parser"]
 
 
+def _tuning_refusal(report) -> str:
+    """The message of ``generate`` for a tuning that fails a stability condition."""
+    g = report.gains
+    lines = [f"refusing to generate C for the tuning k_p={g.k_p!r}, k_m={g.k_m!r}, "
+             f"k_i={g.k_i!r}, alpha={g.alpha!r}: it fails "
+             f"{len(report.failures)} stability condition(s) over the validity envelope "
+             f"(M(x) in [{report.mass.lo:.9g}, {report.mass.hi:.9g}] kg):"]
+    lines += [f"  {c.source}: {c.describe()}" for c in report.failures]
+    lines.append("check it with `bellowpair tuning` (same gain options); pass --allow-unstable "
+                 "to generate anyway (manifest.json then records verified: false)")
+    return "\n".join(lines)
+
+
 def _cmd_generate(args) -> int:
     from .codegen.generate import REQUIRED_FILES, generate
+    from .verify.tuning import check_tuning, gains_from_args
 
     out = Path(args.out)
+    gains = gains_from_args(args)
+    report = check_tuning(gains)
+    if not report.holds and not args.allow_unstable:
+        # Before anything is written.
+        print(f"bellowpair generate: {_tuning_refusal(report)}", file=sys.stderr)
+        return 2
+    if not report.holds:
+        print(f"bellowpair generate: warning: --allow-unstable: the tuning fails "
+              f"{', '.join(c.name for c in report.failures)}; recorded in manifest.json as "
+              f"verified: false", file=sys.stderr)
+    tuning = report.manifest_record()
     if args.check:
         with tempfile.TemporaryDirectory() as tmp:
-            generate(tmp)
+            generate(tmp, tuning=tuning)
             differ = [name for name in REQUIRED_FILES
                       if not (out / name).is_file()
                       or not filecmp.cmp(Path(tmp) / name, out / name, shallow=False)]
@@ -31,23 +56,74 @@ def _cmd_generate(args) -> int:
             return 1
         print(f"{out}/ matches a fresh generation ({len(REQUIRED_FILES)} files)")
         return 0
-    manifest = generate(out)
+    manifest = generate(out, tuning=tuning)
     for f in manifest["functions"]:
         ins = ", ".join(p["name"] for p in f["inputs"])
         outs = ", ".join(p["name"] for p in f["outputs"])
         print(f"  {f['c_symbol']:<24} ({ins}) -> ({outs})")
+    verdict = (f"verified, margin {report.margin:.4g} ({report.binding})" if report.holds
+               else "NOT verified (--allow-unstable)")
+    print(f"tuning k_p={gains.k_p:g}, k_m={gains.k_m:g}, k_i={gains.k_i:g}, "
+          f"alpha={gains.alpha:g}: {verdict}")
     print(f"wrote {', '.join(REQUIRED_FILES)} to {out}/ "
           f"(CasADi {manifest['casadi_version']}, model {manifest['model_hash'][:12]})")
     return 0
 
 
+def _cmd_tuning(args) -> int:
+    from .model import PhysicalParams
+    from .verify.tuning import admissible_region_plot, check_tuning, gains_from_args
+
+    phys = PhysicalParams()
+    gains = gains_from_args(args)
+    report = check_tuning(gains, phys, epsilon=args.epsilon)
+    m = report.mass
+    print(f"tuning k_p={gains.k_p:g} N/m, k_m={gains.k_m:g}, k_i={gains.k_i:g} 1/s, "
+          f"alpha={gains.alpha:g} 1/s; R = {phys.R:g} N*s/m, epsilon = {args.epsilon:g} N/m")
+    print(f"mass M(x) over the stroke [{m.x_lo:g}, {m.x_hi:g}] m: [{m.lo:.12g}, {m.hi:.12g}] kg "
+          f"(interval enclosure; {m.n_samples} samples: [{m.sampled_lo:.12g}, "
+          f"{m.sampled_hi:.12g}] kg)")
+    print(f"(R - alpha M) alpha k_m over the envelope: [{report.product_lo:.9g}, "
+          f"{report.product_hi:.9g}]")
+    rows = [("condition", "quantity", "range over envelope", "required", "slack", "rel. slack",
+             "holds")]
+    for c in report.conditions:
+        unit = f" {c.unit}" if c.unit else ""
+        rows.append((c.name, c.quantity, f"[{c.value_lo:.6g}, {c.value_hi:.6g}]{unit}",
+                     f"> {c.required:.6g}{unit}", f"{c.slack:.6g}", f"{c.relative_slack:.4f}",
+                     "yes" if c.holds else "NO"))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    for r in rows:
+        print("  ".join(v.ljust(w) for v, w in zip(r, widths)).rstrip())
+    print(f"margin {report.margin:.6g} (smallest relative slack), binding: {report.binding}")
+    png = admissible_region_plot(phys, Path(args.out) / "tuning_region.png",
+                                 gains_marks={"under test": gains}, epsilon=args.epsilon)
+    print(f"wrote {png}")
+    if not report.holds:
+        print(f"the tuning FAILS: {', '.join(c.name for c in report.failures)}")
+        return 1
+    print("the tuning satisfies Proposition 2" + (" and Remark 3" if args.epsilon else "")
+          + " over the whole envelope")
+    return 0
+
+
+def _cmd_verify(args) -> int:
+    from .model import PhysicalParams
+    from .verify.report import run_verify
+    from .verify.tuning import gains_from_args
+
+    return run_verify(gains=gains_from_args(args), phys=PhysicalParams(), out_dir=Path(args.out))
+
+
 def _cmd_simulate(args) -> int:
     from . import sim
-    from .model import Gains, PhysicalParams
+    from .model import PhysicalParams
+    from .verify.tuning import gains_from_args
 
+    gains = gains_from_args(args)
     config = sim.SimConfig(
         phys=PhysicalParams(),
-        gains=Gains.preset(args.gains),
+        gains=gains,
         law=args.law,
         x_star=args.x_star,
         duration=args.duration,
@@ -61,7 +137,8 @@ def _cmd_simulate(args) -> int:
         sim.write_csv(res, out / f"{force}.csv")
         results.append(res)
     sim.plot_fig2(results, out / "fig2.png")
-    print(f"closed loop, law={args.law}, gains={args.gains}, x* = {args.x_star!r} m, "
+    print(f"closed loop, law={args.law}, gains k_p={gains.k_p:g}, k_m={gains.k_m:g}, "
+          f"k_i={gains.k_i:g}, alpha={gains.alpha:g}, x* = {args.x_star!r} m, "
           f"{args.duration} s, solve_ivp {args.method} rtol={args.rtol:g}")
     header = ("force", "final x [m]", "x - x* [m]", "final F_tilde [N]", "2% settling [s]",
               "peak |P1| [Pa]", "peak |P2| [Pa]")
@@ -88,6 +165,8 @@ def _cmd_info(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .verify.tuning import add_gain_arguments
+
     parser = argparse.ArgumentParser(
         prog="bellowpair",
         description="Soft hydraulic antagonistic pair: model -> generated C -> simulation/rig. "
@@ -100,6 +179,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", default="generated", help="output folder (default: generated)")
     g.add_argument("--check", action="store_true",
                    help="do not write: exit 1 if OUT differs from a fresh generation")
+    g.add_argument("--allow-unstable", action="store_true",
+                   help="generate even if the tuning fails Proposition 2 / Remark 3 over the "
+                        "envelope (recorded in manifest.json as verified: false); without it "
+                        "such a tuning exits 2 and nothing is written")
+    add_gain_arguments(g)
     g.set_defaults(func=_cmd_generate)
 
     s = sub.add_parser("simulate", help="closed-loop simulation of Fig. 2",
@@ -111,13 +195,33 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--law", default="shipped", choices=["shipped", "matching", "printed"],
                    help="control law: shipped (default, verified), matching (rows 3-4 of "
                         "eq. (17) as printed) or printed (eq. (16) as printed)")
-    s.add_argument("--gains", default="simulation", choices=["simulation", "experiment"],
-                   help="gains preset (default: simulation)")
+    add_gain_arguments(s)
     s.add_argument("--x-star", type=float, default=1e-3, help="setpoint, m (default 0.001)")
     s.add_argument("--duration", type=float, default=20.0, help="simulated time, s")
     s.add_argument("--method", default="DOP853", help="solve_ivp method (default DOP853)")
     s.add_argument("--rtol", type=float, default=1e-10, help="solve_ivp relative tolerance")
     s.set_defaults(func=_cmd_simulate)
+
+    t = sub.add_parser("tuning", help="check a tuning against Proposition 2 / Remark 3",
+                       description="Check the stability conditions of Proposition 2 (and "
+                                   "Remark 3 for epsilon > 0) over the validity envelope, with "
+                                   "a rigorous (interval) enclosure of the mass M(x); print "
+                                   "the conditions, the margin and the binding one, and plot "
+                                   "the admissible (alpha, k_m) region.  Exit 1 if the tuning "
+                                   "fails.")
+    add_gain_arguments(t)
+    t.add_argument("--epsilon", type=float, default=0.0,
+                   help="Remark 3: bound on c of dF/dt = c xdot, N/m (default 0)")
+    t.add_argument("--out", default="build/verify",
+                   help="folder of tuning_region.png (default: build/verify)")
+    t.set_defaults(func=_cmd_tuning)
+
+    v = sub.add_parser("verify", help="check Section III's claims; write build/verify.json",
+                       description="Run every machine check of the paper's claims (as printed "
+                                   "and as shipped) and write verify.json / verify.md.")
+    add_gain_arguments(v)
+    v.add_argument("--out", default="build", help="output folder (default: build)")
+    v.set_defaults(func=_cmd_verify)
 
     i = sub.add_parser("info", help="what the installed extension was built from")
     i.set_defaults(func=_cmd_info)

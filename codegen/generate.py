@@ -9,7 +9,10 @@ Files written:
 
 - ``bellowpair_gen.c`` / ``bellowpair_gen.h``: CasADi's code (never edited by hand);
 - ``bellowpair_registry.h``: a table of the functions for the extension (ours);
-- ``manifest.json``: symbols, ports, units, parameter layout, CasADi version, source hash.
+- ``manifest.json``: symbols, ports, units, parameter layout, CasADi version, source hash,
+  and the tuning the generation was checked for (``"tuning"``: gains, verdict of
+  Proposition 2 / Remark 3 over the envelope, margin, binding condition).  The gains stay a
+  runtime parameter; the record says which tuning was verified when the C was emitted.
 """
 
 from __future__ import annotations
@@ -26,7 +29,8 @@ from .fingerprint import model_source_hash, source_files
 from .functions import FUNCTION_OPTIONS, build_all
 from .registry import C_PREFIX, FUNCTIONS, GEN_BASENAME
 
-__all__ = ["CASADI_VERSION", "CODEGEN_OPTIONS", "generate", "manifest_of", "REQUIRED_FILES"]
+__all__ = ["CASADI_VERSION", "CODEGEN_OPTIONS", "generate", "manifest_of", "REQUIRED_FILES",
+           "TUNING_RECORD_KEYS", "default_tuning_record"]
 
 #: The CasADi version the committed C was generated with (it is written into the C header).
 CASADI_VERSION = "3.8.2"
@@ -87,8 +91,36 @@ def _registry_header(model_hash: str) -> str:
     return "\n".join(lines)
 
 
-def manifest_of(functions: dict, model_hash: str, file_hashes: dict) -> dict:
-    """The manifest as a dict (JSON-ready, deterministic)."""
+#: Keys every ``tuning`` record must have (see :func:`generate`).
+TUNING_RECORD_KEYS = ("gains", "verified", "failures", "margin", "binding")
+
+
+def default_tuning_record() -> dict:
+    """The tuning record of the simulation preset for the paper's parameters: what
+    ``bellowpair generate`` (and ``make generate``) writes without gain options."""
+    from ..verify.tuning import check_tuning
+
+    return check_tuning(GAIN_PRESETS["simulation"], PhysicalParams()).manifest_record()
+
+
+def _checked_tuning(tuning) -> dict:
+    if tuning is None:
+        return default_tuning_record()
+    if not isinstance(tuning, dict):
+        raise TypeError(f"tuning = {tuning!r}: expected a dict (TuningReport.manifest_record())")
+    missing = [k for k in TUNING_RECORD_KEYS if k not in tuning]
+    if missing:
+        raise ValueError(f"tuning record lacks {', '.join(missing)}: expected the keys "
+                         f"{', '.join(TUNING_RECORD_KEYS)} (TuningReport.manifest_record())")
+    if not isinstance(tuning["verified"], bool):
+        raise ValueError(f"tuning['verified'] = {tuning['verified']!r}: expected a bool")
+    return tuning
+
+
+def manifest_of(functions: dict, model_hash: str, file_hashes: dict,
+                tuning: dict | None = None) -> dict:
+    """The manifest as a dict (JSON-ready, deterministic).  ``tuning``: see :func:`generate`
+    (omitted from the manifest when None)."""
     phys, gains = PhysicalParams(), GAIN_PRESETS["simulation"]
     defaults = param_vector(phys, gains)
     entries = []
@@ -108,7 +140,7 @@ def manifest_of(functions: dict, model_hash: str, file_hashes: dict) -> dict:
             "outputs": ports_out,
             "n_instructions": int(f.n_instructions()),
         })
-    return {
+    manifest = {
         "generator": "bellowpair.codegen.generate",
         "casadi_version": CASADI_VERSION,
         "codegen_options": CODEGEN_OPTIONS,
@@ -124,13 +156,32 @@ def manifest_of(functions: dict, model_hash: str, file_hashes: dict) -> dict:
         "functions": entries,
         "files": file_hashes,
     }
+    if tuning is not None:
+        manifest["tuning"] = tuning
+    return manifest
 
 
-def generate(out_dir) -> dict:
+def generate(out_dir, tuning: dict | None = None) -> dict:
     """Generate everything into ``out_dir`` (replacing the files listed in REQUIRED_FILES).
 
-    Returns the manifest.
+    Parameters
+    ----------
+    out_dir : str or Path
+    tuning : dict, optional
+        The record of the tuning the generation was checked for, written as
+        ``manifest["tuning"]``: ``{"gains", "verified", "failures", "margin", "binding", ...}``
+        as made by :meth:`bellowpair.verify.tuning.TuningReport.manifest_record` (it must be
+        deterministic: no timestamps, rounded floats).  Default: the simulation preset's
+        record (:func:`default_tuning_record`).  Refusing an unverified tuning is the
+        caller's decision (``bellowpair generate`` refuses unless ``--allow-unstable``);
+        this function only records it.
+
+    Returns
+    -------
+    dict
+        The manifest.
     """
+    tuning = _checked_tuning(tuning)
     ca = _check_casadi()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -146,7 +197,7 @@ def generate(out_dir) -> dict:
         (tmp / "bellowpair_registry.h").write_text(_registry_header(model_hash))
         file_hashes = {name: hashlib.sha256((tmp / name).read_bytes()).hexdigest()
                        for name in REQUIRED_FILES if name != "manifest.json"}
-        manifest = manifest_of(functions, model_hash, file_hashes)
+        manifest = manifest_of(functions, model_hash, file_hashes, tuning)
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
         for name in REQUIRED_FILES:
             # Leave identical files untouched, so their mtime does not trigger rebuilds.

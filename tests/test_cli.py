@@ -32,6 +32,18 @@ def test_help_lists_subcommands():
     assert "SI" in proc.stdout
 
 
+def test_help_lists_tuning_and_gain_options():
+    proc = run("--help")
+    assert "tuning" in proc.stdout and "verify" in proc.stdout
+    for sub in ("generate", "tuning", "simulate", "verify"):
+        proc = run(sub, "--help")
+        assert proc.returncode == 0, proc.stderr
+        for option in ("--gains", "--gains-file", "--k-p", "--k-m", "--k-i", "--alpha"):
+            assert option in proc.stdout, (sub, option)
+    assert "--allow-unstable" in run("generate", "--help").stdout
+    assert "--epsilon" in run("tuning", "--help").stdout
+
+
 def test_generate_check_passes_on_committed_tree(repo):
     proc = run("generate", "--check", "--out", str(repo / "generated"))
     assert proc.returncode == 0, proc.stderr

@@ -190,9 +190,12 @@ def check_eq17_row2(dynamics=plant.dynamics, s_matrix=ctl.s_matrix):
     printed_rhs = common - zeta - prm.alpha * p
     corrected_rhs = common + zeta
     res = open_row - printed_rhs
+    shown = "row 2 of (17) fails"
+    if is_zero(res - (2 * (F_hat - s.F) - prm.alpha * p)):
+        shown += ": LHS - RHS = 2 (F_hat - F) - alpha p (verified exactly)"
     claim = _identity("eq17.row2", "printed",
                       "row 2 of the matching equations (17), as printed, holds with (15)",
-                      res, s, "row 2 of (17) holds identically", "row 2 of (17) fails",
+                      res, s, "row 2 of (17) holds identically", shown,
                       correction="end row 2 of (17) with '+ zeta' instead of "
                                  "'- zeta - alpha p' (S_22 already carries the alpha p term)")
     if not claim.holds and not is_zero(open_row - corrected_rhs):
