@@ -96,7 +96,8 @@ def test_every_shipped_exact_claim_holds(verdicts):
     ("prop2.global.proviso", False), ("remark3.time_varying", True),
     ("remark3.rearranged", True), ("remark3.proviso", False),
     ("remark2.min_jerk_polynomial", False), ("remark2.stepper", False),
-    ("remark2.stepper_2dt", True),
+    ("remark2.stepper_2dt", True), ("eq12.upsilon", True), ("eq20.refactoring", True),
+    ("remark1.alternative", True),
 ])
 def test_printed_verdicts(verdicts, cid, holds):
     assert verdicts[(cid, "printed")].holds is holds
@@ -196,6 +197,25 @@ def test_remark3_detects_wrong_factor():
 def test_remark2_detects_wrong_shape():
     v = by_key(exact.check_remark2(shape=stepper.min_jerk_shape_printed))
     assert not v[("remark2.stepper", "shipped")].holds
+
+
+def test_eq12_detects_wrong_observer():
+    (c,) = exact.check_eq12(observer_rate=observer_missing_alpha)
+    assert not c.holds
+
+
+def test_eq20_detects_wrong_theta():
+    (c,) = exact.check_eq19_20(theta_printed=theta_wrong_diagonal)
+    assert not c.holds and c.counterexample
+
+
+def test_remark1_detects_wrong_s12():
+    def s_matrix_double_s12(x, P1, P2, F_hat, x_star, prm, be):
+        S = ctl.s_matrix(x, P1, P2, F_hat, x_star, prm, be)
+        S[0][1], S[1][0] = 2 * S[0][1], 2 * S[1][0]
+        return S
+    (c,) = exact.check_remark1(s_matrix=s_matrix_double_s12)
+    assert not c.holds
 
 
 # --- CasADi-side checks ---------------------------------------------------------------

@@ -19,7 +19,8 @@ from .claims import Claim
 from .symbolic import find_counterexample, is_zero, specialise, symbols
 
 __all__ = [
-    "check_eq6", "check_eq10", "check_prop1", "check_lemma1", "check_eq17_row2",
+    "check_eq6", "check_eq10", "check_prop1", "check_eq12", "check_lemma1", "check_eq17_row2",
+    "check_remark1", "check_eq19_20",
     "check_skew", "check_damping", "check_theta_pd", "check_lyapunov", "check_equilibrium",
     "check_global", "check_remark3", "check_remark2", "ALL_EXACT",
 ]
@@ -500,7 +501,61 @@ def check_remark2(shape=stepper.min_jerk_shape, printed_shape=stepper.min_jerk_s
     ]
 
 
+def check_eq12(observer_rate=ctl.observer_rate, dynamics=plant.dynamics):
+    s = symbols()
+    zdot, zeta = _zeta_dot(s, observer_rate, dynamics, ctl.estimation_error)
+    upsilon = zeta ** 2 / 2
+    res = zeta * zdot + 2 * s.prm.alpha * upsilon
+    return [_identity("eq12.upsilon", "printed",
+                      "Upsilon = zeta^2/2 has Upsilon_dot = -alpha zeta^2 = -2 alpha Upsilon",
+                      res, s, "identity holds; the printed '< 0' is '<= 0' (it is 0 at "
+                              "zeta = 0), which Proposition 1 needs anyway",
+                      "Upsilon_dot differs from -2 alpha Upsilon")]
+
+
+def check_eq19_20(theta_printed=ctl.theta_printed, s_matrix=ctl.s_matrix):
+    """Eq. (19) as printed, refactored as eq. (20) with Theta of (18)."""
+    s = symbols()
+    prm = s.prm
+    S = s_matrix(s.x, s.P1, s.P2, s.F_hat, s.x_star, prm, s.be)
+    zeta = ctl.estimation_error(s.F_hat, s.p, s.F, prm)
+    varsig = ctl.varsigma(s.x, s.P1, s.P2, s.F_hat, s.x_star, prm, s.be)
+    dpHd = sp.diff(ctl.desired_hamiltonian(s.x, s.p, s.P1, s.P2, s.F_hat, s.x_star, prm, s.be),
+                   s.p)
+    S22 = -S[1][1]
+    eq19 = -S22 * dpHd ** 2 - dpHd * zeta - prm.alpha * zeta ** 2 - 2 * prm.k_i * varsig ** 2
+    return [_identity("eq20.refactoring", "printed",
+                      "eq. (19) equals -x_bar^T Theta x_bar with Theta of (18)",
+                      eq19 + _quadratic(s, theta_printed), s,
+                      "(19) = -x_bar^T Theta x_bar identically (whether (19) is Psi_dot is "
+                      "prop2.lyapunov_derivative)", "(19) and (20) differ")]
+
+
+def check_remark1(s_matrix=ctl.s_matrix):
+    """Remark 1: with varsigma' = varsigma + alpha p, row 1 of (13) needs S13 != 0."""
+    s = symbols()
+    x, p, prm, be = s.x, s.p, s.prm, s.be
+    varsig_alt = ctl.varsigma(x, s.P1, s.P2, s.F_hat, s.x_star, prm, be) + prm.alpha * p
+    M = mass(x, prm, be)
+    H_d_alt = (p ** 2 / (2 * prm.k_m * M) + prm.k_p * (s.x_star - x) ** 2 / 2
+               + varsig_alt ** 2 / 2)
+    S = s_matrix(x, s.P1, s.P2, s.F_hat, s.x_star, prm, be)  # S13 = S14 = 0
+    row1 = sum(S[0][j] * sp.diff(H_d_alt, v) for j, v in enumerate((x, p, s.P1, s.P2)))
+    residual = p / M - row1  # open-loop xdot minus closed-loop row 1
+    # The printed modified first equation: M^-1 p = S12 M_d^-1 p + S12 varsigma d_p varsigma
+    # + S13 ... (S13 = S14 = 0 here): its extra term is exactly the residual's negative.
+    extra = S[0][1] * varsig_alt * sp.diff(varsig_alt, p)
+    needs_s13 = not is_zero(residual) and is_zero(residual + extra)
+    return [Claim("remark1.alternative", "printed",
+                  "with varsigma + alpha p in (14), d_p varsigma != 0 and the first matching "
+                  "equation gains S12 varsigma d_p varsigma, so S13 != 0 is required",
+                  "exact", needs_s13,
+                  "row 1 then misses -k_m alpha varsigma' (verified exactly): S13 = S14 = 0 "
+                  "no longer matches, as the remark says" if needs_s13 else
+                  "the alternative varsigma does not behave as Remark 1 states")]
+
+
 #: Every exact check, in report order.
-ALL_EXACT = (check_eq6, check_eq10, check_prop1, check_lemma1, check_eq17_row2, check_skew,
-             check_damping, check_theta_pd, check_lyapunov, check_equilibrium, check_global,
-             check_remark3, check_remark2)
+ALL_EXACT = (check_eq6, check_eq10, check_prop1, check_eq12, check_lemma1, check_eq17_row2,
+             check_remark1, check_skew, check_damping, check_theta_pd, check_eq19_20,
+             check_lyapunov, check_equilibrium, check_global, check_remark3, check_remark2)
