@@ -15,17 +15,21 @@ from pathlib import Path
 __all__ = ["main", "build_parser"]
 
 
-def _tuning_refusal(report) -> str:
-    """The message of ``generate`` for a tuning that fails a stability condition."""
+def _tuning_failures(report) -> str:
+    """Which stability conditions a tuning fails over the envelope, one per line."""
     g = report.gains
-    lines = [f"refusing to generate C for the tuning k_p={g.k_p!r}, k_m={g.k_m!r}, "
-             f"k_i={g.k_i!r}, alpha={g.alpha!r}: it fails "
-             f"{len(report.failures)} stability condition(s) over the validity envelope "
+    lines = [f"the tuning k_p={g.k_p!r}, k_m={g.k_m!r}, k_i={g.k_i!r}, alpha={g.alpha!r} "
+             f"fails {len(report.failures)} stability condition(s) over the validity envelope "
              f"(M(x) in [{report.mass.lo:.9g}, {report.mass.hi:.9g}] kg):"]
     lines += [f"  {c.source}: {c.describe()}" for c in report.failures]
-    lines.append("check it with `bellowpair tuning` (same gain options); pass --allow-unstable "
-                 "to generate anyway (manifest.json then records verified: false)")
     return "\n".join(lines)
+
+
+def _tuning_refusal(report) -> str:
+    """The message of ``generate`` for a tuning that fails a stability condition."""
+    return (f"refusing to generate C: {_tuning_failures(report)}\n"
+            "check it with `bellowpair tuning` (same gain options); pass --allow-unstable "
+            "to generate anyway (manifest.json then records verified: false)")
 
 
 def _cmd_generate(args) -> int:
@@ -118,9 +122,14 @@ def _cmd_verify(args) -> int:
 def _cmd_simulate(args) -> int:
     from . import sim
     from .model import PhysicalParams
-    from .verify.tuning import gains_from_args
+    from .verify.tuning import check_tuning, gains_from_args
 
     gains = gains_from_args(args)
+    report = check_tuning(gains)
+    if not report.holds:
+        # Simulating an unstable tuning is legitimate (to see it fail); say so up front.
+        print(f"bellowpair simulate: warning: {_tuning_failures(report)}\nsimulating anyway",
+              file=sys.stderr)
     config = sim.SimConfig(
         phys=PhysicalParams(),
         gains=gains,

@@ -5,6 +5,7 @@ import csv
 import json
 import math
 import shutil
+from pathlib import Path
 import subprocess
 import sys
 
@@ -106,3 +107,12 @@ def test_bad_inputs_are_named():
         sim.simulate("F4")
     with pytest.raises(ParameterError, match=r"SimConfig.duration = -1.0 .* > 0 s"):
         sim.SimConfig(duration=-1.0)
+
+
+def test_simulate_warns_about_an_unstable_tuning(tmp_path):
+    exe = Path(sys.executable).parent / "bellowpair"
+    proc = subprocess.run([str(exe), "simulate", "--alpha", "25", "--forces", "F3",
+                           "--duration", "2", "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=300)
+    assert "warning: the tuning k_p=1.0, k_m=2.0, k_i=10.0, alpha=25.0 fails 2" in proc.stderr
+    assert "simulating anyway" in proc.stderr and "Traceback" not in proc.stderr
