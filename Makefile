@@ -8,7 +8,7 @@ STAMP  := $(VENV)/.installed
 SOURCES := pyproject.toml setup.py MANIFEST.in $(wildcard model/*.py codegen/*.py \
            bellowpair/*.py bellowpair/*.c bellowpair/verify/*.py firmware_host/*.py generated/*)
 
-.PHONY: install generate generate-check verify simulate test demo clean distclean
+.PHONY: install generate generate-check verify simulate test bench demo clean distclean
 
 install: $(STAMP)
 
@@ -37,6 +37,10 @@ simulate: install
 
 test: install
 	$(VENV)/bin/pytest
+
+# Benchmarks: never part of `make test` (tests do not assert on timing).
+bench: install
+	$(BP) bench --out build/bench.json
 
 demo: generate verify simulate
 

@@ -164,6 +164,13 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
+def _cmd_bench(args) -> int:
+    from .bench import run_bench
+
+    run_bench(repo=Path(args.repo), out=Path(args.out), quick=args.quick)
+    return 0
+
+
 def _cmd_info(args) -> int:
     from . import compiled
 
@@ -231,6 +238,17 @@ def build_parser() -> argparse.ArgumentParser:
     add_gain_arguments(v)
     v.add_argument("--out", default="build", help="output folder (default: build)")
     v.set_defaults(func=_cmd_verify)
+
+    b = sub.add_parser("bench", help="benchmarks (ratios against baselines in the same run)",
+                       description="Time the controller step (extension, CasADi, plain Python, "
+                                   "raw C) and the toolchain; write a JSON of every figure.")
+    b.add_argument("--out", default="build/bench.json", help="result file (default: "
+                                                             "build/bench.json)")
+    b.add_argument("--repo", default=".", help="repository root holding generated/ (for the "
+                                               "raw-C harness; default: .)")
+    b.add_argument("--quick", action="store_true",
+                   help="few repetitions: checks the benchmark runs, numbers are rough")
+    b.set_defaults(func=_cmd_bench)
 
     i = sub.add_parser("info", help="what the installed extension was built from")
     i.set_defaults(func=_cmd_info)
