@@ -6,7 +6,7 @@ BP     := $(VENV)/bin/bellowpair
 STAMP  := $(VENV)/.installed
 # Anything that changes the installed package (the extension is built from generated/).
 SOURCES := pyproject.toml setup.py MANIFEST.in $(wildcard model/*.py codegen/*.py \
-           bellowpair/*.py bellowpair/*.c bellowpair/verify/*.py firmware_host/*.py generated/*)
+           bellowpair/*.py bellowpair/*.c bellowpair/*.h bellowpair/verify/*.py firmware_host/*.py generated/*)
 
 .PHONY: install generate generate-check verify simulate test bench demo clean distclean
 

@@ -9,7 +9,8 @@ setup(
             sources=["bellowpair/_bellowpair.c", "generated/bellowpair_gen.c"],
             include_dirs=["generated"],
             # The headers carry the function table and the model hash: a change must rebuild.
-            depends=["generated/bellowpair_gen.h", "generated/bellowpair_registry.h"],
+            depends=["generated/bellowpair_gen.h", "generated/bellowpair_registry.h",
+                     "bellowpair/_dopri5.h"],
             extra_compile_args=["-O2", "-Wall", "-Wextra", "-Wno-unused-parameter"],
         )
     ],

@@ -12,6 +12,7 @@
 #include <string.h>
 
 #include "bellowpair_registry.h"
+#include "_dopri5.h"
 
 #define BP_MAX_PORTS 16
 
@@ -336,8 +337,170 @@ static PyObject *mod_function_names(PyObject *m, PyObject *unused) {
     return t;
 }
 
+/* ---- the closed loop, integrated in C (bp_closed_loop + Dormand-Prince 5(4)) ---------- */
+
+#define BP_CL_N 5
+#define BP_CL_MAX_WORK 4096
+
+typedef struct {
+    const double *params;
+    double x_star, force[4];
+    double x_lo, x_hi, p_lo, p_hi;
+    int bad_index;    /* which state left the envelope (or -1: an output not finite) */
+    double bad_value, bad_t;
+    casadi_int iw[BP_CL_MAX_WORK];
+    casadi_real w[BP_CL_MAX_WORK];
+} bp_cl_ctx;
+
+static int bp_cl_rhs(double t, const double *y, double *dydt, void *vctx) {
+    bp_cl_ctx *c = (bp_cl_ctx *)vctx;
+    /* The envelope on every stage: eq. (3)'s square roots would otherwise give NaN. */
+    for (int i = 0; i < BP_CL_N; i++) {
+        int ok = isfinite(y[i]);
+        if (i == 0) ok = ok && y[i] > c->x_lo && y[i] < c->x_hi;
+        if (i == 2 || i == 3) ok = ok && y[i] >= c->p_lo && y[i] <= c->p_hi;
+        if (!ok) {
+            c->bad_index = i;
+            c->bad_value = y[i];
+            c->bad_t = t;
+            return 1;
+        }
+    }
+    const casadi_real *arg[16] = {&y[0], &y[1], &y[2], &y[3], &y[4], &c->x_star,
+                                  &c->force[0], &c->force[1], &c->force[2], &c->force[3],
+                                  c->params};
+    casadi_real *res[16] = {&dydt[0], &dydt[1], &dydt[2], &dydt[3], &dydt[4]};
+    if (bp_closed_loop(arg, res, c->iw, c->w, 0) != 0) return 3;
+    for (int i = 0; i < BP_CL_N; i++) {
+        if (!isfinite(dydt[i])) {
+            c->bad_index = -1;
+            c->bad_value = dydt[i];
+            c->bad_t = t;
+            return 2;
+        }
+    }
+    return 0;
+}
+
+static int parse_doubles(PyObject *obj, double *out, Py_ssize_t n, const char *what) {
+    PyObject *seq = PySequence_Fast(obj, what);
+    if (seq == NULL) return -1;
+    if (PySequence_Fast_GET_SIZE(seq) != n) {
+        PyErr_Format(PyExc_ValueError, "%s: expected %zd values, got %zd", what, n,
+                     PySequence_Fast_GET_SIZE(seq));
+        Py_DECREF(seq);
+        return -1;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        out[i] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(seq, i));
+        if (out[i] == -1.0 && PyErr_Occurred()) {
+            Py_DECREF(seq);
+            return -1;
+        }
+    }
+    Py_DECREF(seq);
+    return 0;
+}
+
+/* integrate_closed_loop(params, y0, x_star, force, t_out, rtol, atol, bounds, max_steps)
+ * -> (status, rows, nfev, naccept, nreject, bad_index, bad_value, bad_t, t_reached, y)
+ * status 0: rows holds len(t_out) tuples of (x, p, P1, P2, F_hat); y is the state at
+ * t_reached (the last accepted step), for diagnosing a failure. */
+static PyObject *mod_integrate_closed_loop(PyObject *m, PyObject *args) {
+    PyObject *o_params, *o_y0, *o_force, *o_tout, *o_atol, *o_bounds;
+    double x_star, rtol;
+    long max_steps;
+    if (!PyArg_ParseTuple(args, "OOdOOdOOl", &o_params, &o_y0, &x_star, &o_force, &o_tout,
+                          &rtol, &o_atol, &o_bounds, &max_steps))
+        return NULL;
+    bp_cl_ctx *ctx = PyMem_Calloc(1, sizeof(bp_cl_ctx));
+    double params[BP_N_PARAMS], y[BP_CL_N], atol[BP_CL_N], bounds[4];
+    if (ctx == NULL) return PyErr_NoMemory();
+    casadi_int sz_arg, sz_res, sz_iw, sz_w;
+    bp_closed_loop_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
+    if (sz_arg > 16 || sz_res > 16 || sz_iw > BP_CL_MAX_WORK || sz_w > BP_CL_MAX_WORK) {
+        PyMem_Free(ctx);
+        PyErr_SetString(PyExc_RuntimeError, "bp_closed_loop needs more work space");
+        return NULL;
+    }
+    if (parse_doubles(o_params, params, BP_N_PARAMS, "params") < 0 ||
+        parse_doubles(o_y0, y, BP_CL_N, "y0") < 0 ||
+        parse_doubles(o_force, ctx->force, 4, "force") < 0 ||
+        parse_doubles(o_atol, atol, BP_CL_N, "atol") < 0 ||
+        parse_doubles(o_bounds, bounds, 4, "bounds") < 0) {
+        PyMem_Free(ctx);
+        return NULL;
+    }
+    PyObject *tseq = PySequence_Fast(o_tout, "t_out must be a sequence");
+    if (tseq == NULL) {
+        PyMem_Free(ctx);
+        return NULL;
+    }
+    Py_ssize_t n_out = PySequence_Fast_GET_SIZE(tseq);
+    double *t_out = PyMem_Malloc((size_t)(n_out > 0 ? n_out : 1) * sizeof(double));
+    double *y_out = PyMem_Malloc((size_t)(n_out > 0 ? n_out : 1) * BP_CL_N * sizeof(double));
+    if (t_out == NULL || y_out == NULL) {
+        Py_DECREF(tseq);
+        PyMem_Free(t_out);
+        PyMem_Free(y_out);
+        PyMem_Free(ctx);
+        return PyErr_NoMemory();
+    }
+    for (Py_ssize_t i = 0; i < n_out; i++) {
+        t_out[i] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(tseq, i));
+        if ((t_out[i] == -1.0 && PyErr_Occurred()) || !isfinite(t_out[i]) ||
+            (i > 0 && !(t_out[i] > t_out[i - 1]))) {
+            if (!PyErr_Occurred())
+                PyErr_Format(PyExc_ValueError, "t_out must be finite and strictly increasing "
+                                               "(at index %zd)", i);
+            Py_DECREF(tseq);
+            PyMem_Free(t_out);
+            PyMem_Free(y_out);
+            PyMem_Free(ctx);
+            return NULL;
+        }
+    }
+    Py_DECREF(tseq);
+    ctx->params = params;
+    ctx->x_star = x_star;
+    ctx->x_lo = bounds[0];
+    ctx->x_hi = bounds[1];
+    ctx->p_lo = bounds[2];
+    ctx->p_hi = bounds[3];
+    bp_dopri5_stats stats = {0, 0, 0, 0.0};
+    int status;
+    Py_BEGIN_ALLOW_THREADS
+    status = bp_dopri5(BP_CL_N, bp_cl_rhs, ctx, y, t_out, (long)n_out, y_out, rtol, atol,
+                       max_steps, &stats);
+    Py_END_ALLOW_THREADS
+    PyObject *rows = PyList_New(status == 0 ? n_out : 0);
+    if (rows != NULL && status == 0) {
+        for (Py_ssize_t k = 0; k < n_out; k++) {
+            PyObject *row = Py_BuildValue("(ddddd)", y_out[k * BP_CL_N], y_out[k * BP_CL_N + 1],
+                                          y_out[k * BP_CL_N + 2], y_out[k * BP_CL_N + 3],
+                                          y_out[k * BP_CL_N + 4]);
+            if (row == NULL) {
+                Py_CLEAR(rows);
+                break;
+            }
+            PyList_SET_ITEM(rows, k, row);
+        }
+    }
+    PyObject *result = rows == NULL ? NULL
+                                    : Py_BuildValue("(iNllliddd(ddddd))", status, rows,
+                                                    stats.nfev, stats.naccept, stats.nreject,
+                                                    ctx->bad_index, ctx->bad_value, ctx->bad_t,
+                                                    stats.t, y[0], y[1], y[2], y[3], y[4]);
+    PyMem_Free(t_out);
+    PyMem_Free(y_out);
+    PyMem_Free(ctx);
+    return result;
+}
+
 static PyMethodDef module_methods[] = {
     {"function_names", mod_function_names, METH_NOARGS, "names of the compiled functions"},
+    {"integrate_closed_loop", mod_integrate_closed_loop, METH_VARARGS,
+     "integrate the shipped closed loop in C (Dormand-Prince 5(4)); see bellowpair.sim"},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef moduledef = {PyModuleDef_HEAD_INIT, "_bellowpair",

@@ -136,8 +136,9 @@ def _cmd_simulate(args) -> int:
         law=args.law,
         x_star=args.x_star,
         duration=args.duration,
-        method=args.method,
+        method=args.method if args.engine == "scipy" else "RK45",
         rtol=args.rtol,
+        engine=args.engine,
     )
     out = Path(args.out)
     results = []
@@ -148,7 +149,7 @@ def _cmd_simulate(args) -> int:
     sim.plot_fig2(results, out / "fig2.png")
     print(f"closed loop, law={args.law}, gains k_p={gains.k_p:g}, k_m={gains.k_m:g}, "
           f"k_i={gains.k_i:g}, alpha={gains.alpha:g}, x* = {args.x_star!r} m, "
-          f"{args.duration} s, solve_ivp {args.method} rtol={args.rtol:g}")
+          f"{args.duration} s, engine {args.engine} ({config.method}) rtol={args.rtol:g}")
     header = ("force", "final x [m]", "x - x* [m]", "final F_tilde [N]", "2% settling [s]",
               "peak |P1| [Pa]", "peak |P2| [Pa]")
     print("  ".join(f"{h:>17}" for h in header))
@@ -214,7 +215,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_gain_arguments(s)
     s.add_argument("--x-star", type=float, default=1e-3, help="setpoint, m (default 0.001)")
     s.add_argument("--duration", type=float, default=20.0, help="simulated time, s")
-    s.add_argument("--method", default="DOP853", help="solve_ivp method (default DOP853)")
+    s.add_argument("--engine", default="scipy", choices=["scipy", "c"],
+                   help="scipy: solve_ivp on the compiled functions (any law); c: the "
+                        "generated closed loop integrated in C, Dormand-Prince 5(4) (shipped "
+                        "law only; much faster)")
+    s.add_argument("--method", default="DOP853",
+                   help="solve_ivp method for --engine scipy (default DOP853)")
     s.add_argument("--rtol", type=float, default=1e-10, help="solve_ivp relative tolerance")
     s.set_defaults(func=_cmd_simulate)
 

@@ -1,10 +1,15 @@
 """Closed-loop simulation of the paper's Section IV-A (Fig. 2), on the compiled functions.
 
-The state is ``(x, p, P1, P2, F_hat)``: the plant of eq. (7) (compiled ``plant``), the
-observer state of eq. (9) and the control law (compiled ``controller``).  The controller
-sees the velocity ``xdot = p/M(x)`` (compiled ``geometry``), as the rig would measure it.
-SciPy's ``solve_ivp`` integrates; its method and tolerances go into each CSV's companion
-``.json`` so a run can be reproduced.
+The state is ``(x, p, P1, P2, F_hat)``: the plant of eq. (7), the observer state of eq. (9)
+and the control law.  Two engines, same model, same tolerances:
+
+- ``"scipy"``: SciPy's ``solve_ivp`` calling the compiled ``plant``, ``controller`` and
+  ``geometry`` functions (the controller sees ``xdot = p/M(x)``, as the rig would);
+- ``"c"``: the generated closed-loop vector field ``bp_closed_loop`` integrated in C by the
+  extension's Dormand-Prince 5(4) (same error norm and step control as SciPy's RK45): the
+  fast path, for the shipped law.
+
+The engine, method and tolerances go into each CSV's companion ``.json``.
 """
 
 from __future__ import annotations
@@ -17,19 +22,43 @@ from pathlib import Path
 
 import numpy as np
 
+from . import _bellowpair
 from .compiled import MODEL_HASH, Controller, Geometry, Plant
 from .model import GAIN_PRESETS, Gains, PhysicalParams
-from .model.errors import check
+from .model.errors import EnvelopeError, ParameterError, check
 
-__all__ = ["FORCES", "SimConfig", "SimResult", "simulate", "settling_time", "write_csv",
-           "plot_fig2", "CSV_COLUMNS"]
+__all__ = ["FORCES", "ENGINES", "ForceLaw", "SimConfig", "SimResult", "simulate",
+           "settling_time", "write_csv", "plot_fig2", "CSV_COLUMNS"]
 
-#: Section IV-A's external forces: name -> (F(x, xdot) in N, description).
+@dataclass(frozen=True)
+class ForceLaw:
+    """External force ``F = F_0 + F_x x + F_t tanh(F_v xdot)`` in N (acts in -x in eq. (7)).
+
+    The same four coefficients are inputs of the generated ``bp_closed_loop``.
+    """
+
+    F_0: float = 0.0
+    F_x: float = 0.0
+    F_t: float = 0.0
+    F_v: float = 0.0
+    doc: str = ""
+
+    def __call__(self, x: float, xdot: float) -> float:
+        return self.F_0 + self.F_x * x + self.F_t * math.tanh(self.F_v * xdot)
+
+    @property
+    def coefficients(self) -> tuple:
+        return (self.F_0, self.F_x, self.F_t, self.F_v)
+
+
+#: Section IV-A's external forces.
 FORCES = {
-    "F1": (lambda x, xdot: 5.0 * math.tanh(xdot), "F = 5 tanh(xdot) (Coulomb-like friction)"),
-    "F2": (lambda x, xdot: 10.0 * x, "F = 10 x (compression spring)"),
-    "F3": (lambda x, xdot: -10.0 * x, "F = -10 x (tension spring)"),
+    "F1": ForceLaw(F_t=5.0, F_v=1.0, doc="F = 5 tanh(xdot) (Coulomb-like friction)"),
+    "F2": ForceLaw(F_x=10.0, doc="F = 10 x (compression spring)"),
+    "F3": ForceLaw(F_x=-10.0, doc="F = -10 x (tension spring)"),
 }
+
+ENGINES = ("scipy", "c")
 
 #: Header of the simulation CSVs (all SI: s, m, m/s, Pa, Pa, N, N, m^3/s, m^3/s).
 CSV_COLUMNS = ("t", "x", "xdot", "P1", "P2", "F_hat", "F_tilde", "U1", "U2")
@@ -52,8 +81,11 @@ class SimConfig:
         Simulated time, s.
     output_dt : float
         Interval of the output rows, s.
+    engine : str
+        ``"scipy"`` or ``"c"`` (see the module docstring); ``"c"`` runs the shipped law only.
     method, rtol, atol :
-        ``solve_ivp`` settings; ``atol`` per state ``(x, p, P1, P2, F_hat)``.
+        Integrator settings; ``atol`` per state ``(x, p, P1, P2, F_hat)``; ``method`` names
+        the ``solve_ivp`` method (the C engine is always Dormand-Prince 5(4), i.e. RK45).
     law : str
         ``"shipped"`` (default), ``"matching"`` or ``"printed"`` (eq. (16) as printed); see
         :data:`bellowpair.model.controller.LAWS`.
@@ -69,8 +101,16 @@ class SimConfig:
     rtol: float = 1e-10
     atol: tuple = _ATOL
     initial_state: tuple = (0.0, 0.0, 0.0, 0.0, 0.0)
+    engine: str = "scipy"
+    max_steps: int = 10_000_000
 
     def __post_init__(self):
+        if self.engine not in ENGINES:
+            raise ParameterError("SimConfig.engine", self.engine, f"one of {list(ENGINES)}")
+        if self.engine == "c" and self.law != "shipped":
+            raise ParameterError("SimConfig.law", self.law,
+                                 "'shipped' with engine 'c' (bp_closed_loop is the shipped "
+                                 "law; use engine 'scipy' for the others)")
         check("SimConfig.duration", self.duration, self.duration > 0, "> 0 s")
         check("SimConfig.output_dt", self.output_dt,
               0 < self.output_dt <= min(0.01, self.duration), "in (0, min(0.01, duration)] s")
@@ -89,25 +129,39 @@ class SimResult:
         return float(self.columns[name][-1])
 
 
-def simulate(force: str, config: SimConfig = SimConfig()) -> SimResult:
-    """Integrate the closed loop under one of :data:`FORCES`.
+def simulate(force, config: SimConfig = SimConfig()) -> SimResult:
+    """Integrate the closed loop under ``force`` (a name of :data:`FORCES` or a ForceLaw).
 
     Raises
     ------
     EnvelopeError
         If the trajectory leaves the validity envelope (the compiled functions check it).
     RuntimeError
-        If the solver fails.
+        If the integrator fails.
     """
+    if isinstance(force, str):
+        if force not in FORCES:
+            raise ValueError(f"force = {force!r} is not known: expected one of "
+                             f"{sorted(FORCES)} or a ForceLaw")
+        name, law = force, FORCES[force]
+    else:
+        name, law = "custom", force
+    ctl = Controller(config.phys, config.gains, law=config.law)
+    ctl.envelope.x.check("x_star", config.x_star)
+    n_out = int(round(config.duration / config.output_dt)) + 1
+    t_eval = np.linspace(0.0, config.duration, n_out)
+    if config.engine == "scipy":
+        t, states, stats = _integrate_scipy(law, config, ctl, t_eval)
+    else:
+        t, states, stats = _integrate_c(law, config, ctl, t_eval)
+    return _result(name, law, config, ctl, t, states, stats)
+
+
+def _integrate_scipy(law, config, ctl, t_eval):
     from scipy.integrate import solve_ivp
 
-    if force not in FORCES:
-        raise ValueError(f"force = {force!r} is not known: expected one of {sorted(FORCES)}")
-    force_of, force_doc = FORCES[force]
-    ctl = Controller(config.phys, config.gains, law=config.law)
     plant = Plant(config.phys)
     geom = Geometry(config.phys)
-    ctl.envelope.x.check("x_star", config.x_star)
     ctl_eval, plant_eval, geom_eval = ctl.eval, plant.eval, geom.eval
     x_star = config.x_star
 
@@ -115,36 +169,67 @@ def simulate(force: str, config: SimConfig = SimConfig()) -> SimResult:
         x, p, P1, P2, F_hat = y
         xdot = p / geom_eval(x)[0]
         U1, U2, F_hat_dot, _F_tilde = ctl_eval(x, xdot, P1, P2, F_hat, x_star)
-        dx, dp, dP1, dP2 = plant_eval(x, p, P1, P2, U1, U2, force_of(x, xdot))
+        dx, dp, dP1, dP2 = plant_eval(x, p, P1, P2, U1, U2, law(x, xdot))
         return (dx, dp, dP1, dP2, F_hat_dot)
 
-    n_out = int(round(config.duration / config.output_dt)) + 1
-    t_eval = np.linspace(0.0, config.duration, n_out)
     sol = solve_ivp(rhs, (0.0, config.duration), list(config.initial_state),
                     method=config.method, t_eval=t_eval, rtol=config.rtol,
                     atol=list(config.atol))
     if not sol.success:
-        raise RuntimeError(f"solve_ivp ({config.method}) failed for {force}: {sol.message}")
+        raise RuntimeError(f"solve_ivp ({config.method}) failed: {sol.message}")
+    return sol.t, sol.y.T, {"name": "scipy.integrate.solve_ivp", "method": config.method,
+                            "nfev": int(sol.nfev)}
 
-    rows = {name: np.empty(len(sol.t)) for name in CSV_COLUMNS}
-    rows["t"][:] = sol.t
-    for k, (x, p, P1, P2, F_hat) in enumerate(sol.y.T):
+
+_STATE_NAMES = ("x", "p", "P1", "P2", "F_hat")
+_STATE_UNITS = ("m", "kg*m/s", "Pa", "Pa", "N")
+
+
+def _integrate_c(law, config, ctl, t_eval):
+    env = ctl.envelope
+    bounds = (env.x.low, env.x.high, env.pressure.low, env.pressure.high)
+    (status, rows, nfev, naccept, nreject, bad, value, t_bad, t_reached,
+     y_reached) = _bellowpair.integrate_closed_loop(
+        ctl.params, tuple(config.initial_state), config.x_star, law.coefficients,
+        tuple(t_eval), config.rtol, tuple(config.atol), bounds, config.max_steps)
+    if status == 1:
+        b = env.x if bad == 0 else env.pressure if bad in (2, 3) else env.bound("finite")
+        raise EnvelopeError(_STATE_NAMES[bad], value, b.low, b.high, _STATE_UNITS[bad],
+                            b.low_closed, b.high_closed)
+    if status != 0:
+        reason = {2: f"a rate became {value!r} at t = {t_bad!r} s", 3: "bp_closed_loop failed",
+                  -1: f"more than {config.max_steps} steps",
+                  -2: "the step size underflowed (near a stroke end, where A_j = dV_j/dx "
+                      "grows without bound, the closed loop becomes infinitely stiff)"}
+        state = ", ".join(f"{n}={v:.6g} {u}" for n, v, u in
+                          zip(_STATE_NAMES, y_reached, _STATE_UNITS))
+        raise RuntimeError(f"C integrator stopped at t = {t_reached:.6g} s ({state}): "
+                           f"{reason.get(status, f'status {status}')}")
+    return t_eval, np.asarray(rows), {"name": "bellowpair C Dormand-Prince 5(4)",
+                                      "method": "RK45", "nfev": int(nfev),
+                                      "naccept": int(naccept), "nreject": int(nreject)}
+
+
+def _result(name, law, config, ctl, t, states, stats) -> SimResult:
+    geom_eval, ctl_eval = Geometry(config.phys).eval, ctl.eval
+    rows = {col: np.empty(len(t)) for col in CSV_COLUMNS}
+    rows["t"][:] = t
+    for k, (x, p, P1, P2, F_hat) in enumerate(states):
         xdot = p / geom_eval(x)[0]
-        U1, U2, _F_hat_dot, F_tilde = ctl_eval(x, xdot, P1, P2, F_hat, x_star)
-        for name, value in zip(CSV_COLUMNS[1:], (x, xdot, P1, P2, F_hat, F_tilde, U1, U2)):
-            rows[name][k] = value
-
+        U1, U2, _F_hat_dot, F_tilde = ctl_eval(x, xdot, P1, P2, F_hat, config.x_star)
+        for col, value in zip(CSV_COLUMNS[1:], (x, xdot, P1, P2, F_hat, F_tilde, U1, U2)):
+            rows[col][k] = value
     metadata = {
-        "force": force,
-        "force_law": force_doc,
-        "x_star_m": x_star,
+        "force": name,
+        "force_law": law.doc or f"F = {law.F_0!r} + {law.F_x!r} x + {law.F_t!r} tanh("
+                                f"{law.F_v!r} xdot)",
+        "force_coefficients": dict(zip(("F_0", "F_x", "F_t", "F_v"), law.coefficients)),
+        "x_star_m": config.x_star,
         "duration_s": config.duration,
         "output_dt_s": config.output_dt,
-        "initial_state": dict(zip(("x", "p", "P1", "P2", "F_hat"), config.initial_state)),
-        "solver": {"name": "scipy.integrate.solve_ivp", "method": config.method,
-                   "rtol": config.rtol,
-                   "atol": dict(zip(("x", "p", "P1", "P2", "F_hat"), config.atol)),
-                   "nfev": int(sol.nfev)},
+        "initial_state": dict(zip(_STATE_NAMES, config.initial_state)),
+        "solver": dict(stats, engine=config.engine, rtol=config.rtol,
+                       atol=dict(zip(_STATE_NAMES, config.atol))),
         "law": config.law,
         "gains": asdict(config.gains),
         "physical_params": asdict(config.phys),
@@ -152,7 +237,7 @@ def simulate(force: str, config: SimConfig = SimConfig()) -> SimResult:
         "units": dict(zip(CSV_COLUMNS, ("s", "m", "m/s", "Pa", "Pa", "N", "N", "m^3/s",
                                         "m^3/s"))),
     }
-    return SimResult(force, rows, metadata)
+    return SimResult(name, rows, metadata)
 
 
 def settling_time(t, x, x_star: float, band: float = 0.02) -> float:
@@ -200,7 +285,7 @@ def plot_fig2(results, path) -> Path:
     for ax, (name, scale, label) in zip(axes.flat, panels):
         for res in results:
             ax.plot(res.columns["t"], res.columns[name] * scale,
-                    label=f"{res.force}: {FORCES[res.force][1].split(' (')[0]}")
+                    label=f"{res.force}: {res.metadata['force_law'].split(' (')[0]}")
         ax.set_ylabel(label)
         ax.grid(True, alpha=0.3)
     for ax in axes[-1]:

@@ -54,6 +54,16 @@ def _plant(spec, s, be):
     return plant.dynamics(s["x"], s["p"], s["P1"], s["P2"], s["U1"], s["U2"], s["F"], prm, be)
 
 
+def _closed_loop(spec, s, be):
+    prm = symbolic_params(be, s["params"])
+    x, p, P1, P2, F_hat = s["x"], s["p"], s["P1"], s["P2"], s["F_hat"]
+    U1, U2 = ctl.control_law(x, p, P1, P2, F_hat, s["x_star"], prm, be)
+    xdot = p / plant.mass(x, prm, be)
+    F = s["F_0"] + s["F_x"] * x + s["F_t"] * be.tanh(s["F_v"] * xdot)
+    rates = plant.dynamics(x, p, P1, P2, U1, U2, F, prm, be)
+    return [*rates, ctl.observer_rate(x, p, P1, P2, F_hat, prm, be)]
+
+
 def _geometry(spec, s, be):
     prm = symbolic_params(be, s["params"])
     x = s["x"]
@@ -73,6 +83,7 @@ _BUILDERS = {
     "controller_matching": _controller,
     "controller_printed": _controller,
     "plant": _plant,
+    "closed_loop": _closed_loop,
     "geometry": _geometry,
     "stepper_min_jerk": _stepper_min_jerk,
     "stepper_gain": _stepper_gain,

@@ -99,6 +99,31 @@ FUNCTIONS = (
         ),
     ),
     FunctionSpec(
+        "closed_loop",
+        "Plant (7) with the shipped controller and observer (9): the closed-loop vector "
+        "field, external force F = F_0 + F_x x + F_t tanh(F_v xdot).",
+        (
+            Port("x", "m", "x", "position"),
+            Port("p", "kg*m/s", "finite", "momentum M xdot"),
+            Port("P1", "Pa", "pressure", "relative pressure in actuator 1"),
+            Port("P2", "Pa", "pressure", "relative pressure in actuator 2"),
+            Port("F_hat", "N", "finite", "observer state"),
+            Port("x_star", "m", "x", "setpoint"),
+            Port("F_0", "N", "finite", "constant force (a hanging mass: m g)"),
+            Port("F_x", "N/m", "finite", "spring rate of the force"),
+            Port("F_t", "N", "finite", "amplitude of the tanh (friction-like) term"),
+            Port("F_v", "s/m", "finite", "velocity scale of the tanh term"),
+            _PARAMS,
+        ),
+        (
+            Port("xdot", "m/s"),
+            Port("pdot", "N"),
+            Port("P1dot", "Pa/s"),
+            Port("P2dot", "Pa/s"),
+            Port("F_hat_dot", "N/s"),
+        ),
+    ),
+    FunctionSpec(
         "geometry",
         "Volumes (3), areas A_j = dV_j/dx and mass (5) at a position.",
         (Port("x", "m", "x", "position"), _PARAMS),

@@ -37,6 +37,7 @@ extern "C" {
 #define casadi_f4 CASADI_PREFIX(f4)
 #define casadi_f5 CASADI_PREFIX(f5)
 #define casadi_f6 CASADI_PREFIX(f6)
+#define casadi_f7 CASADI_PREFIX(f7)
 #define casadi_s0 CASADI_PREFIX(s0)
 #define casadi_s1 CASADI_PREFIX(s1)
 #define casadi_sq CASADI_PREFIX(sq)
@@ -1129,8 +1130,318 @@ CASADI_SYMBOL_EXPORT int bp_plant_work_bytes(casadi_int *sz_arg, casadi_int* sz_
   return 0;
 }
 
-/* bp_geometry:(x,params[16])->(M,V1,V2,A1,A2) */
+/* bp_closed_loop:(x,p,P1,P2,F_hat,x_star,F_0,F_x,F_t,F_v,params[16])->(xdot,pdot,P1dot,P2dot,F_hat_dot) */
 static int casadi_f4(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
+  casadi_real a24, a25, a26, a27;
+  a00=arg[1]? arg[1][0] : 0;
+  a01=arg[10]? arg[10][3] : 0;
+  a02=arg[10]? arg[10][9] : 0;
+  a03=arg[10]? arg[10][4] : 0;
+  a04=casadi_sq(a03);
+  a02=(a02*a04);
+  a04=arg[10]? arg[10][6] : 0;
+  a02=(a02/a04);
+  a04=arg[10]? arg[10][8] : 0;
+  a05=3.;
+  a04=(a04/a05);
+  a05=arg[10]? arg[10][7] : 0;
+  a06=2.;
+  a05=(a05/a06);
+  a04=(a04+a05);
+  a02=(a02*a04);
+  a04=6.6666666666666663e-01;
+  a05=arg[10]? arg[10][11] : 0;
+  a06=arg[0]? arg[0][0] : 0;
+  a05=(a05-a06);
+  a07=arg[10]? arg[10][10] : 0;
+  a05=(a05-a07);
+  a08=(2.*a03);
+  a09=(a05/a08);
+  a09=(a04-a09);
+  a09=(a02*a09);
+  a10=6.;
+  a05=(a10*a05);
+  a05=(a05/a03);
+  a05=sqrt(a05);
+  a11=(a09*a05);
+  a12=arg[10]? arg[10][5] : 0;
+  a11=(a11+a12);
+  a13=arg[10]? arg[10][1] : 0;
+  a14=(a11*a13);
+  a01=(a01+a14);
+  a07=(a06+a07);
+  a14=(a07/a08);
+  a04=(a04-a14);
+  a04=(a02*a04);
+  a07=(a10*a07);
+  a07=(a07/a03);
+  a07=sqrt(a07);
+  a14=(a04*a07);
+  a14=(a14+a12);
+  a12=(a14*a13);
+  a01=(a01+a12);
+  a12=(a00/a01);
+  if (res[0]!=0) res[0][0]=a12;
+  a15=arg[10]? arg[10][0] : 0;
+  a02=(a02/a08);
+  a08=(a05*a02);
+  a16=-6.;
+  a16=(a16/a03);
+  a05=(2.*a05);
+  a16=(a16/a05);
+  a17=(a09*a16);
+  a08=(a08+a17);
+  a17=(a15*a08);
+  a17=(a17/a11);
+  a18=arg[2]? arg[2][0] : 0;
+  a19=(a18/a15);
+  a20=exp(a19);
+  a21=-1.;
+  a20=(a20+a21);
+  a20=(a11*a20);
+  a20=(a17*a20);
+  a19=casadi_expm1(a19);
+  a19=(a15*a19);
+  a19=(a19-a18);
+  a19=(a19*a08);
+  a22=casadi_sq(a00);
+  a23=(2.*a01);
+  a22=(a22/a23);
+  a22=(a22/a23);
+  a23=(a13*a08);
+  a10=(a10/a03);
+  a03=(2.*a07);
+  a10=(a10/a03);
+  a24=(a04*a10);
+  a07=(a07*a02);
+  a24=(a24-a07);
+  a13=(a13*a24);
+  a23=(a23+a13);
+  a23=(2.*a23);
+  a22=(a22*a23);
+  a19=(a19-a22);
+  a22=arg[3]? arg[3][0] : 0;
+  a23=(a22/a15);
+  a13=casadi_expm1(a23);
+  a13=(a15*a13);
+  a13=(a13-a22);
+  a13=(a13*a24);
+  a19=(a19+a13);
+  a13=arg[10]? arg[10][2] : 0;
+  a13=(a13*a12);
+  a19=(a19+a13);
+  a20=(a20-a19);
+  a19=(a15*a24);
+  a19=(a19/a14);
+  a23=exp(a23);
+  a23=(a23+a21);
+  a23=(a14*a23);
+  a23=(a19*a23);
+  a21=(a20+a23);
+  a13=arg[6]? arg[6][0] : 0;
+  a07=arg[7]? arg[7][0] : 0;
+  a07=(a07*a06);
+  a13=(a13+a07);
+  a07=arg[8]? arg[8][0] : 0;
+  a25=arg[9]? arg[9][0] : 0;
+  a25=(a25*a12);
+  a25=tanh(a25);
+  a07=(a07*a25);
+  a13=(a13+a07);
+  a21=(a21-a13);
+  if (res[1]!=0) res[1][0]=a21;
+  a17=(a17*a12);
+  a21=arg[10]? arg[10][15] : 0;
+  a20=(a21*a20);
+  a13=arg[4]? arg[4][0] : 0;
+  a23=(a23-a13);
+  a07=(a21*a00);
+  a23=(a23+a07);
+  a21=(a21*a23);
+  a20=(a20+a21);
+  a21=(2.*a08);
+  a23=(a20/a21);
+  a07=1.;
+  a25=arg[10]? arg[10][13] : 0;
+  a26=(a02*a16);
+  a27=(a16*a02);
+  a05=(a16/a05);
+  a16=(2.*a16);
+  a05=(a05*a16);
+  a09=(a09*a05);
+  a27=(a27-a09);
+  a26=(a26+a27);
+  a26=(a18*a26);
+  a27=(a10*a02);
+  a03=(a10/a03);
+  a09=(2.*a10);
+  a03=(a03*a09);
+  a04=(a04*a03);
+  a27=(a27+a04);
+  a02=(a02*a10);
+  a27=(a27+a02);
+  a27=(a22*a27);
+  a26=(a26-a27);
+  a27=arg[10]? arg[10][12] : 0;
+  a27=(a27*a25);
+  a26=(a26+a27);
+  a26=(a25*a26);
+  a07=(a07+a26);
+  a21=(a07/a21);
+  a25=(a25*a01);
+  a00=(a00/a25);
+  a21=(a21*a00);
+  a25=arg[10]? arg[10][14] : 0;
+  a01=casadi_sq(a08);
+  a01=(a25/a01);
+  a26=5.0000000000000000e-01;
+  a18=(a18*a08);
+  a22=(a22*a24);
+  a18=(a18+a22);
+  a18=(a18-a13);
+  a13=arg[5]? arg[5][0] : 0;
+  a06=(a06-a13);
+  a27=(a27*a06);
+  a18=(a18+a27);
+  a18=(2.*a18);
+  a08=(a18*a08);
+  a08=(a26*a08);
+  a01=(a01*a08);
+  a21=(a21+a01);
+  a23=(a23-a21);
+  a23=(a17+a23);
+  a21=(a15/a11);
+  a23=(a23/a21);
+  a23=(a15*a23);
+  a23=(a23/a11);
+  a23=(a23-a17);
+  if (res[2]!=0) res[2][0]=a23;
+  a19=(a19*a12);
+  a12=(2.*a24);
+  a23=(a20/a12);
+  a07=(a07/a12);
+  a07=(a07*a00);
+  a00=casadi_sq(a24);
+  a25=(a25/a00);
+  a18=(a18*a24);
+  a26=(a26*a18);
+  a25=(a25*a26);
+  a07=(a07+a25);
+  a23=(a23-a07);
+  a23=(a19+a23);
+  a07=(a15/a14);
+  a23=(a23/a07);
+  a15=(a15*a23);
+  a15=(a15/a14);
+  a15=(a15-a19);
+  if (res[3]!=0) res[3][0]=a15;
+  if (res[4]!=0) res[4][0]=a20;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int bp_closed_loop(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f4(arg, res, iw, w, mem);
+}
+
+CASADI_SYMBOL_EXPORT int bp_closed_loop_checkout(void) {
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT void bp_closed_loop_release(int mem) {
+}
+
+CASADI_SYMBOL_EXPORT void bp_closed_loop_incref(void) {
+}
+
+CASADI_SYMBOL_EXPORT void bp_closed_loop_decref(void) {
+}
+
+CASADI_SYMBOL_EXPORT casadi_int bp_closed_loop_n_in(void) { return 11;}
+
+CASADI_SYMBOL_EXPORT casadi_int bp_closed_loop_n_out(void) { return 5;}
+
+CASADI_SYMBOL_EXPORT casadi_real bp_closed_loop_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* bp_closed_loop_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "x";
+    case 1: return "p";
+    case 2: return "P1";
+    case 3: return "P2";
+    case 4: return "F_hat";
+    case 5: return "x_star";
+    case 6: return "F_0";
+    case 7: return "F_x";
+    case 8: return "F_t";
+    case 9: return "F_v";
+    case 10: return "params";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* bp_closed_loop_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "xdot";
+    case 1: return "pdot";
+    case 2: return "P1dot";
+    case 3: return "P2dot";
+    case 4: return "F_hat_dot";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* bp_closed_loop_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    case 1: return casadi_s0;
+    case 2: return casadi_s0;
+    case 3: return casadi_s0;
+    case 4: return casadi_s0;
+    case 5: return casadi_s0;
+    case 6: return casadi_s0;
+    case 7: return casadi_s0;
+    case 8: return casadi_s0;
+    case 9: return casadi_s0;
+    case 10: return casadi_s1;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* bp_closed_loop_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    case 1: return casadi_s0;
+    case 2: return casadi_s0;
+    case 3: return casadi_s0;
+    case 4: return casadi_s0;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT int bp_closed_loop_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 11;
+  if (sz_res) *sz_res = 5;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 0;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int bp_closed_loop_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 11*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 5*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
+  return 0;
+}
+
+/* bp_geometry:(x,params[16])->(M,V1,V2,A1,A2) */
+static int casadi_f5(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13;
   a00=arg[1]? arg[1][3] : 0;
@@ -1202,7 +1513,7 @@ static int casadi_f4(const casadi_real** arg, casadi_real** res, casadi_int* iw,
 }
 
 CASADI_SYMBOL_EXPORT int bp_geometry(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f4(arg, res, iw, w, mem);
+  return casadi_f5(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int bp_geometry_checkout(void) {
@@ -1283,7 +1594,7 @@ CASADI_SYMBOL_EXPORT int bp_geometry_work_bytes(casadi_int *sz_arg, casadi_int* 
 }
 
 /* bp_stepper_min_jerk:(U,x_s0,t,T_f,S)->(x_s_star) */
-static int casadi_f5(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f6(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3, a4, a5, a6, a7, a8;
   a0=arg[4]? arg[4][0] : 0;
   a1=arg[1]? arg[1][0] : 0;
@@ -1321,7 +1632,7 @@ static int casadi_f5(const casadi_real** arg, casadi_real** res, casadi_int* iw,
 }
 
 CASADI_SYMBOL_EXPORT int bp_stepper_min_jerk(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f5(arg, res, iw, w, mem);
+  return casadi_f6(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int bp_stepper_min_jerk_checkout(void) {
@@ -1400,7 +1711,7 @@ CASADI_SYMBOL_EXPORT int bp_stepper_min_jerk_work_bytes(casadi_int *sz_arg, casa
 }
 
 /* bp_stepper_gain:(U,x_s0,k_U,dt,S)->(x_s_star) */
-static int casadi_f6(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+static int casadi_f7(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3, a4, a5, a6, a7, a8, a9;
   a0=arg[1]? arg[1][0] : 0;
   a1=arg[2]? arg[2][0] : 0;
@@ -1435,7 +1746,7 @@ static int casadi_f6(const casadi_real** arg, casadi_real** res, casadi_int* iw,
 }
 
 CASADI_SYMBOL_EXPORT int bp_stepper_gain(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
-  return casadi_f6(arg, res, iw, w, mem);
+  return casadi_f7(arg, res, iw, w, mem);
 }
 
 CASADI_SYMBOL_EXPORT int bp_stepper_gain_checkout(void) {

@@ -89,6 +89,24 @@ int bp_plant_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_i
 #define bp_plant_SZ_RES 4
 #define bp_plant_SZ_IW 0
 #define bp_plant_SZ_W 0
+int bp_closed_loop(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int bp_closed_loop_checkout(void);
+void bp_closed_loop_release(int mem);
+void bp_closed_loop_incref(void);
+void bp_closed_loop_decref(void);
+casadi_int bp_closed_loop_n_in(void);
+casadi_int bp_closed_loop_n_out(void);
+casadi_real bp_closed_loop_default_in(casadi_int i);
+const char* bp_closed_loop_name_in(casadi_int i);
+const char* bp_closed_loop_name_out(casadi_int i);
+const casadi_int* bp_closed_loop_sparsity_in(casadi_int i);
+const casadi_int* bp_closed_loop_sparsity_out(casadi_int i);
+int bp_closed_loop_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int bp_closed_loop_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define bp_closed_loop_SZ_ARG 11
+#define bp_closed_loop_SZ_RES 5
+#define bp_closed_loop_SZ_IW 0
+#define bp_closed_loop_SZ_W 0
 int bp_geometry(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int bp_geometry_checkout(void);
 void bp_geometry_release(int mem);

@@ -165,6 +165,15 @@ def _plant_inputs(n, rng):
                 U2=rng.uniform(-1e-7, 1e-7, n), F=rng.uniform(-50.0, 50.0, n))
 
 
+def _closed_loop_inputs(n, rng):
+    base = _plant_inputs(n, rng)
+    out = {k: base[k] for k in ("x", "p", "P1", "P2")}
+    out.update(F_hat=rng.uniform(-0.5, 0.5, n), x_star=_inside(ENVELOPE.x, n, rng),
+               F_0=rng.uniform(-1, 1, n), F_x=rng.uniform(-20, 20, n),
+               F_t=rng.uniform(0, 10, n), F_v=rng.uniform(0, 5, n))
+    return out
+
+
 def _geometry_inputs(n, rng):
     return dict(x=ENVELOPE.sample(n, rng)[:, 0])
 
@@ -189,6 +198,7 @@ def _stepper_gain_inputs(n, rng):
 SAMPLERS = {
     "controller": _controller_inputs,
     "controller_matching": _controller_inputs,
+    "closed_loop": _closed_loop_inputs,
     "controller_printed": _controller_inputs,
     "plant": _plant_inputs,
     "geometry": _geometry_inputs,

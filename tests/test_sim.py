@@ -116,3 +116,48 @@ def test_simulate_warns_about_an_unstable_tuning(tmp_path):
                           capture_output=True, text=True, timeout=300)
     assert "warning: the tuning k_p=1.0, k_m=2.0, k_i=10.0, alpha=25.0 fails 2" in proc.stderr
     assert "simulating anyway" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("force", ["F1", "F2", "F3"])
+def test_c_engine_agrees_with_scipy_at_the_same_tolerances(force):
+    """The generated closed loop integrated in C is the same trajectory as solve_ivp's RK45
+    on the compiled plant/controller/geometry (independently assembled in Python)."""
+    fast = sim.simulate(force, sim.SimConfig(engine="c"))
+    ref = sim.simulate(force, sim.SimConfig(method="RK45"))
+    assert np.max(np.abs(fast.columns["x"] - ref.columns["x"])) < 1e-10
+    assert np.max(np.abs(fast.columns["F_tilde"] - ref.columns["F_tilde"])) < 1e-9
+    assert abs(fast.final("x") - X_STAR) < 1e-6
+    assert abs(fast.final("F_tilde") - EXPECTED_F_TILDE[force]) < 2e-4
+    s = fast.metadata["solver"]
+    assert s["engine"] == "c" and s["method"] == "RK45" and s["naccept"] > 0
+    # Same error control as SciPy's RK45: about the same number of evaluations.
+    assert 0.8 < s["nfev"] / ref.metadata["solver"]["nfev"] < 1.25
+
+
+def test_c_engine_custom_force_is_a_constant_load():
+    load = sim.ForceLaw(F_0=0.02, doc="2 g on a pulley")
+    res = sim.simulate(load, sim.SimConfig(engine="c", duration=20.0))
+    assert abs(res.final("x") - X_STAR) < 1e-6
+    assert res.final("F_tilde") == pytest.approx(0.02, rel=1e-4)
+    assert res.metadata["force_coefficients"]["F_0"] == 0.02
+
+
+def test_c_engine_explains_where_it_stopped():
+    """50 g applied as a step at t = 0 drives x into the stroke end before the observer has
+    caught up (simulation gains): the integrator must stop and say where, not hang."""
+    with pytest.raises((RuntimeError, EnvelopeError), match=r"(stopped at t = .*x=-0.003|"
+                                                             r"^x = -0.0037)"):
+        sim.simulate(sim.ForceLaw(F_0=0.05 * 9.81), sim.SimConfig(engine="c", duration=2.0))
+
+
+def test_c_engine_reports_leaving_the_envelope():
+    with pytest.raises(EnvelopeError, match=r"^(x|P1|P2) = .* is outside the validity envelope"):
+        sim.simulate("F1", sim.SimConfig(engine="c", gains=sim.GAIN_PRESETS["simulation"]
+                                         .replace(alpha=25.0), duration=5.0))
+
+
+def test_c_engine_runs_the_shipped_law_only():
+    with pytest.raises(ParameterError, match=r"SimConfig.law = 'printed' .* engine 'c'"):
+        sim.SimConfig(engine="c", law="printed")
+    with pytest.raises(ParameterError, match=r"SimConfig.engine = 'julia'"):
+        sim.SimConfig(engine="julia")
