@@ -343,7 +343,8 @@ static PyObject *mod_function_names(PyObject *m, PyObject *unused) {
 #define BP_CL_MAX_WORK 4096
 
 typedef struct {
-    const double *params;
+    const double *params;       /* the controller's model */
+    const double *plant_params; /* the plant's (true) parameters; NULL: the same */
     double x_star, force[4];
     double x_lo, x_hi, p_lo, p_hi;
     int bad_index;    /* which state left the envelope (or -1: an output not finite) */
@@ -366,11 +367,31 @@ static int bp_cl_rhs(double t, const double *y, double *dydt, void *vctx) {
             return 1;
         }
     }
-    const casadi_real *arg[16] = {&y[0], &y[1], &y[2], &y[3], &y[4], &c->x_star,
-                                  &c->force[0], &c->force[1], &c->force[2], &c->force[3],
-                                  c->params};
-    casadi_real *res[16] = {&dydt[0], &dydt[1], &dydt[2], &dydt[3], &dydt[4]};
-    if (bp_closed_loop(arg, res, c->iw, c->w, 0) != 0) return 3;
+    if (c->plant_params == NULL) {
+        const casadi_real *arg[16] = {&y[0], &y[1], &y[2], &y[3], &y[4], &c->x_star,
+                                      &c->force[0], &c->force[1], &c->force[2], &c->force[3],
+                                      c->params};
+        casadi_real *res[16] = {&dydt[0], &dydt[1], &dydt[2], &dydt[3], &dydt[4]};
+        if (bp_closed_loop(arg, res, c->iw, c->w, 0) != 0) return 3;
+    } else {
+        /* Model mismatch: the controller measures the true velocity p/M_true and computes
+         * with its own model; the plant evolves with the true parameters. */
+        double geo[5], xdot, ctl_out[4], force;
+        const casadi_real *garg[16] = {&y[0], c->plant_params};
+        casadi_real *gres[16] = {&geo[0], &geo[1], &geo[2], &geo[3], &geo[4]};
+        if (bp_geometry(garg, gres, c->iw, c->w, 0) != 0) return 3;
+        xdot = y[1] / geo[0];
+        const casadi_real *carg[16] = {&y[0], &xdot, &y[2], &y[3], &y[4], &c->x_star,
+                                       c->params};
+        casadi_real *cres[16] = {&ctl_out[0], &ctl_out[1], &ctl_out[2], &ctl_out[3]};
+        if (bp_controller(carg, cres, c->iw, c->w, 0) != 0) return 3;
+        force = c->force[0] + c->force[1] * y[0] + c->force[2] * tanh(c->force[3] * xdot);
+        const casadi_real *parg[16] = {&y[0], &y[1], &y[2], &y[3], &ctl_out[0], &ctl_out[1],
+                                       &force, c->plant_params};
+        casadi_real *pres[16] = {&dydt[0], &dydt[1], &dydt[2], &dydt[3]};
+        if (bp_plant(parg, pres, c->iw, c->w, 0) != 0) return 3;
+        dydt[4] = ctl_out[2];
+    }
     for (int i = 0; i < BP_CL_N; i++) {
         if (!isfinite(dydt[i])) {
             c->bad_index = -1;
@@ -402,26 +423,39 @@ static int parse_doubles(PyObject *obj, double *out, Py_ssize_t n, const char *w
     return 0;
 }
 
-/* integrate_closed_loop(params, y0, x_star, force, t_out, rtol, atol, bounds, max_steps)
+/* integrate_closed_loop(params, y0, x_star, force, t_out, rtol, atol, bounds, max_steps,
+ *                       plant_params=None)
  * -> (status, rows, nfev, naccept, nreject, bad_index, bad_value, bad_t, t_reached, y)
  * status 0: rows holds len(t_out) tuples of (x, p, P1, P2, F_hat); y is the state at
  * t_reached (the last accepted step), for diagnosing a failure. */
 static PyObject *mod_integrate_closed_loop(PyObject *m, PyObject *args) {
-    PyObject *o_params, *o_y0, *o_force, *o_tout, *o_atol, *o_bounds;
+    PyObject *o_params, *o_y0, *o_force, *o_tout, *o_atol, *o_bounds, *o_plant = Py_None;
     double x_star, rtol;
     long max_steps;
-    if (!PyArg_ParseTuple(args, "OOdOOdOOl", &o_params, &o_y0, &x_star, &o_force, &o_tout,
-                          &rtol, &o_atol, &o_bounds, &max_steps))
+    if (!PyArg_ParseTuple(args, "OOdOOdOOl|O", &o_params, &o_y0, &x_star, &o_force, &o_tout,
+                          &rtol, &o_atol, &o_bounds, &max_steps, &o_plant))
         return NULL;
     bp_cl_ctx *ctx = PyMem_Calloc(1, sizeof(bp_cl_ctx));
-    double params[BP_N_PARAMS], y[BP_CL_N], atol[BP_CL_N], bounds[4];
+    double params[BP_N_PARAMS], plant_params[BP_N_PARAMS], y[BP_CL_N], atol[BP_CL_N],
+        bounds[4];
     if (ctx == NULL) return PyErr_NoMemory();
-    casadi_int sz_arg, sz_res, sz_iw, sz_w;
-    bp_closed_loop_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
-    if (sz_arg > 16 || sz_res > 16 || sz_iw > BP_CL_MAX_WORK || sz_w > BP_CL_MAX_WORK) {
-        PyMem_Free(ctx);
-        PyErr_SetString(PyExc_RuntimeError, "bp_closed_loop needs more work space");
-        return NULL;
+    bp_work_t works[4] = {bp_closed_loop_work, bp_geometry_work, bp_controller_work,
+                          bp_plant_work};
+    for (int i = 0; i < 4; i++) {
+        casadi_int sz_arg, sz_res, sz_iw, sz_w;
+        works[i](&sz_arg, &sz_res, &sz_iw, &sz_w);
+        if (sz_arg > 16 || sz_res > 16 || sz_iw > BP_CL_MAX_WORK || sz_w > BP_CL_MAX_WORK) {
+            PyMem_Free(ctx);
+            PyErr_SetString(PyExc_RuntimeError, "a generated function needs more work space");
+            return NULL;
+        }
+    }
+    if (o_plant != Py_None) {
+        if (parse_doubles(o_plant, plant_params, BP_N_PARAMS, "plant_params") < 0) {
+            PyMem_Free(ctx);
+            return NULL;
+        }
+        ctx->plant_params = plant_params;
     }
     if (parse_doubles(o_params, params, BP_N_PARAMS, "params") < 0 ||
         parse_doubles(o_y0, y, BP_CL_N, "y0") < 0 ||

@@ -8,10 +8,16 @@ Measured (median over repeats after a warm-up, p10-p90 alongside):
   plain-Python closed form (the same law turned into Python by ``sympy.lambdify`` with common
   subexpressions eliminated: derived, not hand-written), and the floor: the raw generated C
   function called in a loop by a small C harness compiled from ``generated/``;
+- ``simulation``: the Fig. 2 scenario (F2, 20 s) to its final state: the fast path (the
+  generated closed loop integrated in C, Dormand-Prince 5(4)) against the obvious baseline,
+  SciPy's ``solve_ivp`` (RK45) calling the same closed loop as a CasADi Function from Python,
+  at the same tolerances; with the final-state difference;
+- ``batch``: 1,000 closed loops with the physical parameters drawn +-10 % (seeded) on every
+  core, the controller given each plant's parameters; and a smaller model-mismatch study
+  (controller nominal), reported beside it;
 - ``toolchain``: wall time of ``bellowpair generate`` and ``bellowpair verify``.
 
-Not measured yet (they need the host loop and a fast simulation path): the closed-loop
-simulation speed-up, the robustness batch and the host-loop budget.
+Not measured yet: the host-loop budget (it needs the rig host loop, issue 4).
 """
 
 from __future__ import annotations
@@ -142,6 +148,71 @@ def _raw_c(repo: Path, params, state, n: int, repeats: int, workdir: Path) -> li
     return [float(line) for line in proc.stdout.split()]
 
 
+def _bench_simulation(phys, gains, quick: bool) -> dict:
+    import casadi
+    from scipy.integrate import solve_ivp
+
+    from . import _bellowpair
+    from .codegen.functions import build
+    from .codegen.registry import by_name
+    from .model import Envelope, param_vector
+    from .sim import _ATOL, FORCES
+
+    params = param_vector(phys, gains)
+    env = Envelope.from_params(phys)
+    bounds = (env.x.low, env.x.high, env.pressure.low, env.pressure.high)
+    force = FORCES["F2"].coefficients
+    x_star, t_end, rtol, y0 = 1e-3, 20.0, 1e-8, (0.0,) * 5
+    f = build(by_name("closed_loop"))
+    dm_params = casadi.DM(params)
+
+    def rhs(_t, y):
+        out = f(y[0], y[1], y[2], y[3], y[4], x_star, *force, dm_params)
+        return [float(v) for v in out]
+
+    def baseline():
+        sol = solve_ivp(rhs, (0.0, t_end), list(y0), method="RK45", rtol=rtol,
+                        atol=list(_ATOL))
+        return sol.y[:, -1], sol.nfev
+
+    def fast():
+        out = _bellowpair.integrate_closed_loop(params, y0, x_star, force, (0.0, t_end), rtol,
+                                                _ATOL, bounds, 10_000_000)
+        if out[0] != 0:
+            raise RuntimeError(f"fast path failed with status {out[0]}")
+        return np.asarray(out[1][-1]), out[2]
+
+    base_times, fast_times = [], []
+    for _ in range(1 if quick else 3):
+        t0 = time.perf_counter()
+        y_base, nfev_base = baseline()
+        base_times.append(time.perf_counter() - t0)
+    for _ in range(5 if quick else 21):
+        t0 = time.perf_counter()
+        y_fast, nfev_fast = fast()
+        fast_times.append(time.perf_counter() - t0)
+    fast_s, base_s = statistics.median(fast_times), statistics.median(base_times)
+    diff = np.abs(y_fast - y_base)
+    return {
+        "fast_s": fast_s, "baseline_s": base_s, "speedup": base_s / fast_s,
+        "final_state_diff": dict(zip(("x", "p", "P1", "P2", "F_hat"), map(float, diff))),
+        "final_state_diff_max_over_atol": float(np.max(diff / np.asarray(_ATOL))),
+        "nfev": {"fast": int(nfev_fast), "baseline": int(nfev_base)},
+        "rtol": rtol, "atol": list(_ATOL),
+        "fast_p10_p90_s": [float(np.percentile(fast_times, 10)),
+                           float(np.percentile(fast_times, 90))],
+    }
+
+
+def _bench_batch(quick: bool) -> dict:
+    from .sim import SimConfig, robustness_batch
+
+    config = SimConfig(engine="c", output_dt=0.01, max_steps=200_000)
+    matched = robustness_batch(100 if quick else 1000, config=config, mismatch=False)
+    mismatched = robustness_batch(20 if quick else 200, config=config, mismatch=True)
+    return dict(matched, mismatch_study=mismatched)
+
+
 def _compiler_version() -> str:
     cc = shutil.which("cc") or shutil.which("gcc")
     if cc is None:
@@ -206,6 +277,8 @@ def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quic
 
         exe = str(Path(sys.executable).parent / "bellowpair")
         gen_s = _wall([exe, "generate", "--out", str(Path(tmp) / "gen")], 1 if quick else 3)
+        simulation = _bench_simulation(phys, gains, quick)
+        batch = _bench_batch(quick)
         ver_s = [] if quick else _wall([exe, "verify", "--out", str(Path(tmp) / "v")], 1)
 
     step = {"extension": _stats(ext), "casadi": _stats(cas), "python": _stats(py),
@@ -221,13 +294,13 @@ def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quic
             "extension_over_raw_c": step["extension"]["median"] / step["raw_c"]["median"],
             "detail": step,
         },
+        "simulation": simulation,
+        "batch": batch,
         "toolchain": {
             "generate_s": statistics.median(gen_s),
             "verify_s": statistics.median(ver_s) if ver_s else None,
         },
         "not_measured": {
-            "simulation": "needs a compiled closed-loop fast path (issue 5, item 2)",
-            "batch": "needs the fast path (issue 5, item 3)",
             "host_loop": "needs the host loop and rig emulator (issue 4)",
         },
         "machine": {
@@ -259,6 +332,19 @@ def format_table(result) -> str:
         s = d[key]
         rows.append((label, f"{s['median']:.0f} ns", f"{s['p10']:.0f}-{s['p90']:.0f} ns",
                      f"{s['median'] / ext:.2f} x extension"))
+    sm, bt = result["simulation"], result["batch"]
+    rows.append(("Fig. 2 F2 20 s: C Dormand-Prince (fast path)", f"{sm['fast_s'] * 1e3:.2f} ms",
+                 f"{sm['fast_p10_p90_s'][0] * 1e3:.2f}-{sm['fast_p10_p90_s'][1] * 1e3:.2f} ms",
+                 f"{sm['speedup']:.0f} x faster"))
+    rows.append(("Fig. 2 F2 20 s: solve_ivp + CasADi Function (baseline)",
+                 f"{sm['baseline_s']:.3f} s", "", "1"))
+    rows.append((f"batch: {bt['n']} plants +-10 %, {bt['workers']} threads",
+                 f"{bt['seconds']:.2f} s", "",
+                 f"settled {bt['settled_fraction']:.1%}, worst {bt['worst_final_error_m']:.2g} m"))
+    ms = bt["mismatch_study"]
+    rows.append((f"mismatch study: {ms['n']} plants, nominal controller",
+                 f"{ms['seconds']:.2f} s", "",
+                 f"settled {ms['settled_fraction']:.1%}, failed {ms['failed']}"))
     tc = result["toolchain"]
     rows.append(("toolchain: bellowpair generate", f"{tc['generate_s']:.2f} s", "", ""))
     if tc["verify_s"] is not None:

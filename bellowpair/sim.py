@@ -15,6 +15,8 @@ The engine, method and tolerances go into each CSV's companion ``.json``.
 from __future__ import annotations
 
 import csv
+import os
+import time
 import json
 import math
 from dataclasses import asdict, dataclass, field
@@ -24,10 +26,11 @@ import numpy as np
 
 from . import _bellowpair
 from .compiled import MODEL_HASH, Controller, Geometry, Plant
-from .model import GAIN_PRESETS, Gains, PhysicalParams
+from .model import GAIN_PRESETS, Envelope, Gains, PhysicalParams, param_vector
 from .model.errors import EnvelopeError, ParameterError, check
 
 __all__ = ["FORCES", "ENGINES", "ForceLaw", "SimConfig", "SimResult", "simulate",
+           "robustness_batch", "perturbed_plant",
            "settling_time", "write_csv", "plot_fig2", "CSV_COLUMNS"]
 
 @dataclass(frozen=True)
@@ -83,6 +86,9 @@ class SimConfig:
         Interval of the output rows, s.
     engine : str
         ``"scipy"`` or ``"c"`` (see the module docstring); ``"c"`` runs the shipped law only.
+    plant_phys : PhysicalParams, optional
+        The plant's true parameters where they differ from the controller's model ``phys``
+        (model mismatch; engine ``"c"`` only).  The envelope is then the plant's.
     method, rtol, atol :
         Integrator settings; ``atol`` per state ``(x, p, P1, P2, F_hat)``; ``method`` names
         the ``solve_ivp`` method (the C engine is always Dormand-Prince 5(4), i.e. RK45).
@@ -103,10 +109,14 @@ class SimConfig:
     initial_state: tuple = (0.0, 0.0, 0.0, 0.0, 0.0)
     engine: str = "scipy"
     max_steps: int = 10_000_000
+    plant_phys: PhysicalParams | None = None
 
     def __post_init__(self):
         if self.engine not in ENGINES:
             raise ParameterError("SimConfig.engine", self.engine, f"one of {list(ENGINES)}")
+        if self.plant_phys is not None and self.engine != "c":
+            raise ParameterError("SimConfig.plant_phys", "set", "None with engine 'scipy' "
+                                 "(model mismatch runs on engine 'c')")
         if self.engine == "c" and self.law != "shipped":
             raise ParameterError("SimConfig.law", self.law,
                                  "'shipped' with engine 'c' (bp_closed_loop is the shipped "
@@ -186,12 +196,15 @@ _STATE_UNITS = ("m", "kg*m/s", "Pa", "Pa", "N")
 
 
 def _integrate_c(law, config, ctl, t_eval):
-    env = ctl.envelope
+    true_phys = config.plant_phys if config.plant_phys is not None else config.phys
+    env = Envelope.from_params(true_phys)
     bounds = (env.x.low, env.x.high, env.pressure.low, env.pressure.high)
+    plant_params = (None if config.plant_phys is None
+                    else param_vector(config.plant_phys, config.gains))
     (status, rows, nfev, naccept, nreject, bad, value, t_bad, t_reached,
      y_reached) = _bellowpair.integrate_closed_loop(
         ctl.params, tuple(config.initial_state), config.x_star, law.coefficients,
-        tuple(t_eval), config.rtol, tuple(config.atol), bounds, config.max_steps)
+        tuple(t_eval), config.rtol, tuple(config.atol), bounds, config.max_steps, plant_params)
     if status == 1:
         b = env.x if bad == 0 else env.pressure if bad in (2, 3) else env.bound("finite")
         raise EnvelopeError(_STATE_NAMES[bad], value, b.low, b.high, _STATE_UNITS[bad],
@@ -211,7 +224,9 @@ def _integrate_c(law, config, ctl, t_eval):
 
 
 def _result(name, law, config, ctl, t, states, stats) -> SimResult:
-    geom_eval, ctl_eval = Geometry(config.phys).eval, ctl.eval
+    # The controller measures the true velocity p/M_true, so the outputs are computed so too.
+    true_phys = config.plant_phys if config.plant_phys is not None else config.phys
+    geom_eval, ctl_eval = Geometry(true_phys).eval, ctl.eval
     rows = {col: np.empty(len(t)) for col in CSV_COLUMNS}
     rows["t"][:] = t
     for k, (x, p, P1, P2, F_hat) in enumerate(states):
@@ -233,6 +248,8 @@ def _result(name, law, config, ctl, t, states, stats) -> SimResult:
         "law": config.law,
         "gains": asdict(config.gains),
         "physical_params": asdict(config.phys),
+        "plant_physical_params": (asdict(config.plant_phys) if config.plant_phys is not None
+                                  else "same as physical_params"),
         "model_hash": MODEL_HASH,
         "units": dict(zip(CSV_COLUMNS, ("s", "m", "m/s", "Pa", "Pa", "N", "N", "m^3/s",
                                         "m^3/s"))),
@@ -298,3 +315,66 @@ def plot_fig2(results, path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+#: Physical parameters perturbed by :func:`robustness_batch` (x0, x_M follow L0 as L0/8, L0/4).
+PERTURBED = ("Gamma0", "rho", "R", "m", "L0", "V0", "D_s", "d_c", "k0")
+
+
+def perturbed_plant(phys: PhysicalParams, rng, spread: float = 0.1) -> PhysicalParams:
+    """A plant with each of :data:`PERTURBED` drawn uniformly within ``+-spread``."""
+    changes = {name: getattr(phys, name) * rng.uniform(1 - spread, 1 + spread)
+               for name in PERTURBED}
+    changes["x0"] = phys.x0 / phys.L0 * changes["L0"]
+    changes["x_M"] = phys.x_M / phys.L0 * changes["L0"]
+    return phys.replace(**changes)
+
+
+def robustness_batch(n: int = 1000, seed: int = 20261212, spread: float = 0.1,
+                     force: str = "F2", config: SimConfig | None = None,
+                     workers: int | None = None, mismatch: bool = True) -> dict:
+    """``n`` closed loops on plants perturbed by ``+-spread`` (seeded), on ``workers`` threads
+    (the C integration releases the GIL).
+
+    ``mismatch=True``: the controller keeps the nominal model (a robustness study);
+    ``mismatch=False``: the controller is given each perturbed plant's parameters (does the
+    design work across rigs whose parameters are identified).  Returns the settled fraction
+    (2 % band, within the run), the worst final error and the failures (a trajectory that
+    leaves the envelope or stalls counts as not settled), with the wall time."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    base = config if config is not None else SimConfig(engine="c", output_dt=0.01)
+    rng = np.random.default_rng(seed)
+    plants = [perturbed_plant(base.phys, rng, spread) for _ in range(n)]
+    nominal = param_vector(base.phys, base.gains)
+    law = FORCES[force]
+    t_out = tuple(np.linspace(0.0, base.duration,
+                              int(round(base.duration / base.output_dt)) + 1))
+
+    def one(plant):
+        env = Envelope.from_params(plant)
+        true = param_vector(plant, base.gains)
+        out = _bellowpair.integrate_closed_loop(
+            nominal if mismatch else true, tuple(base.initial_state), base.x_star,
+            law.coefficients, t_out, base.rtol, tuple(base.atol),
+            (env.x.low, env.x.high, env.pressure.low, env.pressure.high), base.max_steps,
+            true if mismatch else None)
+        if out[0] != 0:
+            return None
+        x = np.asarray(out[1])[:, 0]
+        return settling_time(t_out, x, base.x_star), abs(x[-1] - base.x_star)
+
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1) as pool:
+        results = list(pool.map(one, plants))
+    seconds = time.perf_counter() - t0
+    done = [r for r in results if r is not None]
+    settled = [r for r in done if math.isfinite(r[0])]
+    return {
+        "n": n, "seed": seed, "spread": spread, "force": force, "mismatch": mismatch,
+        "seconds": seconds, "workers": workers or os.cpu_count() or 1,
+        "settled_fraction": len(settled) / n,
+        "failed": n - len(done),
+        "worst_final_error_m": float(max((r[1] for r in done), default=math.nan)),
+        "worst_settling_s": float(max((r[0] for r in settled), default=math.nan)),
+    }

@@ -25,7 +25,15 @@ def test_bench_quick_writes_every_figure(tmp_path, repo):
     assert set(step["detail"]) == {"extension", "casadi", "python", "raw_c"}
     assert doc["toolchain"]["generate_s"] > 0
     assert {"cpu", "cores", "python", "casadi", "numpy", "compiler"} <= set(doc["machine"])
-    assert set(doc["not_measured"]) == {"simulation", "batch", "host_loop"}
+    sim = doc["simulation"]
+    assert sim["fast_s"] > 0 and sim["baseline_s"] > 0 and sim["speedup"] > 0
+    # The two paths integrate the same closed loop at the same tolerances.
+    assert sim["final_state_diff_max_over_atol"] < 1e3, sim["final_state_diff"]
+    batch = doc["batch"]
+    assert batch["n"] == 100 and batch["mismatch"] is False
+    assert batch["settled_fraction"] == 1.0 and batch["worst_final_error_m"] < 1e-6
+    assert batch["mismatch_study"]["mismatch"] is True
+    assert set(doc["not_measured"]) == {"host_loop"}
     assert "controller step: raw generated C" in proc.stdout
 
 

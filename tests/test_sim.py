@@ -161,3 +161,25 @@ def test_c_engine_runs_the_shipped_law_only():
         sim.SimConfig(engine="c", law="printed")
     with pytest.raises(ParameterError, match=r"SimConfig.engine = 'julia'"):
         sim.SimConfig(engine="julia")
+
+
+def test_mismatch_path_with_identical_plant_is_the_matched_path():
+    """bp_geometry + bp_controller + bp_plant assembled in C = the fused bp_closed_loop."""
+    from bellowpair.model import PhysicalParams
+
+    fused = sim.simulate("F2", sim.SimConfig(engine="c", duration=5.0))
+    split = sim.simulate("F2", sim.SimConfig(engine="c", duration=5.0,
+                                             plant_phys=PhysicalParams()))
+    assert np.max(np.abs(fused.columns["x"] - split.columns["x"])) < 1e-10
+    assert split.metadata["plant_physical_params"]["R"] == 5.0
+
+
+def test_mismatched_plant_still_settles_and_the_observer_absorbs_it():
+    from bellowpair.model import PhysicalParams
+
+    plant = PhysicalParams().replace(R=4.5, m=0.27, Gamma0=1.8e9)
+    res = sim.simulate("F2", sim.SimConfig(engine="c", plant_phys=plant))
+    assert abs(res.final("x") - X_STAR) < 1e-6
+    assert res.final("F_tilde") == pytest.approx(0.01, abs=2e-4)
+    with pytest.raises(ParameterError, match=r"SimConfig.plant_phys .* engine 'c'"):
+        sim.SimConfig(plant_phys=plant)
