@@ -1,0 +1,625 @@
+"""One pump's serial port (pyserial), with a bound on every wait.
+
+:class:`SerialTransport` moves bytes between a serial port and a
+:class:`~bellowpair.firmware_host.protocol.PumpProtocol`: it sends the protocol's requests and
+hands back the frames its parser finds, raising the errors of
+:mod:`~bellowpair.firmware_host.errors` with the port and the pump key in them.  Every wait
+is a :class:`Deadline` on the monotonic clock and every read is a blocking read whose timeout
+is the deadline's remaining time: nothing spins on ``in_waiting``, and the input buffer is
+never flushed (flushing would throw away frames the firmware sent).
+
+The life of a pump link::
+
+    pumps = discover(["/dev/ttyACM0", "/dev/ttyACM1"], ["LHS", "RHS"],
+                     LegacyAsciiProtocol(max_steps=16000))   # identified, then started
+    for pump in pumps.values():
+        pump.wait_calibration(timeout_s=60)                 # -> CalibrationDone
+    reply = pumps["LHS"].exchange(1200, timeout_s=0.25)     # -> StepReply
+    for pump in pumps.values():
+        pump.close()                                        # SClosed -> D frame
+
+Phases (``SerialTransport.phase``): ``"opened"`` -> :meth:`~SerialTransport.identify` ->
+``"identified"`` -> :meth:`~SerialTransport.start` -> ``"calibrating"`` ->
+:meth:`~SerialTransport.wait_calibration` -> ``"active"`` -> :meth:`~SerialTransport.close`
+-> ``"closed"``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping
+
+import serial
+
+from .errors import (FrameError, HandshakeError, MalformedFrame, PortError, PumpError,
+                     PumpFault, PumpTimeout, UnexpectedFrame)
+from .protocol import (CalibrationDone, CalibrationFrame, DisabledFrame, Frame, KeyReply,
+                       LimitFrame, PumpProtocol, StepReply, check_key)
+
+__all__ = ["Deadline", "SerialTransport", "discover"]
+
+log = logging.getLogger(__name__)
+
+
+class Deadline:
+    """A bound on a wait, as a point on the monotonic clock (in the manner of pyserial's
+    ``Timeout``).
+
+    Parameters
+    ----------
+    seconds : float
+        The bound [s], finite and >= 0: every wait here ends.
+    clock : callable, optional
+        Monotonic clock returning seconds (``time.monotonic``).
+    """
+
+    __slots__ = ("seconds", "_start", "_end", "_clock")
+
+    def __init__(self, seconds: float, *, clock: Callable[[], float] = time.monotonic):
+        seconds = float(seconds)
+        if not (0.0 <= seconds < math.inf):
+            raise ValueError(f"a wait bound must be finite and >= 0 s, got {seconds!r} s")
+        self.seconds = seconds
+        self._clock = clock
+        self._start = clock()
+        self._end = self._start + seconds
+
+    @classmethod
+    def coerce(cls, value: Deadline | float) -> Deadline:
+        """``value`` if it is a Deadline, else a new one of ``value`` seconds from now."""
+        return value if isinstance(value, Deadline) else cls(value)
+
+    def remaining(self) -> float:
+        """Seconds left, >= 0."""
+        return max(0.0, self._end - self._clock())
+
+    @property
+    def expired(self) -> bool:
+        return self._clock() >= self._end
+
+    def elapsed(self) -> float:
+        """Seconds since the deadline was made."""
+        return self._clock() - self._start
+
+    def sooner(self, seconds: float) -> Deadline:
+        """A deadline ``seconds`` from now, or this one if it comes first."""
+        return Deadline(min(float(seconds), self.remaining()), clock=self._clock)
+
+    def __repr__(self) -> str:
+        return f"Deadline({self.seconds:g} s, {self.remaining():.3f} s left)"
+
+
+_RUNNING = ("calibrating", "active")
+
+
+class SerialTransport:
+    """One pump's serial port, speaking a :class:`PumpProtocol`.
+
+    Opening the port asserts DTR, which resets an Arduino: wait the protocol's
+    ``reset_wait_s`` before the first request (:func:`discover` does).
+
+    Parameters
+    ----------
+    port : str
+        Device path (``/dev/ttyACM0``, a pseudo-terminal) or a pyserial URL.
+    protocol : PumpProtocol
+        The firmware's wire format and step limits.
+    write_timeout_s : float
+        Bound on one write [s].
+
+    Attributes
+    ----------
+    port : str
+    protocol : PumpProtocol
+        Used for requests; may be replaced by one of the same wire format (the parser stays).
+    key : str or None
+        The pump's key, once :meth:`identify` or :meth:`start` has learnt it.
+    phase : str
+        ``"opened"``, ``"identified"``, ``"calibrating"``, ``"active"`` or ``"closed"``.
+
+    Raises
+    ------
+    PortError
+        The port cannot be opened.
+    """
+
+    def __init__(self, port: str, protocol: PumpProtocol, *, write_timeout_s: float = 1.0):
+        if not isinstance(protocol, PumpProtocol):
+            raise TypeError(f"protocol must be a PumpProtocol, got {protocol!r}")
+        self.port = str(port)
+        self.protocol = protocol
+        self.key: str | None = None
+        self.phase = "opened"
+        self.write_timeout_s = float(write_timeout_s)
+        self._parser = protocol.new_parser()
+        self._pending: deque = deque()  # parsed frames and FrameErrors, in stream order
+        try:
+            # 8N1; reads block with a per-call timeout (set from the deadline) in _fill.
+            self._serial = serial.serial_for_url(
+                self.port, baudrate=protocol.baudrate, bytesize=serial.EIGHTBITS,
+                parity=serial.PARITY_NONE, stopbits=serial.STOPBITS_ONE, timeout=0,
+                write_timeout=self.write_timeout_s, exclusive=True)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise PortError(f"cannot open the port: {exc}", port=self.port) from exc
+
+    def __repr__(self) -> str:
+        return f"SerialTransport({self.port!r}, key={self.key!r}, phase={self.phase!r})"
+
+    def __enter__(self) -> SerialTransport:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        # On an error exit, stop the pump but let the original exception through.
+        self.close(check=exc_type is None)
+
+    @property
+    def is_open(self) -> bool:
+        return self._serial is not None
+
+    # ------------------------------------------------------------------ bytes in and out
+
+    def _error(self, cls, *args, **kwargs) -> PumpError:
+        return cls(*args, port=self.port, key=self.key, **kwargs)
+
+    def send(self, data: bytes) -> None:
+        """Write ``data`` to the port.
+
+        Raises
+        ------
+        PumpTimeout
+            The write did not complete within ``write_timeout_s``.
+        PortError
+            The port is closed or failed.
+        """
+        if self._serial is None:
+            raise self._error(PortError, f"cannot send {bytes(data)!r}: the port is closed")
+        try:
+            self._serial.write(data)
+        except serial.SerialTimeoutException as exc:
+            raise self._error(PumpTimeout, f"completed write of {bytes(data)!r}",
+                              self.write_timeout_s, self.write_timeout_s) from exc
+        except (serial.SerialException, OSError) as exc:
+            raise self._error(PortError, f"write of {bytes(data)!r} failed: {exc}") from exc
+
+    def _fill(self, deadline: Deadline) -> None:
+        """Block until bytes arrive or the deadline passes; parse what arrived."""
+        remaining = deadline.remaining()
+        if remaining <= 0 or self._serial is None:
+            return
+        try:
+            self._serial.timeout = remaining
+            data = self._serial.read(1)  # blocks until a byte arrives or the timeout
+            if data:
+                waiting = self._serial.in_waiting  # the rest, without waiting
+                if waiting:
+                    data += self._serial.read(waiting)
+        except (serial.SerialException, OSError) as exc:
+            raise self._error(PortError, f"read failed: {exc}") from exc
+        if data:
+            self._pending.extend(self._parser.feed_items(data))
+
+    def _poll_item(self, deadline: Deadline):
+        """The next frame or FrameError, or None at the deadline."""
+        while not self._pending:
+            if self._serial is None:
+                raise self._error(PortError, "cannot read: the port is closed")
+            if deadline.expired:
+                return None
+            self._fill(deadline)
+        return self._pending.popleft()
+
+    def _timeout(self, waited_for: str, deadline: Deadline) -> PumpTimeout:
+        return self._error(PumpTimeout, waited_for, deadline.seconds, deadline.elapsed(),
+                           pending=self._parser.pending)
+
+    def _check(self, item):
+        """Raise for malformed bytes and for the fault frame; pass frames through."""
+        if isinstance(item, FrameError):
+            raise MalformedFrame(item, port=self.port, key=self.key)
+        if isinstance(item, LimitFrame):
+            raise PumpFault(item, port=self.port, key=item.key)
+        return item
+
+    def read_frame(self, deadline: Deadline | float, *, waited_for: str = "frame") -> Frame:
+        """The next frame.
+
+        Parameters
+        ----------
+        deadline : Deadline or float
+            Bound on the wait (a float is seconds from now).
+        waited_for : str
+            What the caller waits for, for the timeout message.
+
+        Raises
+        ------
+        PumpTimeout
+            No complete frame before the deadline (a truncated frame's bytes are in
+            ``pending``).
+        MalformedFrame
+            The next bytes are malformed (a :class:`FrameError`); the frames after them can
+            still be read.
+        PumpFault
+            The next frame is ``L KEY,...E``.
+        PortError
+            The port failed.
+        """
+        deadline = Deadline.coerce(deadline)
+        item = self._poll_item(deadline)
+        if item is None:
+            raise self._timeout(waited_for, deadline)
+        return self._check(item)
+
+    def read_frames(self, deadline: Deadline | float) -> list[Frame]:
+        """Wait (bounded) for at least one frame; return it and every frame already received
+        after it, up to (not including) malformed bytes or a fault frame, which the next call
+        raises.  Raises as :meth:`read_frame`."""
+        frames = [self.read_frame(deadline, waited_for="frame")]
+        while self._pending and not isinstance(self._pending[0], (FrameError, LimitFrame)):
+            frames.append(self._pending.popleft())
+        return frames
+
+    # ------------------------------------------------------------------ the protocol's phases
+
+    def identify(self, timeout_s: Deadline | float = 5.0, *,
+                 resend_interval_s: float | None = None) -> str:
+        """Learn the pump's key without starting it.
+
+        Sends the protocol's probe and re-sends it every ``resend_interval_s`` until a key
+        line comes back.  Malformed bytes before the key line are logged and skipped: the
+        board may emit noise while it resets, and nothing moves before the handshake.
+
+        Returns
+        -------
+        str
+            The key.
+
+        Raises
+        ------
+        HandshakeError
+            No key line within ``timeout_s``, or the pump answered with another frame (it is
+            not in its handshake state).
+        PumpFault
+            It answered with its fault frame.
+        """
+        deadline = Deadline.coerce(timeout_s)
+        interval = resend_interval_s or self.protocol.resend_interval_s
+        probe = self.protocol.probe_request()
+        noise: list[FrameError] = []
+        while not deadline.expired:
+            self.send(probe)
+            window = deadline.sooner(interval)
+            while (item := self._poll_item(window)) is not None:
+                if isinstance(item, FrameError):
+                    log.warning("%s: malformed bytes before the key line: %s", self.port, item)
+                    noise.append(item)
+                    continue
+                item = self._check(item)
+                if isinstance(item, KeyReply):
+                    self.key = item.key
+                    self.phase = "identified"
+                    return item.key
+                raise self._error(HandshakeError, f"answered the probe {probe!r} with {item!r}: "
+                                  "the pump is not in its handshake state")
+        msg = (f"no key line within {deadline.seconds:g} s (probe {probe!r} sent every "
+               f"{interval:g} s)")
+        if noise:
+            msg += f"; only malformed bytes came, the first: {noise[0]}"
+        raise self._error(HandshakeError, msg)
+
+    def start(self, key: str | None = None, timeout_s: Deadline | float = 2.0, *,
+              resend_interval_s: float | None = None) -> None:
+        """Start the pump (it begins calibrating): send its key until it is echoed.
+
+        Parameters
+        ----------
+        key : str, optional
+            The pump's key; by default the one :meth:`identify` learnt.
+
+        Raises
+        ------
+        HandshakeError
+            ``key`` is not the key the pump answered with, or nothing came back in time.
+        UnexpectedFrame, MalformedFrame, PumpFault
+            Something other than its key line or its first calibration frame came back.
+        """
+        if key is None:
+            if self.key is None:
+                raise ValueError(f"{self.port}: start() needs a key: none given and none "
+                                 "identified")
+            key = self.key
+        check_key(key)
+        if self.key is not None and key != self.key:
+            raise self._error(HandshakeError, f"asked to start pump {key}, but this port's "
+                              f"pump answered with key {self.key}")
+        deadline = Deadline.coerce(timeout_s)
+        interval = resend_interval_s or self.protocol.resend_interval_s
+        request = self.protocol.start_request(key)
+        while not deadline.expired:
+            self.send(request)
+            window = deadline.sooner(interval)
+            while (item := self._poll_item(window)) is not None:
+                item = self._check(item)
+                if isinstance(item, KeyReply) and item.key == key:
+                    # Its echo (or a late echo of a probe: the start line is on its way
+                    # either way, and wait_calibration skips the stale echo).
+                    self.key, self.phase = key, "calibrating"
+                    return
+                if isinstance(item, (CalibrationFrame, CalibrationDone)) and item.key == key:
+                    self._pending.appendleft(item)  # it started: keep it for wait_calibration
+                    self.key, self.phase = key, "calibrating"
+                    return
+                raise self._error(UnexpectedFrame, item, f"the key line {key!r}")
+        raise self._error(HandshakeError, f"no echo of the start request {request!r} within "
+                          f"{deadline.seconds:g} s")
+
+    def handshake(self, key: str, timeout_s: float = 5.0) -> None:
+        """:meth:`identify`, check that the pump is ``key``, then :meth:`start` it."""
+        found = self.identify(timeout_s)
+        if found != check_key(key):
+            raise self._error(HandshakeError, f"expected pump {key}, found {found}")
+        self.start(key, timeout_s)
+
+    def _check_key(self, frame, expected: str) -> None:
+        if getattr(frame, "key", self.key) != self.key:
+            raise self._error(UnexpectedFrame, frame, expected,
+                              hint=f"it carries another pump's key than {self.key}")
+
+    def wait_calibration(self, timeout_s: Deadline | float = 60.0, *,
+                         frame_timeout_s: float = 0.5,
+                         on_frame: Callable[[CalibrationFrame], None] | None = None
+                         ) -> CalibrationDone:
+        """Follow the calibration phase to its end.
+
+        Parameters
+        ----------
+        timeout_s : Deadline or float
+            Bound on the whole calibration.
+        frame_timeout_s : float
+            Bound on the gap between two calibration frames (the firmware sends one every
+            48 ms).
+        on_frame : callable, optional
+            Called with every :class:`CalibrationFrame`.
+
+        Returns
+        -------
+        CalibrationDone
+            The done frame; the transport is then ``"active"``.
+
+        Notes
+        -----
+        Key lines with the pump's own key are skipped: they are late answers to handshake
+        requests that were re-sent before the first one was answered.
+        """
+        if self.phase != "calibrating":
+            raise RuntimeError(f"{self.port}: wait_calibration() needs the calibrating phase, "
+                               f"not {self.phase!r}")
+        overall = Deadline.coerce(timeout_s)
+        while True:
+            window = overall.sooner(frame_timeout_s)
+            item = self._poll_item(window)
+            if item is None:
+                if overall.expired:
+                    raise self._timeout("end of calibration (CalibrationDone frame)", overall)
+                raise self._timeout("calibration frame", window)
+            frame = self._check(item)
+            self._check_key(frame, "a calibration frame")
+            if isinstance(frame, CalibrationFrame):
+                if on_frame is not None:
+                    on_frame(frame)
+            elif isinstance(frame, CalibrationDone):
+                self.phase = "active"
+                return frame
+            elif isinstance(frame, KeyReply):
+                log.debug("%s: skipping a late key line %r", self.port, frame)
+            else:
+                hint = ("the pump disabled its driver during calibration"
+                        if isinstance(frame, DisabledFrame) else "")
+                raise self._error(UnexpectedFrame, frame, "a calibration frame", hint=hint)
+
+    def exchange(self, steps: int, timeout_s: Deadline | float = 0.5) -> StepReply:
+        """Send a step target and wait for the reply: one command, one reply.
+
+        Parameters
+        ----------
+        steps : int
+            The target; outside the protocol's ``[min_steps, max_steps]`` it is refused
+            (ValueError) and nothing is sent.
+        timeout_s : Deadline or float
+            Bound on the wait for the reply (the newer firmware answers at its next tick,
+            up to ~48 ms later).
+
+        Returns
+        -------
+        StepReply
+            The firmware's step count, pressure and time.
+
+        Raises
+        ------
+        PumpTimeout, MalformedFrame, PumpFault, PortError
+            As :meth:`read_frame`.
+        UnexpectedFrame
+            A frame other than a step reply: e.g. its key line (the pump is back in its
+            handshake state) or a ``D`` frame (driver disabled).
+        """
+        if self.phase != "active":
+            raise RuntimeError(f"{self.port}: exchange() needs the active phase, not "
+                               f"{self.phase!r}")
+        request = self.protocol.step_request(steps)
+        self.send(request)
+        deadline = Deadline.coerce(timeout_s)
+        frame = self.read_frame(deadline, waited_for=f"step reply to {request!r}")
+        if isinstance(frame, StepReply):
+            return frame
+        if isinstance(frame, KeyReply):
+            hint = "the pump is in its handshake state: was it reset?"
+        elif isinstance(frame, DisabledFrame):
+            hint = "the pump disabled its driver"
+        else:
+            hint = ""
+        raise self._error(UnexpectedFrame, frame, f"the step reply to {request!r}", hint=hint)
+
+    def close(self, timeout_s: float = 1.0, *, check: bool = True) -> Frame | None:
+        """Stop the pump and close the port.
+
+        If the pump was started, sends the protocol's stop request (``SClosed``) and waits,
+        at most ``timeout_s``, for its ``D`` frame (or its ``L`` frame: a pump in its fault
+        state has disabled its driver already).  Other frames and malformed bytes that
+        arrive meanwhile are skipped.  The port is closed in every case.  Idempotent.
+
+        Parameters
+        ----------
+        check : bool
+            Raise PumpTimeout or PortError if the pump did not confirm; with False these
+            are logged (for shutdown paths that must go on stopping other pumps).
+
+        Returns
+        -------
+        DisabledFrame, LimitFrame or None
+            The confirmation; None if the pump was never started or did not answer.
+        """
+        if self._serial is None:
+            return None
+        final, error = None, None
+        try:
+            if self.phase in _RUNNING:
+                request = self.protocol.stop_request()
+                self.send(request)
+                deadline = Deadline(timeout_s)
+                while (item := self._poll_item(deadline)) is not None:
+                    if (isinstance(item, (DisabledFrame, LimitFrame))
+                            and (self.key is None or item.key == self.key)):
+                        final = item
+                        break
+                    log.debug("%s: skipping %r while closing", self.port, item)
+                else:
+                    error = self._timeout(f"D frame in answer to {request!r}", deadline)
+        except PumpError as exc:
+            error = exc
+        finally:
+            try:
+                self._serial.close()
+            except (serial.SerialException, OSError) as exc:  # closing a vanished port
+                log.debug("%s: error closing the port: %s", self.port, exc)
+            self._serial = None
+            self.phase = "closed"
+        if error is not None:
+            if check:
+                raise error
+            log.warning("%s", error)
+        return final
+
+
+def discover(ports: Iterable[str], keys: Iterable[str],
+             protocol: PumpProtocol | Mapping[str, PumpProtocol], *,
+             activate: bool = True, reset_wait_s: float | None = None,
+             handshake_timeout_s: float = 5.0, start_timeout_s: float = 2.0,
+             resend_interval_s: float | None = None,
+             write_timeout_s: float = 1.0) -> dict[str, SerialTransport]:
+    """Find which port holds which pump, by handshake key.
+
+    Opens every port (which resets the boards), waits once for the reset, then on each port
+    sends the protocol's probe, re-sent every ``resend_interval_s``, until the firmware
+    answers with its key.  Only when every wanted key has been found, on distinct ports, are
+    the pumps started (``activate``): a failed discovery leaves nothing moving.
+
+    Parameters
+    ----------
+    ports : iterable of str
+        Candidate ports, in any order; ports that hold other pumps or nothing are closed.
+    keys : iterable of str
+        The pumps wanted.
+    protocol : PumpProtocol or mapping of key to PumpProtocol
+        One protocol for all, or one per key (same wire format, e.g. different ``max_steps``).
+    activate : bool
+        Start each pump (it then calibrates; follow with ``wait_calibration``).  With False
+        the transports are only ``"identified"``.
+    reset_wait_s, resend_interval_s : float, optional
+        The protocol's values by default (2 s, 0.5 s).
+    handshake_timeout_s : float
+        Bound on the identification of one port.
+    start_timeout_s : float
+        Bound on the start of one pump.
+
+    Returns
+    -------
+    dict
+        key -> open :class:`SerialTransport`, in the order of ``keys``.
+
+    Raises
+    ------
+    HandshakeError
+        A key was not found, or found on two ports; ``outcomes`` says what each port did.
+    ValueError
+        Invalid or duplicate keys or ports.
+    """
+    keys = [check_key(k) for k in keys]
+    ports = [str(p) for p in ports]
+    if not keys:
+        raise ValueError("discover() needs at least one key")
+    for what, items in (("key", keys), ("port", ports)):
+        dup = {x for x in items if items.count(x) > 1}
+        if dup:
+            raise ValueError(f"duplicate {what}(s): {sorted(dup)}")
+    if isinstance(protocol, Mapping):
+        missing = [k for k in keys if k not in protocol]
+        if missing:
+            raise ValueError(f"no protocol given for key(s) {missing}")
+        per_key = {k: protocol[k] for k in keys}
+    else:
+        per_key = {k: protocol for k in keys}
+    probing = per_key[keys[0]]
+    reset_wait = probing.reset_wait_s if reset_wait_s is None else reset_wait_s
+    reset_wait_s = Deadline(reset_wait).seconds  # validated: finite and >= 0
+
+    opened: dict[str, SerialTransport] = {}
+    outcomes: dict[str, str] = {}
+    result: dict[str, SerialTransport] = {}
+    try:
+        for port in ports:
+            try:
+                opened[port] = SerialTransport(port, probing, write_timeout_s=write_timeout_s)
+            except PortError as exc:
+                outcomes[port] = exc.detail
+        if opened:
+            time.sleep(reset_wait_s)  # opening the ports reset the boards: let them boot
+        found: dict[str, SerialTransport] = {}
+        duplicated: set[str] = set()
+        for port, transport in opened.items():
+            try:
+                key = transport.identify(handshake_timeout_s, resend_interval_s=resend_interval_s)
+            except (HandshakeError, PortError) as exc:
+                outcomes[port] = exc.detail
+                continue
+            if key not in keys:
+                outcomes[port] = f"answered key {key}, not one of {', '.join(keys)}"
+            elif key in found:
+                outcomes[port] = f"answered key {key}, as {found[key].port} did"
+                duplicated.add(key)
+            else:
+                found[key] = transport
+                outcomes[port] = f"answered key {key}"
+        missing = [k for k in keys if k not in found]
+        if missing or duplicated:
+            problems = []
+            if missing:
+                problems.append(f"no port answered key(s) {', '.join(missing)}")
+            if duplicated:
+                problems.append(f"key(s) {', '.join(sorted(duplicated))} answered on two ports")
+            detail = "; ".join(f"{p}: {o}" for p, o in outcomes.items()) or "no ports given"
+            raise HandshakeError(f"discovery failed: {'; '.join(problems)} ({detail})",
+                                 outcomes=outcomes)
+        for key in keys:
+            transport = found[key]
+            transport.protocol = per_key[key]
+            if activate:
+                transport.start(key, start_timeout_s, resend_interval_s=resend_interval_s)
+            result[key] = transport
+        return dict(result)
+    finally:
+        keep = set(map(id, result.values())) if len(result) == len(keys) else set()
+        for transport in opened.values():
+            if id(transport) not in keep:
+                transport.close(check=False)  # stops those already started

@@ -1,0 +1,434 @@
+"""firmware_host.transport against firmware_host.legacy_emulator, through real
+pseudo-terminals and pyserial: discovery by handshake key, calibration, the step exchange,
+closing, and the faults (silence, L frame, garbage, truncation, the port vanishing)."""
+
+import threading
+import time
+
+import pytest
+import serial
+
+from bellowpair.firmware_host.errors import (FrameError, HandshakeError, MalformedFrame,
+                                             PortError, PumpError, PumpFault, PumpTimeout,
+                                             UnexpectedFrame)
+from bellowpair.firmware_host.legacy_emulator import EARLIER, NEWER, LegacyFirmwareEmulator
+from bellowpair.firmware_host.protocol import (CalibrationDone, CalibrationFrame,
+                                               DisabledFrame, LegacyAsciiProtocol,
+                                               LimitFrame, StepReply)
+from bellowpair.firmware_host.transport import Deadline, SerialTransport, discover
+
+MAX_STEPS = 400
+PROTO = LegacyAsciiProtocol(max_steps=MAX_STEPS)
+# Fast but real: the firmware's 20.83 Hz tick and 115200-baud timing, a short boot and a
+# short calibration.
+FAST = dict(boot_s=0.02, stable_ms=250, max_steps=MAX_STEPS)
+DISCOVERY = dict(reset_wait_s=0.05, resend_interval_s=0.1, handshake_timeout_s=2.0)
+SLACK_S = 0.5  # for bounds on timeouts: generous, the machine may be loaded
+
+
+@pytest.fixture
+def emulators():
+    """Make emulators; at the end, stop them and check that no thread is left."""
+    made = []
+
+    def make(key, **kwargs):
+        emu = LegacyFirmwareEmulator(key, **{**FAST, **kwargs}).start()
+        made.append(emu)
+        return emu
+
+    yield make
+    for emu in made:
+        emu.stop()
+    assert not any(emu.is_alive() for emu in made)
+    assert not [t for t in threading.enumerate() if t.name.startswith("legacy-emulator")]
+
+
+@pytest.fixture
+def transports():
+    """Transports to close at the end, whatever the test did."""
+    opened = []
+    yield opened
+    for t in opened:
+        t.close(timeout_s=0.3, check=False)
+
+
+def _active(emu, transports):
+    pump = discover([emu.port], [emu.key], PROTO, **DISCOVERY)[emu.key]
+    transports.append(pump)
+    pump.wait_calibration(5.0)
+    assert pump.phase == "active"
+    return pump
+
+
+def _exchange_until(pump, target, *, send=None, limit_s=5.0):
+    """Exchange until the reply's step count is ``target``; return the replies."""
+    replies = []
+    deadline = Deadline(limit_s)
+    while not replies or replies[-1].steps != target:
+        assert not replies or not deadline.expired, \
+            f"step count stuck at {[r.steps for r in replies]}"
+        if send is None:
+            replies.append(pump.exchange(target, timeout_s=1.0))
+        else:
+            pump.send(send)
+            replies.append(pump.read_frame(1.0))
+        time.sleep(1 / 20.84)  # the host loop's pace
+    return replies
+
+
+# ------------------------------------------------------------------------------ discovery
+
+@pytest.mark.parametrize("reverse", [False, True], ids=["LHS-first", "RHS-first"])
+def test_discovery_learns_which_port_holds_which_pump(emulators, transports, reverse):
+    lhs, rhs = emulators("LHS"), emulators("RHS", variant="earlier")
+    ports = [lhs.port, rhs.port][::-1] if reverse else [lhs.port, rhs.port]
+    pumps = discover(ports, ["LHS", "RHS"], PROTO, **DISCOVERY)
+    transports.extend(pumps.values())
+    assert list(pumps) == ["LHS", "RHS"]
+    assert (pumps["LHS"].port, pumps["RHS"].port) == (lhs.port, rhs.port)
+    assert all(p.phase == "calibrating" for p in pumps.values())
+    assert lhs.wait_for_state("calibrating") and rhs.wait_for_state("calibrating")
+    # Each pump saw probes (which start nothing) and then its own key, nothing else.
+    for emu in (lhs, rhs):
+        assert set(emu.received) == {b"?", emu.key.encode()}
+        assert emu.received[-1] == emu.key.encode()
+
+
+def test_discovery_without_activation_starts_nothing(emulators, transports):
+    lhs, rhs = emulators("LHS"), emulators("RHS")
+    per_key = {"LHS": PROTO, "RHS": LegacyAsciiProtocol(max_steps=200)}  # per-rig limits
+    pumps = discover([rhs.port, lhs.port], ["LHS", "RHS"], per_key, activate=False,
+                     **DISCOVERY)
+    transports.extend(pumps.values())
+    assert {k: p.key for k, p in pumps.items()} == {"LHS": "LHS", "RHS": "RHS"}
+    assert {k: p.protocol.max_steps for k, p in pumps.items()} == {"LHS": 400, "RHS": 200}
+    assert all(p.phase == "identified" for p in pumps.values())
+    assert lhs.state == rhs.state == "handshake"
+    assert set(lhs.received) == set(rhs.received) == {b"?"}
+
+
+def test_discovery_fails_when_a_pump_is_missing_and_starts_none(emulators):
+    lhs = emulators("LHS")
+    with pytest.raises(HandshakeError, match=r"no port answered key\(s\) RHS") as info:
+        discover([lhs.port], ["LHS", "RHS"], PROTO, **DISCOVERY)
+    assert info.value.outcomes == {lhs.port: "answered key LHS"}
+    assert b"LHS" not in lhs.received  # nothing was started: nothing moves
+
+
+def test_discovery_reports_a_silent_port_within_its_bound(emulators):
+    lhs, rhs = emulators("LHS"), emulators("RHS")
+    rhs.stop_answering()
+    t0 = time.monotonic()
+    with pytest.raises(HandshakeError) as info:
+        discover([lhs.port, rhs.port], ["LHS", "RHS"], PROTO,
+                 **{**DISCOVERY, "handshake_timeout_s": 0.4})
+    elapsed = time.monotonic() - t0
+    assert 0.4 <= elapsed < 0.4 + DISCOVERY["reset_wait_s"] + SLACK_S
+    assert info.value.outcomes[rhs.port] == \
+        "no key line within 0.4 s (probe b'?\\n' sent every 0.1 s)"
+    assert rhs.port in str(info.value) and "no port answered key(s) RHS" in str(info.value)
+    assert lhs.state == "handshake"
+
+
+def test_discovery_refuses_two_ports_with_the_same_key(emulators):
+    a, b = emulators("LHS"), emulators("LHS")
+    with pytest.raises(HandshakeError, match=r"key\(s\) LHS answered on two ports"):
+        discover([a.port, b.port], ["LHS"], PROTO, **DISCOVERY)
+
+
+def test_discovery_ignores_other_pumps(emulators, transports):
+    top, lhs = emulators("TOP"), emulators("LHS")
+    pumps = discover([top.port, lhs.port], ["LHS"], PROTO, **DISCOVERY)
+    transports.extend(pumps.values())
+    assert list(pumps) == ["LHS"] and pumps["LHS"].port == lhs.port
+    assert top.received == [b"?"] and top.state == "handshake"
+
+
+def test_discovery_re_sends_probes_lost_while_the_board_boots(emulators, transports):
+    # The host does not wait long enough for the reset: its first probes fall into the
+    # bootloader, and re-sending them every 0.1 s gets the answer.
+    lhs = emulators("LHS", boot_s=0.3)
+    pumps = discover([lhs.port], ["LHS"], PROTO, **{**DISCOVERY, "reset_wait_s": 0.0})
+    transports.extend(pumps.values())
+    assert pumps["LHS"].phase == "calibrating"
+
+
+def test_an_unopenable_port_is_a_port_error(tmp_path):
+    missing = str(tmp_path / "ttyACM9")
+    with pytest.raises(PortError, match=rf"pump on {missing}: cannot open the port") as info:
+        SerialTransport(missing, PROTO)
+    assert isinstance(info.value, OSError)
+    with pytest.raises(HandshakeError, match=r"cannot open the port"):
+        discover([missing], ["LHS"], PROTO, **DISCOVERY)
+
+
+# ------------------------------------------------------------------------------ calibration
+
+@pytest.mark.parametrize("variant", [EARLIER, NEWER], ids=lambda v: v.name)
+def test_calibration_frames_then_done(emulators, transports, variant):
+    emu = emulators("LHS", variant=variant)
+    pump = discover([emu.port], ["LHS"], PROTO, **DISCOVERY)["LHS"]
+    transports.append(pump)
+    frames = []
+    done = pump.wait_calibration(5.0, on_frame=frames.append)
+    assert len(frames) >= 3
+    assert all(isinstance(f, CalibrationFrame) and f.key == "LHS" for f in frames)
+    remaining = [f.remaining_ms for f in frames]
+    assert remaining == sorted(remaining, reverse=True) and len(set(remaining)) == len(frames)
+    assert remaining[0] <= 250
+    assert done == CalibrationDone(0, "LHS", 8500, done.millis_ms)
+    assert done.millis_ms >= frames[-1].millis_ms
+    assert pump.phase == "active" and emu.wait_for_state("active")
+    # The done frame's step count has the variant's width on the wire.
+    width = variant.step_width
+    assert any(w.startswith(b"0" * width + b"LHS,") for w in emu.sent)
+
+
+def test_calibration_waits_while_the_pressure_is_out_of_band(emulators, transports):
+    emu = emulators("LHS", pressure_dmbar=9000)  # 900 mbar: outside 850 +- 10 mbar
+    pump = discover([emu.port], ["LHS"], PROTO, **DISCOVERY)["LHS"]
+    transports.append(pump)
+    frames = []
+    with pytest.raises(PumpTimeout, match=r"no end of calibration \(CalibrationDone frame\) "
+                                          r"within 0.5 s"):
+        pump.wait_calibration(0.5, on_frame=frames.append)
+    assert frames and {f.remaining_ms for f in frames} == {250}
+    emu.pressure_dmbar = 8450
+    assert isinstance(pump.wait_calibration(5.0), CalibrationDone)
+
+
+def test_a_calibration_that_stops_sending_frames_times_out(emulators, transports):
+    emu = emulators("LHS", stable_ms=10_000)
+    pump = discover([emu.port], ["LHS"], PROTO, **DISCOVERY)["LHS"]
+    transports.append(pump)
+    pump.read_frame(1.0)
+    emu.stop_answering()
+    t0 = time.monotonic()
+    with pytest.raises(PumpTimeout, match=r"pump LHS on .*: no calibration frame within 0.2 s"):
+        pump.wait_calibration(5.0, frame_timeout_s=0.2)
+    assert time.monotonic() - t0 < 0.2 + SLACK_S
+
+
+# ------------------------------------------------------------------------------ active phase
+
+@pytest.mark.parametrize("variant", [EARLIER, NEWER], ids=lambda v: v.name)
+def test_exchange_follows_the_clamped_target(emulators, transports, variant):
+    emu = emulators("LHS", variant=variant)
+    pump = _active(emu, transports)
+    up = _exchange_until(pump, 300)
+    steps = [r.steps for r in up]
+    assert steps[0] == 0 and steps == sorted(steps) and len(set(steps)) >= 3
+    # Never faster than the firmware's step-rate limit, by the firmware's own clock.
+    for a, b in zip(up, up[1:]):
+        assert b.steps - a.steps <= variant.max_step_rate_hz * (b.millis_ms - a.millis_ms + 1) \
+            / 1000 + 1
+    # Targets the host would refuse, sent raw: the firmware clamps them to [10, maxSteps].
+    down = _exchange_until(pump, 10, send=b"S0003\n")
+    assert [r.steps for r in down] == sorted((r.steps for r in down), reverse=True)
+    assert emu.target == 10
+    held = _exchange_until(pump, 10, send=b"S0003\n", limit_s=0.0) + \
+        [pump.exchange(10) for _ in range(2)]
+    assert {r.steps for r in held} == {10}  # it stays at the floor
+    top = _exchange_until(pump, MAX_STEPS, send=b"S99999\n")
+    assert [r.steps for r in top] == sorted(r.steps for r in top)
+    assert emu.target == MAX_STEPS
+
+
+def test_the_host_refuses_targets_the_firmware_would_clamp(emulators, transports):
+    emu = emulators("LHS")
+    pump = _active(emu, transports)
+    before = emu.received
+    with pytest.raises(ValueError, match=r"step target 9 is outside \[10, 400\] steps"):
+        pump.exchange(9)
+    with pytest.raises(ValueError, match=r"step target 401 is outside \[10, 400\] steps"):
+        pump.exchange(401)
+    assert pump.exchange(10).steps == 0  # still in step, nothing sent for the refused ones
+    assert emu.received == before + [b"S0010"]
+
+
+def test_exchange_needs_the_active_phase(emulators, transports):
+    emu = emulators("LHS")
+    pump = discover([emu.port], ["LHS"], PROTO, **DISCOVERY)["LHS"]
+    transports.append(pump)
+    with pytest.raises(RuntimeError, match=r"exchange\(\) needs the active phase, not "
+                                           r"'calibrating'"):
+        pump.exchange(100)
+
+
+def test_a_pump_back_in_its_handshake_state_is_noticed(emulators, transports):
+    emu = emulators("LHS", variant="earlier")
+    pump = _active(emu, transports)
+    pump.send(b"SClosed\n")  # behind the transport's back
+    frame = pump.read_frame(1.0)
+    assert isinstance(frame, DisabledFrame) and frame.key == "LHS"
+    with pytest.raises(UnexpectedFrame, match=r"the pump is in its handshake state"):
+        pump.exchange(100)
+
+
+# ------------------------------------------------------------------------------ closing
+
+@pytest.mark.parametrize("variant", [EARLIER, NEWER], ids=lambda v: v.name)
+def test_close_gets_the_d_frame(emulators, transports, variant):
+    emu = emulators("RHS", variant=variant)
+    pump = _active(emu, transports)
+    pump.exchange(200)
+    final = pump.close()
+    assert isinstance(final, DisabledFrame) and final.key == "RHS"
+    assert pump.phase == "closed" and not pump.is_open
+    assert pump.close() is None  # idempotent
+    assert emu.received[-1] == b"SClosed"
+    assert not emu.driver_enabled
+
+
+def test_close_during_calibration_stops_it(emulators):
+    emu = emulators("LHS", stable_ms=10_000)
+    pump = discover([emu.port], ["LHS"], PROTO, **DISCOVERY)["LHS"]
+    assert isinstance(pump.read_frame(1.0), CalibrationFrame)
+    assert isinstance(pump.close(), DisabledFrame)
+    assert not emu.driver_enabled
+
+
+def test_close_before_start_sends_nothing(emulators):
+    emu = emulators("LHS")
+    pump = discover([emu.port], ["LHS"], PROTO, activate=False, **DISCOVERY)["LHS"]
+    assert pump.close() is None
+    assert emu.received == [b"?"]
+
+
+def test_after_close_the_pump_can_be_discovered_again(emulators, transports):
+    emu = emulators("LHS", variant="newer")
+    _active(emu, transports).close()
+    again = _active(emu, transports)  # reopening resets the board: handshake, calibration
+    assert again.exchange(50).steps == 0
+
+
+# ------------------------------------------------------------------------------ faults
+
+def test_a_silent_pump_times_out_within_the_bound(emulators, transports):
+    emu = emulators("LHS")
+    pump = _active(emu, transports)
+    emu.stop_answering()
+    t0 = time.monotonic()
+    with pytest.raises(PumpTimeout, match=rf"pump LHS on {emu.port}: no step reply to "
+                                          r"b'S0100\\n' within 0.3 s") as info:
+        pump.exchange(100, timeout_s=0.3)
+    elapsed = time.monotonic() - t0
+    assert 0.3 <= elapsed < 0.3 + SLACK_S
+    assert isinstance(info.value, TimeoutError) and info.value.timeout_s == 0.3
+    assert (info.value.port, info.value.key) == (emu.port, "LHS")
+    t0 = time.monotonic()
+    with pytest.raises(PumpTimeout, match=r"no D frame in answer to b'SClosed\\n' within 0.2 s"):
+        pump.close(timeout_s=0.2)
+    assert time.monotonic() - t0 < 0.2 + SLACK_S
+    assert not pump.is_open
+
+
+@pytest.mark.parametrize("cause", ["over-pressure", "limit switch"])
+def test_l_frame_is_a_pump_fault_naming_port_and_key(emulators, transports, cause):
+    emu = emulators("LHS", variant="earlier")
+    pump = _active(emu, transports)
+    if cause == "over-pressure":
+        emu.pressure_dmbar = 35_010  # above 3500 mbar absolute
+    else:
+        emu.trigger_limit()
+    assert emu.wait_for_state("fault")
+    with pytest.raises(PumpFault, match=rf"pump LHS on {emu.port}: fault frame .*limit switch "
+                                        r"or over-pressure") as info:
+        pump.exchange(100)
+    assert isinstance(info.value.frame, LimitFrame) and info.value.frame.key == "LHS"
+    assert isinstance(info.value, RuntimeError)
+    # In its fault state the firmware answers SClosed with L too: close() accepts it.
+    assert isinstance(pump.close(), LimitFrame)
+
+
+def test_the_newer_firmware_sends_no_l_frame_and_a_limit_is_silent(emulators, transports):
+    emu = emulators("LHS", variant="newer")
+    pump = _active(emu, transports)
+    emu.pressure_dmbar = 40_000  # no over-pressure check: the host's limit must catch this
+    reply = pump.exchange(300)
+    assert isinstance(reply, StepReply) and reply.pressure_abs_pa == 400_000.0
+    steps = _exchange_until(pump, 300)[-1].steps
+    emu.trigger_limit()
+    # The driver is off: the step count no longer follows a new target.
+    replies = [pump.exchange(10) for _ in range(5)]
+    assert {r.steps for r in replies} == {steps}
+    assert emu.state == "active"
+
+
+def test_garbage_is_surfaced_then_the_link_resynchronises(emulators, transports):
+    emu = emulators("LHS", variant="earlier")
+    pump = _active(emu, transports)
+    emu.send_raw(b"\xff\x00garbage!")
+    with pytest.raises(MalformedFrame, match=rf"pump LHS on {emu.port}: malformed frame at "
+                                             r"byte \d+: byte b'\\xff' cannot start a frame") \
+            as info:
+        pump.exchange(100)
+    assert isinstance(info.value, FrameError) and isinstance(info.value, PumpError)
+    assert info.value.data == b"\xff\x00garbage!"
+    # The reply that followed the garbage is still there, with its own values.
+    assert isinstance(pump.read_frame(1.0), StepReply)
+    assert isinstance(pump.exchange(100), StepReply)
+
+
+def test_a_truncated_calibration_frame_is_surfaced(emulators, transports):
+    emu = emulators("LHS", stable_ms=10_000)
+    pump = discover([emu.port], ["LHS"], PROTO, **DISCOVERY)["LHS"]
+    transports.append(pump)
+    pump.read_frame(1.0)
+    emu.truncate_next_frame()
+    with pytest.raises(MalformedFrame, match=rf"pump LHS on {emu.port}: malformed frame"):
+        pump.wait_calibration(2.0)
+
+
+@pytest.mark.parametrize("variant", [EARLIER, NEWER], ids=lambda v: v.name)
+def test_a_truncated_reply_times_out_then_is_surfaced(emulators, transports, variant):
+    emu = emulators("LHS", variant=variant)
+    pump = _active(emu, transports)
+    emu.truncate_next_frame(keep=6)
+    with pytest.raises(PumpTimeout, match=r"no step reply .* within 0.3 s .*6 bytes of an "
+                                          r"incomplete frame pending") as info:
+        pump.exchange(100, timeout_s=0.3)
+    assert len(info.value.pending) == 6
+    # The next reply completes the cut one into something malformed: an error, not a reply.
+    with pytest.raises(MalformedFrame, match=rf"pump LHS on {emu.port}: malformed frame "
+                                             r"at byte \d+: (too many fields|step count "
+                                             r"field longer than 10 digits)"):
+        pump.exchange(100)
+
+
+def test_the_port_closed_mid_run_is_a_port_error(emulators, transports):
+    emu = emulators("LHS")
+    pump = _active(emu, transports)
+    pump.exchange(100)
+    emu.close_port()
+    with pytest.raises(PortError, match=rf"pump LHS on {emu.port}: (read|write).* failed") \
+            as info:
+        pump.exchange(100)
+    assert isinstance(info.value.__cause__, serial.SerialException)
+    assert isinstance(info.value, OSError)
+    assert emu.wait_for_state("stopped")
+    assert pump.close(check=False) is None and not pump.is_open
+
+
+# ------------------------------------------------------------------------------ Deadline
+
+def test_deadline():
+    d = Deadline(0.2)
+    assert 0.0 < d.remaining() <= 0.2 and not d.expired
+    assert d.sooner(0.05).seconds == pytest.approx(0.05)
+    assert d.sooner(5.0).seconds <= 0.2
+    assert Deadline.coerce(d) is d and Deadline.coerce(0.1).seconds == 0.1
+    expired = Deadline(0.0)
+    assert expired.expired and expired.remaining() == 0.0
+    for bad in (-1.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match=r"a wait bound must be finite and >= 0 s"):
+            Deadline(bad)
+
+
+def test_deadline_with_a_fake_clock():
+    now = [100.0]
+    d = Deadline(2.0, clock=lambda: now[0])
+    now[0] = 101.5
+    assert d.remaining() == pytest.approx(0.5) and d.elapsed() == pytest.approx(1.5)
+    now[0] = 102.0
+    assert d.expired
