@@ -531,7 +531,103 @@ static PyObject *mod_integrate_closed_loop(PyObject *m, PyObject *args) {
     return result;
 }
 
+/* ---- the plant alone, fixed-step RK4 (the rig emulator's physics) --------------------- */
+
+typedef struct {
+    const double *params;
+    double U[2], force[4];
+    double x_lo, x_hi, p_lo, p_hi;
+    int bad_index;
+    double bad_value;
+    casadi_int iw[BP_CL_MAX_WORK];
+    casadi_real w[BP_CL_MAX_WORK];
+} bp_plant_ctx;
+
+static int bp_plant_rhs(const double *y, double *dydt, bp_plant_ctx *c) {
+    for (int i = 0; i < 4; i++) {
+        int ok = isfinite(y[i]);
+        if (i == 0) ok = ok && y[i] > c->x_lo && y[i] < c->x_hi;
+        if (i >= 2) ok = ok && y[i] >= c->p_lo && y[i] <= c->p_hi;
+        if (!ok) {
+            c->bad_index = i;
+            c->bad_value = y[i];
+            return 1;
+        }
+    }
+    double geo[5];
+    const casadi_real *garg[16] = {&y[0], c->params};
+    casadi_real *gres[16] = {&geo[0], &geo[1], &geo[2], &geo[3], &geo[4]};
+    if (bp_geometry(garg, gres, c->iw, c->w, 0) != 0) return 3;
+    double xdot = y[1] / geo[0];
+    double force = c->force[0] + c->force[1] * y[0] + c->force[2] * tanh(c->force[3] * xdot);
+    const casadi_real *arg[16] = {&y[0], &y[1], &y[2], &y[3], &c->U[0], &c->U[1], &force,
+                                  c->params};
+    casadi_real *res[16] = {&dydt[0], &dydt[1], &dydt[2], &dydt[3]};
+    if (bp_plant(arg, res, c->iw, c->w, 0) != 0) return 3;
+    for (int i = 0; i < 4; i++) {
+        if (!isfinite(dydt[i])) {
+            c->bad_index = -1;
+            c->bad_value = dydt[i];
+            return 2;
+        }
+    }
+    return 0;
+}
+
+/* integrate_plant(params, y0, U1, U2, force, dt, n_steps, bounds)
+ *   -> (status, (x, p, P1, P2), steps_done, bad_index, bad_value)
+ * Eq. (7) with the flows held constant, n_steps classical RK4 steps of dt. */
+static PyObject *mod_integrate_plant(PyObject *m, PyObject *args) {
+    PyObject *o_params, *o_y0, *o_force, *o_bounds;
+    double U1, U2, dt;
+    long n_steps;
+    if (!PyArg_ParseTuple(args, "OOddOdlO", &o_params, &o_y0, &U1, &U2, &o_force, &dt,
+                          &n_steps, &o_bounds))
+        return NULL;
+    if (!(dt > 0) || !isfinite(dt) || n_steps < 0) {
+        PyErr_Format(PyExc_ValueError, "dt must be > 0 and n_steps >= 0");
+        return NULL;
+    }
+    bp_plant_ctx *c = PyMem_Calloc(1, sizeof(bp_plant_ctx));
+    double params[BP_N_PARAMS], y[4], bounds[4];
+    if (c == NULL) return PyErr_NoMemory();
+    if (parse_doubles(o_params, params, BP_N_PARAMS, "params") < 0 ||
+        parse_doubles(o_y0, y, 4, "y0") < 0 || parse_doubles(o_force, c->force, 4, "force") < 0 ||
+        parse_doubles(o_bounds, bounds, 4, "bounds") < 0) {
+        PyMem_Free(c);
+        return NULL;
+    }
+    c->params = params;
+    c->U[0] = U1;
+    c->U[1] = U2;
+    c->x_lo = bounds[0];
+    c->x_hi = bounds[1];
+    c->p_lo = bounds[2];
+    c->p_hi = bounds[3];
+    int status = 0;
+    long done = 0;
+    double k1[4], k2[4], k3[4], k4[4], yt[4];
+    Py_BEGIN_ALLOW_THREADS
+    for (; done < n_steps && status == 0; done++) {
+        if ((status = bp_plant_rhs(y, k1, c)) != 0) break;
+        for (int i = 0; i < 4; i++) yt[i] = y[i] + 0.5 * dt * k1[i];
+        if ((status = bp_plant_rhs(yt, k2, c)) != 0) break;
+        for (int i = 0; i < 4; i++) yt[i] = y[i] + 0.5 * dt * k2[i];
+        if ((status = bp_plant_rhs(yt, k3, c)) != 0) break;
+        for (int i = 0; i < 4; i++) yt[i] = y[i] + dt * k3[i];
+        if ((status = bp_plant_rhs(yt, k4, c)) != 0) break;
+        for (int i = 0; i < 4; i++) y[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+    }
+    Py_END_ALLOW_THREADS
+    PyObject *result = Py_BuildValue("(i(dddd)lid)", status, y[0], y[1], y[2], y[3], done,
+                                     c->bad_index, c->bad_value);
+    PyMem_Free(c);
+    return result;
+}
+
 static PyMethodDef module_methods[] = {
+    {"integrate_plant", mod_integrate_plant, METH_VARARGS,
+     "eq. (7) with constant flows, fixed-step RK4 in C; see bellowpair.firmware_host.physics"},
     {"function_names", mod_function_names, METH_NOARGS, "names of the compiled functions"},
     {"integrate_closed_loop", mod_integrate_closed_loop, METH_VARARGS,
      "integrate the shipped closed loop in C (Dormand-Prince 5(4)); see bellowpair.sim"},

@@ -1,0 +1,172 @@
+"""The rig emulator's physics: eq. (7) driven by two syringe plungers, in real or faster time.
+
+The plant is the compiled ``bp_plant`` integrated by fixed-step RK4 in C
+(``_bellowpair.integrate_plant``) with the flows held constant over each interval.  With
+water's bulk modulus the plant has a lightly damped hydraulic mode near
+``omega_h = sqrt((Gamma0 A1^2/V1 + Gamma0 A2^2/V2)/M)`` (about 1.6e4 rad/s for the paper's
+parameters), which a controller cancels only where its model is exact; the step ``dt_s``
+(default 5 us, ``omega_h dt ~ 0.08``) resolves it, and :func:`hydraulic_frequency` gives it
+for any parameters.
+
+Units: SI inside.  The edges are the sensors: :meth:`RigPhysics.pressure_abs_dmbar` gives
+what an MS5803-14BA reports (absolute pressure, tenths of a mbar, quantised, with noise), and
+:meth:`RigPhysics.position_m` what the tracker reports.
+
+The plant's parameters are its own (:class:`~bellowpair.model.PhysicalParams`): give it
+parameters other than the controller's to emulate model mismatch.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from .. import _bellowpair
+from ..model import GAIN_PRESETS, Envelope, EnvelopeError, PhysicalParams, param_vector
+from ..model.errors import check
+
+__all__ = ["Load", "RigPhysics", "hydraulic_frequency", "G_M_PER_S2"]
+
+G_M_PER_S2 = 9.80665
+_STATE = ("x", "p", "P1", "P2")
+_UNITS = ("m", "kg*m/s", "Pa", "Pa")
+
+
+@dataclass(frozen=True)
+class Load:
+    """External force on the payload, ``F = F_0 + F_x x + F_t tanh(F_v xdot)`` (N; in eq. (7)
+    it acts in -x).
+
+    Use :meth:`hanging_mass` for Section IV-B's masses on a pulley and :meth:`spring` for
+    Section IV-A's springs.
+    """
+
+    F_0: float = 0.0
+    F_x: float = 0.0
+    F_t: float = 0.0
+    F_v: float = 0.0
+    doc: str = "no load"
+
+    @classmethod
+    def hanging_mass(cls, mass_kg: float) -> "Load":
+        """A mass on a pulley: a constant force ``m g`` in -x."""
+        check("Load.mass_kg", mass_kg, mass_kg >= 0, ">= 0 kg")
+        return cls(F_0=mass_kg * G_M_PER_S2, doc=f"{mass_kg * 1e3:g} g on a pulley")
+
+    @classmethod
+    def spring(cls, rate_n_per_m: float) -> "Load":
+        """A spring ``F = k x`` (k > 0 compression, k < 0 tension, as F2/F3 of Fig. 2)."""
+        return cls(F_x=rate_n_per_m, doc=f"spring {rate_n_per_m:g} N/m")
+
+    @property
+    def coefficients(self) -> tuple:
+        return (self.F_0, self.F_x, self.F_t, self.F_v)
+
+
+def hydraulic_frequency(phys: PhysicalParams, x: float = 0.0) -> float:
+    """``omega_h`` in rad/s at position ``x``: the fluid columns' stiffness over the mass."""
+    from ..compiled import Geometry
+
+    M, V1, V2, A1, A2 = Geometry(phys).eval(x)
+    return math.sqrt((phys.Gamma0 * A1 ** 2 / V1 + phys.Gamma0 * A2 ** 2 / V2) / M)
+
+
+@dataclass
+class RigPhysics:
+    """The antagonistic pair with its two syringes.
+
+    Parameters
+    ----------
+    phys : PhysicalParams
+        The plant's (true) parameters.
+    syringe_area_m2 : float
+        Cross-section ``S`` of each syringe, m^2 (ID 27 mm: 5.73e-4 m^2).
+    load : Load
+        External force.
+    dt_s : float
+        Integration step, s (must resolve the hydraulic mode: ``omega_h dt_s <= 0.2``).
+    P_atm_pa : float
+        Atmospheric pressure for the absolute sensor readings, Pa.
+
+    Attributes
+    ----------
+    state : list
+        ``[x, p, P1, P2]`` (m, kg*m/s, Pa relative, Pa relative).
+    t_s : float
+        Simulated time, s.
+    """
+
+    phys: PhysicalParams = field(default_factory=PhysicalParams)
+    syringe_area_m2: float = math.pi * (27e-3 / 2) ** 2
+    load: Load = field(default_factory=Load)
+    dt_s: float = 5e-6
+    P_atm_pa: float = 1.01325e5
+    state: list = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
+    t_s: float = 0.0
+
+    def __post_init__(self):
+        check("RigPhysics.syringe_area_m2", self.syringe_area_m2, self.syringe_area_m2 > 0,
+              "> 0 m^2")
+        omega = hydraulic_frequency(self.phys, self.state[0])
+        check("RigPhysics.dt_s", self.dt_s, 0 < self.dt_s <= 0.2 / omega,
+              f"in (0, {0.2 / omega:.3g}] s (omega_h dt <= 0.2 with omega_h = "
+              f"{omega:.4g} rad/s)")
+        self._params = param_vector(self.phys, GAIN_PRESETS["simulation"])
+        env = Envelope.from_params(self.phys)
+        self._env = env
+        self._bounds = (env.x.low, env.x.high, env.pressure.low, env.pressure.high)
+
+    def advance(self, duration_s: float, plunger_velocity_1_mps: float,
+                plunger_velocity_2_mps: float) -> None:
+        """Integrate ``duration_s`` with each plunger moving at constant velocity (m/s):
+        the flow into actuator j is ``U_j = S * v_j``.
+
+        Raises
+        ------
+        EnvelopeError
+            If the payload or a pressure leaves the validity envelope (the rig would hit
+            its stroke end or over-pressure): the state is left where it was.
+        """
+        check("duration_s", duration_s, duration_s >= 0, ">= 0 s")
+        n = max(1, int(math.ceil(duration_s / self.dt_s - 1e-9))) if duration_s > 0 else 0
+        if n == 0:
+            return
+        dt = duration_s / n
+        S = self.syringe_area_m2
+        status, y, _done, bad, value = _bellowpair.integrate_plant(
+            self._params, tuple(self.state), S * plunger_velocity_1_mps,
+            S * plunger_velocity_2_mps, self.load.coefficients, dt, n, self._bounds)
+        if status == 1:
+            b = self._env.x if bad == 0 else self._env.pressure if bad >= 2 else \
+                self._env.bound("finite")
+            raise EnvelopeError(_STATE[bad], value, b.low, b.high, _UNITS[bad], b.low_closed,
+                                b.high_closed)
+        if status != 0:
+            raise RuntimeError(f"plant integration failed (status {status}) at t = "
+                               f"{self.t_s:.6g} s, state {self.state}")
+        self.state = list(y)
+        self.t_s += duration_s
+
+    @property
+    def velocity_mps(self) -> float:
+        from ..compiled import Geometry
+
+        return self.state[1] / Geometry(self.phys).eval(self.state[0])[0]
+
+    def pressure_abs_dmbar(self, j: int, rng=None, noise_std_mbar: float = 0.0) -> int:
+        """Actuator ``j``'s (1 or 2) pressure as the sensor reports it: absolute, in tenths
+        of a mbar, quantised to 0.1 mbar, with Gaussian noise; clamped at 0 as the firmware
+        does."""
+        if j not in (1, 2):
+            raise ValueError(f"actuator j = {j!r}: expected 1 or 2")
+        p_mbar = (self.state[1 + j] + self.P_atm_pa) / 100.0
+        if noise_std_mbar > 0 and rng is not None:
+            p_mbar += rng.normal(0.0, noise_std_mbar)
+        return max(0, int(round(p_mbar * 10.0)))
+
+    def position_m(self, rng=None, noise_std_m: float = 0.0) -> float:
+        """The payload position as the tracker reports it, m."""
+        x = self.state[0]
+        if noise_std_m > 0 and rng is not None:
+            x += rng.normal(0.0, noise_std_m)
+        return x
