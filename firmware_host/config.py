@@ -1,0 +1,957 @@
+"""One rig's configuration: one TOML file, validated at start, SI values as properties.
+
+:func:`load_config` reads the file, applies command-line overrides, and builds a frozen
+:class:`RigConfig`; everything is checked before anything is opened or moved.  Errors are
+:class:`~bellowpair.model.errors.ParameterError` (a ``ValueError``) and name the file (or the
+override), the key, the value and what is allowed.  A tuning that fails Proposition 2 /
+Remark 3 over the envelope is refused (:class:`TuningRefused`, naming the binding condition)
+unless ``control.allow_unstable = true``.
+
+The file (``firmware_host/rig_example.toml`` is a complete, commented example)::
+
+    [[pumps]]                  # exactly two: one per actuator
+    key = "LHS"                # the firmware's three-letter key
+    port = "auto"              # a device path, or "auto": found by handshake key
+    side = 1                   # which actuator it fills: 1 or 2 (P1/U1 or P2/U2)
+
+    [syringe]
+    inner_diameter_mm = 27.0   # required (the paper: ID 27 mm)
+    steps_per_mm = 400         # required (earlier firmware 100, newer 400)
+    min_steps = 10             # >= the firmware's floor of 10
+    max_steps = 16000          # required: the firmware's maxSteps (or less)
+
+    [control]
+    gains = "experiment"       # required: a preset, or a table (below)
+    stepper_mapping = "gain"   # "gain" (the experiments: x_s0 + k_U * Remark 2 increment)
+                               # or "min_jerk_2dt" (Remark 2 as written; k_U unused)
+    k_U = 6.0
+    sample_rate_hz = 20.84
+    allow_unstable = false
+
+    [filters]
+    velocity_cutoff_hz = 2.0   # the filtered differentiator's -3 dB cut-off
+    pressure_cutoff_hz = "off" # or a cut-off in Hz
+
+    [safety]
+    pressure_limit_abs_mbar = 3500.0
+    watchdog_s = 0.5
+    step_follow_tolerance_steps = 200
+
+    [position]
+    source = "natnet"          # or "emulator"
+    server_address = "..."     # natnet: required
+    local_address = "..."      # natnet: required
+    multicast = false
+    rigid_body_id = 1          # either this (with axis) ...
+    axis = "y"
+    # marker_ids = [3, 7]      # ... or the distance between two markers
+    sign = 1                   # +1 or -1: x = sign * (measured - zero_offset)
+    zero_offset_mm = 0.0
+    stale_after_s = 0.1
+
+    [setpoint]                 # optional (the command line may give it instead)
+    schedule = "0:0.001,30:-0.001,60:0"   # or a number [m], or [[t_s, x_star_m], ...]
+    ramp_s = 0.0
+    stroke_margin_m = 0.0
+
+A gains table: ``[control.gains]`` with ``k_p, k_m, k_i, alpha`` (all four), or with
+``preset = "..."`` and any of them as changes to that preset.
+
+Overrides are a flat dict applied to the file's contents before validation, keyed by the
+dotted path: ``{"control.sample_rate_hz": 40, "pumps.LHS.port": "/dev/ttyACM0",
+"control.gains.k_p": 5.0, "setpoint.schedule": "0:0.002"}``.  Pumps are addressed by
+their key.  :func:`parse_override` turns a command-line ``KEY=VALUE`` into one entry.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import math
+import operator
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from bellowpair.model import GAIN_PRESETS, Envelope, Gains, PhysicalParams
+from bellowpair.model.errors import ParameterError, check
+
+from .protocol import FIRMWARE_MIN_STEPS, MAX_NUMBER_DIGITS, MAX_PRESSURE_DMBAR, check_key
+from .schedule import SetpointSchedule
+
+__all__ = ["RigConfig", "PumpConfig", "SyringeConfig", "ControlConfig", "FilterConfig",
+           "SafetyConfig", "PositionConfig", "SetpointConfig", "TuningRefused", "load_config",
+           "parse_override", "STEPPER_MAPPINGS", "POSITION_SOURCES", "AXES"]
+
+STEPPER_MAPPINGS = ("gain", "min_jerk_2dt")
+POSITION_SOURCES = ("emulator", "natnet")
+AXES = ("x", "y", "z")
+_GAIN_NAMES = ("k_p", "k_m", "k_i", "alpha")
+_REQUIRED = object()
+
+
+class TuningRefused(ParameterError):
+    """The configured gains fail a stability condition of Proposition 2 / Remark 3 over the
+    validity envelope, and ``control.allow_unstable`` is not set.
+
+    Attributes
+    ----------
+    report : bellowpair.verify.tuning.TuningReport
+        The verdict: every condition, the margin and the binding condition.
+    """
+
+    def __init__(self, name: str, value, allowed: str, report):
+        self.report = report
+        super().__init__(name, value, allowed)
+
+
+# ------------------------------------------------------------------------ value checks
+
+def _is_real(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _real(name: str, value, ok, allowed: str) -> float:
+    """``value`` as a float if it is a real number (not a bool) and ``ok(value)``."""
+    if not _is_real(value):
+        raise ParameterError(name, value, f"a number: {allowed}")
+    check(name, value, ok(value), allowed)
+    return float(value)
+
+
+def _int(name: str, value, ok, allowed: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ParameterError(name, value, f"an integer: {allowed}")
+    if not ok(value):
+        raise ParameterError(name, value, allowed)
+    return operator.index(value)
+
+
+def _choice(name: str, value, choices) -> str:
+    if value not in choices:
+        raise ParameterError(name, value, f"one of {', '.join(map(repr, choices))}")
+    return value
+
+
+def _string(name: str, value, allowed: str = "a non-empty string") -> str:
+    if not isinstance(value, str) or not value.strip():
+        raise ParameterError(name, value, allowed)
+    return value
+
+
+def _ip(name: str, value) -> str:
+    _string(name, value, "an IP address string, e.g. '192.168.1.10'")
+    try:
+        ipaddress.ip_address(value)
+    except ValueError:
+        raise ParameterError(name, value, "an IP address, e.g. '192.168.1.10' (the NatNet "
+                             "client takes addresses, not host names)") from None
+    return value
+
+
+# ------------------------------------------------------------------------ sections
+
+@dataclass(frozen=True)
+class PumpConfig:
+    """One pump.
+
+    Attributes
+    ----------
+    key : str
+        The firmware's three-letter key.
+    port : str
+        Device path (``/dev/ttyACM0``, a pyserial URL), or ``"auto"``: discovered by key.
+    side : int
+        The actuator it fills: 1 (``P1``, ``U1``) or 2.
+    """
+
+    key: str
+    port: str
+    side: int
+
+    def __post_init__(self):
+        try:
+            check_key(self.key)
+        except ValueError:
+            raise ParameterError("pumps.key", self.key, "three ASCII letters, e.g. 'LHS'") \
+                from None
+        _string(f"pumps.{self.key}.port", self.port,
+                "a serial port path (e.g. '/dev/ttyACM0') or 'auto'")
+        _int(f"pumps.{self.key}.side", self.side, lambda v: v in (1, 2), "1 or 2 (the actuator)")
+
+    @property
+    def auto(self) -> bool:
+        """The port is to be found by handshake key."""
+        return self.port == "auto"
+
+
+@dataclass(frozen=True)
+class SyringeConfig:
+    """The syringe pumps (both alike).
+
+    Attributes
+    ----------
+    inner_diameter_mm : float
+        Syringe bore [mm], in (0, 100].
+    steps_per_mm : float
+        Steps per mm of plunger travel, in (0, 10000].
+    min_steps, max_steps : int
+        Step targets sent: ``FIRMWARE_MIN_STEPS (10) <= min_steps <= max_steps``.
+    """
+
+    inner_diameter_mm: float
+    steps_per_mm: float
+    max_steps: int
+    min_steps: int = FIRMWARE_MIN_STEPS
+
+    def __post_init__(self):
+        object.__setattr__(self, "inner_diameter_mm", _real(
+            "syringe.inner_diameter_mm", self.inner_diameter_mm, lambda v: 0 < v <= 100,
+            "in (0, 100] mm (the paper's syringes: 27 mm)"))
+        object.__setattr__(self, "steps_per_mm", _real(
+            "syringe.steps_per_mm", self.steps_per_mm, lambda v: 0 < v <= 10_000,
+            "in (0, 10000] steps/mm (the legacy firmwares: 100 or 400)"))
+        _int("syringe.min_steps", self.min_steps, lambda v: v >= FIRMWARE_MIN_STEPS,
+             f">= {FIRMWARE_MIN_STEPS} steps (the firmware clamps lower targets)")
+        _int("syringe.max_steps", self.max_steps,
+             lambda v: self.min_steps <= v < 10 ** MAX_NUMBER_DIGITS,
+             f"in [min_steps = {self.min_steps}, {10 ** MAX_NUMBER_DIGITS - 1}] steps")
+
+    @property
+    def inner_diameter_m(self) -> float:
+        """Syringe bore [m]."""
+        return self.inner_diameter_mm * 1e-3
+
+    @property
+    def area_m2(self) -> float:
+        """Syringe cross-section ``S = pi d^2 / 4`` [m^2] (Remark 2's ``S``)."""
+        return math.pi * self.inner_diameter_m ** 2 / 4.0
+
+    @property
+    def steps_per_m(self) -> float:
+        """Steps per metre of plunger travel."""
+        return self.steps_per_mm * 1e3
+
+    @property
+    def stroke_m(self) -> float:
+        """Plunger travel between ``min_steps`` and ``max_steps`` [m]."""
+        return (self.max_steps - self.min_steps) / self.steps_per_m
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Controller and stepper mapping.
+
+    Attributes
+    ----------
+    gains : Gains
+    gains_preset : str or None
+        The preset the gains come from (changed by a table, if it has gains of its own).
+    stepper_mapping : {"gain", "min_jerk_2dt"}
+        ``"gain"``: ``Stepper.gain`` (the experiments: ``k_U`` times Remark 2's increment);
+        ``"min_jerk_2dt"``: ``Stepper.min_jerk_2dt`` (Remark 2, ``k_U`` unused).
+    k_U : float
+        Gain on Remark 2's increment (> 0; the experiments: 6).
+    sample_rate_hz : float
+        Loop rate [Hz], in (0, 1000] (the paper: 20.84).
+    allow_unstable : bool
+        Run a tuning that fails the stability conditions.
+    """
+
+    gains: Gains
+    gains_preset: str | None = None
+    stepper_mapping: str = "gain"
+    k_U: float = 6.0
+    sample_rate_hz: float = 20.84
+    allow_unstable: bool = False
+
+    def __post_init__(self):
+        if not isinstance(self.gains, Gains):
+            raise ParameterError("control.gains", self.gains, "a bellowpair.model.Gains")
+        if self.gains_preset is not None:
+            _choice("control.gains preset", self.gains_preset, sorted(GAIN_PRESETS))
+        _choice("control.stepper_mapping", self.stepper_mapping, STEPPER_MAPPINGS)
+        object.__setattr__(self, "k_U", _real("control.k_U", self.k_U, lambda v: v > 0,
+                                              "> 0 (dimensionless; the experiments: 6)"))
+        object.__setattr__(self, "sample_rate_hz", _real(
+            "control.sample_rate_hz", self.sample_rate_hz, lambda v: 0 < v <= 1000,
+            "in (0, 1000] Hz (the paper: 20.84)"))
+        if not isinstance(self.allow_unstable, bool):
+            raise ParameterError("control.allow_unstable", self.allow_unstable,
+                                 "true or false")
+
+    @property
+    def sample_period_s(self) -> float:
+        """The loop's nominal period [s]."""
+        return 1.0 / self.sample_rate_hz
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Filter cut-offs (first-order low-passes, see :mod:`.filters`).
+
+    Attributes
+    ----------
+    velocity_cutoff_hz : float
+        -3 dB cut-off of the filtered differentiator [Hz], > 0 (below the loop's Nyquist
+        frequency, checked by :class:`RigConfig`).  Default 2 Hz: about six times the
+        closed loop's natural frequency with the experiment tuning
+        (``sqrt(k_p / (k_m M)) = 2 rad/s``, 0.32 Hz) and a fifth of the Nyquist frequency
+        at 20.84 Hz.  (The experiments' fixed filter had 0.21 Hz at 20.84 Hz.)
+    pressure_cutoff_hz : float or None
+        Pressure low-pass cut-off [Hz]; None: off (the default; the experiments' filter had
+        0.52 Hz).
+    """
+
+    velocity_cutoff_hz: float = 2.0
+    pressure_cutoff_hz: float | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "velocity_cutoff_hz", _real(
+            "filters.velocity_cutoff_hz", self.velocity_cutoff_hz, lambda v: v > 0, "> 0 Hz"))
+        if self.pressure_cutoff_hz is not None:
+            object.__setattr__(self, "pressure_cutoff_hz", _real(
+                "filters.pressure_cutoff_hz", self.pressure_cutoff_hz, lambda v: v > 0,
+                "> 0 Hz, or 'off'"))
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """The host's limits (it stops the pumps when one is crossed).
+
+    Attributes
+    ----------
+    pressure_limit_abs_mbar : float
+        Largest absolute pressure allowed on either sensor [mbar], above atmospheric and at
+        most 15000 (the sensor's plausibility limit).  Default 3500, the earlier firmware's
+        own limit; the newer firmware has none, so this is the only protection there.
+    watchdog_s : float
+        Longest wait for a reply or a position frame [s], longer than one loop period
+        (checked by :class:`RigConfig`) and at most 60.
+    step_follow_tolerance_steps : int
+        How far a pump's reported step count may lag its target before it is a fault (a
+        newer firmware's limit switch silently stops the driver) [steps], >= 1.  Default
+        200: about two firmware ticks at the newer firmware's 2 kHz step-rate limit.
+    """
+
+    pressure_limit_abs_mbar: float = 3500.0
+    watchdog_s: float = 0.5
+    step_follow_tolerance_steps: int = 200
+
+    def __post_init__(self):
+        max_mbar = MAX_PRESSURE_DMBAR / 10
+        object.__setattr__(self, "pressure_limit_abs_mbar", _real(
+            "safety.pressure_limit_abs_mbar", self.pressure_limit_abs_mbar,
+            lambda v: 1000 < v <= max_mbar,
+            f"in (1000, {max_mbar:g}] mbar absolute (above the atmosphere, at most the "
+            "parser's plausibility limit)"))
+        object.__setattr__(self, "watchdog_s", _real(
+            "safety.watchdog_s", self.watchdog_s, lambda v: 0 < v <= 60, "in (0, 60] s"))
+        _int("safety.step_follow_tolerance_steps", self.step_follow_tolerance_steps,
+             lambda v: v >= 1, ">= 1 step")
+
+    @property
+    def pressure_limit_abs_pa(self) -> float:
+        """The pressure limit, absolute [Pa]."""
+        return self.pressure_limit_abs_mbar * 100.0
+
+
+@dataclass(frozen=True)
+class PositionConfig:
+    """Where ``x`` comes from.
+
+    Attributes
+    ----------
+    source : {"emulator", "natnet"}
+    server_address, local_address : str or None
+        NatNet server (Motive) and local interface IP addresses (required for natnet).
+    multicast : bool
+        NatNet multicast (else unicast).
+    rigid_body_id : int or None
+        Use this rigid body's coordinate along ``axis`` ...
+    marker_ids : tuple of two int, or None
+        ... or the distance between these two markers (the experiments).
+    axis : {"x", "y", "z"} or None
+        With ``rigid_body_id`` only.
+    sign : int
+        +1 or -1: ``x = sign * (measured - zero_offset)``.
+    zero_offset_mm : float
+        Subtracted from the measured coordinate or distance [mm].
+    stale_after_s : float
+        A position frame older than this is stale (a fault) [s], > 0.
+    """
+
+    source: str
+    server_address: str | None = None
+    local_address: str | None = None
+    multicast: bool = False
+    rigid_body_id: int | None = None
+    marker_ids: tuple | None = None
+    axis: str | None = None
+    sign: int = 1
+    zero_offset_mm: float = 0.0
+    stale_after_s: float = 0.1
+
+    def __post_init__(self):
+        _choice("position.source", self.source, POSITION_SOURCES)
+        for name in ("server_address", "local_address"):
+            value = getattr(self, name)
+            if value is not None:
+                _ip(f"position.{name}", value)
+            elif self.source == "natnet":
+                raise ParameterError(f"position.{name}", value,
+                                     "an IP address (required with source = 'natnet')")
+        if not isinstance(self.multicast, bool):
+            raise ParameterError("position.multicast", self.multicast, "true or false")
+        if self.rigid_body_id is not None:
+            _int("position.rigid_body_id", self.rigid_body_id, lambda v: v >= 0,
+                 ">= 0 (Motive's rigid body ID)")
+        if self.marker_ids is not None:
+            ids = self.marker_ids
+            if (not isinstance(ids, (list, tuple)) or len(ids) != 2
+                    or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0
+                               for i in ids) or ids[0] == ids[1]):
+                raise ParameterError("position.marker_ids", ids,
+                                     "two different marker IDs >= 0, e.g. [3, 7]")
+            object.__setattr__(self, "marker_ids", tuple(ids))
+        if self.rigid_body_id is not None and self.marker_ids is not None:
+            raise ParameterError("position.marker_ids", list(self.marker_ids),
+                                 "absent when rigid_body_id is given (one or the other)")
+        if self.source == "natnet" and self.rigid_body_id is None and self.marker_ids is None:
+            raise ParameterError("position.rigid_body_id", None, "a rigid body ID, or "
+                                 "marker_ids = [a, b] (required with source = 'natnet')")
+        if self.axis is not None:
+            _choice("position.axis", self.axis, AXES)
+            if self.marker_ids is not None:
+                raise ParameterError("position.axis", self.axis,
+                                     "absent with marker_ids (the markers' distance has no "
+                                     "axis)")
+        elif self.rigid_body_id is not None:
+            raise ParameterError("position.axis", None,
+                                 f"one of {', '.join(map(repr, AXES))} (required with "
+                                 "rigid_body_id)")
+        _int("position.sign", self.sign, lambda v: v in (1, -1), "1 or -1")
+        object.__setattr__(self, "zero_offset_mm", _real(
+            "position.zero_offset_mm", self.zero_offset_mm, lambda v: True, "finite, in mm"))
+        object.__setattr__(self, "stale_after_s", _real(
+            "position.stale_after_s", self.stale_after_s, lambda v: 0 < v <= 10,
+            "in (0, 10] s"))
+
+    @property
+    def zero_offset_m(self) -> float:
+        """The zero offset [m]."""
+        return self.zero_offset_mm * 1e-3
+
+
+@dataclass(frozen=True)
+class SetpointConfig:
+    """The setpoint, if the file gives one.
+
+    Attributes
+    ----------
+    schedule : SetpointSchedule
+    stroke_margin_m : float
+        Distance every setpoint keeps from the stroke ends [m], >= 0 (checked against the
+        envelope by :class:`RigConfig`).
+    """
+
+    schedule: SetpointSchedule
+    stroke_margin_m: float = 0.0
+
+    def __post_init__(self):
+        if not isinstance(self.schedule, SetpointSchedule):
+            raise ParameterError("setpoint.schedule", self.schedule, "a SetpointSchedule")
+        object.__setattr__(self, "stroke_margin_m", _real(
+            "setpoint.stroke_margin_m", self.stroke_margin_m, lambda v: v >= 0, ">= 0 m"))
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    """One rig, validated as a whole: every section, the cross-checks between them, the
+    setpoint against the stroke, and the tuning against Proposition 2 / Remark 3.
+
+    Attributes
+    ----------
+    pumps : tuple of PumpConfig
+        Two, sides 1 and 2, in side order.
+    syringe, control, filters, safety, position : the sections
+    setpoint : SetpointConfig or None
+    phys : PhysicalParams
+        The model the controller uses (the stroke and the tuning check come from it).
+    source : str or None
+        The file it was read from.
+    tuning : TuningReport
+        :func:`~bellowpair.verify.tuning.check_tuning` for the gains (computed).
+    """
+
+    pumps: tuple
+    syringe: SyringeConfig
+    control: ControlConfig
+    position: PositionConfig
+    filters: FilterConfig = field(default_factory=FilterConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    setpoint: SetpointConfig | None = None
+    phys: PhysicalParams = field(default_factory=PhysicalParams)
+    source: str | None = None
+    tuning: object = field(default=None, compare=False, repr=False)
+
+    def __post_init__(self):
+        for name, kind in (("syringe", SyringeConfig), ("control", ControlConfig),
+                           ("position", PositionConfig), ("filters", FilterConfig),
+                           ("safety", SafetyConfig), ("phys", PhysicalParams)):
+            if not isinstance(getattr(self, name), kind):
+                raise ParameterError(name, getattr(self, name), f"a {kind.__name__}")
+        pumps = tuple(self.pumps)
+        if len(pumps) != 2 or not all(isinstance(p, PumpConfig) for p in pumps):
+            raise ParameterError("pumps", pumps, "exactly two [[pumps]] entries, one per "
+                                 "actuator")
+        if sorted(p.side for p in pumps) != [1, 2]:
+            raise ParameterError("pumps.side", [p.side for p in pumps],
+                                 "one pump on side 1 and one on side 2")
+        if pumps[0].key == pumps[1].key:
+            raise ParameterError("pumps.key", pumps[1].key, "two different keys")
+        if not pumps[0].auto and pumps[0].port == pumps[1].port:
+            raise ParameterError(f"pumps.{pumps[1].key}.port", pumps[1].port,
+                                 f"a port other than pump {pumps[0].key}'s (or 'auto')")
+        object.__setattr__(self, "pumps", tuple(sorted(pumps, key=lambda p: p.side)))
+
+        nyquist = self.control.sample_rate_hz / 2
+        for name in ("velocity_cutoff_hz", "pressure_cutoff_hz"):
+            value = getattr(self.filters, name)
+            if value is not None and not value < nyquist:
+                raise ParameterError(f"filters.{name}", value,
+                                     f"< {nyquist:g} Hz, the Nyquist frequency of "
+                                     f"control.sample_rate_hz = {self.control.sample_rate_hz:g} Hz")
+        if not self.safety.watchdog_s > self.control.sample_period_s:
+            raise ParameterError("safety.watchdog_s", self.safety.watchdog_s,
+                                 f"> {self.control.sample_period_s:.6g} s, one loop period at "
+                                 f"control.sample_rate_hz = {self.control.sample_rate_hz:g} Hz")
+        if self.setpoint is not None:
+            if not isinstance(self.setpoint, SetpointConfig):
+                raise ParameterError("setpoint", self.setpoint, "a SetpointConfig")
+            self.setpoint.schedule.validate(self.envelope, self.setpoint.stroke_margin_m)
+
+        from bellowpair.verify.tuning import check_tuning
+
+        report = check_tuning(self.control.gains, self.phys)
+        object.__setattr__(self, "tuning", report)
+        if not report.holds and not self.control.allow_unstable:
+            g = self.control.gains
+            binding = report.condition(report.binding)
+            failures = "; ".join(f"{c.source}: {c.describe()}" for c in report.failures)
+            raise TuningRefused(
+                "control.gains", {n: getattr(g, n) for n in _GAIN_NAMES},
+                f"a tuning that satisfies every stability condition over the validity "
+                f"envelope; it fails {len(report.failures)}: {failures}. Binding condition: "
+                f"{binding.name} (relative slack {binding.relative_slack:.4g}). Refusing to "
+                "start; check it with `bellowpair tuning`, or set control.allow_unstable = "
+                "true to run anyway", report)
+
+    # -------------------------------------------------------------- SI views
+
+    @property
+    def envelope(self) -> Envelope:
+        """The model's validity envelope (``envelope.x`` is the stroke, open, in m)."""
+        return Envelope.from_params(self.phys)
+
+    @property
+    def syringe_area_m2(self) -> float:
+        """Syringe cross-section [m^2]."""
+        return self.syringe.area_m2
+
+    @property
+    def steps_per_m(self) -> float:
+        """Steps per metre of plunger travel."""
+        return self.syringe.steps_per_m
+
+    @property
+    def sample_period_s(self) -> float:
+        """The loop's nominal period [s]."""
+        return self.control.sample_period_s
+
+    @property
+    def pressure_limit_abs_pa(self) -> float:
+        """The pressure limit, absolute [Pa]."""
+        return self.safety.pressure_limit_abs_pa
+
+    def pump(self, side: int) -> PumpConfig:
+        """The pump on ``side`` (1 or 2)."""
+        for p in self.pumps:
+            if p.side == side:
+                return p
+        raise ParameterError("side", side, "1 or 2")
+
+    def as_dict(self) -> dict:
+        """JSON-ready summary (for a run log's metadata)."""
+        c, s = self.control, self.syringe
+        pos = self.position
+        return {
+            "source": self.source,
+            "pumps": [{"key": p.key, "port": p.port, "side": p.side} for p in self.pumps],
+            "syringe": {"inner_diameter_mm": s.inner_diameter_mm,
+                        "steps_per_mm": s.steps_per_mm, "min_steps": s.min_steps,
+                        "max_steps": s.max_steps, "area_m2": s.area_m2},
+            "control": {"gains": {n: getattr(c.gains, n) for n in _GAIN_NAMES},
+                        "gains_preset": c.gains_preset, "stepper_mapping": c.stepper_mapping,
+                        "k_U": c.k_U, "sample_rate_hz": c.sample_rate_hz,
+                        "allow_unstable": c.allow_unstable,
+                        "tuning_verified": bool(self.tuning.holds),
+                        "tuning_binding": self.tuning.binding},
+            "filters": {"velocity_cutoff_hz": self.filters.velocity_cutoff_hz,
+                        "pressure_cutoff_hz": self.filters.pressure_cutoff_hz},
+            "safety": {"pressure_limit_abs_mbar": self.safety.pressure_limit_abs_mbar,
+                       "watchdog_s": self.safety.watchdog_s,
+                       "step_follow_tolerance_steps": self.safety.step_follow_tolerance_steps},
+            "position": {"source": pos.source, "server_address": pos.server_address,
+                         "local_address": pos.local_address, "multicast": pos.multicast,
+                         "rigid_body_id": pos.rigid_body_id,
+                         "marker_ids": None if pos.marker_ids is None else list(pos.marker_ids),
+                         "axis": pos.axis, "sign": pos.sign,
+                         "zero_offset_mm": pos.zero_offset_mm,
+                         "stale_after_s": pos.stale_after_s},
+            "setpoint": (None if self.setpoint is None else
+                         {"schedule": str(self.setpoint.schedule),
+                          "ramp_s": self.setpoint.schedule.ramp_s,
+                          "stroke_margin_m": self.setpoint.stroke_margin_m}),
+        }
+
+
+# ------------------------------------------------------------------------ the file
+
+#: Every key each section may have, with its default (``_REQUIRED``: no default).
+_SCHEMA = {
+    "pumps": {"key": _REQUIRED, "port": _REQUIRED, "side": _REQUIRED},
+    "syringe": {"inner_diameter_mm": _REQUIRED, "steps_per_mm": _REQUIRED,
+                "min_steps": FIRMWARE_MIN_STEPS, "max_steps": _REQUIRED},
+    "control": {"gains": _REQUIRED, "stepper_mapping": "gain", "k_U": 6.0,
+                "sample_rate_hz": 20.84, "allow_unstable": False},
+    "filters": {"velocity_cutoff_hz": 2.0, "pressure_cutoff_hz": "off"},
+    "safety": {"pressure_limit_abs_mbar": 3500.0, "watchdog_s": 0.5,
+               "step_follow_tolerance_steps": 200},
+    "position": {"source": _REQUIRED, "server_address": None, "local_address": None,
+                 "multicast": False, "rigid_body_id": None, "marker_ids": None, "axis": None,
+                 "sign": 1, "zero_offset_mm": 0.0, "stale_after_s": 0.1},
+    "setpoint": {"schedule": _REQUIRED, "ramp_s": 0.0, "stroke_margin_m": 0.0},
+}
+_OPTIONAL_SECTIONS = ("filters", "safety", "setpoint")
+_GAINS_TABLE_KEYS = ("preset",) + _GAIN_NAMES
+
+
+def _known(keys) -> str:
+    return ", ".join(keys)
+
+
+class _Loader:
+    """Reads one file's dict; knows which dotted keys came from overrides (for messages)."""
+
+    def __init__(self, path: Path, overrides: dict):
+        self.path = path
+        self.overridden: set[str] = set()
+        self.overrides = dict(overrides)
+
+    def where(self, name: str) -> str:
+        if name in self.overridden:
+            return f"override {name}"
+        within = sorted(o for o in self.overridden if o.startswith(name + "."))
+        if within:  # e.g. control.gains, changed by control.gains.k_p
+            return f"{self.path} with override {', '.join(within)}: {name}"
+        return f"{self.path}: {name}"
+
+    def error(self, name: str, value, allowed: str) -> ParameterError:
+        return ParameterError(self.where(name), value, allowed)
+
+    def reraise(self, exc: ParameterError, names=()):
+        """Re-raise a section's ParameterError with the file (or override) in front."""
+        name = exc.name
+        for n in names:  # pumps are named by key in the dataclass, by entry in the file
+            name = name.replace(*n)
+        cls = type(exc)
+        if cls is TuningRefused:
+            new = TuningRefused(self.where(name), exc.value, exc.allowed, exc.report)
+        else:
+            new = ParameterError(self.where(name), exc.value, exc.allowed)
+        raise new from exc
+
+    # ---------------------------------------------------------------- overrides
+
+    def apply_overrides(self, data: dict) -> None:
+        for dotted, value in self.overrides.items():
+            if not isinstance(dotted, str) or not all(dotted.split(".")):
+                raise ParameterError("override", dotted, "a dotted key such as "
+                                     "'control.sample_rate_hz'")
+            parts = dotted.split(".")
+            self.overridden.add(dotted)
+            section = parts[0]
+            if section not in _SCHEMA:
+                raise ParameterError(f"override {dotted}", value,
+                                     f"a key in one of the sections {_known(_SCHEMA)} "
+                                     f"(unknown section {section!r})")
+            if section == "pumps":
+                self._override_pump(data, dotted, parts, value)
+                continue
+            if len(parts) == 3 and parts[:2] == ["control", "gains"]:
+                self._override_gain(data, dotted, parts[2], value)
+                continue
+            if len(parts) != 2:
+                raise ParameterError(f"override {dotted}", value,
+                                     f"'{section}.KEY' with KEY one of "
+                                     f"{_known(_SCHEMA[section])}")
+            if parts[1] not in _SCHEMA[section]:
+                raise ParameterError(f"override {dotted}", value,
+                                     f"a key of [{section}]: {_known(_SCHEMA[section])} "
+                                     f"(unknown key {parts[1]!r})")
+            table = data.setdefault(section, {})
+            if not isinstance(table, dict):
+                raise self.error(section, table, "a table")
+            table[parts[1]] = value
+
+    def _override_pump(self, data, dotted, parts, value):
+        if len(parts) != 3 or parts[2] not in _SCHEMA["pumps"]:
+            raise ParameterError(f"override {dotted}", value,
+                                 f"'pumps.KEY.FIELD' with KEY a pump's key and FIELD one of "
+                                 f"{_known(_SCHEMA['pumps'])}")
+        pumps = data.get("pumps")
+        matches = ([p for p in pumps if isinstance(p, dict) and p.get("key") == parts[1]]
+                   if isinstance(pumps, list) else [])
+        if not matches:
+            keys = [p.get("key") for p in pumps if isinstance(p, dict)] \
+                if isinstance(pumps, list) else []
+            raise ParameterError(f"override {dotted}", value,
+                                 f"the key of a pump in {self.path} (pumps: "
+                                 f"{', '.join(map(str, keys)) or 'none'})")
+        matches[0][parts[2]] = value
+        self.overridden.add(f"pumps.{parts[1]}.{parts[2]}")
+
+    def _override_gain(self, data, dotted, name, value):
+        if name not in _GAINS_TABLE_KEYS:
+            raise ParameterError(f"override {dotted}", value,
+                                 f"a key of control.gains: {_known(_GAINS_TABLE_KEYS)} "
+                                 f"(unknown key {name!r})")
+        control = data.setdefault("control", {})
+        if not isinstance(control, dict):
+            raise self.error("control", control, "a table")
+        gains = control.get("gains")
+        if isinstance(gains, str):
+            gains = {"preset": gains}
+        elif not isinstance(gains, dict):
+            gains = {}
+        gains[name] = value
+        control["gains"] = gains
+
+    # ---------------------------------------------------------------- sections
+
+    def table(self, data: dict, section: str) -> dict:
+        """The section's table with defaults filled in; unknown or missing keys raise."""
+        raw = data.get(section)
+        if raw is None:
+            raw = {}
+            if section not in _OPTIONAL_SECTIONS:
+                missing = [k for k, v in _SCHEMA[section].items() if v is _REQUIRED]
+                raise self.error(section, None, f"a [{section}] table (required; it needs "
+                                 f"{_known(missing)})")
+        if not isinstance(raw, dict):
+            raise self.error(section, raw, f"a [{section}] table")
+        return self.fill(raw, _SCHEMA[section], section)
+
+    def fill(self, raw: dict, schema: dict, prefix: str) -> dict:
+        for key, value in raw.items():
+            if key not in schema:
+                raise self.error(f"{prefix}.{key}", value,
+                                 f"a key of [{prefix.split('[')[0]}]: {_known(schema)} "
+                                 f"(unknown key {key!r})")
+        out = {}
+        for key, default in schema.items():
+            if key in raw:
+                out[key] = raw[key]
+            elif default is _REQUIRED:
+                raise self.error(f"{prefix}.{key}", None, "a value (required key missing)")
+            else:
+                out[key] = default
+        return out
+
+    def gains(self, value) -> tuple:
+        name = "control.gains"
+        if isinstance(value, str):
+            if value not in GAIN_PRESETS:
+                raise self.error(name, value, f"a preset ({_known(sorted(GAIN_PRESETS))}) or "
+                                 f"a table of {_known(_GAIN_NAMES)}")
+            return GAIN_PRESETS[value], value
+        if not isinstance(value, dict):
+            raise self.error(name, value, f"a preset name ({_known(sorted(GAIN_PRESETS))}) "
+                             f"or a table of {_known(_GAIN_NAMES)}")
+        for key, v in value.items():
+            if key not in _GAINS_TABLE_KEYS:
+                raise self.error(f"{name}.{key}", v, f"a key of [control.gains]: "
+                                 f"{_known(_GAINS_TABLE_KEYS)} (unknown key {key!r})")
+        preset = value.get("preset")
+        changes = {}
+        for key in _GAIN_NAMES:
+            if key in value:
+                v = value[key]
+                if not _is_real(v):
+                    raise self.error(f"{name}.{key}", v, "a number > 0")
+                changes[key] = float(v)
+        try:
+            if preset is not None:
+                if preset not in GAIN_PRESETS:
+                    raise self.error(f"{name}.preset", preset,
+                                     f"one of {_known(sorted(GAIN_PRESETS))}")
+                return GAIN_PRESETS[preset].replace(**changes), preset
+            missing = [k for k in _GAIN_NAMES if k not in changes]
+            if missing:
+                raise self.error(f"{name}.{missing[0]}", None,
+                                 f"a value: a gains table without 'preset' needs all of "
+                                 f"{_known(_GAIN_NAMES)}")
+            return Gains(**changes), None
+        except ParameterError as exc:
+            if exc.name.startswith("Gains."):
+                raise self.error(f"{name}.{exc.name[len('Gains.'):]}", exc.value,
+                                 exc.allowed) from exc
+            raise
+
+    def build(self, data: dict, phys: PhysicalParams) -> RigConfig:
+        top_known = list(_SCHEMA)
+        for key, value in data.items():
+            if key not in _SCHEMA:
+                raise self.error(key, value, f"one of the sections {_known(top_known)} "
+                                 f"(unknown key {key!r})")
+
+        # pumps: an array of tables
+        raw_pumps = data.get("pumps")
+        if raw_pumps is None:
+            raise self.error("pumps", None, "two [[pumps]] tables (required) with "
+                             f"{_known(_SCHEMA['pumps'])}")
+        if not isinstance(raw_pumps, list) or not all(isinstance(p, dict) for p in raw_pumps):
+            raise self.error("pumps", raw_pumps, "an array of tables: [[pumps]] entries")
+        pumps = []
+        for n, raw in enumerate(raw_pumps, 1):
+            entry = self.fill(raw, _SCHEMA["pumps"], f"pumps[{n}]")
+            key = entry["key"]
+            # Name the entry by key in messages once the key is valid (as overrides do).
+            label = f"pumps.{key}" if isinstance(key, str) and key.isalpha() else f"pumps[{n}]"
+            try:
+                pumps.append(PumpConfig(**entry))
+            except ParameterError as exc:
+                self.reraise(exc, [("pumps.key", f"pumps[{n}].key"),
+                                   (f"pumps.{key}.", f"{label}.")])
+
+        syr = self.table(data, "syringe")
+        ctl = self.table(data, "control")
+        fil = self.table(data, "filters")
+        saf = self.table(data, "safety")
+        pos = self.table(data, "position")
+        gains, preset = self.gains(ctl.pop("gains"))
+        if fil["pressure_cutoff_hz"] == "off":
+            fil["pressure_cutoff_hz"] = None
+        elif isinstance(fil["pressure_cutoff_hz"], str):
+            raise self.error("filters.pressure_cutoff_hz", fil["pressure_cutoff_hz"],
+                             "a cut-off in Hz (> 0) or 'off'")
+        try:
+            syringe = SyringeConfig(**syr)
+            control = ControlConfig(gains=gains, gains_preset=preset, **ctl)
+            filters = FilterConfig(**fil)
+            safety = SafetyConfig(**saf)
+            position = PositionConfig(**pos)
+            setpoint = None
+            if data.get("setpoint") is not None:
+                spt = self.table(data, "setpoint")
+                try:
+                    schedule = SetpointSchedule.from_value(spt["schedule"],
+                                                           ramp_s=spt["ramp_s"])
+                    setpoint = SetpointConfig(schedule, spt["stroke_margin_m"])
+                except ParameterError as exc:
+                    self.reraise_setpoint(exc)
+            config = RigConfig(pumps=tuple(pumps), syringe=syringe, control=control,
+                               position=position, filters=filters, safety=safety,
+                               setpoint=setpoint, phys=phys, source=str(self.path))
+        except ParameterError as exc:
+            if exc.name.startswith(str(self.path)) or exc.name.startswith("override "):
+                raise
+            if exc.name.startswith("setpoint"):
+                self.reraise_setpoint(exc)
+            self.reraise(exc)
+        return config
+
+    def reraise_setpoint(self, exc: ParameterError):
+        """A schedule's own error names (``setpoint breakpoint 2 ...``) as file keys."""
+        name, detail = exc.name, ""
+        if name.startswith("setpoint breakpoint"):
+            name, detail = "setpoint.schedule", ", " + name[len("setpoint "):]
+        else:
+            name = {"setpoint schedule": "setpoint.schedule",
+                    "setpoint breakpoints": "setpoint.schedule",
+                    "setpoint ramp_s": "setpoint.ramp_s",
+                    "setpoint margin_m": "setpoint.stroke_margin_m"}.get(name, name)
+        raise ParameterError(self.where(name) + detail, exc.value, exc.allowed) from exc
+
+
+def load_config(path, overrides: dict | None = None, *,
+                phys: PhysicalParams | None = None) -> RigConfig:
+    """Read and validate one rig's TOML file.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+    overrides : dict, optional
+        ``{"section.key": value}`` (pumps: ``"pumps.KEY.field"``; gains:
+        ``"control.gains.k_p"`` etc.), applied to the file's contents before validation.
+    phys : PhysicalParams, optional
+        The controller's model (default: the paper's); the stroke and the tuning check come
+        from it.
+
+    Returns
+    -------
+    RigConfig
+
+    Raises
+    ------
+    ParameterError
+        Unreadable file, invalid TOML, an unknown section or key (named, with the file), a
+        missing required key, a value of the wrong type or out of range, inconsistent
+        sections, a setpoint outside the stroke.  The message begins with the file (or
+        ``override KEY``) and the dotted key.
+    TuningRefused
+        The tuning fails a stability condition and ``control.allow_unstable`` is false.
+    """
+    path = Path(path)
+    if overrides is None:
+        overrides = {}
+    if not isinstance(overrides, dict):
+        raise ParameterError("overrides", overrides, "a dict of {'section.key': value}")
+    if phys is None:
+        phys = PhysicalParams()
+    elif not isinstance(phys, PhysicalParams):
+        raise ParameterError("phys", phys, "a bellowpair.model.PhysicalParams")
+    if not path.is_file():
+        raise ParameterError("rig configuration", str(path), "an existing TOML file")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ParameterError("rig configuration", str(path),
+                             f"a readable UTF-8 file ({exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ParameterError("rig configuration", str(path), f"valid TOML ({exc})") from None
+    loader = _Loader(path, overrides)
+    loader.apply_overrides(data)
+    return loader.build(data, phys)
+
+
+def parse_override(text: str) -> tuple:
+    """``"section.key=VALUE"`` (a command-line override) as ``(key, value)``.
+
+    ``VALUE`` is read as a TOML value (``40``, ``2.5``, ``true``, ``"auto"``, ``[3, 7]``);
+    anything that is not one is taken as a string (``/dev/ttyACM0``, ``off``,
+    ``0:0.001,30:0``).
+    """
+    if not isinstance(text, str) or "=" not in text:
+        raise ParameterError("override", text, "KEY=VALUE, e.g. control.sample_rate_hz=40")
+    key, _, raw = text.partition("=")
+    key, raw = key.strip(), raw.strip()
+    if not key or not all(key.split(".")):
+        raise ParameterError("override", text, "KEY=VALUE with a dotted KEY, e.g. "
+                             "control.sample_rate_hz=40")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key, value

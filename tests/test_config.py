@@ -1,0 +1,395 @@
+"""firmware_host.config: one TOML file per rig, validated with errors that name the file,
+the key, the value and what is allowed; overrides; the tuning check."""
+
+import math
+import re
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from bellowpair.firmware_host.config import (ControlConfig, PumpConfig, RigConfig,
+                                             SyringeConfig, TuningRefused, load_config,
+                                             parse_override)
+from bellowpair.firmware_host.schedule import SetpointSchedule
+from bellowpair.model import GAIN_PRESETS, PhysicalParams
+from bellowpair.model.errors import ParameterError
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "firmware_host" / "rig_example.toml"
+
+MINIMAL = """\
+[[pumps]]
+key = "LHS"
+port = "/dev/ttyACM0"
+side = 2
+
+[[pumps]]
+key = "RHS"
+port = "auto"
+side = 1
+
+[syringe]
+inner_diameter_mm = 27
+steps_per_mm = 100
+max_steps = 4000
+
+[control]
+gains = "experiment"
+
+[position]
+source = "emulator"
+"""
+
+
+@pytest.fixture
+def rig(tmp_path):
+    """Write a rig file (MINIMAL by default, or MINIMAL with replacements / additions)."""
+
+    def write(text=MINIMAL, *, replace=(), append=""):
+        for old, new in replace:
+            assert old in text, old
+            text = text.replace(old, new)
+        path = tmp_path / "rig.toml"
+        path.write_text(text + append)
+        return path
+
+    return write
+
+
+def _raises(path_or_override, key, rest):
+    """A regex for a ParameterError message: '<file or override>: <key> = ... <rest>'."""
+    return re.escape(str(path_or_override)) + ": " + re.escape(key) + r" = .*" + rest
+
+
+# ---------------------------------------------------------------------- good files
+
+def test_the_example_file_loads_with_si_values():
+    cfg = load_config(EXAMPLE)
+    assert tomllib.loads(EXAMPLE.read_text())  # plain TOML
+    assert [p.key for p in cfg.pumps] == ["LHS", "RHS"] and cfg.pump(2).key == "RHS"
+    assert cfg.syringe_area_m2 == pytest.approx(math.pi * 0.0135 ** 2, rel=1e-15)
+    assert cfg.syringe_area_m2 == pytest.approx(5.72555e-4, rel=1e-5)
+    assert cfg.steps_per_m == 400_000.0
+    assert cfg.sample_period_s == pytest.approx(1 / 20.84)
+    assert cfg.pressure_limit_abs_pa == 350_000.0
+    assert cfg.control.gains == GAIN_PRESETS["experiment"]
+    assert cfg.control.stepper_mapping == "gain" and cfg.control.k_U == 6.0
+    assert cfg.filters.velocity_cutoff_hz == 2.0 and cfg.filters.pressure_cutoff_hz is None
+    assert cfg.position.marker_ids == (1, 2) and cfg.position.axis is None
+    assert cfg.setpoint.schedule == SetpointSchedule.parse("0:0.001,30:-0.001,60:0")
+    assert cfg.setpoint.stroke_margin_m == 0.0005
+    assert cfg.tuning.holds
+    assert cfg.as_dict()["control"]["tuning_verified"] is True
+
+
+def test_defaults_of_a_minimal_file(rig):
+    path = rig()
+    cfg = load_config(path)
+    assert cfg.source == str(path)
+    assert [(p.side, p.key, p.auto) for p in cfg.pumps] == [(1, "RHS", True),
+                                                            (2, "LHS", False)]
+    assert cfg.syringe == SyringeConfig(inner_diameter_mm=27.0, steps_per_mm=100.0,
+                                        max_steps=4000, min_steps=10)
+    assert cfg.syringe.stroke_m == pytest.approx(0.0399)
+    assert cfg.control.sample_rate_hz == 20.84
+    assert cfg.safety.pressure_limit_abs_mbar == 3500.0
+    assert cfg.safety.watchdog_s == 0.5 and cfg.safety.step_follow_tolerance_steps == 200
+    assert cfg.position.stale_after_s == 0.1 and cfg.position.sign == 1
+    assert cfg.setpoint is None
+    assert cfg.envelope.x.low == -0.00375
+
+
+def test_a_gains_table(rig):
+    cfg = load_config(rig(replace=[('gains = "experiment"', "")],
+                          append="\n[control.gains]\nk_p = 3\nk_m = 4\nk_i = 10\nalpha = 10\n"))
+    assert (cfg.control.gains.k_p, cfg.control.gains_preset) == (3.0, None)
+    cfg = load_config(rig(replace=[('gains = "experiment"', "")],
+                          append='\n[control.gains]\npreset = "simulation"\nk_i = 5\n'))
+    g = cfg.control.gains
+    assert (g.k_p, g.k_m, g.k_i, g.alpha) == (1.0, 2.0, 5.0, 10.0)
+    assert cfg.control.gains_preset == "simulation"
+
+
+def test_natnet_position(rig):
+    natnet = ('source = "natnet"\nserver_address = "192.168.1.10"\n'
+              'local_address = "192.168.1.20"\nrigid_body_id = 3\naxis = "z"\nsign = -1\n'
+              'zero_offset_mm = 12.5\n')
+    cfg = load_config(rig(replace=[('source = "emulator"\n', natnet)]))
+    p = cfg.position
+    assert (p.source, p.rigid_body_id, p.axis, p.sign) == ("natnet", 3, "z", -1)
+    assert p.zero_offset_m == pytest.approx(0.0125)
+
+
+# ---------------------------------------------------------------------- refused files
+
+def test_unknown_keys_are_named_with_the_file(rig):
+    path = rig(replace=[("max_steps = 4000", "max_steps = 4000\nmax_step = 4000")])
+    with pytest.raises(ParameterError, match=_raises(path, "syringe.max_step",
+                                                     r"unknown key 'max_step'")):
+        load_config(path)
+    path = rig(append="\n[sensors]\nrate = 1\n")
+    with pytest.raises(ParameterError, match=_raises(path, "sensors", r"one of the sections "
+                                                     r".*unknown key 'sensors'")):
+        load_config(path)
+    path = rig(replace=[('port = "auto"', 'port = "auto"\nbaud = 9600')])
+    with pytest.raises(ParameterError, match=_raises(path, "pumps[2].baud",
+                                                     r"unknown key 'baud'")):
+        load_config(path)
+    path = rig(replace=[('gains = "experiment"', "")],
+               append="\n[control.gains]\npreset = \"experiment\"\nkp = 3\n")
+    with pytest.raises(ParameterError, match=_raises(path, "control.gains.kp",
+                                                     r"unknown key 'kp'")):
+        load_config(path)
+
+
+@pytest.mark.parametrize("old, new, key, rest", [
+    ("max_steps = 4000\n", "", "syringe.max_steps", r"required key missing"),
+    ('gains = "experiment"\n', "", "control.gains", r"required key missing"),
+    ('source = "emulator"\n', "", "position.source", r"required key missing"),
+    ('side = 1\n', "", "pumps[2].side", r"required key missing"),
+])
+def test_missing_required_keys(rig, old, new, key, rest):
+    path = rig(replace=[(old, new)])
+    with pytest.raises(ParameterError, match=_raises(path, key, rest)):
+        load_config(path)
+
+
+def test_missing_sections(rig):
+    path = rig(MINIMAL.split("[syringe]")[1].join(["[syringe]", ""]))
+    with pytest.raises(ParameterError, match=_raises(path, "pumps", r"two \[\[pumps\]\]")):
+        load_config(path)
+    path = rig(MINIMAL.replace("[position]\nsource = \"emulator\"\n", ""))
+    with pytest.raises(ParameterError, match=_raises(path, "position",
+                                                     r"required; it needs source")):
+        load_config(path)
+
+
+@pytest.mark.parametrize("old, new, key, rest", [
+    ("steps_per_mm = 100", 'steps_per_mm = "100"', "syringe.steps_per_mm", r"a number"),
+    ("steps_per_mm = 100", "steps_per_mm = 100000", "syringe.steps_per_mm", r"\(0, 10000\]"),
+    ("inner_diameter_mm = 27", "inner_diameter_mm = 0", "syringe.inner_diameter_mm",
+     r"in \(0, 100\] mm"),
+    ("inner_diameter_mm = 27", "inner_diameter_mm = nan", "syringe.inner_diameter_mm",
+     r"in \(0, 100\] mm"),
+    ("max_steps = 4000", "max_steps = 4000\nmin_steps = 5", "syringe.min_steps",
+     r">= 10 steps \(the firmware clamps"),
+    ("max_steps = 4000", "max_steps = 4000.0", "syringe.max_steps", r"an integer"),
+    ("max_steps = 4000", "max_steps = 9", "syringe.max_steps", r"\[min_steps = 10,"),
+    ("side = 2", "side = 3", "pumps.LHS.side", r"1 or 2"),
+    ('key = "LHS"', 'key = "L1S"', "pumps[1].key", r"three ASCII letters"),
+    ('port = "/dev/ttyACM0"', 'port = ""', "pumps.LHS.port", r"'auto'"),
+    ('gains = "experiment"', 'gains = "fast"', "control.gains", r"a preset"),
+    ('gains = "experiment"', 'gains = "experiment"\nsample_rate_hz = 0',
+     "control.sample_rate_hz", r"in \(0, 1000\] Hz"),
+    ('gains = "experiment"', 'gains = "experiment"\nstepper_mapping = "min_jerk"',
+     "control.stepper_mapping", r"one of 'gain', 'min_jerk_2dt'"),
+    ('gains = "experiment"', 'gains = "experiment"\nk_U = true', "control.k_U", r"a number"),
+    ('gains = "experiment"', 'gains = "experiment"\nallow_unstable = "yes"',
+     "control.allow_unstable", r"true or false"),
+    ('source = "emulator"', 'source = "vicon"', "position.source",
+     r"one of 'emulator', 'natnet'"),
+    ('source = "emulator"', 'source = "emulator"\nmarker_ids = [3, 3]', "position.marker_ids",
+     r"two different marker IDs"),
+    ('source = "emulator"', 'source = "emulator"\nrigid_body_id = 1', "position.axis",
+     r"required with rigid_body_id"),
+    ('source = "emulator"', 'source = "emulator"\nmarker_ids = [1, 2]\naxis = "x"',
+     "position.axis", r"no axis"),
+    ('source = "emulator"', 'source = "natnet"\nrigid_body_id = 1\naxis = "x"',
+     "position.server_address", r"required with source = 'natnet'"),
+    ('source = "emulator"', 'source = "natnet"\nserver_address = "optitrack.local"',
+     "position.server_address", r"not host names"),
+    ('source = "emulator"', 'source = "natnet"\nserver_address = "10.0.0.1"\n'
+     'local_address = "10.0.0.2"', "position.rigid_body_id", r"marker_ids"),
+    ('source = "emulator"', 'source = "emulator"\nsign = 2', "position.sign", r"1 or -1"),
+    ('source = "emulator"', 'source = "emulator"\nstale_after_s = 0', "position.stale_after_s",
+     r"in \(0, 10\] s"),
+])
+def test_wrong_types_and_ranges(rig, old, new, key, rest):
+    path = rig(replace=[(old, new)])
+    with pytest.raises(ParameterError, match=_raises(path, key, rest)):
+        load_config(path)
+
+
+@pytest.mark.parametrize("append, key, rest", [
+    ("\n[filters]\npressure_cutoff_hz = \"on\"\n", "filters.pressure_cutoff_hz", r"'off'"),
+    ("\n[filters]\nvelocity_cutoff_hz = 11.0\n", "filters.velocity_cutoff_hz",
+     r"< 10.42 Hz, the Nyquist frequency of control.sample_rate_hz = 20.84 Hz"),
+    ("\n[safety]\npressure_limit_abs_mbar = 900\n", "safety.pressure_limit_abs_mbar",
+     r"above the atmosphere"),
+    ("\n[safety]\nwatchdog_s = 0.04\n", "safety.watchdog_s",
+     r"> 0.0479846 s, one loop period"),
+    ("\n[safety]\nstep_follow_tolerance_steps = 0\n", "safety.step_follow_tolerance_steps",
+     r">= 1 step"),
+])
+def test_section_values_and_cross_checks(rig, append, key, rest):
+    path = rig(append=append)
+    with pytest.raises(ParameterError, match=_raises(path, key, rest)):
+        load_config(path)
+
+
+@pytest.mark.parametrize("old, new, key, rest", [
+    ("side = 1", "side = 2", "pumps.side", r"one pump on side 1 and one on side 2"),
+    ('key = "RHS"', 'key = "LHS"', "pumps.key", r"two different keys"),
+    ('port = "auto"', 'port = "/dev/ttyACM0"', "pumps.RHS.port", r"other than pump LHS's"),
+])
+def test_the_two_pumps_must_differ(rig, old, new, key, rest):
+    path = rig(replace=[(old, new)])
+    with pytest.raises(ParameterError, match=_raises(path, key, rest)):
+        load_config(path)
+
+
+def test_three_pumps_are_refused(rig):
+    path = rig(append='\n[[pumps]]\nkey = "TOP"\nport = "auto"\nside = 1\n')
+    with pytest.raises(ParameterError, match=_raises(path, "pumps", r"exactly two")):
+        load_config(path)
+
+
+def test_unreadable_files(tmp_path):
+    with pytest.raises(ParameterError, match=r"rig configuration = .*nothere.toml.*an existing "
+                                             r"TOML file"):
+        load_config(tmp_path / "nothere.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[syringe\n")
+    with pytest.raises(ParameterError, match=r"rig configuration = .*bad.toml.*valid TOML"):
+        load_config(bad)
+
+
+# ---------------------------------------------------------------------- setpoint
+
+def test_a_setpoint_outside_the_stroke_is_refused_before_anything_moves(rig):
+    path = rig(append='\n[setpoint]\nschedule = "0:0.001,30:-0.004"\n')
+    with pytest.raises(ParameterError, match=_raises(
+            path, "setpoint.schedule, breakpoint 2 (t_s = 30.0 s) x_star_m",
+            r"-0.004 .*in \(-0.00375, 0.00375\) m \(the stroke\)")):
+        load_config(path)
+    path = rig(append='\n[setpoint]\nschedule = "0:0.001,30:0.0034"\nstroke_margin_m = 0.0005\n')
+    with pytest.raises(ParameterError, match=r"breakpoint 2 .*less a margin of 0.0005 m"):
+        load_config(path)
+
+
+def test_setpoint_forms_and_syntax_errors(rig):
+    cfg = load_config(rig(append="\n[setpoint]\nschedule = 0.002\n"))
+    assert cfg.setpoint.schedule.is_constant and cfg.setpoint.schedule.at(5) == 0.002
+    cfg = load_config(rig(append="\n[setpoint]\nschedule = [[0, 0.001], [10, 0]]\n"
+                                 "ramp_s = 2\n"))
+    assert cfg.setpoint.schedule.at(11) == pytest.approx(0.0005)
+    path = rig(append='\n[setpoint]\nschedule = "0:0.001;30:0"\n')
+    with pytest.raises(ParameterError, match=_raises(path, "setpoint.schedule",
+                                                     r"seconds:metres.*item 1")):
+        load_config(path)
+    path = rig(append='\n[setpoint]\nschedule = "0:0.001,30:0"\nramp_s = 40\n')
+    with pytest.raises(ParameterError, match=_raises(path, "setpoint.ramp_s", r"<= 30.0 s")):
+        load_config(path)
+
+
+# ---------------------------------------------------------------------- tuning
+
+def test_an_unstable_tuning_is_refused_with_the_binding_condition(rig):
+    path = rig(replace=[('gains = "experiment"', "")],
+               append='\n[control.gains]\npreset = "experiment"\nalpha = 30\n')
+    with pytest.raises(TuningRefused) as info:
+        load_config(path)
+    msg = str(info.value)
+    assert msg.startswith(f"{path}: control.gains = ")
+    assert "Binding condition: (R - alpha M) alpha k_m > 1/4" in msg
+    assert "alpha < R/M (for all x)" in msg and "FAILS" in msg
+    assert "control.allow_unstable = true" in msg
+    assert not info.value.report.holds
+    assert isinstance(info.value, ParameterError)
+    # allowed on purpose:
+    cfg = load_config(path, {"control.allow_unstable": True})
+    assert not cfg.tuning.holds and cfg.control.gains.alpha == 30.0
+    assert cfg.as_dict()["control"]["tuning_verified"] is False
+
+
+def test_a_marginal_tuning_names_its_binding_condition(rig):
+    # (R - alpha M) alpha k_m with k_m = 0.01 is about 0.247 < 1/4: only the Sylvester
+    # condition fails
+    path = rig()
+    with pytest.raises(TuningRefused, match=re.escape(f"{path} with override control.gains.k_m, "
+                                                      "control.gains.k_p: control.gains = ")
+                       + r".*fails 1: .*Binding condition: \(R - alpha M\) alpha k_m > 1/4"):
+        load_config(path, {"control.gains.k_m": 0.01, "control.gains.k_p": 1.0})
+
+
+def test_a_gain_the_model_refuses(rig):
+    path = rig()
+    with pytest.raises(ParameterError, match=r"control.gains.k_p = -1.0 .*> 0 N/m"):
+        load_config(path, {"control.gains.k_p": -1})
+    path = rig(replace=[('gains = "experiment"', "")],
+               append="\n[control.gains]\nk_p = 3\nk_m = 4\nk_i = 10\n")
+    with pytest.raises(ParameterError, match=_raises(path, "control.gains.alpha",
+                                                     r"needs all of k_p, k_m, k_i, alpha")):
+        load_config(path)
+
+
+# ---------------------------------------------------------------------- overrides
+
+def test_overrides_apply_before_validation(rig):
+    path = rig()
+    cfg = load_config(path, {"control.sample_rate_hz": 40, "pumps.RHS.port": "/dev/ttyUSB1",
+                             "control.gains.k_p": 5.0, "setpoint.schedule": "0:0.002",
+                             "filters.pressure_cutoff_hz": 3.0})
+    assert cfg.sample_period_s == 0.025
+    assert cfg.pump(1).port == "/dev/ttyUSB1"
+    assert cfg.control.gains.k_p == 5.0 and cfg.control.gains.k_m == 4.0
+    assert cfg.control.gains_preset == "experiment"
+    assert cfg.setpoint.schedule.at(0) == 0.002
+    assert cfg.filters.pressure_cutoff_hz == 3.0
+    assert load_config(path).control.sample_rate_hz == 20.84  # the file is unchanged
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"control.sample_rate_hz": -1}, r"override control.sample_rate_hz = -1 .*\(0, 1000\]"),
+    ({"control.rate": 40}, r"override control.rate = 40 .*unknown key 'rate'"),
+    ({"contrl.sample_rate_hz": 40}, r"override contrl.sample_rate_hz .*unknown section "
+                                    r"'contrl'"),
+    ({"pumps.TOP.port": "auto"}, r"override pumps.TOP.port .*pumps: LHS, RHS"),
+    ({"pumps.LHS.side": 1}, r"one pump on side 1 and one on side 2"),
+    ({"pumps.LHS.speed": 1}, r"override pumps.LHS.speed .*'pumps.KEY.FIELD'"),
+    ({"syringe": 1}, r"override syringe = 1 .*'syringe.KEY'"),
+    ({"control.gains.beta": 1}, r"override control.gains.beta .*unknown key 'beta'"),
+    ({"pumps.LHS.port": 7}, r"override pumps.LHS.port = 7 .*serial port path"),
+    ({"setpoint.schedule": "0:0.01"}, r"override setpoint.schedule, breakpoint 1 "
+                                      r"\(t_s = 0.0 s\) x_star_m = 0.01"),
+])
+def test_bad_overrides_are_named_as_overrides(rig, overrides, message):
+    with pytest.raises(ParameterError, match=message):
+        load_config(rig(), overrides)
+
+
+def test_parse_override():
+    assert parse_override("control.sample_rate_hz=40") == ("control.sample_rate_hz", 40)
+    assert parse_override("control.k_U = 2.5") == ("control.k_U", 2.5)
+    assert parse_override("control.allow_unstable=true") == ("control.allow_unstable", True)
+    assert parse_override("pumps.LHS.port=/dev/ttyACM0") == ("pumps.LHS.port", "/dev/ttyACM0")
+    assert parse_override("filters.pressure_cutoff_hz=off") == ("filters.pressure_cutoff_hz",
+                                                                "off")
+    assert parse_override('pumps.LHS.port="auto"') == ("pumps.LHS.port", "auto")
+    assert parse_override("position.marker_ids=[3, 7]") == ("position.marker_ids", [3, 7])
+    assert parse_override("setpoint.schedule=0:0.001,30:0") == ("setpoint.schedule",
+                                                                "0:0.001,30:0")
+    with pytest.raises(ParameterError, match=r"override = 'control' .*KEY=VALUE"):
+        parse_override("control")
+    with pytest.raises(ParameterError, match=r"override = 'a..b=1' .*dotted KEY"):
+        parse_override("a..b=1")
+
+
+# ---------------------------------------------------------------------- programmatic
+
+def test_the_dataclasses_validate_without_a_file():
+    with pytest.raises(ParameterError, match=r"syringe.steps_per_mm = -4 .*in \(0, 10000\] "
+                                             r"steps/mm"):
+        SyringeConfig(27, -4, 4000)
+    with pytest.raises(ParameterError, match=r"pumps.key = 'AB' .*three ASCII letters"):
+        PumpConfig("AB", "auto", 1)
+    with pytest.raises(ParameterError, match=r"control.k_U = 0 .*> 0"):
+        ControlConfig(GAIN_PRESETS["experiment"], k_U=0)
+    cfg = load_config(EXAMPLE)
+    with pytest.raises(TuningRefused, match=r"control.gains = .*Binding condition"):
+        RigConfig(pumps=cfg.pumps, syringe=cfg.syringe,
+                  control=ControlConfig(GAIN_PRESETS["experiment"].replace(alpha=25.0)),
+                  position=cfg.position)
+    # another model: a heavier payload lowers R/M below alpha = 10
+    with pytest.raises(TuningRefused, match=r"alpha < R/M"):
+        load_config(EXAMPLE, phys=PhysicalParams(m=0.6))
