@@ -182,6 +182,9 @@ class LegacyFirmwareEmulator:
         os.set_blocking(self._wake_w, False)
 
         self._cond = threading.Condition()
+        # Guards the plunger's motion state, so another thread (the rig physics) can read
+        # the position *now* (plunger_steps) between this thread's wake-ups.
+        self._motion = threading.Lock()
         self._state = "closed"  # until a host opens the port
         self._host_open = False
         self._t0 = time.monotonic()
@@ -420,10 +423,11 @@ class LegacyFirmwareEmulator:
     def _on_host_open(self, now: float) -> None:
         # DTR resets the board: everything starts over.
         self._host_open = True
-        self._t0 = self._last_advance = now
+        with self._motion:
+            self._t0 = self._last_advance = now
+            self._steps = self._target = 0
         self._line.clear()
         self._queued.clear()
-        self._steps = self._target = 0
         self._driver = False
         self._next_tick = math.inf
         self._boot_end = now + self.boot_s
@@ -473,10 +477,12 @@ class LegacyFirmwareEmulator:
         elif state == "active" and line[:1] == b"S":
             self._advance(now)
             target = min(max(_to_int(line[1:]), self.min_steps), self.max_steps)
-            self._target = target
-            # Spread the steps over one sample period, never faster than the limit.
-            self._rate = min(abs(target - self._steps) / self.period_s, self.max_step_rate_hz)
-            self._acc = 0.0
+            with self._motion:
+                self._target = target
+                # Spread the steps over one sample period, never faster than the limit.
+                self._rate = min(abs(target - self._steps) / self.period_s,
+                                 self.max_step_rate_hz)
+                self._acc = 0.0
             self._write(self._frame(StepReply, now, steps=self._steps))
         # Anything else is ignored, as the firmware does.
 
@@ -500,16 +506,30 @@ class LegacyFirmwareEmulator:
         self._set_state("fault")
 
     def _advance(self, now: float) -> None:
-        dt, self._last_advance = now - self._last_advance, now
-        if not self._driver or self._silent or self._steps == self._target:
-            self._acc = 0.0
-            return
-        self._acc += self._rate * dt
-        n = int(self._acc)
-        if n:
-            self._acc -= n
-            delta = self._target - self._steps
-            self._steps += int(math.copysign(min(n, abs(delta)), delta))
+        with self._motion:
+            dt, self._last_advance = now - self._last_advance, now
+            if not self._driver or self._silent or self._steps == self._target:
+                self._acc = 0.0
+                return
+            self._acc += self._rate * dt
+            n = int(self._acc)
+            if n:
+                self._acc -= n
+                delta = self._target - self._steps
+                self._steps += int(math.copysign(min(n, abs(delta)), delta))
+
+    def plunger_steps(self, now: float | None = None) -> float:
+        """The plunger position in steps at ``now`` (monotonic s), between this thread's
+        wake-ups: the whole steps done plus the motion since, at the current rate, never past
+        the target.  What a physics model of the syringe needs (a float)."""
+        now = time.monotonic() if now is None else now
+        with self._motion:
+            steps, target = self._steps, self._target
+            if not self._driver or self._silent or steps == target:
+                return float(steps)
+            moved = self._acc + self._rate * max(0.0, now - self._last_advance)
+            return float(steps) + math.copysign(min(moved, abs(target - steps)),
+                                                target - steps)
 
     def _tick(self, now: float) -> None:
         if self._silent:
@@ -534,7 +554,8 @@ class LegacyFirmwareEmulator:
                     self._stable_since = now
                 remaining_ms = self.stable_ms - (now - self._stable_since) * 1000.0
             if remaining_ms <= 0:
-                self._steps = self._target = 0
+                with self._motion:
+                    self._steps = self._target = 0
                 self._write(self._frame(CalibrationDone, now, steps=0))
                 self._set_state("active")
             else:

@@ -87,6 +87,16 @@ class RigPhysics:
         Integration step, s (must resolve the hydraulic mode: ``omega_h dt_s <= 0.2``).
     P_atm_pa : float
         Atmospheric pressure for the absolute sensor readings, Pa.
+    pressure_max_pa : float
+        Highest relative pressure the emulated rig survives, Pa (default 13 bar: the
+        MS5803-14BA's 14 bar absolute).  This, not the model's ``|P| << Gamma0`` bound, is
+        the rig's limit; it must stay below ``Gamma0``.
+
+    Notes
+    -----
+    With water (``Gamma0`` = 2e9 Pa) and the paper's volumes, one 2.5 um plunger step into a
+    blocked actuator adds about 18 bar: a real rig's tubing and bellows add compliance, which
+    an effective ``Gamma0`` (a plant parameter the controller's model may not share) emulates.
 
     Attributes
     ----------
@@ -101,6 +111,7 @@ class RigPhysics:
     load: Load = field(default_factory=Load)
     dt_s: float = 5e-6
     P_atm_pa: float = 1.01325e5
+    pressure_max_pa: float = 13e5
     state: list = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
     t_s: float = 0.0
 
@@ -112,7 +123,11 @@ class RigPhysics:
               f"in (0, {0.2 / omega:.3g}] s (omega_h dt <= 0.2 with omega_h = "
               f"{omega:.4g} rad/s)")
         self._params = param_vector(self.phys, GAIN_PRESETS["simulation"])
-        env = Envelope.from_params(self.phys)
+        check("RigPhysics.pressure_max_pa", self.pressure_max_pa,
+              0 < self.pressure_max_pa < self.phys.Gamma0, f"in (0, Gamma0 = "
+              f"{self.phys.Gamma0!r}) Pa")
+        env = Envelope.from_params(self.phys, pressure_ratio=self.pressure_max_pa /
+                                   self.phys.Gamma0)
         self._env = env
         self._bounds = (env.x.low, env.x.high, env.pressure.low, env.pressure.high)
 

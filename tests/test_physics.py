@@ -62,7 +62,9 @@ def test_hanging_mass_pulls_in_minus_x():
 def test_leaving_the_envelope_is_an_error_and_the_state_is_kept():
     rig = RigPhysics()
     before = list(rig.state)
-    with pytest.raises(EnvelopeError, match=r"^P1 = .* Pa is outside the validity envelope"):
+    # Filling actuator 1 hard pushes the payload into actuator 2: either pressure may go first.
+    with pytest.raises(EnvelopeError, match=r"^P[12] = .* Pa is outside the validity "
+                                            r"envelope: allowed \[-100000.0, 1300000.0\] Pa"):
         rig.advance(0.01, 1e-2, 0.0)  # a plunger driven hard into a blocked actuator
     assert rig.state == before
 
