@@ -353,6 +353,29 @@ typedef struct {
     casadi_real w[BP_CL_MAX_WORK];
 } bp_cl_ctx;
 
+/* The velocity p/M(x) of state y, with the geometry's mass. */
+static int bp_velocity(const double *y, const double *params, casadi_int *iw, casadi_real *w,
+                       double *xdot) {
+    double geo[5];
+    const casadi_real *garg[16] = {&y[0], params};
+    casadi_real *gres[16] = {&geo[0], &geo[1], &geo[2], &geo[3], &geo[4]};
+    if (bp_geometry(garg, gres, iw, w, 0) != 0) return 3;
+    *xdot = y[1] / geo[0];
+    return 0;
+}
+
+/* Eq. (7) at state y (x, p, P1, P2) moving at xdot, with flows U and the force law
+ * F_0 + F_x x + F_t tanh(F_v xdot).  Shared by both integrators. */
+static int bp_eval_plant(const double *y, double xdot, const double *U,
+                         const double *force_coeffs, const double *params, casadi_int *iw,
+                         casadi_real *w, double *dydt) {
+    double force = force_coeffs[0] + force_coeffs[1] * y[0] +
+                   force_coeffs[2] * tanh(force_coeffs[3] * xdot);
+    const casadi_real *arg[16] = {&y[0], &y[1], &y[2], &y[3], &U[0], &U[1], &force, params};
+    casadi_real *res[16] = {&dydt[0], &dydt[1], &dydt[2], &dydt[3]};
+    return bp_plant(arg, res, iw, w, 0) != 0 ? 3 : 0;
+}
+
 static int bp_cl_rhs(double t, const double *y, double *dydt, void *vctx) {
     bp_cl_ctx *c = (bp_cl_ctx *)vctx;
     /* The envelope on every stage: eq. (3)'s square roots would otherwise give NaN. */
@@ -376,20 +399,14 @@ static int bp_cl_rhs(double t, const double *y, double *dydt, void *vctx) {
     } else {
         /* Model mismatch: the controller measures the true velocity p/M_true and computes
          * with its own model; the plant evolves with the true parameters. */
-        double geo[5], xdot, ctl_out[4], force;
-        const casadi_real *garg[16] = {&y[0], c->plant_params};
-        casadi_real *gres[16] = {&geo[0], &geo[1], &geo[2], &geo[3], &geo[4]};
-        if (bp_geometry(garg, gres, c->iw, c->w, 0) != 0) return 3;
-        xdot = y[1] / geo[0];
+        double xdot, ctl_out[4];
+        if (bp_velocity(y, c->plant_params, c->iw, c->w, &xdot) != 0) return 3;
         const casadi_real *carg[16] = {&y[0], &xdot, &y[2], &y[3], &y[4], &c->x_star,
                                        c->params};
         casadi_real *cres[16] = {&ctl_out[0], &ctl_out[1], &ctl_out[2], &ctl_out[3]};
         if (bp_controller(carg, cres, c->iw, c->w, 0) != 0) return 3;
-        force = c->force[0] + c->force[1] * y[0] + c->force[2] * tanh(c->force[3] * xdot);
-        const casadi_real *parg[16] = {&y[0], &y[1], &y[2], &y[3], &ctl_out[0], &ctl_out[1],
-                                       &force, c->plant_params};
-        casadi_real *pres[16] = {&dydt[0], &dydt[1], &dydt[2], &dydt[3]};
-        if (bp_plant(parg, pres, c->iw, c->w, 0) != 0) return 3;
+        if (bp_eval_plant(y, xdot, ctl_out, c->force, c->plant_params, c->iw, c->w, dydt) != 0)
+            return 3;
         dydt[4] = ctl_out[2];
     }
     for (int i = 0; i < BP_CL_N; i++) {
@@ -554,16 +571,10 @@ static int bp_plant_rhs(const double *y, double *dydt, bp_plant_ctx *c) {
             return 1;
         }
     }
-    double geo[5];
-    const casadi_real *garg[16] = {&y[0], c->params};
-    casadi_real *gres[16] = {&geo[0], &geo[1], &geo[2], &geo[3], &geo[4]};
-    if (bp_geometry(garg, gres, c->iw, c->w, 0) != 0) return 3;
-    double xdot = y[1] / geo[0];
-    double force = c->force[0] + c->force[1] * y[0] + c->force[2] * tanh(c->force[3] * xdot);
-    const casadi_real *arg[16] = {&y[0], &y[1], &y[2], &y[3], &c->U[0], &c->U[1], &force,
-                                  c->params};
-    casadi_real *res[16] = {&dydt[0], &dydt[1], &dydt[2], &dydt[3]};
-    if (bp_plant(arg, res, c->iw, c->w, 0) != 0) return 3;
+    double xdot;
+    if (bp_velocity(y, c->params, c->iw, c->w, &xdot) != 0 ||
+        bp_eval_plant(y, xdot, c->U, c->force, c->params, c->iw, c->w, dydt) != 0)
+        return 3;
     for (int i = 0; i < 4; i++) {
         if (!isfinite(dydt[i])) {
             c->bad_index = -1;

@@ -44,6 +44,20 @@ class FunctionSpec:
 
 _PARAMS = Port("params", "mixed (see param_layout)", "params", "runtime parameter vector")
 
+# The plant's state of eq. (7) and its rates: shared by plant and closed_loop.
+_PLANT_STATE_IN = (
+    Port("x", "m", "x", "position"),
+    Port("p", "kg*m/s", "finite", "momentum M xdot"),
+    Port("P1", "Pa", "pressure", "relative pressure in actuator 1"),
+    Port("P2", "Pa", "pressure", "relative pressure in actuator 2"),
+)
+_PLANT_RATES_OUT = (
+    Port("xdot", "m/s"),
+    Port("pdot", "N"),
+    Port("P1dot", "Pa/s"),
+    Port("P2dot", "Pa/s"),
+)
+
 _CONTROLLER_IN = (
     Port("x", "m", "x", "measured position"),
     Port("xdot", "m/s", "finite", "measured velocity"),
@@ -81,32 +95,19 @@ FUNCTIONS = (
     FunctionSpec(
         "plant",
         "Port-Hamiltonian plant, eq. (7), with an external force input.",
-        (
-            Port("x", "m", "x", "position"),
-            Port("p", "kg*m/s", "finite", "momentum M xdot"),
-            Port("P1", "Pa", "pressure", "relative pressure in actuator 1"),
-            Port("P2", "Pa", "pressure", "relative pressure in actuator 2"),
+        _PLANT_STATE_IN + (
             Port("U1", "m^3/s", "finite", "flow rate into actuator 1"),
             Port("U2", "m^3/s", "finite", "flow rate into actuator 2"),
             Port("F", "N", "finite", "external force (acts in -x)"),
             _PARAMS,
         ),
-        (
-            Port("xdot", "m/s"),
-            Port("pdot", "N"),
-            Port("P1dot", "Pa/s"),
-            Port("P2dot", "Pa/s"),
-        ),
+        _PLANT_RATES_OUT,
     ),
     FunctionSpec(
         "closed_loop",
         "Plant (7) with the shipped controller and observer (9): the closed-loop vector "
         "field, external force F = F_0 + F_x x + F_t tanh(F_v xdot).",
-        (
-            Port("x", "m", "x", "position"),
-            Port("p", "kg*m/s", "finite", "momentum M xdot"),
-            Port("P1", "Pa", "pressure", "relative pressure in actuator 1"),
-            Port("P2", "Pa", "pressure", "relative pressure in actuator 2"),
+        _PLANT_STATE_IN + (
             Port("F_hat", "N", "finite", "observer state"),
             Port("x_star", "m", "x", "setpoint"),
             Port("F_0", "N", "finite", "constant force (a hanging mass: m g)"),
@@ -115,13 +116,7 @@ FUNCTIONS = (
             Port("F_v", "s/m", "finite", "velocity scale of the tanh term"),
             _PARAMS,
         ),
-        (
-            Port("xdot", "m/s"),
-            Port("pdot", "N"),
-            Port("P1dot", "Pa/s"),
-            Port("P2dot", "Pa/s"),
-            Port("F_hat_dot", "N/s"),
-        ),
+        _PLANT_RATES_OUT + (Port("F_hat_dot", "N/s"),),
     ),
     FunctionSpec(
         "geometry",
