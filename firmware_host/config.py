@@ -196,12 +196,22 @@ class SyringeConfig:
         Steps per mm of plunger travel, in (0, 10000].
     min_steps, max_steps : int
         Step targets sent: ``FIRMWARE_MIN_STEPS (10) <= min_steps <= max_steps``.
+    start_steps : int
+        Where both plungers are brought after calibration, before control starts [steps],
+        in ``[min_steps, max_steps]``.  Calibration leaves each actuator emptied at step 0,
+        and the firmware refuses targets below 10: without a pre-fill, the controller could
+        not take fluid out of either actuator.  Default 2000 (5 mm at 400 steps/mm).
+    prefill_rate_steps_per_s : float
+        Rate of the pre-fill ramp [steps/s], in (0, 1500] (below both firmwares' step-rate
+        limits, so the step counts follow their targets).
     """
 
     inner_diameter_mm: float
     steps_per_mm: float
     max_steps: int
     min_steps: int = FIRMWARE_MIN_STEPS
+    start_steps: int = 2000
+    prefill_rate_steps_per_s: float = 1000.0
 
     def __post_init__(self):
         object.__setattr__(self, "inner_diameter_mm", _real(
@@ -215,6 +225,13 @@ class SyringeConfig:
         _int("syringe.max_steps", self.max_steps,
              lambda v: self.min_steps <= v < 10 ** MAX_NUMBER_DIGITS,
              f"in [min_steps = {self.min_steps}, {10 ** MAX_NUMBER_DIGITS - 1}] steps")
+        _int("syringe.start_steps", self.start_steps,
+             lambda v: self.min_steps <= v <= self.max_steps,
+             f"in [min_steps = {self.min_steps}, max_steps = {self.max_steps}] steps")
+        object.__setattr__(self, "prefill_rate_steps_per_s", _real(
+            "syringe.prefill_rate_steps_per_s", self.prefill_rate_steps_per_s,
+            lambda v: 0 < v <= 1500, "in (0, 1500] steps/s (below the firmwares' step-rate "
+            "limits)"))
 
     @property
     def inner_diameter_m(self) -> float:
@@ -255,6 +272,9 @@ class ControlConfig:
         Loop rate [Hz], in (0, 1000] (the paper: 20.84).
     allow_unstable : bool
         Run a tuning that fails the stability conditions.
+    start_hold_s : float
+        Time the pumps hold the start position before the pressures' zero offsets are taken
+        and control starts [s], in [0, 600].
     """
 
     gains: Gains
@@ -263,6 +283,7 @@ class ControlConfig:
     k_U: float = 6.0
     sample_rate_hz: float = 20.84
     allow_unstable: bool = False
+    start_hold_s: float = 2.0
 
     def __post_init__(self):
         if not isinstance(self.gains, Gains):
@@ -278,6 +299,9 @@ class ControlConfig:
         if not isinstance(self.allow_unstable, bool):
             raise ParameterError("control.allow_unstable", self.allow_unstable,
                                  "true or false")
+        object.__setattr__(self, "start_hold_s", _real(
+            "control.start_hold_s", self.start_hold_s, lambda v: 0 <= v <= 600,
+            "in [0, 600] s"))
 
     @property
     def sample_period_s(self) -> float:
@@ -589,11 +613,14 @@ class RigConfig:
             "pumps": [{"key": p.key, "port": p.port, "side": p.side} for p in self.pumps],
             "syringe": {"inner_diameter_mm": s.inner_diameter_mm,
                         "steps_per_mm": s.steps_per_mm, "min_steps": s.min_steps,
-                        "max_steps": s.max_steps, "area_m2": s.area_m2},
+                        "max_steps": s.max_steps, "area_m2": s.area_m2,
+                        "start_steps": s.start_steps,
+                        "prefill_rate_steps_per_s": s.prefill_rate_steps_per_s},
             "control": {"gains": {n: getattr(c.gains, n) for n in _GAIN_NAMES},
                         "gains_preset": c.gains_preset, "stepper_mapping": c.stepper_mapping,
                         "k_U": c.k_U, "sample_rate_hz": c.sample_rate_hz,
                         "allow_unstable": c.allow_unstable,
+                        "start_hold_s": c.start_hold_s,
                         "tuning_verified": bool(self.tuning.holds),
                         "tuning_binding": self.tuning.binding},
             "filters": {"velocity_cutoff_hz": self.filters.velocity_cutoff_hz,
@@ -621,9 +648,10 @@ class RigConfig:
 _SCHEMA = {
     "pumps": {"key": _REQUIRED, "port": _REQUIRED, "side": _REQUIRED},
     "syringe": {"inner_diameter_mm": _REQUIRED, "steps_per_mm": _REQUIRED,
-                "min_steps": FIRMWARE_MIN_STEPS, "max_steps": _REQUIRED},
+                "min_steps": FIRMWARE_MIN_STEPS, "max_steps": _REQUIRED,
+                "start_steps": 2000, "prefill_rate_steps_per_s": 1000.0},
     "control": {"gains": _REQUIRED, "stepper_mapping": "gain", "k_U": 6.0,
-                "sample_rate_hz": 20.84, "allow_unstable": False},
+                "sample_rate_hz": 20.84, "allow_unstable": False, "start_hold_s": 2.0},
     "filters": {"velocity_cutoff_hz": 2.0, "pressure_cutoff_hz": "off"},
     "safety": {"pressure_limit_abs_mbar": 3500.0, "watchdog_s": 0.5,
                "step_follow_tolerance_steps": 200},

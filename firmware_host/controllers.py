@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
-__all__ = ["ControlInput", "ControlOutput", "LoopController"]
+__all__ = ["ControlInput", "ControlOutput", "LoopController", "EnergyShapingController"]
 
 
 @dataclass(frozen=True)
@@ -104,3 +104,52 @@ class LoopController(Protocol):
     def step(self, inp: ControlInput) -> ControlOutput:
         """One cycle.  Must not raise for finite inputs inside the validity envelope."""
         ...
+
+
+class EnergyShapingController:
+    """The paper's energy-shaping controller with its force observer, from the generated C
+    (nothing of the law is written here).
+
+    Each step evaluates the compiled controller at the measurements and the current
+    estimate ``F_hat``, and integrates the observer over the *actual* elapsed time: the
+    derivative computed in one cycle advances ``F_hat`` by the time until the next cycle
+    (forward Euler, ``F_hat_k = F_hat_{k-1} + dt_k * dF_hat/dt_{k-1}``, with ``dt_k`` the
+    measured cycle period, so a late cycle integrates the longer interval it really was).
+
+    Parameters
+    ----------
+    phys : PhysicalParams
+        The controller's model of the rig.
+    gains : Gains
+    law : {"shipped", "matching", "printed"}
+        See :class:`bellowpair.compiled.Controller`.
+    F_hat0_n : float
+        Initial force estimate [N].
+    """
+
+    name = "energy_shaping"
+
+    def __init__(self, phys, gains, *, law: str = "shipped", F_hat0_n: float = 0.0):
+        from bellowpair.compiled import Controller
+
+        if not math.isfinite(F_hat0_n):
+            raise ValueError(f"F_hat0_n = {F_hat0_n!r}: expected a finite force in N")
+        self._controller = Controller(phys, gains, law=law)
+        self.law = law
+        self.F_hat0_n = float(F_hat0_n)
+        self.F_hat_n = self.F_hat0_n
+        self._F_hat_dot = 0.0
+
+    def __repr__(self) -> str:
+        return f"EnergyShapingController(law={self.law!r}, F_hat={self.F_hat_n!r})"
+
+    def reset(self, first: ControlInput) -> None:
+        self.F_hat_n = self.F_hat0_n
+        self._F_hat_dot = 0.0
+
+    def step(self, inp: ControlInput) -> ControlOutput:
+        self.F_hat_n += inp.dt_s * self._F_hat_dot
+        U1, U2, F_hat_dot, F_tilde = self._controller.eval(
+            inp.x_m, inp.xdot_mps, inp.P1_pa, inp.P2_pa, self.F_hat_n, inp.x_star_m)
+        self._F_hat_dot = F_hat_dot
+        return ControlOutput(U1, U2, self.F_hat_n, F_tilde)

@@ -1,0 +1,173 @@
+"""The rig as one object whose exit stops every pump: ``with Rig(config) as rig: ...``.
+
+:class:`Rig` finds which port holds which pump (by handshake key), starts them, follows
+their calibration, and hands the calibrated transports to the host loop.  Leaving the
+``with`` block -- normally, on an exception, on Ctrl-C or SIGTERM -- commands every pump to
+stop (``SClosed``) and closes the ports and the position source.  Safety lives here and in
+:class:`~.loop.HostLoop` (which stops the pumps itself on a fault); nothing else starts a
+pump.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Iterable
+
+from .clock import Clock, MonotonicClock
+from .config import RigConfig
+from .errors import PumpError
+from .loop import HostLoop, LoopResult
+from .position import PositionSource
+from .protocol import LegacyAsciiProtocol, PumpProtocol
+from .transport import Deadline, discover
+
+__all__ = ["Rig", "candidate_ports"]
+
+log = logging.getLogger(__name__)
+
+
+def candidate_ports() -> list[str]:
+    """The serial ports of this machine (pyserial's list), for ``port = "auto"``."""
+    from serial.tools import list_ports
+
+    return sorted(p.device for p in list_ports.comports())
+
+
+class Rig:
+    """Two calibrated pumps and a position source, stopped on exit.
+
+    Parameters
+    ----------
+    config : RigConfig
+    position : PositionSource
+        Where ``x`` comes from (for ``position.source = "natnet"``, default: a
+        :class:`~.natnet_source.NatNetPosition` from the configuration).
+    clock : Clock
+        Default: real time.
+    ports : iterable of str, optional
+        Candidate ports for pumps whose ``port`` is ``"auto"`` (default: every serial port
+        of the machine); ports named in the configuration are always tried.
+    protocol : PumpProtocol, optional
+        Default: the legacy ASCII protocol with the configuration's step limits.
+    calibration_timeout_s : float
+        Bound on each pump's calibration [s].
+    discovery : dict
+        Passed to :func:`~.transport.discover` (``reset_wait_s``, ``resend_interval_s``,
+        ``handshake_timeout_s``, ...).
+
+    Attributes
+    ----------
+    pumps : dict
+        Side -> the started transport (after :meth:`connect`).
+    initial : dict
+        Side -> its calibration's ``CalibrationDone`` frame.
+    """
+
+    def __init__(self, config: RigConfig, *, position: PositionSource | None = None,
+                 clock: Clock | None = None, ports: Iterable[str] | None = None,
+                 protocol: PumpProtocol | None = None, calibration_timeout_s: float = 60.0,
+                 discovery: dict | None = None):
+        self.config = config
+        self.clock = clock if clock is not None else MonotonicClock()
+        self.protocol = protocol if protocol is not None else LegacyAsciiProtocol(
+            config.syringe.max_steps, min_steps=config.syringe.min_steps)
+        self._ports = None if ports is None else [str(p) for p in ports]
+        self.calibration_timeout_s = Deadline(calibration_timeout_s).seconds
+        self.discovery = dict(discovery or {})
+        self._position = position
+        self.position: PositionSource | None = None
+        self.pumps: dict = {}
+        self.initial: dict = {}
+
+    def __repr__(self) -> str:
+        state = "connected" if self.pumps else "not connected"
+        return f"Rig({self.config.source!r}, {state})"
+
+    def __enter__(self) -> "Rig":
+        try:
+            self.connect()
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        self.stop()
+        return False
+
+    # ------------------------------------------------------------------
+
+    def _candidates(self) -> list[str]:
+        named = [p.port for p in self.config.pumps if not p.auto]
+        auto = any(p.auto for p in self.config.pumps)
+        extra = (self._ports if self._ports is not None else candidate_ports()) if auto else []
+        return list(dict.fromkeys(named + extra))
+
+    def _make_position(self) -> PositionSource:
+        if self._position is not None:
+            return self._position
+        if self.config.position.source == "natnet":
+            from .natnet_source import NatNetPosition
+
+            source = NatNetPosition(self.config.position, clock=self.clock)
+            start = getattr(source, "start", None)
+            if callable(start):
+                start()
+            return source
+        raise ValueError(f"position.source = {self.config.position.source!r} needs a "
+                         "position source object (Rig(position=...)): the emulator's "
+                         "channel, for example")
+
+    def connect(self) -> None:
+        """Find, start and calibrate both pumps; open the position source."""
+        self.position = self._make_position()
+        keys = [p.key for p in self.config.pumps]
+        found = discover(self._candidates(), keys, self.protocol, clock=self.clock,
+                         **self.discovery) if _takes_clock() else discover(
+            self._candidates(), keys, self.protocol, **self.discovery)
+        by_key = dict(found)
+        self.pumps = {p.side: by_key[p.key] for p in self.config.pumps}
+        for p in self.config.pumps:
+            if not p.auto and by_key[p.key].port != p.port:
+                log.warning("pump %s answered on %s, not on %s as configured", p.key,
+                            by_key[p.key].port, p.port)
+        for side, pump in self.pumps.items():
+            self.initial[side] = pump.wait_calibration(self.calibration_timeout_s)
+            log.info("pump %s on %s calibrated: %s", pump.key, pump.port, self.initial[side])
+
+    def loop(self, log_path, *, overwrite: bool = False, metadata: dict | None = None,
+             **options) -> HostLoop:
+        """A :class:`HostLoop` on this rig, logging to ``log_path``."""
+        if not self.pumps:
+            raise RuntimeError("Rig.loop() needs a connected rig: use `with Rig(...) as rig`")
+        log_ = HostLoop.open_log(log_path, self.config, metadata=metadata,
+                                 overwrite=overwrite)
+        return HostLoop(self.config, self.pumps, self.position, clock=self.clock, log=log_,
+                        initial=self.initial, **options)
+
+    def run(self, log_path, **options) -> LoopResult:
+        """Run the host loop once (see :meth:`loop`)."""
+        return self.loop(log_path, **options).run()
+
+    def stop(self) -> dict:
+        """Stop every pump and close the ports and the position source; idempotent, bounded,
+        never raises.  Returns key -> stop confirmation frame or None."""
+        stopped = {}
+        for side, pump in self.pumps.items():
+            try:
+                stopped[pump.key] = pump.close(timeout_s=1.0, check=False)
+            except (PumpError, OSError) as exc:
+                log.error("stopping pump %s failed: %s", pump.key, exc)
+                stopped[pump.key] = None
+        if self.position is not None:
+            try:
+                self.position.close()
+            except Exception as exc:  # noqa: BLE001 -- closing must not mask the cause
+                log.error("closing the position source failed: %s", exc)
+        return stopped
+
+
+def _takes_clock() -> bool:
+    import inspect
+
+    return "clock" in inspect.signature(discover).parameters

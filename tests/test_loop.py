@@ -1,0 +1,214 @@
+"""The host loop against the rig emulator through real pseudo-terminals and pyserial, in real
+time: the phases, the log, and every fault ending with the pumps commanded to stop and the
+log complete."""
+
+import csv
+import json
+import threading
+import time
+
+import pytest
+
+from bellowpair.firmware_host.clock import MonotonicClock
+from bellowpair.firmware_host.config import load_config
+from bellowpair.firmware_host.loop import EXTRA_COLUMNS, HostLoop
+from bellowpair.firmware_host.physics import RigPhysics
+from bellowpair.firmware_host.position import CallablePosition
+from bellowpair.firmware_host.rig import Rig
+from bellowpair.firmware_host.rig_emulator import RigEmulator
+from bellowpair.firmware_host.runlog import COLUMNS, RAW_COLUMNS, sidecar_path
+from bellowpair.firmware_host.schedule import SetpointSchedule
+from bellowpair.model import PhysicalParams
+
+# The emulated rig: tubing and syringe add dead volume (20 mL) and compliance (2e7 Pa), so
+# that a pre-fill of a few steps is a few hundred mbar, not the tens of bar of water in the
+# bellows alone.
+PLANT = PhysicalParams().replace(Gamma0=2e7, V0=2e-5)
+
+RIG_TOML = """\
+[[pumps]]
+key = "LHS"
+port = "auto"
+side = 1
+[[pumps]]
+key = "RHS"
+port = "auto"
+side = 2
+[syringe]
+inner_diameter_mm = 27.0
+steps_per_mm = 400
+max_steps = 16000
+start_steps = {start_steps}
+prefill_rate_steps_per_s = 400
+[control]
+gains = "experiment"
+start_hold_s = 0.3
+[safety]
+watchdog_s = 0.3
+pressure_limit_abs_mbar = {limit}
+[position]
+source = "emulator"
+[setpoint]
+schedule = "0"
+"""
+DISCOVERY = dict(reset_wait_s=0.05, resend_interval_s=0.1, handshake_timeout_s=2.0)
+
+
+def _config(tmp_path, start_steps=30, limit=3500.0):
+    path = tmp_path / "rig.toml"
+    path.write_text(RIG_TOML.format(start_steps=start_steps, limit=limit))
+    return load_config(path)
+
+
+@pytest.fixture
+def emulator():
+    def make(variant="newer"):
+        emu = RigEmulator(RigPhysics(phys=PLANT, dt_s=2e-5), boot_s=0.02, stable_ms=150,
+                          max_steps=16000, variant=variant)
+        made.append(emu.start())
+        return emu
+
+    made = []
+    yield make
+    for emu in made:
+        emu.stop()
+
+
+def _run(config, emu, tmp_path, *, duration_s=1.5, inject=None, at_s=None, variant=None):
+    clock = MonotonicClock()
+    position = CallablePosition(emu.position_m, clock.now)
+    log_path = tmp_path / "run.csv"
+    with Rig(config, position=position, ports=list(emu.ports.values()),
+             discovery=DISCOVERY, calibration_timeout_s=5.0) as rig:
+        loop = rig.loop(log_path, duration_s=duration_s)
+        timer = None
+        if inject is not None:
+            timer = threading.Timer(at_s, inject)
+            timer.start()
+        result = loop.run()
+        if timer is not None:
+            timer.join()
+    return result, log_path
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _stopped(emu, side):
+    return b"SClosed" in emu.pumps[side].received
+
+
+def test_a_run_goes_through_prefill_hold_and_control_and_logs_every_cycle(tmp_path,
+                                                                          emulator):
+    emu = emulator()
+    config = _config(tmp_path)
+    result, path = _run(config, emu, tmp_path, duration_s=1.0)
+    assert result.status == "completed", result.message
+    rows = _rows(path)
+    assert len(rows) == result.cycles > 20
+    assert list(rows[0]) == list(COLUMNS + RAW_COLUMNS + tuple(c for c, _ in EXTRA_COLUMNS))
+    phases = [r["phase"] for r in rows]
+    # The phases come in order, each at least once.
+    assert phases == sorted(phases, key=("prefill", "hold", "control").index)
+    assert {"prefill", "hold", "control"} <= set(phases)
+    # Pre-fill ramps both plungers to start_steps; the step counts follow.
+    control = [r for r in rows if r["phase"] == "control"]
+    assert all(int(r["steps1_target"]) == 30 == int(r["steps2_target"]) or
+               abs(int(r["steps1_target"]) - 30) <= 2 for r in control[:3])
+    assert int(control[0]["steps1"]) == 30 and int(control[0]["steps2"]) == 30
+    # Time is 0 at the first control cycle; periods are the loop's 20.84 Hz.
+    assert 0 <= float(control[0]["t"]) < 1 / 20.84
+    assert float(rows[0]["t"]) < 0
+    periods = [float(r["period"]) for r in rows[1:]]
+    assert sum(periods) / len(periods) == pytest.approx(1 / 20.84, rel=0.05)
+    # Pressures are zeroed at the start: the control phase starts near 0 Pa.
+    assert abs(float(control[0]["P1"])) < 200 and abs(float(control[0]["P2"])) < 200
+    # The raw fields are the firmware's, in its units.
+    assert 9000 < int(control[0]["p1_raw_dmbar"]) < 15000
+    meta = json.loads(sidecar_path(path).read_text())
+    assert meta["end_reason"] == "completed" and meta["rows"] == len(rows)
+    assert meta["metadata"]["loop"]["controller"] == "energy_shaping"
+    assert meta["metadata"]["config"]["control"]["sample_rate_hz"] == 20.84
+    assert _stopped(emu, 1) and _stopped(emu, 2)
+
+
+@pytest.mark.parametrize("fault, kind, side", [
+    ("close_port", "port", 1),
+    ("garbage", "malformed", 2),
+    ("truncate", "watchdog", 1),
+    ("silence", "watchdog", 2),
+])
+def test_a_pump_fault_stops_every_pump_and_the_log_is_complete(tmp_path, emulator, fault,
+                                                               kind, side):
+    emu = emulator()
+    pump = emu.pumps[side]
+    inject = {"close_port": pump.close_port,
+              "garbage": lambda: pump.send_raw(b"\x00#garbage!"),
+              "truncate": pump.truncate_next_frame,
+              "silence": pump.stop_answering}[fault]
+    result, path = _run(_config(tmp_path), emu, tmp_path, duration_s=5.0, inject=inject,
+                        at_s=1.2)
+    assert result.status == "fault" and result.exit_code == 1
+    assert result.fault.kind == kind
+    assert result.fault.key == pump.key and result.fault.port == pump.port
+    assert pump.key in result.message and pump.port in result.message
+    other = emu.pumps[3 - side]
+    assert _stopped(emu, 3 - side), other.received[-3:]
+    if fault != "close_port":  # a vanished port cannot be told anything
+        assert _stopped(emu, side) or pump.state == "handshake" or fault == "silence"
+    rows = _rows(path)
+    assert len(rows) == result.cycles
+    meta = json.loads(sidecar_path(path).read_text())
+    assert meta["rows"] == len(rows) and kind in meta["end_reason"]
+    assert meta["metadata"]["loop"]["fault"]["kind"] == kind
+
+
+def test_an_L_frame_stops_every_pump(tmp_path, emulator):
+    emu = emulator("earlier")
+    result, path = _run(_config(tmp_path), emu, tmp_path, duration_s=5.0,
+                        inject=emu.pumps[1].trigger_limit, at_s=1.2)
+    assert result.status == "fault" and result.fault.kind == "limit_frame"
+    assert result.fault.key == "LHS"
+    assert _stopped(emu, 2)
+    assert "LHS" in result.stopped and "RHS" in result.stopped
+    assert result.stopped["RHS"] is not None  # the D frame confirmed it
+    assert json.loads(sidecar_path(path).read_text())["rows"] == len(_rows(path))
+
+
+def test_over_pressure_during_the_prefill_stops_the_pumps(tmp_path, emulator):
+    emu = emulator()
+    # 400 steps into 20 mL at 2e7 Pa: ~0.5 bar; the limit is 100 mbar above the atmosphere.
+    config = _config(tmp_path, start_steps=400, limit=1113.0)
+    result, path = _run(config, emu, tmp_path, duration_s=1.0)
+    assert result.status == "fault" and result.fault.kind == "over_pressure"
+    assert "above the limit 1113 mbar" in result.message
+    assert _stopped(emu, 1) and _stopped(emu, 2)
+    rows = _rows(path)
+    assert rows and all(r["phase"] == "prefill" for r in rows)
+    # The last logged pressure is below the limit; the faulted reply is not used.
+    assert max(int(r["p1_raw_dmbar"]) for r in rows) <= 11130
+
+
+def test_a_setpoint_outside_the_stroke_is_refused_before_anything_moves(tmp_path,
+                                                                         emulator):
+    emu = emulator()
+    config = _config(tmp_path)
+    clock = MonotonicClock()
+    with Rig(config, position=CallablePosition(emu.position_m, clock.now),
+             ports=list(emu.ports.values()), discovery=DISCOVERY,
+             calibration_timeout_s=5.0) as rig:
+        with pytest.raises(ValueError, match=r"setpoint.*0\.004.*allowed"):
+            rig.loop(tmp_path / "run.csv", schedule=SetpointSchedule.parse("0:0.004"))
+        steps_before = {j: e.steps for j, e in emu.pumps.items()}
+    assert steps_before == {1: 0, 2: 0}
+
+
+def test_the_loop_refuses_a_log_without_its_columns(tmp_path, emulator):
+    from bellowpair.firmware_host.runlog import RunLog
+
+    config = _config(tmp_path)
+    with pytest.raises(ValueError, match="lacks the loop's columns"):
+        HostLoop(config, {1: None, 2: None}, None, clock=MonotonicClock(),
+                 log=RunLog(tmp_path / "x.csv"), initial={1: None, 2: None})
