@@ -51,7 +51,6 @@ from __future__ import annotations
 import ipaddress
 import math
 import select
-import socket
 import threading
 import time
 from dataclasses import dataclass
@@ -258,16 +257,19 @@ class NatNetPosition:
             raise ParameterError("NatNetPosition multicast_address", multicast_address,
                                  "an IPv4 multicast address in 224.0.0.0/4, e.g. "
                                  f"'{NATNET_MULTICAST_ADDRESS}'")
-        if (isinstance(connect_timeout_s, bool) or not isinstance(connect_timeout_s, (int, float))
+        if (isinstance(connect_timeout_s, bool)
+                or not isinstance(connect_timeout_s, (int, float))
                 or not 0 < connect_timeout_s <= 60):
             raise ParameterError("NatNetPosition connect_timeout_s", connect_timeout_s,
                                  "a number of seconds in (0, 60]")
         if not isinstance(start, bool):
             raise ParameterError("NatNetPosition start", start, "True or False")
+        command_port = _port("NatNetPosition command_port", command_port)
+        data_port = _port("NatNetPosition data_port", data_port)
 
         self.config = config
-        self.command_port = _port("NatNetPosition command_port", command_port)
-        self.data_port = _port("NatNetPosition data_port", data_port)
+        self.command_port = command_port
+        self.data_port = data_port
         self.multicast_address = multicast_address
         self.connect_timeout_s = float(connect_timeout_s)
         self._clock = clock
@@ -277,6 +279,7 @@ class NatNetPosition:
                      else f"natnet {config.server_address} unicast")
 
         self._lock = threading.Lock()
+        self._start_lock = threading.Lock()  # one connect at a time
         self._stop = threading.Event()
         self._client: NatNetClient | None = None
         self._thread: threading.Thread | None = None
@@ -325,11 +328,16 @@ class NatNetPosition:
             The source is closed, the sockets cannot be opened, or the server speaks a
             NatNet version other than 3.x/4.x.  Nothing stays open after an error.
         """
-        with self._lock:
-            if self._closed:
-                raise PositionError("closed; make a new NatNetPosition", source=self.name)
-            if self._thread is not None:
-                return self
+        with self._start_lock:
+            with self._lock:
+                if self._closed:
+                    raise PositionError("closed; make a new NatNetPosition", source=self.name)
+                if self._thread is not None:
+                    return self
+            self._connect_and_start()
+        return self
+
+    def _connect_and_start(self) -> None:
         cfg = self.config
         mode = "multicast" if cfg.multicast else "unicast"
         client = NatNetClient(server_ip_address=cfg.server_address,
@@ -381,7 +389,6 @@ class NatNetPosition:
             self._connected_s = self._clock.now()
             self._thread = thread
         thread.start()
-        return self
 
     def close(self, timeout_s: float = 1.0) -> None:
         """Stop the receiver thread and close the sockets.  Idempotent.
@@ -530,7 +537,7 @@ class NatNetPosition:
         try:
             while not self._stop.is_set():
                 if not self.config.multicast:
-                    t = time.monotonic()
+                    t = time.monotonic()  # real time: the server's, not the loop's clock
                     if t - last_keepalive >= KEEPALIVE_PERIOD_S:
                         last_keepalive = t
                         try:
@@ -637,7 +644,8 @@ class NatNetPosition:
                            f"{'are' if len(missing) > 1 else 'is'} not in frame {number} "
                            f"(labeled markers in it: {_list_ids({m.id_num for m in markers})})")
             elif twice:
-                problem = f"marker {twice[0]} appears {len(found[twice[0]])} times in frame {number}"
+                problem = (f"marker {twice[0]} appears {len(found[twice[0]])} times in frame "
+                           f"{number}")
             elif hidden:
                 problem = (f"marker {hidden[0]} is occluded in frame {number} (not seen by the "
                            "cameras: its position is not measured)")

@@ -318,6 +318,7 @@ def test_marker_distance_with_sign_and_offset(motive, sources, version):
     sample = src.read()
     distance = math.sqrt(sum((f32(p) - f32(q)) ** 2 for p, q in zip(a, b)))
     assert distance == pytest.approx(0.0444, abs=2e-4)  # the geometry above: ~44.4 mm
+    # 1e-15 m: math.dist and this sum of squares may round differently (~1e-18 m apart)
     assert sample.x_m == pytest.approx(-(distance - 0.040), abs=1e-15)
     assert sample.t_s == 1234.5678901234
     assert sample.frame == 4242
@@ -628,9 +629,14 @@ def _parse_with_natnet(datagram: bytes, version: Version) -> DataFrame:
 
 def test_natnet_misreads_the_timestamp_of_pre_3_frames():
     """Why pre-3.0 servers are refused: natnet 0.3.0 skips the software-latency field of a
-    NatNet 2.x frame suffix, so the timestamp comes from the wrong bytes."""
+    NatNet 2.x frame suffix, so the timestamp comes from the wrong bytes.  (In 4.x it skips
+    the precision timestamp, so the frame params it reports are wrong; the timestamp, read
+    before, is right.)"""
     ok = _parse_with_natnet(frame((3, 1), 5, 42.5), Version(3, 1, 0, 0))
-    assert (ok.prefix.frame_number, ok.suffix.timestamp) == (5, 42.5)
+    assert (ok.prefix.frame_number, ok.suffix.timestamp, ok.suffix.param) == (5, 42.5, 0)
+    v4 = _parse_with_natnet(frame((4, 1), 5, 42.5), Version(4, 1, 0, 0))
+    assert (v4.prefix.frame_number, v4.suffix.timestamp) == (5, 42.5)
+    assert v4.suffix.param != 0  # the encoder sent 0: natnet read precision-timestamp bytes
     old = _parse_with_natnet(frame((2, 10), 5, 42.5), Version(2, 10, 0, 0))
     assert old.prefix.frame_number == 5
     assert old.suffix.timestamp != 42.5
