@@ -297,7 +297,13 @@ def read_log(path) -> RunLogData:
                           allowed="a header line ending in a line break")
     complete, torn = text[:cut + 1], text[cut + 1:]
     reader = csv.reader(io.StringIO(complete, newline=""))
-    header = next(reader)
+    try:
+        header = next(reader)
+        body = list(reader)
+    except csv.Error as exc:  # e.g. a NUL byte: not something a RunLog writes
+        raise RunLogError(path, f"is not a CSV file ({exc})", name="run log format",
+                          value=str(exc), allowed="the CSV a RunLog writes",
+                          line=reader.line_num) from None
     seen, repeated = set(), []
     for name in header:
         if name in seen and name not in repeated:
@@ -315,12 +321,15 @@ def read_log(path) -> RunLogData:
                           allowed=f"a header with {required}", line=1,
                           column=missing[0])
     rows = []
-    for row in reader:
+    # RunLog writes one line per row (no line breaks inside values), so row i is line i + 2
+    # unless an unbalanced quote swallowed line breaks -- which the field count then catches.
+    for i, row in enumerate(body):
         if len(row) != len(header):
-            got = "an empty line" if not row else f"{len(row)} fields"
+            got = ("an empty line" if not row else
+                   f"{len(row)} field{'s' if len(row) != 1 else ''}")
             raise RunLogError(path, f"{got}, expected {len(header)} (one per header column)",
                               name="run log row", value=row,
-                              allowed=f"{len(header)} fields", line=reader.line_num)
+                              allowed=f"{len(header)} fields", line=i + 2)
         rows.append(row)
     n_rows = len(rows)
     torn_line = torn if torn else None

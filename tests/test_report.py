@@ -11,6 +11,7 @@ import csv
 import json
 import math
 import re
+import shutil
 import signal
 import statistics
 import struct
@@ -91,13 +92,24 @@ def write_log(path, t, x, x_star, rng, *, close="completed", metadata=None):
     return log
 
 
-@pytest.fixture
-def step_log(tmp_path, rng):
-    """A 1 mm step held for 40 s, closed 'completed'."""
+@pytest.fixture(scope="module")
+def _step_run(tmp_path_factory):
+    """A 1 mm step held for 40 s, logged once (fsync per row is the slow part)."""
+    rng = np.random.default_rng(20261213)
     t, x, x_star, clean = make_run(SetpointSchedule.constant(1e-3), 40.0, rng)
-    path = tmp_path / "step.csv"
+    path = tmp_path_factory.mktemp("step") / "step.csv"
     write_log(path, t, x, x_star, rng)
     return path, t, x, x_star, clean
+
+
+@pytest.fixture
+def step_log(tmp_path, _step_run):
+    """The step run's log and sidecar, copied into this test's own folder."""
+    src, *run = _step_run
+    path = tmp_path / src.name
+    shutil.copyfile(src, path)
+    shutil.copyfile(sidecar_path(src), sidecar_path(path))
+    return (path, *run)
 
 
 # ---------------------------------------------------------------------------- independent
@@ -287,6 +299,11 @@ def _sidecar_other_columns(path):
      r"line 2: 2 fields, expected 20 \(one per header column\)"),
     (lambda p: p.write_text(p.read_text().replace("\n", "\n\n", 1)), r"line 2: an empty line, "
                                                                     r"expected 20"),
+    (lambda p: p.write_text(p.read_text().replace("\n0.", "\n\"0.", 2).replace(
+        "\n\"0.", "\n0.", 1)), r"line 3: 1 field, expected 20"),  # a quote swallows the rest
+    (lambda p: p.write_text(p.read_text().replace("\n0.", "\n" + "9" * 200_000 + "0.", 2)
+                            .replace("\n" + "9" * 200_000, "\n", 1)),
+     r"bad.csv line 3: is not a CSV file \(field larger than field limit"),
     (lambda p: p.write_text(p.read_text().replace("xdot", "x", 1)),
      r"line 1: the header repeats the column\(s\) x"),
     (lambda p: p.write_bytes(p.read_bytes().replace(b"x_star", b"x_st\xe4r", 1)),
