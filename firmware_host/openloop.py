@@ -54,9 +54,10 @@ Between two calibrated points the table interpolates each plunger linearly in ``
 - its error is bounded, ``h^2/8 max|p''|`` for points ``h`` apart: with the paper's geometry
   (and exact points) at most 2.7 um of plunger travel (1.1 step at 400 steps/mm) within
   ``|x| <= 1 mm`` for points 0.5 mm apart, 0.7 um for 0.25 mm; out to ``|x| <= 3 mm``, where
-  the volumes curve more, 13 um and 3.8 um.  A plunger error ``e`` moves the payload by
-  about ``e S / (A_2 - A_1)`` (1.8 e at the centre), an order below the errors of Fig. 5.
-  Space the levels by 0.25 mm in ``x`` or less towards the stroke ends.
+  the volumes curve more, 13 um and 3.8 um.  The payload error that follows from the
+  interpolated difference ``p2 - p1`` is at most 2.0 um and 0.6 um within 1 mm, 14 um and
+  4.0 um within 3 mm, against the 0.043 mm maximum error the paper reports for the feedback
+  controller.  Space the levels by 0.25 mm in ``x`` or less towards the stroke ends.
 
 Outside the calibrated range the table does not extrapolate: ``table(x*)`` raises a
 :class:`~bellowpair.model.errors.ParameterError` naming ``x*`` and the range, and
@@ -120,9 +121,9 @@ def _real(name: str, value, ok, allowed: str) -> float:
     """``value`` as a float if it is a finite real number for which ``ok`` holds."""
     if not _is_real(value):
         raise ParameterError(name, value, allowed)
-    value = float(value)
-    check(name, value, ok(value), allowed)
-    return value
+    # The message shows the value as given (0, not 0.0).
+    check(name, value, math.isfinite(value) and ok(float(value)), allowed)
+    return float(value)
 
 
 def _now_utc() -> str:
@@ -165,8 +166,8 @@ def staircase_levels(d_max_m: float, n_per_side: int) -> list:
 
     ``0, h, 2h, ..., d_max, ..., h, 0, -h, ..., -d_max, ..., -h, 0`` with ``h = d_max_m /
     n_per_side``: every level but the extremes is visited once from below and once from
-    above, so :func:`table_from_log` can measure the hysteresis.  Each value is ``i * h`` for
-    an integer ``i``, so repeated visits carry the same float.
+    above, so :func:`table_from_log` can measure the hysteresis.  Each value depends only on
+    its integer multiple ``i`` of ``h``, so repeated visits carry the same float.
 
     Parameters
     ----------
@@ -184,9 +185,10 @@ def staircase_levels(d_max_m: float, n_per_side: int) -> list:
             or n_per_side < 1:
         raise ParameterError("n_per_side", n_per_side, "an integer >= 1")
     n = int(n_per_side)
-    h = d_max_m / n
     order = list(range(0, n + 1)) + list(range(n - 1, -n - 1, -1)) + list(range(-n + 1, 1))
-    return [i * h for i in order]
+    # 12 significant digits (far below a step): the levels print as written, 0.0004 rather
+    # than 0.00039999999999999996, and -i gives exactly the negative of i.
+    return [float(f"{i * d_max_m / n:.12g}") for i in order]
 
 
 class _GeometryPath:
@@ -782,6 +784,7 @@ class _Visit:
     x_std_m: float
     se_m: float
     rows: int
+    rows_without_position: int
     follow_error: str | None
 
 
@@ -889,6 +892,7 @@ def table_from_log(log_path, sweep: SweepController, *, steps_per_m: float | Non
 
     n_levels = len(sweep.levels_m)
     samples = [[] for _ in range(n_levels)]  # (x, steps1, steps2) of steady rows
+    lost = [0] * n_levels                     # steady rows without a position
     last_t = None
     for r, row in enumerate(rows, start=2):  # file line numbers (the header is line 1)
         if len(row) != len(header):
@@ -920,6 +924,8 @@ def table_from_log(log_path, sweep: SweepController, *, steps_per_m: float | Non
             continue
         if math.isfinite(x):
             samples[phase.index].append((x, s1, s2))
+        else:
+            lost[phase.index] += 1
 
     end = "" if last_t is None else f"; the log ends at t = {last_t!r} s"
     if isinstance(sidecar, dict):
@@ -938,15 +944,16 @@ def table_from_log(log_path, sweep: SweepController, *, steps_per_m: float | Non
         follow = None
         for j, target in enumerate(sweep.targets_m[k], 1):
             want = target * steps_per_m
-            got = [row[j] for row in rows_k]
-            worst = max(got, key=lambda s: abs(s - want))
-            # The loop rounds the target to the nearest step (0.5), plus one step of slack.
-            if abs(worst - want) > 1.0:
+            # The loop rounds the target to the nearest step (0.5), plus one step of slack;
+            # a missing step count (nan) is a failure too.
+            bad = [row[j] for row in rows_k if not abs(row[j] - want) <= 1.0]
+            if bad:
+                worst = max(bad, key=lambda s: abs(s - want) if math.isfinite(s) else math.inf)
                 follow = (f"plunger {j} did not reach its target: logged steps{j} = "
                           f"{worst:g} vs {want:.1f} steps ({target!r} m)")
                 break
         visits.append(_Visit(k, d, x_med, x_std, _MEDIAN_SE * x_std / math.sqrt(len(xs)),
-                             len(xs), follow))
+                             len(xs), lost[k], follow))
 
     # One point per distinct d: visits agree within the hysteresis tolerance.
     by_d = {}
@@ -1066,7 +1073,9 @@ def table_from_log(log_path, sweep: SweepController, *, steps_per_m: float | Non
             "interpolation": "piecewise linear in x, no extrapolation",
         },
         "visits": [{"level": v.index, "d_m": v.d_m, "x_median_m": v.x_m,
-                    "x_std_m": v.x_std_m, "rows": v.rows, "follow_error": v.follow_error}
+                    "x_std_m": v.x_std_m, "rows": v.rows,
+                    "rows_without_position": v.rows_without_position,
+                    "follow_error": v.follow_error}
                    for v in visits],
         "dropped": dropped,
     }
