@@ -8,8 +8,9 @@ emulator, through the same host loop (same logging, same safety) as every other 
 
 1. :class:`SweepController` runs a staircase of differential plunger displacements
    ``d = p2 - p1`` (m; both plungers start at ``start_m``, so ``d = 0`` there), each reached
-   along a ramp and held for a dwell, and declares which log rows are steady (:meth:`SweepController.level_at`, or the extra
-   log columns :attr:`SweepController.log_columns`);
+   along a ramp and held for a dwell, and declares which log rows are steady
+   (:meth:`SweepController.level_at`, or the extra log columns
+   :attr:`SweepController.log_columns`);
 2. :func:`table_from_log` reads the run log, takes the median position of each level's
    steady rows, checks that ``x(d)`` is single-valued and strictly increasing, and builds an
    :class:`OpenLoopTable` with the sweep, the log's sha256 and the rig as provenance;

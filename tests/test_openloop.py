@@ -2,7 +2,6 @@
 round trip, refusals) built from real run logs, and the open-loop controller, including a
 calibration and open-loop run on the emulator's compiled plant."""
 
-import csv
 import datetime as dt
 import hashlib
 import json
@@ -469,7 +468,7 @@ def g_inv(x):
 
 
 def write_sweep_log(path, sweep, *, plant=None, rng, noise_m=NOISE_M, flags=True,
-                    max_steps=16000, stop_s=None, metadata=None):
+                    max_steps=16000, stop_s=None, metadata=None, edit_row=None):
     """Run ``sweep`` as the host loop would, on a synthetic plant ``x = plant(d, direction)``
     (``d``: the plungers' actual difference, lagging the commands; ``direction``: the sign
     of the last commanded move), logging every cycle with the real RunLog."""
@@ -498,6 +497,8 @@ def write_sweep_log(path, sweep, *, plant=None, rng, noise_m=NOISE_M, flags=True
                    steps1=round(position[0]), steps2=round(position[1]))
         if flags:
             row.update(sweep.log_values(t))
+        if edit_row is not None:
+            edit_row(k, row)
         log.write(row)
         d_cmd = (cmds[1].steps - cmds[0].steps) / SPM
         if d_cmd != last_d_cmd:
@@ -666,6 +667,35 @@ def test_a_truncated_log_names_the_missing_level(tmp_path, sweep, rng):
                                              r"rows' is not allowed: expected >= 5 steady rows "
                                              r".*the log ends at t = 19.9.* s \(end reason: "
                                              r"'SIGTERM'\)"):
+        table_from_log(path, sweep)
+
+
+def test_rows_without_a_position_are_skipped_and_counted(tmp_path, sweep, rng):
+    path = tmp_path / "cal.csv"
+
+    def lose_every_seventh(k, row):   # the tracker lost the markers
+        if k % 7 == 0:
+            row["x"] = float("nan")
+    write_sweep_log(path, sweep, rng=rng, edit_row=lose_every_seventh)
+    table = table_from_log(path, sweep)
+    visits = table.provenance["visits"]
+    assert all(v["rows_without_position"] >= 2 for v in visits)
+    assert all(v["rows"] >= 17 for v in visits)
+    assert all(math.isfinite(x) for x in table.x_m) and len(table.x_m) == 7
+
+
+def test_a_plunger_without_step_counts_inside_the_sweep_is_refused(tmp_path, sweep, rng):
+    path = tmp_path / "cal.csv"
+    level_2 = (2 * sweep.period_s, 3 * sweep.period_s)
+
+    def no_reply(k, row):             # pump 1 stopped answering during level 2
+        if level_2[0] <= row["t"] < level_2[1]:
+            row["steps1"] = float("nan")
+    write_sweep_log(path, sweep, rng=rng, edit_row=no_reply)
+    with pytest.raises(ParameterError, match=r"calibration levels 2, 4 \(d = 0.0008 m\) = .* is "
+                                             r"not allowed: expected a level whose plungers "
+                                             r"reached their targets inside the sweep \(plunger "
+                                             r"1 did not reach its target: logged steps1 = nan"):
         table_from_log(path, sweep)
 
 
