@@ -66,6 +66,7 @@ their key.  :func:`parse_override` turns a command-line ``KEY=VALUE`` into one e
 from __future__ import annotations
 
 import ipaddress
+import dataclasses
 import math
 import operator
 import tomllib
@@ -83,6 +84,8 @@ __all__ = ["RigConfig", "PumpConfig", "SyringeConfig", "ControlConfig", "FilterC
            "parse_override", "STEPPER_MAPPINGS", "POSITION_SOURCES", "AXES"]
 
 STEPPER_MAPPINGS = ("gain", "min_jerk_2dt")
+#: What the pressures P1, P2 are relative to (ControlConfig.pressure_reference).
+PRESSURE_REFERENCES = ("start", "atmosphere")
 POSITION_SOURCES = ("emulator", "natnet")
 AXES = ("x", "y", "z")
 _GAIN_NAMES = ("k_p", "k_m", "k_i", "alpha")
@@ -273,8 +276,16 @@ class ControlConfig:
     allow_unstable : bool
         Run a tuning that fails the stability conditions.
     start_hold_s : float
-        Time the pumps hold the start position before the pressures' zero offsets are taken
-        and control starts [s], in [0, 600].
+        Time the pumps hold the start position before control starts [s], in [0, 600].
+    pressure_reference : {"start", "atmosphere"}
+        What ``P1, P2`` are relative to.  ``"atmosphere"``: the absolute readings minus
+        ``atmosphere_mbar`` -- the model's gauge pressures (its forces ``A_j P_j`` push
+        against the atmosphere outside the bellows).  ``"start"``: minus each sensor's mean
+        reading over the hold (the experiments' host); right only if the start is at
+        atmospheric pressure, else the pre-fill's common pressure acts as a spring
+        ``(A_1 + A_2) P`` the controller does not see.
+    atmosphere_mbar : float
+        The atmospheric pressure for ``"atmosphere"`` [mbar absolute], in [800, 1100].
     """
 
     gains: Gains
@@ -284,6 +295,8 @@ class ControlConfig:
     sample_rate_hz: float = 20.84
     allow_unstable: bool = False
     start_hold_s: float = 2.0
+    pressure_reference: str = "start"
+    atmosphere_mbar: float = 1013.25
 
     def __post_init__(self):
         if not isinstance(self.gains, Gains):
@@ -302,6 +315,10 @@ class ControlConfig:
         object.__setattr__(self, "start_hold_s", _real(
             "control.start_hold_s", self.start_hold_s, lambda v: 0 <= v <= 600,
             "in [0, 600] s"))
+        _choice("control.pressure_reference", self.pressure_reference, PRESSURE_REFERENCES)
+        object.__setattr__(self, "atmosphere_mbar", _real(
+            "control.atmosphere_mbar", self.atmosphere_mbar, lambda v: 800 <= v <= 1100,
+            "in [800, 1100] mbar absolute"))
 
     @property
     def sample_period_s(self) -> float:
@@ -515,6 +532,7 @@ class RigConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     setpoint: SetpointConfig | None = None
     phys: PhysicalParams = field(default_factory=PhysicalParams)
+    pressure_ratio: float = 1e-3
     source: str | None = None
     tuning: object = field(default=None, compare=False, repr=False)
 
@@ -538,6 +556,9 @@ class RigConfig:
                                  f"a port other than pump {pumps[0].key}'s (or 'auto')")
         object.__setattr__(self, "pumps", tuple(sorted(pumps, key=lambda p: p.side)))
 
+        object.__setattr__(self, "pressure_ratio", _real(
+            "model.pressure_ratio", self.pressure_ratio, lambda v: 0 < v <= 0.5,
+            "in (0, 0.5]: the envelope's largest pressure as a fraction of Gamma0"))
         nyquist = self.control.sample_rate_hz / 2
         for name in ("velocity_cutoff_hz", "pressure_cutoff_hz"):
             value = getattr(self.filters, name)
@@ -575,7 +596,7 @@ class RigConfig:
     @property
     def envelope(self) -> Envelope:
         """The model's validity envelope (``envelope.x`` is the stroke, open, in m)."""
-        return Envelope.from_params(self.phys)
+        return Envelope.from_params(self.phys, pressure_ratio=self.pressure_ratio)
 
     @property
     def syringe_area_m2(self) -> float:
@@ -610,6 +631,7 @@ class RigConfig:
         pos = self.position
         return {
             "source": self.source,
+            "model": dict(dataclasses.asdict(self.phys), pressure_ratio=self.pressure_ratio),
             "pumps": [{"key": p.key, "port": p.port, "side": p.side} for p in self.pumps],
             "syringe": {"inner_diameter_mm": s.inner_diameter_mm,
                         "steps_per_mm": s.steps_per_mm, "min_steps": s.min_steps,
@@ -621,6 +643,8 @@ class RigConfig:
                         "k_U": c.k_U, "sample_rate_hz": c.sample_rate_hz,
                         "allow_unstable": c.allow_unstable,
                         "start_hold_s": c.start_hold_s,
+                        "pressure_reference": c.pressure_reference,
+                        "atmosphere_mbar": c.atmosphere_mbar,
                         "tuning_verified": bool(self.tuning.holds),
                         "tuning_binding": self.tuning.binding},
             "filters": {"velocity_cutoff_hz": self.filters.velocity_cutoff_hz,
@@ -651,7 +675,8 @@ _SCHEMA = {
                 "min_steps": FIRMWARE_MIN_STEPS, "max_steps": _REQUIRED,
                 "start_steps": 2000, "prefill_rate_steps_per_s": 1000.0},
     "control": {"gains": _REQUIRED, "stepper_mapping": "gain", "k_U": 6.0,
-                "sample_rate_hz": 20.84, "allow_unstable": False, "start_hold_s": 2.0},
+                "sample_rate_hz": 20.84, "allow_unstable": False, "start_hold_s": 2.0,
+                "pressure_reference": "start", "atmosphere_mbar": 1013.25},
     "filters": {"velocity_cutoff_hz": 2.0, "pressure_cutoff_hz": "off"},
     "safety": {"pressure_limit_abs_mbar": 3500.0, "watchdog_s": 0.5,
                "step_follow_tolerance_steps": 200},
@@ -660,7 +685,11 @@ _SCHEMA = {
                  "sign": 1, "zero_offset_mm": 0.0, "stale_after_s": 0.1},
     "setpoint": {"schedule": _REQUIRED, "ramp_s": 0.0, "stroke_margin_m": 0.0},
 }
-_OPTIONAL_SECTIONS = ("filters", "safety", "setpoint")
+# [model]: the controller's model, as changes to the paper's parameters (read by
+# _Loader.model; the values here are only the keys).
+_SCHEMA["model"] = dict({f.name: None for f in dataclasses.fields(PhysicalParams)},
+                        pressure_ratio=1e-3)
+_OPTIONAL_SECTIONS = ("filters", "safety", "setpoint", "model")
 _GAINS_TABLE_KEYS = ("preset",) + _GAIN_NAMES
 
 
@@ -862,6 +891,7 @@ class _Loader:
                 self.reraise(exc, [("pumps.key", f"pumps[{n}].key"),
                                    (f"pumps.{key}.", f"{label}.")])
 
+        phys, pressure_ratio = self.model(data.get("model"), phys)
         syr = self.table(data, "syringe")
         ctl = self.table(data, "control")
         fil = self.table(data, "filters")
@@ -890,7 +920,8 @@ class _Loader:
                     self.reraise_setpoint(exc)
             config = RigConfig(pumps=tuple(pumps), syringe=syringe, control=control,
                                position=position, filters=filters, safety=safety,
-                               setpoint=setpoint, phys=phys, source=str(self.path))
+                               setpoint=setpoint, phys=phys, pressure_ratio=pressure_ratio,
+                               source=str(self.path))
         except ParameterError as exc:
             if exc.name.startswith(str(self.path)) or exc.name.startswith("override "):
                 raise
@@ -898,6 +929,31 @@ class _Loader:
                 self.reraise_setpoint(exc)
             self.reraise(exc)
         return config
+
+    def model(self, raw, phys: PhysicalParams) -> tuple:
+        """``[model]``: changes to the controller's model, and the envelope's pressure ratio."""
+        if raw is None:
+            return phys, 1e-3
+        if not isinstance(raw, dict):
+            raise self.error("model", raw, "a [model] table")
+        fields = [f.name for f in dataclasses.fields(PhysicalParams)]
+        allowed = fields + ["pressure_ratio"]
+        changes = {}
+        for key, value in raw.items():
+            if key not in allowed:
+                raise self.error(f"model.{key}", value, f"a key of [model]: {_known(allowed)} "
+                                 f"(unknown key {key!r})")
+            if key != "pressure_ratio":
+                changes[key] = _real(f"model.{key}", value, lambda v: True, "a number")
+        try:
+            phys = phys.replace(**changes)
+        except ParameterError as exc:
+            name = exc.name.split(".")[-1]
+            raise self.error(f"model.{name}", exc.value, exc.allowed) from exc
+        ratio = raw.get("pressure_ratio", 1e-3)
+        if not _is_real(ratio):
+            raise self.error("model.pressure_ratio", ratio, "a number in (0, 0.5]")
+        return phys, float(ratio)
 
     def reraise_setpoint(self, exc: ParameterError):
         """A schedule's own error names (``setpoint breakpoint 2 ...``) as file keys."""

@@ -125,16 +125,20 @@ class EnergyShapingController:
         See :class:`bellowpair.compiled.Controller`.
     F_hat0_n : float
         Initial force estimate [N].
+    envelope : Envelope, optional
+        Where the controller's inputs are valid (default: the model's, ``P <= 1e-3
+        Gamma0``); outside it :meth:`step` raises EnvelopeError.
     """
 
     name = "energy_shaping"
 
-    def __init__(self, phys, gains, *, law: str = "shipped", F_hat0_n: float = 0.0):
+    def __init__(self, phys, gains, *, law: str = "shipped", F_hat0_n: float = 0.0,
+                 envelope=None):
         from bellowpair.compiled import Controller
 
         if not math.isfinite(F_hat0_n):
             raise ValueError(f"F_hat0_n = {F_hat0_n!r}: expected a finite force in N")
-        self._controller = Controller(phys, gains, law=law)
+        self._controller = Controller(phys, gains, law=law, envelope=envelope)
         self.law = law
         self.F_hat0_n = float(F_hat0_n)
         self.F_hat_n = self.F_hat0_n

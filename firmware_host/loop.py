@@ -212,13 +212,16 @@ class HostLoop:
     prefill : bool
         Run the pre-fill and hold phases (False: control starts at once, from the current
         plunger positions, with the first readings as zero offsets).
+    on_phase : callable, optional
+        Called with the phase's name when a phase starts (e.g. to hang the mass on an
+        emulated rig when control starts, as the experiments did).
     """
 
     def __init__(self, config: RigConfig, pumps: Mapping[int, object],
                  position: PositionSource, *, clock: Clock, log: RunLog,
                  initial: Mapping[int, object], controller: LoopController | None = None,
                  schedule: SetpointSchedule | None = None, duration_s: float | None = None,
-                 prefill: bool = True):
+                 prefill: bool = True, on_phase=None):
         if not isinstance(config, RigConfig):
             raise TypeError(f"config must be a RigConfig, got {config!r}")
         if sorted(pumps) != [1, 2] or sorted(initial) != [1, 2]:
@@ -234,7 +237,7 @@ class HostLoop:
             raise ValueError(f"the run log lacks the loop's columns {missing}: open it with "
                              "HostLoop.open_log")
         self.controller = controller if controller is not None else EnergyShapingController(
-            config.phys, config.control.gains)
+            config.phys, config.control.gains, envelope=config.envelope)
         if schedule is None:
             if config.setpoint is None:
                 raise ValueError("no setpoint: give a schedule, or a [setpoint] section in "
@@ -251,6 +254,8 @@ class HostLoop:
             raise ValueError(f"duration_s = {duration_s!r}: expected a finite time > 0 s")
         self.duration_s = float(duration_s)
         self.prefill = bool(prefill)
+        self.on_phase = on_phase
+        self._phase = None
         self.period = config.sample_period_s
 
         syr = config.syringe
@@ -356,12 +361,16 @@ class HostLoop:
                     for j in (1, 2):
                         readings[j].append(self._last[j].pressure_abs_pa)
             self._cycle(r, phase, start, targets=targets)
+        ctl = self.config.control
         for j in (1, 2):
-            values = readings[j] or [self._last[j].pressure_abs_pa]
-            self._zero[j] = statistics.fmean(values)
+            if ctl.pressure_reference == "atmosphere":
+                self._zero[j] = ctl.atmosphere_mbar * 100.0
+            else:
+                values = readings[j] or [self._last[j].pressure_abs_pa]
+                self._zero[j] = statistics.fmean(values)
             self._pfilter[j].reset()  # the filter starts from the zeroed readings
-        log.info("zero offsets: P1 %.1f Pa, P2 %.1f Pa absolute",
-                 self._zero[1], self._zero[2])
+        log.info("pressure references (%s): P1 %.1f Pa, P2 %.1f Pa absolute",
+                 ctl.pressure_reference, self._zero[1], self._zero[2])
         t_end = t_control + self.duration_s
         first = True
         while True:
@@ -422,6 +431,10 @@ class HostLoop:
     def _cycle(self, r: LoopResult, phase: str, start: float, *, targets=None,
                first: bool = False) -> None:
         cycle = r.cycles
+        if phase != self._phase:
+            self._phase = phase
+            if self.on_phase is not None:
+                self.on_phase(phase)
         period = 0.0 if self._prev_start is None else start - self._prev_start
         self._prev_start = start
         t0 = time.perf_counter()

@@ -12,59 +12,40 @@ import pytest
 from bellowpair.firmware_host.clock import MonotonicClock
 from bellowpair.firmware_host.config import load_config
 from bellowpair.firmware_host.loop import EXTRA_COLUMNS, HostLoop
-from bellowpair.firmware_host.physics import RigPhysics
+import bellowpair.firmware_host as fh
+from bellowpair.firmware_host.emulated import make_rig_emulator
 from bellowpair.firmware_host.position import CallablePosition
 from bellowpair.firmware_host.rig import Rig
-from bellowpair.firmware_host.rig_emulator import RigEmulator
 from bellowpair.firmware_host.runlog import COLUMNS, RAW_COLUMNS, sidecar_path
 from bellowpair.firmware_host.schedule import SetpointSchedule
-from bellowpair.model import PhysicalParams
+from pathlib import Path
 
-# The emulated rig: tubing and syringe add dead volume (20 mL) and compliance (2e7 Pa), so
-# that a pre-fill of a few steps is a few hundred mbar, not the tens of bar of water in the
-# bellows alone.
-PLANT = PhysicalParams().replace(Gamma0=2e7, V0=2e-5)
-
-RIG_TOML = """\
-[[pumps]]
-key = "LHS"
-port = "auto"
-side = 1
-[[pumps]]
-key = "RHS"
-port = "auto"
-side = 2
-[syringe]
-inner_diameter_mm = 27.0
-steps_per_mm = 400
-max_steps = 16000
-start_steps = {start_steps}
-prefill_rate_steps_per_s = 400
-[control]
-gains = "experiment"
-start_hold_s = 0.3
-[safety]
-watchdog_s = 0.3
-pressure_limit_abs_mbar = {limit}
-[position]
-source = "emulator"
-[setpoint]
-schedule = "0"
-"""
+# The emulated rig of `make rig-demo` (firmware_host/rig_emulated.toml): a compliant rig
+# whose controller model has its effective bulk modulus and dead volume.
+EMULATED = Path(fh.__file__).with_name("rig_emulated.toml")
 DISCOVERY = dict(reset_wait_s=0.05, resend_interval_s=0.1, handshake_timeout_s=2.0)
 
 
-def _config(tmp_path, start_steps=30, limit=3500.0):
-    path = tmp_path / "rig.toml"
-    path.write_text(RIG_TOML.format(start_steps=start_steps, limit=limit))
-    return load_config(path)
+def _config(tmp_path, start_steps=200, limit=3500.0):
+    return load_config(EMULATED, {"syringe.start_steps": start_steps,
+                                  "safety.pressure_limit_abs_mbar": limit,
+                                  "safety.watchdog_s": 0.3, "control.start_hold_s": 0.3,
+                                  "setpoint.schedule": "0"})
+
+
+_CACHE = {}
+
+
+def _config_cache():
+    if "config" not in _CACHE:
+        _CACHE["config"] = load_config(EMULATED)
+    return _CACHE["config"]
 
 
 @pytest.fixture
 def emulator():
     def make(variant="newer"):
-        emu = RigEmulator(RigPhysics(phys=PLANT, dt_s=2e-5), boot_s=0.02, stable_ms=150,
-                          max_steps=16000, variant=variant)
+        emu = make_rig_emulator(_config_cache(), boot_s=0.02, stable_ms=150, variant=variant)
         made.append(emu.start())
         return emu
 
@@ -115,16 +96,18 @@ def test_a_run_goes_through_prefill_hold_and_control_and_logs_every_cycle(tmp_pa
     assert {"prefill", "hold", "control"} <= set(phases)
     # Pre-fill ramps both plungers to start_steps; the step counts follow.
     control = [r for r in rows if r["phase"] == "control"]
-    assert all(int(r["steps1_target"]) == 30 == int(r["steps2_target"]) or
-               abs(int(r["steps1_target"]) - 30) <= 2 for r in control[:3])
-    assert int(control[0]["steps1"]) == 30 and int(control[0]["steps2"]) == 30
+    assert int(control[0]["steps1"]) == 200 and int(control[0]["steps2"]) == 200
+    hold = [r for r in rows if r["phase"] == "hold"]
+    assert all(int(r["steps1_target"]) == 200 == int(r["steps2_target"]) for r in hold)
     # Time is 0 at the first control cycle; periods are the loop's 20.84 Hz.
     assert 0 <= float(control[0]["t"]) < 1 / 20.84
     assert float(rows[0]["t"]) < 0
     periods = [float(r["period"]) for r in rows[1:]]
     assert sum(periods) / len(periods) == pytest.approx(1 / 20.84, rel=0.05)
-    # Pressures are zeroed at the start: the control phase starts near 0 Pa.
-    assert abs(float(control[0]["P1"])) < 200 and abs(float(control[0]["P2"])) < 200
+    # The pre-fill brought the emptied actuators (850 mbar absolute) back to about the
+    # atmosphere, which the pressures are relative to (pressure_reference = "atmosphere").
+    assert float(rows[0]["P1"]) == 0.0  # before the hold: relative to calibration's end
+    assert abs(float(control[0]["P1"])) < 3000 and abs(float(control[0]["P2"])) < 3000
     # The raw fields are the firmware's, in its units.
     assert 9000 < int(control[0]["p1_raw_dmbar"]) < 15000
     meta = json.loads(sidecar_path(path).read_text())
@@ -179,8 +162,8 @@ def test_an_L_frame_stops_every_pump(tmp_path, emulator):
 
 def test_over_pressure_during_the_prefill_stops_the_pumps(tmp_path, emulator):
     emu = emulator()
-    # 400 steps into 20 mL at 2e7 Pa: ~0.5 bar; the limit is 100 mbar above the atmosphere.
-    config = _config(tmp_path, start_steps=400, limit=1113.0)
+    # 600 steps: ~0.35 bar above the atmosphere; the limit is 100 mbar above it.
+    config = _config(tmp_path, start_steps=600, limit=1113.0)
     result, path = _run(config, emu, tmp_path, duration_s=1.0)
     assert result.status == "fault" and result.fault.kind == "over_pressure"
     assert "above the limit 1113 mbar" in result.message

@@ -1,0 +1,91 @@
+"""The emulated rig's plant: the controller's model with a configurable mismatch, a hanging
+mass switched on when control starts, and a :class:`~.rig_emulator.RigEmulator` built from a
+rig configuration.
+
+Mismatch (``mismatch=True``): the plant's effective bulk modulus is 20 % stiffer, its dead
+volume 10 % smaller and its friction 50 % higher than the controller's model
+(:data:`MISMATCH`); geometry and mass are the model's.  (Geometry errors leave a damping
+term the law does not cancel: see the README's mismatch study.)
+"""
+
+from __future__ import annotations
+
+import math
+
+from bellowpair.model import PhysicalParams
+
+from .config import RigConfig
+from .physics import Load, RigPhysics, hydraulic_frequency
+
+__all__ = ["MISMATCH", "CALIBRATED_ABS_PA", "plant_params", "make_physics", "make_rig_emulator", "LoadSwitch"]
+
+#: Plant parameter = model parameter * factor, with ``mismatch=True``.
+MISMATCH = {"Gamma0": 1.2, "V0": 0.9, "R": 1.5}
+
+
+def plant_params(config: RigConfig, *, mismatch: bool = True,
+                 factors: dict | None = None) -> PhysicalParams:
+    """The emulated plant's parameters: the configuration's model, mismatched."""
+    phys = config.phys
+    if not mismatch:
+        return phys
+    factors = dict(MISMATCH if factors is None else factors)
+    return phys.replace(**{k: getattr(phys, k) * f for k, f in factors.items()})
+
+
+#: Where calibration leaves each actuator: emptied to the firmware's set point, 850 mbar
+#: absolute.
+CALIBRATED_ABS_PA = 850e2
+
+
+def make_physics(config: RigConfig, *, mismatch: bool = True, dt_s: float | None = None
+                 ) -> RigPhysics:
+    """The plant integrator for ``config``: at rest at x = 0 with both actuators emptied to
+    :data:`CALIBRATED_ABS_PA` (the host's pre-fill then brings them back up), no load yet
+    (see :class:`LoadSwitch`)."""
+    plant = plant_params(config, mismatch=mismatch)
+    omega = max(hydraulic_frequency(plant, x) for x in (-0.5 * plant.x0, 0.0, 0.5 * plant.x0))
+    if dt_s is None:
+        dt_s = min(2e-5, 0.1 / omega)
+    physics = RigPhysics(phys=plant, syringe_area_m2=config.syringe_area_m2, dt_s=dt_s,
+                         pressure_max_pa=min(13e5, 0.5 * plant.Gamma0))
+    emptied = CALIBRATED_ABS_PA - physics.P_atm_pa
+    physics.state = [0.0, 0.0, emptied, emptied]
+    return physics
+
+
+class LoadSwitch:
+    """Hangs ``mass_kg`` on the pulley (a constant force in -x) when the host loop enters
+    the phase ``at_phase``: the experiments attached the masses after the start.  Pass it as
+    ``HostLoop(on_phase=...)``.  ``lock`` guards the physics (the emulator's thread)."""
+
+    def __init__(self, physics: RigPhysics, mass_kg: float, *, at_phase: str = "control",
+                 lock=None):
+        if not (math.isfinite(mass_kg) and mass_kg >= 0):
+            raise ValueError(f"load mass = {mass_kg!r} kg: expected a finite mass >= 0 kg")
+        self.physics, self.mass_kg, self.at_phase, self._lock = physics, mass_kg, at_phase, lock
+        self.applied_phase = None
+
+    def __call__(self, phase: str) -> None:
+        if phase == self.at_phase and self.applied_phase is None:
+            load = Load.hanging_mass(self.mass_kg)
+            if self._lock is not None:
+                with self._lock:
+                    self.physics.load = load
+            else:
+                self.physics.load = load
+            self.applied_phase = phase
+
+
+def make_rig_emulator(config: RigConfig, *, mismatch: bool = True, noise_std_mbar: float = 0.5,
+                      position_noise_m: float = 1e-5, seed: int = 0, variant: str = "newer",
+                      **options):
+    """A :class:`~.rig_emulator.RigEmulator` (two ptys + physics) for ``config``'s rig."""
+    from .rig_emulator import RigEmulator
+
+    keys = tuple(config.pump(j).key for j in (1, 2))
+    return RigEmulator(make_physics(config, mismatch=mismatch), keys,
+                       steps_per_m=config.steps_per_m, noise_std_mbar=noise_std_mbar,
+                       position_noise_m=position_noise_m, seed=seed, variant=variant,
+                       max_steps=config.syringe.max_steps, min_steps=config.syringe.min_steps,
+                       **options)
