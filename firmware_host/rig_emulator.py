@@ -10,6 +10,9 @@ sensors' readings (absolute pressure in tenths of a mbar, quantised, with noise)
 the firmware emulators, which put them into their frames.  The payload position is
 :meth:`position_m` (the position channel).
 
+That coupling is :class:`PlungerCoupling`, which the in-process emulator
+(:mod:`~bellowpair.firmware_host.sim_world`) drives in simulated time: one implementation.
+
 A plunger moves the fluid only while its firmware is active: the firmware's calibration
 phase does not move the plunger in this emulator (its set point is the emulated pressure at
 rest, so calibration completes after its stable time).  The step count's reset to 0 at the
@@ -24,14 +27,123 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Mapping
 
 import numpy as np
 
 from ..model import EnvelopeError
+from ..model.errors import check
 from .legacy_emulator import LegacyFirmwareEmulator
 from .physics import RigPhysics
 
-__all__ = ["RigEmulator"]
+__all__ = ["PlungerCoupling", "RigEmulator"]
+
+
+class PlungerCoupling:
+    """The plungers -> the fluid -> the sensors: how a rig emulator couples two firmwares
+    to :class:`~bellowpair.firmware_host.physics.RigPhysics`.
+
+    Each :meth:`update` reads both plungers' positions, turns their displacement since the
+    previous update into a constant velocity over that interval (``steps / steps_per_m /
+    dt``; fluid moves only while the firmware was active at both ends of the interval),
+    advances the physics by the interval with ``U_j = S v_j``, and returns the sensors'
+    readings for the firmwares' frames.
+
+    Parameters
+    ----------
+    physics : RigPhysics
+    pumps : mapping
+        ``{1: pump, 2: pump}`` (actuators 1 and 2): objects with ``plunger_steps(now) ->
+        float`` [steps] and ``state`` (``"active"`` while the firmware may move fluid).
+    steps_per_m : float
+        Plunger steps per metre [1/m].
+    noise_std_mbar, position_noise_m : float
+        Standard deviations of the sensors' Gaussian noise [mbar] and [m].
+    rng : numpy.random.Generator
+        The noise source (seeded by the caller: same seed, same noise).
+
+    Attributes
+    ----------
+    fault : str or None
+        Why the physics stopped (it left the validity envelope), once it has.
+    lock : threading.Lock
+        Held while the physics state changes (for readers on other threads).
+    """
+
+    def __init__(self, physics: RigPhysics, pumps: Mapping, *, steps_per_m: float,
+                 noise_std_mbar: float = 0.0, position_noise_m: float = 0.0,
+                 rng: np.random.Generator | None = None):
+        if not isinstance(physics, RigPhysics):
+            raise TypeError(f"physics must be a RigPhysics, got {physics!r}")
+        if sorted(pumps) != [1, 2]:
+            raise ValueError(f"pumps must be given for actuators 1 and 2, got {sorted(pumps)}")
+        check("steps_per_m", steps_per_m, steps_per_m > 0, "> 0 steps/m")
+        check("noise_std_mbar", noise_std_mbar, noise_std_mbar >= 0, ">= 0 mbar")
+        check("position_noise_m", position_noise_m, position_noise_m >= 0, ">= 0 m")
+        self.physics = physics
+        self.pumps = {j: pumps[j] for j in (1, 2)}
+        self.steps_per_m = float(steps_per_m)
+        self.noise_std_mbar = float(noise_std_mbar)
+        self.position_noise_m = float(position_noise_m)
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.lock = threading.Lock()
+        self.fault: str | None = None
+        self._last: float | None = None
+        self._origin = {1: 0.0, 2: 0.0}
+        self._was_active = {1: False, 2: False}
+
+    def start(self, now: float) -> None:
+        """Take the plungers' positions at ``now`` [s] as the origin of the first interval."""
+        self._last = now
+        for j, pump in self.pumps.items():
+            self._origin[j] = pump.plunger_steps(now)
+            self._was_active[j] = False
+
+    def update(self, now: float) -> dict | None:
+        """Advance the physics over ``[previous update, now]`` [s].
+
+        Returns
+        -------
+        dict or None
+            ``{j: pressure_dmbar}``, the sensors' readings (absolute, 0.1 mbar, quantised,
+            noisy); None when nothing was computed (no time passed, or the physics has
+            stopped: the firmwares keep their last readings).
+        """
+        if self._last is None:
+            raise RuntimeError("PlungerCoupling.update() before start()")
+        dt, self._last = now - self._last, now
+        velocity = {}
+        for j, pump in self.pumps.items():
+            steps = pump.plunger_steps(now)
+            active = pump.state == "active"
+            if active and self._was_active[j] and dt > 0:
+                velocity[j] = (steps - self._origin[j]) / self.steps_per_m / dt
+            else:  # calibration, handshake or the count's reset: no fluid moves
+                velocity[j] = 0.0
+            self._origin[j], self._was_active[j] = steps, active
+        if self.fault is not None or dt <= 0:
+            return None
+        with self.lock:
+            try:
+                self.physics.advance(dt, velocity[1], velocity[2])
+            except EnvelopeError as exc:
+                self.fault = f"physics stopped at t = {self.physics.t_s:.4f} s: {exc}"
+                return None
+            return {j: self.physics.pressure_abs_dmbar(j, self.rng, self.noise_std_mbar)
+                    for j in (1, 2)}
+
+    def position_m(self) -> float:
+        """The tracker's reading of the payload position [m] (with its noise)."""
+        with self.lock:
+            return self.physics.position_m(self.rng, self.position_noise_m)
+
+    def snapshot(self) -> dict:
+        """The physics state (SI): ``t_s`` (physics time), ``x`` [m], ``p`` [kg m/s],
+        ``P1``, ``P2`` [Pa relative] and ``fault``."""
+        with self.lock:
+            x, p, P1, P2 = self.physics.state
+            return {"t_s": self.physics.t_s, "x": x, "p": p, "P1": P1, "P2": P2,
+                    "fault": self.fault}
 
 
 class RigEmulator:
@@ -60,12 +172,8 @@ class RigEmulator:
                  noise_std_mbar: float = 0.0, position_noise_m: float = 0.0, seed: int = 0,
                  **emulator_options):
         self.physics = physics if physics is not None else RigPhysics()
-        self.steps_per_m = float(steps_per_m)
+        check("RigEmulator.period_s", period_s, period_s > 0, "> 0 s")
         self.period_s = float(period_s)
-        self.noise_std_mbar = float(noise_std_mbar)
-        self.position_noise_m = float(position_noise_m)
-        self._rng = np.random.default_rng(seed)
-        self._lock = threading.Lock()
         self.pumps = {}
         for j, key in zip((1, 2), keys):
             rest = self.physics.pressure_abs_dmbar(j)
@@ -73,9 +181,29 @@ class RigEmulator:
             options.setdefault("set_point_dmbar", rest)
             options.setdefault("pressure_dmbar", rest)
             self.pumps[j] = LegacyFirmwareEmulator(key, **options)
-        self.fault: str | None = None
+        self._coupling = PlungerCoupling(self.physics, self.pumps, steps_per_m=steps_per_m,
+                                         noise_std_mbar=noise_std_mbar,
+                                         position_noise_m=position_noise_m,
+                                         rng=np.random.default_rng(seed))
         self._stopping = False
         self._thread = threading.Thread(target=self._run, name="rig-physics", daemon=True)
+
+    @property
+    def steps_per_m(self) -> float:
+        return self._coupling.steps_per_m
+
+    @property
+    def noise_std_mbar(self) -> float:
+        return self._coupling.noise_std_mbar
+
+    @property
+    def position_noise_m(self) -> float:
+        return self._coupling.position_noise_m
+
+    @property
+    def fault(self) -> str | None:
+        """Why the physics stopped, once it has (the pumps go on answering)."""
+        return self._coupling.fault
 
     @property
     def ports(self) -> dict:
@@ -105,46 +233,21 @@ class RigEmulator:
 
     def position_m(self) -> tuple:
         """``(t_s, x_m)``: monotonic time of the reading and the tracker's position."""
-        with self._lock:
-            return time.monotonic(), self.physics.position_m(self._rng, self.position_noise_m)
+        return time.monotonic(), self._coupling.position_m()
 
     def snapshot(self) -> dict:
         """The physics state now (SI), for tests and logs."""
-        with self._lock:
-            x, p, P1, P2 = self.physics.state
-            return {"t_s": self.physics.t_s, "x": x, "p": p, "P1": P1, "P2": P2,
-                    "fault": self.fault}
+        return self._coupling.snapshot()
 
     def _run(self) -> None:
-        last = time.monotonic()
-        origin = {j: emu.plunger_steps(last) for j, emu in self.pumps.items()}
-        was_active = {j: False for j in self.pumps}
-        next_t = last + self.period_s
+        coupling = self._coupling
+        next_t = time.monotonic() + self.period_s
+        coupling.start(time.monotonic())
         while not self._stopping:
             time.sleep(max(0.0, next_t - time.monotonic()))
             now = time.monotonic()
             next_t = max(next_t + self.period_s, now)  # keep the rate, never race to catch up
-            dt = now - last
-            last = now
-            velocity = {}
-            for j, emu in self.pumps.items():
-                steps = emu.plunger_steps(now)
-                active = emu.state == "active"
-                if active and was_active[j]:
-                    velocity[j] = (steps - origin[j]) / self.steps_per_m / dt
-                else:  # calibration, handshake or the count's reset: no fluid moves
-                    velocity[j] = 0.0
-                origin[j], was_active[j] = steps, active
-            if self.fault is not None or dt <= 0:
-                continue
-            with self._lock:
-                try:
-                    self.physics.advance(dt, velocity[1], velocity[2])
-                except EnvelopeError as exc:
-                    self.fault = f"physics stopped at t = {self.physics.t_s:.4f} s: {exc}"
-                    continue
-                readings = {j: self.physics.pressure_abs_dmbar(j, self._rng,
-                                                               self.noise_std_mbar)
-                            for j in self.pumps}
-            for j, emu in self.pumps.items():
-                emu.pressure_dmbar = readings[j]
+            readings = coupling.update(now)
+            if readings is not None:
+                for j, emu in self.pumps.items():
+                    emu.pressure_dmbar = readings[j]

@@ -4,9 +4,20 @@
 :class:`~bellowpair.firmware_host.protocol.PumpProtocol`: it sends the protocol's requests and
 hands back the frames its parser finds, raising the errors of
 :mod:`~bellowpair.firmware_host.errors` with the port and the pump key in them.  Every wait
-is a :class:`Deadline` on the monotonic clock and every read is a blocking read whose timeout
-is the deadline's remaining time: nothing spins on ``in_waiting``, and the input buffer is
-never flushed (flushing would throw away frames the firmware sent).
+is a :class:`Deadline` on the transport's clock and every read is a blocking read whose
+timeout is the deadline's remaining time: nothing spins on ``in_waiting``, and the input
+buffer is never flushed (flushing would throw away frames the firmware sent).
+
+The clock (``clock=``, a :class:`~bellowpair.firmware_host.clock.Clock`) is real time by
+default (:class:`~bellowpair.firmware_host.clock.MonotonicClock`: the rig, the pty
+emulator).  The in-process emulator (:mod:`~bellowpair.firmware_host.sim_world`) passes its
+simulated clock with its ports, which are pyserial URLs (``bpsim://<rig-id>/<KEY>``, a
+handler registered with pyserial's ``protocol_handler_packages`` when ``sim_world`` is
+imported): its reads block in simulated time, and the same transport code runs faster than
+real time.  Callers do not change, only the port names and the clock::
+
+    rig = InProcessRig(physics)
+    pumps = discover(rig.ports.values(), ["LHS", "RHS"], protocol, clock=rig.clock)
 
 The life of a pump link::
 
@@ -34,6 +45,7 @@ from collections.abc import Callable, Iterable, Mapping
 
 import serial
 
+from .clock import Clock, MonotonicClock
 from .errors import (FrameError, HandshakeError, MalformedFrame, PortError, PumpError,
                      PumpFault, PumpTimeout, UnexpectedFrame)
 from .protocol import (CalibrationDone, CalibrationFrame, DisabledFrame, Frame, KeyReply,
@@ -45,7 +57,7 @@ log = logging.getLogger(__name__)
 
 
 class Deadline:
-    """A bound on a wait, as a point on the monotonic clock (in the manner of pyserial's
+    """A bound on a wait, as a point on a monotonic clock (in the manner of pyserial's
     ``Timeout``).
 
     Parameters
@@ -53,7 +65,7 @@ class Deadline:
     seconds : float
         The bound [s], finite and >= 0: every wait here ends.
     clock : callable, optional
-        Monotonic clock returning seconds (``time.monotonic``).
+        Monotonic clock returning seconds (``time.monotonic``; a ``Clock``'s ``now``).
     """
 
     __slots__ = ("seconds", "_start", "_end", "_clock")
@@ -68,9 +80,11 @@ class Deadline:
         self._end = self._start + seconds
 
     @classmethod
-    def coerce(cls, value: Deadline | float) -> Deadline:
-        """``value`` if it is a Deadline, else a new one of ``value`` seconds from now."""
-        return value if isinstance(value, Deadline) else cls(value)
+    def coerce(cls, value: Deadline | float, *,
+               clock: Callable[[], float] = time.monotonic) -> Deadline:
+        """``value`` if it is a Deadline (on its own clock), else a new one of ``value``
+        seconds from now on ``clock``."""
+        return value if isinstance(value, Deadline) else cls(value, clock=clock)
 
     def remaining(self) -> float:
         """Seconds left, >= 0."""
@@ -95,6 +109,14 @@ class Deadline:
 _RUNNING = ("calibrating", "active")
 
 
+def _check_clock(clock: Clock | None) -> Clock:
+    if clock is None:
+        return MonotonicClock()
+    if not isinstance(clock, Clock):
+        raise TypeError(f"clock must be a Clock (now() and sleep_until(t_s)), got {clock!r}")
+    return clock
+
+
 class SerialTransport:
     """One pump's serial port, speaking a :class:`PumpProtocol`.
 
@@ -104,17 +126,23 @@ class SerialTransport:
     Parameters
     ----------
     port : str
-        Device path (``/dev/ttyACM0``, a pseudo-terminal) or a pyserial URL.
+        Device path (``/dev/ttyACM0``, a pseudo-terminal) or a pyserial URL (e.g. an
+        in-process pump's ``bpsim://<rig-id>/<KEY>``).
     protocol : PumpProtocol
         The firmware's wire format and step limits.
     write_timeout_s : float
         Bound on one write [s].
+    clock : Clock, optional
+        The time base of every wait (a float timeout is a :class:`Deadline` on it);
+        :class:`~bellowpair.firmware_host.clock.MonotonicClock` by default.  An in-process
+        port needs its rig's simulated clock.
 
     Attributes
     ----------
     port : str
     protocol : PumpProtocol
         Used for requests; may be replaced by one of the same wire format (the parser stays).
+    clock : Clock
     key : str or None
         The pump's key, once :meth:`identify` or :meth:`start` has learnt it.
     phase : str
@@ -126,9 +154,11 @@ class SerialTransport:
         The port cannot be opened.
     """
 
-    def __init__(self, port: str, protocol: PumpProtocol, *, write_timeout_s: float = 1.0):
+    def __init__(self, port: str, protocol: PumpProtocol, *, write_timeout_s: float = 1.0,
+                 clock: Clock | None = None):
         if not isinstance(protocol, PumpProtocol):
             raise TypeError(f"protocol must be a PumpProtocol, got {protocol!r}")
+        self.clock = _check_clock(clock)
         self.port = str(port)
         self.protocol = protocol
         self.key: str | None = None
@@ -160,6 +190,10 @@ class SerialTransport:
         return self._serial is not None
 
     # ------------------------------------------------------------------ bytes in and out
+
+    def _deadline(self, value: Deadline | float) -> Deadline:
+        """``value`` as a Deadline; a float is seconds from now on this transport's clock."""
+        return Deadline.coerce(value, clock=self.clock.now)
 
     def _error(self, cls, *args, **kwargs) -> PumpError:
         return cls(*args, port=self.port, key=self.key, **kwargs)
@@ -246,7 +280,7 @@ class SerialTransport:
         PortError
             The port failed.
         """
-        deadline = Deadline.coerce(deadline)
+        deadline = self._deadline(deadline)
         item = self._poll_item(deadline)
         if item is None:
             raise self._timeout(waited_for, deadline)
@@ -284,7 +318,7 @@ class SerialTransport:
         PumpFault
             It answered with its fault frame.
         """
-        deadline = Deadline.coerce(timeout_s)
+        deadline = self._deadline(timeout_s)
         interval = resend_interval_s or self.protocol.resend_interval_s
         probe = self.protocol.probe_request()
         noise: list[FrameError] = []
@@ -334,7 +368,7 @@ class SerialTransport:
         if self.key is not None and key != self.key:
             raise self._error(HandshakeError, f"asked to start pump {key}, but this port's "
                               f"pump answered with key {self.key}")
-        deadline = Deadline.coerce(timeout_s)
+        deadline = self._deadline(timeout_s)
         interval = resend_interval_s or self.protocol.resend_interval_s
         request = self.protocol.start_request(key)
         while not deadline.expired:
@@ -396,7 +430,7 @@ class SerialTransport:
         if self.phase != "calibrating":
             raise RuntimeError(f"{self.port}: wait_calibration() needs the calibrating phase, "
                                f"not {self.phase!r}")
-        overall = Deadline.coerce(timeout_s)
+        overall = self._deadline(timeout_s)
         while True:
             window = overall.sooner(frame_timeout_s)
             item = self._poll_item(window)
@@ -449,7 +483,7 @@ class SerialTransport:
                                f"{self.phase!r}")
         request = self.protocol.step_request(steps)
         self.send(request)
-        deadline = Deadline.coerce(timeout_s)
+        deadline = self._deadline(timeout_s)
         frame = self.read_frame(deadline, waited_for=f"step reply to {request!r}")
         if isinstance(frame, StepReply):
             return frame
@@ -487,7 +521,7 @@ class SerialTransport:
             if self.phase in _RUNNING:
                 request = self.protocol.stop_request()
                 self.send(request)
-                deadline = Deadline(timeout_s)
+                deadline = self._deadline(float(timeout_s))
                 while (item := self._poll_item(deadline)) is not None:
                     if (isinstance(item, (DisabledFrame, LimitFrame))
                             and (self.key is None or item.key == self.key)):
@@ -517,7 +551,8 @@ def discover(ports: Iterable[str], keys: Iterable[str],
              activate: bool = True, reset_wait_s: float | None = None,
              handshake_timeout_s: float = 5.0, start_timeout_s: float = 2.0,
              resend_interval_s: float | None = None,
-             write_timeout_s: float = 1.0) -> dict[str, SerialTransport]:
+             write_timeout_s: float = 1.0,
+             clock: Clock | None = None) -> dict[str, SerialTransport]:
     """Find which port holds which pump, by handshake key.
 
     Opens every port (which resets the boards), waits once for the reset, then on each port
@@ -542,6 +577,10 @@ def discover(ports: Iterable[str], keys: Iterable[str],
         Bound on the identification of one port.
     start_timeout_s : float
         Bound on the start of one pump.
+    clock : Clock, optional
+        The time base of the reset wait (``clock.sleep_until``) and of every transport's
+        waits; :class:`~bellowpair.firmware_host.clock.MonotonicClock` by default (in-process
+        ports: their rig's clock).
 
     Returns
     -------
@@ -555,6 +594,7 @@ def discover(ports: Iterable[str], keys: Iterable[str],
     ValueError
         Invalid or duplicate keys or ports.
     """
+    clock = _check_clock(clock)
     keys = [check_key(k) for k in keys]
     ports = [str(p) for p in ports]
     if not keys:
@@ -572,7 +612,7 @@ def discover(ports: Iterable[str], keys: Iterable[str],
         per_key = {k: protocol for k in keys}
     probing = per_key[keys[0]]
     reset_wait = probing.reset_wait_s if reset_wait_s is None else reset_wait_s
-    reset_wait_s = Deadline(reset_wait).seconds  # validated: finite and >= 0
+    reset_wait_s = Deadline(reset_wait, clock=clock.now).seconds  # validated: finite, >= 0
 
     opened: dict[str, SerialTransport] = {}
     outcomes: dict[str, str] = {}
@@ -580,11 +620,12 @@ def discover(ports: Iterable[str], keys: Iterable[str],
     try:
         for port in ports:
             try:
-                opened[port] = SerialTransport(port, probing, write_timeout_s=write_timeout_s)
+                opened[port] = SerialTransport(port, probing, write_timeout_s=write_timeout_s,
+                                               clock=clock)
             except PortError as exc:
                 outcomes[port] = exc.detail
-        if opened:
-            time.sleep(reset_wait_s)  # opening the ports reset the boards: let them boot
+        if opened:  # opening the ports reset the boards: let them boot
+            clock.sleep_until(clock.now() + reset_wait_s)
         found: dict[str, SerialTransport] = {}
         duplicated: set[str] = set()
         for port, transport in opened.items():
