@@ -92,3 +92,38 @@ def test_water_makes_a_blocked_step_an_over_pressure():
         finally:
             for pump in found.values():
                 pump.close(timeout_s=0.5, check=False)
+
+
+def test_the_coupling_refuses_what_it_cannot_couple():
+    from bellowpair.firmware_host.legacy_emulator import LegacyFirmware
+    from bellowpair.firmware_host.rig_emulator import PlungerCoupling
+    from bellowpair.model import ParameterError
+
+    physics = RigPhysics(phys=COMPLIANT)
+    pumps = {1: LegacyFirmware("LHS"), 2: LegacyFirmware("RHS")}
+    with pytest.raises(TypeError, match=r"physics must be a RigPhysics"):
+        PlungerCoupling("water", pumps, steps_per_m=400e3)
+    with pytest.raises(ValueError, match=r"pumps must be given for actuators 1 and 2, got \[1\]"):
+        PlungerCoupling(physics, {1: pumps[1]}, steps_per_m=400e3)
+    with pytest.raises(ParameterError, match=r"noise_std_mbar = -0.1 is not allowed: "
+                                             r"expected >= 0 mbar"):
+        PlungerCoupling(physics, pumps, steps_per_m=400e3, noise_std_mbar=-0.1)
+    coupling = PlungerCoupling(physics, pumps, steps_per_m=400e3)
+    with pytest.raises(RuntimeError, match=r"update\(\) before start\(\)"):
+        coupling.update(0.001)
+    coupling.start(0.0)
+    assert coupling.update(0.0) is None  # no time passed: nothing computed
+    rest = RigPhysics(phys=COMPLIANT).pressure_abs_dmbar(1)  # the atmosphere, 1013.25 mbar
+    assert abs(rest - 10132.5) == 0.5
+    assert coupling.update(0.001) == {1: rest, 2: rest}  # nothing active: nothing moved
+    assert physics.t_s == pytest.approx(0.001)
+
+
+def test_the_rig_emulator_is_driven_by_the_shared_coupling(rig):
+    """RigEmulator and the in-process rig share one coupling implementation."""
+    from bellowpair.firmware_host.rig_emulator import PlungerCoupling
+
+    assert isinstance(rig._coupling, PlungerCoupling)
+    assert rig._coupling.pumps == rig.pumps and rig.fault is None
+    time.sleep(0.05)
+    assert rig.snapshot()["t_s"] > 0.01  # its thread advanced the physics in real time

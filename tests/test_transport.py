@@ -8,6 +8,7 @@ import time
 import pytest
 import serial
 
+from bellowpair.firmware_host.clock import MonotonicClock
 from bellowpair.firmware_host.errors import (FrameError, HandshakeError, MalformedFrame,
                                              PortError, PumpError, PumpFault, PumpTimeout,
                                              UnexpectedFrame)
@@ -432,3 +433,69 @@ def test_deadline_with_a_fake_clock():
     assert d.remaining() == pytest.approx(0.5) and d.elapsed() == pytest.approx(1.5)
     now[0] = 102.0
     assert d.expired
+
+
+# ------------------------------------------------------------------------------ the clock
+
+class RecordingClock(MonotonicClock):
+    """Real time, remembering every sleep_until (what discover waits for, and until when)."""
+
+    def __init__(self):
+        self.sleeps = []
+        self.reads = 0
+
+    def now(self):
+        self.reads += 1
+        return super().now()
+
+    def sleep_until(self, t_s):
+        self.sleeps.append((self.now(), t_s))
+        super().sleep_until(t_s)
+
+
+def test_deadline_coerce_on_a_given_clock():
+    now = [10.0]
+    d = Deadline.coerce(2.0, clock=lambda: now[0])
+    now[0] = 11.5
+    assert d.remaining() == pytest.approx(0.5) and not d.expired
+    assert d.sooner(0.2).remaining() == pytest.approx(0.2)  # on the same clock
+    now[0] = 12.0
+    assert d.expired
+    assert Deadline.coerce(d, clock=time.monotonic) is d  # a Deadline keeps its own clock
+
+
+def test_discover_and_the_transports_wait_on_the_given_clock(emulators, transports):
+    emu = emulators("LHS")
+    clock = RecordingClock()
+    pumps = discover([emu.port], ["LHS"], PROTO, clock=clock, **DISCOVERY)
+    transports.extend(pumps.values())
+    pump = pumps["LHS"]
+    assert pump.clock is clock
+    # The reset wait, once, as a sleep_until on that clock.
+    assert len(clock.sleeps) == 1
+    asked_at, until = clock.sleeps[0]
+    assert until - asked_at == pytest.approx(DISCOVERY["reset_wait_s"], abs=1e-3)
+    pump.wait_calibration(5.0)
+    reads = clock.reads
+    emu.stop_answering()
+    with pytest.raises(PumpTimeout, match=r"within 0.2 s"):
+        pump.exchange(100, timeout_s=0.2)  # a float timeout: a Deadline on the clock
+    assert clock.reads > reads
+
+
+def test_a_transport_uses_real_time_by_default(emulators, transports):
+    emu = emulators("LHS")
+    pump = discover([emu.port], ["LHS"], PROTO, **DISCOVERY)["LHS"]
+    transports.append(pump)
+    assert isinstance(pump.clock, MonotonicClock)
+
+
+def test_a_clock_must_be_a_clock(emulators):
+    emu = emulators("LHS")
+    with pytest.raises(TypeError, match=r"clock must be a Clock \(now\(\) and "
+                                        r"sleep_until\(t_s\)\), got <built-in function "
+                                        r"monotonic>"):
+        SerialTransport(emu.port, PROTO, clock=time.monotonic)
+    with pytest.raises(TypeError, match=r"clock must be a Clock"):
+        discover([emu.port], ["LHS"], PROTO, clock=time.monotonic, **DISCOVERY)
+    assert emu.received == []  # refused before any port was opened
