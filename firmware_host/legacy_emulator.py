@@ -56,7 +56,6 @@ The pty driver is POSIX only (``os.openpty``); the core is not.
 from __future__ import annotations
 
 import errno
-import fcntl
 import math
 import numbers
 import os
@@ -604,6 +603,8 @@ class LegacyFirmwareEmulator:
         self.firmware = LegacyFirmware(key, **firmware_options, sink=self._deliver,
                                        on_state=self._state_changed, t0_s=time.monotonic())
         self.closed_poll_s = float(closed_poll_s)
+
+        import fcntl  # POSIX only, as the pty: the core above needs neither
 
         master, slave = os.openpty()
         self.port = os.ttyname(slave)

@@ -49,6 +49,7 @@ from __future__ import annotations
 import heapq
 import itertools
 import math
+import numbers
 import sys
 import types
 import weakref
@@ -60,7 +61,7 @@ import numpy as np
 import serial
 from serial.serialutil import PortNotOpenError, SerialBase, SerialException, to_bytes
 
-from ..model.errors import check
+from ..model.errors import ParameterError, check
 from .legacy_emulator import FIRMWARE_OPTIONS, FirmwareVariant, LegacyFirmware
 from .physics import RigPhysics
 from .protocol import check_key
@@ -107,7 +108,11 @@ class SimClock:
         ValueError
             ``t_s`` is not finite.
         """
-        if not (isinstance(t_s, (int, float)) and math.isfinite(t_s)):
+        try:
+            finite = math.isfinite(t_s)
+        except TypeError:
+            finite = False
+        if not finite:
             raise ValueError(f"sleep_until t_s = {t_s!r}: expected a finite time in s")
         self._rig._run(float(t_s))
 
@@ -373,7 +378,7 @@ class SimSerial(SerialBase):
 _HANDLER = types.ModuleType(f"{__package__}.protocol_{SCHEME}",
                             f"pyserial URL handler for {SCHEME}:// (see {__name__}).")
 _HANDLER.Serial = SimSerial
-sys.modules.setdefault(_HANDLER.__name__, _HANDLER)
+sys.modules[_HANDLER.__name__] = _HANDLER  # (a reload replaces it: one set of rigs)
 if __package__ not in serial.protocol_handler_packages:
     serial.protocol_handler_packages.append(__package__)
 
@@ -455,9 +460,12 @@ class SimPump:
         the physics says (a stuck or failed sensor, an over-pressure); None: the physics'
         readings again, from its next update."""
         if pressure_dmbar is not None:
-            check(f"{self.key} pressure override", pressure_dmbar,
-                  not isinstance(pressure_dmbar, bool) and float(pressure_dmbar).is_integer(),
-                  "an integer in 0.1 mbar absolute, or None")
+            whole = (isinstance(pressure_dmbar, numbers.Integral)
+                     and not isinstance(pressure_dmbar, bool)) or \
+                (isinstance(pressure_dmbar, float) and pressure_dmbar.is_integer())
+            if not whole:
+                raise ParameterError(f"{self.key} pressure override", pressure_dmbar,
+                                     "an integer in 0.1 mbar absolute, or None")
             pressure_dmbar = int(pressure_dmbar)
             self.firmware.pressure_dmbar = pressure_dmbar
         self._link.override_dmbar = pressure_dmbar
@@ -665,7 +673,8 @@ class InProcessRig:
         at the first instant after which ``stop()`` is true."""
         if self._running:
             raise RuntimeError(f"{self!r}: the rig was asked to advance while it is advancing "
-                               "(a scheduled action must not wait)")
+                               "(a scheduled action must not wait, and the rig is "
+                               "single-threaded)")
         self._running = True
         try:
             while True:

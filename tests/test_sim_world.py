@@ -586,7 +586,9 @@ def test_sim_clock():
         assert clock.now() == 1.25 and rig.snapshot()["t_s"] == pytest.approx(1.25)
         clock.sleep_until(0.5)  # passed: at once
         assert clock.now() == 1.25
-        for bad in (float("nan"), float("inf"), "1"):
+        clock.sleep_until(np.float32(1.5))  # any real number
+        assert clock.now() == 1.5
+        for bad in (float("nan"), float("inf"), "1", None):
             with pytest.raises(ValueError, match=r"sleep_until t_s = .*: expected a finite "
                                                  r"time in s"):
                 clock.sleep_until(bad)
@@ -626,6 +628,8 @@ def test_bad_rig_parameters_are_refused(rigs):
     with pytest.raises(ParameterError, match=r"LHS pressure override = 1.5 is not allowed: "
                                              r"expected an integer in 0.1 mbar absolute"):
         rig.pumps["LHS"].override_pressure(1.5)
+    with pytest.raises(ParameterError, match=r"LHS pressure override = '9000' is not allowed"):
+        rig.pumps["LHS"].override_pressure("9000")
     with pytest.raises(TypeError, match=r"action must be callable"):
         rig.at(1.0, "stop")
 
