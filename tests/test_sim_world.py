@@ -17,8 +17,7 @@ from bellowpair.firmware_host.legacy_emulator import (EARLIER, NEWER, TICK_HZ, L
                                                       LegacyFirmwareEmulator)
 from bellowpair.firmware_host.physics import RigPhysics
 from bellowpair.firmware_host.position import CallablePosition
-from bellowpair.firmware_host.protocol import (BAUDRATE, CalibrationDone, CalibrationFrame,
-                                               DisabledFrame, KeyReply, LegacyAsciiProtocol,
+from bellowpair.firmware_host.protocol import (BAUDRATE, CalibrationDone, LegacyAsciiProtocol,
                                                LimitFrame, StepReply, encode_frame)
 from bellowpair.firmware_host.sim_world import RX_BUFFER_BYTES, InProcessRig, SimClock
 from bellowpair.firmware_host.transport import SerialTransport, discover
@@ -224,7 +223,7 @@ def _cycle_times(rig, pumps, pipelined, n=40):
     for k in range(n):
         starts.append(rig.clock.now())
         if pipelined:  # both commands first, then both replies
-            for key, pump in pumps.items():
+            for pump in pumps.values():
                 pump.send(PROTO.step_request(100))
             for pump in pumps.values():
                 assert isinstance(pump.read_frame(0.5), StepReply)
