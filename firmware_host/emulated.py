@@ -17,7 +17,7 @@ from bellowpair.model import PhysicalParams
 from .config import RigConfig
 from .physics import Load, RigPhysics, hydraulic_frequency
 
-__all__ = ["MISMATCH", "CALIBRATED_ABS_PA", "plant_params", "make_physics", "make_rig_emulator", "LoadSwitch"]
+__all__ = ["MISMATCH", "CALIBRATED_ABS_PA", "plant_params", "make_physics", "make_rig_emulator", "make_in_process_rig", "LoadSwitch"]
 
 #: Plant parameter = model parameter * factor, with ``mismatch=True``.
 MISMATCH = {"Gamma0": 1.2, "V0": 0.9, "R": 1.5}
@@ -57,23 +57,18 @@ def make_physics(config: RigConfig, *, mismatch: bool = True, dt_s: float | None
 class LoadSwitch:
     """Hangs ``mass_kg`` on the pulley (a constant force in -x) when the host loop enters
     the phase ``at_phase``: the experiments attached the masses after the start.  Pass it as
-    ``HostLoop(on_phase=...)``.  ``lock`` guards the physics (the emulator's thread)."""
+    ``HostLoop(on_phase=...)``; ``rig`` is a :class:`~.rig_emulator.RigEmulator` or an
+    :class:`~.sim_world.InProcessRig` (anything with ``set_load``)."""
 
-    def __init__(self, physics: RigPhysics, mass_kg: float, *, at_phase: str = "control",
-                 lock=None):
+    def __init__(self, rig, mass_kg: float, *, at_phase: str = "control"):
         if not (math.isfinite(mass_kg) and mass_kg >= 0):
             raise ValueError(f"load mass = {mass_kg!r} kg: expected a finite mass >= 0 kg")
-        self.physics, self.mass_kg, self.at_phase, self._lock = physics, mass_kg, at_phase, lock
+        self.rig, self.mass_kg, self.at_phase = rig, float(mass_kg), at_phase
         self.applied_phase = None
 
     def __call__(self, phase: str) -> None:
         if phase == self.at_phase and self.applied_phase is None:
-            load = Load.hanging_mass(self.mass_kg)
-            if self._lock is not None:
-                with self._lock:
-                    self.physics.load = load
-            else:
-                self.physics.load = load
+            self.rig.set_load(Load.hanging_mass(self.mass_kg))
             self.applied_phase = phase
 
 
@@ -89,3 +84,18 @@ def make_rig_emulator(config: RigConfig, *, mismatch: bool = True, noise_std_mba
                        position_noise_m=position_noise_m, seed=seed, variant=variant,
                        max_steps=config.syringe.max_steps, min_steps=config.syringe.min_steps,
                        **options)
+
+
+def make_in_process_rig(config: RigConfig, *, mismatch: bool = True,
+                        noise_std_mbar: float = 0.5, position_noise_m: float = 1e-5,
+                        seed: int = 0, variant: str = "newer", **options):
+    """An :class:`~.sim_world.InProcessRig` (simulated time) for ``config``'s rig: the same
+    firmware, transport and physics as :func:`make_rig_emulator`, faster than real time."""
+    from .sim_world import InProcessRig
+
+    keys = tuple(config.pump(j).key for j in (1, 2))
+    return InProcessRig(make_physics(config, mismatch=mismatch), keys,
+                        steps_per_m=config.steps_per_m, noise_std_mbar=noise_std_mbar,
+                        position_noise_m=position_noise_m, seed=seed, variant=variant,
+                        max_steps=config.syringe.max_steps,
+                        min_steps=config.syringe.min_steps, **options)

@@ -53,6 +53,8 @@ and kPa and say so.
 
 from __future__ import annotations
 
+import dataclasses
+
 import csv
 import io
 import json
@@ -188,6 +190,24 @@ class RunLogData:
     def names(self) -> tuple:
         """The columns, in file order."""
         return tuple(self.columns)
+
+    def control_only(self) -> "RunLogData":
+        """The rows of the host loop's ``control`` phase (its log's ``phase`` column), or
+        this log itself if it has no ``phase`` column.  The pre-fill and hold rows come
+        before the setpoint applies: statistics are about control."""
+        if "phase" not in self.columns:
+            return self
+        keep = np.asarray(self.columns["phase"]) == "control"
+        if not keep.any():
+            raise ParameterError(f"run log {self.path} phase", "no 'control' rows",
+                                 "a log whose run reached the control phase")
+        cols = {}
+        for name, values in self.columns.items():
+            sub = np.asarray(values)[keep]
+            sub.setflags(write=False)
+            cols[name] = sub
+        return dataclasses.replace(self, columns=types.MappingProxyType(cols),
+                                   n_rows=int(keep.sum()))
 
 
 def _parse_floats(path, column: str, values: list, first_line: int) -> np.ndarray:
@@ -664,6 +684,7 @@ def error_statistics(data, x=None, x_star=None, *, band_m: float = DEFAULT_BAND_
         if x is not None or x_star is not None:
             raise ParameterError("error_statistics x/x_star", (x, x_star),
                                  "None when a RunLogData is given (its columns are used)")
+        data = data.control_only()
         _check_log_series(data)
         t, x, x_star = data["t"], data["x"], data["x_star"]
     else:
@@ -998,7 +1019,7 @@ def run_plot(args) -> int:
               f"{len(stats.segments)} setpoint segment(s), end reason: "
               f"{data.end_reason or 'none (not closed)'}")
         print(format_statistics(stats))
-        plot_fig4(data, out, stats=stats, title=args.title)
+        plot_fig4(data.control_only(), out, stats=stats, title=args.title)
     except ParameterError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2

@@ -123,8 +123,7 @@ class Rig:
         self.position = self._make_position()
         keys = [p.key for p in self.config.pumps]
         found = discover(self._candidates(), keys, self.protocol, clock=self.clock,
-                         **self.discovery) if _takes_clock() else discover(
-            self._candidates(), keys, self.protocol, **self.discovery)
+                         **self.discovery)
         by_key = dict(found)
         self.pumps = {p.side: by_key[p.key] for p in self.config.pumps}
         for p in self.config.pumps:
@@ -166,8 +165,3 @@ class Rig:
                 log.error("closing the position source failed: %s", exc)
         return stopped
 
-
-def _takes_clock() -> bool:
-    import inspect
-
-    return "clock" in inspect.signature(discover).parameters

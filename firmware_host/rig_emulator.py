@@ -231,6 +231,11 @@ class RigEmulator:
     def is_alive(self) -> bool:
         return self._thread.is_alive() or any(e.is_alive() for e in self.pumps.values())
 
+    def set_load(self, load) -> None:
+        """Change the external force now (a :class:`~.physics.Load`), e.g. hang a mass."""
+        with self._coupling.lock:
+            self.physics.load = load
+
     def position_m(self) -> tuple:
         """``(t_s, x_m)``: monotonic time of the reading and the tracker's position."""
         return time.monotonic(), self._coupling.position_m()

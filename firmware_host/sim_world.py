@@ -615,6 +615,11 @@ class InProcessRig:
         go on answering with their last readings."""
         return self._coupling.fault
 
+    def set_load(self, load) -> None:
+        """Change the external force from the current simulated time on (a
+        :class:`~.physics.Load`)."""
+        self.physics.load = load
+
     def position_m(self) -> tuple:
         """``(t_s, x_m)``: the simulated time of the physics state [s] and the tracker's
         reading of the payload position [m] (with its noise).  For
