@@ -232,7 +232,8 @@ class HostLoop:
         self.position = position
         self.clock = clock
         self.log = log
-        missing = [c for c, _ in EXTRA_COLUMNS if c not in log.columns]
+        missing = [c for c, _ in EXTRA_COLUMNS + self._controller_columns(controller)
+                   if c not in log.columns]
         if missing:
             raise ValueError(f"the run log lacks the loop's columns {missing}: open it with "
                              "HostLoop.open_log")
@@ -248,8 +249,11 @@ class HostLoop:
             margin = config.setpoint.stroke_margin_m if config.setpoint else 0.0
         # Refuse before anything moves.
         self.schedule = schedule.validate(config.envelope, margin)
+        check_setpoints = getattr(self.controller, "check_setpoints", None)
+        if callable(check_setpoints):  # e.g. an open-loop table's calibrated range
+            check_setpoints(self.schedule)
         if duration_s is None:
-            duration_s = schedule.end_s + 10.0
+            duration_s = getattr(self.controller, "duration_s", None) or schedule.end_s + 10.0
         if not (isinstance(duration_s, (int, float)) and 0 < duration_s < math.inf):
             raise ValueError(f"duration_s = {duration_s!r}: expected a finite time > 0 s")
         self.duration_s = float(duration_s)
@@ -277,12 +281,22 @@ class HostLoop:
     # ------------------------------------------------------------------ public
 
     @staticmethod
-    def open_log(path, config: RigConfig, *, metadata: dict | None = None,
-                 overwrite: bool = False) -> RunLog:
-        """A :class:`RunLog` with the loop's columns and the configuration as metadata."""
-        meta = {"config": config.as_dict()}
+    def _controller_columns(controller) -> tuple:
+        return tuple(getattr(controller, "log_columns", ()) or ())
+
+    @classmethod
+    def open_log(cls, path, config: RigConfig, *, controller=None,
+                 metadata: dict | None = None, overwrite: bool = False) -> RunLog:
+        """A :class:`RunLog` with the loop's columns (and the controller's own
+        ``log_columns``, if it has them) and the configuration as metadata."""
+        meta = {"config": config.as_dict(),
+                "controller": getattr(controller, "name", "energy_shaping")}
+        describe = getattr(controller, "describe", None)
+        if callable(describe):
+            meta["controller_details"] = describe()
         meta.update(metadata or {})
-        return RunLog(path, EXTRA_COLUMNS, metadata=meta, overwrite=overwrite)
+        return RunLog(path, EXTRA_COLUMNS + cls._controller_columns(controller),
+                      metadata=meta, overwrite=overwrite)
 
     def run(self) -> LoopResult:
         """Run to the end of the schedule (or a fault, or Ctrl-C/SIGTERM); the pumps are
@@ -491,6 +505,11 @@ class HostLoop:
             "millis1_ms": seen[1].millis_ms, "millis2_ms": seen[2].millis_ms,
             "phase": phase, "overrun": self._overrun, "io": io, "clamped": clamped,
         }
+        columns = self._controller_columns(self.controller)
+        if columns:
+            # The controller's own columns (e.g. a sweep's level); -1 before control.
+            row.update(self.controller.log_values(t_log) if phase == "control"
+                       else {name: -1 for name, _ in columns})
         self.log.write(row)
         self._overrun = 0
         r.cycles += 1

@@ -895,10 +895,14 @@ def table_from_log(log_path, sweep: SweepController, *, steps_per_m: float | Non
     samples = [[] for _ in range(n_levels)]  # (x, steps1, steps2) of steady rows
     lost = [0] * n_levels                     # steady rows without a position
     last_t = None
+    # The host loop's pre-fill and hold rows (negative t) come before the sweep.
+    phase_col = header.index("phase") if "phase" in header else None
     for r, row in enumerate(rows, start=2):  # file line numbers (the header is line 1)
         if len(row) != len(header):
             raise ParameterError(f"calibration log {path} line {r}", len(row),
                                  f"{len(header)} fields, as in the header")
+        if phase_col is not None and row[phase_col] != "control":
+            continue
         try:
             t, x, s1, s2 = (float(row[col[c]]) for c in needed)
         except ValueError:

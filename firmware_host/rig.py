@@ -139,8 +139,8 @@ class Rig:
         """A :class:`HostLoop` on this rig, logging to ``log_path``."""
         if not self.pumps:
             raise RuntimeError("Rig.loop() needs a connected rig: use `with Rig(...) as rig`")
-        log_ = HostLoop.open_log(log_path, self.config, metadata=metadata,
-                                 overwrite=overwrite)
+        log_ = HostLoop.open_log(log_path, self.config, controller=options.get("controller"),
+                                 metadata=metadata, overwrite=overwrite)
         return HostLoop(self.config, self.pumps, self.position, clock=self.clock, log=log_,
                         initial=self.initial, **options)
 
