@@ -8,7 +8,7 @@ STAMP  := $(VENV)/.installed
 SOURCES := pyproject.toml setup.py MANIFEST.in $(wildcard model/*.py codegen/*.py \
            bellowpair/*.py bellowpair/*.c bellowpair/*.h bellowpair/verify/*.py firmware_host/*.py generated/*)
 
-.PHONY: install generate generate-check verify simulate test bench demo clean distclean
+.PHONY: install generate generate-check verify simulate test bench demo rig-demo experiments clean distclean
 
 install: $(STAMP)
 
@@ -43,6 +43,10 @@ bench: install
 	$(BP) bench --out build/bench.json
 
 demo: generate verify simulate
+
+# The emulator on real pseudo-terminals and the host loop against it, real time (< 60 s loop).
+rig-demo: install
+	$(BP) rig-demo --out build/rig
 
 clean:
 	rm -rf build dist *.egg-info .pytest_cache .hypothesis

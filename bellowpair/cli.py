@@ -256,6 +256,40 @@ def build_parser() -> argparse.ArgumentParser:
                    help="few repetitions: checks the benchmark runs, numbers are rough")
     b.set_defaults(func=_cmd_bench)
 
+    from .firmware_host import commands
+    from .firmware_host.report import add_plot_arguments, run_plot
+
+    r = sub.add_parser("rig", help="run the host loop on the live rig (or an emulator)",
+                       description="Find the pumps by handshake key, calibrate them, run the "
+                                   "generated controller at a fixed rate and log every cycle. "
+                                   "Faults, Ctrl-C and SIGTERM stop the pumps first.  Exit 0 "
+                                   "completed, 1 fault, 2 bad input (nothing moved), 130 "
+                                   "interrupted.")
+    commands.add_rig_arguments(r)
+    r.set_defaults(func=commands.run_rig)
+
+    e = sub.add_parser("emulate", help="emulate the rig: two pumps on pseudo-terminals",
+                       description="Two legacy pump firmwares on pseudo-terminals driven by "
+                                   "the plant of eq. (7) in real time, and the payload "
+                                   "position as a UDP stream; run `bellowpair rig` against "
+                                   "them.")
+    commands.add_emulate_arguments(e)
+    e.set_defaults(func=commands.run_emulate)
+
+    d = sub.add_parser("rig-demo", help="the emulator and the host loop, real time (make "
+                                        "rig-demo)",
+                       description="Start the emulator (50 g, model mismatch on), run the host "
+                                   "loop against it through the pseudo-terminals with a "
+                                   "setpoint schedule on both sides of the start, write "
+                                   "demo.csv and demo.png, print the error statistics.  Exit "
+                                   "1 if the loop faulted.")
+    commands.add_rig_demo_arguments(d)
+    d.set_defaults(func=commands.run_rig_demo)
+
+    pl = sub.add_parser("plot", help="Fig. 4 panels and error statistics of a run log")
+    add_plot_arguments(pl)
+    pl.set_defaults(func=run_plot)
+
     i = sub.add_parser("info", help="what the installed extension was built from")
     i.set_defaults(func=_cmd_info)
     return parser

@@ -419,6 +419,9 @@ class PositionConfig:
         Subtracted from the measured coordinate or distance [mm].
     stale_after_s : float
         A position frame older than this is stale (a fault) [s], > 0.
+    emulator_port : int
+        UDP port of ``bellowpair emulate``'s position stream (source = "emulator"), received
+        on ``local_address`` (default 127.0.0.1).
     """
 
     source: str
@@ -431,9 +434,12 @@ class PositionConfig:
     sign: int = 1
     zero_offset_mm: float = 0.0
     stale_after_s: float = 0.1
+    emulator_port: int = 1512
 
     def __post_init__(self):
         _choice("position.source", self.source, POSITION_SOURCES)
+        _int("position.emulator_port", self.emulator_port, lambda v: 0 < v < 65536,
+             "a UDP port in [1, 65535]")
         for name in ("server_address", "local_address"):
             value = getattr(self, name)
             if value is not None:
@@ -658,7 +664,8 @@ class RigConfig:
                          "marker_ids": None if pos.marker_ids is None else list(pos.marker_ids),
                          "axis": pos.axis, "sign": pos.sign,
                          "zero_offset_mm": pos.zero_offset_mm,
-                         "stale_after_s": pos.stale_after_s},
+                         "stale_after_s": pos.stale_after_s,
+                         "emulator_port": pos.emulator_port},
             "setpoint": (None if self.setpoint is None else
                          {"schedule": str(self.setpoint.schedule),
                           "ramp_s": self.setpoint.schedule.ramp_s,
@@ -682,7 +689,8 @@ _SCHEMA = {
                "step_follow_tolerance_steps": 200},
     "position": {"source": _REQUIRED, "server_address": None, "local_address": None,
                  "multicast": False, "rigid_body_id": None, "marker_ids": None, "axis": None,
-                 "sign": 1, "zero_offset_mm": 0.0, "stale_after_s": 0.1},
+                 "sign": 1, "zero_offset_mm": 0.0, "stale_after_s": 0.1,
+                 "emulator_port": 1512},
     "setpoint": {"schedule": _REQUIRED, "ramp_s": 0.0, "stroke_margin_m": 0.0},
 }
 # [model]: the controller's model, as changes to the paper's parameters (read by

@@ -40,8 +40,9 @@ class Rig:
     ----------
     config : RigConfig
     position : PositionSource
-        Where ``x`` comes from (for ``position.source = "natnet"``, default: a
-        :class:`~.natnet_source.NatNetPosition` from the configuration).
+        Where ``x`` comes from; default from the configuration: a
+        :class:`~.natnet_source.NatNetPosition` (``"natnet"``) or the emulator's UDP stream,
+        :class:`~.udp_position.UdpPosition` (``"emulator"``).
     clock : Clock
         Default: real time.
     ports : iterable of str, optional
@@ -114,9 +115,11 @@ class Rig:
             if callable(start):
                 start()
             return source
-        raise ValueError(f"position.source = {self.config.position.source!r} needs a "
-                         "position source object (Rig(position=...)): the emulator's "
-                         "channel, for example")
+        from .udp_position import UdpPosition
+
+        pos = self.config.position
+        return UdpPosition(pos.local_address or "127.0.0.1", pos.emulator_port,
+                           stale_after_s=pos.stale_after_s, clock=self.clock)
 
     def connect(self) -> None:
         """Find, start and calibrate both pumps; open the position source."""

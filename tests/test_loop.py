@@ -195,3 +195,35 @@ def test_the_loop_refuses_a_log_without_its_columns(tmp_path, emulator):
     with pytest.raises(ValueError, match="lacks the loop's columns"):
         HostLoop(config, {1: None, 2: None}, None, clock=MonotonicClock(),
                  log=RunLog(tmp_path / "x.csv"), initial={1: None, 2: None})
+
+
+@pytest.mark.slow
+def test_the_closed_loop_settles_at_the_setpoint_with_50_g_through_the_ptys(tmp_path):
+    """The issue's acceptance run, in real time: the shipped law from the generated C, the
+    emulated rig with model mismatch, 50 g hung when control starts."""
+    from bellowpair.firmware_host.emulated import LoadSwitch
+    from bellowpair.firmware_host.report import error_statistics, read_log
+
+    config = load_config(EMULATED, {"setpoint.schedule": "0:0.001",
+                                    "control.start_hold_s": 0.5})
+    emu = make_rig_emulator(config, boot_s=0.05, stable_ms=200, seed=3,
+                            position_noise_m=5e-6).start()
+    try:
+        clock = MonotonicClock()
+        with Rig(config, position=CallablePosition(emu.position_m, clock.now),
+                 ports=list(emu.ports.values()), discovery=DISCOVERY,
+                 calibration_timeout_s=5.0) as rig:
+            result = rig.run(tmp_path / "run.csv", duration_s=22.0,
+                             on_phase=LoadSwitch(emu, 0.050))
+    finally:
+        emu.stop()
+    assert result.status == "completed", result.message
+    data = read_log(tmp_path / "run.csv")
+    stats = error_statistics(data, band_m=0.05e-3)
+    (seg,) = stats.segments
+    assert seg.settled, seg
+    assert seg.max_abs_error_m <= 0.05e-3
+    control = data.control_only()
+    assert abs(control["x"][-1] - 1e-3) <= 0.05e-3
+    # The observer has found the hanging weight, m g = 0.49 N (its sign: F acts in -x).
+    assert control["F_hat"][-1] == pytest.approx(0.050 * 9.80665, abs=0.05)

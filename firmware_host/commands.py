@@ -1,0 +1,315 @@
+"""The rig's command-line jobs: ``bellowpair rig``, ``bellowpair emulate`` and
+``bellowpair rig-demo`` (argument set-up and the runs; :mod:`bellowpair.cli` wires them).
+
+Exit codes: 0 completed, 1 the loop faulted (the pumps were stopped first), 2 bad input
+(nothing moved), 130 interrupted by Ctrl-C or SIGTERM (the pumps were stopped).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import logging
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+__all__ = ["add_rig_arguments", "run_rig", "add_emulate_arguments", "run_emulate",
+           "add_rig_demo_arguments", "run_rig_demo", "EMULATED_CONFIG", "EXAMPLE_CONFIG"]
+
+#: The emulated rig's configuration (``make rig-demo``, ``bellowpair emulate``).
+EMULATED_CONFIG = Path(__file__).with_name("rig_emulated.toml")
+#: The annotated example of every key.
+EXAMPLE_CONFIG = Path(__file__).with_name("rig_example.toml")
+
+log = logging.getLogger("bellowpair.rig")
+
+
+def _overrides(items) -> dict:
+    from .config import parse_override
+
+    return dict(parse_override(text) for text in items or ())
+
+
+def _load(args):
+    from .config import load_config
+
+    overrides = _overrides(args.set)
+    if getattr(args, "schedule", None) is not None:
+        overrides["setpoint.schedule"] = args.schedule
+    return load_config(args.config, overrides)
+
+
+def _common_config_arguments(p: argparse.ArgumentParser, default=None) -> None:
+    p.add_argument("--config", default=default, required=default is None,
+                   help="the rig's TOML file" + (f" (default: {default})" if default else ""))
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="override a key of the file, e.g. control.sample_rate_hz=50 or "
+                        "pumps.LHS.port=/dev/ttyACM1 (repeatable)")
+
+
+def _print_statistics(path) -> None:
+    from .report import error_statistics, format_statistics, read_log
+
+    try:
+        data = read_log(path)
+        print(format_statistics(error_statistics(data)))
+    except ValueError as exc:  # e.g. no control rows: the run stopped before control
+        print(f"(no error statistics: {exc})")
+
+
+class _Signals:
+    """SIGTERM raises in the main thread (as Ctrl-C does), restored on exit."""
+
+    def __enter__(self):
+        from .loop import install_sigterm
+
+        self._previous = install_sigterm()
+        return self
+
+    def __exit__(self, *exc):
+        signal.signal(signal.SIGTERM, self._previous)
+        return False
+
+
+def _default_log() -> Path:
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    return Path("build/rig") / f"run-{stamp}.csv"
+
+
+# ---------------------------------------------------------------------------- rig
+
+def add_rig_arguments(p: argparse.ArgumentParser) -> None:
+    _common_config_arguments(p)
+    p.add_argument("--schedule", help="setpoint: metres, or seconds:metres breakpoints "
+                                      "'0:0.001,30:-0.001' (overrides [setpoint])")
+    p.add_argument("--duration-s", type=float,
+                   help="control time, s (default: the schedule's last breakpoint + 10 s)")
+    p.add_argument("--log", type=Path, help="run log CSV (default: build/rig/run-<UTC>.csv)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing log")
+    p.add_argument("--port", action="append", metavar="DEVICE",
+                   help="candidate serial port for pumps with port = auto (repeatable; "
+                        "default: every serial port of this machine)")
+    p.add_argument("--controller", choices=("energy_shaping", "open_loop"),
+                   default="energy_shaping",
+                   help="energy_shaping (the generated law) or open_loop (a calibrated "
+                        "lookup table, --table)")
+    p.add_argument("--table", type=Path, help="open-loop table JSON (bellowpair calibrate)")
+    p.add_argument("--calibration-timeout-s", type=float, default=60.0,
+                   help="bound on each pump's calibration, s (default 60)")
+
+
+def _controller(args, config):
+    if args.controller == "open_loop":
+        if args.table is None:
+            raise ValueError("--controller open_loop needs --table FILE (from bellowpair "
+                             "calibrate)")
+        from .openloop import OpenLoopController, OpenLoopTable
+
+        return OpenLoopController(OpenLoopTable.load(args.table),
+                                  syringe_area_m2=config.syringe_area_m2)
+    if args.table is not None:
+        raise ValueError("--table is for --controller open_loop")
+    return None  # the loop's default: the energy-shaping controller
+
+
+def run_rig(args) -> int:
+    """``bellowpair rig``: discover and calibrate the pumps, run the host loop, log."""
+    from .config import TuningRefused
+    from .rig import Rig
+    from bellowpair.model.errors import ParameterError
+
+    prog = "bellowpair rig"
+    try:
+        config = _load(args)
+        controller = _controller(args, config)
+    except (ParameterError, ValueError, OSError) as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 2
+    log_path = args.log or _default_log()
+    try:
+        with _Signals(), Rig(config, ports=args.port,
+                             calibration_timeout_s=args.calibration_timeout_s) as rig:
+            try:
+                loop = rig.loop(log_path, overwrite=args.overwrite, controller=controller,
+                                duration_s=args.duration_s)
+            except (ParameterError, ValueError, FileExistsError) as exc:
+                print(f"{prog}: refusing to start: {exc}", file=sys.stderr)
+                return 2
+            print(f"{prog}: pumps calibrated ({', '.join(f'{p.key} on {p.port}' for p in rig.pumps.values())}); "
+                  f"logging to {log_path}", flush=True)
+            result = loop.run()
+    except TuningRefused as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:  # during discovery or calibration: Rig stopped the pumps
+        print(f"{prog}: interrupted before control; pumps stopped", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 -- the pumps are stopped (Rig.__exit__): explain
+        print(f"{prog}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    print(f"{prog}: {result.status}: {result.message} ({result.cycles} cycles, "
+          f"{result.overruns} overruns); log {log_path}")
+    if result.control_cycles:
+        _print_statistics(log_path)
+    return result.exit_code
+
+
+# ---------------------------------------------------------------------------- emulate
+
+def add_emulate_arguments(p: argparse.ArgumentParser) -> None:
+    _common_config_arguments(p, default=str(EMULATED_CONFIG))
+    p.add_argument("--load-g", type=float, default=0.0,
+                   help="mass hung on the pulley, g (a constant force in -x; default 0)")
+    p.add_argument("--load-delay-s", type=float, default=5.0,
+                   help="hang it this long after both pumps finished calibrating, s")
+    p.add_argument("--no-mismatch", action="store_true",
+                   help="the plant is the controller's model exactly (default: mismatched)")
+    p.add_argument("--noise-mbar", type=float, default=0.5,
+                   help="pressure sensor noise (std), mbar (default 0.5)")
+    p.add_argument("--position-noise-mm", type=float, default=0.01,
+                   help="position noise (std), mm (default 0.01)")
+    p.add_argument("--variant", choices=("newer", "earlier"), default="newer",
+                   help="which legacy firmware to emulate (default newer)")
+    p.add_argument("--seed", type=int, default=0, help="noise seed")
+    p.add_argument("--position-address", default="127.0.0.1",
+                   help="where to send the position stream (default 127.0.0.1)")
+    p.add_argument("--duration-s", type=float,
+                   help="stop after this long, s (default: until Ctrl-C / SIGTERM)")
+
+
+def run_emulate(args) -> int:
+    """``bellowpair emulate``: two pumps on pseudo-terminals, the physics, and the position
+    stream, until Ctrl-C / SIGTERM (or ``--duration-s``)."""
+    from bellowpair.model.errors import ParameterError
+
+    from .emulated import make_rig_emulator
+    from .physics import Load
+    from .udp_position import UdpPositionPublisher
+
+    prog = "bellowpair emulate"
+    try:
+        config = _load(args)
+        for name, value, ok in (("--load-g", args.load_g, args.load_g >= 0),
+                                ("--load-delay-s", args.load_delay_s, args.load_delay_s >= 0),
+                                ("--noise-mbar", args.noise_mbar, args.noise_mbar >= 0),
+                                ("--position-noise-mm", args.position_noise_mm,
+                                 args.position_noise_mm >= 0)):
+            if not ok:
+                raise ParameterError(name, value, ">= 0")
+    except (ParameterError, ValueError, OSError) as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 2
+    emu = make_rig_emulator(config, mismatch=not args.no_mismatch,
+                            noise_std_mbar=args.noise_mbar,
+                            position_noise_m=args.position_noise_mm * 1e-3, seed=args.seed,
+                            variant=args.variant)
+    publisher = UdpPositionPublisher(emu.position_m, args.position_address,
+                                     config.position.emulator_port)
+    hung = threading.Event()
+
+    def hang_when_active():
+        while not all(p.state == "active" for p in emu.pumps.values()):
+            if hung.wait(0.05):
+                return
+        if not hung.wait(args.load_delay_s) and args.load_g > 0:
+            emu.set_load(Load.hanging_mass(args.load_g * 1e-3))
+            print(f"{prog}: hung {args.load_g:g} g on the pulley", flush=True)
+
+    with _Signals():
+        try:
+            emu.start()
+            publisher.start()
+            threading.Thread(target=hang_when_active, daemon=True).start()
+            for j, pump in emu.pumps.items():
+                print(f"{prog}: pump {pump.key} (actuator {j}) on {pump.port}", flush=True)
+            print(f"{prog}: position stream to udp://{args.position_address}:"
+                  f"{config.position.emulator_port} at 120 Hz; Ctrl-C to stop", flush=True)
+            end = None if args.duration_s is None else time.monotonic() + args.duration_s
+            while end is None or time.monotonic() < end:
+                time.sleep(0.1 if end is None else max(0.0, min(0.1, end - time.monotonic())))
+        except KeyboardInterrupt:
+            pass
+        finally:
+            hung.set()
+            publisher.close()
+            snapshot = emu.snapshot()
+            emu.stop()
+    print(f"{prog}: stopped; final state x = {snapshot['x'] * 1e3:.4f} mm, P1 = "
+          f"{snapshot['P1']:.0f} Pa, P2 = {snapshot['P2']:.0f} Pa"
+          + (f"; {snapshot['fault']}" if snapshot["fault"] else ""))
+    return 0
+
+
+# ---------------------------------------------------------------------------- rig-demo
+
+def add_rig_demo_arguments(p: argparse.ArgumentParser) -> None:
+    _common_config_arguments(p, default=str(EMULATED_CONFIG))
+    p.add_argument("--out", type=Path, default=Path("build/rig"),
+                   help="folder of demo.csv and demo.png (default build/rig)")
+    p.add_argument("--load-g", type=float, default=50.0,
+                   help="mass hung on the pulley when control starts, g (default 50)")
+    p.add_argument("--duration-s", type=float, default=57.0,
+                   help="control time, s (default 57: with the pre-fill and hold, under "
+                        "60 s of loop)")
+    p.add_argument("--no-mismatch", action="store_true",
+                   help="the plant is the controller's model exactly")
+    p.add_argument("--seed", type=int, default=0, help="noise seed")
+
+
+def run_rig_demo(args) -> int:
+    """``bellowpair rig-demo`` (``make rig-demo``): the emulator on real pseudo-terminals and
+    the host loop against it, in real time, in one process."""
+    from bellowpair.model.errors import ParameterError
+
+    from .clock import MonotonicClock
+    from .emulated import LoadSwitch, make_rig_emulator
+    from .position import CallablePosition
+    from .report import error_statistics, format_statistics, plot_fig4, read_log
+    from .rig import Rig
+
+    prog = "bellowpair rig-demo"
+    try:
+        config = _load(args)
+        if not args.load_g >= 0:
+            raise ParameterError("--load-g", args.load_g, ">= 0 g")
+    except (ParameterError, ValueError, OSError) as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    csv_path, png_path = out / "demo.csv", out / "demo.png"
+    emu = make_rig_emulator(config, mismatch=not args.no_mismatch, seed=args.seed)
+    clock = MonotonicClock()
+    t0 = time.monotonic()
+    with _Signals():
+        emu.start()
+        try:
+            print(f"{prog}: emulator pumps on {', '.join(emu.ports.values())}; "
+                  f"{args.load_g:g} g load, mismatch {'off' if args.no_mismatch else 'on'}; "
+                  f"schedule {config.setpoint.schedule}", flush=True)
+            with Rig(config, clock=clock, position=CallablePosition(emu.position_m, clock.now),
+                     ports=list(emu.ports.values())) as rig:
+                result = rig.run(csv_path, overwrite=True, duration_s=args.duration_s,
+                                 on_phase=LoadSwitch(emu, args.load_g * 1e-3),
+                                 metadata={"emulator": {"load_g": args.load_g,
+                                                        "mismatch": not args.no_mismatch,
+                                                        "seed": args.seed}})
+        except KeyboardInterrupt:
+            print(f"{prog}: interrupted; pumps stopped", file=sys.stderr)
+            return 130
+        finally:
+            emu.stop()
+    print(f"{prog}: {result.status}: {result.message} ({result.cycles} cycles, "
+          f"{result.overruns} overruns, {time.monotonic() - t0:.1f} s)")
+    data = read_log(csv_path)
+    if result.control_cycles:
+        stats = error_statistics(data)
+        print(format_statistics(stats))
+        plot_fig4(data.control_only(), png_path, stats=stats,
+                  title=f"Emulated rig, {args.load_g:g} g, shipped law, k_U = "
+                        f"{config.control.k_U:g}")
+        print(f"wrote {csv_path} and {png_path}")
+    return result.exit_code

@@ -1,0 +1,116 @@
+"""`bellowpair rig` as a separate process against the emulator's real pseudo-terminals and
+UDP position stream: a kill mid-run leaves a readable log; SIGTERM stops the pumps and closes
+the log; bad input exits 2 before anything moves."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+import bellowpair.firmware_host as fh
+from bellowpair.firmware_host.config import load_config
+from bellowpair.firmware_host.emulated import make_rig_emulator
+from bellowpair.firmware_host.report import read_log
+from bellowpair.firmware_host.runlog import sidecar_path
+from bellowpair.firmware_host.udp_position import UdpPositionPublisher
+
+EMULATED = Path(fh.__file__).with_name("rig_emulated.toml")
+BELLOWPAIR = str(Path(sys.executable).with_name("bellowpair"))
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def emulated_rig():
+    config = load_config(EMULATED)
+    emu = make_rig_emulator(config, boot_s=0.05, stable_ms=200).start()
+    port = free_port()
+    publisher = UdpPositionPublisher(emu.position_m, "127.0.0.1", port).start()
+    yield emu, port
+    publisher.close()
+    emu.stop()
+
+
+def _host(emu, udp_port, log, *extra):
+    cmd = [BELLOWPAIR, "rig", "--config", str(EMULATED), "--log", str(log),
+           "--set", f"position.emulator_port={udp_port}", "--set", "control.start_hold_s=0.3",
+           "--schedule", "0", "--duration-s", "60"]
+    for port in emu.ports.values():
+        cmd += ["--port", port]
+    return subprocess.Popen(cmd + list(extra), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def _rows_on_disk(path: Path) -> int:
+    try:
+        return max(0, path.read_text().count("\n") - 1)
+    except FileNotFoundError:
+        return 0
+
+
+def _wait_rows(proc, path: Path, n: int, timeout_s: float = 30.0) -> None:
+    end = time.monotonic() + timeout_s
+    while _rows_on_disk(path) < n:
+        if proc.poll() is not None:
+            out, err = proc.communicate()
+            pytest.fail(f"the host exited early ({proc.returncode}): {out}\n{err}")
+        if time.monotonic() > end:
+            proc.kill()
+            pytest.fail(f"no {n} rows within {timeout_s} s")
+        time.sleep(0.05)
+
+
+@pytest.mark.slow
+def test_killing_the_host_mid_run_leaves_every_written_row_readable(tmp_path, emulated_rig):
+    emu, udp_port = emulated_rig
+    log = tmp_path / "run.csv"
+    proc = _host(emu, udp_port, log)
+    _wait_rows(proc, log, 60)  # well into the control phase
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(10)
+    assert proc.returncode == -signal.SIGKILL
+    data = read_log(log)
+    assert data.n_rows >= 60
+    assert data.end_reason is None  # killed: the sidecar was never closed
+    assert "control" in set(data["phase"])
+    # Rows are consecutive cycles: the times increase by about one period.
+    dt = data["t"][1:] - data["t"][:-1]
+    assert (dt > 0).all() and dt.max() < 0.2
+
+
+@pytest.mark.slow
+def test_sigterm_stops_both_pumps_and_closes_the_log(tmp_path, emulated_rig):
+    emu, udp_port = emulated_rig
+    log = tmp_path / "run.csv"
+    proc = _host(emu, udp_port, log)
+    _wait_rows(proc, log, 40)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=15)
+    assert proc.returncode == 130, (out, err)
+    assert "interrupted (SIGTERM)" in out
+    for pump in emu.pumps.values():
+        assert b"SClosed" in pump.received, pump.key
+    meta = json.loads(sidecar_path(log).read_text())
+    assert meta["end_reason"] == "interrupted (SIGTERM)"
+    assert meta["rows"] == read_log(log).n_rows
+
+
+def test_a_setpoint_outside_the_stroke_exits_2_before_anything_moves(tmp_path,
+                                                                       emulated_rig):
+    emu, udp_port = emulated_rig
+    proc = _host(emu, udp_port, tmp_path / "run.csv", "--schedule", "0:0.0049")
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2, (out, err)
+    assert "setpoint.schedule" in err and "0.0049" in err
+    assert all(p.steps == 0 and not p.received for p in emu.pumps.values())
+    assert not (tmp_path / "run.csv").exists()

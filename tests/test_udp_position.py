@@ -1,0 +1,85 @@
+"""The emulator's position stream over real UDP on loopback: publisher -> source."""
+
+import socket
+import time
+
+import pytest
+
+from bellowpair.firmware_host.position import PositionUnavailable
+from bellowpair.firmware_host.udp_position import (DATAGRAM, PositionStaleError, UdpPosition,
+                                                   UdpPositionPublisher, decode_position,
+                                                   encode_position)
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(predicate, timeout_s=2.0):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return False
+
+
+def test_datagram_round_trip_and_refusals():
+    data = encode_position(7, 1.25, -3e-4)
+    assert len(data) == DATAGRAM.size == 32
+    assert decode_position(data) == (7, 1.25, -3e-4)
+    with pytest.raises(ValueError, match="31 bytes: expected 32"):
+        decode_position(data[:-1])
+    with pytest.raises(ValueError, match="expected b'BPPS'"):
+        decode_position(b"XXXX" + data[4:])
+    with pytest.raises(ValueError, match="finite"):
+        encode_position(1, float("nan"), 0.0)
+
+
+def test_a_published_position_arrives_with_its_timestamp():
+    port = free_port()
+    state = {"t": 0.0}
+
+    def read():
+        state["t"] += 0.01
+        return state["t"], 1e-3 * state["t"]
+
+    source = UdpPosition("127.0.0.1", port, stale_after_s=0.5)
+    try:
+        with pytest.raises(PositionUnavailable, match="no position frame received yet"):
+            source.read()
+        with UdpPositionPublisher(read, "127.0.0.1", port, rate_hz=200):
+            assert wait_for(lambda: source.frames >= 10)
+            s1 = source.read()
+            assert s1.x_m == pytest.approx(1e-3 * s1.t_s)
+            assert wait_for(lambda: source.read().t_s > s1.t_s)
+            assert source.read().frame > s1.frame
+    finally:
+        source.close()
+
+
+def test_stale_and_malformed():
+    port = free_port()
+    source = UdpPosition("127.0.0.1", port, stale_after_s=0.05)
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sender.sendto(b"garbage", ("127.0.0.1", port))
+        sender.sendto(encode_position(1, 10.0, 2e-4), ("127.0.0.1", port))
+        assert wait_for(lambda: source.frames == 1 and source.malformed == 1)
+        assert "7 bytes" in source.last_malformed
+        assert source.read().x_m == 2e-4
+        # An older timestamp is not taken as news.
+        sender.sendto(encode_position(2, 9.0, 5e-4), ("127.0.0.1", port))
+        time.sleep(0.02)
+        assert source.read().x_m == 2e-4
+        time.sleep(0.08)
+        with pytest.raises(PositionStaleError, match=r"is 0\.\d+ s old \(limit 0\.05 s\)"):
+            source.read()
+    finally:
+        sender.close()
+        source.close()
+    # The port is free again.
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", port))
