@@ -310,8 +310,8 @@ class HostLoop:
             r.status, r.fault, r.message = "fault", fault, str(fault)
         except KeyboardInterrupt as exc:
             r.status = "interrupted"
-            r.message = f"interrupted ({exc or 'Ctrl-C'})" if not isinstance(
-                exc, Terminated) else "interrupted (SIGTERM)"
+            r.message = ("interrupted (SIGTERM)" if isinstance(exc, Terminated)
+                         else f"interrupted ({str(exc) or 'Ctrl-C'})")
         finally:
             # Stop the pumps first (even on an unexpected exception), explain second.
             r.stopped = self.stop_pumps()

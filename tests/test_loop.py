@@ -227,3 +227,89 @@ def test_the_closed_loop_settles_at_the_setpoint_with_50_g_through_the_ptys(tmp_
     assert abs(control["x"][-1] - 1e-3) <= 0.05e-3
     # The observer has found the hanging weight, m g = 0.49 N (its sign: F acts in -x).
     assert control["F_hat"][-1] == pytest.approx(0.050 * 9.80665, abs=0.05)
+
+
+# ----------------------------------------------------------------- the same loop, simulated time
+
+def _in_process(config, *, seed=0, mass_kg=0.0, controller=None, duration_s=10.0,
+                inject=None, schedule=None, position=None, log_path):
+    from bellowpair.firmware_host.emulated import LoadSwitch, make_in_process_rig
+
+    sim = make_in_process_rig(config, seed=seed, boot_s=0.05, stable_ms=200)
+    if inject is not None:
+        inject(sim)
+    source = position(sim) if position else CallablePosition(sim.position_m, sim.clock.now)
+    with Rig(config, clock=sim.clock, position=source, ports=list(sim.ports.values()),
+             discovery=DISCOVERY, calibration_timeout_s=5.0) as rig:
+        result = rig.run(log_path, duration_s=duration_s, controller=controller,
+                         schedule=schedule, on_phase=LoadSwitch(sim, mass_kg))
+    return sim, result
+
+
+def test_the_same_loop_runs_in_simulated_time_and_settles(tmp_path):
+    from bellowpair.firmware_host.report import error_statistics, read_log
+
+    config = load_config(EMULATED, {"setpoint.schedule": "0:0.001"})
+    sim, result = _in_process(config, mass_kg=0.1, duration_s=25.0,
+                              log_path=tmp_path / "run.csv")
+    assert result.status == "completed", result.message
+    assert sim.clock.now() > 25.0  # simulated seconds, whatever the wall time
+    (seg,) = error_statistics(read_log(tmp_path / "run.csv")).segments
+    assert seg.settled and seg.max_abs_error_m <= 0.05e-3
+    # Periods are the simulated clock's: exactly the loop's grid but for overruns.
+    periods = [p for p in result.period_s[1:]]
+    assert sum(periods) / len(periods) == pytest.approx(1 / 20.84, rel=0.02)
+
+
+class _Broken:
+    """A controller that returns a non-finite flow after a few cycles (a numerical fault)."""
+
+    name = "broken"
+
+    def __init__(self):
+        self.cycles = 0
+
+    def reset(self, first):
+        pass
+
+    def step(self, inp):
+        from bellowpair.firmware_host.controllers import ControlOutput
+
+        self.cycles += 1
+        return ControlOutput(float("nan") if self.cycles > 5 else 0.0, 0.0)
+
+
+def test_a_non_finite_estimate_stops_the_pumps(tmp_path):
+    config = _config(tmp_path)
+    sim, result = _in_process(config, controller=_Broken(), log_path=tmp_path / "run.csv")
+    assert result.status == "fault" and result.fault.kind == "non_finite"
+    assert "U1 = nan" in result.message
+    assert all(b"SClosed" in p.received for p in sim.pumps.values())
+    assert json.loads(sidecar_path(tmp_path / "run.csv").read_text())["rows"] == \
+        result.cycles
+
+
+def test_a_stale_position_source_stops_the_pumps(tmp_path):
+    """The tracker freezes (its samples stop arriving) mid-run."""
+    from bellowpair.firmware_host.position import PositionSample
+
+    class Freezing:
+        name = "tracker"
+
+        def __init__(self, sim):
+            self.sim, self.last = sim, None
+
+        def read(self):
+            t, x = self.sim.position_m()
+            if self.last is None or self.sim.clock.now() < 5.0:
+                self.last = PositionSample(t, x, self.sim.clock.now())
+            return self.last
+
+        def close(self):
+            pass
+
+    config = _config(tmp_path)
+    sim, result = _in_process(config, position=Freezing, log_path=tmp_path / "run.csv")
+    assert result.status == "fault" and result.fault.kind == "position"
+    assert "tracker is" in result.message and "s old" in result.message
+    assert all(b"SClosed" in p.received for p in sim.pumps.values())

@@ -89,19 +89,22 @@ def test_killing_the_host_mid_run_leaves_every_written_row_readable(tmp_path, em
 
 
 @pytest.mark.slow
-def test_sigterm_stops_both_pumps_and_closes_the_log(tmp_path, emulated_rig):
+@pytest.mark.parametrize("signum, reason", [(signal.SIGTERM, "interrupted (SIGTERM)"),
+                                            (signal.SIGINT, "interrupted (Ctrl-C)")])
+def test_sigterm_and_ctrl_c_stop_both_pumps_and_close_the_log(tmp_path, emulated_rig,
+                                                              signum, reason):
     emu, udp_port = emulated_rig
     log = tmp_path / "run.csv"
     proc = _host(emu, udp_port, log)
     _wait_rows(proc, log, 40)
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(signum)
     out, err = proc.communicate(timeout=15)
     assert proc.returncode == 130, (out, err)
-    assert "interrupted (SIGTERM)" in out
+    assert reason in out
     for pump in emu.pumps.values():
         assert b"SClosed" in pump.received, pump.key
     meta = json.loads(sidecar_path(log).read_text())
-    assert meta["end_reason"] == "interrupted (SIGTERM)"
+    assert meta["end_reason"] == reason
     assert meta["rows"] == read_log(log).n_rows
 
 
