@@ -159,14 +159,39 @@ def run_rig(args) -> int:
 
 # ---------------------------------------------------------------------------- emulate
 
+def _factors(text):
+    """``"Gamma0=1.2,R=1.5"`` -> ``{"Gamma0": 1.2, "R": 1.5}`` (None -> None: the default)."""
+    from bellowpair.model.errors import ParameterError
+
+    if text is None:
+        return None
+    factors = {}
+    for item in text.split(","):
+        name, sep, value = item.partition("=")
+        try:
+            factor = float(value)
+        except ValueError:
+            factor = float("nan")
+        if not sep or not name.strip() or not (factor > 0 and factor < float("inf")):
+            raise ParameterError("--mismatch", text, "NAME=FACTOR pairs with factors > 0, "
+                                 "e.g. 'Gamma0=1.2,V0=0.9,R=1.5'")
+        factors[name.strip()] = factor
+    return factors
+
+
 def add_emulate_arguments(p: argparse.ArgumentParser) -> None:
     _common_config_arguments(p, default=str(EMULATED_CONFIG))
     p.add_argument("--load-g", type=float, default=0.0,
                    help="mass hung on the pulley, g (a constant force in -x; default 0)")
     p.add_argument("--load-delay-s", type=float, default=5.0,
                    help="hang it this long after both pumps finished calibrating, s")
+    p.add_argument("--spring-n-per-m", type=float, default=0.0,
+                   help="a spring on the payload, F = k x (Section IV-A's F2: 10 N/m)")
     p.add_argument("--no-mismatch", action="store_true",
                    help="the plant is the controller's model exactly (default: mismatched)")
+    p.add_argument("--mismatch", metavar="NAME=FACTOR,...",
+                   help="plant parameter = model parameter * factor, e.g. "
+                        "'Gamma0=1.2,V0=0.9,R=1.5' (the default)")
     p.add_argument("--noise-mbar", type=float, default=0.5,
                    help="pressure sensor noise (std), mbar (default 0.5)")
     p.add_argument("--position-noise-mm", type=float, default=0.01,
@@ -202,10 +227,17 @@ def run_emulate(args) -> int:
     except (ParameterError, ValueError, OSError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
-    emu = make_rig_emulator(config, mismatch=not args.no_mismatch,
-                            noise_std_mbar=args.noise_mbar,
-                            position_noise_m=args.position_noise_mm * 1e-3, seed=args.seed,
-                            variant=args.variant)
+    try:
+        factors = _factors(args.mismatch)
+        emu = make_rig_emulator(config, mismatch=not args.no_mismatch, factors=factors,
+                                noise_std_mbar=args.noise_mbar,
+                                position_noise_m=args.position_noise_mm * 1e-3,
+                                seed=args.seed, variant=args.variant)
+    except (ParameterError, ValueError) as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 2
+    if args.spring_n_per_m:
+        emu.set_load(Load.spring(args.spring_n_per_m))
     publisher = UdpPositionPublisher(emu.position_m, args.position_address,
                                      config.position.emulator_port)
     hung = threading.Event()
@@ -215,7 +247,9 @@ def run_emulate(args) -> int:
             if hung.wait(0.05):
                 return
         if not hung.wait(args.load_delay_s) and args.load_g > 0:
-            emu.set_load(Load.hanging_mass(args.load_g * 1e-3))
+            mass = Load.hanging_mass(args.load_g * 1e-3)
+            spring = Load.spring(args.spring_n_per_m)
+            emu.set_load(Load(mass.F_0 + spring.F_0, mass.F_x + spring.F_x))
             print(f"{prog}: hung {args.load_g:g} g on the pulley", flush=True)
 
     with _Signals():

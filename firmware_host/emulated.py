@@ -10,9 +10,11 @@ term the law does not cancel: see the README's mismatch study.)
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 from bellowpair.model import PhysicalParams
+from bellowpair.model.errors import ParameterError, check
 
 from .config import RigConfig
 from .physics import Load, RigPhysics, hydraulic_frequency
@@ -30,6 +32,11 @@ def plant_params(config: RigConfig, *, mismatch: bool = True,
     if not mismatch:
         return phys
     factors = dict(MISMATCH if factors is None else factors)
+    names = [f.name for f in dataclasses.fields(PhysicalParams)]
+    for name, factor in factors.items():
+        if name not in names:
+            raise ParameterError("mismatch factor", name, f"one of {', '.join(names)}")
+        check(f"mismatch factor {name}", factor, math.isfinite(factor) and factor > 0, "> 0")
     return phys.replace(**{k: getattr(phys, k) * f for k, f in factors.items()})
 
 
@@ -38,12 +45,12 @@ def plant_params(config: RigConfig, *, mismatch: bool = True,
 CALIBRATED_ABS_PA = 850e2
 
 
-def make_physics(config: RigConfig, *, mismatch: bool = True, dt_s: float | None = None
-                 ) -> RigPhysics:
+def make_physics(config: RigConfig, *, mismatch: bool = True, factors: dict | None = None,
+                 dt_s: float | None = None) -> RigPhysics:
     """The plant integrator for ``config``: at rest at x = 0 with both actuators emptied to
     :data:`CALIBRATED_ABS_PA` (the host's pre-fill then brings them back up), no load yet
     (see :class:`LoadSwitch`)."""
-    plant = plant_params(config, mismatch=mismatch)
+    plant = plant_params(config, mismatch=mismatch, factors=factors)
     omega = max(hydraulic_frequency(plant, x) for x in (-0.5 * plant.x0, 0.0, 0.5 * plant.x0))
     if dt_s is None:
         dt_s = min(2e-5, 0.1 / omega)
@@ -72,14 +79,15 @@ class LoadSwitch:
             self.applied_phase = phase
 
 
-def make_rig_emulator(config: RigConfig, *, mismatch: bool = True, noise_std_mbar: float = 0.5,
-                      position_noise_m: float = 1e-5, seed: int = 0, variant: str = "newer",
-                      **options):
-    """A :class:`~.rig_emulator.RigEmulator` (two ptys + physics) for ``config``'s rig."""
+def make_rig_emulator(config: RigConfig, *, mismatch: bool = True, factors: dict | None = None,
+                      noise_std_mbar: float = 0.5, position_noise_m: float = 1e-5,
+                      seed: int = 0, variant: str = "newer", **options):
+    """A :class:`~.rig_emulator.RigEmulator` (two ptys + physics) for ``config``'s rig
+    (``factors``: the mismatch, default :data:`MISMATCH`)."""
     from .rig_emulator import RigEmulator
 
     keys = tuple(config.pump(j).key for j in (1, 2))
-    return RigEmulator(make_physics(config, mismatch=mismatch), keys,
+    return RigEmulator(make_physics(config, mismatch=mismatch, factors=factors), keys,
                        steps_per_m=config.steps_per_m, noise_std_mbar=noise_std_mbar,
                        position_noise_m=position_noise_m, seed=seed, variant=variant,
                        max_steps=config.syringe.max_steps, min_steps=config.syringe.min_steps,

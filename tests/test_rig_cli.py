@@ -117,3 +117,58 @@ def test_a_setpoint_outside_the_stroke_exits_2_before_anything_moves(tmp_path,
     assert "setpoint.schedule" in err and "0.0049" in err
     assert all(p.steps == 0 and not p.received for p in emu.pumps.values())
     assert not (tmp_path / "run.csv").exists()
+
+
+def test_bellowpair_emulate_serves_two_pumps_and_a_position_stream():
+    """`bellowpair emulate` in its own process: the host side finds both pumps by key on the
+    printed ptys, and the position stream arrives over UDP."""
+    import re
+
+    from bellowpair.firmware_host.protocol import LegacyAsciiProtocol
+    from bellowpair.firmware_host.transport import discover
+    from bellowpair.firmware_host.udp_position import UdpPosition
+
+    port = free_port()
+    source = UdpPosition("127.0.0.1", port, stale_after_s=0.5)
+    proc = subprocess.Popen([BELLOWPAIR, "emulate", "--duration-s", "8", "--load-g", "50",
+                             "--load-delay-s", "0", "--set",
+                             f"position.emulator_port={port}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        ports = {}
+        for _ in range(3):
+            line = proc.stdout.readline()
+            m = re.search(r"pump (\w+) \(actuator \d\) on (\S+)", line)
+            if m:
+                ports[m.group(1)] = m.group(2)
+        assert set(ports) == {"LHS", "RHS"}
+        found = discover(list(ports.values())[::-1], ["LHS", "RHS"],
+                         LegacyAsciiProtocol(16000), reset_wait_s=1.2)
+        try:
+            assert {k: t.port for k, t in found.items()} == ports
+            for t in found.values():
+                t.wait_calibration(10.0)
+            deadline = time.monotonic() + 3.0
+            while source.frames < 20 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            assert source.frames >= 20
+            sample = source.read()
+            assert abs(sample.x_m) < 5e-3
+        finally:
+            for t in found.values():
+                t.close(check=False)
+        out, err = proc.communicate(timeout=20)
+        assert proc.returncode == 0, err
+        assert "hung 50 g on the pulley" in out and "stopped; final state" in out
+    finally:
+        source.close()
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_bad_emulator_and_plot_options_exit_2(tmp_path):
+    from bellowpair.cli import main
+
+    assert main(["emulate", "--mismatch", "Gamma0=-1", "--duration-s", "0"]) == 2
+    assert main(["emulate", "--mismatch", "Nope=2", "--duration-s", "0"]) == 2
+    assert main(["plot", str(tmp_path / "missing.csv")]) == 2
