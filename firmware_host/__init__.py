@@ -1,14 +1,22 @@
-"""Host-side code for the live rig: the pumps' serial protocol and its transport.
+"""The rig: the host loop that runs the generated controller on two syringe pumps, the pumps'
+serial protocol, position sources, and emulators to test all of it without hardware.
 
-- :mod:`.protocol` -- the legacy firmware's frames, parser and encoders (pure, no I/O), and
-  the :class:`~.protocol.PumpProtocol` seam a second protocol plugs into;
-- :mod:`.transport` -- :class:`~.transport.SerialTransport` (pyserial, bounded waits) and
-  :func:`~.transport.discover` (which port holds which pump);
-- :mod:`.errors` -- :class:`~.errors.FrameError` and the :class:`~.errors.PumpError` family;
-- :mod:`.legacy_emulator` -- one legacy firmware on a pseudo-terminal, for tests (POSIX
-  only, so not imported here).
-
-The host loop and the physical rig emulator are not built yet.
+- :mod:`.loop` -- :class:`~.loop.HostLoop`, the fixed-rate cycle (clock, transports, position
+  source and controller are parameters); :mod:`.rig` -- :class:`~.rig.Rig`, discovery and
+  calibration, every pump stopped on exit;
+- :mod:`.protocol`, :mod:`.transport`, :mod:`.errors` -- the legacy firmware's frames (pure
+  functions on bytes), the pyserial transport with bounded waits, port discovery by key;
+- :mod:`.controllers`, :mod:`.openloop` -- the energy-shaping controller (generated C) and the
+  open-loop lookup table with its calibration sweep;
+- :mod:`.position`, :mod:`.natnet_source`, :mod:`.udp_position` -- OptiTrack over NatNet and
+  the emulator's position stream;
+- :mod:`.config`, :mod:`.filters`, :mod:`.steps`, :mod:`.schedule`, :mod:`.runlog`,
+  :mod:`.report` -- the rig's TOML, filters, whole-step targets, setpoint schedules, the
+  crash-safe log and its statistics and plots;
+- emulators (POSIX; not imported here): :mod:`.legacy_emulator` (one firmware),
+  :mod:`.rig_emulator` (two on pseudo-terminals with :mod:`.physics`, real time),
+  :mod:`.sim_world` (the same in simulated time), :mod:`.emulated` (the emulated rig's plant);
+- :mod:`.commands` -- ``bellowpair rig``, ``emulate``, ``rig-demo``.
 """
 
 from .errors import (FrameError, HandshakeError, MalformedFrame, PortError, PumpError,

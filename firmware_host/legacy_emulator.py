@@ -71,7 +71,7 @@ from .protocol import (BAUDRATE, FIRMWARE_MIN_STEPS, CalibrationDone, Calibratio
                        DisabledFrame, KeyReply, LimitFrame, StepReply, check_key,
                        encode_frame)
 
-__all__ = ["FirmwareVariant", "EARLIER", "NEWER", "VARIANTS", "TICK_HZ", "FIRMWARE_OPTIONS",
+__all__ = ["FirmwareView", "FirmwareVariant", "EARLIER", "NEWER", "VARIANTS", "TICK_HZ", "FIRMWARE_OPTIONS",
            "LegacyFirmware", "LegacyFirmwareEmulator"]
 
 #: The firmware's sample rate: a 125 Hz timer divided by 6.
@@ -564,7 +564,36 @@ def _from_firmware(name: str, doc: str) -> property:
     return property(lambda self: getattr(self.firmware, name), doc=doc)
 
 
-class LegacyFirmwareEmulator:
+class FirmwareView:
+    """What an emulated pump shows of its :class:`LegacyFirmware` (``self.firmware``): shared
+    by the pty emulator and the in-process rig's pumps."""
+
+    firmware: LegacyFirmware
+
+    @property
+    def steps(self) -> int:
+        return self.firmware.steps
+
+    @property
+    def target(self) -> int:
+        return self.firmware.target
+
+    @property
+    def driver_enabled(self) -> bool:
+        return self.firmware.driver_enabled
+
+    @property
+    def received(self) -> list[bytes]:
+        """The lines the firmware has read and processed, without their newline."""
+        return self.firmware.received
+
+    @property
+    def sent(self) -> list[bytes]:
+        """Every write of the firmware, in order."""
+        return self.firmware.sent
+
+
+class LegacyFirmwareEmulator(FirmwareView):
     """One legacy pump firmware on a pseudo-terminal, in real time.
 
     A thread runs a :class:`LegacyFirmware` against the pty's master side on the monotonic
@@ -678,28 +707,6 @@ class LegacyFirmwareEmulator:
         """``"closed"`` (no host yet), ``"booting"``, ``"handshake"``, ``"calibrating"``,
         ``"active"``, ``"fault"`` or ``"stopped"`` (the thread has ended)."""
         return self.firmware.state
-
-    @property
-    def steps(self) -> int:
-        return self.firmware.steps
-
-    @property
-    def target(self) -> int:
-        return self.firmware.target
-
-    @property
-    def driver_enabled(self) -> bool:
-        return self.firmware.driver_enabled
-
-    @property
-    def received(self) -> list[bytes]:
-        """The lines the firmware has read and processed, without their newline."""
-        return self.firmware.received
-
-    @property
-    def sent(self) -> list[bytes]:
-        """Every write to the port, in order."""
-        return self.firmware.sent
 
     def wait_for_state(self, state: str, timeout_s: float = 2.0) -> bool:
         """Block until the firmware is in ``state``; False at the timeout."""

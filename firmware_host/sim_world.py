@@ -62,7 +62,7 @@ import serial
 from serial.serialutil import PortNotOpenError, SerialBase, SerialException, to_bytes
 
 from ..model.errors import ParameterError, check
-from .legacy_emulator import FIRMWARE_OPTIONS, FirmwareVariant, LegacyFirmware
+from .legacy_emulator import FIRMWARE_OPTIONS, FirmwareVariant, FirmwareView, LegacyFirmware
 from .physics import RigPhysics
 from .protocol import check_key
 from .rig_emulator import PlungerCoupling
@@ -383,7 +383,7 @@ if __package__ not in serial.protocol_handler_packages:
     serial.protocol_handler_packages.append(__package__)
 
 
-class SimPump:
+class SimPump(FirmwareView):
     """One pump of an :class:`InProcessRig`: its firmware's state and the fault injection of
     the pty emulator, acting at the rig's current simulated time.
 
@@ -414,28 +414,6 @@ class SimPump:
     def state(self) -> str:
         """The firmware's state (``"stopped"`` once its device has vanished)."""
         return self.firmware.state
-
-    @property
-    def steps(self) -> int:
-        return self.firmware.steps
-
-    @property
-    def target(self) -> int:
-        return self.firmware.target
-
-    @property
-    def driver_enabled(self) -> bool:
-        return self.firmware.driver_enabled
-
-    @property
-    def received(self) -> list[bytes]:
-        """The lines the firmware has read and processed, without their newline."""
-        return self.firmware.received
-
-    @property
-    def sent(self) -> list[bytes]:
-        """Every write of the firmware, in order."""
-        return self.firmware.sent
 
     @property
     def pressure_dmbar(self) -> int:

@@ -172,3 +172,18 @@ def test_bad_emulator_and_plot_options_exit_2(tmp_path):
     assert main(["emulate", "--mismatch", "Gamma0=-1", "--duration-s", "0"]) == 2
     assert main(["emulate", "--mismatch", "Nope=2", "--duration-s", "0"]) == 2
     assert main(["plot", str(tmp_path / "missing.csv")]) == 2
+
+
+@pytest.mark.slow
+def test_rig_demo_writes_its_log_and_figure(tmp_path):
+    """`bellowpair rig-demo` end to end, shortened (the make target runs 57 s of control)."""
+    proc = subprocess.run([BELLOWPAIR, "rig-demo", "--out", str(tmp_path), "--duration-s",
+                           "3", "--set", "control.start_hold_s=0.3"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "completed" in proc.stdout and "settling time" in proc.stdout
+    data = read_log(tmp_path / "demo.csv")
+    assert data.end_reason == "completed" and "control" in set(data["phase"])
+    assert data.metadata["emulator"] == {"load_g": 50.0, "mismatch": True, "seed": 0}
+    png = (tmp_path / "demo.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
