@@ -15,9 +15,18 @@ Measured (median over repeats after a warm-up, p10-p90 alongside):
 - ``batch``: 1,000 closed loops with the physical parameters drawn +-10 % (seeded) on every
   core, the controller given each plant's parameters; and a smaller model-mismatch study
   (controller nominal), reported beside it;
-- ``toolchain``: wall time of ``bellowpair generate`` and ``bellowpair verify``.
-
-Not measured yet: the host-loop budget (it needs the rig host loop, issue 4).
+- ``toolchain``: wall time of ``bellowpair generate`` and ``bellowpair verify``;
+- ``host_loop``: the rig host loop (:class:`~bellowpair.firmware_host.loop.HostLoop`) in
+  real time against the rig emulator on real pseudo-terminals (the earlier firmware, which
+  answers at once; the newer one answers only on its 20.83 Hz tick).  Per control cycle:
+  ``compute`` (the loop's own column: position, filters, controller, step mapping), ``io``
+  (the exchange with both pumps), the log write (row formatting, flush and fsync, timed
+  around :meth:`RunLog.write`) and ``busy`` (the cycle from its position read to the end of
+  its log write), as p50 and p99.  At the paper's rate (20.84 Hz), then a sweep of higher
+  rates and a bisection between the highest rate with fewer than 1 % overruns and the lowest
+  with more; the overrun fraction of every rate tried.  Beside them the serial link's own
+  limit (:func:`serial_link_limit`): exchanges per second at 115200 baud for the worst-case
+  request and reply.
 """
 
 from __future__ import annotations
@@ -36,7 +45,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["run_bench", "HARNESS_C"]
+__all__ = ["run_bench", "format_table", "serial_link_limit", "HARNESS_C", "PAPER_RATE_HZ",
+           "MAX_OVERRUN_FRACTION"]
 
 #: Inputs of one representative controller evaluation (x, xdot, P1, P2, F_hat, x_star).
 STATE = (1.0e-3, 4.0e-4, 1.0e3, -5.0e2, 0.02, 1.5e-3)
@@ -213,6 +223,291 @@ def _bench_batch(quick: bool) -> dict:
     return dict(matched, mismatch_study=mismatched)
 
 
+# ------------------------------------------------------------------------ the host loop
+
+#: The paper's sample rate [Hz] (Section IV-B): the newer firmware's 20.83 Hz tick.
+PAPER_RATE_HZ = 20.84
+#: A rate is sustained when fewer than this fraction of its control cycles overrun.
+MAX_OVERRUN_FRACTION = 0.01
+#: Rates tried in order after the paper's [Hz]; the sweep stops at the first one not
+#: sustained, then bisects (geometrically) between it and the highest one sustained.
+SWEEP_RATES_HZ = (50.0, 100.0, 200.0, 400.0)
+QUICK_SWEEP_RATES_HZ = (100.0, 400.0)
+#: 8N1: a start bit, eight data bits, a stop bit.
+BITS_PER_BYTE = 10
+#: Handshake timing for the emulator's ptys (it boots in 0.02 s, not the board's ~1 s).
+_DISCOVERY = dict(reset_wait_s=0.05, resend_interval_s=0.1, handshake_timeout_s=2.0)
+
+
+def serial_link_limit(max_steps: int, *, step_width: int = 4, baudrate: int | None = None,
+                      min_steps: int | None = None) -> dict:
+    """The highest exchange rate one pump's serial line allows, one request and one reply
+    per cycle in turn (the legacy firmware answers each ``S<n>`` once, and the host waits for
+    the reply before the next request).
+
+    The two pumps are on separate ports, so their exchanges run in parallel: this is also
+    the limit of the loop's exchange with both.  Worst case: the request for the largest
+    step target and the widest reply the host's parser accepts (step count ``max_steps``,
+    the parser's largest plausible pressure, ``millis()`` at its 32-bit maximum).
+
+    Parameters
+    ----------
+    max_steps : int
+        The largest step target the host sends [steps] (``syringe.max_steps``).
+    step_width : int
+        The firmware's zero-padded step-count width: 4 (earlier firmware) or 6 (newer).
+    baudrate : int, optional
+        [bit/s]; default the firmware's 115200.
+    min_steps : int, optional
+        [steps]; default the firmware's floor of 10.
+
+    Returns
+    -------
+    dict
+        ``request`` and ``reply`` (the bytes, as text), ``request_bytes``, ``reply_bytes``,
+        ``bits_per_exchange``, ``baudrate``, ``exchange_s`` [s] and ``link_limit_hz``
+        [exchanges/s].
+
+    Raises
+    ------
+    ParameterError
+        ``baudrate`` or ``step_width`` not a positive integer.
+    ValueError, TypeError
+        ``max_steps``/``min_steps`` the protocol refuses.
+    """
+    from .model.errors import check
+
+    from .firmware_host.protocol import (BAUDRATE, FIRMWARE_MIN_STEPS, MAX_MILLIS_MS,
+                                         MAX_PRESSURE_DMBAR, LegacyAsciiProtocol, StepReply,
+                                         encode_frame)
+
+    baudrate = BAUDRATE if baudrate is None else baudrate
+    check("baudrate", baudrate, isinstance(baudrate, int) and not isinstance(baudrate, bool)
+          and baudrate > 0, "an integer > 0 bit/s")
+    check("step_width", step_width, isinstance(step_width, int)
+          and not isinstance(step_width, bool) and step_width > 0, "an integer > 0 digits")
+    protocol = LegacyAsciiProtocol(max_steps, min_steps=FIRMWARE_MIN_STEPS
+                                   if min_steps is None else min_steps)
+    request = protocol.step_request(max_steps)
+    reply = encode_frame(StepReply(steps=max_steps, pressure_dmbar=MAX_PRESSURE_DMBAR,
+                                   millis_ms=MAX_MILLIS_MS), step_width=step_width)
+    bits = BITS_PER_BYTE * (len(request) + len(reply))
+    return {"request": request.decode("ascii"), "reply": reply.decode("ascii"),
+            "request_bytes": len(request), "reply_bytes": len(reply),
+            "bits_per_exchange": bits, "baudrate": baudrate, "exchange_s": bits / baudrate,
+            "link_limit_hz": baudrate / bits}
+
+
+def _host_loop_config(rate_hz: float):
+    """The emulated rig at ``rate_hz``: the watchdog above two periods, the velocity
+    filter's cut-off below a fifth of the rate (both as configured where that holds)."""
+    import bellowpair.firmware_host as fh
+
+    from .firmware_host.config import load_config
+
+    base = load_config(Path(fh.__file__).with_name("rig_emulated.toml"))
+    return load_config(base.source, {
+        "control.sample_rate_hz": rate_hz,
+        "control.start_hold_s": 0.3,  # only the zero offsets need it; keeps runs short
+        "safety.watchdog_s": max(base.safety.watchdog_s, 2.0 / rate_hz),
+        "filters.velocity_cutoff_hz": min(base.filters.velocity_cutoff_hz, 0.2 * rate_hz),
+    })
+
+
+def _pcts(values) -> dict:
+    if len(values) == 0:
+        return {"p50_s": None, "p99_s": None, "max_s": None}
+    q = np.percentile(np.asarray(values, dtype=float), [50, 99, 100])
+    return {"p50_s": float(q[0]), "p99_s": float(q[1]), "max_s": float(q[2])}
+
+
+def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
+                   variant: str = "earlier") -> dict:
+    """One real-time run of the host loop on the pty rig emulator; per-cycle figures of its
+    control phase (see the module docstring)."""
+    import csv
+
+    from .firmware_host.clock import MonotonicClock
+    from .firmware_host.emulated import make_rig_emulator
+    from .firmware_host.legacy_emulator import VARIANTS
+    from .firmware_host.loop import EXTRA_COLUMNS, HostLoop
+    from .firmware_host.position import CallablePosition
+    from .firmware_host.protocol import StepReply, encode_frame
+    from .firmware_host.rig import Rig
+    from .firmware_host.runlog import RunLog
+
+    class TimedRunLog(RunLog):
+        """The real run log; each write (format, flush, fsync) timed on perf_counter."""
+
+        spans: list
+
+        def write(self, row):
+            t0 = time.perf_counter()
+            super().write(row)
+            self.spans.append((t0, time.perf_counter()))
+
+    config = _host_loop_config(rate_hz)
+    reads = []  # perf_counter at each position read: the first thing a cycle does
+
+    emu = make_rig_emulator(config, boot_s=0.02, stable_ms=150, variant=variant).start()
+    clock = MonotonicClock()
+
+    def read_position():
+        reads.append(time.perf_counter())
+        return emu.position_m()
+
+    log_path = workdir / f"host_loop_{rate_hz:g}Hz.csv"
+    wall0 = time.perf_counter()
+    try:
+        with Rig(config, position=CallablePosition(read_position, clock.now),
+                 ports=list(emu.ports.values()), discovery=_DISCOVERY,
+                 calibration_timeout_s=5.0) as rig:
+            log = TimedRunLog(log_path, EXTRA_COLUMNS, overwrite=True, metadata={
+                "config": config.as_dict(), "controller": "energy_shaping",
+                "bench": {"rate_hz": rate_hz, "variant": variant}})
+            log.spans = []
+            result = HostLoop(config, rig.pumps, rig.position, clock=rig.clock, log=log,
+                              initial=rig.initial, duration_s=control_s).run()
+    finally:
+        emu.stop()
+    wall_s = time.perf_counter() - wall0
+
+    with open(log_path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    n = len(rows)
+    if not (n == result.cycles == len(log.spans) and len(reads) >= n):
+        raise RuntimeError(f"bench: host loop at {rate_hz:g} Hz: {n} log rows, "
+                           f"{result.cycles} cycles, {len(log.spans)} timed writes and "
+                           f"{len(reads)} position reads do not line up")
+    # Row k's overrun flag says cycle k-1 ended late; the last cycle's is only counted.
+    flags = [int(r["overrun"]) for r in rows]
+    late = flags[1:] + [max(0, result.overruns - sum(flags))]
+    control = [k for k, r in enumerate(rows) if r["phase"] == "control"]
+    compute = [float(rows[k]["compute"]) for k in control]
+    io = [float(rows[k]["io"]) for k in control]
+    write = [log.spans[k][1] - log.spans[k][0] for k in control]
+    busy = [log.spans[k][1] - reads[k] for k in control]
+    other = [b - c - i - w for b, c, i, w in zip(busy, compute, io, write)]
+    overruns = sum(late[k] for k in control)
+    step_width = VARIANTS[variant].step_width
+    # The bytes of each pump's exchanges, rebuilt from the logged targets and raw fields.
+    request_bytes = [len(_request(config, int(rows[k][f"steps{j}_target"])))
+                     for k in control for j in (1, 2)]
+    reply_bytes = [len(encode_frame(StepReply(steps=int(rows[k][f"steps{j}"]),
+                                              pressure_dmbar=int(rows[k][f"p{j}_raw_dmbar"]),
+                                              millis_ms=int(rows[k][f"millis{j}_ms"])),
+                                    step_width=step_width))
+                   for k in control for j in (1, 2)]
+    exchange_bytes = [a + b for a, b in zip(request_bytes, reply_bytes)]
+    parts = {"compute": _pcts(compute), "io": _pcts(io), "log_write": _pcts(write),
+             "other": _pcts(other)}
+    return {
+        "rate_hz": rate_hz, "period_s": 1.0 / rate_hz, "status": result.status,
+        "message": result.message, "control_s": control_s, "wall_s": wall_s,
+        "cycles": result.cycles, "overruns": result.overruns,
+        "control_cycles": len(control), "control_overruns": overruns,
+        "overrun_fraction": overruns / len(control) if control else None,
+        "sustained": (result.status == "completed" and bool(control)
+                      and overruns / len(control) < MAX_OVERRUN_FRACTION),
+        "compute_p50_s": parts["compute"]["p50_s"], "compute_p99_s": parts["compute"]["p99_s"],
+        "busy": _pcts(busy), "parts": parts,
+        "dominant": max(parts, key=lambda p: parts[p]["p50_s"] or 0.0),
+        "exchange_bytes_median": float(np.median(exchange_bytes)) if exchange_bytes else None,
+        "reply_bytes_median": float(np.median(reply_bytes)) if reply_bytes else None,
+    }
+
+
+def _request(config, steps: int) -> bytes:
+    """The bytes of the step request the host sends for ``steps`` on ``config``'s rig."""
+    from .firmware_host.protocol import LegacyAsciiProtocol
+
+    syr = config.syringe
+    return LegacyAsciiProtocol(syr.max_steps, min_steps=syr.min_steps).step_request(steps)
+
+
+def _bench_host_loop(quick: bool, workdir: Path, extension_ns: float) -> dict:
+    import logging
+
+    from .firmware_host.legacy_emulator import VARIANTS
+
+    variant = "earlier"
+    config = _host_loop_config(PAPER_RATE_HZ)
+
+    link = serial_link_limit(config.syringe.max_steps,
+                             step_width=VARIANTS[variant].step_width,
+                             min_steps=config.syringe.min_steps)
+
+    def control_s(rate):  # ~1,000 cycles (0.1 % resolution), 3-6 s of real time
+        return 1.5 if quick else min(6.0, max(3.0, 1000.0 / rate))
+
+    # Every overrun is a warning of the loop's: counted here, not printed by the hundred.
+    quiet = logging.getLogger("bellowpair.firmware_host")
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)
+    try:
+        paper = _host_loop_run(PAPER_RATE_HZ, 3.0 if quick else 20.0, workdir, variant)
+        if paper["status"] != "completed" or not paper["control_cycles"]:
+            raise RuntimeError(f"bench: the host loop at the paper's {PAPER_RATE_HZ} Hz did "
+                               f"not complete on the emulator: {paper['message']}")
+        runs = [paper]
+        for rate in (QUICK_SWEEP_RATES_HZ if quick else SWEEP_RATES_HZ):
+            runs.append(_host_loop_run(rate, control_s(rate), workdir, variant))
+            if not runs[-1]["sustained"]:
+                break
+        for _ in range(0 if quick else 2):
+            ok = [r["rate_hz"] for r in runs if r["sustained"]]
+            lo = max(ok) if ok else PAPER_RATE_HZ
+            bad = [r["rate_hz"] for r in runs if not r["sustained"] and r["rate_hz"] > lo]
+            if not bad:
+                break
+            hi = min(bad)
+            mid = float(round(math.sqrt(lo * hi)))
+            if not lo < mid < hi:
+                break
+            runs.append(_host_loop_run(mid, control_s(mid), workdir, variant))
+    finally:
+        quiet.setLevel(level)
+
+    runs.sort(key=lambda r: r["rate_hz"])
+    ok = [r["rate_hz"] for r in runs if r["sustained"]]
+    max_rate = max(ok) if ok else None
+    above = [r["rate_hz"] for r in runs if not r["sustained"] and r["rate_hz"] > (max_rate or 0)]
+    period = 1.0 / PAPER_RATE_HZ
+    typical_bits = BITS_PER_BYTE * paper["exchange_bytes_median"]  # one pump's exchange
+    return {
+        "compute_p50_s": paper["compute_p50_s"], "compute_p99_s": paper["compute_p99_s"],
+        "max_rate_hz": max_rate,
+        "first_rate_not_sustained_hz": min(above) if above else None,
+        "link_limit_hz": link["link_limit_hz"],
+        "link": link,
+        "link_limit_typical_hz": link["baudrate"] / typical_bits,
+        "typical_exchange_bytes": typical_bits / BITS_PER_BYTE,
+        "paper_rate_hz": PAPER_RATE_HZ, "paper_period_s": period,
+        "compute_p50_over_paper_period": paper["compute_p50_s"] / period,
+        "compute_p99_over_paper_period": paper["compute_p99_s"] / period,
+        "busy_p99_over_paper_period": paper["busy"]["p99_s"] / period,
+        "compute_p50_over_controller_step": paper["compute_p50_s"] / (1e-9 * extension_ns),
+        "max_rate_over_paper_rate": max_rate / PAPER_RATE_HZ if max_rate else None,
+        "max_rate_over_link_limit": max_rate / link["link_limit_hz"] if max_rate else None,
+        "link_limit_over_paper_rate": link["link_limit_hz"] / PAPER_RATE_HZ,
+        "dominant": paper["dominant"],
+        # The emulator holds each reply back for its time on the wire (the request it
+        # reads at once): the part of io that a real 115200-baud line would take too.
+        "reply_wire_s": BITS_PER_BYTE * paper["reply_bytes_median"] / link["baudrate"],
+        "io_p50_over_reply_wire": paper["parts"]["io"]["p50_s"] / (
+            BITS_PER_BYTE * paper["reply_bytes_median"] / link["baudrate"]),
+        "paper_rate": paper,
+        "sweep": [{k: r[k] for k in ("rate_hz", "status", "control_cycles", "control_overruns",
+                                     "overrun_fraction", "sustained", "compute_p50_s",
+                                     "compute_p99_s", "busy", "dominant", "message")}
+                  for r in runs],
+        "max_overrun_fraction": MAX_OVERRUN_FRACTION,
+        "variant": variant,
+        "emulator": "pty rig emulator in real time (firmware threads and physics in this "
+                    "process); logs fsync'ed under the output's folder",
+    }
+
+
 def _compiler_version() -> str:
     cc = shutil.which("cc") or shutil.which("gcc")
     if cc is None:
@@ -250,6 +545,8 @@ def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quic
 
     phys, gains = PhysicalParams(), GAIN_PRESETS["simulation"]
     params = param_vector(phys, gains)
+    # Other work on the machine shows in the real-time figures: say how much there was.
+    load_1min = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     scale = 20 if quick else 1
     reps = 3 if quick else 7
 
@@ -281,6 +578,12 @@ def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quic
         batch = _bench_batch(quick)
         ver_s = [] if quick else _wall([exe, "verify", "--out", str(Path(tmp) / "v")], 1)
 
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # The host loop's logs go to the output's disk, as a rig's would: fsync is part of a cycle.
+    with tempfile.TemporaryDirectory(dir=out.parent, prefix="bench-host-loop-") as tmp:
+        host_loop = _bench_host_loop(quick, Path(tmp), _stats(ext)["median"])
+
     step = {"extension": _stats(ext), "casadi": _stats(cas), "python": _stats(py),
             "raw_c": _stats(raw)}
     result = {
@@ -300,9 +603,7 @@ def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quic
             "generate_s": statistics.median(gen_s),
             "verify_s": statistics.median(ver_s) if ver_s else None,
         },
-        "not_measured": {
-            "host_loop": "needs the host loop and rig emulator (issue 4)",
-        },
+        "host_loop": host_loop,
         "machine": {
             "cpu": _cpu_model(),
             "cores": os.cpu_count(),
@@ -310,11 +611,10 @@ def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quic
             "casadi": casadi.__version__,
             "numpy": np.__version__,
             "compiler": _compiler_version(),
+            "load_average_1min": load_1min,
         },
         "quick": quick,
     }
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
     print(format_table(result))
     print(f"wrote {out}")
@@ -324,7 +624,7 @@ def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quic
 def format_table(result) -> str:
     d = result["controller_step"]["detail"]
     ext = d["extension"]["median"]
-    rows = [("path", "median", "p10-p90", "ratio")]
+    rows = [("path", "median", "p10-p90 (or as named)", "ratio")]
     for key, label in (("raw_c", "controller step: raw generated C (floor)"),
                        ("extension", "controller step: extension (Controller.eval)"),
                        ("casadi", "controller step: CasADi Function from Python"),
@@ -349,9 +649,60 @@ def format_table(result) -> str:
     rows.append(("toolchain: bellowpair generate", f"{tc['generate_s']:.2f} s", "", ""))
     if tc["verify_s"] is not None:
         rows.append(("toolchain: bellowpair verify", f"{tc['verify_s']:.2f} s", "", ""))
+    rows += _host_loop_rows(result["host_loop"])
     widths = [max(len(r[i]) for r in rows) for i in range(4)]
     m = result["machine"]
     lines = [f"{m['cpu']}, {m['cores']} cores; Python {m['python']}, CasADi {m['casadi']}, "
              f"NumPy {m['numpy']}, {m['compiler']}"]
     lines += ["  ".join(r[i].ljust(widths[i]) for i in range(4)) for r in rows]
     return "\n".join(lines)
+
+
+def _ms(seconds) -> str:
+    return "n/a" if seconds is None else f"{seconds * 1e3:.2f} ms"
+
+
+def _host_loop_rows(hl) -> list:
+    """The host loop's rows of the table (see :func:`_bench_host_loop`)."""
+    pr = hl["paper_rate"]
+    at = f"host loop at {hl['paper_rate_hz']:g} Hz"
+    period_ms = f"{hl['paper_period_s'] * 1e3:.0f} ms"
+    rows = [(f"{at}: compute per control cycle", _ms(pr["compute_p50_s"]),
+             f"p99 {_ms(pr['compute_p99_s'])}",
+             f"p50 {hl['compute_p50_over_paper_period']:.2%}, p99 "
+             f"{hl['compute_p99_over_paper_period']:.2%} of the {period_ms} period; "
+             f"{hl['compute_p50_over_controller_step']:.0f} x controller step")]
+    for key, label in (("io", "exchange with both pumps (io)"),
+                       ("log_write", "log write (flush + fsync)"),
+                       ("other", "rest (reply checks, log row)")):
+        part = pr["parts"][key]
+        note = "dominant" if key == hl["dominant"] else ""
+        if key == "io":
+            note = ", ".join(filter(None, (note, f"{hl['io_p50_over_reply_wire']:.1f} x the "
+                                           f"reply's {_ms(hl['reply_wire_s'])} on the wire")))
+        rows.append((f"{at}: {label}", _ms(part["p50_s"]), f"p99 {_ms(part['p99_s'])}", note))
+    rows.append((f"{at}: whole cycle (position read to log written)",
+                 _ms(pr["busy"]["p50_s"]), f"p99 {_ms(pr['busy']['p99_s'])}",
+                 f"p99 {hl['busy_p99_over_paper_period']:.1%} of the period"))
+    for run in hl["sweep"]:
+        frac = run["overrun_fraction"]
+        verdict = ("sustained" if run["sustained"] else
+                   "not sustained" if run["status"] == "completed" else run["status"])
+        rows.append((f"host loop at {run['rate_hz']:g} Hz: overrun fraction "
+                     f"({run['control_cycles']} control cycles)",
+                     "n/a" if frac is None else f"{frac:.1%}",
+                     f"cycle p50-p99 {_ms(run['busy']['p50_s'])}-{_ms(run['busy']['p99_s'])}",
+                     verdict))
+    mr = hl["max_rate_hz"]
+    rows.append((f"host loop: highest rate with < {hl['max_overrun_fraction']:.0%} overruns "
+                 f"({hl['variant']} firmware, pty emulator)",
+                 "none" if mr is None else f"{mr:g} Hz", "",
+                 "" if mr is None else f"{hl['max_rate_over_paper_rate']:.1f} x the paper's "
+                 f"{hl['paper_rate_hz']:g} Hz; {hl['max_rate_over_link_limit']:.2f} x link limit"))
+    ln = hl["link"]
+    rows.append((f"serial link limit: {ln['request_bytes']} + {ln['reply_bytes']} bytes at "
+                 f"{ln['baudrate']} baud (worst case)", f"{ln['link_limit_hz']:.0f} Hz",
+                 f"typical {hl['link_limit_typical_hz']:.0f} Hz "
+                 f"({hl['typical_exchange_bytes']:.0f} bytes)",
+                 f"{hl['link_limit_over_paper_rate']:.1f} x the paper's rate"))
+    return rows

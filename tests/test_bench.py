@@ -1,5 +1,7 @@
 """bench: `bellowpair bench --quick` runs every path and writes every figure.  No assertion
-on timing (that is for `make bench` to report, never for a test to judge)."""
+on timing (that is for `make bench` to report, never for a test to judge): the host loop's
+figures are checked for structure and consistency only (p50 <= p99, the sweep's verdicts
+follow from its overrun counts, the link limit from its byte counts)."""
 
 import json
 import subprocess
@@ -8,7 +10,11 @@ from pathlib import Path
 
 import pytest
 
-from bellowpair.bench import HARNESS_C
+from bellowpair.bench import (HARNESS_C, MAX_OVERRUN_FRACTION, PAPER_RATE_HZ,
+                              serial_link_limit)
+from bellowpair.firmware_host.protocol import (BAUDRATE, FrameError, LegacyAsciiProtocol,
+                                               StepReply)
+from bellowpair.model.errors import ParameterError
 
 
 @pytest.mark.slow
@@ -33,8 +39,107 @@ def test_bench_quick_writes_every_figure(tmp_path, repo):
     assert batch["n"] == 100 and batch["mismatch"] is False
     assert batch["settled_fraction"] == 1.0 and batch["worst_final_error_m"] < 1e-6
     assert batch["mismatch_study"]["mismatch"] is True
-    assert set(doc["not_measured"]) == {"host_loop"}
+    assert "not_measured" not in doc
     assert "controller step: raw generated C" in proc.stdout
+    _check_host_loop(doc["host_loop"], doc["controller_step"]["extension_ns"])
+    assert f"host loop at {PAPER_RATE_HZ:g} Hz: compute per control cycle" in proc.stdout
+    assert "serial link limit: 7 + 24 bytes at 115200 baud" in proc.stdout
+    assert "highest rate with < 1% overruns" in proc.stdout
+
+
+def _check_host_loop(hl, extension_ns):
+    """Structure and consistency of bench.json's ``host_loop`` (never its timing)."""
+    assert {"compute_p50_s", "compute_p99_s", "max_rate_hz", "link_limit_hz"} <= set(hl)
+    assert 0 < hl["compute_p50_s"] <= hl["compute_p99_s"]
+    paper = hl["paper_rate"]
+    assert paper["rate_hz"] == PAPER_RATE_HZ and paper["status"] == "completed"
+    # 3 s of control (--quick) at 20.84 Hz, every cycle logged.
+    assert paper["control_cycles"] == pytest.approx(3.0 * PAPER_RATE_HZ, abs=2)
+    assert (hl["compute_p50_s"], hl["compute_p99_s"]) == (paper["compute_p50_s"],
+                                                          paper["compute_p99_s"])
+    for part in ("compute", "io", "log_write"):
+        q = paper["parts"][part]
+        assert 0 < q["p50_s"] <= q["p99_s"] <= q["max_s"]
+        # A cycle's span (position read to log written) holds all of its parts.
+        assert q["p50_s"] <= paper["busy"]["p50_s"]
+    assert hl["dominant"] in ("compute", "io", "log_write", "other")
+    assert hl["dominant"] == paper["dominant"]
+    period = 1 / PAPER_RATE_HZ
+    assert hl["compute_p99_over_paper_period"] == pytest.approx(hl["compute_p99_s"] / period)
+    assert hl["compute_p50_over_controller_step"] == pytest.approx(
+        hl["compute_p50_s"] / (extension_ns * 1e-9))
+    # The sweep: ascending, the paper's rate first, each verdict from its own counts.
+    rates = [r["rate_hz"] for r in hl["sweep"]]
+    assert rates == sorted(rates) and rates[0] == PAPER_RATE_HZ and len(rates) >= 2
+    for r in hl["sweep"]:
+        assert r["control_cycles"] > 0
+        assert r["overrun_fraction"] == r["control_overruns"] / r["control_cycles"]
+        assert 0 <= r["overrun_fraction"] <= 1
+        assert r["sustained"] == (r["status"] == "completed"
+                                  and r["overrun_fraction"] < MAX_OVERRUN_FRACTION)
+        assert r["compute_p50_s"] <= r["compute_p99_s"]
+    sustained = [r["rate_hz"] for r in hl["sweep"] if r["sustained"]]
+    assert hl["max_rate_hz"] == max(sustained) and hl["max_rate_hz"] > 0
+    assert hl["max_rate_over_paper_rate"] == pytest.approx(hl["max_rate_hz"] / PAPER_RATE_HZ)
+    if hl["first_rate_not_sustained_hz"] is not None:
+        assert hl["first_rate_not_sustained_hz"] > hl["max_rate_hz"]
+        assert hl["first_rate_not_sustained_hz"] in rates
+    # The link limit is the emulated rig's (max_steps 16000, earlier firmware).
+    assert hl["variant"] == "earlier"
+    assert hl["link"] == serial_link_limit(16000, step_width=4)
+    assert hl["link_limit_hz"] == hl["link"]["link_limit_hz"] > 0
+    # A typical exchange is no longer than the worst case, so no slower on the wire.
+    assert 0 < hl["typical_exchange_bytes"] <= (hl["link"]["request_bytes"]
+                                                + hl["link"]["reply_bytes"])
+    assert hl["link_limit_typical_hz"] >= hl["link_limit_hz"]
+
+
+def test_link_limit_is_the_worst_case_exchange_on_the_wire():
+    link = serial_link_limit(16000, step_width=4)
+    protocol = LegacyAsciiProtocol(16000)
+    # The request is what the host sends for the largest target; one step more is refused.
+    assert link["request"].encode() == protocol.step_request(16000)
+    with pytest.raises(ValueError, match="outside"):
+        protocol.step_request(16001)
+    # The reply is one the host's parser accepts, every field at its widest.
+    (frame,) = protocol.new_parser().feed(link["reply"].encode())
+    assert isinstance(frame, StepReply) and frame.steps == 16000
+    reply = link["reply"].encode()
+    for field, wider in ((1, b"%d" % (frame.pressure_dmbar + 1)),
+                         (2, b"%d" % (frame.millis_ms + 1))):
+        parts = reply[:-1].split(b",")
+        parts[field] = wider
+        with pytest.raises(FrameError, match="implausible"):
+            protocol.new_parser().feed(b",".join(parts) + b"E")
+    assert (link["request_bytes"], link["reply_bytes"]) == (len(link["request"]),
+                                                            len(link["reply"]))
+    # 8N1: ten bits a byte, the request and its reply in turn.
+    assert link["bits_per_exchange"] == 10 * (link["request_bytes"] + link["reply_bytes"])
+    assert link["baudrate"] == BAUDRATE == 115200
+    assert link["exchange_s"] * link["link_limit_hz"] == pytest.approx(1.0)
+    assert link["link_limit_hz"] == pytest.approx(115200 / link["bits_per_exchange"])
+    # The newer firmware prints one more digit of step count: one byte more, a lower limit.
+    newer = serial_link_limit(16000, step_width=6)
+    assert newer["reply_bytes"] == link["reply_bytes"] + 1
+    assert newer["link_limit_hz"] < link["link_limit_hz"]
+    # A slower line scales the limit down with it.
+    assert serial_link_limit(16000, baudrate=9600)["link_limit_hz"] == pytest.approx(
+        link["link_limit_hz"] * 9600 / 115200)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(baudrate=0), r"baudrate = 0 is not allowed: expected an integer > 0 bit/s"),
+    (dict(baudrate=115200.0), r"baudrate = 115200\.0 is not allowed"),
+    (dict(step_width=0), r"step_width = 0 is not allowed: expected an integer > 0 digits"),
+])
+def test_link_limit_refuses_a_bad_line(kwargs, match):
+    with pytest.raises(ParameterError, match=match):
+        serial_link_limit(16000, **kwargs)
+
+
+def test_link_limit_refuses_a_step_range_the_protocol_refuses():
+    with pytest.raises(ValueError, match="min_steps = 5 is below the firmware's floor of 10"):
+        serial_link_limit(16000, min_steps=5)
 
 
 def test_harness_source_calls_the_shipped_controller():
