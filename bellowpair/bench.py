@@ -653,7 +653,9 @@ def format_table(result) -> str:
     widths = [max(len(r[i]) for r in rows) for i in range(4)]
     m = result["machine"]
     lines = [f"{m['cpu']}, {m['cores']} cores; Python {m['python']}, CasADi {m['casadi']}, "
-             f"NumPy {m['numpy']}, {m['compiler']}"]
+             f"NumPy {m['numpy']}, {m['compiler']}"
+             + (f"; load average {m['load_average_1min']:.2f} at the start"
+                if m.get("load_average_1min") is not None else "")]
     lines += ["  ".join(r[i].ljust(widths[i]) for i in range(4)) for r in rows]
     return "\n".join(lines)
 
@@ -690,7 +692,7 @@ def _host_loop_rows(hl) -> list:
                    "not sustained" if run["status"] == "completed" else run["status"])
         rows.append((f"host loop at {run['rate_hz']:g} Hz: overrun fraction "
                      f"({run['control_cycles']} control cycles)",
-                     "n/a" if frac is None else f"{frac:.1%}",
+                     "n/a" if frac is None else f"{frac:.2%}",
                      f"cycle p50-p99 {_ms(run['busy']['p50_s'])}-{_ms(run['busy']['p99_s'])}",
                      verdict))
     mr = hl["max_rate_hz"]
