@@ -405,10 +405,15 @@ class HostLoop:
                 self._grid0 = now + 0.5 * self.period - self._k * self.period
                 r.overruns += 1
                 self._overrun = 1
-                log.warning("cycle %d ended %.4g s after the next cycle was due (period "
-                            "%.4g s): the next cycle starts %.4g s from now (%d overruns "
-                            "so far)", r.cycles - 1, now - due, self.period,
-                            0.5 * self.period, r.overruns)
+                # Every overrun is in the log; the warnings thin out (the first ten, then
+                # one in a hundred) so that a loop run too fast does not flood the console.
+                if r.overruns <= 10 or r.overruns % 100 == 0:
+                    log.warning("cycle %d ended %.4g s after the next cycle was due (period "
+                                "%.4g s): the next cycle starts %.4g s from now (%d overruns "
+                                "so far%s)", r.cycles - 1, now - due, self.period,
+                                0.5 * self.period, r.overruns,
+                                "; further ones are warned one in 100"
+                                if r.overruns == 10 else "")
         due = self._grid0 + self._k * self.period
         if self._prev_start is not None:
             self.clock.sleep_until(due)

@@ -313,3 +313,25 @@ def test_a_stale_position_source_stops_the_pumps(tmp_path):
     assert result.status == "fault" and result.fault.kind == "position"
     assert "tracker is" in result.message and "s old" in result.message
     assert all(b"SClosed" in p.received for p in sim.pumps.values())
+
+
+def test_overruns_are_logged_and_warned(tmp_path, caplog):
+    """A loop asked for more than the pumps can answer: the newer firmware replies only on its
+    20.83 Hz tick, so at 40 Hz most cycles overrun; each is in the log, the warnings thin
+    out, and the loop does not race to catch up (periods stay >= the nominal one)."""
+    import logging
+
+    config = load_config(EMULATED, {"control.sample_rate_hz": 40.0, "safety.watchdog_s": 0.3,
+                                    "control.start_hold_s": 0.3, "setpoint.schedule": "0"})
+    with caplog.at_level(logging.WARNING, logger="bellowpair.firmware_host.loop"):
+        sim, result = _in_process(config, duration_s=20.0, log_path=tmp_path / "run.csv")
+    assert result.status == "completed", result.message
+    from bellowpair.firmware_host.report import read_log
+
+    data = read_log(tmp_path / "run.csv")
+    # A row's flag says the cycle before it overran; the last cycle has no row after it.
+    assert int(data["overrun"].sum()) in (result.overruns, result.overruns - 1)
+    assert result.overruns > 100
+    warned = [r for r in caplog.records if "after the next cycle was due" in r.getMessage()]
+    assert 10 <= len(warned) <= 10 + result.overruns // 100
+    assert min(result.period_s[1:]) >= 1 / 40.0 - 1e-9
