@@ -454,8 +454,10 @@ class ExperimentPlan:
     @classmethod
     def quick(cls, **changes) -> "ExperimentPlan":
         """Short runs for tests: the same experiments, about a third of the time."""
-        base = dict(fig5_duration_s=24.0, after_s=14.0, seeds=(1, 2, 3),
-                    fig6_schedule="0:0.001,15:-0.001", fig6_duration_s=30.0,
+        # The emulator's energy-shaping runs settle within 11.5 s (0-100 g): the window
+        # starts after that, and each Fig. 6 segment leaves the 1 s hold after it.
+        base = dict(fig5_duration_s=22.0, after_s=13.0, seeds=(1, 2, 3),
+                    fig6_schedule="0:0.001,14:-0.001", fig6_duration_s=28.0,
                     sweep={"d_max_m": 0.8e-3, "n_per_side": 2, "dwell_s": 2.0,
                            "ramp_s": 1.0})
         base.update(changes)
@@ -575,19 +577,25 @@ def _execute(job: tuple) -> dict:
     spec, config, log_path, table_path, rig_options = job
     from .controllers import EnergyShapingController
 
-    if spec.controller == "open_loop":
-        controller = OpenLoopController(OpenLoopTable.load(table_path))
-    else:
-        controller = EnergyShapingController(config.phys, config.control.gains,
-                                             envelope=config.envelope)
-    factory = EmulatedRig(load_g=spec.load_g, seed=spec.seed, **rig_options)
     wall = time.perf_counter()
-    with factory(config) as rig:
-        result = rig.run(log_path, controller=controller,
-                         schedule=SetpointSchedule.parse(spec.schedule),
-                         duration_s=spec.duration_s, overwrite=True,
-                         metadata={"experiment": spec.metadata(
-                             None if table_path is None else Path(table_path))})
+    try:
+        if spec.controller == "open_loop":
+            controller = OpenLoopController(OpenLoopTable.load(table_path))
+        else:
+            controller = EnergyShapingController(config.phys, config.control.gains,
+                                                 envelope=config.envelope)
+        factory = EmulatedRig(load_g=spec.load_g, seed=spec.seed, **rig_options)
+        with factory(config) as rig:
+            result = rig.run(log_path, controller=controller,
+                             schedule=SetpointSchedule.parse(spec.schedule),
+                             duration_s=spec.duration_s, overwrite=True,
+                             metadata={"experiment": spec.metadata(
+                                 None if table_path is None else Path(table_path))})
+    except Exception as exc:  # noqa: BLE001 -- one failed run must not lose the others
+        # The summary reports the run as missing (plan.json names it).
+        return {"name": spec.name, "status": "error", "message": f"{type(exc).__name__}: "
+                f"{exc}", "control_cycles": 0, "overruns": 0, "log": str(log_path),
+                "wall_s": time.perf_counter() - wall}
     return {"name": spec.name, "status": result.status, "message": result.message,
             "control_cycles": result.control_cycles, "overruns": result.overruns,
             "log": str(log_path), "wall_s": time.perf_counter() - wall}
@@ -613,7 +621,8 @@ def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
                     workers: int | None = None, progress=None) -> dict:
     """Reproduce Section IV-B on the emulator: calibrate, run, summarize.
 
-    Writes ``OUT/openloop_table.json``, ``OUT/logs/*.csv`` (+ sidecars), and through
+    Writes ``OUT/openloop_table.json``, ``OUT/plan.json`` (the plan and its runs' names),
+    ``OUT/logs/*.csv`` (+ sidecars), and through
     :func:`summarize` ``OUT/summary.json``, ``OUT/summary.md``, ``OUT/fig5a.png``,
     ``OUT/fig5b.png`` and ``OUT/fig6.png``.  Logs of an earlier run in ``OUT/logs`` are
     replaced.
@@ -697,6 +706,10 @@ def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
                              "another setpoint)")
 
     specs = plan_runs(plan)
+    # What should be there, for summarize() to notice a run that left no log.
+    _write_text_atomic(out / "plan.json", json.dumps(
+        {"plan": plan.as_dict(), "runs": [s.name for s in specs]}, indent=2,
+        sort_keys=True) + "\n")
     jobs = [(s, config, logs / f"{s.name}.csv",
              cal.table_path if s.controller == "open_loop" else None, {}) for s in specs]
     results = []
@@ -710,6 +723,10 @@ def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
                 results.append(done)
                 say(_progress_line(done))
     summary = summarize(out)
+    failed = [r for r in results if r["status"] != "completed"]
+    if failed:
+        log.error("%d run(s) did not complete: %s", len(failed),
+                  "; ".join(f"{r['name']}: {r['message']}" for r in failed))
     summary["runs"] = results
     summary["wall_s"] = time.perf_counter() - wall
     return summary
@@ -806,7 +823,8 @@ def summarize(out_dir, *, write: bool = True) -> dict:
     :func:`run_experiments` writes it) is re-read with :func:`~.report.read_log`; its
     figures come from :func:`~.report.error_statistics` on what it logged (see the module
     docstring for the definitions), and the summary records its path (relative to
-    ``OUT``) and sha256.
+    ``OUT``) and sha256.  With ``OUT/plan.json`` (written by :func:`run_experiments`), a
+    planned run without a log is a problem too.
 
     Parameters
     ----------
@@ -841,6 +859,16 @@ def summarize(out_dir, *, write: bool = True) -> dict:
         raise ExperimentError(f"no experiment logs in {logs_dir} (run run_experiments, or "
                               "`make experiments`, first)")
     problems, logs, control = [], [], {}
+    planned = out / "plan.json"
+    if planned.is_file():
+        try:
+            names = json.loads(planned.read_text(encoding="utf-8"))["runs"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ExperimentError(f"{planned} is not the plan run_experiments writes "
+                                  f"({exc})") from None
+        have = {path.stem for path, _, _ in found}
+        problems += [f"no log for the planned run {name} (it failed to start; see "
+                     "run_experiments' output)" for name in names if name not in have]
     by_figure = {f: [] for f in _FIGURES + ("calibration",)}
     for path, data, spec in found:
         entry = _log_entry(path, out)

@@ -1,0 +1,440 @@
+"""firmware_host.experiments: Section IV-B on the emulator.  The calibration on the real
+in-process rig (and once over real pseudo-terminals in real time), the open loop's error
+under load against energy shaping's, and a summary whose every figure is recomputed here from
+the logs it names -- and changes when a log does."""
+
+import argparse
+import csv
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bellowpair.firmware_host.config import load_config
+from bellowpair.firmware_host.experiments import (EMULATED_CONFIG, EmulatedRig, ExperimentError,
+                                                  ExperimentPlan, add_calibrate_arguments,
+                                                  add_experiments_arguments, calibrate,
+                                                  plan_runs, run_calibrate, run_experiments,
+                                                  run_experiments_cli, summarize)
+from bellowpair.firmware_host.openloop import OpenLoopTable
+from bellowpair.model.errors import ParameterError
+
+BAND_M = 0.05e-3   # report.DEFAULT_BAND_M, restated: the tests' own settling rule
+HOLD_S = 1.0       # report.DEFAULT_HOLD_S
+QUICK_LOADS_G = (50.0, 100.0)
+
+
+@pytest.fixture(scope="module")
+def config():
+    return load_config(EMULATED_CONFIG)
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory, config):
+    """`bellowpair experiments --quick` (through the CLI glue), two loads: ~15 s."""
+    out = tmp_path_factory.mktemp("experiments")
+    args = add_experiments_arguments(argparse.ArgumentParser()).parse_args(
+        ["--out", str(out), "--quick", "--load-g", *map(str, QUICK_LOADS_G)])
+    code = run_experiments_cli(args)
+    return code, out
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _control(path: Path) -> dict:
+    """t, x, x* of a log's control rows, read with the csv module (not the package's
+    reader)."""
+    with open(path, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["phase"] == "control"]
+    return {k: np.array([float(r[k]) for r in rows]) for k in ("t", "x", "x_star")}
+
+
+def _window(c: dict, after_s: float) -> np.ndarray:
+    """e = x - x* from ``after_s`` after the first control sample on."""
+    keep = c["t"] - c["t"][0] >= after_s
+    return (c["x"] - c["x_star"])[keep]
+
+
+def _settling(t: np.ndarray, e: np.ndarray):
+    """The band rule, written out: the first sample after which |e| <= band to the end,
+    held at least HOLD_S; its time from t[0], or None."""
+    outside = np.flatnonzero(np.abs(e) > BAND_M)
+    k = outside[-1] + 1 if outside.size else 0
+    if k >= e.size or t[-1] - t[k] < HOLD_S:
+        return None
+    return t[k] - t[0]
+
+
+def _summary(out: Path) -> dict:
+    return json.loads((out / "summary.json").read_text())
+
+
+def _row(summary: dict, load_g: float, controller: str) -> dict:
+    (row,) = [r for r in summary["fig5b"] if r["load_g"] == load_g
+              and r["controller"] == controller]
+    return row
+
+
+# ============================================================ the experiments
+
+
+@pytest.mark.slow
+def test_the_quick_experiments_complete_and_write_every_file(quick):
+    code, out = quick
+    assert code == 0
+    s = _summary(out)
+    assert s["complete"] and s["problems"] == []
+    for name in ("fig5a.png", "fig5b.png", "fig6.png"):
+        head = (out / name).read_bytes()[:8]
+        assert head == b"\x89PNG\r\n\x1a\n", name
+    assert (out / "summary.md").read_text().startswith("# Section IV-B on the emulator")
+    # Every load with both controllers; the required keys, errors after settling.
+    assert sorted((r["load_g"], r["controller"]) for r in s["fig5b"]) == sorted(
+        (m, c) for m in QUICK_LOADS_G for c in ("energy_shaping", "open_loop"))
+    for r in s["fig5b"]:
+        assert {"load_g", "controller", "settling_s", "max_error_m", "mean_error_m",
+                "std_error_m"} <= set(r)
+    assert {"repetitions", "max_std_m", "max_error_m", "mean_error_m",
+            "std_error_m"} <= set(s["fig5a"])
+    assert s["fig5a"]["repetitions"] == len(ExperimentPlan.quick().seeds)
+    assert [r["load_g"] for r in s["fig6"]] == list(QUICK_LOADS_G)
+    # The logs are the plan's runs plus the calibration, all completed.
+    names = sorted(e["name"] for e in s["logs"])
+    plan = ExperimentPlan.quick(loads_g=QUICK_LOADS_G)
+    assert names == sorted([r.name for r in plan_runs(plan)] + ["calibration"])
+    assert all(e["end_reason"] == "completed" for e in s["logs"])
+
+
+@pytest.mark.slow
+def test_open_loop_error_under_100g_is_larger_than_energy_shaping(quick):
+    """Fig. 5b's claim, from the logs: with 100 g the open loop settles away from x* (the
+    load pulls towards -x), energy shaping on it."""
+    _, out = quick
+    s = _summary(out)
+    es, ol = _row(s, 100.0, "energy_shaping"), _row(s, 100.0, "open_loop")
+    e_es = _window(_control(out / es["log"]), es["after_s"])
+    e_ol = _window(_control(out / ol["log"]), ol["after_s"])
+    assert e_es.size > 100 and e_ol.size > 100
+    assert abs(e_ol.mean()) > np.abs(e_es).max()     # steady-state error: larger, always
+    assert e_ol.mean() < 0                           # towards the load
+    assert np.abs(e_es).max() <= BAND_M              # energy shaping stays in the band
+    assert es["settling_s"] is not None and ol["settling_s"] is None
+    # ... and the open loop is faster to stop moving (the paper's other point).
+    assert ol["settling_final_s"] < es["settling_s"]
+    # Without the load the table is accurate: the error is the load's.
+    (check,) = s["table_check"]
+    e_0 = _window(_control(out / check["log"]), check["after_s"])
+    assert abs(e_0.mean()) < abs(e_ol.mean()) / 5
+    assert s["claims"]["fig5b_open_loop_error_exceeds_energy_shaping_max_error"] is True
+
+
+@pytest.mark.slow
+def test_summary_figures_equal_statistics_recomputed_from_the_logs(quick):
+    _, out = quick
+    s = _summary(out)
+    for entry in s["logs"]:
+        assert _sha256(out / entry["path"]) == entry["sha256"], entry["path"]
+    named = {e["path"] for e in s["logs"]}
+
+    rows = s["fig5b"] + s["table_check"]
+    for r in rows:
+        assert r["log"] in named
+        c = _control(out / r["log"])
+        e = _window(c, r["after_s"])
+        assert r["n_after"] == e.size
+        assert r["max_error_m"] == pytest.approx(np.abs(e).max(), rel=1e-12)
+        assert r["mean_error_m"] == pytest.approx(e.mean(), rel=1e-9, abs=1e-15)
+        assert r["std_error_m"] == pytest.approx(e.std(), rel=1e-9)
+        expected = _settling(c["t"], c["x"] - c["x_star"])
+        assert r["settling_s"] == (None if expected is None else pytest.approx(expected))
+        # Settling to its own final value: the band around the window's mean position.
+        final = c["x"][c["t"] - c["t"][0] >= r["after_s"]].mean()
+        assert r["final_position_m"] == pytest.approx(final, rel=1e-12)
+        assert r["settling_final_s"] == pytest.approx(_settling(c["t"], c["x"] - final))
+
+    a = s["fig5a"]
+    runs = [_control(out / path) for path in a["logs"]]
+    assert len(runs) == a["repetitions"] >= 2
+    # In simulated time every repetition has the same time grid.
+    for c in runs[1:]:
+        np.testing.assert_allclose(c["t"], runs[0]["t"], rtol=0, atol=1e-9)
+    xs = np.vstack([c["x"] for c in runs])
+    # The repetitions differ (their noise seeds do), around one setpoint.
+    assert not np.array_equal(xs[0], xs[1])
+    keep = runs[0]["t"] - runs[0]["t"][0] >= a["after_s"]
+    std_t = xs.std(axis=0)[keep]
+    assert a["max_std_m"] == pytest.approx(std_t.max(), rel=1e-9)
+    pooled = np.concatenate([_window(c, a["after_s"]) for c in runs])
+    assert a["max_error_m"] == pytest.approx(np.abs(pooled).max(), rel=1e-12)
+    assert a["mean_error_m"] == pytest.approx(pooled.mean(), rel=1e-9, abs=1e-15)
+    assert a["std_error_m"] == pytest.approx(pooled.std(), rel=1e-9)
+    assert a["max_run_std_m"] == pytest.approx(
+        max(_window(c, a["after_s"]).std() for c in runs), rel=1e-9)
+
+    for r in s["fig6"]:
+        c = _control(out / r["log"])
+        change = np.flatnonzero(np.diff(c["x_star"]) != 0) + 1
+        bounds = [0, *change.tolist(), c["t"].size]
+        assert len(r["segments"]) == len(bounds) - 1 >= 2
+        assert {np.sign(seg["x_star_m"]) for seg in r["segments"]} >= {-1.0, 1.0}
+        for seg, lo, hi in zip(r["segments"], bounds, bounds[1:]):
+            t, e = c["t"][lo:hi], (c["x"] - c["x_star"])[lo:hi]
+            assert seg["x_star_m"] == c["x_star"][lo]
+            expected = _settling(t, e)
+            assert seg["settling_s"] == (None if expected is None else pytest.approx(expected))
+            if expected is not None:                # the window: from the settling instant
+                win = e[t - t[0] >= expected - 1e-12]
+                assert seg["max_error_m"] == pytest.approx(np.abs(win).max(), rel=1e-12)
+                assert seg["mean_error_m"] == pytest.approx(win.mean(), rel=1e-9, abs=1e-15)
+                assert seg["std_error_m"] == pytest.approx(win.std(), rel=1e-9)
+
+    # The markdown shows the same figures (mm, four decimals).
+    md = (out / "summary.md").read_text()
+    assert f"| max std across repetitions | 0.022 | {a['max_std_m'] * 1e3:.4f} |" in md
+    ol = _row(s, 100.0, "open_loop")
+    assert f"{ol['mean_error_m'] * 1e3:.4f}" in md
+    for entry in s["logs"]:
+        assert entry["sha256"] in md
+
+
+@pytest.mark.slow
+def test_the_summary_changes_when_a_log_changes(quick, tmp_path):
+    """Shift one sample of one log by 0.2 mm: the summary made again from the logs reports
+    it (and the log's new sha256), and the claim it breaks."""
+    _, src = quick
+    out = tmp_path / "copy"
+    shutil.copytree(src, out)
+    before = _summary(out)
+    es = _row(before, 100.0, "energy_shaping")
+    path = out / es["log"]
+    lines = path.read_text().splitlines(keepends=True)
+    header = next(csv.reader([lines[0]]))
+    ix, ixs, iphase = header.index("x"), header.index("x_star"), header.index("phase")
+    fields = next(csv.reader([lines[-1]]))
+    assert fields[iphase] == "control"
+    fields[ix] = repr(float(fields[ixs]) + 0.2e-3)
+    lines[-1] = ",".join(fields) + "\n"
+    path.write_text("".join(lines))
+
+    after = summarize(out)
+    changed = _row(after, 100.0, "energy_shaping")
+    assert changed["max_error_m"] == pytest.approx(0.2e-3, rel=1e-9)
+    assert changed["max_error_m"] != es["max_error_m"]
+    assert changed["mean_error_m"] != es["mean_error_m"]
+    assert changed["settling_s"] is None            # the last sample left the band
+    assert after["claims"]["fig4_reaches_setpoint_regardless_of_load"] is False
+    (entry,) = [e for e in after["logs"] if e["path"] == es["log"]]
+    assert entry["sha256"] == _sha256(path) != next(
+        e["sha256"] for e in before["logs"] if e["path"] == es["log"])
+    # Written out, not only returned; the other rows are untouched.
+    assert _summary(out)["fig5b"] == after["fig5b"]
+    assert _row(after, 50.0, "energy_shaping") == _row(before, 50.0, "energy_shaping")
+    assert "0.2000" in (out / "summary.md").read_text()
+
+
+@pytest.mark.slow
+def test_a_planned_run_without_a_log_is_a_problem(quick, tmp_path):
+    _, src = quick
+    out = tmp_path / "copy"
+    shutil.copytree(src, out)
+    (out / "logs" / "fig6_100g.csv").unlink()
+    (out / "logs" / "fig6_100g.json").unlink()
+    s = summarize(out)
+    assert not s["complete"]
+    assert s["problems"] == ["no log for the planned run fig6_100g (it failed to start; see "
+                             "run_experiments' output)"]
+    assert [r["load_g"] for r in s["fig6"]] == [50.0]
+    assert "no log for the planned run fig6_100g" in (out / "summary.md").read_text()
+
+
+def test_summarize_refuses_a_folder_without_experiment_logs(tmp_path):
+    with pytest.raises(ExperimentError, match=r"no experiment logs in .*logs \(run "
+                                              r"run_experiments"):
+        summarize(tmp_path)
+
+
+# ============================================================ calibration
+
+
+def _table_is_monotone(table: OpenLoopTable) -> None:
+    xs = np.linspace(*table.range_m, 401)
+    p1, p2 = np.array([table(float(x)) for x in xs]).T
+    assert np.all(np.diff(table.x_m) > 0)
+    assert np.all(np.diff(p1) <= 0) and np.all(np.diff(p2) >= 0)
+    for x, a, b in zip(table.x_m, table.p1_m, table.p2_m):
+        assert table(x) == (a, b)                   # through the measured points
+
+
+SWEEP = dict(d_max_m=0.6e-3, n_per_side=2, dwell_s=2.0, ramp_s=0.5)
+
+
+@pytest.fixture(scope="module")
+def free(tmp_path_factory, config):
+    """One unloaded in-process calibration (about 2 s)."""
+    out = tmp_path_factory.mktemp("calibration") / "table.json"
+    return calibrate(config, out, rig=EmulatedRig(seed=3), **SWEEP)
+
+
+def test_calibrate_writes_a_table_that_loads_and_round_trips(free):
+    result, out = free, free.table_path
+    assert result.status == "completed" and out.name == "table.json"
+    assert result.log_path == out.with_name("table_calibration.csv")
+    loaded = OpenLoopTable.load(out)
+    assert loaded == result.table
+    assert out.read_text() == loaded.to_json()      # byte for byte
+    _table_is_monotone(loaded)
+    lo, hi = loaded.range_m
+    assert lo < 0 < hi                              # both sides of the start
+    prov = loaded.provenance
+    assert prov["source_log_sha256"] == _sha256(result.log_path)
+    assert prov["load"] == EmulatedRig().load_description == "no load (emulated rig)"
+    assert prov["sweep"]["levels_m"] == list(result.sweep.levels_m)
+    assert prov["log_metadata"]["emulator"]["seed"] == 3
+    assert prov["log_metadata"]["experiment"]["figure"] == "calibration"
+
+
+def test_calibration_under_a_load_hangs_it(tmp_path, config, free):
+    """The load of the factory pulls during the sweep: every level sits further towards -x
+    than without it."""
+    loaded = calibrate(config, tmp_path / "loaded.json",
+                       rig=EmulatedRig(seed=3, load_g=100.0), **SWEEP)
+    assert "100 g on the pulley" in loaded.table.provenance["load"]
+    free_x = {v["d_m"]: v["x_median_m"] for v in free.table.provenance["visits"]}
+    for v in loaded.table.provenance["visits"]:
+        assert v["x_median_m"] < free_x[v["d_m"]] - 0.1e-3, v
+
+
+def test_calibrate_refuses_bad_input_before_anything_moves(tmp_path, config):
+    out = tmp_path / "t.json"
+    with pytest.raises(ParameterError, match=r"d_max_m = -0.001 is not allowed: expected "
+                                             r"> 0 m"):
+        calibrate(config, out, d_max_m=-1e-3)
+    with pytest.raises(ParameterError, match=r"n_per_side = 0 is not allowed"):
+        calibrate(config, out, n_per_side=0)
+    with pytest.raises(ParameterError, match=r"levels_m\[2\] = 0.001 is not allowed: "
+                                             r"expected a level whose plunger 1 target .* "
+                                             r"lies in plunger_range_m"):
+        calibrate(config, out, d_max_m=2e-3)        # beyond the pre-filled plungers
+    with pytest.raises(ParameterError, match=r"out_table = '.*t.csv' is not allowed: "
+                                             r"expected a file name ending in .json"):
+        calibrate(config, tmp_path / "t.csv")
+    with pytest.raises(ParameterError, match=r"rig = 'emulator' is not allowed: expected a "
+                                             r"rig factory"):
+        calibrate(config, out, rig="emulator")
+    with pytest.raises(ParameterError, match=r"config = .* is not allowed: expected a "
+                                             r"RigConfig"):
+        calibrate({"syringe": {}}, out)
+    with pytest.raises(ParameterError, match=r"load_g = -50 is not allowed: expected a "
+                                             r"mass >= 0 g"):
+        EmulatedRig(load_g=-50)
+    assert list(tmp_path.iterdir()) == []           # nothing written
+    out.write_text("an earlier table\n")
+    with pytest.raises(FileExistsError, match=r"t.json exists: pass overwrite=True"):
+        calibrate(config, out)
+    assert out.read_text() == "an earlier table\n"
+
+
+@pytest.mark.slow
+def test_calibrate_on_the_pty_emulator_in_real_time(tmp_path, config):
+    """The same calibrate() on a Rig in real time, over real pseudo-terminals and pyserial:
+    its table agrees with the in-process one of the same sweep."""
+    short = load_config(EMULATED_CONFIG, {"control.start_hold_s": 0.3})
+    sweep = dict(d_max_m=0.4e-3, n_per_side=1, dwell_s=1.0, ramp_s=0.25)
+    real = calibrate(short, tmp_path / "pty.json",
+                     rig=EmulatedRig(realtime=True, seed=4, stable_ms=150, boot_s=0.02),
+                     **sweep)
+    sim = calibrate(short, tmp_path / "sim.json", rig=EmulatedRig(seed=4), **sweep)
+    meta = real.table.provenance["log_metadata"]["emulator"]
+    assert meta["kind"] == "pty, real time"
+    assert OpenLoopTable.load(real.table_path) == real.table
+    real_x = {v["d_m"]: v["x_median_m"] for v in real.table.provenance["visits"]}
+    for v in sim.table.provenance["visits"]:
+        # Same plant and levels; medians of noisy (0.01 mm) samples, a step or two apart.
+        assert real_x[v["d_m"]] == pytest.approx(v["x_median_m"], abs=0.02e-3), v
+
+
+# ============================================================ the plan and the CLI
+
+
+def test_the_plan_refuses_bad_options():
+    with pytest.raises(ParameterError, match=r"seeds = \[1\] is not allowed: expected at "
+                                             r"least two distinct seeds"):
+        ExperimentPlan(seeds=(1,))
+    with pytest.raises(ParameterError, match=r"seeds\[1\] = -2 is not allowed"):
+        ExperimentPlan(seeds=(1, -2))
+    with pytest.raises(ParameterError, match=r"loads_g\[0\] = -50 is not allowed: expected "
+                                             r"a mass >= 0 g"):
+        ExperimentPlan(loads_g=(-50,))
+    with pytest.raises(ParameterError, match=r"loads_g = \[50.0, 50.0\] is not allowed"):
+        ExperimentPlan(loads_g=(50, 50))
+    with pytest.raises(ParameterError, match=r"after_s = 70 is not allowed: expected in "
+                                             r"\[0, fig5_duration_s = 60.0\) s"):
+        ExperimentPlan(after_s=70)
+    with pytest.raises(ParameterError, match=r"fig6_duration_s = 30.0 is not allowed: "
+                                             r"expected > the schedule's last breakpoint "
+                                             r"\(40.0 s\)"):
+        ExperimentPlan(fig6_duration_s=30)
+    with pytest.raises(ParameterError, match=r"workers = 0 is not allowed: expected an "
+                                             r"integer >= 1"):
+        run_experiments("unused", quick=True, workers=0)
+    plan = ExperimentPlan()
+    runs = plan_runs(plan)
+    assert len(runs) == 2 * 3 + 1 + 5 + 3 and len({r.name for r in runs}) == len(runs)
+    assert {r.seed for r in runs if r.figure == "fig5a"} == {1, 2, 3, 4, 5}
+
+
+def test_run_experiments_refuses_other_gains(config, tmp_path):
+    import dataclasses
+
+    from bellowpair.model import GAIN_PRESETS
+
+    other = dataclasses.replace(config, control=dataclasses.replace(
+        config.control, gains=GAIN_PRESETS["simulation"], gains_preset="simulation"))
+    with pytest.raises(ParameterError, match=r"control.gains = .*'k_p': 1.0.* is not "
+                                             r"allowed: expected the experiment gains k_p = "
+                                             r"4, k_m = 4, k_i = 10, alpha = 10"):
+        run_experiments(tmp_path, quick=True, config=other)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_calibrate_cli_writes_a_table_and_names_bad_options(tmp_path, capsys):
+    parser = add_calibrate_arguments(argparse.ArgumentParser())
+    out = tmp_path / "cli.json"
+    argv = ["--out", str(out), "--d-max-mm", "0.6", "--levels-per-side", "2", "--dwell-s",
+            "2", "--ramp-s", "0.5", "--seed", "3"]
+    assert run_calibrate(parser.parse_args(argv)) == 0
+    assert f"wrote {out}" in capsys.readouterr().out
+    _table_is_monotone(OpenLoopTable.load(out))
+
+    assert run_calibrate(parser.parse_args(argv)) == 2       # no --overwrite
+    assert "cli.json exists: pass overwrite=True (--overwrite)" in capsys.readouterr().err
+    assert run_calibrate(parser.parse_args(argv + ["--d-max-mm", "-1"])) == 2
+    assert "--d-max-mm = -1.0 is not allowed: expected > 0 mm" in capsys.readouterr().err
+    assert run_calibrate(parser.parse_args(argv + ["--set", "control.k_U=-1"])) == 2
+    assert "control.k_U" in capsys.readouterr().err
+    # The emulated rig's configuration has no position source of its own for the hardware.
+    assert run_calibrate(parser.parse_args(["--out", str(tmp_path / "hw.json"), "--rig",
+                                            "hardware"])) == 2
+    assert "position.source = 'emulator' needs a position source" in capsys.readouterr().err
+    assert not (tmp_path / "hw.json").exists()
+
+
+def test_experiments_cli_names_bad_options(tmp_path, capsys):
+    parser = add_experiments_arguments(argparse.ArgumentParser())
+    assert run_experiments_cli(parser.parse_args(["--out", str(tmp_path), "--seeds",
+                                                  "1,x"])) == 2
+    assert "--seeds = '1,x' is not allowed: expected comma-separated integers" in \
+        capsys.readouterr().err
+    assert run_experiments_cli(parser.parse_args(["--out", str(tmp_path), "--seeds",
+                                                  "7"])) == 2
+    assert "seeds = [7] is not allowed: expected at least two distinct seeds" in \
+        capsys.readouterr().err
+    assert run_experiments_cli(parser.parse_args(["--out", str(tmp_path), "--load-g",
+                                                  "-5"])) == 2
+    assert "loads_g[0] = -5.0 is not allowed" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
