@@ -1004,6 +1004,8 @@ def _table_summary(out: Path, calibration: list, problems: list) -> dict | None:
     info = {"path": "openloop_table.json", "sha256": _sha256(path),
             "points": len(table.x_m), "range_m": list(table.range_m),
             "dropped_levels": [d["levels"] for d in table.provenance.get("dropped", [])],
+            "dropped": [{"levels": d["levels"], "d_m": d["d_m"], "reason": d["reason"]}
+                        for d in table.provenance.get("dropped", [])],
             "source_log_sha256": table.provenance.get("source_log_sha256"),
             "calibration_log": None}
     if calibration:
@@ -1085,12 +1087,13 @@ def _markdown(s: dict) -> str:
     a, p, setup = s["fig5a"], PAPER["fig5a"], s["setup"]
     sigma = setup.get("position_noise_m")
     g = setup.get("gains") or {}
+    mismatch = ", ".join(f"{k} x{v:g}" for k, v in (setup.get("mismatch_factors") or {}).items())
     lines = ["# Section IV-B on the emulator", "",
              "Computed from the run logs under `logs/` (listed at the end with their "
              "sha256) by `bellowpair.firmware_host.experiments.summarize`; errors "
              "`e = x - x*`, in mm.  Set-up, as the logs record it: "
              f"{setup.get('emulator_kind', '-')}, model mismatch "
-             f"{', '.join(f'{k} x{v:g}' for k, v in (setup.get('mismatch_factors') or {}).items()) or 'none'}, "
+             f"{mismatch or 'none'}, "
              f"pressure noise {setup.get('noise_std_mbar', '-')} mbar, position noise "
              f"{_mm(sigma, 4)} mm (standard deviations); gains k_p = {g.get('k_p')}, "
              f"k_m = {g.get('k_m')}, k_i = {g.get('k_i')}, alpha = {g.get('alpha')}, "
@@ -1229,8 +1232,10 @@ def _markdown(s: dict) -> str:
     if t:
         lines.append(f"`{t['path']}` (sha256 `{t['sha256'][:16]}...`): {t['points']} points, "
                      f"x in [{_mm(t['range_m'][0])}, {_mm(t['range_m'][1])}] mm, built from "
-                     f"`{t['calibration_log']}`; levels dropped as saturated: "
-                     f"{t['dropped_levels'] or 'none'}.")
+                     f"`{t['calibration_log']}`; levels dropped at the sweep's ends: "
+                     f"{'none' if not t['dropped'] else ''}")
+        lines += [f"- levels {d['levels']} (d = {_mm(d['d_m'])} mm): {d['reason']}"
+                  for d in t["dropped"]]
     lines += ["", "## Logs", "", "| log | rows | overruns | end | sha256 |",
               "|---|---|---|---|---|"]
     for e in s["logs"]:
