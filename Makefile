@@ -48,6 +48,10 @@ demo: generate verify simulate
 rig-demo: install
 	$(BP) rig-demo --out build/rig
 
+# Section IV-B on the emulator, faster than real time (a few minutes at most).
+experiments: install
+	$(BP) experiments --out build/experiments
+
 clean:
 	rm -rf build dist *.egg-info .pytest_cache .hypothesis
 	rm -f $(STAMP)

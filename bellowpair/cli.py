@@ -286,6 +286,24 @@ def build_parser() -> argparse.ArgumentParser:
     commands.add_rig_demo_arguments(d)
     d.set_defaults(func=commands.run_rig_demo)
 
+    from .firmware_host import experiments
+
+    ca = sub.add_parser("calibrate", help="calibration sweep -> open-loop lookup table",
+                        description="Run the open-loop calibration sweep on the emulator or "
+                                    "the rig (same host loop, logging and safety) and save "
+                                    "the lookup table x* -> stepper positions with its "
+                                    "provenance.")
+    experiments.add_calibrate_arguments(ca)
+    ca.set_defaults(func=experiments.run_calibrate)
+
+    ex = sub.add_parser("experiments", help="Section IV-B on the emulator (make experiments)",
+                        description="Fig. 5b (loads, energy shaping vs open loop), Fig. 5a "
+                                    "(five repetitions), Fig. 6 (setpoints on both sides), and "
+                                    "a summary next to the paper's numbers, computed from the "
+                                    "run logs; faster than real time.")
+    experiments.add_experiments_arguments(ex)
+    ex.set_defaults(func=experiments.run_experiments_cli)
+
     pl = sub.add_parser("plot", help="Fig. 4 panels and error statistics of a run log")
     add_plot_arguments(pl)
     pl.set_defaults(func=run_plot)

@@ -82,6 +82,8 @@ from bellowpair.model.errors import ParameterError, check
 
 from .config import RigConfig, load_config
 from .emulated import MISMATCH, LoadSwitch
+from .errors import PumpError
+from .position import PositionError
 from .openloop import OpenLoopController, OpenLoopTable, SweepController, staircase_levels, \
     table_from_log
 from .report import DEFAULT_BAND_M, DEFAULT_HOLD_S, error_statistics, read_log
@@ -1446,7 +1448,8 @@ def run_calibrate(args) -> int:
     except ValueError as exc:  # e.g. a rig whose position source needs an object
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
-    except ExperimentError as exc:
+    except (ExperimentError, PumpError, PositionError) as exc:
+        # The pumps are stopped (Rig's exit) before this is printed.
         print(f"{prog}: {exc}", file=sys.stderr)
         return 1
     t = result.table

@@ -536,7 +536,9 @@ class LegacyFirmware:
                 self._acc = 0.0
                 return
             self._acc += self._rate * dt
-            n = int(self._acc)
+            # The tick's time is a sum of float periods: rate * dt lands a hair below the
+            # whole step the spreading owes at the tick's end, which int() would drop.
+            n = int(self._acc + 1e-9)
             if n:
                 self._acc -= n
                 delta = self._target - self._steps

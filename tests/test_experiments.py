@@ -417,10 +417,14 @@ def test_calibrate_cli_writes_a_table_and_names_bad_options(tmp_path, capsys):
     assert "--d-max-mm = -1.0 is not allowed: expected > 0 mm" in capsys.readouterr().err
     assert run_calibrate(parser.parse_args(argv + ["--set", "control.k_U=-1"])) == 2
     assert "control.k_U" in capsys.readouterr().err
-    # The emulated rig's configuration has no position source of its own for the hardware.
-    assert run_calibrate(parser.parse_args(["--out", str(tmp_path / "hw.json"), "--rig",
-                                            "hardware"])) == 2
-    assert "position.source = 'emulator' needs a position source" in capsys.readouterr().err
+    # On hardware, pumps that are not there: a clear message, exit 1, no table.
+    assert run_calibrate(parser.parse_args([
+        "--out", str(tmp_path / "hw.json"), "--rig", "hardware",
+        "--set", "pumps.LHS.port=/dev/bellowpair-no-such-port-1",
+        "--set", "pumps.RHS.port=/dev/bellowpair-no-such-port-2"])) == 1
+    err = capsys.readouterr().err
+    assert "discovery failed: no port answered key(s) LHS, RHS" in err
+    assert "bellowpair-no-such-port-1: cannot open the port" in err
     assert not (tmp_path / "hw.json").exists()
 
 
