@@ -187,3 +187,33 @@ def test_rig_demo_writes_its_log_and_figure(tmp_path):
     assert data.metadata["emulator"] == {"load_g": 50.0, "mismatch": True, "seed": 0}
     png = (tmp_path / "demo.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.slow
+def test_bellowpair_rig_runs_the_open_loop_table_on_the_same_loop(tmp_path, emulated_rig):
+    """`--controller open_loop --table`: the lookup table, through the same loop, log and
+    safety as the energy-shaping controller."""
+    from bellowpair.firmware_host.experiments import EmulatedRig, calibrate
+
+    table = tmp_path / "table.json"
+    calibrate(load_config(EMULATED), table, rig=EmulatedRig(seed=1), d_max_m=0.5e-3,
+              n_per_side=2, dwell_s=2.0, ramp_s=0.5)
+    emu, udp_port = emulated_rig
+    log = tmp_path / "run.csv"
+    proc = _host(emu, udp_port, log, "--controller", "open_loop", "--table", str(table),
+                 "--schedule", "0.0002", "--duration-s", "3")
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, (out, err)
+    data = read_log(log)
+    assert data.metadata["controller"] == "open_loop"
+    control = data.control_only()
+    # The plungers sit at the table's targets for x* = 0.2 mm: plunger 2 forward, 1 back.
+    assert control["steps2_target"][-1] > 200 > control["steps1_target"][-1]
+    assert abs(control["x"][-1] - 2e-4) < 0.05e-3  # no load: the table is accurate
+    assert (control["F_hat"] == 0).all()
+
+
+def test_open_loop_without_a_table_is_refused():
+    from bellowpair.cli import main
+
+    assert main(["rig", "--config", str(EMULATED), "--controller", "open_loop"]) == 2
