@@ -153,7 +153,8 @@ class LoopResult:
 
     Attributes
     ----------
-    status : {"completed", "fault", "interrupted"}
+    status : {"completed", "fault", "interrupted", "error"}
+        ``"error"``: an unexpected exception in the host (re-raised after the stop).
     message : str
         One line: what happened, on which port.
     fault : LoopFault or None
@@ -178,8 +179,8 @@ class LoopResult:
 
     @property
     def exit_code(self) -> int:
-        """0 completed, 1 fault, 130 interrupted (Ctrl-C / SIGTERM)."""
-        return {"completed": 0, "fault": 1}.get(self.status, 130)
+        """0 completed, 1 fault or host error, 130 interrupted (Ctrl-C / SIGTERM)."""
+        return {"completed": 0, "fault": 1, "error": 1}.get(self.status, 130)
 
 
 class HostLoop:
@@ -312,6 +313,12 @@ class HostLoop:
             r.status = "interrupted"
             r.message = ("interrupted (SIGTERM)" if isinstance(exc, Terminated)
                          else f"interrupted ({str(exc) or 'Ctrl-C'})")
+        except Exception as exc:
+            # A bug, not a rig fault: the pumps are stopped and the log says so (below),
+            # then it propagates with its traceback.
+            r.status = "error"
+            r.message = f"host error: {type(exc).__name__}: {exc}"
+            raise
         finally:
             # Stop the pumps first (even on an unexpected exception), explain second.
             r.stopped = self.stop_pumps()

@@ -335,3 +335,25 @@ def test_overruns_are_logged_and_warned(tmp_path, caplog):
     warned = [r for r in caplog.records if "after the next cycle was due" in r.getMessage()]
     assert 10 <= len(warned) <= 10 + result.overruns // 100
     assert min(result.period_s[1:]) >= 1 / 40.0 - 1e-9
+
+
+class _Buggy(_Broken):
+    """A controller with a bug (it raises something that is not a rig fault)."""
+
+    def step(self, inp):
+        self.cycles += 1
+        if self.cycles > 3:
+            raise ZeroDivisionError("a bug")
+        return super().step(inp)
+
+
+def test_a_host_bug_stops_the_pumps_closes_the_log_and_propagates(tmp_path):
+    config = _config(tmp_path)
+    sims = []
+    with pytest.raises(ZeroDivisionError, match="a bug"):
+        _in_process(config, controller=_Buggy(), log_path=tmp_path / "run.csv",
+                    inject=sims.append)
+    assert all(b"SClosed" in p.received for p in sims[0].pumps.values())
+    meta = json.loads(sidecar_path(tmp_path / "run.csv").read_text())
+    assert meta["end_reason"] == "host error: ZeroDivisionError: a bug"
+    assert meta["metadata"]["loop"]["status"] == "error"
