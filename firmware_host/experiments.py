@@ -84,6 +84,7 @@ from .config import RigConfig, load_config
 from .emulated import MISMATCH, LoadSwitch
 from .errors import PumpError
 from .position import PositionError
+from .openloop import _is_real, _real  # one validator for the open-loop modules
 from .openloop import OpenLoopController, OpenLoopTable, SweepController, staircase_levels, \
     table_from_log
 from .report import DEFAULT_BAND_M, DEFAULT_HOLD_S, error_statistics, read_log
@@ -121,17 +122,6 @@ _M_TO_MM = 1e3
 class ExperimentError(RuntimeError):
     """A run that did not complete (a loop fault, an interruption), named with the loop's
     message; or a summary that cannot be made from the logs found."""
-
-
-def _is_real(value) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool)
-
-
-def _real(name: str, value, ok, allowed: str) -> float:
-    if not _is_real(value):
-        raise ParameterError(name, value, allowed)
-    check(name, value, math.isfinite(value) and ok(float(value)), allowed)
-    return float(value)
 
 
 def _integer(name: str, value, ok, allowed: str) -> int:
