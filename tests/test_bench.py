@@ -79,10 +79,14 @@ def _check_host_loop(hl, extension_ns):
                                   and r["overrun_fraction"] < MAX_OVERRUN_FRACTION)
         assert r["compute_p50_s"] <= r["compute_p99_s"]
     sustained = [r["rate_hz"] for r in hl["sweep"] if r["sustained"]]
-    assert hl["max_rate_hz"] == max(sustained) and hl["max_rate_hz"] > 0
-    assert hl["max_rate_over_paper_rate"] == pytest.approx(hl["max_rate_hz"] / PAPER_RATE_HZ)
+    if sustained:
+        assert hl["max_rate_hz"] == max(sustained) and hl["max_rate_hz"] > 0
+        assert hl["max_rate_over_paper_rate"] == pytest.approx(
+            hl["max_rate_hz"] / PAPER_RATE_HZ)
+    else:  # a loaded machine: even the paper's rate overran in the short --quick run
+        assert hl["max_rate_hz"] is None and hl["max_rate_over_paper_rate"] is None
     if hl["first_rate_not_sustained_hz"] is not None:
-        assert hl["first_rate_not_sustained_hz"] > hl["max_rate_hz"]
+        assert hl["first_rate_not_sustained_hz"] > (hl["max_rate_hz"] or 0)
         assert hl["first_rate_not_sustained_hz"] in rates
     # The link limit is the emulated rig's (max_steps 16000, earlier firmware).
     assert hl["variant"] == "earlier"

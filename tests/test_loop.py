@@ -99,11 +99,11 @@ def test_a_run_goes_through_prefill_hold_and_control_and_logs_every_cycle(tmp_pa
     assert int(control[0]["steps1"]) == 200 and int(control[0]["steps2"]) == 200
     hold = [r for r in rows if r["phase"] == "hold"]
     assert all(int(r["steps1_target"]) == 200 == int(r["steps2_target"]) for r in hold)
-    # Time is 0 at the first control cycle; periods are the loop's 20.84 Hz.
+    # Time is 0 at the first control cycle (a grid point; the rate itself is checked in
+    # simulated time below: real time here depends on the machine's load).
     assert 0 <= float(control[0]["t"]) < 1 / 20.84
     assert float(rows[0]["t"]) < 0
-    periods = [float(r["period"]) for r in rows[1:]]
-    assert sum(periods) / len(periods) == pytest.approx(1 / 20.84, rel=0.05)
+    assert all(float(r["period"]) > 0 for r in rows[1:])
     # The pre-fill brought the emptied actuators (850 mbar absolute) back to about the
     # atmosphere, which the pressures are relative to (pressure_reference = "atmosphere").
     assert float(rows[0]["P1"]) == 0.0  # before the hold: relative to calibration's end
