@@ -357,3 +357,28 @@ def test_a_host_bug_stops_the_pumps_closes_the_log_and_propagates(tmp_path):
     meta = json.loads(sidecar_path(tmp_path / "run.csv").read_text())
     assert meta["end_reason"] == "host error: ZeroDivisionError: a bug"
     assert meta["metadata"]["loop"]["status"] == "error"
+
+
+def test_the_loop_absorbs_a_geometry_mismatch_on_the_compliant_rig(tmp_path):
+    """The simulation's mismatch study (water, 1.6 mL) found geometry errors fatal: the law
+    leaves a damping term ~Gamma0 A dA / V.  On the compliant rig Gamma0 / V is ~3e4 times
+    smaller, and a plant whose bellows are 5 % larger (K0 via k0), 3 % longer and whose
+    diameter is 5 % smaller (on top of the Gamma0/V0/R mismatch) still settles, 100 g."""
+    from bellowpair.firmware_host.emulated import LoadSwitch, MISMATCH, make_physics
+    from bellowpair.firmware_host.report import error_statistics, read_log
+    from bellowpair.firmware_host.sim_world import InProcessRig
+
+    config = load_config(EMULATED, {"setpoint.schedule": "0:0.001,20:-0.001"})
+    factors = dict(MISMATCH, k0=1.05, L0=1.03, D_s=0.95)
+    sim = InProcessRig(make_physics(config, factors=factors), ("LHS", "RHS"),
+                       steps_per_m=config.steps_per_m, noise_std_mbar=0.5,
+                       position_noise_m=1e-5, max_steps=16000, boot_s=0.05, stable_ms=200)
+    assert sim.physics.phys.k0 == pytest.approx(config.phys.k0 * 1.05)
+    with Rig(config, clock=sim.clock, position=CallablePosition(sim.position_m, sim.clock.now),
+             ports=list(sim.ports.values()), discovery=DISCOVERY) as rig:
+        result = rig.run(tmp_path / "run.csv", duration_s=40.0,
+                         on_phase=LoadSwitch(sim, 0.1))
+    assert result.status == "completed", result.message
+    segments = error_statistics(read_log(tmp_path / "run.csv")).segments
+    assert [s.settled for s in segments] == [True, True]
+    assert all(abs(s.final_error_m) <= 0.05e-3 for s in segments)
