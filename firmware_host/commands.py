@@ -74,6 +74,15 @@ class _Signals:
         return False
 
 
+def _positive(option: str, value, *, optional: bool = False) -> None:
+    from bellowpair.model.errors import ParameterError
+
+    if value is None and optional:
+        return
+    if not (isinstance(value, (int, float)) and 0 < value < float("inf")):
+        raise ParameterError(option, value, "a finite number > 0")
+
+
 def _default_log() -> Path:
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     return Path("build/rig") / f"run-{stamp}.csv"
@@ -122,13 +131,25 @@ def run_rig(args) -> int:
     from bellowpair.model.errors import ParameterError
 
     prog = "bellowpair rig"
+    log_path = args.log or _default_log()
     try:
         config = _load(args)
         controller = _controller(args, config)
+        # Everything that can be refused is refused here, before the boards are reset and
+        # calibrated (which moves the plungers).
+        _positive("--duration-s", args.duration_s, optional=True)
+        _positive("--calibration-timeout-s", args.calibration_timeout_s)
+        if log_path.exists() and not args.overwrite:
+            raise ParameterError("--log", str(log_path), "a file that does not exist yet "
+                                 "(or --overwrite)")
+        if config.setpoint is None:
+            raise ParameterError("setpoint", None, "a --schedule or a [setpoint] section")
+        check_setpoints = getattr(controller, "check_setpoints", None)
+        if callable(check_setpoints):
+            check_setpoints(config.setpoint.schedule)
     except (ParameterError, ValueError, OSError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
-    log_path = args.log or _default_log()
     try:
         with _Signals(), Rig(config, ports=args.port,
                              calibration_timeout_s=args.calibration_timeout_s) as rig:
@@ -217,13 +238,14 @@ def run_emulate(args) -> int:
     prog = "bellowpair emulate"
     try:
         config = _load(args)
-        for name, value, ok in (("--load-g", args.load_g, args.load_g >= 0),
-                                ("--load-delay-s", args.load_delay_s, args.load_delay_s >= 0),
-                                ("--noise-mbar", args.noise_mbar, args.noise_mbar >= 0),
-                                ("--position-noise-mm", args.position_noise_mm,
-                                 args.position_noise_mm >= 0)):
-            if not ok:
-                raise ParameterError(name, value, ">= 0")
+        for name, value in (("--load-g", args.load_g), ("--load-delay-s", args.load_delay_s),
+                            ("--noise-mbar", args.noise_mbar),
+                            ("--position-noise-mm", args.position_noise_mm)):
+            if not (0 <= value < float("inf")):
+                raise ParameterError(name, value, "a finite number >= 0")
+        if not (abs(args.spring_n_per_m) < float("inf")):
+            raise ParameterError("--spring-n-per-m", args.spring_n_per_m, "a finite rate")
+        _positive("--duration-s", args.duration_s, optional=True)
     except (ParameterError, ValueError, OSError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
@@ -238,7 +260,14 @@ def run_emulate(args) -> int:
         return 2
     if args.spring_n_per_m:
         emu.set_load(Load.spring(args.spring_n_per_m))
-    publisher = UdpPositionPublisher(emu.position_m, args.position_address,
+    def position():
+        # A stopped physics (stroke end, over-pressure) publishes nothing: the host sees a
+        # stale source and stops, rather than controlling a frozen payload.
+        if emu.fault is not None:
+            raise ValueError(emu.fault)
+        return emu.position_m()
+
+    publisher = UdpPositionPublisher(position, args.position_address,
                                      config.position.emulator_port)
     hung = threading.Event()
 
@@ -274,7 +303,7 @@ def run_emulate(args) -> int:
     print(f"{prog}: stopped; final state x = {snapshot['x'] * 1e3:.4f} mm, P1 = "
           f"{snapshot['P1']:.0f} Pa, P2 = {snapshot['P2']:.0f} Pa"
           + (f"; {snapshot['fault']}" if snapshot["fault"] else ""))
-    return 0
+    return 1 if snapshot["fault"] else 0
 
 
 # ---------------------------------------------------------------------------- rig-demo
@@ -307,8 +336,9 @@ def run_rig_demo(args) -> int:
     prog = "bellowpair rig-demo"
     try:
         config = _load(args)
-        if not args.load_g >= 0:
-            raise ParameterError("--load-g", args.load_g, ">= 0 g")
+        if not (0 <= args.load_g < float("inf")):
+            raise ParameterError("--load-g", args.load_g, "a finite mass >= 0 g")
+        _positive("--duration-s", args.duration_s)
     except (ParameterError, ValueError, OSError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
@@ -319,8 +349,8 @@ def run_rig_demo(args) -> int:
     clock = MonotonicClock()
     t0 = time.monotonic()
     with _Signals():
-        emu.start()
         try:
+            emu.start()
             print(f"{prog}: emulator pumps on {', '.join(emu.ports.values())}; "
                   f"{args.load_g:g} g load, mismatch {'off' if args.no_mismatch else 'on'}; "
                   f"schedule {config.setpoint.schedule}", flush=True)
@@ -334,12 +364,15 @@ def run_rig_demo(args) -> int:
         except KeyboardInterrupt:
             print(f"{prog}: interrupted; pumps stopped", file=sys.stderr)
             return 130
+        except Exception as exc:  # noqa: BLE001 -- discovery/calibration: Rig stopped the pumps
+            print(f"{prog}: {type(exc).__name__}: {exc}", file=sys.stderr)
+            return 1
         finally:
             emu.stop()
     print(f"{prog}: {result.status}: {result.message} ({result.cycles} cycles, "
           f"{result.overruns} overruns, {time.monotonic() - t0:.1f} s)")
-    data = read_log(csv_path)
     if result.control_cycles:
+        data = read_log(csv_path)
         stats = error_statistics(data)
         print(format_statistics(stats))
         plot_fig4(data.control_only(), png_path, stats=stats,

@@ -20,8 +20,9 @@ A run has three phases, all logged (extra column ``phase``), all under the same 
     subtracted each sensor's value at the start position), so ``P1, P2`` are relative to the
     start.
 ``control``
-    The controller runs.  Log time ``t`` is 0 at the first control cycle (negative before),
-    and the setpoint schedule's time is the same ``t``.
+    The controller runs.  Log time ``t`` is 0 at the planned start of control (negative
+    before; the first control cycle is within one period of it, later only if an overrun
+    re-anchored the grid), and the setpoint schedule's time is the same ``t``.
 
 One cycle (period ``T = 1 / control.sample_rate_hz``, on a grid ``t0 + k T`` of the clock):
 
@@ -47,7 +48,8 @@ One cycle (period ``T = 1 / control.sample_rate_hz``, on a grid ``t0 + k T`` of 
 
 Row ``k`` is the controller's view and decision: the measurements it used (``P1, P2``,
 ``steps1, steps2`` and the raw fields come from the replies of the previous exchange) and the
-targets it sent.  ``compute`` is the host's own work in the cycle (position, filters,
+targets it sent.  A cycle whose exchange faults still gets its row (its targets were sent);
+the faulting reply is described in the end reason.  ``compute`` is the host's own work in the cycle (position, filters,
 controller, mapping; not the waits for the pumps or the log's fsync), ``io`` the time spent
 in the exchange.
 
@@ -61,10 +63,12 @@ returns a :class:`LoopResult` that says what happened on which port.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import signal
 import statistics
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Mapping
@@ -85,6 +89,7 @@ from .steps import StepAccumulator
 from .transport import Deadline
 
 __all__ = ["HostLoop", "LoopFault", "LoopResult", "Terminated", "install_sigterm",
+           "interrupts_deferred", "stop_all",
            "EXTRA_COLUMNS", "PHASES"]
 
 log = logging.getLogger(__name__)
@@ -96,6 +101,50 @@ EXTRA_COLUMNS = (("phase", "prefill | hold | control"),
                  ("overrun", "1 if the previous cycle ended after this one was due"),
                  ("io", "s (waiting for the step replies)"),
                  ("clamped", "1 if a step target was clamped to the firmware's limits"))
+
+
+def stop_all(pumps, timeout_s: float = 1.0) -> dict:
+    """``SClosed`` to every pump first, then each one's confirmation (at most ``timeout_s``
+    each) and its port closed; never raises.  Returns "KEY on PORT" -> frame or None."""
+    pumps = list(pumps)
+    for pump in pumps:
+        request = getattr(pump, "request_stop", None)
+        if callable(request):
+            try:
+                request()
+            except Exception as exc:  # noqa: BLE001 -- go on telling the other pumps
+                log.error("stop request to pump %s on %s failed: %s", pump.key, pump.port, exc)
+    stopped = {}
+    for pump in pumps:
+        name = f"{pump.key} on {pump.port}"
+        try:
+            stopped[name] = pump.close(timeout_s=timeout_s, check=False)
+        except Exception as exc:  # noqa: BLE001 -- go on closing the other pumps
+            log.error("stopping pump %s failed: %s", name, exc)
+            stopped[name] = None
+    return stopped
+
+
+@contextlib.contextmanager
+def interrupts_deferred():
+    """While the pumps are being stopped, Ctrl-C and SIGTERM are noted, not raised: the stop
+    is what they ask for, and an exception in the middle of it would leave a pump running.
+    (Signal handlers can only be changed in the main thread; elsewhere this does nothing.)"""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    noted = []
+    previous = {}
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        previous[signum] = signal.signal(signum, lambda n, f: noted.append(n))
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        if noted:
+            log.warning("%d interrupt(s) during the stop: the pumps were being stopped "
+                        "already", len(noted))
 
 
 class Terminated(KeyboardInterrupt):
@@ -320,32 +369,29 @@ class HostLoop:
             r.message = f"host error: {type(exc).__name__}: {exc}"
             raise
         finally:
-            # Stop the pumps first (even on an unexpected exception), explain second.
-            r.stopped = self.stop_pumps()
-            try:
-                self.position.close()
-            finally:
-                unconfirmed = [k for k, v in r.stopped.items() if v is None]
-                if unconfirmed and r.status != "completed":
-                    r.message += f"; no stop confirmation from {', '.join(unconfirmed)}"
-                self.log.close(r.message if r.status != "completed" else "completed",
-                               metadata={"loop": self._summary(r)})
+            # Stop the pumps first (even on an unexpected exception), explain second; a
+            # second Ctrl-C meanwhile must not leave a pump running or the log open.
+            with interrupts_deferred():
+                r.stopped = self.stop_pumps()
+                try:
+                    self.position.close()
+                except Exception as exc:  # noqa: BLE001 -- the log must still be closed
+                    log.error("closing the position source failed: %s", exc)
+                finally:
+                    unconfirmed = [k for k, v in r.stopped.items() if v is None]
+                    if unconfirmed and r.status != "completed":
+                        r.message += f"; no stop confirmation from {', '.join(unconfirmed)}"
+                    self.log.close(r.message if r.status != "completed" else "completed",
+                                   metadata={"loop": self._summary(r)})
         if r.status == "fault":
             log.error("%s", r.message)
         return r
 
     def stop_pumps(self) -> dict:
-        """Command every pump to stop (``SClosed``) and close its port; bounded, never
-        raises.  Returns key -> confirmation frame or None."""
-        stopped = {}
-        for j, pump in self.pumps.items():
-            key = getattr(pump, "key", None) or f"side {j}"
-            try:
-                stopped[key] = pump.close(timeout_s=1.0, check=False)
-            except Exception as exc:  # noqa: BLE001 -- go on stopping the other pump
-                log.error("stopping %s failed: %s", key, exc)
-                stopped[key] = None
-        return stopped
+        """Command every pump to stop and close its port: ``SClosed`` goes to every pump
+        before any confirmation is awaited (one silent pump must not delay the other's
+        stop); bounded, never raises.  Returns "KEY on PORT" -> confirmation frame or None."""
+        return stop_all(self.pumps.values())
 
     # ------------------------------------------------------------------ phases
 
@@ -504,9 +550,13 @@ class HostLoop:
 
         seen = dict(self._last)
         t_io = self.clock.now()
-        replies = self._exchange(cycle, {j: c.steps for j, c in commands.items()})
+        fault = None
+        try:
+            replies = self._exchange(cycle, {j: c.steps for j, c in commands.items()})
+            self._check_replies(cycle, replies)
+        except LoopFault as exc:
+            fault = exc  # the targets were sent: the cycle's row is written, then it stops
         io = self.clock.now() - t_io
-        self._check_replies(cycle, replies)
         row = {
             "t": t_log, "x": x, "xdot": xdot, "x_star": x_star, "P1": P[1], "P2": P[2],
             "F_hat": out.F_hat_n, "F_tilde": out.F_tilde_n, "U1": out.U1_m3ps,
@@ -527,6 +577,8 @@ class HostLoop:
         r.cycles += 1
         r.period_s.append(period)
         r.compute_s.append(compute)
+        if fault is not None:
+            raise fault
 
     def _map(self, out: ControlOutput) -> dict:
         """Plunger targets -> whole steps (Remark 2 for flows)."""

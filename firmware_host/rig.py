@@ -15,11 +15,13 @@ from typing import Iterable
 
 from .clock import Clock, MonotonicClock
 from .config import RigConfig
+from bellowpair.model.errors import ParameterError
+
 from .errors import PumpError
-from .loop import HostLoop, LoopResult
+from .loop import HostLoop, LoopResult, interrupts_deferred, stop_all
 from .position import PositionSource
 from .protocol import LegacyAsciiProtocol, PumpProtocol
-from .transport import Deadline, discover
+from .transport import discover
 
 __all__ = ["Rig", "candidate_ports"]
 
@@ -73,7 +75,11 @@ class Rig:
         self.protocol = protocol if protocol is not None else LegacyAsciiProtocol(
             config.syringe.max_steps, min_steps=config.syringe.min_steps)
         self._ports = None if ports is None else [str(p) for p in ports]
-        self.calibration_timeout_s = Deadline(calibration_timeout_s).seconds
+        if not (isinstance(calibration_timeout_s, (int, float))
+                and 0 < calibration_timeout_s < float("inf")):
+            raise ParameterError("calibration_timeout_s", calibration_timeout_s,
+                                 "a finite time > 0 s")
+        self.calibration_timeout_s = float(calibration_timeout_s)
         self.discovery = dict(discovery or {})
         self._position = position
         self.position: PositionSource | None = None
@@ -133,9 +139,21 @@ class Rig:
             if not p.auto and by_key[p.key].port != p.port:
                 log.warning("pump %s answered on %s, not on %s as configured", p.key,
                             by_key[p.key].port, p.port)
+        limit = self.config.pressure_limit_abs_pa
         for side, pump in self.pumps.items():
-            self.initial[side] = pump.wait_calibration(self.calibration_timeout_s)
-            log.info("pump %s on %s calibrated: %s", pump.key, pump.port, self.initial[side])
+            def check(frame, pump=pump):
+                # The newer firmware has no over-pressure check: the host's limit holds in
+                # calibration too (the plunger moves then).
+                if frame.pressure_abs_pa > limit:
+                    raise PumpError(f"{frame.pressure_abs_pa / 100:.1f} mbar absolute during "
+                                    f"calibration, above the limit {limit / 100:g} mbar "
+                                    "(safety.pressure_limit_abs_mbar)", port=pump.port,
+                                    key=pump.key)
+
+            self.initial[side] = done = pump.wait_calibration(self.calibration_timeout_s,
+                                                              on_frame=check)
+            check(done)
+            log.info("pump %s on %s calibrated: %s", pump.key, pump.port, done)
 
     def loop(self, log_path, *, overwrite: bool = False, metadata: dict | None = None,
              **options) -> HostLoop:
@@ -144,8 +162,15 @@ class Rig:
             raise RuntimeError("Rig.loop() needs a connected rig: use `with Rig(...) as rig`")
         log_ = HostLoop.open_log(log_path, self.config, controller=options.get("controller"),
                                  metadata=metadata, overwrite=overwrite)
-        return HostLoop(self.config, self.pumps, self.position, clock=self.clock, log=log_,
-                        initial=self.initial, **options)
+        try:
+            return HostLoop(self.config, self.pumps, self.position, clock=self.clock,
+                            log=log_, initial=self.initial, **options)
+        except BaseException:
+            # Refused before anything moved: no run, no log (a retry may use the name).
+            log_.close("refused")
+            for path in (log_.path, log_.sidecar):
+                path.unlink(missing_ok=True)
+            raise
 
     def run(self, log_path, **options) -> LoopResult:
         """Run the host loop once (see :meth:`loop`)."""
@@ -153,18 +178,13 @@ class Rig:
 
     def stop(self) -> dict:
         """Stop every pump and close the ports and the position source; idempotent, bounded,
-        never raises.  Returns key -> stop confirmation frame or None."""
-        stopped = {}
-        for side, pump in self.pumps.items():
-            try:
-                stopped[pump.key] = pump.close(timeout_s=1.0, check=False)
-            except (PumpError, OSError) as exc:
-                log.error("stopping pump %s failed: %s", pump.key, exc)
-                stopped[pump.key] = None
-        if self.position is not None:
-            try:
-                self.position.close()
-            except Exception as exc:  # noqa: BLE001 -- closing must not mask the cause
-                log.error("closing the position source failed: %s", exc)
+        never raises.  Returns "KEY on PORT" -> stop confirmation frame or None."""
+        with interrupts_deferred():
+            stopped = stop_all(self.pumps.values())
+            if self.position is not None:
+                try:
+                    self.position.close()
+                except Exception as exc:  # noqa: BLE001 -- closing must not mask the cause
+                    log.error("closing the position source failed: %s", exc)
         return stopped
 

@@ -163,6 +163,7 @@ class SerialTransport:
         self.protocol = protocol
         self.key: str | None = None
         self.phase = "opened"
+        self._stop_sent = False
         self.write_timeout_s = float(write_timeout_s)
         self._parser = protocol.new_parser()
         self._pending: deque = deque()  # parsed frames and FrameErrors, in stream order
@@ -495,6 +496,19 @@ class SerialTransport:
             hint = ""
         raise self._error(UnexpectedFrame, frame, f"the step reply to {request!r}", hint=hint)
 
+    def request_stop(self) -> None:
+        """Send the stop request (``SClosed``) now, without waiting for its confirmation:
+        a host stopping several pumps tells every one before it waits for any
+        (:meth:`close` then waits for the ``D`` frame and does not send it again).  Does
+        nothing if the pump is not started or the port is closed; never raises."""
+        if self._serial is None or self.phase not in _RUNNING or self._stop_sent:
+            return
+        try:
+            self.send(self.protocol.stop_request())
+            self._stop_sent = True
+        except PumpError as exc:
+            log.warning("%s", exc)
+
     def close(self, timeout_s: float = 1.0, *, check: bool = True) -> Frame | None:
         """Stop the pump and close the port.
 
@@ -520,7 +534,8 @@ class SerialTransport:
         try:
             if self.phase in _RUNNING:
                 request = self.protocol.stop_request()
-                self.send(request)
+                if not self._stop_sent:
+                    self.send(request)
                 deadline = self._deadline(float(timeout_s))
                 while (item := self._poll_item(deadline)) is not None:
                     if (isinstance(item, (DisabledFrame, LimitFrame))

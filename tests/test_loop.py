@@ -155,8 +155,10 @@ def test_an_L_frame_stops_every_pump(tmp_path, emulator):
     assert result.status == "fault" and result.fault.kind == "limit_frame"
     assert result.fault.key == "LHS"
     assert _stopped(emu, 2)
-    assert "LHS" in result.stopped and "RHS" in result.stopped
-    assert result.stopped["RHS"] is not None  # the D frame confirmed it
+    names = {f"{p.key} on {p.port}": p for p in emu.pumps.values()}
+    assert set(result.stopped) == set(names)
+    rhs = next(n for n in names if n.startswith("RHS"))
+    assert result.stopped[rhs] is not None  # the D frame confirmed it
     assert json.loads(sidecar_path(path).read_text())["rows"] == len(_rows(path))
 
 
@@ -382,3 +384,79 @@ def test_the_loop_absorbs_a_geometry_mismatch_on_the_compliant_rig(tmp_path):
     segments = error_statistics(read_log(tmp_path / "run.csv")).segments
     assert [s.settled for s in segments] == [True, True]
     assert all(abs(s.final_error_m) <= 0.05e-3 for s in segments)
+
+
+def test_stop_all_tells_every_pump_before_waiting_for_any():
+    """The order of the stop: SClosed to all, then the confirmations (a pump that never
+    confirms must not delay the other's SClosed).  The pumps here are recorders of the calls
+    the loop makes on a transport."""
+    from bellowpair.firmware_host.loop import stop_all
+
+    calls = []
+
+    class Recorder:
+        def __init__(self, key):
+            self.key, self.port = key, f"/dev/{key}"
+
+        def request_stop(self):
+            calls.append(("request_stop", self.key))
+
+        def close(self, timeout_s, check):
+            calls.append(("close", self.key))
+            if self.key == "LHS":
+                raise OSError("the port vanished")
+            return "D frame"
+
+    stopped = stop_all([Recorder("LHS"), Recorder("RHS")])
+    assert calls == [("request_stop", "LHS"), ("request_stop", "RHS"), ("close", "LHS"),
+                     ("close", "RHS")]
+    assert stopped == {"LHS on /dev/LHS": None, "RHS on /dev/RHS": "D frame"}
+
+
+def test_interrupts_during_the_stop_are_noted_not_raised(caplog):
+    import logging
+    import os
+    import signal
+
+    from bellowpair.firmware_host.loop import interrupts_deferred
+
+    with caplog.at_level(logging.WARNING, logger="bellowpair.firmware_host.loop"):
+        with interrupts_deferred():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.05)
+    assert "2 interrupt(s) during the stop" in caplog.text
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_refused_loop_leaves_no_log_behind(tmp_path):
+    config = _config(tmp_path)
+    from bellowpair.firmware_host.emulated import make_in_process_rig
+
+    sim = make_in_process_rig(config, boot_s=0.05, stable_ms=200)
+    with Rig(config, clock=sim.clock, position=CallablePosition(sim.position_m, sim.clock.now),
+             ports=list(sim.ports.values()), discovery=DISCOVERY) as rig:
+        with pytest.raises(ValueError, match=r"duration_s = nan: expected a finite time > 0 s"):
+            rig.loop(tmp_path / "run.csv", duration_s=float("nan"))
+        assert not (tmp_path / "run.csv").exists() and not (tmp_path / "run.json").exists()
+        assert rig.run(tmp_path / "run.csv", duration_s=0.5).status == "completed"
+
+
+def test_the_faulting_cycle_has_its_row(tmp_path):
+    """Over-pressure in the control phase: the row of the cycle whose reply was refused is
+    there, with the targets that were sent."""
+    config = _config(tmp_path, limit=1100.0)
+
+    def inject(sim):
+        sim.at(6.0, lambda: sim.pumps["RHS"].override_pressure(11500))  # 1150 mbar
+
+    sim, result = _in_process(config, inject=inject, log_path=tmp_path / "run.csv")
+    assert result.status == "fault" and result.fault.kind == "over_pressure"
+    assert result.fault.key == "RHS"
+    rows = _rows(tmp_path / "run.csv")
+    assert len(rows) == result.cycles and int(rows[-1]["p2_raw_dmbar"]) < 11500
+    assert rows[-1]["phase"] == "control"
+    last_sent = [line for line in sim.pumps["RHS"].received if line.startswith(b"S")
+                 and line != b"SClosed"][-1]
+    assert int(last_sent[1:]) == int(rows[-1]["steps2_target"])

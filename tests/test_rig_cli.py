@@ -217,3 +217,19 @@ def test_open_loop_without_a_table_is_refused():
     from bellowpair.cli import main
 
     assert main(["rig", "--config", str(EMULATED), "--controller", "open_loop"]) == 2
+
+
+def test_bad_run_options_are_refused_before_the_boards_are_touched(tmp_path, emulated_rig):
+    emu, udp_port = emulated_rig
+    existing = tmp_path / "old.csv"
+    existing.write_text("t\n")
+    for extra, message in ((["--duration-s", "nan"], "--duration-s = nan"),
+                           (["--calibration-timeout-s", "-1"], "--calibration-timeout-s = -1"),
+                           ([], "a file that does not exist yet")):
+        log = existing if not extra else tmp_path / "new.csv"
+        proc = _host(emu, udp_port, log, *extra)
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 2, (extra, out, err)
+        assert message in err
+    assert all(not p.received for p in emu.pumps.values())  # no board was even opened
+    assert existing.read_text() == "t\n"
