@@ -21,7 +21,7 @@ from .errors import PumpError
 from .loop import HostLoop, LoopResult, interrupts_deferred, stop_all
 from .position import PositionSource
 from .protocol import LegacyAsciiProtocol, PumpProtocol
-from .transport import discover
+from .transport import SerialTransport, discover
 
 __all__ = ["Rig", "candidate_ports"]
 
@@ -140,20 +140,25 @@ class Rig:
                 log.warning("pump %s answered on %s, not on %s as configured", p.key,
                             by_key[p.key].port, p.port)
         limit = self.config.pressure_limit_abs_pa
-        for side, pump in self.pumps.items():
-            def check(frame, pump=pump):
-                # The newer firmware has no over-pressure check: the host's limit holds in
-                # calibration too (the plunger moves then).
-                if frame.pressure_abs_pa > limit:
-                    raise PumpError(f"{frame.pressure_abs_pa / 100:.1f} mbar absolute during "
-                                    f"calibration, above the limit {limit / 100:g} mbar "
-                                    "(safety.pressure_limit_abs_mbar)", port=pump.port,
-                                    key=pump.key)
 
-            self.initial[side] = done = pump.wait_calibration(self.calibration_timeout_s,
-                                                              on_frame=check)
+        def check(frame):
+            # The newer firmware has no over-pressure check: the host's limit holds in
+            # calibration too (the plunger moves then).
+            if frame.pressure_abs_pa > limit:
+                pump = next(p for p in self.pumps.values() if p.key == frame.key)
+                raise PumpError(f"{frame.pressure_abs_pa / 100:.1f} mbar absolute during "
+                                f"calibration, above the limit {limit / 100:g} mbar "
+                                "(safety.pressure_limit_abs_mbar)", port=pump.port,
+                                key=pump.key)
+
+        sides = sorted(self.pumps)
+        # Both pumps calibrate at once: follow both, in turn.
+        frames = SerialTransport.wait_calibrations([self.pumps[j] for j in sides],
+                                                   self.calibration_timeout_s, on_frame=check)
+        for side, done in zip(sides, frames):
             check(done)
-            log.info("pump %s on %s calibrated: %s", pump.key, pump.port, done)
+            self.initial[side] = done
+            log.info("pump %s on %s calibrated: %s", done.key, self.pumps[side].port, done)
 
     def loop(self, log_path, *, overwrite: bool = False, metadata: dict | None = None,
              **options) -> HostLoop:

@@ -428,31 +428,70 @@ class SerialTransport:
         Key lines with the pump's own key are skipped: they are late answers to handshake
         requests that were re-sent before the first one was answered.
         """
-        if self.phase != "calibrating":
-            raise RuntimeError(f"{self.port}: wait_calibration() needs the calibrating phase, "
-                               f"not {self.phase!r}")
-        overall = self._deadline(timeout_s)
-        while True:
-            window = overall.sooner(frame_timeout_s)
-            item = self._poll_item(window)
-            if item is None:
-                if overall.expired:
-                    raise self._timeout("end of calibration (CalibrationDone frame)", overall)
-                raise self._timeout("calibration frame", window)
-            frame = self._check(item)
-            self._check_key(frame, "a calibration frame")
-            if isinstance(frame, CalibrationFrame):
-                if on_frame is not None:
-                    on_frame(frame)
-            elif isinstance(frame, CalibrationDone):
-                self.phase = "active"
-                return frame
-            elif isinstance(frame, KeyReply):
-                log.debug("%s: skipping a late key line %r", self.port, frame)
-            else:
-                hint = ("the pump disabled its driver during calibration"
-                        if isinstance(frame, DisabledFrame) else "")
-                raise self._error(UnexpectedFrame, frame, "a calibration frame", hint=hint)
+        return self.wait_calibrations([self], timeout_s, frame_timeout_s=frame_timeout_s,
+                                      on_frame=on_frame)[0]
+
+    @staticmethod
+    def wait_calibrations(transports, timeout_s: Deadline | float = 60.0, *,
+                          frame_timeout_s: float = 0.5,
+                          on_frame: Callable[[CalibrationFrame], None] | None = None,
+                          poll_s: float = 0.02) -> list:
+        """Follow several pumps' calibrations at once, reading each in turn.
+
+        The pumps calibrate at the same time; one whose frames are left unread while
+        another is followed to its end fills its input buffer (a USB-serial bridge then drops
+        bytes).  Same bounds and checks as :meth:`wait_calibration`, per pump; ``poll_s`` is
+        how long each pump is waited on before the next is read.
+
+        Returns
+        -------
+        list of CalibrationDone
+            In the order of ``transports``.
+        """
+        transports = list(transports)
+        for t in transports:
+            if t.phase != "calibrating":
+                raise RuntimeError(f"{t.port}: wait_calibration() needs the calibrating "
+                                   f"phase, not {t.phase!r}")
+        overall = transports[0]._deadline(timeout_s)
+        gaps = {id(t): t._deadline(frame_timeout_s) for t in transports}
+        done: dict = {}
+        while len(done) < len(transports):
+            for t in transports:
+                if id(t) in done:
+                    continue
+                item = t._poll_item(overall.sooner(min(poll_s, gaps[id(t)].remaining())))
+                if item is None:
+                    if overall.expired:
+                        raise t._timeout("end of calibration (CalibrationDone frame)",
+                                         overall)
+                    if gaps[id(t)].expired:
+                        raise t._timeout("calibration frame", gaps[id(t)])
+                    continue
+                gaps[id(t)] = t._deadline(frame_timeout_s)
+                frame = t._calibration_item(item, on_frame)
+                if frame is not None:
+                    done[id(t)] = frame
+        return [done[id(t)] for t in transports]
+
+    def _calibration_item(self, item, on_frame) -> CalibrationDone | None:
+        """One item of the calibration phase: the done frame (the transport is then
+        active), or None for a calibration frame or a late key line; raises otherwise."""
+        frame = self._check(item)
+        self._check_key(frame, "a calibration frame")
+        if isinstance(frame, CalibrationFrame):
+            if on_frame is not None:
+                on_frame(frame)
+            return None
+        if isinstance(frame, CalibrationDone):
+            self.phase = "active"
+            return frame
+        if isinstance(frame, KeyReply):
+            log.debug("%s: skipping a late key line %r", self.port, frame)
+            return None
+        hint = ("the pump disabled its driver during calibration"
+                if isinstance(frame, DisabledFrame) else "")
+        raise self._error(UnexpectedFrame, frame, "a calibration frame", hint=hint)
 
     def exchange(self, steps: int, timeout_s: Deadline | float = 0.5) -> StepReply:
         """Send a step target and wait for the reply: one command, one reply.

@@ -669,3 +669,39 @@ def test_the_firmware_core_ticks_once_per_call_when_late():
     fw.advance(5 * PERIOD_S + 0.001)  # five ticks late
     assert len([s for s in sent if s.endswith(b"E")]) == 1
     assert fw.next_event_s() == pytest.approx(6 * PERIOD_S + 0.001)
+
+
+def test_two_calibrations_are_followed_in_turn_and_no_frame_is_lost():
+    """LHS stays out of its band for 15 s (its plunger still on its way); RHS finishes after
+    its 4 s and keeps nothing unread meanwhile.  Read one after the other, RHS's frames would
+    have overflowed the 4 KiB input buffer (~10 s of frames)."""
+    from bellowpair.firmware_host.physics import RigPhysics
+    from bellowpair.firmware_host.protocol import LegacyAsciiProtocol
+    from bellowpair.firmware_host.sim_world import InProcessRig
+    from bellowpair.firmware_host.transport import SerialTransport, discover
+    from bellowpair.model import PhysicalParams
+
+    sim = InProcessRig(RigPhysics(phys=PhysicalParams().replace(Gamma0=2e7)),
+                       boot_s=0.05, stable_ms=4000)
+    found = discover(list(sim.ports.values()), ["LHS", "RHS"], LegacyAsciiProtocol(16000),
+                     clock=sim.clock, reset_wait_s=0.1)
+    sim.pumps["LHS"].override_pressure(9000)  # 900 mbar: 50 mbar off the rest pressure
+    sim.at(sim.now_s + 15.0, lambda: sim.pumps["LHS"].override_pressure(None))
+    seen = {"LHS": 0, "RHS": 0}
+
+    def count(frame):
+        seen[frame.key] += 1
+
+    try:
+        lhs, rhs = SerialTransport.wait_calibrations([found["LHS"], found["RHS"]], 30.0,
+                                                     on_frame=count)
+        assert lhs.key == "LHS" and rhs.key == "RHS"
+        assert sim.now_s > 15.0
+        assert sim.pumps["RHS"].dropped_bytes == 0 and sim.pumps["LHS"].dropped_bytes == 0
+        # Every calibration frame RHS sent was read (about 4 s of them at 20.83 Hz).
+        sent = sum(1 for data in sim.pumps["RHS"].sent if data[4:7] == b"RHS")
+        assert seen["RHS"] == sent >= 80
+        assert seen["LHS"] > 15.0 * 20.0
+    finally:
+        for t in found.values():
+            t.close(check=False)
