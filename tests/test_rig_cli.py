@@ -123,6 +123,7 @@ def test_bellowpair_emulate_serves_two_pumps_and_a_position_stream():
     """`bellowpair emulate` in its own process: the host side finds both pumps by key on the
     printed ptys, and the position stream arrives over UDP."""
     import re
+    import select
 
     from bellowpair.firmware_host.protocol import LegacyAsciiProtocol
     from bellowpair.firmware_host.transport import discover
@@ -148,6 +149,13 @@ def test_bellowpair_emulate_serves_two_pumps_and_a_position_stream():
             assert {k: t.port for k, t in found.items()} == ports
             for t in found.values():
                 t.wait_calibration(10.0)
+            # Both pumps active: the emulator hangs the mass (its --load-delay-s is 0); keep
+            # them active until it says so (it looks every 50 ms).
+            hung, end = "", time.monotonic() + 5.0
+            while "hung 50 g on the pulley" not in hung and time.monotonic() < end:
+                if select.select([proc.stdout], [], [], 0.1)[0]:
+                    hung += proc.stdout.readline()
+            assert "hung 50 g on the pulley" in hung
             deadline = time.monotonic() + 3.0
             while source.frames < 20 and time.monotonic() < deadline:
                 time.sleep(0.02)
@@ -159,7 +167,7 @@ def test_bellowpair_emulate_serves_two_pumps_and_a_position_stream():
                 t.close(check=False)
         out, err = proc.communicate(timeout=20)
         assert proc.returncode == 0, err
-        assert "hung 50 g on the pulley" in out and "stopped; final state" in out
+        assert "stopped; final state" in out
     finally:
         source.close()
         if proc.poll() is None:
