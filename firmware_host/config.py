@@ -404,7 +404,9 @@ class PositionConfig:
     ----------
     source : {"emulator", "natnet"}
     server_address, local_address : str or None
-        NatNet server (Motive) and local interface IP addresses (required for natnet).
+        NatNet server (Motive) and local interface IP addresses (required for natnet).  With
+        ``source = "emulator"``: the stream is received on ``local_address`` (default
+        127.0.0.1), and only from ``server_address`` if it is set.
     multicast : bool
         NatNet multicast (else unicast).
     rigid_body_id : int or None

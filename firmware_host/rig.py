@@ -125,7 +125,8 @@ class Rig:
 
         pos = self.config.position
         return UdpPosition(pos.local_address or "127.0.0.1", pos.emulator_port,
-                           stale_after_s=pos.stale_after_s, clock=self.clock)
+                           stale_after_s=pos.stale_after_s, clock=self.clock,
+                           sender=pos.server_address)
 
     def connect(self) -> None:
         """Find, start and calibrate both pumps; open the position source."""

@@ -128,6 +128,9 @@ class UdpPosition:
         A frame received longer ago than this is stale (``read`` raises) [s], > 0.
     clock : Clock
         For ``received_s`` and staleness (default: real time).
+    sender : str, optional
+        Accept datagrams from this IPv4 address only (the emulator's host); others are
+        counted as malformed (a stray second emulator must not steer the loop).
 
     Attributes
     ----------
@@ -138,11 +141,12 @@ class UdpPosition:
     """
 
     def __init__(self, address: str = "127.0.0.1", port: int = DEFAULT_PORT, *,
-                 stale_after_s: float = 0.1, clock=None):
+                 stale_after_s: float = 0.1, clock=None, sender: str | None = None):
         if not (isinstance(stale_after_s, (int, float)) and 0 < stale_after_s < math.inf):
             raise ValueError(f"stale_after_s = {stale_after_s!r}: expected a time > 0 s")
         self.clock = clock if clock is not None else MonotonicClock()
         self.stale_after_s = float(stale_after_s)
+        self.sender = sender
         self.name = f"emulator stream udp://{address}:{port}"
         self.frames = 0
         self.malformed = 0
@@ -168,11 +172,15 @@ class UdpPosition:
     def _run(self) -> None:
         while not self._stop.is_set():
             try:
-                data = self._sock.recv(64)
+                data, (host, _) = self._sock.recvfrom(64)
             except TimeoutError:
                 continue
             except OSError:
                 return  # closed
+            if self.sender is not None and host != self.sender:
+                self.malformed += 1
+                self.last_malformed = f"a datagram from {host}, not from {self.sender}"
+                continue
             try:
                 frame, t_s, x_m = decode_position(data)
             except ValueError as exc:

@@ -83,3 +83,25 @@ def test_stale_and_malformed():
     # The port is free again.
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", port))
+
+
+def test_datagrams_from_another_sender_are_refused():
+    port = free_port()
+    source = UdpPosition("127.0.0.1", port, stale_after_s=1.0, sender="127.0.0.2")
+    stray = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    stray.bind(("127.0.0.1", 0))
+    expected = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    expected.bind(("127.0.0.2", 0))  # the whole 127/8 is loopback on Linux
+    try:
+        stray.sendto(encode_position(1, 5.0, 9e-4), ("127.0.0.1", port))
+        assert wait_for(lambda: source.malformed == 1)
+        assert source.last_malformed == "a datagram from 127.0.0.1, not from 127.0.0.2"
+        with pytest.raises(PositionUnavailable):
+            source.read()
+        expected.sendto(encode_position(1, 1.0, 2e-4), ("127.0.0.1", port))
+        assert wait_for(lambda: source.frames == 1)
+        assert source.read().x_m == 2e-4
+    finally:
+        stray.close()
+        expected.close()
+        source.close()
