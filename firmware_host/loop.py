@@ -126,10 +126,15 @@ def stop_all(pumps, timeout_s: float = 1.0) -> dict:
 
 
 @contextlib.contextmanager
-def interrupts_deferred():
-    """While the pumps are being stopped, Ctrl-C and SIGTERM are noted, not raised: the stop
-    is what they ask for, and an exception in the middle of it would leave a pump running.
-    (Signal handlers can only be changed in the main thread; elsewhere this does nothing.)"""
+def interrupts_deferred(*, reraise: bool = False):
+    """Ctrl-C and SIGTERM are noted, not raised, inside the block.
+
+    While the pumps are being stopped (``reraise=False``) the stop is what they ask for, and
+    an exception in the middle of it would leave a pump running: they are dropped, with a
+    warning.  Around a step that must not be split -- a log row written and counted --
+    ``reraise=True`` raises the first of them (KeyboardInterrupt, or :class:`Terminated`)
+    once the block is done.  Signal handlers can only be changed in the main thread;
+    elsewhere this does nothing."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -142,6 +147,10 @@ def interrupts_deferred():
     finally:
         for signum, handler in previous.items():
             signal.signal(signum, handler)
+        if noted and reraise:
+            if noted[0] == signal.SIGTERM:
+                raise Terminated("SIGTERM")
+            raise KeyboardInterrupt
         if noted:
             log.warning("%d interrupt(s) during the stop: the pumps were being stopped "
                         "already", len(noted))
@@ -572,11 +581,12 @@ class HostLoop:
             # The controller's own columns (e.g. a sweep's level); -1 before control.
             row.update(self.controller.log_values(t_log) if phase == "control"
                        else {name: -1 for name, _ in columns})
-        self.log.write(row)
+        with interrupts_deferred(reraise=True):  # a row on disk is a row counted
+            self.log.write(row)
+            r.cycles += 1
+            r.period_s.append(period)
+            r.compute_s.append(compute)
         self._overrun = 0
-        r.cycles += 1
-        r.period_s.append(period)
-        r.compute_s.append(compute)
         if fault is not None:
             raise fault
 

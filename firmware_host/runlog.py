@@ -226,8 +226,8 @@ class RunLog:
                                  f"exactly the log's columns ({'; '.join(problems)})")
         values = [_format(c, row[c]) for c in self.columns]
         self._writer.writerow(values)
+        self.rows += 1  # in the file's buffer now: close() flushes it if _sync is cut short
         self._sync()
-        self.rows += 1
 
     def _write_sidecar(self) -> None:
         meta = {

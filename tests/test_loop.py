@@ -460,3 +460,19 @@ def test_the_faulting_cycle_has_its_row(tmp_path):
     last_sent = [line for line in sim.pumps["RHS"].received if line.startswith(b"S")
                  and line != b"SClosed"][-1]
     assert int(last_sent[1:]) == int(rows[-1]["steps2_target"])
+
+
+def test_an_interrupt_inside_a_log_write_is_raised_after_it():
+    import os
+    import signal
+
+    from bellowpair.firmware_host.loop import Terminated, interrupts_deferred
+
+    done = []
+    with pytest.raises(Terminated, match="SIGTERM"):
+        with interrupts_deferred(reraise=True):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.05)
+            done.append("row written and counted")
+    assert done == ["row written and counted"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
