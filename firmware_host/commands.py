@@ -16,7 +16,7 @@ import threading
 import time
 from pathlib import Path
 
-__all__ = ["add_rig_arguments", "run_rig", "add_emulate_arguments", "run_emulate",
+__all__ = ["add_config_arguments", "config_from_args", "add_rig_arguments", "run_rig", "add_emulate_arguments", "run_emulate",
            "add_rig_demo_arguments", "run_rig_demo", "EMULATED_CONFIG", "EXAMPLE_CONFIG"]
 
 #: The emulated rig's configuration (``make rig-demo``, ``bellowpair emulate``).
@@ -33,7 +33,7 @@ def _overrides(items) -> dict:
     return dict(parse_override(text) for text in items or ())
 
 
-def _load(args):
+def config_from_args(args):
     from .config import load_config
 
     overrides = _overrides(args.set)
@@ -42,7 +42,7 @@ def _load(args):
     return load_config(args.config, overrides)
 
 
-def _common_config_arguments(p: argparse.ArgumentParser, default=None) -> None:
+def add_config_arguments(p: argparse.ArgumentParser, default=None) -> None:
     p.add_argument("--config", default=default, required=default is None,
                    help="the rig's TOML file" + (f" (default: {default})" if default else ""))
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
@@ -91,7 +91,7 @@ def _default_log() -> Path:
 # ---------------------------------------------------------------------------- rig
 
 def add_rig_arguments(p: argparse.ArgumentParser) -> None:
-    _common_config_arguments(p)
+    add_config_arguments(p)
     p.add_argument("--schedule", help="setpoint: metres, or seconds:metres breakpoints "
                                       "'0:0.001,30:-0.001' (overrides [setpoint])")
     p.add_argument("--duration-s", type=float,
@@ -133,7 +133,7 @@ def run_rig(args) -> int:
     prog = "bellowpair rig"
     log_path = args.log or _default_log()
     try:
-        config = _load(args)
+        config = config_from_args(args)
         controller = _controller(args, config)
         # Everything that can be refused is refused here, before the boards are reset and
         # calibrated (which moves the plungers).
@@ -201,7 +201,7 @@ def _factors(text):
 
 
 def add_emulate_arguments(p: argparse.ArgumentParser) -> None:
-    _common_config_arguments(p, default=str(EMULATED_CONFIG))
+    add_config_arguments(p, default=str(EMULATED_CONFIG))
     p.add_argument("--load-g", type=float, default=0.0,
                    help="mass hung on the pulley, g (a constant force in -x; default 0)")
     p.add_argument("--load-delay-s", type=float, default=5.0,
@@ -237,7 +237,7 @@ def run_emulate(args) -> int:
 
     prog = "bellowpair emulate"
     try:
-        config = _load(args)
+        config = config_from_args(args)
         for name, value in (("--load-g", args.load_g), ("--load-delay-s", args.load_delay_s),
                             ("--noise-mbar", args.noise_mbar),
                             ("--position-noise-mm", args.position_noise_mm)):
@@ -309,7 +309,7 @@ def run_emulate(args) -> int:
 # ---------------------------------------------------------------------------- rig-demo
 
 def add_rig_demo_arguments(p: argparse.ArgumentParser) -> None:
-    _common_config_arguments(p, default=str(EMULATED_CONFIG))
+    add_config_arguments(p, default=str(EMULATED_CONFIG))
     p.add_argument("--out", type=Path, default=Path("build/rig"),
                    help="folder of demo.csv and demo.png (default build/rig)")
     p.add_argument("--load-g", type=float, default=50.0,
@@ -335,7 +335,7 @@ def run_rig_demo(args) -> int:
 
     prog = "bellowpair rig-demo"
     try:
-        config = _load(args)
+        config = config_from_args(args)
         if not (0 <= args.load_g < float("inf")):
             raise ParameterError("--load-g", args.load_g, "a finite mass >= 0 g")
         _positive("--duration-s", args.duration_s)

@@ -64,7 +64,6 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import dataclasses
-import hashlib
 import json
 import logging
 import math
@@ -84,7 +83,8 @@ from .config import RigConfig, load_config
 from .emulated import MISMATCH, LoadSwitch
 from .errors import PumpError
 from .position import PositionError
-from .openloop import _is_real, _real  # one validator for the open-loop modules
+from .commands import EMULATED_CONFIG, add_config_arguments, config_from_args
+from .openloop import _is_real, _real, _sha256, _write_atomic  # shared with openloop
 from .openloop import OpenLoopController, OpenLoopTable, SweepController, staircase_levels, \
     table_from_log
 from .report import DEFAULT_BAND_M, DEFAULT_HOLD_S, error_statistics, read_log
@@ -98,9 +98,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-#: The emulated rig's configuration (mismatch-aware model, k_U = 0.7, the experiment gains).
-EMULATED_CONFIG = Path(__file__).with_name("rig_emulated.toml")
 
 #: What Section IV-B reports, in SI units.  Only Fig. 5a has numbers; the others are claims.
 PAPER = {
@@ -128,24 +125,6 @@ def _integer(name: str, value, ok, allowed: str) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not ok(value):
         raise ParameterError(name, value, allowed)
     return int(value)
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 16), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8", newline="\n") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _load_default_config(overrides: dict | None = None) -> RigConfig:
@@ -699,7 +678,7 @@ def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
 
     specs = plan_runs(plan)
     # What should be there, for summarize() to notice a run that left no log.
-    _write_text_atomic(out / "plan.json", json.dumps(
+    _write_atomic(out / "plan.json", json.dumps(
         {"plan": plan.as_dict(), "runs": [s.name for s in specs]}, indent=2,
         sort_keys=True) + "\n")
     jobs = [(s, config, logs / f"{s.name}.csv",
@@ -956,8 +935,8 @@ def summarize(out_dir, *, write: bool = True) -> dict:
     summary["problems"] = problems
     if write:
         text = json.dumps(summary, indent=2, sort_keys=True, allow_nan=False) + "\n"
-        _write_text_atomic(out / "summary.json", text)
-        _write_text_atomic(out / "summary.md", _markdown(summary))
+        _write_atomic(out / "summary.json", text)
+        _write_atomic(out / "summary.md", _markdown(summary))
         _plot_fig5b(summary, control, out / "fig5b.png")
         _plot_fig5a(summary, control, out / "fig5a.png")
         _plot_fig6(summary, control, out / "fig6.png")
@@ -1341,24 +1320,6 @@ def _plot_fig6(s: dict, control: dict, path: Path) -> None:
 # ============================================================================ CLI glue
 
 
-def _add_config_arguments(parser) -> None:
-    parser.add_argument("--config", metavar="TOML", default=None,
-                        help="the rig configuration (default: the emulated rig, "
-                             "rig_emulated.toml)")
-    parser.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
-                        dest="overrides",
-                        help="override a configuration key, e.g. control.k_U=0.8 "
-                             "(repeatable)")
-
-
-def _config_from_args(args) -> RigConfig:
-    from .config import parse_override
-
-    overrides = dict(parse_override(o) for o in args.overrides)
-    path = EMULATED_CONFIG if args.config is None else Path(args.config)
-    return load_config(path, overrides)
-
-
 def add_calibrate_arguments(parser):
     """Add the options of ``bellowpair calibrate`` to an ``argparse`` parser; return it.
 
@@ -1398,7 +1359,7 @@ def add_calibrate_arguments(parser):
                         help="the emulator's noise seed (default %(default)d)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing table and log")
-    _add_config_arguments(parser)
+    add_config_arguments(parser, default=str(EMULATED_CONFIG))
     return parser
 
 
@@ -1417,7 +1378,7 @@ def run_calibrate(args) -> int:
               "> 0 mm")
         check("--load-g", args.load_g, math.isfinite(args.load_g) and args.load_g >= 0,
               ">= 0 g")
-        config = _config_from_args(args)
+        config = config_from_args(args)
         if args.rig == "hardware":
             from .rig import Rig
 
@@ -1479,7 +1440,7 @@ def add_experiments_arguments(parser):
                         help="masses on the pulley for Figs. 5b and 6, g (default 50 75 100)")
     parser.add_argument("--workers", type=int, default=None,
                         help="parallel processes (default: 2, or 1 on a one-core machine)")
-    _add_config_arguments(parser)
+    add_config_arguments(parser, default=str(EMULATED_CONFIG))
     return parser
 
 
@@ -1495,7 +1456,7 @@ def run_experiments_cli(args) -> int:
     prog = "bellowpair experiments"
     try:
         seeds = None if args.seeds is None else _seeds(args.seeds)
-        config = _config_from_args(args)
+        config = config_from_args(args)
         summary = run_experiments(args.out, quick=args.quick, seeds=seeds,
                                   loads_g=args.loads_g, config=config, workers=args.workers,
                                   progress=print)
