@@ -218,7 +218,7 @@ class LoopResult:
     fault : LoopFault or None
     cycles, control_cycles, overruns : int
     stopped : dict
-        Pump key -> the stop confirmation frame (``D``/``L``) or None if none came.
+        ``"KEY on PORT"`` -> the stop confirmation frame (``D``/``L``) or None if none came.
     period_s, compute_s : list of float
         Every cycle's period and compute time (s).
     log_path : str or None
@@ -522,7 +522,6 @@ class HostLoop:
         x, xdot = self._measure_position(cycle, start)
         P = self._pressures(period)
         t_log = start - self._t_control
-        clamped = 0
         if phase == "control":
             x_star = self.schedule.at(max(0.0, t_log))
             inp = ControlInput(

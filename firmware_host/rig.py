@@ -116,11 +116,7 @@ class Rig:
         if self.config.position.source == "natnet":
             from .natnet_source import NatNetPosition
 
-            source = NatNetPosition(self.config.position, clock=self.clock)
-            start = getattr(source, "start", None)
-            if callable(start):
-                start()
-            return source
+            return NatNetPosition(self.config.position, clock=self.clock)  # started
         from .udp_position import UdpPosition
 
         pos = self.config.position
