@@ -278,7 +278,7 @@ def serial_link_limit(max_steps: int, *, step_width: int = 4, baudrate: int | No
     from .model.errors import check
 
     from .firmware_host.protocol import (BAUDRATE, FIRMWARE_MIN_STEPS, MAX_MILLIS_MS,
-                                         MAX_PRESSURE_DMBAR, LegacyAsciiProtocol, StepReply,
+                                         MIN_PRESSURE_FIELD, LegacyAsciiProtocol, StepReply,
                                          encode_frame)
 
     baudrate = BAUDRATE if baudrate is None else baudrate
@@ -289,7 +289,8 @@ def serial_link_limit(max_steps: int, *, step_width: int = 4, baudrate: int | No
     protocol = LegacyAsciiProtocol(max_steps, min_steps=FIRMWARE_MIN_STEPS
                                    if min_steps is None else min_steps)
     request = protocol.step_request(max_steps)
-    reply = encode_frame(StepReply(steps=max_steps, pressure_dmbar=MAX_PRESSURE_DMBAR,
+    # The widest pressure field is the wrapped -32768 (the field is signed 16-bit).
+    reply = encode_frame(StepReply(steps=max_steps, pressure_dmbar=MIN_PRESSURE_FIELD,
                                    millis_ms=MAX_MILLIS_MS), step_width=step_width)
     bits = BITS_PER_BYTE * (len(request) + len(reply))
     return {"request": request.decode("ascii"), "reply": reply.decode("ascii"),

@@ -16,6 +16,8 @@ import threading
 import time
 from pathlib import Path
 
+from .errors import EXIT_STOP_UNCONFIRMED, StopUnconfirmed
+
 __all__ = ["add_config_arguments", "config_from_args", "add_rig_arguments", "run_rig", "add_emulate_arguments", "run_emulate",
            "add_rig_demo_arguments", "run_rig_demo", "EMULATED_CONFIG", "EXAMPLE_CONFIG"]
 
@@ -106,8 +108,10 @@ def add_rig_arguments(p: argparse.ArgumentParser) -> None:
                    help="energy_shaping (the generated law) or open_loop (a calibrated "
                         "lookup table, --table)")
     p.add_argument("--table", type=Path, help="open-loop table JSON (bellowpair calibrate)")
-    p.add_argument("--calibration-timeout-s", type=float, default=60.0,
-                   help="bound on each pump's calibration, s (default 60)")
+    p.add_argument("--calibration-timeout-s", type=float, default=None,
+                   help="bound on the pumps' calibration, s (default: from the config's "
+                        "[firmware]: the longest travel at the calibration speed, the stable "
+                        "time and a margin; ~82 s for maxSteps 2526 at 41.7 steps/s)")
 
 
 def _controller(args, config):
@@ -138,7 +142,7 @@ def run_rig(args) -> int:
         # Everything that can be refused is refused here, before the boards are reset and
         # calibrated (which moves the plungers).
         _positive("--duration-s", args.duration_s, optional=True)
-        _positive("--calibration-timeout-s", args.calibration_timeout_s)
+        _positive("--calibration-timeout-s", args.calibration_timeout_s, optional=True)
         if log_path.exists() and not args.overwrite:
             raise ParameterError("--log", str(log_path), "a file that does not exist yet "
                                  "(or --overwrite)")
@@ -150,9 +154,11 @@ def run_rig(args) -> int:
     except (ParameterError, ValueError, OSError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
+    rig = None
     try:
         with _Signals(), Rig(config, ports=args.port,
-                             calibration_timeout_s=args.calibration_timeout_s) as rig:
+                             calibration_timeout_s=args.calibration_timeout_s,
+                             progress=_progress(prog)) as rig:
             try:
                 loop = rig.loop(log_path, overwrite=args.overwrite, controller=controller,
                                 duration_s=args.duration_s)
@@ -162,20 +168,41 @@ def run_rig(args) -> int:
             print(f"{prog}: pumps calibrated ({', '.join(f'{p.key} on {p.port}' for p in rig.pumps.values())}); "
                   f"logging to {log_path}", flush=True)
             result = loop.run()
+    except StopUnconfirmed as exc:  # the loudest outcome: a pump may still be running
+        return _unconfirmed(prog, [exc], exc.__cause__)
     except TuningRefused as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
-        return 2
+        return _unconfirmed(prog, rig.unconfirmed) if rig and rig.unconfirmed else 2
     except KeyboardInterrupt:  # during discovery or calibration: Rig stopped the pumps
-        print(f"{prog}: interrupted before control; pumps stopped", file=sys.stderr)
+        print(f"{prog}: interrupted before control; pumps stopped (confirmed)",
+              file=sys.stderr)
         return 130
     except Exception as exc:  # noqa: BLE001 -- the pumps are stopped (Rig.__exit__): explain
         print(f"{prog}: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     print(f"{prog}: {result.status}: {result.message} ({result.cycles} cycles, "
-          f"{result.overruns} overruns); log {log_path}")
+          f"{result.overruns} overruns, {result.slipped} slipped replies); log {log_path}")
     if result.control_cycles:
         _print_statistics(log_path)
+    if rig.unconfirmed:
+        return _unconfirmed(prog, rig.unconfirmed)
     return result.exit_code
+
+
+def _progress(prog: str):
+    """A progress line on stderr (calibration can take minutes)."""
+    def say(line: str) -> None:
+        print(f"{prog}: {line}", file=sys.stderr, flush=True)
+    return say
+
+
+def _unconfirmed(prog: str, errors, cause=None) -> int:
+    """Say loudly which pumps did not confirm their stop; the exit status for it."""
+    if cause is not None:
+        print(f"{prog}: {type(cause).__name__}: {cause}", file=sys.stderr)
+    for exc in errors:
+        print(f"{prog}: {exc}", file=sys.stderr)
+    return EXIT_STOP_UNCONFIRMED
 
 
 # ---------------------------------------------------------------------------- emulate
@@ -355,12 +382,14 @@ def run_rig_demo(args) -> int:
                   f"{args.load_g:g} g load, mismatch {'off' if args.no_mismatch else 'on'}; "
                   f"schedule {config.setpoint.schedule}", flush=True)
             with Rig(config, clock=clock, position=CallablePosition(emu.position_m, clock.now),
-                     ports=list(emu.ports.values())) as rig:
+                     ports=list(emu.ports.values()), progress=_progress(prog)) as rig:
                 result = rig.run(csv_path, overwrite=True, duration_s=args.duration_s,
                                  on_phase=LoadSwitch(emu, args.load_g * 1e-3),
                                  metadata={"emulator": {"load_g": args.load_g,
                                                         "mismatch": not args.no_mismatch,
                                                         "seed": args.seed}})
+        except StopUnconfirmed as exc:
+            return _unconfirmed(prog, [exc], exc.__cause__)
         except KeyboardInterrupt:
             print(f"{prog}: interrupted; pumps stopped", file=sys.stderr)
             return 130

@@ -18,7 +18,7 @@ The file (``firmware_host/rig_example.toml`` is a complete, commented example)::
     inner_diameter_mm = 27.0   # required (the paper: ID 27 mm)
     steps_per_mm = 400         # required (earlier firmware 100, newer 400)
     min_steps = 10             # >= the firmware's floor of 10
-    max_steps = 16000          # required: the firmware's maxSteps (or less)
+    max_steps = 2526           # required: the firmware's maxSteps (newer: 2526) or less
 
     [control]
     gains = "experiment"       # required: a preset, or a table (below)
@@ -32,10 +32,22 @@ The file (``firmware_host/rig_example.toml`` is a complete, commented example)::
     velocity_cutoff_hz = 2.0   # the filtered differentiator's -3 dB cut-off
     pressure_cutoff_hz = "off" # or a cut-off in Hz
 
+    [firmware]                 # optional: what the pumps' firmware does (measured)
+    tick_hz = 20.8333          # its service tick (125 Hz / 6)
+    steps_per_tick = 62        # how far it really moves the plunger in one tick
+    quiet_after_key_s = 1.0    # it discards the first line for 1 s after its key echo
+    stop_timeout_s = 5.0       # SClosed is re-sent until D, at most this long
+    stop_resend_s = 0.5
+    calibration_rate_steps_per_s = 41.7
+    calibration_stable_s = 4.0
+    calibration_travel_steps = "max_steps"   # worst start position (or a number)
+    calibration_hold_max_mbar = 860.0
+
     [safety]
-    pressure_limit_abs_mbar = 3500.0
-    watchdog_s = 0.5
+    pressure_limit_abs_mbar = 3000.0   # < 3276.7: the 16-bit field cannot show more
+    watchdog_s = 0.75
     step_follow_tolerance_steps = 200
+    max_pressure_rate_mbar_per_s = 10000.0
 
     [position]
     source = "natnet"          # or "emulator"
@@ -76,11 +88,12 @@ from pathlib import Path
 from bellowpair.model import GAIN_PRESETS, Envelope, Gains, PhysicalParams
 from bellowpair.model.errors import ParameterError, check
 
-from .protocol import FIRMWARE_MIN_STEPS, MAX_NUMBER_DIGITS, MAX_PRESSURE_DMBAR, check_key
+from .protocol import (CLOSE_COMMAND, FIRMWARE_MIN_STEPS, MAX_NUMBER_DIGITS,
+                       MAX_PRESSURE_DMBAR, check_key)
 from .schedule import SetpointSchedule
 
 __all__ = ["RigConfig", "PumpConfig", "SyringeConfig", "ControlConfig", "FilterConfig",
-           "SafetyConfig", "PositionConfig", "SetpointConfig", "TuningRefused", "load_config",
+           "SafetyConfig", "FirmwareConfig", "PositionConfig", "SetpointConfig", "TuningRefused", "load_config",
            "parse_override", "STEPPER_MAPPINGS", "POSITION_SOURCES", "AXES"]
 
 STEPPER_MAPPINGS = ("gain", "min_jerk_2dt")
@@ -362,38 +375,152 @@ class SafetyConfig:
     Attributes
     ----------
     pressure_limit_abs_mbar : float
-        Largest absolute pressure allowed on either sensor [mbar], above atmospheric and at
-        most 15000 (the sensor's plausibility limit).  Default 3500, the earlier firmware's
-        own limit; the newer firmware has none, so this is the only protection there.
+        Largest absolute pressure allowed on either sensor [mbar], above atmospheric and
+        below 3276.7 mbar: the firmware's pressure field is a signed 16-bit number of tenths
+        of a mbar, so no frame can show more (a higher pressure wraps to a negative field,
+        which is always a fault).  Default 3000.  The newer firmware has no over-pressure
+        check of its own, so this is the only protection there.
     watchdog_s : float
         Longest wait for a reply or a position frame [s], longer than one loop period
-        (checked by :class:`RigConfig`) and at most 60.
+        (checked by :class:`RigConfig`) and at most 60.  Default 0.75 s: the newer firmware's
+        replies take up to ~62 ms and now and then slip a tick (~110 ms), and a limit switch
+        freezes the board for ~0.43 s, after which its reply shows the hit (a watchdog
+        shorter than that would report a limit switch as a silent board).
     step_follow_tolerance_steps : int
-        How far a pump's reported step count may lag its target before it is a fault (a
-        newer firmware's limit switch silently stops the driver) [steps], >= 1.  Default
-        200: about two firmware ticks at the newer firmware's 2 kHz step-rate limit.
+        How far a pump's reported step count may lie outside the span from its previous
+        count to its target before it is a fault [steps], >= 1.  Default 200 (~3 firmware
+        ticks at the newer firmware's real ~62 steps per tick).
+    max_pressure_rate_mbar_per_s : float
+        Largest plausible change of a pressure reading between consecutive frames [mbar/s,
+        over the board's ``millis()``, at least one tick apart], > 0.  A larger jump is a
+        fault: readings of 6553.6-9830.3 mbar alias into plausible 0-3276.7 mbar fields.
+        Default 10000 mbar/s (480 mbar in one 48 ms tick).
     """
 
-    pressure_limit_abs_mbar: float = 3500.0
-    watchdog_s: float = 0.5
+    pressure_limit_abs_mbar: float = 3000.0
+    watchdog_s: float = 0.75
     step_follow_tolerance_steps: int = 200
+    max_pressure_rate_mbar_per_s: float = 10000.0
 
     def __post_init__(self):
         max_mbar = MAX_PRESSURE_DMBAR / 10
         object.__setattr__(self, "pressure_limit_abs_mbar", _real(
             "safety.pressure_limit_abs_mbar", self.pressure_limit_abs_mbar,
-            lambda v: 1000 < v <= max_mbar,
-            f"in (1000, {max_mbar:g}] mbar absolute (above the atmosphere, at most the "
-            "parser's plausibility limit)"))
+            lambda v: 1000 < v < max_mbar,
+            f"in (1000, {max_mbar:g}) mbar absolute (above the atmosphere, below the "
+            "firmware's 16-bit pressure field, which wraps at 3276.8 mbar)"))
         object.__setattr__(self, "watchdog_s", _real(
             "safety.watchdog_s", self.watchdog_s, lambda v: 0 < v <= 60, "in (0, 60] s"))
         _int("safety.step_follow_tolerance_steps", self.step_follow_tolerance_steps,
              lambda v: v >= 1, ">= 1 step")
+        object.__setattr__(self, "max_pressure_rate_mbar_per_s", _real(
+            "safety.max_pressure_rate_mbar_per_s", self.max_pressure_rate_mbar_per_s,
+            lambda v: 0 < v < math.inf, "a finite rate > 0 mbar/s"))
 
     @property
     def pressure_limit_abs_pa(self) -> float:
         """The pressure limit, absolute [Pa]."""
         return self.pressure_limit_abs_mbar * 100.0
+
+    @property
+    def max_pressure_rate_pa_per_s(self) -> float:
+        """The plausible pressure rate [Pa/s]."""
+        return self.max_pressure_rate_mbar_per_s * 100.0
+
+
+#: ``calibration_travel_steps``'s default: the plunger may start anywhere up to maxSteps.
+TRAVEL_MAX_STEPS = "max_steps"
+
+
+@dataclass(frozen=True)
+class FirmwareConfig:
+    """What the pumps' firmware does on the wire, as measured on the running newer firmware
+    (``legacy-syringe-protocol.md``, version 2): per-rig settings, the defaults that
+    firmware's.
+
+    Attributes
+    ----------
+    tick_hz : float
+        The firmware's service tick [Hz] (125 Hz / 6 = 20.83): one serial line is serviced,
+        and one frame sent, per tick.
+    steps_per_tick : int
+        How many steps the board really makes in one tick (~62: stepping is polled and
+        stalls during the pressure reading; the source's 2 kHz is never reached), >= 1.
+        The host never plans a larger move per cycle without saying so (column
+        ``clamped``).
+    quiet_after_key_s : float
+        After echoing its key the firmware reads and discards one line, waiting up to 1 s:
+        nothing is sent to a pump for this long after its echo [s], in [0, 10].
+    stop_timeout_s : float
+        Bound on a confirmed stop [s]: ``SClosed`` is re-sent every ``stop_resend_s`` until
+        the pump's ``D`` frame comes.  At least ``quiet_after_key_s`` plus one re-send plus
+        the 8 ticks that calibration takes to consume ``SClosed\n`` byte by byte.
+    stop_resend_s : float
+        Interval between re-sent ``SClosed`` [s], in (0, 5].
+    calibration_rate_steps_per_s : float
+        The plunger's speed in calibration [steps/s] (measured ~41.7: 0.10 mm/s at 400
+        steps/mm, whatever the source asks), > 0.
+    calibration_stable_s : float
+        The stable time calibration waits for [s] (4 s), >= 0.
+    calibration_travel_steps : int or "max_steps"
+        The longest plunger travel calibration may need [steps]: where the plunger may
+        start (``"max_steps"``: anywhere up to the syringe's ``max_steps``).
+    calibration_hold_max_mbar : float
+        The firmware counts its stable time while the pressure is at most this [mbar
+        absolute] (860; it stops moving between 830 and 840): a calibration that ends above
+        it is refused.
+    """
+
+    tick_hz: float = 125.0 / 6.0
+    steps_per_tick: int = 62
+    quiet_after_key_s: float = 1.0
+    stop_timeout_s: float = 5.0
+    stop_resend_s: float = 0.5
+    calibration_rate_steps_per_s: float = 41.7
+    calibration_stable_s: float = 4.0
+    calibration_travel_steps: object = TRAVEL_MAX_STEPS
+    calibration_hold_max_mbar: float = 860.0
+
+    def __post_init__(self):
+        for name, ok, allowed in (
+                ("tick_hz", lambda v: 0 < v <= 1000, "in (0, 1000] Hz"),
+                ("quiet_after_key_s", lambda v: 0 <= v <= 10, "in [0, 10] s"),
+                ("stop_resend_s", lambda v: 0 < v <= 5, "in (0, 5] s"),
+                ("calibration_rate_steps_per_s", lambda v: 0 < v < math.inf,
+                 "a finite speed > 0 steps/s"),
+                ("calibration_stable_s", lambda v: 0 <= v <= 600, "in [0, 600] s"),
+                ("calibration_hold_max_mbar", lambda v: 0 < v < MAX_PRESSURE_DMBAR / 10,
+                 f"in (0, {MAX_PRESSURE_DMBAR / 10:g}) mbar absolute")):
+            object.__setattr__(self, name, _real(f"firmware.{name}", getattr(self, name), ok,
+                                                 allowed))
+        _int("firmware.steps_per_tick", self.steps_per_tick, lambda v: v >= 1, ">= 1 step")
+        floor = self.quiet_after_key_s + self.stop_resend_s + len(CLOSE_COMMAND) / self.tick_hz
+        object.__setattr__(self, "stop_timeout_s", _real(
+            "firmware.stop_timeout_s", self.stop_timeout_s, lambda v: floor < v <= 60,
+            f"in ({floor:.3g}, 60] s: longer than quiet_after_key_s + stop_resend_s + the "
+            f"{len(CLOSE_COMMAND)} ticks calibration takes to read SClosed"))
+        if self.calibration_travel_steps != TRAVEL_MAX_STEPS:
+            _int("firmware.calibration_travel_steps", self.calibration_travel_steps,
+                 lambda v: v >= 0, f">= 0 steps, or {TRAVEL_MAX_STEPS!r}")
+
+    @property
+    def max_step_rate_steps_per_s(self) -> float:
+        """The board's real step rate [steps/s] (``steps_per_tick * tick_hz``)."""
+        return self.steps_per_tick * self.tick_hz
+
+    def max_move_steps(self, period_s: float) -> int:
+        """The largest move the board makes between two commands ``period_s`` apart
+        [steps]: at least one tick's worth (a command is serviced on a tick)."""
+        return int(self.steps_per_tick * max(1.0, period_s * self.tick_hz + 1e-9))
+
+    def calibration_timeout_s(self, max_steps: int) -> float:
+        """The bound on a calibration [s]: the discard, the longest travel at the
+        calibration speed, the stable time, with a margin of 25 % and 5 s."""
+        travel = max_steps if self.calibration_travel_steps == TRAVEL_MAX_STEPS \
+            else self.calibration_travel_steps
+        nominal = (self.quiet_after_key_s + travel / self.calibration_rate_steps_per_s
+                   + self.calibration_stable_s)
+        return 1.25 * nominal + 5.0
 
 
 @dataclass(frozen=True)
@@ -538,6 +665,7 @@ class RigConfig:
     position: PositionConfig
     filters: FilterConfig = field(default_factory=FilterConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    firmware: FirmwareConfig = field(default_factory=FirmwareConfig)
     setpoint: SetpointConfig | None = None
     phys: PhysicalParams = field(default_factory=PhysicalParams)
     pressure_ratio: float = 1e-3
@@ -547,7 +675,8 @@ class RigConfig:
     def __post_init__(self):
         for name, kind in (("syringe", SyringeConfig), ("control", ControlConfig),
                            ("position", PositionConfig), ("filters", FilterConfig),
-                           ("safety", SafetyConfig), ("phys", PhysicalParams)):
+                           ("safety", SafetyConfig), ("firmware", FirmwareConfig),
+                           ("phys", PhysicalParams)):
             if not isinstance(getattr(self, name), kind):
                 raise ParameterError(name, getattr(self, name), f"a {kind.__name__}")
         pumps = tuple(self.pumps)
@@ -578,6 +707,12 @@ class RigConfig:
             raise ParameterError("safety.watchdog_s", self.safety.watchdog_s,
                                  f"> {self.control.sample_period_s:.6g} s, one loop period at "
                                  f"control.sample_rate_hz = {self.control.sample_rate_hz:g} Hz")
+        board_rate = self.firmware.max_step_rate_steps_per_s
+        if not self.syringe.prefill_rate_steps_per_s <= board_rate:
+            raise ParameterError("syringe.prefill_rate_steps_per_s",
+                                 self.syringe.prefill_rate_steps_per_s,
+                                 f"<= {board_rate:.6g} steps/s, the board's real step rate "
+                                 f"(firmware.steps_per_tick x firmware.tick_hz)")
         if self.setpoint is not None:
             if not isinstance(self.setpoint, SetpointConfig):
                 raise ParameterError("setpoint", self.setpoint, "a SetpointConfig")
@@ -626,6 +761,12 @@ class RigConfig:
         """The pressure limit, absolute [Pa]."""
         return self.safety.pressure_limit_abs_pa
 
+    @property
+    def calibration_timeout_s(self) -> float:
+        """The bound on the pumps' calibration [s] (:meth:`FirmwareConfig.calibration_timeout_s`
+        for ``syringe.max_steps``)."""
+        return self.firmware.calibration_timeout_s(self.syringe.max_steps)
+
     def pump(self, side: int) -> PumpConfig:
         """The pump on ``side`` (1 or 2)."""
         for p in self.pumps:
@@ -657,9 +798,8 @@ class RigConfig:
                         "tuning_binding": self.tuning.binding},
             "filters": {"velocity_cutoff_hz": self.filters.velocity_cutoff_hz,
                         "pressure_cutoff_hz": self.filters.pressure_cutoff_hz},
-            "safety": {"pressure_limit_abs_mbar": self.safety.pressure_limit_abs_mbar,
-                       "watchdog_s": self.safety.watchdog_s,
-                       "step_follow_tolerance_steps": self.safety.step_follow_tolerance_steps},
+            "safety": dataclasses.asdict(self.safety),
+            "firmware": dataclasses.asdict(self.firmware),
             "position": {"source": pos.source, "server_address": pos.server_address,
                          "local_address": pos.local_address, "multicast": pos.multicast,
                          "rigid_body_id": pos.rigid_body_id,
@@ -687,8 +827,9 @@ _SCHEMA = {
                 "sample_rate_hz": 20.84, "allow_unstable": False, "start_hold_s": 2.0,
                 "pressure_reference": "start", "atmosphere_mbar": 1013.25},
     "filters": {"velocity_cutoff_hz": 2.0, "pressure_cutoff_hz": "off"},
-    "safety": {"pressure_limit_abs_mbar": 3500.0, "watchdog_s": 0.5,
-               "step_follow_tolerance_steps": 200},
+    # The dataclasses' defaults: one registry.
+    "safety": {f.name: f.default for f in dataclasses.fields(SafetyConfig)},
+    "firmware": {f.name: f.default for f in dataclasses.fields(FirmwareConfig)},
     "position": {"source": _REQUIRED, "server_address": None, "local_address": None,
                  "multicast": False, "rigid_body_id": None, "marker_ids": None, "axis": None,
                  "sign": 1, "zero_offset_mm": 0.0, "stale_after_s": 0.1,
@@ -699,7 +840,7 @@ _SCHEMA = {
 # _Loader.model; the values here are only the keys).
 _SCHEMA["model"] = dict({f.name: None for f in dataclasses.fields(PhysicalParams)},
                         pressure_ratio=1e-3)
-_OPTIONAL_SECTIONS = ("filters", "safety", "setpoint", "model")
+_OPTIONAL_SECTIONS = ("filters", "safety", "firmware", "setpoint", "model")
 _GAINS_TABLE_KEYS = ("preset",) + _GAIN_NAMES
 
 
@@ -906,6 +1047,7 @@ class _Loader:
         ctl = self.table(data, "control")
         fil = self.table(data, "filters")
         saf = self.table(data, "safety")
+        fw = self.table(data, "firmware")
         pos = self.table(data, "position")
         gains, preset = self.gains(ctl.pop("gains"))
         if fil["pressure_cutoff_hz"] == "off":
@@ -918,6 +1060,7 @@ class _Loader:
             control = ControlConfig(gains=gains, gains_preset=preset, **ctl)
             filters = FilterConfig(**fil)
             safety = SafetyConfig(**saf)
+            firmware = FirmwareConfig(**fw)
             position = PositionConfig(**pos)
             setpoint = None
             if data.get("setpoint") is not None:
@@ -930,7 +1073,7 @@ class _Loader:
                     self.reraise_setpoint(exc)
             config = RigConfig(pumps=tuple(pumps), syringe=syringe, control=control,
                                position=position, filters=filters, safety=safety,
-                               setpoint=setpoint, phys=phys, pressure_ratio=pressure_ratio,
+                               firmware=firmware, setpoint=setpoint, phys=phys, pressure_ratio=pressure_ratio,
                                source=str(self.path))
         except ParameterError as exc:
             if exc.name.startswith(str(self.path)) or exc.name.startswith("override "):

@@ -40,24 +40,37 @@ def plant_params(config: RigConfig, *, mismatch: bool = True,
     return phys.replace(**{k: getattr(phys, k) * f for k, f in factors.items()})
 
 
-#: Where calibration leaves each actuator: emptied to the firmware's set point, 850 mbar
-#: absolute.
-CALIBRATED_ABS_PA = 850e2
+#: Where calibration leaves each actuator, and where the emulated plant starts [Pa absolute]:
+#: 835 mbar, inside the newer firmware's measured stop band (830 < P < 840 mbar), so that its
+#: calibration completes in place (the 1 s discard, then ``stable_ms``).
+#:
+#: Why not an emptied actuator's ~850 mbar, from which the calibration would move the
+#: plungers (41.7 steps/s) into the band: in this plant, filling one actuator raises the
+#: *other* one's pressure about three times as much as its own (the payload moves), so two
+#: independent calibrations are unstable in the differential mode.  They converge only in
+#: lockstep (the in-process rig's two pumps hand-shaken in the same instant); with the ticks
+#: out of phase (two pty threads, two real boards: measured here with the starts 1 ms apart)
+#: one pump fills while the other empties and the payload runs to its stroke end.  Pass
+#: ``start_abs_pa`` to :func:`make_physics` to start elsewhere.
+CALIBRATED_ABS_PA = 835e2
 
 
 def make_physics(config: RigConfig, *, mismatch: bool = True, factors: dict | None = None,
-                 dt_s: float | None = None) -> RigPhysics:
-    """The plant integrator for ``config``: at rest at x = 0 with both actuators emptied to
-    :data:`CALIBRATED_ABS_PA` (the host's pre-fill then brings them back up), no load yet
-    (see :class:`LoadSwitch`)."""
+                 dt_s: float | None = None,
+                 start_abs_pa: float = CALIBRATED_ABS_PA) -> RigPhysics:
+    """The plant integrator for ``config``: at rest at x = 0 with both actuators at
+    ``start_abs_pa`` [Pa absolute] (default :data:`CALIBRATED_ABS_PA`, where the newer
+    firmware's calibration stops; the host's pre-fill then brings them back up), no load
+    yet (see :class:`LoadSwitch`)."""
     plant = plant_params(config, mismatch=mismatch, factors=factors)
     omega = max(hydraulic_frequency(plant, x) for x in (-0.5 * plant.x0, 0.0, 0.5 * plant.x0))
     if dt_s is None:
         dt_s = min(2e-5, 0.1 / omega)
     physics = RigPhysics(phys=plant, syringe_area_m2=config.syringe_area_m2, dt_s=dt_s,
                          pressure_max_pa=min(13e5, 0.5 * plant.Gamma0))
-    emptied = CALIBRATED_ABS_PA - physics.P_atm_pa
-    physics.state = [0.0, 0.0, emptied, emptied]
+    check("start_abs_pa", start_abs_pa, start_abs_pa > 0, "> 0 Pa absolute")
+    start = start_abs_pa - physics.P_atm_pa
+    physics.state = [0.0, 0.0, start, start]
     return physics
 
 
@@ -83,7 +96,8 @@ def make_rig_emulator(config: RigConfig, *, mismatch: bool = True, factors: dict
                       noise_std_mbar: float = 0.5, position_noise_m: float = 1e-5,
                       seed: int = 0, variant: str = "newer", **options):
     """A :class:`~.rig_emulator.RigEmulator` (two ptys + physics) for ``config``'s rig
-    (``factors``: the mismatch, default :data:`MISMATCH`)."""
+    (``factors``: the mismatch, default :data:`MISMATCH`); the firmwares' ``max_steps`` and
+    ``min_steps`` are the configuration's, ``options`` any other firmware options."""
     from .rig_emulator import RigEmulator
 
     keys = tuple(config.pump(j).key for j in (1, 2))

@@ -15,7 +15,12 @@ Two families:
 from __future__ import annotations
 
 __all__ = ["FrameError", "PumpError", "PumpTimeout", "PumpFault", "HandshakeError",
-           "PortError", "UnexpectedFrame", "MalformedFrame"]
+           "PortError", "UnexpectedFrame", "MalformedFrame", "StopUnconfirmed",
+           "PressureFault", "EXIT_STOP_UNCONFIRMED"]
+
+#: The exit status of a command that could not confirm a pump's stop (0 done, 1 fault,
+#: 2 bad input, 130 interrupted).
+EXIT_STOP_UNCONFIRMED = 3
 
 
 class FrameError(ValueError):
@@ -181,3 +186,48 @@ class MalformedFrame(FrameError, PumpError):
         self.detail = str(error)
         # Exception.__str__ shows args[0]: put the port and key in front of the frame message.
         self.args = (f"{_where(port, key)}: {error}",)
+
+
+class StopUnconfirmed(PumpError, RuntimeError):
+    """A pump did not confirm its stop: no ``D`` frame came in answer to ``SClosed`` within
+    the bound, so its driver may still be enabled (closing the port does not stop the
+    firmware).  Commands exit with :data:`EXIT_STOP_UNCONFIRMED`.
+
+    Attributes
+    ----------
+    waited_s : float
+        How long the stop was tried [s].
+    sent : int
+        How many ``SClosed`` were sent.
+    reason : str
+        Why it failed, if known (e.g. the port vanished).
+    """
+
+    def __init__(self, *, port: str | None, key: str | None, waited_s: float, sent: int,
+                 reason: str = ""):
+        self.waited_s = float(waited_s)
+        self.sent = int(sent)
+        self.reason = reason
+        msg = (f"STOP NOT CONFIRMED: no D frame within {self.waited_s:.3g} s ({self.sent} "
+               f"SClosed sent{'; ' + reason if reason else ''}): its driver may still be "
+               "enabled -- cut its power")
+        super().__init__(msg, port=port, key=key)
+
+
+class PressureFault(PumpError, RuntimeError):
+    """A pressure reading that the host must not run on: a wrapped (negative) 16-bit field,
+    a reading above the configured limit, or a jump faster than any plausible pressure
+    change (an aliased reading).
+
+    Attributes
+    ----------
+    kind : {"over_pressure", "pressure_jump"}
+    frame
+        The frame with the reading.
+    """
+
+    def __init__(self, kind: str, message: str, frame, *, port: str | None = None,
+                 key: str | None = None):
+        self.kind = kind
+        self.frame = frame
+        super().__init__(message, port=port, key=key)

@@ -34,11 +34,17 @@ One cycle (period ``T = 1 / control.sample_rate_hz``, on a grid ``t0 + k T`` of 
    (``control.stepper_mapping``: the experiments' ``k_U`` form or the minimum-jerk 2 dt form,
    ``x_s0`` the last unrounded target) and round them to whole steps, keeping the remainder
    (:class:`~.steps.StepAccumulator`);
-4. send both targets, then read both replies (the newer firmware answers on its next tick,
-   up to ~48 ms later: sending both first keeps the two waits in parallel), each bounded by
-   ``safety.watchdog_s``;
-5. check every reply: the pressure limit, a step count that stops following its target, a
-   board clock that goes back; write the cycle's row (flushed and fsync'ed);
+   Each target is at most the board's real move per cycle from the previous one
+   (``firmware.steps_per_tick``, ~62 steps per tick); a clamp is logged (``clamped``);
+4. send both targets, then read both replies (the newer firmware services one line per
+   tick and answers ~15 ms after it: 15-63 ms, and a whole tick later when it misses one:
+   sending both first keeps the two waits in parallel), each bounded by
+   ``safety.watchdog_s``; a reply later than 1.3 ticks is a slip, counted (``slipped``),
+   not a fault;
+5. check every reply (:mod:`~.safety`): a wrapped 16-bit pressure field (>= 3276.8 mbar),
+   the pressure limit, an implausible pressure jump (an aliased reading), a board clock
+   that goes back, the newer firmware's limit-switch jump of the step count, a step count
+   that stops following its target; write the cycle's row (flushed and fsync'ed);
 6. sleep until the next grid point.  A cycle that ends after it is an overrun: it is logged
    (column ``overrun`` of the next row), warned about, and the grid is re-anchored half a
    period after the late cycle ended -- the loop never races to catch up.  Why half a
@@ -56,9 +62,13 @@ in the exchange.
 Faults (:class:`LoopFault`): a reply missing beyond the watchdog, a malformed or implausible
 frame, an ``L`` frame, a pressure beyond the limit, a non-finite estimate, a state outside the
 model's validity envelope, a failed position source, a vanished port.  On a fault, and on
-Ctrl-C / SIGTERM (:func:`install_sigterm`), every pump is commanded to stop (``SClosed``)
-*before* anything else; then the log is closed with the reason, and :meth:`HostLoop.run`
-returns a :class:`LoopResult` that says what happened on which port.
+Ctrl-C / SIGTERM (:func:`install_sigterm`), and at the end of the run, every pump is
+stopped *before* anything else, and the stop is confirmed, never assumed
+(:func:`~.transport.stop_pumps`: ``SClosed`` re-sent until each pump's ``D`` frame, bounded);
+then the log is closed with the reason, and :meth:`HostLoop.run` returns a
+:class:`LoopResult` that says what happened on which port.  A pump that never confirms is
+reported at CRITICAL, in the log's end reason ("STOP NOT CONFIRMED ... cut its power") and
+by the exit status 3.
 """
 
 from __future__ import annotations
@@ -78,18 +88,19 @@ from bellowpair.model import EnvelopeError
 from .clock import Clock
 from .config import RigConfig
 from .controllers import ControlInput, ControlOutput, EnergyShapingController, LoopController
-from .errors import (MalformedFrame, PortError, PumpError, PumpFault, PumpTimeout,
-                     UnexpectedFrame)
+from .errors import (EXIT_STOP_UNCONFIRMED, MalformedFrame, PortError, PressureFault,
+                     PumpError, PumpFault, PumpTimeout, StopUnconfirmed, UnexpectedFrame)
 from .filters import FilteredDifferentiator, make_lowpass
 from .position import PositionError, PositionSource
 from .protocol import StepReply
 from .runlog import RunLog
+from .safety import PressureGuard, limit_switch_hit
 from .schedule import SetpointSchedule
 from .steps import StepAccumulator
-from .transport import Deadline
+from .transport import Deadline, stop_pumps
 
 __all__ = ["HostLoop", "LoopFault", "LoopResult", "Terminated", "install_sigterm",
-           "interrupts_deferred", "stop_all",
+           "interrupts_deferred", "stop_all", "unconfirmed_stops",
            "EXTRA_COLUMNS", "PHASES"]
 
 log = logging.getLogger(__name__)
@@ -100,29 +111,40 @@ PHASES = ("prefill", "hold", "control")
 EXTRA_COLUMNS = (("phase", "prefill | hold | control"),
                  ("overrun", "1 if the previous cycle ended after this one was due"),
                  ("io", "s (waiting for the step replies)"),
-                 ("clamped", "1 if a step target was clamped to the firmware's limits"))
+                 ("clamped", "1 if a step target was clamped to the firmware's limits or to "
+                             "the move the board makes in one cycle"),
+                 ("slipped", "1 if a reply came later than one firmware tick after its "
+                             "request (the firmware missed a tick)"))
 
 
-def stop_all(pumps, timeout_s: float = 1.0) -> dict:
-    """``SClosed`` to every pump first, then each one's confirmation (at most ``timeout_s``
-    each) and its port closed; never raises.  Returns "KEY on PORT" -> frame or None."""
+def stop_all(pumps, timeout_s: float | None = None) -> dict:
+    """Stop every pump, confirmed (:func:`~.transport.stop_pumps`: ``SClosed`` to every pump
+    first, re-sent until each ``D`` frame, bounded), then close the ports; never raises.
+    Returns "KEY on PORT" -> the confirmation frame, or None for a pump that was never
+    started or did not confirm (then its ``stop_error`` says so, logged at CRITICAL)."""
     pumps = list(pumps)
-    for pump in pumps:
-        request = getattr(pump, "request_stop", None)
-        if callable(request):
-            try:
-                request()
-            except Exception as exc:  # noqa: BLE001 -- go on telling the other pumps
-                log.error("stop request to pump %s on %s failed: %s", pump.key, pump.port, exc)
+    try:
+        stop_pumps(pumps, timeout_s=timeout_s)
+    except StopUnconfirmed:
+        pass  # each one is logged, and kept in its transport's stop_error
+    except Exception as exc:  # noqa: BLE001 -- the ports must still be closed
+        log.critical("stopping the pumps failed: %s", exc)
     stopped = {}
     for pump in pumps:
         name = f"{pump.key} on {pump.port}"
         try:
             stopped[name] = pump.close(timeout_s=timeout_s, check=False)
         except Exception as exc:  # noqa: BLE001 -- go on closing the other pumps
-            log.error("stopping pump %s failed: %s", name, exc)
+            log.critical("stopping pump %s failed: %s", name, exc)
+            stopped[name] = None
+        if getattr(pump, "stop_error", None) is not None:
             stopped[name] = None
     return stopped
+
+
+def unconfirmed_stops(pumps) -> list:
+    """The :class:`~.errors.StopUnconfirmed` of every pump whose stop was not confirmed."""
+    return [p.stop_error for p in pumps if getattr(p, "stop_error", None) is not None]
 
 
 @contextlib.contextmanager
@@ -176,9 +198,9 @@ class LoopFault(RuntimeError):
     Attributes
     ----------
     kind : str
-        ``"watchdog"``, ``"malformed"``, ``"limit_frame"``, ``"over_pressure"``,
-        ``"step_follow"``, ``"implausible"``, ``"unexpected"``, ``"port"``, ``"position"``,
-        ``"non_finite"`` or ``"envelope"``.
+        ``"watchdog"``, ``"malformed"``, ``"limit_frame"``, ``"limit_switch"``,
+        ``"over_pressure"``, ``"pressure_jump"``, ``"step_follow"``, ``"implausible"``,
+        ``"unexpected"``, ``"port"``, ``"position"``, ``"non_finite"`` or ``"envelope"``.
     port, key : str or None
         Where it happened (None for host-side faults).
     detail : str
@@ -194,13 +216,13 @@ class LoopFault(RuntimeError):
         super().__init__(f"{kind} fault at cycle {cycle} ({where}): {detail}")
 
 
-_PUMP_ERRORS = ((PumpTimeout, "watchdog"), (MalformedFrame, "malformed"),
+_PUMP_ERRORS = ((PressureFault, None), (PumpTimeout, "watchdog"), (MalformedFrame, "malformed"),
                 (PumpFault, "limit_frame"), (PortError, "port"),
                 (UnexpectedFrame, "unexpected"), (PumpError, "pump"))
 
 
 def _fault_from(exc: PumpError, cycle: int) -> LoopFault:
-    kind = next(k for cls, k in _PUMP_ERRORS if isinstance(exc, cls))
+    kind = next(k or exc.kind for cls, k in _PUMP_ERRORS if isinstance(exc, cls))
     return LoopFault(kind, exc.detail if hasattr(exc, "detail") else str(exc),
                      port=exc.port, key=exc.key, cycle=cycle)
 
@@ -219,6 +241,10 @@ class LoopResult:
     cycles, control_cycles, overruns : int
     stopped : dict
         ``"KEY on PORT"`` -> the stop confirmation frame (``D``/``L``) or None if none came.
+    unconfirmed : list of StopUnconfirmed
+        The pumps that did not confirm their stop: their drivers may still be enabled.
+    slipped : int
+        Cycles in which a reply came later than one firmware tick after its request.
     period_s, compute_s : list of float
         Every cycle's period and compute time (s).
     log_path : str or None
@@ -231,13 +257,19 @@ class LoopResult:
     control_cycles: int = 0
     overruns: int = 0
     stopped: dict = field(default_factory=dict)
+    unconfirmed: list = field(default_factory=list)
+    slipped: int = 0
     period_s: list = field(default_factory=list)
     compute_s: list = field(default_factory=list)
     log_path: str | None = None
 
     @property
     def exit_code(self) -> int:
-        """0 completed, 1 fault or host error, 130 interrupted (Ctrl-C / SIGTERM)."""
+        """0 completed, 1 fault or host error, 130 interrupted (Ctrl-C / SIGTERM), and
+        :data:`~.errors.EXIT_STOP_UNCONFIRMED` (3), whatever the rest, when a pump did not
+        confirm its stop."""
+        if self.unconfirmed:
+            return EXIT_STOP_UNCONFIRMED
         return {"completed": 0, "fault": 1, "error": 1}.get(self.status, 130)
 
 
@@ -321,10 +353,22 @@ class HostLoop:
         self._phase = None
         self.period = config.sample_period_s
 
-        syr = config.syringe
+        syr, fw, saf = config.syringe, config.firmware, config.safety
+        max_move = fw.max_move_steps(self.period)
         self._acc = {j: StepAccumulator(config.steps_per_m, syr.min_steps, syr.max_steps,
-                                        initial_steps=int(initial[j].steps))
+                                        initial_steps=int(initial[j].steps),
+                                        max_move_steps=max_move)
                      for j in (1, 2)}
+        # A reply later than this after its request means the firmware missed a tick.
+        self._slip_after_s = 1.3 / fw.tick_hz
+        self._guard = {j: PressureGuard(config.pressure_limit_abs_pa,
+                                        saf.max_pressure_rate_pa_per_s, 1.0 / fw.tick_hz,
+                                        port=self.pumps[j].port, key=self.pumps[j].key)
+                       for j in (1, 2)}
+        for j in (1, 2):
+            self._guard[j].check(initial[j], "the calibration's last pressure")
+        self._received_s = {j: None for j in (1, 2)}  # when each latest reply was read
+        self._previous_received_s = dict(self._received_s)
         self._last = {j: initial[j] for j in (1, 2)}  # latest frame with steps and pressure
         self._sent = {j: int(initial[j].steps) for j in (1, 2)}  # the firmware's target
         self._millis = {j: initial[j].millis_ms for j in (1, 2)}
@@ -382,17 +426,19 @@ class HostLoop:
             # second Ctrl-C meanwhile must not leave a pump running or the log open.
             with interrupts_deferred():
                 r.stopped = self.stop_pumps()
+                r.unconfirmed = unconfirmed_stops(self.pumps.values())
                 try:
                     self.position.close()
                 except Exception as exc:  # noqa: BLE001 -- the log must still be closed
                     log.error("closing the position source failed: %s", exc)
                 finally:
-                    unconfirmed = [k for k, v in r.stopped.items() if v is None]
-                    if unconfirmed and r.status != "completed":
-                        r.message += f"; no stop confirmation from {', '.join(unconfirmed)}"
-                    self.log.close(r.message if r.status != "completed" else "completed",
-                                   metadata={"loop": self._summary(r)})
-        if r.status == "fault":
+                    if r.unconfirmed:
+                        r.message += "; " + "; ".join(str(e) for e in r.unconfirmed)
+                    self.log.close(r.message if r.status != "completed" or r.unconfirmed
+                                   else "completed", metadata={"loop": self._summary(r)})
+        if r.unconfirmed:
+            log.critical("%s", r.message)
+        elif r.status == "fault":
             log.error("%s", r.message)
         return r
 
@@ -559,8 +605,10 @@ class HostLoop:
         seen = dict(self._last)
         t_io = self.clock.now()
         fault = None
+        slipped = 0
         try:
-            replies = self._exchange(cycle, {j: c.steps for j, c in commands.items()})
+            replies, latency = self._exchange(cycle, {j: c.steps for j, c in commands.items()})
+            slipped = int(latency > self._slip_after_s)
             self._check_replies(cycle, replies)
         except LoopFault as exc:
             fault = exc  # the targets were sent: the cycle's row is written, then it stops
@@ -574,6 +622,7 @@ class HostLoop:
             "p1_raw_dmbar": seen[1].pressure_dmbar, "p2_raw_dmbar": seen[2].pressure_dmbar,
             "millis1_ms": seen[1].millis_ms, "millis2_ms": seen[2].millis_ms,
             "phase": phase, "overrun": self._overrun, "io": io, "clamped": clamped,
+            "slipped": slipped,
         }
         columns = self._controller_columns(self.controller)
         if columns:
@@ -583,6 +632,7 @@ class HostLoop:
         with interrupts_deferred(reraise=True):  # a row on disk is a row counted
             self.log.write(row)
             r.cycles += 1
+            r.slipped += slipped
             r.period_s.append(period)
             r.compute_s.append(compute)
         self._overrun = 0
@@ -608,10 +658,12 @@ class HostLoop:
             commands[j] = self._acc[j].to_target(target)
         return commands
 
-    def _exchange(self, cycle: int, steps: dict) -> dict:
-        """Send both targets, then read both replies, each within the watchdog."""
+    def _exchange(self, cycle: int, steps: dict) -> tuple:
+        """Send both targets, then read both replies, each within the watchdog; returns the
+        replies and the longest time from a request to its reply being read [s]."""
         watchdog = self.config.safety.watchdog_s
         sent_at = {}
+        latency = 0.0
         try:
             for j, n in steps.items():
                 pump = self.pumps[j]
@@ -620,6 +672,8 @@ class HostLoop:
             replies = {}
             for j, pump in self.pumps.items():
                 frame = pump.read_frame(sent_at[j], waited_for=f"step reply to S{steps[j]}")
+                self._received_s[j] = self.clock.now()
+                latency = max(latency, sent_at[j].elapsed())
                 if not isinstance(frame, StepReply):
                     raise UnexpectedFrame(frame, f"the step reply to S{steps[j]}",
                                           port=pump.port, key=pump.key)
@@ -629,23 +683,35 @@ class HostLoop:
         previous = dict(self._sent)
         self._sent.update(steps)
         self._previous_targets = previous
-        return replies
+        return replies, latency
 
     def _check_replies(self, cycle: int, replies: dict) -> None:
-        limit = self.config.pressure_limit_abs_pa
         tol = self.config.safety.step_follow_tolerance_steps
         for j, frame in replies.items():
             pump = self.pumps[j]
             where = dict(port=pump.port, key=pump.key, cycle=cycle)
-            if frame.pressure_abs_pa > limit:
-                raise LoopFault("over_pressure", f"{frame.pressure_abs_pa / 100:.1f} mbar "
-                                f"absolute on actuator {j}, above the limit "
-                                f"{limit / 100:g} mbar (safety.pressure_limit_abs_mbar)",
-                                **where)
             if frame.millis_ms < self._millis[j]:
                 raise LoopFault("implausible", f"the board's millis() went back from "
                                 f"{self._millis[j]} to {frame.millis_ms} ms (did it reset?)",
                                 **where)
+            before, target = self._last[j].steps, self._previous_targets[j]
+            if limit_switch_hit(before, target, frame.steps, tol):
+                detail = (f"probable limit-switch hit: the step count jumped to "
+                          f"{frame.steps} from {before} (target {target}, tolerance {tol} "
+                          "steps), as the newer firmware's count does when a limit switch "
+                          "backs the plunger off 2 mm and disables the driver")
+                previous_s = self._previous_received_s[j]
+                if previous_s is not None:
+                    stall = ((self._received_s[j] - previous_s)
+                             - (frame.millis_ms - self._millis[j]) / 1000.0)
+                    if stall > 0.2:
+                        detail += f"; the board's clock stalled {stall:.2f} s"
+                raise LoopFault("limit_switch", detail, **where)
+            # (After the limit switch's jump: the 2 mm back-off moves the pressure fast.)
+            try:
+                self._guard[j].check(frame, f"actuator {j}'s pressure")
+            except PressureFault as exc:
+                raise _fault_from(exc, cycle) from exc
             lag = abs(frame.steps - self._previous_targets[j])
             if lag > tol:
                 raise LoopFault("step_follow", f"step count {frame.steps} is {lag} steps from "
@@ -653,6 +719,7 @@ class HostLoop:
                                 "a limit switch may have stopped the driver)", **where)
             self._millis[j] = frame.millis_ms
             self._last[j] = frame
+        self._previous_received_s = dict(self._received_s)
 
     def _summary(self, r: LoopResult) -> dict:
         def pct(values, q):
@@ -662,7 +729,9 @@ class HostLoop:
             return s[min(len(s) - 1, int(round(q * (len(s) - 1))))]
 
         return {"status": r.status, "cycles": r.cycles, "control_cycles": r.control_cycles,
-                "overruns": r.overruns, "sample_rate_hz": self.config.control.sample_rate_hz,
+                "overruns": r.overruns, "slipped_cycles": r.slipped,
+                "sample_rate_hz": self.config.control.sample_rate_hz,
+                "unconfirmed_stops": [{"key": e.key, "port": e.port} for e in r.unconfirmed],
                 "compute_p50_s": pct(r.compute_s, 0.5), "compute_p99_s": pct(r.compute_s, 0.99),
                 "zero_offsets_pa": {str(j): self._zero[j] for j in (1, 2)},
                 "controller": getattr(self.controller, "name", type(self.controller).__name__),

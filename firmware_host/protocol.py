@@ -21,6 +21,13 @@ Frames from the firmware (``E`` ends every frame except the key line; no newline
 (``pressure_dmbar``), ``TTTT`` the firmware's ``millis()`` (``millis_ms``).  Numbers may have
 any width (``%04d`` in the earlier firmware, ``%06d`` in the newer one) and step counts a sign.
 
+The pressure field is a signed 16-bit integer: it wraps at 3276.8 mbar (measured on the
+running firmware).  A negative field is therefore never a low pressure but an over-range one
+(at least 3276.8 mbar absolute: :attr:`~_Sample.wrapped`), and 6553.6-9830.3 mbar alias into
+plausible-looking readings (a history check, the caller's).  The parser's bounds are the
+field's, ``[MIN_PRESSURE_FIELD, MAX_PRESSURE_DMBAR] = [-32768, 32767]``, not the sensor's
+range (it reads up to 14 bar, which the field cannot carry).
+
 ``RRRRKEY...`` and ``SSSSKEY...`` have the same syntax.  They are told apart by value: the
 firmware zeroes its step count before it sends the done frame, and a calibration frame is only
 sent while stable time remains, so a leading 0 means :class:`CalibrationDone` and a leading
@@ -59,7 +66,8 @@ __all__ = [
     "LimitFrame", "Frame", "FrameError", "FrameParser", "parse_frame", "encode_frame",
     "encode_key", "encode_step_target", "encode_close", "check_key", "StreamParser",
     "PumpProtocol", "LegacyAsciiProtocol",
-    "BAUDRATE", "FIRMWARE_MIN_STEPS", "MAX_FRAME_LEN", "MAX_PRESSURE_DMBAR", "MAX_MILLIS_MS",
+    "BAUDRATE", "FIRMWARE_MIN_STEPS", "MAX_FRAME_LEN", "MAX_PRESSURE_DMBAR",
+    "MIN_PRESSURE_FIELD", "PRESSURE_WRAP_DMBAR", "wrap_pressure_field", "MAX_MILLIS_MS",
     "MAX_NUMBER_DIGITS", "CLOSE_COMMAND",
 ]
 
@@ -69,15 +77,25 @@ FIRMWARE_MIN_STEPS = 10
 #: The longest well-formed frame is about 34 bytes; anything longer without a terminator is
 #: garbage.
 MAX_FRAME_LEN = 64
-#: MS5803-14BA: 0-14 bar full scale; 15 bar absolute leaves 1 bar of margin for over-range
-#: readings.  Above it a reading is not plausible, whatever the rig.
-MAX_PRESSURE_DMBAR = 150_000
+#: The pressure field is pressure x 10 in a signed 16-bit integer: 3276.7 mbar is the highest
+#: pressure a frame can show, a larger field is not the firmware's.
+MAX_PRESSURE_DMBAR = 2**15 - 1
+#: The lowest field: a negative one is a wrapped over-range reading (>= 3276.8 mbar).
+MIN_PRESSURE_FIELD = -2**15
+#: One turn of the 16-bit field [0.1 mbar].
+PRESSURE_WRAP_DMBAR = 2**16
 #: ``millis()`` is a 32-bit unsigned long on the Arduino.
 MAX_MILLIS_MS = 2**32 - 1
 #: Enough for every 32-bit value the firmware prints; a longer run of digits is garbage.
 MAX_NUMBER_DIGITS = 10
 #: The host's shutdown line.
 CLOSE_COMMAND = b"SClosed\n"
+
+def wrap_pressure_field(pressure_dmbar: int) -> int:
+    """What the firmware prints for a sensor reading of ``pressure_dmbar`` [0.1 mbar absolute,
+    >= 0]: its signed 16-bit wrap (3300.0 mbar -> -32536, 7000.0 mbar -> 4464)."""
+    return (int(pressure_dmbar) - MIN_PRESSURE_FIELD) % PRESSURE_WRAP_DMBAR + MIN_PRESSURE_FIELD
+
 
 _DIGITS = frozenset(b"0123456789")
 _LETTERS = frozenset(b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz")
@@ -106,9 +124,20 @@ class _Sample:
     millis_ms: int
 
     @property
+    def wrapped(self) -> bool:
+        """The pressure field is negative: the 16-bit field wrapped, the true pressure is at
+        least 3276.8 mbar absolute (an over-pressure, never a low reading)."""
+        return self.pressure_dmbar < 0
+
+    @property
     def pressure_abs_pa(self) -> float:
-        """Absolute pressure [Pa] (frame value x 10)."""
-        return self.pressure_dmbar * 10.0
+        """Absolute pressure [Pa] (field x 10); for a :attr:`wrapped` field, the least
+        pressure consistent with it (field + 65536, x 10: >= 327680 Pa), so that every limit
+        below the field's range sees it as above."""
+        field = self.pressure_dmbar
+        if field < 0:
+            field += PRESSURE_WRAP_DMBAR
+        return field * 10.0
 
     @property
     def time_s(self) -> float:
@@ -118,9 +147,10 @@ class _Sample:
     def _check_sample(self) -> None:
         if hasattr(self, "key"):
             check_key(self.key)
-        if isinstance(self.pressure_dmbar, bool) or self.pressure_dmbar < 0:
-            raise ValueError(f"pressure_dmbar = {self.pressure_dmbar!r}: the firmware clamps "
-                             "negative readings to 0")
+        if (isinstance(self.pressure_dmbar, bool)
+                or not MIN_PRESSURE_FIELD <= self.pressure_dmbar <= MAX_PRESSURE_DMBAR):
+            raise ValueError(f"pressure_dmbar = {self.pressure_dmbar!r} is outside the signed "
+                             f"16-bit field [{MIN_PRESSURE_FIELD}, {MAX_PRESSURE_DMBAR}]")
         if not 0 <= self.millis_ms <= MAX_MILLIS_MS:
             raise ValueError(f"millis_ms = {self.millis_ms!r} is outside [0, {MAX_MILLIS_MS}]")
 
@@ -363,8 +393,7 @@ class _Cursor:
             self.i += 1
             c = self.peek()
         elif c == ord("-"):
-            self.fail(f"negative {field} (a '-' in the {field} field; the firmware clamps "
-                      "negative readings to 0)")
+            self.fail(f"negative {field} (a '-' in the {field} field)")
         if c not in _DIGITS:
             self.fail(f"expected a digit in the {field} field, got {_show(c)}")
         first = self.i
@@ -411,15 +440,15 @@ def _scan(buf: bytearray, start: int, max_len: int, max_pressure_dmbar: int):
         cur.end_field("step count", b",")
     else:
         cur.expect(b",", "after the key")
-    pressure = cur.number("pressure", signed=False)
+    pressure = cur.number("pressure", signed=True)  # 16-bit: a wrapped reading is negative
     cur.end_field("pressure", b",")
     millis = cur.number("millis", signed=False)
     cur.end_field("millis", b"E")
     end = cur.i
     # Well-formed; now plausible?  The whole frame is the offending bytes.
-    if pressure > max_pressure_dmbar:
-        raise _Malformed(end, f"implausible pressure {pressure} dmbar: above the sensor's "
-                              f"plausible maximum {max_pressure_dmbar} dmbar")
+    if not MIN_PRESSURE_FIELD <= pressure <= max_pressure_dmbar:
+        raise _Malformed(end, f"implausible pressure field {pressure}: outside the signed "
+                              f"16-bit field [{MIN_PRESSURE_FIELD}, {max_pressure_dmbar}]")
     if millis > MAX_MILLIS_MS:
         raise _Malformed(end, f"implausible millis {millis} ms: above the 32-bit millis() "
                               f"maximum {MAX_MILLIS_MS}")
@@ -457,7 +486,9 @@ class FrameParser:
     max_frame_len : int
         Longest candidate frame [bytes].
     max_pressure_dmbar : int
-        Largest plausible pressure [0.1 mbar]; a frame above it is malformed.
+        Largest plausible pressure field [0.1 mbar], at most the field's
+        :data:`MAX_PRESSURE_DMBAR`; a frame above it, or below :data:`MIN_PRESSURE_FIELD`, is
+        malformed.  (A negative field is well-formed: a wrapped over-range reading.)
 
     Notes
     -----
@@ -469,8 +500,9 @@ class FrameParser:
                  max_pressure_dmbar: int = MAX_PRESSURE_DMBAR):
         if max_frame_len < 2:
             raise ValueError(f"max_frame_len = {max_frame_len!r} must be >= 2 bytes")
-        if max_pressure_dmbar < 0:
-            raise ValueError(f"max_pressure_dmbar = {max_pressure_dmbar!r} must be >= 0")
+        if not 0 <= max_pressure_dmbar <= MAX_PRESSURE_DMBAR:
+            raise ValueError(f"max_pressure_dmbar = {max_pressure_dmbar!r} must be in [0, "
+                             f"{MAX_PRESSURE_DMBAR}] (the 16-bit pressure field)")
         self.max_frame_len = int(max_frame_len)
         self.max_pressure_dmbar = int(max_pressure_dmbar)
         self._buf = bytearray()
@@ -625,6 +657,15 @@ class PumpProtocol(abc.ABC):
         How long the board needs after the port is opened (DTR resets it) before it listens.
     resend_interval_s : float
         How often an unanswered handshake request is sent again.
+    quiet_after_key_s : float
+        Nothing is sent to a pump for this long after its key echo (the legacy firmware
+        reads and discards one line for up to 1 s then).
+    stop_timeout_s, stop_resend_s : float
+        A stop request is re-sent every ``stop_resend_s`` until the pump confirms it, at
+        most ``stop_timeout_s``.
+    trailing_reply_s : float
+        How long, after a stop confirmed in the active phase, the step reply that follows
+        the legacy firmware's ``D`` frame is waited for (and consumed).
     min_steps, max_steps : int
         The step targets the host may send; others are refused before they are sent.
     """
@@ -633,6 +674,10 @@ class PumpProtocol(abc.ABC):
     baudrate: int = BAUDRATE
     reset_wait_s: float = 2.0
     resend_interval_s: float = 0.5
+    quiet_after_key_s: float = 1.0
+    stop_timeout_s: float = 5.0
+    stop_resend_s: float = 0.5
+    trailing_reply_s: float = 0.25
     min_steps: int
     max_steps: int
 
@@ -643,7 +688,8 @@ class PumpProtocol(abc.ABC):
     @abc.abstractmethod
     def probe_request(self) -> bytes:
         """A request that any pump in its handshake state answers with its key, and that
-        starts none of them."""
+        starts or moves nothing in any state (a board found live must not be moved by the
+        probe)."""
 
     @abc.abstractmethod
     def start_request(self, key: str) -> bytes:
@@ -672,19 +718,26 @@ class LegacyAsciiProtocol(PumpProtocol):
         Parser limits (see :class:`FrameParser`).
     reset_wait_s, resend_interval_s : float, optional
         Override the handshake timing (2 s and 0.5 s, as the original host).
+    quiet_after_key_s, stop_timeout_s, stop_resend_s, trailing_reply_s : float, optional
+        Override the stop and quiet timing (see :class:`PumpProtocol`; a rig's
+        ``[firmware]`` section sets them).
 
     Notes
     -----
-    The probe is ``?\\n``: the firmware answers any non-empty line with its key, and ``?`` is
-    never a key (keys are letters), so probing identifies a pump without starting it.  Only
-    ``KEY\\n`` starts a pump.
+    The probe is ``SClosed\\n``, the stop request itself.  In its handshake state the
+    firmware answers any non-empty line with its key (and ``SClosed`` is never a key); a
+    board that is already live (a port opened without a reset) reads any line in its active
+    phase as a step request -- ``?\\n`` would send its plunger to step 10 -- but
+    ``SClosed`` stops it (``D`` frame) in every phase.  Only ``KEY\\n`` starts a pump.
     """
 
     name = "legacy-ascii"
 
     def __init__(self, max_steps: int, *, min_steps: int = FIRMWARE_MIN_STEPS,
                  max_pressure_dmbar: int = MAX_PRESSURE_DMBAR, max_frame_len: int = MAX_FRAME_LEN,
-                 reset_wait_s: float | None = None, resend_interval_s: float | None = None):
+                 reset_wait_s: float | None = None, resend_interval_s: float | None = None,
+                 quiet_after_key_s: float | None = None, stop_timeout_s: float | None = None,
+                 stop_resend_s: float | None = None, trailing_reply_s: float | None = None):
         min_steps, max_steps = operator.index(min_steps), operator.index(max_steps)
         if min_steps < FIRMWARE_MIN_STEPS:
             raise ValueError(f"min_steps = {min_steps} is below the firmware's floor of "
@@ -701,6 +754,12 @@ class LegacyAsciiProtocol(PumpProtocol):
             self.reset_wait_s = _nonneg("reset_wait_s", reset_wait_s)
         if resend_interval_s is not None:
             self.resend_interval_s = _nonneg("resend_interval_s", resend_interval_s, positive=True)
+        for name, value, positive in (("quiet_after_key_s", quiet_after_key_s, False),
+                                      ("stop_timeout_s", stop_timeout_s, True),
+                                      ("stop_resend_s", stop_resend_s, True),
+                                      ("trailing_reply_s", trailing_reply_s, False)):
+            if value is not None:
+                setattr(self, name, _nonneg(name, value, positive=positive))
 
     def __repr__(self) -> str:
         return (f"LegacyAsciiProtocol(max_steps={self.max_steps}, min_steps={self.min_steps}, "
@@ -711,7 +770,7 @@ class LegacyAsciiProtocol(PumpProtocol):
                            max_pressure_dmbar=self.max_pressure_dmbar)
 
     def probe_request(self) -> bytes:
-        return b"?\n"
+        return encode_close()
 
     def start_request(self, key: str) -> bytes:
         return encode_key(key)

@@ -1,11 +1,15 @@
 """The rig as one object whose exit stops every pump: ``with Rig(config) as rig: ...``.
 
-:class:`Rig` finds which port holds which pump (by handshake key), starts them, follows
-their calibration, and hands the calibrated transports to the host loop.  Leaving the
-``with`` block -- normally, on an exception, on Ctrl-C or SIGTERM -- commands every pump to
-stop (``SClosed``) and closes the ports and the position source.  Safety lives here and in
-:class:`~.loop.HostLoop` (which stops the pumps itself on a fault); nothing else starts a
-pump.
+:class:`Rig` finds which port holds which pump (by handshake key; a board found live is
+stopped first, confirmed), starts them, follows their calibration (bounded by the longest
+travel at the firmware's ~0.10 mm/s, with a progress line), and hands the calibrated
+transports to the host loop.  Leaving the ``with`` block -- normally, on an exception, on
+Ctrl-C or SIGTERM -- stops every pump, confirmed by its ``D`` frame
+(:func:`~.transport.stop_pumps`), and closes the ports and the position source.  A pump that
+does not confirm is in :attr:`Rig.unconfirmed`, logged at CRITICAL, and a failed start
+raises :class:`~.errors.StopUnconfirmed` instead of its own error (chained).  Safety lives
+here and in :class:`~.loop.HostLoop` (which stops the pumps itself on a fault); nothing else
+starts a pump.
 """
 
 from __future__ import annotations
@@ -17,10 +21,11 @@ from .clock import Clock, MonotonicClock
 from .config import RigConfig
 from bellowpair.model.errors import ParameterError
 
-from .errors import PumpError
-from .loop import HostLoop, LoopResult, interrupts_deferred, stop_all
+from .errors import PressureFault, PumpError, StopUnconfirmed
+from .loop import HostLoop, LoopResult, interrupts_deferred, stop_all, unconfirmed_stops
 from .position import PositionSource
 from .protocol import LegacyAsciiProtocol, PumpProtocol
+from .safety import PressureGuard
 from .transport import SerialTransport, discover
 
 __all__ = ["Rig", "candidate_ports"]
@@ -51,9 +56,15 @@ class Rig:
         Candidate ports for pumps whose ``port`` is ``"auto"`` (default: every serial port
         of the machine); ports named in the configuration are always tried.
     protocol : PumpProtocol, optional
-        Default: the legacy ASCII protocol with the configuration's step limits.
-    calibration_timeout_s : float
-        Bound on each pump's calibration [s].
+        Default: the legacy ASCII protocol with the configuration's step limits and its
+        ``[firmware]`` timing (the quiet window after the key echo, the stop's bound and
+        re-send interval).
+    calibration_timeout_s : float, optional
+        Bound on the pumps' calibration [s]; default ``config.calibration_timeout_s`` (the
+        longest travel at the firmware's calibration speed, the stable time, a margin).
+    progress : callable, optional
+        Called with a one-line progress report during calibration (every 5 s); default: the
+        module's logger at INFO.
     discovery : dict
         Passed to :func:`~.transport.discover` (``reset_wait_s``, ``resend_interval_s``,
         ``handshake_timeout_s``, ...).
@@ -64,23 +75,33 @@ class Rig:
         Side -> the started transport (after :meth:`connect`).
     initial : dict
         Side -> its calibration's ``CalibrationDone`` frame.
+    unconfirmed : list of StopUnconfirmed
+        The pumps whose last stop was not confirmed (their drivers may still be enabled).
     """
 
     def __init__(self, config: RigConfig, *, position: PositionSource | None = None,
                  clock: Clock | None = None, ports: Iterable[str] | None = None,
-                 protocol: PumpProtocol | None = None, calibration_timeout_s: float = 60.0,
-                 discovery: dict | None = None):
+                 protocol: PumpProtocol | None = None,
+                 calibration_timeout_s: float | None = None,
+                 discovery: dict | None = None, progress=None):
         self.config = config
         self.clock = clock if clock is not None else MonotonicClock()
+        fw = config.firmware
         self.protocol = protocol if protocol is not None else LegacyAsciiProtocol(
-            config.syringe.max_steps, min_steps=config.syringe.min_steps)
+            config.syringe.max_steps, min_steps=config.syringe.min_steps,
+            quiet_after_key_s=fw.quiet_after_key_s, stop_timeout_s=fw.stop_timeout_s,
+            stop_resend_s=fw.stop_resend_s)
         self._ports = None if ports is None else [str(p) for p in ports]
+        if calibration_timeout_s is None:
+            calibration_timeout_s = config.calibration_timeout_s
         if not (isinstance(calibration_timeout_s, (int, float))
                 and 0 < calibration_timeout_s < float("inf")):
             raise ParameterError("calibration_timeout_s", calibration_timeout_s,
                                  "a finite time > 0 s")
         self.calibration_timeout_s = float(calibration_timeout_s)
         self.discovery = dict(discovery or {})
+        self.progress = progress if progress is not None else log.info
+        self.unconfirmed: list = []
         self._position = position
         self.position: PositionSource | None = None
         self.pumps: dict = {}
@@ -93,8 +114,11 @@ class Rig:
     def __enter__(self) -> "Rig":
         try:
             self.connect()
-        except BaseException:
+        except BaseException as exc:
             self.stop()
+            if self.unconfirmed and exc is not self.unconfirmed[0]:
+                # Louder than the failure that led to the stop.
+                raise self.unconfirmed[0] from exc
             raise
         return self
 
@@ -128,32 +152,69 @@ class Rig:
         """Find, start and calibrate both pumps; open the position source."""
         self.position = self._make_position()
         keys = [p.key for p in self.config.pumps]
-        found = discover(self._candidates(), keys, self.protocol, clock=self.clock,
-                         **self.discovery)
+        try:
+            found = discover(self._candidates(), keys, self.protocol, clock=self.clock,
+                             **self.discovery)
+        except StopUnconfirmed as exc:
+            self.unconfirmed.append(exc)
+            raise
         by_key = dict(found)
         self.pumps = {p.side: by_key[p.key] for p in self.config.pumps}
+        for transport in self.pumps.values():
+            if transport.found_live:
+                self.progress(f"pump {transport.key} on {transport.port} was found live (its "
+                              f"{transport.found_live} phase: the port was opened without a "
+                              "reset, or an earlier host left it running); it was stopped, "
+                              "confirmed, before the handshake")
         for p in self.config.pumps:
             if not p.auto and by_key[p.key].port != p.port:
                 log.warning("pump %s answered on %s, not on %s as configured", p.key,
                             by_key[p.key].port, p.port)
-        limit = self.config.pressure_limit_abs_pa
+        cfg = self.config
+        # The newer firmware has no over-pressure check: the host's checks hold in
+        # calibration too (the plunger moves then).
+        guards = {t.key: PressureGuard(cfg.pressure_limit_abs_pa,
+                                       cfg.safety.max_pressure_rate_pa_per_s,
+                                       1.0 / cfg.firmware.tick_hz, port=t.port, key=t.key)
+                  for t in self.pumps.values()}
 
         def check(frame):
-            # The newer firmware has no over-pressure check: the host's limit holds in
-            # calibration too (the plunger moves then).
-            if frame.pressure_abs_pa > limit:
-                pump = next(p for p in self.pumps.values() if p.key == frame.key)
-                raise PumpError(f"{frame.pressure_abs_pa / 100:.1f} mbar absolute during "
-                                f"calibration, above the limit {limit / 100:g} mbar "
-                                "(safety.pressure_limit_abs_mbar)", port=pump.port,
-                                key=pump.key)
+            guards[frame.key].check(frame, "pressure during calibration")
+
+        hold_max = cfg.firmware.calibration_hold_max_mbar
+
+        def report(elapsed_s, bound_s, latest):
+            def state(frame):
+                if frame is None:
+                    return "no frame yet"
+                p = frame.pressure_abs_pa / 100
+                if not hasattr(frame, "remaining_ms"):
+                    return f"{p:.1f} mbar, done"
+                if frame.remaining_ms >= cfg.firmware.calibration_stable_s * 1000:
+                    return f"{p:.1f} mbar, moving to 830-840 mbar"
+                return f"{p:.1f} mbar, stable, {frame.remaining_s:.1f} s to go"
+            self.progress(f"calibrating ({elapsed_s:.0f} s of at most {bound_s:.0f} s): "
+                          + "; ".join(f"{k} {state(f)}" for k, f in latest.items()))
 
         sides = sorted(self.pumps)
+        self.progress(f"calibrating pumps {', '.join(self.pumps[j].key for j in sides)} "
+                      f"(at most {self.calibration_timeout_s:.0f} s: up to "
+                      f"{cfg.firmware.calibration_travel_steps} steps at "
+                      f"{cfg.firmware.calibration_rate_steps_per_s:g} steps/s, then "
+                      f"{cfg.firmware.calibration_stable_s:g} s stable)")
         # Both pumps calibrate at once: follow both, in turn.
         frames = SerialTransport.wait_calibrations([self.pumps[j] for j in sides],
-                                                   self.calibration_timeout_s, on_frame=check)
+                                                   self.calibration_timeout_s, on_frame=check,
+                                                   on_progress=report)
         for side, done in zip(sides, frames):
             check(done)
+            if done.pressure_abs_pa > hold_max * 100:
+                raise PressureFault("over_pressure", f"calibration ended at "
+                                    f"{done.pressure_abs_pa / 100:.1f} mbar absolute, above "
+                                    f"the {hold_max:g} mbar the firmware holds it at "
+                                    "(firmware.calibration_hold_max_mbar): a sensor fault or "
+                                    "an aliased reading", done, port=self.pumps[side].port,
+                                    key=done.key)
             self.initial[side] = done
             log.info("pump %s on %s calibrated: %s", done.key, self.pumps[side].port, done)
 
@@ -179,10 +240,14 @@ class Rig:
         return self.loop(log_path, **options).run()
 
     def stop(self) -> dict:
-        """Stop every pump and close the ports and the position source; idempotent, bounded,
-        never raises.  Returns "KEY on PORT" -> stop confirmation frame or None."""
+        """Stop every pump, confirmed, and close the ports and the position source;
+        idempotent, bounded, never raises.  Returns "KEY on PORT" -> stop confirmation frame
+        or None; the pumps that did not confirm are in :attr:`unconfirmed`."""
         with interrupts_deferred():
             stopped = stop_all(self.pumps.values())
+            for exc in unconfirmed_stops(self.pumps.values()):
+                if exc not in self.unconfirmed:
+                    self.unconfirmed.append(exc)
             if self.position is not None:
                 try:
                     self.position.close()

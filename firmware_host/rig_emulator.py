@@ -13,10 +13,14 @@ the firmware emulators, which put them into their frames.  The payload position 
 That coupling is :class:`PlungerCoupling`, which the in-process emulator
 (:mod:`~bellowpair.firmware_host.sim_world`) drives in simulated time: one implementation.
 
-A plunger moves the fluid only while its firmware is active: the firmware's calibration
-phase does not move the plunger in this emulator (its set point is the emulated pressure at
-rest, so calibration completes after its stable time).  The step count's reset to 0 at the
-end of calibration is a change of origin, not a motion.
+A plunger moves the fluid whenever it moves physically, in every phase: the newer firmware's
+calibration motion (41.7 steps/s until the pressure is in its 830-840 mbar stop band, as
+measured) is seen by the physics, and so is a limit switch's 2 mm back-off.  The coupling
+reads each firmware's physical plunger position (:meth:`plunger_steps`), not its printed
+step count: the count's reset to 0 at the end of calibration (or at a board reset) is a
+change of origin, not a motion, and the count's catch-up after a limit switch (pulses sent
+with the driver off) moves nothing.  The earlier firmware calibrates in place (its set point
+is the emulated pressure at rest).
 
 If the physics leaves the validity envelope (a stroke end, over-pressure beyond the model),
 the physics stops and :attr:`fault` says why; the pumps go on answering, with the last
@@ -33,19 +37,25 @@ import numpy as np
 
 from ..model import EnvelopeError
 from ..model.errors import check
-from .legacy_emulator import LegacyFirmwareEmulator
+from .legacy_emulator import LegacyFirmwareEmulator, resolve_variant
 from .physics import RigPhysics
 
-__all__ = ["PlungerCoupling", "RigEmulator"]
+__all__ = ["PlungerCoupling", "RigEmulator", "firmware_seed"]
+
+
+def firmware_seed(seed: int, j: int) -> int:
+    """The firmware seed (slips) of actuator ``j``'s pump on a rig seeded ``seed``: distinct
+    per pump, the same for the same rig seed."""
+    return int(np.random.SeedSequence([int(seed), int(j)]).generate_state(1)[0])
 
 
 class PlungerCoupling:
     """The plungers -> the fluid -> the sensors: how a rig emulator couples two firmwares
     to :class:`~bellowpair.firmware_host.physics.RigPhysics`.
 
-    Each :meth:`update` reads both plungers' positions, turns their displacement since the
-    previous update into a constant velocity over that interval (``steps / steps_per_m /
-    dt``; fluid moves only while the firmware was active at both ends of the interval),
+    Each :meth:`update` reads both plungers' physical positions, turns their displacement
+    since the previous update into a constant velocity over that interval (``steps /
+    steps_per_m / dt``, whatever the firmware's phase: calibration motion moves fluid too),
     advances the physics by the interval with ``U_j = S v_j``, and returns the sensors'
     readings for the firmwares' frames.
 
@@ -54,7 +64,8 @@ class PlungerCoupling:
     physics : RigPhysics
     pumps : mapping
         ``{1: pump, 2: pump}`` (actuators 1 and 2): objects with ``plunger_steps(now) ->
-        float`` [steps] and ``state`` (``"active"`` while the firmware may move fluid).
+        float``, the plunger's physical position [steps] on a fixed axis (continuous across
+        the step count's resets).
     steps_per_m : float
         Plunger steps per metre [1/m].
     noise_std_mbar, position_noise_m : float
@@ -90,14 +101,12 @@ class PlungerCoupling:
         self.fault: str | None = None
         self._last: float | None = None
         self._origin = {1: 0.0, 2: 0.0}
-        self._was_active = {1: False, 2: False}
 
     def start(self, now: float) -> None:
         """Take the plungers' positions at ``now`` [s] as the origin of the first interval."""
         self._last = now
         for j, pump in self.pumps.items():
             self._origin[j] = pump.plunger_steps(now)
-            self._was_active[j] = False
 
     def update(self, now: float) -> dict | None:
         """Advance the physics over ``[previous update, now]`` [s].
@@ -115,12 +124,8 @@ class PlungerCoupling:
         velocity = {}
         for j, pump in self.pumps.items():
             steps = pump.plunger_steps(now)
-            active = pump.state == "active"
-            if active and self._was_active[j] and dt > 0:
-                velocity[j] = (steps - self._origin[j]) / self.steps_per_m / dt
-            else:  # calibration, handshake or the count's reset: no fluid moves
-                velocity[j] = 0.0
-            self._origin[j], self._was_active[j] = steps, active
+            velocity[j] = (steps - self._origin[j]) / self.steps_per_m / dt if dt > 0 else 0.0
+            self._origin[j] = steps
         if self.fault is not None or dt <= 0:
             return None
         with self.lock:
@@ -152,7 +157,10 @@ class RigEmulator:
     Parameters
     ----------
     physics : RigPhysics
-        The plant (its parameters may differ from the controller's: model mismatch).
+        The plant (its parameters may differ from the controller's: model mismatch).  The
+        default, water at rest at the atmosphere, suits the earlier firmware only: the newer
+        one's calibration (2 steps a tick into its 10 mbar band) needs a plant that starts
+        in the band (:func:`~.emulated.make_physics`, :data:`~.emulated.CALIBRATED_ABS_PA`).
     keys : tuple of str
         Handshake keys of the pumps on actuator 1 and actuator 2.
     steps_per_m : float
@@ -162,9 +170,12 @@ class RigEmulator:
     noise_std_mbar, position_noise_m : float
         Sensor noise (Gaussian), mbar and m.
     seed : int
-        Noise seed.
+        Noise seed, and (derived per pump) the firmwares' slip seed.
     **emulator_options
-        Passed to both :class:`LegacyFirmwareEmulator` (variant, max_steps, boot_s, ...).
+        Passed to both :class:`LegacyFirmwareEmulator` (variant, max_steps, boot_s, ...; not
+        ``seed``).  The initial reading defaults to each sensor's reading at the physics'
+        initial state; the earlier firmware's set point too (the newer one calibrates by
+        moving its plunger, which the physics sees).
     """
 
     def __init__(self, physics: RigPhysics | None = None, keys=("LHS", "RHS"), *,
@@ -178,8 +189,10 @@ class RigEmulator:
         for j, key in zip((1, 2), keys):
             rest = self.physics.pressure_abs_dmbar(j)
             options = dict(emulator_options)
-            options.setdefault("set_point_dmbar", rest)
+            if resolve_variant(options.get("variant", "newer")).calibration_band_dmbar is None:
+                options.setdefault("set_point_dmbar", rest)
             options.setdefault("pressure_dmbar", rest)
+            options["seed"] = firmware_seed(seed, j)
             self.pumps[j] = LegacyFirmwareEmulator(key, **options)
         self._coupling = PlungerCoupling(self.physics, self.pumps, steps_per_m=steps_per_m,
                                          noise_std_mbar=noise_std_mbar,

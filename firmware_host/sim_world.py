@@ -8,22 +8,24 @@ the host side the same :class:`~.transport.SerialTransport`, parser and protocol
 host loop, given :attr:`InProcessRig.clock` instead of a
 :class:`~.clock.MonotonicClock`::
 
-    rig = InProcessRig(RigPhysics(phys=PhysicalParams().replace(Gamma0=2e7), dt_s=1e-4))
-    pumps = discover(rig.ports.values(), ["LHS", "RHS"], LegacyAsciiProtocol(16000),
+    rig = make_in_process_rig(load_config(EMULATED_CONFIG))  # (~/emulated.py)
+    pumps = discover(rig.ports.values(), ["LHS", "RHS"], LegacyAsciiProtocol(2526),
                      clock=rig.clock)
     for pump in pumps.values():
-        pump.wait_calibration(60.0)            # 4 s of simulated calibration, at once
+        pump.wait_calibration(60.0)  # the 1 s discard, the motion, 4 s stable: at once
     position = CallablePosition(rig.position_m, rig.clock.now)
 
 How time passes.  Nothing happens on its own: simulated time advances only when the host
 waits, i.e. in :meth:`SimClock.sleep_until` and in a port's blocking :meth:`SimSerial.read`
 (which advances the rig until its bytes have arrived or its timeout has passed).  The rig
 then runs every event up to that time in order: scheduled actions (:meth:`InProcessRig.at`),
-bytes arriving at a firmware, the firmwares' boot ends and 20.83 Hz ticks, the physics update
-every ``physics_period_s``, and bytes arriving at the host.  A write takes no time for the
-host; its bytes arrive at the firmware after their wire time (115200 baud, 10 bits a byte),
-as the firmware's replies arrive at the host after theirs.  Everything is single-threaded and
-deterministic: the same host calls on a rig with the same seed give the same run.
+bytes arriving at a firmware, the firmwares' events (boot ends, the end of the post-handshake
+discard, the 20.83 Hz ticks, the replies written 15 ms after them, the end of a limit
+freeze), the physics update every ``physics_period_s``, and bytes arriving at the host.  A
+write takes no time for the host; its bytes arrive at the firmware after their wire time
+(115200 baud, 10 bits a byte), as the firmware's replies arrive at the host after theirs.  Everything is single-threaded and
+deterministic: the same host calls on a rig with the same seed give the same run (the seed
+sets the sensor noise and, per pump, the firmwares' slipped ticks).
 
 The ports.  An in-process pump's port is the pyserial URL ``bpsim://<rig-id>/<KEY>``
 (:attr:`InProcessRig.ports`); importing this module registers its handler with pyserial's
@@ -33,8 +35,10 @@ like any port: the URL mechanism keeps every caller as it is, where injecting po
 would have changed ``discover``'s signature.  :class:`SimSerial` is a pyserial ``SerialBase``:
 ``write``, ``read(size)`` (blocking in simulated time up to ``timeout``; a ``timeout`` of None
 is refused: it could wait forever), ``in_waiting``, ``timeout``, ``close``, ``is_open``;
-opening it resets the board (DTR), only one host may have it open, and its input buffer holds
-4096 bytes (more is dropped, as a tty's).
+opening it resets the board (DTR; with the firmware option ``reset_on_open=False`` it finds
+the board as it is, live), closing it is not noticed by the firmware, only one host may have
+it open, and its input buffer holds 4096 bytes (more is dropped, as a tty's).  Bytes the
+firmware sent during an earlier opening are never delivered to a later one.
 
 Faults.  :attr:`InProcessRig.pumps` gives each pump's :class:`SimPump`, with the pty
 emulator's fault injection (``send_raw``, ``truncate_next_frame``, ``stop_answering``,
@@ -62,10 +66,11 @@ import serial
 from serial.serialutil import PortNotOpenError, SerialBase, SerialException, to_bytes
 
 from ..model.errors import ParameterError, check
-from .legacy_emulator import FIRMWARE_OPTIONS, FirmwareVariant, FirmwareView, LegacyFirmware
+from .legacy_emulator import (FIRMWARE_OPTIONS, FirmwareVariant, FirmwareView, LegacyFirmware,
+                              resolve_variant)
 from .physics import RigPhysics
 from .protocol import check_key
-from .rig_emulator import PlungerCoupling
+from .rig_emulator import PlungerCoupling, firmware_seed
 
 __all__ = ["SimClock", "SimSerial", "SimPump", "InProcessRig", "SCHEME", "RX_BUFFER_BYTES"]
 
@@ -177,7 +182,7 @@ class _Link:
         self.port = port
         self.session += 1
         self.rx.clear()
-        self.firmware.on_open(self.rig.now_s)  # DTR resets the board
+        self.firmware.on_open(self.rig.now_s)  # DTR resets the board (if reset_on_open)
 
     def detach(self, port: SimSerial) -> None:
         if self.port is not port:
@@ -185,7 +190,7 @@ class _Link:
         self.port = None
         self.rx.clear()
         if not self.vanished:
-            self.firmware.on_close(self.rig.now_s)
+            self.firmware.on_close(self.rig.now_s)  # which the firmware does not notice
 
     def vanish(self) -> None:
         self.vanished = True
@@ -227,7 +232,8 @@ class SimSerial(SerialBase):
         super().__init__(*args, **kwargs)
 
     def open(self) -> None:
-        """Attach to the pump named by :attr:`port`; resets its board (DTR).
+        """Attach to the pump named by :attr:`port`; resets its board (DTR), unless its
+        firmware has ``reset_on_open=False``.
 
         Raises
         ------
@@ -430,7 +436,8 @@ class SimPump(FirmwareView):
         return self._link.override_dmbar
 
     def plunger_steps(self, now: float | None = None) -> float:
-        """The plunger position [steps] at ``now`` (default: the rig's time)."""
+        """The plunger's physical position [steps] at ``now`` (default: the rig's time); see
+        :meth:`~.legacy_emulator.LegacyFirmware.plunger_steps`."""
         return self.firmware.plunger_steps(self._rig.now_s if now is None else now)
 
     def override_pressure(self, pressure_dmbar: int | None) -> None:
@@ -469,7 +476,8 @@ class SimPump(FirmwareView):
         self._link.vanish()
 
     def trigger_limit(self) -> None:
-        """A limit switch: the fault state (earlier) or a silent driver disable (newer)."""
+        """A limit switch: the fault state (earlier) or a freeze, a 2 mm back-off and the
+        driver off (newer); see :meth:`~.legacy_emulator.LegacyFirmware.trigger_limit`."""
         self.firmware.trigger_limit(self._rig.now_s)
 
 
@@ -482,6 +490,10 @@ class InProcessRig:
     physics : RigPhysics
         The plant (its parameters may differ from the controller's: model mismatch).  Its
         ``dt_s`` sets the cost: a compliant ``Gamma0`` (e.g. 2e7 Pa) allows ``dt_s`` ~ 1e-4 s.
+        The newer firmware's calibration moves the plungers 2 steps a tick until the reading
+        is in its 830-840 mbar band: start the plant in it (:func:`~.emulated.make_physics`:
+        835 mbar; see :data:`~.emulated.CALIBRATED_ABS_PA` for why), or near it and soft
+        enough for that.
     keys : tuple of str
         Handshake keys of the pumps on actuator 1 and actuator 2.
     steps_per_m : float
@@ -489,15 +501,19 @@ class InProcessRig:
     noise_std_mbar, position_noise_m : float
         Sensor noise (Gaussian) [mbar] and [m].
     seed : int
-        Noise seed: the same seed and the same host calls give the same run.
+        Noise seed, and (derived per pump) the firmwares' slip seed: the same seed and the
+        same host calls give the same run.
     physics_period_s : float
         Physics update period in simulated time [s]: the plungers' positions are sampled and
         the sensors read this often.
     **firmware_options
         Passed to both :class:`~.legacy_emulator.LegacyFirmware` (``variant``, ``max_steps``,
-        ``min_steps``, ``stable_ms``, ``boot_s``, ``tick_hz``, ``baud_timing``, ...); the
-        calibration set point and the initial reading default to each sensor's reading at
-        rest.
+        ``min_steps``, ``stable_ms``, ``boot_s``, ``discard_s``, ``reply_delay_s``,
+        ``slip_probability``, ``reset_on_open``, ...; not ``seed``: see above).  The initial
+        reading defaults to each sensor's reading at the physics' initial state.  The newer
+        firmware calibrates by moving its plunger (the physics sees it) until the pressure is
+        in its stop band; the earlier one's set point defaults to that reading (it
+        calibrates in place).
 
     Attributes
     ----------
@@ -540,8 +556,10 @@ class InProcessRig:
         for j, key in zip((1, 2), keys):
             rest = physics.pressure_abs_dmbar(j)
             options = dict(firmware_options)
-            options.setdefault("set_point_dmbar", rest)
+            if resolve_variant(options.get("variant", "newer")).calibration_band_dmbar is None:
+                options.setdefault("set_point_dmbar", rest)
             options.setdefault("pressure_dmbar", rest)
+            options["seed"] = firmware_seed(seed, j)
             self._links[key] = _Link(self, key, f"{SCHEME}://{self.id}/{key}", options)
         self._link_list = list(self._links.values())
         self.pumps = {key: SimPump(self, link) for key, link in self._links.items()}

@@ -21,8 +21,11 @@ an integer step count (``S<n>``), clamps it to ``[min_steps, max_steps]`` and mo
     flow request is never delivered).  Kept to reproduce that host, not to use.
 
 Clamping to ``[min_steps, max_steps]`` is reported on every command
-(:attr:`StepCommand.limit`).  A clamped command also discards the remainder: the commanded
-position is then the limit itself, so requests beyond a stroke end do not wind up.
+(:attr:`StepCommand.limit`), and so is clamping to ``max_move_steps`` from the previous
+target: the move the board really makes between two commands (the newer firmware: ~62 steps
+per tick), so that no command plans a move the board cannot make in one cycle without saying
+so.  A clamped command also discards the remainder: the commanded position is then the
+limit itself, so requests beyond a stroke end, or faster than the board, do not wind up.
 
 Positions are measured from the firmware's step zero (the end of calibration), in metres
 (``steps / steps_per_m``).
@@ -58,7 +61,7 @@ class StepCommand:
     remainder_steps : float
         What is carried to the next cycle [steps], in ``[-0.5, 0.5)``; 0 after clamping and
         always 0 for ``"legacy"``.
-    limit : {None, "min_steps", "max_steps"}
+    limit : {None, "min_steps", "max_steps", "max_move"}
         Which limit clamped the target, if any.
     """
 
@@ -97,6 +100,9 @@ class StepAccumulator:
         end of calibration).  It may lie below ``min_steps``; commands never do.
     rounding : {"remainder", "legacy"}
         See the module docstring.
+    max_move_steps : int, optional
+        The largest change of target from one command to the next [steps], >= 1; None:
+        unlimited.
 
     Attributes
     ----------
@@ -109,7 +115,8 @@ class StepAccumulator:
     """
 
     def __init__(self, steps_per_m: float, min_steps: int, max_steps: int, *,
-                 initial_steps: int = 0, rounding: str = "remainder"):
+                 initial_steps: int = 0, rounding: str = "remainder",
+                 max_move_steps: int | None = None):
         check("StepAccumulator.steps_per_m", steps_per_m,
               not isinstance(steps_per_m, bool) and steps_per_m > 0, "> 0 steps/m")
         self.steps_per_m = float(steps_per_m)
@@ -124,6 +131,12 @@ class StepAccumulator:
             raise ParameterError("StepAccumulator.rounding", rounding,
                                  f"one of {', '.join(map(repr, ROUNDINGS))}")
         self.rounding = rounding
+        if max_move_steps is not None:
+            max_move_steps = _index("StepAccumulator.max_move_steps", max_move_steps)
+            if max_move_steps < 1:
+                raise ParameterError("StepAccumulator.max_move_steps", max_move_steps,
+                                     ">= 1 step, or None")
+        self.max_move_steps = max_move_steps
         self.clamp_count = 0
         self.reset(initial_steps)
 
@@ -200,6 +213,10 @@ class StepAccumulator:
 
     def _commit(self, steps: int, remainder: float, requested: float) -> StepCommand:
         limit = None
+        move = self.max_move_steps
+        if move is not None and abs(steps - self.steps) > move:
+            steps, remainder, limit = self.steps + (move if steps > self.steps else -move), \
+                0.0, "max_move"
         if steps < self.min_steps:
             steps, remainder, limit = self.min_steps, 0.0, "min_steps"
         elif steps > self.max_steps:

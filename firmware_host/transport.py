@@ -26,13 +26,28 @@ The life of a pump link::
     for pump in pumps.values():
         pump.wait_calibration(timeout_s=60)                 # -> CalibrationDone
     reply = pumps["LHS"].exchange(1200, timeout_s=0.25)     # -> StepReply
+    stop_pumps(pumps.values())                              # SClosed until each D frame
     for pump in pumps.values():
-        pump.close()                                        # SClosed -> D frame
+        pump.close()
 
 Phases (``SerialTransport.phase``): ``"opened"`` -> :meth:`~SerialTransport.identify` ->
 ``"identified"`` -> :meth:`~SerialTransport.start` -> ``"calibrating"`` ->
-:meth:`~SerialTransport.wait_calibration` -> ``"active"`` -> :meth:`~SerialTransport.close`
+:meth:`~SerialTransport.wait_calibration` -> ``"active"`` -> :meth:`~SerialTransport.stop`
+-> ``"identified"`` (the board is back in its handshake state) -> :meth:`~SerialTransport.close`
 -> ``"closed"``.
+
+Stopping is confirmed, never assumed (the legacy firmware does not notice a port close, and
+it swallows a line sent in the second after its key echo): :func:`stop_pumps` sends the stop
+request to every running pump, re-sends it every ``protocol.stop_resend_s`` until that pump's
+``D`` frame arrives, at most ``protocol.stop_timeout_s``, and consumes the step reply that
+follows a ``D`` in the active phase.  A pump that never confirms raises
+:class:`~.errors.StopUnconfirmed` (its driver may still be enabled).  Nothing is sent to a
+pump for ``protocol.quiet_after_key_s`` after its key echo.
+
+A board found live at discovery (a port opened without a reset: an adapter that does not
+pulse DTR, a host restarted after a crash) answers the probe -- the stop request itself --
+with its ``D`` frame, or with the frames of the phase it is in; :meth:`~SerialTransport.identify`
+then stops it (confirmed) before it hand-shakes, and says so (:attr:`SerialTransport.found_live`).
 """
 
 from __future__ import annotations
@@ -47,11 +62,11 @@ import serial
 
 from .clock import Clock, MonotonicClock
 from .errors import (FrameError, HandshakeError, MalformedFrame, PortError, PumpError,
-                     PumpFault, PumpTimeout, UnexpectedFrame)
+                     PumpFault, PumpTimeout, StopUnconfirmed, UnexpectedFrame)
 from .protocol import (CalibrationDone, CalibrationFrame, DisabledFrame, Frame, KeyReply,
                        LimitFrame, PumpProtocol, StepReply, check_key)
 
-__all__ = ["Deadline", "SerialTransport", "discover"]
+__all__ = ["Deadline", "SerialTransport", "discover", "stop_pumps"]
 
 log = logging.getLogger(__name__)
 
@@ -147,6 +162,14 @@ class SerialTransport:
         The pump's key, once :meth:`identify` or :meth:`start` has learnt it.
     phase : str
         ``"opened"``, ``"identified"``, ``"calibrating"``, ``"active"`` or ``"closed"``.
+    found_live : str or None
+        The phase the board was found in by :meth:`identify` if it was already running
+        (``"active"``, ``"calibrating"``, or ``"running"`` when the probe's ``D`` frame
+        was the first answer); None if it was in its handshake state.
+    stop_confirmation : Frame or None
+        The ``D`` (or ``L``) frame that confirmed the last stop.
+    stop_error : StopUnconfirmed or None
+        Set when a stop was not confirmed.
 
     Raises
     ------
@@ -163,7 +186,11 @@ class SerialTransport:
         self.protocol = protocol
         self.key: str | None = None
         self.phase = "opened"
-        self._stop_sent = False
+        self.found_live: str | None = None
+        self.stop_confirmation: Frame | None = None
+        self.stop_error: StopUnconfirmed | None = None
+        self._quiet_until = -math.inf  # nothing is sent before this (after a key echo)
+        self._echo_s: float | None = None
         self.write_timeout_s = float(write_timeout_s)
         self._parser = protocol.new_parser()
         self._pending: deque = deque()  # parsed frames and FrameErrors, in stream order
@@ -199,8 +226,14 @@ class SerialTransport:
     def _error(self, cls, *args, **kwargs) -> PumpError:
         return cls(*args, port=self.port, key=self.key, **kwargs)
 
+    def quiet_remaining(self) -> float:
+        """Seconds until the pump may be sent anything (0 outside the window after its key
+        echo, in which the firmware discards what it reads)."""
+        return max(0.0, self._quiet_until - self.clock.now())
+
     def send(self, data: bytes) -> None:
-        """Write ``data`` to the port.
+        """Write ``data`` to the port; in the window after the pump's key echo, first wait
+        until it has passed (the firmware would swallow it).
 
         Raises
         ------
@@ -211,6 +244,8 @@ class SerialTransport:
         """
         if self._serial is None:
             raise self._error(PortError, f"cannot send {bytes(data)!r}: the port is closed")
+        if self.clock.now() < self._quiet_until:
+            self.clock.sleep_until(self._quiet_until)
         try:
             self._serial.write(data)
         except serial.SerialTimeoutException as exc:
@@ -300,11 +335,18 @@ class SerialTransport:
 
     def identify(self, timeout_s: Deadline | float = 5.0, *,
                  resend_interval_s: float | None = None) -> str:
-        """Learn the pump's key without starting it.
+        """Learn the pump's key without starting or moving it.
 
-        Sends the protocol's probe and re-sends it every ``resend_interval_s`` until a key
-        line comes back.  Malformed bytes before the key line are logged and skipped: the
-        board may emit noise while it resets, and nothing moves before the handshake.
+        Sends the protocol's probe (the stop request: harmless in every phase) and re-sends
+        it every ``resend_interval_s`` until a key line comes back.  Malformed bytes before
+        the key line are logged and skipped: the board may emit noise while it resets.
+
+        A board that answers with anything else is live (the port was opened without a
+        reset): a ``D`` frame means the probe has just stopped it; the frames of its active
+        or calibrating phase mean the probe is still on its way (the calibrating firmware
+        reads one byte per tick), and it is stopped with :meth:`stop`, confirmed.  Then the
+        probing goes on, with a new bound, until the key line comes.  :attr:`found_live`
+        says what was found, and a warning is logged.
 
         Returns
         -------
@@ -314,10 +356,12 @@ class SerialTransport:
         Raises
         ------
         HandshakeError
-            No key line within ``timeout_s``, or the pump answered with another frame (it is
-            not in its handshake state).
+            No key line within ``timeout_s`` (after the stop of a live board: within
+            ``timeout_s`` of its confirmation).
+        StopUnconfirmed
+            The board was live and did not confirm its stop.
         PumpFault
-            It answered with its fault frame.
+            It answered with its fault frame (it is in its fault state, driver disabled).
         """
         deadline = self._deadline(timeout_s)
         interval = resend_interval_s or self.protocol.resend_interval_s
@@ -325,6 +369,7 @@ class SerialTransport:
         noise: list[FrameError] = []
         while not deadline.expired:
             self.send(probe)
+            sent_s = self.clock.now()
             window = deadline.sooner(interval)
             while (item := self._poll_item(window)) is not None:
                 if isinstance(item, FrameError):
@@ -336,8 +381,27 @@ class SerialTransport:
                     self.key = item.key
                     self.phase = "identified"
                     return item.key
-                raise self._error(HandshakeError, f"answered the probe {probe!r} with {item!r}: "
-                                  "the pump is not in its handshake state")
+                self.key = getattr(item, "key", None) or self.key
+                if isinstance(item, DisabledFrame):
+                    # The probe stopped a running board: the step reply of the active
+                    # phase follows.
+                    self.found_live = self.found_live or "running"
+                    self.stop_confirmation = item
+                    self._consume_trailing_reply()
+                else:
+                    self.found_live = ("calibrating" if isinstance(
+                        item, (CalibrationFrame, CalibrationDone)) else "active")
+                    self.phase = self.found_live
+                    self._pending.appendleft(item)
+                    stop_pumps([self], sent_s={id(self): sent_s} if probe ==
+                               self.protocol.stop_request() else None)
+                    self.phase = "opened"
+                log.warning("%s: pump %s was found live (%s phase: the port was opened "
+                            "without a reset, or an earlier host left it running); stopped it, "
+                            "confirmed by %r, before the handshake", self.port, self.key,
+                            self.found_live, self.stop_confirmation)
+                deadline = self._deadline(timeout_s)
+                break
         msg = (f"no key line within {deadline.seconds:g} s (probe {probe!r} sent every "
                f"{interval:g} s)")
         if noise:
@@ -379,12 +443,17 @@ class SerialTransport:
                 item = self._check(item)
                 if isinstance(item, KeyReply) and item.key == key:
                     # Its echo (or a late echo of a probe: the start line is on its way
-                    # either way, and wait_calibration skips the stale echo).
+                    # either way, and wait_calibration skips the stale echo).  The firmware
+                    # now discards one line for up to a second: send nothing meanwhile.
                     self.key, self.phase = key, "calibrating"
+                    self._echo_s = self.clock.now()
+                    self._quiet_until = self._echo_s + self.protocol.quiet_after_key_s
+                    self.stop_confirmation = self.stop_error = None
                     return
                 if isinstance(item, (CalibrationFrame, CalibrationDone)) and item.key == key:
                     self._pending.appendleft(item)  # it started: keep it for wait_calibration
                     self.key, self.phase = key, "calibrating"
+                    self.stop_confirmation = self.stop_error = None
                     return
                 raise self._error(UnexpectedFrame, item, f"the key line {key!r}")
         raise self._error(HandshakeError, f"no echo of the start request {request!r} within "
@@ -406,27 +475,13 @@ class SerialTransport:
                          frame_timeout_s: float = 0.5,
                          on_frame: Callable[[CalibrationFrame], None] | None = None
                          ) -> CalibrationDone:
-        """Follow the calibration phase to its end.
-
-        Parameters
-        ----------
-        timeout_s : Deadline or float
-            Bound on the whole calibration.
-        frame_timeout_s : float
-            Bound on the gap between two calibration frames (the firmware sends one every
-            48 ms).
-        on_frame : callable, optional
-            Called with every :class:`CalibrationFrame`.
+        """Follow the calibration phase to its end (see :meth:`wait_calibrations`, of which
+        this is the one-pump case).
 
         Returns
         -------
         CalibrationDone
             The done frame; the transport is then ``"active"``.
-
-        Notes
-        -----
-        Key lines with the pump's own key are skipped: they are late answers to handshake
-        requests that were re-sent before the first one was answered.
         """
         return self.wait_calibrations([self], timeout_s, frame_timeout_s=frame_timeout_s,
                                       on_frame=on_frame)[0]
@@ -435,18 +490,41 @@ class SerialTransport:
     def wait_calibrations(transports, timeout_s: Deadline | float = 60.0, *,
                           frame_timeout_s: float = 0.5,
                           on_frame: Callable[[CalibrationFrame], None] | None = None,
-                          poll_s: float = 0.02) -> list:
+                          on_progress: Callable[[float, float, dict], None] | None = None,
+                          progress_s: float = 5.0, poll_s: float = 0.02) -> list:
         """Follow several pumps' calibrations at once, reading each in turn.
 
         The pumps calibrate at the same time; one whose frames are left unread while
         another is followed to its end fills its input buffer (a USB-serial bridge then drops
-        bytes).  Same bounds and checks as :meth:`wait_calibration`, per pump; ``poll_s`` is
-        how long each pump is waited on before the next is read.
+        bytes).
+
+        Parameters
+        ----------
+        timeout_s : Deadline or float
+            Bound on the whole calibration (at ~0.10 mm/s it can take minutes: see
+            :meth:`~.config.FirmwareConfig.calibration_timeout_s`).
+        frame_timeout_s : float
+            Bound on the gap between two calibration frames (the firmware sends one every
+            48 ms).  The first frame may come up to the key-echo quiet window
+            (``protocol.quiet_after_key_s``, ~1 s: the firmware is discarding a line) plus
+            this after the echo.
+        on_frame : callable, optional
+            Called with every :class:`CalibrationFrame`.
+        on_progress : callable, optional
+            ``on_progress(elapsed_s, bound_s, {key: latest CalibrationFrame or
+            CalibrationDone or None})`` every ``progress_s`` (a progress line).
+        poll_s : float
+            How long each pump is waited on before the next is read [s].
 
         Returns
         -------
         list of CalibrationDone
-            In the order of ``transports``.
+            In the order of ``transports``; each transport is then ``"active"``.
+
+        Notes
+        -----
+        Key lines with the pump's own key are skipped: they are late answers to handshake
+        requests that were re-sent before the first one was answered.
         """
         transports = list(transports)
         for t in transports:
@@ -454,8 +532,10 @@ class SerialTransport:
                 raise RuntimeError(f"{t.port}: wait_calibration() needs the calibrating "
                                    f"phase, not {t.phase!r}")
         overall = transports[0]._deadline(timeout_s)
-        gaps = {id(t): t._deadline(frame_timeout_s) for t in transports}
+        gaps = {id(t): t._deadline(t.quiet_remaining() + frame_timeout_s) for t in transports}
         done: dict = {}
+        latest: dict = {t.key: None for t in transports}
+        next_progress = overall.elapsed() + progress_s
         while len(done) < len(transports):
             for t in transports:
                 if id(t) in done:
@@ -470,8 +550,13 @@ class SerialTransport:
                     continue
                 gaps[id(t)] = t._deadline(frame_timeout_s)
                 frame = t._calibration_item(item, on_frame)
+                if isinstance(item, (CalibrationFrame, CalibrationDone)):
+                    latest[t.key] = item
                 if frame is not None:
                     done[id(t)] = frame
+            if on_progress is not None and overall.elapsed() >= next_progress:
+                next_progress += progress_s
+                on_progress(overall.elapsed(), overall.seconds, dict(latest))
         return [done[id(t)] for t in transports]
 
     def _calibration_item(self, item, on_frame) -> CalibrationDone | None:
@@ -535,57 +620,67 @@ class SerialTransport:
             hint = ""
         raise self._error(UnexpectedFrame, frame, f"the step reply to {request!r}", hint=hint)
 
-    def request_stop(self) -> None:
-        """Send the stop request (``SClosed``) now, without waiting for its confirmation:
-        a host stopping several pumps tells every one before it waits for any
-        (:meth:`close` then waits for the ``D`` frame and does not send it again).  Does
-        nothing if the pump is not started or the port is closed; never raises."""
-        if self._serial is None or self.phase not in _RUNNING or self._stop_sent:
-            return
-        try:
-            self.send(self.protocol.stop_request())
-            self._stop_sent = True
-        except PumpError as exc:
-            log.warning("%s", exc)
+    @property
+    def running(self) -> bool:
+        """The pump may be running (started and not stopped since): it needs a stop."""
+        return self.phase in _RUNNING
 
-    def close(self, timeout_s: float = 1.0, *, check: bool = True) -> Frame | None:
-        """Stop the pump and close the port.
+    def stop(self, timeout_s: float | None = None) -> Frame:
+        """Stop the pump, confirmed: :func:`stop_pumps` for this one pump.
 
-        If the pump was started, sends the protocol's stop request (``SClosed``) and waits,
-        at most ``timeout_s``, for its ``D`` frame (or its ``L`` frame: a pump in its fault
-        state has disabled its driver already).  Other frames and malformed bytes that
-        arrive meanwhile are skipped.  The port is closed in every case.  Idempotent.
+        Returns
+        -------
+        DisabledFrame or LimitFrame
+            The confirmation (also :attr:`stop_confirmation`); the last one if the pump was
+            not running.
+
+        Raises
+        ------
+        StopUnconfirmed
+            No confirmation within the bound (its driver may still be enabled).
+        """
+        stop_pumps([self], timeout_s=timeout_s)
+        return self.stop_confirmation
+
+    def _consume_trailing_reply(self) -> None:
+        """After a ``D`` frame of the active phase the legacy firmware sends a step reply at
+        once: take it (and late key lines, answers to re-sent stop requests) off the
+        stream, so that it is not read as the answer to the next request."""
+        deadline = self._deadline(self.protocol.trailing_reply_s)
+        while (item := self._poll_item(deadline)) is not None:
+            if isinstance(item, StepReply):
+                log.debug("%s: consumed the step reply after the D frame: %r", self.port, item)
+                return
+            log.debug("%s: skipping %r after the D frame", self.port, item)
+
+    def close(self, timeout_s: float | None = None, *, check: bool = True) -> Frame | None:
+        """Stop the pump (confirmed, if it was running: :meth:`stop`) and close the port.
+
+        The port is closed in every case; idempotent.  Closing it does not stop the legacy
+        firmware: only a confirmed stop does.
 
         Parameters
         ----------
+        timeout_s : float, optional
+            Bound on the stop (``protocol.stop_timeout_s``).
         check : bool
-            Raise PumpTimeout or PortError if the pump did not confirm; with False these
-            are logged (for shutdown paths that must go on stopping other pumps).
+            Raise :class:`~.errors.StopUnconfirmed` if the pump did not confirm its stop;
+            with False it is logged (and kept in :attr:`stop_error`), for shutdown paths
+            that must go on.
 
         Returns
         -------
         DisabledFrame, LimitFrame or None
-            The confirmation; None if the pump was never started or did not answer.
+            The stop's confirmation; None if the pump was never started, or did not confirm.
         """
         if self._serial is None:
-            return None
-        final, error = None, None
+            return self.stop_confirmation
         try:
-            if self.phase in _RUNNING:
-                request = self.protocol.stop_request()
-                if not self._stop_sent:
-                    self.send(request)
-                deadline = self._deadline(float(timeout_s))
-                while (item := self._poll_item(deadline)) is not None:
-                    if (isinstance(item, (DisabledFrame, LimitFrame))
-                            and (self.key is None or item.key == self.key)):
-                        final = item
-                        break
-                    log.debug("%s: skipping %r while closing", self.port, item)
-                else:
-                    error = self._timeout(f"D frame in answer to {request!r}", deadline)
-        except PumpError as exc:
-            error = exc
+            if self.running:
+                stop_pumps([self], timeout_s=timeout_s)
+        except StopUnconfirmed:
+            if check:
+                raise
         finally:
             try:
                 self._serial.close()
@@ -593,11 +688,109 @@ class SerialTransport:
                 log.debug("%s: error closing the port: %s", self.port, exc)
             self._serial = None
             self.phase = "closed"
-        if error is not None:
-            if check:
-                raise error
-            log.warning("%s", error)
-        return final
+        return self.stop_confirmation
+
+
+def stop_pumps(transports, *, timeout_s: float | None = None,
+               sent_s: Mapping[int, float] | None = None, poll_s: float = 0.02) -> dict:
+    """Stop every running pump, each confirmed by its ``D`` frame.
+
+    The stop request goes to every pump before any confirmation is awaited (one silent pump
+    must not delay another's stop), and is re-sent to each every ``protocol.stop_resend_s``
+    until that pump's ``D`` frame (or ``L`` frame: a fault state has disabled the driver)
+    arrives, at most ``protocol.stop_timeout_s``.  Within the quiet window after a pump's key
+    echo nothing is sent to it (the firmware would swallow it); its first request goes out
+    when the window ends.  Other frames are skipped meanwhile; the step reply that follows a
+    ``D`` of the active phase is consumed.  Each transport is then ``"identified"`` (its
+    board in its handshake state), its port still open.
+
+    Parameters
+    ----------
+    transports : iterable of SerialTransport
+        Pumps that are not running are left alone.
+    timeout_s : float, optional
+        Bound on each pump's stop [s] (``protocol.stop_timeout_s``), from the end of its
+        quiet window.
+    sent_s : mapping, optional
+        ``id(transport)`` -> when a stop request was last sent to it (e.g. as a probe).
+    poll_s : float
+        How long each pump is read before the next [s].
+
+    Returns
+    -------
+    dict
+        ``"KEY on PORT"`` -> the confirmation frame, for every pump given.
+
+    Raises
+    ------
+    StopUnconfirmed
+        Some pump did not confirm (the first such; each unconfirmed transport has its own in
+        ``stop_error``, and each is logged at CRITICAL).  The others were stopped all the
+        same.
+    """
+    transports = list(transports)
+    todo = [t for t in transports if t.running]
+    last = {id(t): (sent_s or {}).get(id(t), -math.inf) for t in todo}
+    count = {id(t): 0 if last[id(t)] == -math.inf else 1 for t in todo}
+    was_active = {id(t): t.phase == "active" for t in todo}
+    # The bound starts when the pump can hear the request (after its quiet window).
+    bounds = {id(t): t._deadline(t.quiet_remaining() + (t.protocol.stop_timeout_s
+                                                        if timeout_s is None
+                                                        else float(timeout_s)))
+              for t in todo}
+    failed: dict = {}  # id -> reason the stop cannot be confirmed
+    pending = list(todo)
+
+    def confirmed(t, frame) -> None:
+        t.stop_confirmation, t.stop_error = frame, None
+        if was_active[id(t)] and isinstance(frame, DisabledFrame):
+            t._consume_trailing_reply()
+        t.phase = "identified"
+        pending.remove(t)
+
+    while pending:
+        for t in list(pending):  # every pump is told before any is waited for
+            now = t.clock.now()
+            if (t._serial is not None and now >= t._quiet_until
+                    and now - last[id(t)] >= t.protocol.stop_resend_s
+                    and not bounds[id(t)].expired):
+                try:
+                    t.send(t.protocol.stop_request())
+                    last[id(t)] = now
+                    count[id(t)] += 1
+                except PumpError as exc:
+                    failed[id(t)] = exc.detail
+                    pending.remove(t)
+        for t in list(pending):
+            bound = bounds[id(t)]
+            try:
+                wait = bound.sooner(min(poll_s, t.quiet_remaining() or poll_s))
+                item = t._poll_item(wait)
+            except PumpError as exc:
+                failed[id(t)] = exc.detail
+                pending.remove(t)
+                continue
+            while item is not None:
+                if (isinstance(item, (DisabledFrame, LimitFrame))
+                        and (t.key is None or item.key == t.key)):
+                    confirmed(t, item)
+                    break
+                log.debug("%s: skipping %r while stopping", t.port, item)
+                item = t._pending.popleft() if t._pending else None
+            if t in pending and bound.expired:
+                failed[id(t)] = ""
+                pending.remove(t)
+    first = None
+    for t in todo:
+        if id(t) in failed:
+            t.stop_error = StopUnconfirmed(port=t.port, key=t.key,
+                                           waited_s=bounds[id(t)].seconds,
+                                           sent=count[id(t)], reason=failed[id(t)])
+            log.critical("%s", t.stop_error)
+            first = first or t.stop_error
+    if first is not None:
+        raise first
+    return {f"{t.key} on {t.port}": t.stop_confirmation for t in transports}
 
 
 def discover(ports: Iterable[str], keys: Iterable[str],
@@ -696,6 +889,9 @@ def discover(ports: Iterable[str], keys: Iterable[str],
             else:
                 found[key] = transport
                 outcomes[port] = f"answered key {key}"
+                if transport.found_live:
+                    outcomes[port] += (f" (found live in its {transport.found_live} phase: "
+                                       "stopped, confirmed, before the handshake)")
         missing = [k for k in keys if k not in found]
         if missing or duplicated:
             problems = []
@@ -715,6 +911,9 @@ def discover(ports: Iterable[str], keys: Iterable[str],
         return dict(result)
     finally:
         keep = set(map(id, result.values())) if len(result) == len(keys) else set()
-        for transport in opened.values():
-            if id(transport) not in keep:
-                transport.close(check=False)  # stops those already started
+        dropped = [t for t in opened.values() if id(t) not in keep]
+        try:
+            stop_pumps(dropped)  # those already started, confirmed
+        finally:
+            for transport in dropped:
+                transport.close(check=False)

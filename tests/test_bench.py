@@ -43,7 +43,7 @@ def test_bench_quick_writes_every_figure(tmp_path, repo):
     assert "controller step: raw generated C" in proc.stdout
     _check_host_loop(doc["host_loop"], doc["controller_step"]["extension_ns"])
     assert f"host loop at {PAPER_RATE_HZ:g} Hz: compute per control cycle" in proc.stdout
-    assert "serial link limit: 7 + 24 bytes at 115200 baud" in proc.stdout
+    assert "serial link limit: 6 + 23 bytes at 115200 baud" in proc.stdout  # S2526, -32768
     assert "highest rate with < 1% overruns" in proc.stdout
 
 
@@ -88,9 +88,9 @@ def _check_host_loop(hl, extension_ns):
     if hl["first_rate_not_sustained_hz"] is not None:
         assert hl["first_rate_not_sustained_hz"] > (hl["max_rate_hz"] or 0)
         assert hl["first_rate_not_sustained_hz"] in rates
-    # The link limit is the emulated rig's (max_steps 16000, earlier firmware).
+    # The link limit is the emulated rig's (max_steps 2526, earlier firmware).
     assert hl["variant"] == "earlier"
-    assert hl["link"] == serial_link_limit(16000, step_width=4)
+    assert hl["link"] == serial_link_limit(2526, step_width=4)
     assert hl["link_limit_hz"] == hl["link"]["link_limit_hz"] > 0
     # A typical exchange is no longer than the worst case, so no slower on the wire.
     assert 0 < hl["typical_exchange_bytes"] <= (hl["link"]["request_bytes"]
@@ -109,7 +109,9 @@ def test_link_limit_is_the_worst_case_exchange_on_the_wire():
     (frame,) = protocol.new_parser().feed(link["reply"].encode())
     assert isinstance(frame, StepReply) and frame.steps == 16000
     reply = link["reply"].encode()
-    for field, wider in ((1, b"%d" % (frame.pressure_dmbar + 1)),
+    # The widest pressure field is the 16-bit field's -32768 (a wrapped reading).
+    assert frame.pressure_dmbar == -32768
+    for field, wider in ((1, b"%d" % (frame.pressure_dmbar - 1)),
                          (2, b"%d" % (frame.millis_ms + 1))):
         parts = reply[:-1].split(b",")
         parts[field] = wider

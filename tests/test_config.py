@@ -1,6 +1,7 @@
 """firmware_host.config: one TOML file per rig, validated with errors that name the file,
 the key, the value and what is allowed; overrides; the tuning check."""
 
+import dataclasses
 import math
 import re
 import tomllib
@@ -8,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from bellowpair.firmware_host.config import (ControlConfig, PumpConfig, RigConfig,
+from bellowpair.firmware_host.config import (ControlConfig, FirmwareConfig, PumpConfig, RigConfig,
                                              SyringeConfig, TuningRefused, load_config,
                                              parse_override)
 from bellowpair.firmware_host.schedule import SetpointSchedule
@@ -71,7 +72,12 @@ def test_the_example_file_loads_with_si_values():
     assert cfg.syringe_area_m2 == pytest.approx(5.72555e-4, rel=1e-5)
     assert cfg.steps_per_m == 400_000.0
     assert cfg.sample_period_s == pytest.approx(1 / 20.84)
-    assert cfg.pressure_limit_abs_pa == 350_000.0
+    assert cfg.pressure_limit_abs_pa == 300_000.0  # below the 16-bit field's 3276.7 mbar
+    assert cfg.syringe.max_steps == 2526  # the newer firmware's maxSteps
+    # The example shows the defaults (the tick rounded to 20.8333 Hz).
+    assert cfg.firmware.tick_hz == pytest.approx(125 / 6, rel=2e-6)
+    assert dataclasses.replace(cfg.firmware, tick_hz=125 / 6) == FirmwareConfig()
+    assert cfg.as_dict()["firmware"]["steps_per_tick"] == 62
     assert cfg.control.gains == GAIN_PRESETS["experiment"]
     assert cfg.control.stepper_mapping == "gain" and cfg.control.k_U == 6.0
     assert cfg.filters.velocity_cutoff_hz == 2.0 and cfg.filters.pressure_cutoff_hz is None
@@ -92,8 +98,15 @@ def test_defaults_of_a_minimal_file(rig):
                                         max_steps=4000, min_steps=10)
     assert cfg.syringe.stroke_m == pytest.approx(0.0399)
     assert cfg.control.sample_rate_hz == 20.84
-    assert cfg.safety.pressure_limit_abs_mbar == 3500.0
-    assert cfg.safety.watchdog_s == 0.5 and cfg.safety.step_follow_tolerance_steps == 200
+    assert cfg.safety.pressure_limit_abs_mbar == 3000.0
+    assert cfg.safety.watchdog_s == 0.75 and cfg.safety.step_follow_tolerance_steps == 200
+    assert cfg.safety.max_pressure_rate_mbar_per_s == 10000.0
+    fw = cfg.firmware  # the newer firmware, as measured
+    assert (fw.tick_hz, fw.steps_per_tick, fw.quiet_after_key_s) == (125 / 6, 62, 1.0)
+    # One tick's worth per cycle at the paper's rate; more when a cycle spans more ticks.
+    assert fw.max_move_steps(1 / 20.84) == 62 and fw.max_move_steps(0.192) == 62 * 4
+    # 1 s discard + 4000 steps at 41.7 steps/s + 4 s stable, +25 % and 5 s:
+    assert cfg.calibration_timeout_s == pytest.approx(1.25 * (1 + 4000 / 41.7 + 4) + 5)
     assert cfg.position.stale_after_s == 0.1 and cfg.position.sign == 1
     assert cfg.setpoint is None
     assert cfg.envelope.x.low == -0.00375
@@ -216,6 +229,20 @@ def test_wrong_types_and_ranges(rig, old, new, key, rest):
      r"< 10.42 Hz, the Nyquist frequency of control.sample_rate_hz = 20.84 Hz"),
     ("\n[safety]\npressure_limit_abs_mbar = 900\n", "safety.pressure_limit_abs_mbar",
      r"above the atmosphere"),
+    ("\n[safety]\npressure_limit_abs_mbar = 3500\n", "safety.pressure_limit_abs_mbar",
+     r"below the firmware's 16-bit pressure field, which wraps at 3276.8 mbar"),
+    ("\n[safety]\npressure_limit_abs_mbar = 3276.7\n", "safety.pressure_limit_abs_mbar",
+     r"in \(1000, 3276.7\) mbar"),
+    ("\n[safety]\nmax_pressure_rate_mbar_per_s = 0\n", "safety.max_pressure_rate_mbar_per_s",
+     r"> 0 mbar/s"),
+    ("\n[firmware]\nstop_timeout_s = 1.5\n", "firmware.stop_timeout_s",
+     r"longer than quiet_after_key_s \+ stop_resend_s \+ the 8 ticks"),
+    ("\n[firmware]\nsteps_per_tick = 0\n", "firmware.steps_per_tick", r">= 1 step"),
+    ("\n[firmware]\ncalibration_travel_steps = -1\n", "firmware.calibration_travel_steps",
+     r"'max_steps'"),
+    ("\n[firmware]\nbogus = 1\n", "firmware.bogus", r"unknown key 'bogus'"),
+    ("\n[firmware]\nsteps_per_tick = 10\n", "syringe.prefill_rate_steps_per_s",
+     r"<= 208.333 steps/s, the board's real step rate"),
     ("\n[safety]\nwatchdog_s = 0.04\n", "safety.watchdog_s",
      r"> 0.0479846 s, one loop period"),
     ("\n[safety]\nstep_follow_tolerance_steps = 0\n", "safety.step_follow_tolerance_steps",

@@ -160,13 +160,17 @@ def test_summary_figures_equal_statistics_recomputed_from_the_logs(quick):
     a = s["fig5a"]
     runs = [_control(out / path) for path in a["logs"]]
     assert len(runs) == a["repetitions"] >= 2
-    # In simulated time every repetition has the same time grid.
-    for c in runs[1:]:
-        np.testing.assert_allclose(c["t"], runs[0]["t"], rtol=0, atol=1e-9)
-    xs = np.vstack([c["x"] for c in runs])
+    # The firmware misses a tick now and then (measured: 13 of 2665 cycles), and each
+    # repetition's loop re-anchors its grid at its own slips: the std across repetitions is
+    # taken on the first one's grid, interpolated, over the span they all cover.
+    t_ref = runs[0]["t"]
+    lo, hi = max(c["t"][0] for c in runs), min(c["t"][-1] for c in runs)
+    grid = t_ref[(t_ref >= lo) & (t_ref <= hi)]
+    assert grid.size > 0.9 * t_ref.size
+    xs = np.vstack([np.interp(grid, c["t"], c["x"]) for c in runs])
     # The repetitions differ (their noise seeds do), around one setpoint.
     assert not np.array_equal(xs[0], xs[1])
-    keep = runs[0]["t"] - runs[0]["t"][0] >= a["after_s"]
+    keep = grid - t_ref[0] >= a["after_s"]
     std_t = xs.std(axis=0)[keep]
     assert a["max_std_m"] == pytest.approx(std_t.max(), rel=1e-9)
     pooled = np.concatenate([_window(c, a["after_s"]) for c in runs])

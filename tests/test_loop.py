@@ -26,7 +26,7 @@ EMULATED = Path(fh.__file__).with_name("rig_emulated.toml")
 DISCOVERY = dict(reset_wait_s=0.05, resend_interval_s=0.1, handshake_timeout_s=2.0)
 
 
-def _config(tmp_path, start_steps=200, limit=3500.0):
+def _config(tmp_path, start_steps=200, limit=3000.0):
     return load_config(EMULATED, {"syringe.start_steps": start_steps,
                                   "safety.pressure_limit_abs_mbar": limit,
                                   "safety.watchdog_s": 0.3, "control.start_hold_s": 0.3,
@@ -78,7 +78,11 @@ def _rows(path):
 
 
 def _stopped(emu, side):
-    return b"SClosed" in emu.pumps[side].received
+    """The pump's stop was confirmed: it sent its D frame and is back in its handshake state
+    with its driver off (every pump reads SClosed at discovery: that alone says nothing)."""
+    pump = emu.pumps[side]
+    return (pump.state == "handshake" and not pump.driver_enabled
+            and any(b"D " + pump.key.encode() in s for s in pump.sent))
 
 
 def test_a_run_goes_through_prefill_hold_and_control_and_logs_every_cycle(tmp_path,
@@ -133,8 +137,14 @@ def test_a_pump_fault_stops_every_pump_and_the_log_is_complete(tmp_path, emulato
               "silence": pump.stop_answering}[fault]
     result, path = _run(_config(tmp_path), emu, tmp_path, duration_s=5.0, inject=inject,
                         at_s=1.2)
-    assert result.status == "fault" and result.exit_code == 1
+    assert result.status == "fault"
     assert result.fault.kind == kind
+    if fault in ("close_port", "silence"):
+        # A vanished or hung board cannot confirm its stop: said loudly, exit status 3.
+        assert [(e.key, e.port) for e in result.unconfirmed] == [(pump.key, pump.port)]
+        assert result.exit_code == 3 and "STOP NOT CONFIRMED" in result.message
+    else:
+        assert result.exit_code == 1 and not result.unconfirmed
     assert result.fault.key == pump.key and result.fault.port == pump.port
     assert pump.key in result.message and pump.port in result.message
     other = emu.pumps[3 - side]
@@ -386,31 +396,34 @@ def test_the_loop_absorbs_a_geometry_mismatch_on_the_compliant_rig(tmp_path):
     assert all(abs(s.final_error_m) <= 0.05e-3 for s in segments)
 
 
-def test_stop_all_tells_every_pump_before_waiting_for_any():
-    """The order of the stop: SClosed to all, then the confirmations (a pump that never
-    confirms must not delay the other's SClosed).  The pumps here are recorders of the calls
-    the loop makes on a transport."""
+def test_stop_all_tells_every_pump_before_waiting_for_any(tmp_path):
+    """The order of the stop: SClosed to all, then the confirmations -- a pump that never
+    confirms must not delay the other's stop; it is reported, and the ports are closed."""
+    from bellowpair.firmware_host.emulated import make_in_process_rig
     from bellowpair.firmware_host.loop import stop_all
+    from bellowpair.firmware_host.protocol import LegacyAsciiProtocol
+    from bellowpair.firmware_host.transport import SerialTransport, discover
 
-    calls = []
-
-    class Recorder:
-        def __init__(self, key):
-            self.key, self.port = key, f"/dev/{key}"
-
-        def request_stop(self):
-            calls.append(("request_stop", self.key))
-
-        def close(self, timeout_s, check):
-            calls.append(("close", self.key))
-            if self.key == "LHS":
-                raise OSError("the port vanished")
-            return "D frame"
-
-    stopped = stop_all([Recorder("LHS"), Recorder("RHS")])
-    assert calls == [("request_stop", "LHS"), ("request_stop", "RHS"), ("close", "LHS"),
-                     ("close", "RHS")]
-    assert stopped == {"LHS on /dev/LHS": None, "RHS on /dev/RHS": "D frame"}
+    config = _config(tmp_path)
+    sim = make_in_process_rig(config, boot_s=0.05, stable_ms=200)
+    proto = LegacyAsciiProtocol(config.syringe.max_steps, stop_timeout_s=3.0)
+    pumps = discover(list(sim.ports.values()), ["LHS", "RHS"], proto, clock=sim.clock,
+                     **DISCOVERY)
+    SerialTransport.wait_calibrations(list(pumps.values()), 30.0)
+    sim.pumps["LHS"].stop_answering()
+    confirmed_at = []
+    rhs = sim.pumps["RHS"]
+    t0 = sim.now_s
+    for dt in [k * 0.01 for k in range(1, 300)]:  # note when RHS is stopped, in rig time
+        sim.at(t0 + dt, lambda: confirmed_at.append(sim.now_s)
+               if rhs.state == "handshake" and not confirmed_at else None)
+    stopped = stop_all(pumps.values())
+    assert stopped == {f"LHS on {pumps['LHS'].port}": None,
+                       f"RHS on {pumps['RHS'].port}": pumps["RHS"].stop_confirmation}
+    assert confirmed_at and confirmed_at[0] - t0 < 0.5  # not after LHS's 3 s
+    assert sim.now_s - t0 >= 3.0  # LHS was tried for its whole bound
+    assert pumps["LHS"].stop_error is not None and pumps["RHS"].stop_error is None
+    assert not pumps["LHS"].is_open and not pumps["RHS"].is_open
 
 
 def test_interrupts_during_the_stop_are_noted_not_raised(caplog):
@@ -476,3 +489,137 @@ def test_an_interrupt_inside_a_log_write_is_raised_after_it():
             done.append("row written and counted")
     assert done == ["row written and counted"]
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+# ------------------------------------- the real firmware's faults and quirks (reference v2)
+
+def _stopped_confirmed(sim):
+    """Every emulated pump is back in its handshake state with its driver off, and sent its
+    D frame: a stop that was confirmed (closing the port does not stop the newer firmware)."""
+    return all(p.state == "handshake" and not p.driver_enabled
+               and any(b"D " + key.encode() in s for s in p.sent)
+               for key, p in sim.pumps.items())
+
+
+def _end_reason(path):
+    return json.loads(sidecar_path(path).read_text())["end_reason"]
+
+
+def test_a_wrapped_pressure_field_is_an_over_pressure(tmp_path):
+    """3300 mbar is sent as -32536: an over-pressure, named as such (it used to be a
+    malformed frame)."""
+    config = _config(tmp_path)
+
+    def inject(sim):
+        sim.at(6.0, lambda: sim.pumps["RHS"].override_pressure(33000))
+
+    sim, result = _in_process(config, inject=inject, log_path=tmp_path / "run.csv")
+    assert result.status == "fault" and result.fault.kind == "over_pressure", result.message
+    assert result.fault.key == "RHS"
+    assert "field -32536 is negative" in result.message and "3276.8 mbar" in result.message
+    assert _stopped_confirmed(sim) and result.exit_code == 1
+
+
+def test_an_aliased_reading_is_an_implausible_jump(tmp_path):
+    """6600 mbar is sent as 464 (46.4 mbar): a plausible-looking field, an impossible
+    jump."""
+    config = _config(tmp_path)
+
+    def inject(sim):
+        sim.at(6.0, lambda: sim.pumps["LHS"].override_pressure(66000))
+
+    sim, result = _in_process(config, inject=inject, log_path=tmp_path / "run.csv")
+    assert result.status == "fault" and result.fault.kind == "pressure_jump", result.message
+    assert result.fault.key == "LHS" and "to 46.4 mbar absolute" in result.message
+    assert _stopped_confirmed(sim)
+
+
+def test_a_limit_switch_is_recognised_and_the_pumps_stopped(tmp_path):
+    """The newer firmware's signature: the board freezes ~0.43 s, its count jumps 800 steps
+    back and runs back up with the driver off; the loop names it before the count has
+    caught up (no watchdog fault: the default watchdog outlasts the freeze)."""
+    config = load_config(EMULATED, {"syringe.start_steps": 1200, "control.start_hold_s": 0.3,
+                                    "setpoint.schedule": "0"})
+
+    def inject(sim):
+        sim.at(6.0, sim.pumps["LHS"].trigger_limit)
+
+    sim, result = _in_process(config, inject=inject, log_path=tmp_path / "run.csv")
+    assert result.status == "fault" and result.fault.kind == "limit_switch", result.message
+    assert result.fault.key == "LHS" and "probable limit-switch hit" in result.message
+    assert "clock stalled" in result.message
+    assert _stopped_confirmed(sim)
+    assert "limit_switch fault" in _end_reason(tmp_path / "run.csv")
+
+
+def test_slipped_ticks_are_counted_not_faulted(tmp_path):
+    config = _config(tmp_path)
+    from bellowpair.firmware_host.emulated import make_in_process_rig
+
+    sim = make_in_process_rig(config, boot_s=0.05, stable_ms=200, slip_probability=0.05,
+                              seed=4)
+    with Rig(config, clock=sim.clock, position=CallablePosition(sim.position_m, sim.clock.now),
+             ports=list(sim.ports.values()), discovery=DISCOVERY) as rig:
+        result = rig.run(tmp_path / "run.csv", duration_s=10.0)
+    assert result.status == "completed", result.message
+    rows = _rows(tmp_path / "run.csv")
+    slipped = sum(int(r["slipped"]) for r in rows)
+    assert slipped == result.slipped > 0
+    assert slipped <= sum(p.slipped_ticks for p in sim.pumps.values())
+    meta = json.loads(sidecar_path(tmp_path / "run.csv").read_text())
+    assert meta["metadata"]["loop"]["slipped_cycles"] == slipped
+    # A slip is a late reply, never a fault, and the loop's time stays on its grid.
+    assert max(float(r["io"]) for r in rows) > 0.0625
+
+
+def test_a_pump_that_never_confirms_its_stop_exits_3_and_says_cut_its_power(tmp_path):
+    config = _config(tmp_path)
+
+    def inject(sim):
+        sim.at(6.0, sim.pumps["LHS"].stop_answering)
+
+    sim, result = _in_process(config, inject=inject, log_path=tmp_path / "run.csv")
+    assert result.status == "fault" and result.fault.kind == "watchdog"
+    assert [e.key for e in result.unconfirmed] == ["LHS"]
+    assert result.exit_code == 3
+    reason = _end_reason(tmp_path / "run.csv")
+    assert "pump LHS on bpsim://" in reason and "STOP NOT CONFIRMED" in reason
+    assert "its driver may still be enabled -- cut its power" in reason
+    # The other pump was stopped all the same, confirmed.
+    rhs = sim.pumps["RHS"]
+    assert rhs.state == "handshake" and not rhs.driver_enabled
+    assert sim.pumps["LHS"].driver_enabled  # as the message says
+    meta = json.loads(sidecar_path(tmp_path / "run.csv").read_text())
+    assert meta["metadata"]["loop"]["unconfirmed_stops"][0]["key"] == "LHS"
+
+
+def test_the_end_of_a_run_is_a_confirmed_stop(tmp_path):
+    config = _config(tmp_path)
+    sim, result = _in_process(config, duration_s=1.0, log_path=tmp_path / "run.csv")
+    assert result.status == "completed" and result.exit_code == 0
+    assert all(isinstance(f, fh.protocol.DisabledFrame) for f in result.stopped.values())
+    assert _stopped_confirmed(sim)
+
+
+def test_step_targets_respect_the_boards_steps_per_tick(tmp_path):
+    """A controller asking for more than the board makes in one cycle is clamped to the
+    firmware's ~62 steps per tick, and the clamped column says so."""
+    from bellowpair.firmware_host.controllers import ControlOutput
+
+    class Jumpy:
+        name = "jumpy"
+
+        def reset(self, first):
+            pass
+
+        def step(self, inp):
+            return ControlOutput(0.0, 0.0, plunger_target_m=(
+                inp.plunger_target_m[0] + 200 / 400e3, inp.plunger_target_m[1]))
+
+    config = _config(tmp_path)
+    sim, result = _in_process(config, controller=Jumpy(), duration_s=1.0,
+                              log_path=tmp_path / "run.csv")
+    rows = [r for r in _rows(tmp_path / "run.csv") if r["phase"] == "control"]
+    moves = [int(b["steps1_target"]) - int(a["steps1_target"]) for a, b in zip(rows, rows[1:])]
+    assert moves and all(m == 62 for m in moves)
+    assert all(r["clamped"] == "1" for r in rows)

@@ -244,16 +244,16 @@ def test_sweep_for_rig_takes_the_syringe_the_step_range_and_the_model(repo):
     config = load_config(repo / "firmware_host" / "rig_example.toml")
     sweep = SweepController.for_rig(config, [1e-3, -1e-3], 1.0, start_m=START)
     assert sweep.syringe_area_m2 == config.syringe_area_m2
-    assert sweep.plunger_range_m == (10 / SPM, 16000 / SPM)
+    assert sweep.plunger_range_m == (10 / SPM, 2526 / SPM)  # the newer firmware's maxSteps
     assert sweep.phys == config.phys and sweep.split == "geometry"
     assert SweepController.for_rig(config, [1e-3, -1e-3], 1.0, start_m=START,
                                    split="symmetric").phys is None
     with pytest.raises(ParameterError, match=r"start_m = 1e-05 is not allowed: expected in "
-                                             r"plunger_range_m \[2.5e-05, 0.04\] m"):
+                                             r"plunger_range_m \[2.5e-05, 0.006315\] m"):
         SweepController.for_rig(config, [1e-5, -1e-5], 1.0, start_m=1e-5)
     with pytest.raises(ParameterError, match=r"levels_m\[1\] = -0.002 is not allowed: "
                                              r"expected a level whose plunger 1 target"):
-        SweepController.for_rig(config, [1e-3, -2e-3], 1.0, start_m=0.04 - 0.5e-3)
+        SweepController.for_rig(config, [1e-3, -2e-3], 1.0, start_m=2526 / SPM - 0.5e-3)
 
 
 def test_sweep_reset_refuses_a_start_away_from_start_m():

@@ -25,7 +25,7 @@ LITERALS = [
     (b"-00012,8400,15048E", StepReply(-12, 8400, 15048)),
     (b"1234567,0,4294967295E", StepReply(1234567, 0, 4294967295)),
     (b"D LHS,8500,20000E", DisabledFrame("LHS", 8500, 20000)),
-    (b"L TOP,35010,20048E", LimitFrame("TOP", 35010, 20048)),
+    (b"L TOP,-30526,20048E", LimitFrame("TOP", -30526, 20048)),  # 3501.0 mbar, wrapped
     # A key may contain 'E', which also ends frames: the grammar, not a split on 'E', decides.
     (b"ELB\n", KeyReply("ELB")),
     (b"0012ELE,8500,1E", CalibrationFrame(12, "ELE", 8500, 1)),
@@ -45,7 +45,27 @@ def test_si_properties():
     assert f.time_s == 15.0
     c = CalibrationFrame(3952, "LHS", 8512, 10233)
     assert (c.remaining_s, c.pressure_abs_pa, c.time_s) == (3.952, 85120.0, 10.233)
-    assert LimitFrame("TOP", 35010, 1).pressure_abs_pa == 350100.0
+    # The 16-bit field: 3501.0 mbar is sent as -30526; the least pressure it can mean.
+    wrapped = LimitFrame("TOP", -30526, 1)
+    assert wrapped.wrapped and wrapped.pressure_abs_pa == 350100.0
+    assert not f.wrapped
+
+
+@pytest.mark.parametrize("mbar, field", [(3276.7, 32767), (3276.8, -32768), (3300, -32536),
+                                         (7000, 4464), (13000, -1072), (0, 0), (850, 8500)])
+def test_the_pressure_field_wraps_as_measured(mbar, field):
+    """The reference's table (measured on the running firmware): what a sensor reading
+    becomes in a frame, and what the host reads back (a negative field: >= 3276.8 mbar)."""
+    dmbar = round(mbar * 10)
+    assert P.wrap_pressure_field(dmbar) == field
+    frame = P.parse_frame(b"000400,%d,5E" % field)
+    assert frame.pressure_dmbar == field
+    assert frame.wrapped == (field < 0)
+    if field < 0:
+        assert frame.pressure_abs_pa >= 327680.0
+        assert frame.pressure_abs_pa == (field + 65536) * 10.0
+    else:  # an alias (7000 -> 446.4 mbar) looks plausible: a history check's business
+        assert frame.pressure_abs_pa == field * 10.0
 
 
 FRAMES = [f for _, f in LITERALS]
@@ -71,8 +91,12 @@ def test_encoded_widths_are_the_firmwares():
 def test_frames_validate_their_fields():
     with pytest.raises(ValueError, match=r"pump key 'LH5' is not three ASCII letters"):
         KeyReply("LH5")
-    with pytest.raises(ValueError, match=r"pressure_dmbar = -1: the firmware clamps"):
-        StepReply(1, -1, 0)
+    with pytest.raises(ValueError, match=r"pressure_dmbar = 32768 is outside the signed "
+                                         r"16-bit field \[-32768, 32767\]"):
+        StepReply(1, 32768, 0)
+    with pytest.raises(ValueError, match=r"pressure_dmbar = -32769 is outside"):
+        StepReply(1, -32769, 0)
+    assert StepReply(1, -1, 0).wrapped
     with pytest.raises(ValueError, match=r"a leading 0 is the done frame"):
         CalibrationFrame(0, "LHS", 1, 1)
     with pytest.raises(ValueError, match=r"zeroes its step count"):
@@ -84,7 +108,7 @@ def _stream():
                                   for r in (4000, 3952, 48)]
     frames += [CalibrationDone(0, "LHS", 8500, 5000)]
     frames += [StepReply(s, 9000, 5048 + s) for s in (0, 96, -3, 123456)]
-    frames += [DisabledFrame("LHS", 8500, 9000), KeyReply("LHS"), LimitFrame("LHS", 36000, 9)]
+    frames += [DisabledFrame("LHS", 8500, 9000), KeyReply("LHS"), LimitFrame("LHS", -29536, 9)]
     return frames, b"".join(P.encode_frame(f, step_width=6) for f in frames)
 
 
@@ -110,12 +134,14 @@ def test_partial_frame_is_kept_between_feeds():
 MALFORMED = [
     (b"0012,85x0,1234E", r"expected a digit or b',' in the pressure field, got b'x'"),
     (b"0012,8500,12a4E", r"expected a digit or b'E' in the millis field, got b'a'"),
-    (b"0012,-850,1234E", r"negative pressure .*the firmware clamps negative readings to 0"),
-    (b"0012LHS,-5,1E", r"negative pressure"),
+    (b"0012,--850,1234E", r"expected a digit in the pressure field, got b'-'"),
+    (b"0012,-32769,1234E", r"implausible pressure field -32769: outside the signed 16-bit "
+                           r"field \[-32768, 32767\]"),
     (b"0012,8500E", r"too few fields: expected b',' after the pressure field, got b'E'"),
     (b"0012,8500,1234,5E", r"too many fields: expected b'E' after the millis field"),
-    (b"0012,150001,1234E", r"implausible pressure 150001 dmbar: above the sensor's "
-                           r"plausible maximum 150000 dmbar"),
+    (b"0012,32768,1234E", r"implausible pressure field 32768: outside the signed 16-bit "
+                          r"field \[-32768, 32767\]"),
+    (b"0012,150001,1234E", r"implausible pressure field 150001"),
     (b"0012,8500,4294967296E", r"implausible millis 4294967296 ms"),
     (b"-012LHS,8500,1E", r"negative number -12 before the key"),
     (b"0012LH5,8500,1E", r"expected a letter of the three-letter key"),
@@ -229,11 +255,15 @@ def test_frame_length_limit():
         [CalibrationFrame(12, "LHS", 8500, 1234)]
 
 
-def test_pressure_limit_is_configurable():
-    assert FrameParser(max_pressure_dmbar=200_000).feed(b"1,150001,1E") == \
-        [StepReply(1, 150001, 1)]
-    with pytest.raises(FrameError, match=r"above the sensor's plausible maximum 40000"):
-        FrameParser(max_pressure_dmbar=40_000).feed(b"1,40001,1E")
+def test_pressure_bounds_follow_from_the_field():
+    """Negative fields are wrapped readings, not malformed; the upper bound may be lowered,
+    never raised above what the 16-bit field can carry."""
+    assert FrameParser().feed(b"1,-32768,1E1,32767,2E") == [StepReply(1, -32768, 1),
+                                                           StepReply(1, 32767, 2)]
+    with pytest.raises(FrameError, match=r"outside the signed 16-bit field \[-32768, 20000\]"):
+        FrameParser(max_pressure_dmbar=20_000).feed(b"1,20001,1E")
+    with pytest.raises(ValueError, match=r"max_pressure_dmbar = 40000 must be in \[0, 32767\]"):
+        FrameParser(max_pressure_dmbar=40_000)
 
 
 # ------------------------------------------------------------------------------ encoders
@@ -273,7 +303,9 @@ def test_encode_key_refuses_bad_keys():
 def test_legacy_protocol_requests():
     proto = P.LegacyAsciiProtocol(max_steps=400)
     assert isinstance(proto, P.PumpProtocol)
-    assert proto.probe_request() == b"?\n"  # any non-empty non-key line: answered, starts nothing
+    # The probe is the stop request: a handshake-state board answers it with its key, a live
+    # one (active or calibrating) is stopped by it -- '?' would be a step request to 10.
+    assert proto.probe_request() == b"SClosed\n"
     assert proto.start_request("RHS") == b"RHS\n"
     assert proto.step_request(400) == b"S0400\n"
     assert proto.stop_request() == b"SClosed\n"
@@ -347,7 +379,7 @@ def test_fuzz_frames_do_not_depend_on_chunking(data, cuts):
 
 
 _keys = st.text(alphabet="ABCDEFGHIJKLMNOPQRSTUVWXYZ", min_size=3, max_size=3)
-_p = st.integers(0, P.MAX_PRESSURE_DMBAR)
+_p = st.integers(P.MIN_PRESSURE_FIELD, P.MAX_PRESSURE_DMBAR)
 _t = st.integers(0, P.MAX_MILLIS_MS)
 _frames = st.one_of(
     st.builds(KeyReply, _keys),

@@ -125,13 +125,14 @@ def test_bellowpair_emulate_serves_two_pumps_and_a_position_stream():
     import re
     import select
 
-    from bellowpair.firmware_host.protocol import LegacyAsciiProtocol
-    from bellowpair.firmware_host.transport import discover
+    from bellowpair.firmware_host.protocol import DisabledFrame, LegacyAsciiProtocol
+    from bellowpair.firmware_host.transport import discover, stop_pumps
     from bellowpair.firmware_host.udp_position import UdpPosition
 
     port = free_port()
     source = UdpPosition("127.0.0.1", port, stale_after_s=0.5)
-    proc = subprocess.Popen([BELLOWPAIR, "emulate", "--duration-s", "8", "--load-g", "50",
+    # The firmware's own calibration: a 1 s discard, the motion into 830-840 mbar, 4 s stable.
+    proc = subprocess.Popen([BELLOWPAIR, "emulate", "--duration-s", "16", "--load-g", "50",
                              "--load-delay-s", "0", "--set",
                              f"position.emulator_port={port}"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -144,7 +145,7 @@ def test_bellowpair_emulate_serves_two_pumps_and_a_position_stream():
                 ports[m.group(1)] = m.group(2)
         assert set(ports) == {"LHS", "RHS"}
         found = discover(list(ports.values())[::-1], ["LHS", "RHS"],
-                         LegacyAsciiProtocol(16000), reset_wait_s=1.2)
+                         LegacyAsciiProtocol(2526), reset_wait_s=1.2)
         try:
             assert {k: t.port for k, t in found.items()} == ports
             for t in found.values():
@@ -163,9 +164,11 @@ def test_bellowpair_emulate_serves_two_pumps_and_a_position_stream():
             sample = source.read()
             assert abs(sample.x_m) < 5e-3
         finally:
+            stopped = stop_pumps(found.values())  # confirmed, or it raises
+            assert all(isinstance(f, DisabledFrame) for f in stopped.values())
             for t in found.values():
                 t.close(check=False)
-        out, err = proc.communicate(timeout=20)
+        out, err = proc.communicate(timeout=30)
         assert proc.returncode == 0, err
         assert "stopped; final state" in out
     finally:
@@ -241,3 +244,73 @@ def test_bad_run_options_are_refused_before_the_boards_are_touched(tmp_path, emu
         assert message in err
     assert all(not p.received for p in emu.pumps.values())  # no board was even opened
     assert existing.read_text() == "t\n"
+
+
+# ------------------------------------------------ stops confirmed on the real firmware's terms
+
+def _confirmed_stop(pump) -> bool:
+    """The emulated pump sent its D frame and is back in its handshake state, driver off (a
+    port close does not stop the newer firmware: only a confirmed SClosed does)."""
+    return (pump.state == "handshake" and not pump.driver_enabled
+            and any(b"D " + pump.key.encode() in s for s in pump.sent))
+
+
+def _wait(condition, timeout_s, proc):
+    end = time.monotonic() + timeout_s
+    while not condition():
+        if proc.poll() is not None:
+            out, err = proc.communicate()
+            pytest.fail(f"the host exited early ({proc.returncode}): {out}\n{err}")
+        assert time.monotonic() < end, "condition not reached"
+        time.sleep(0.005)
+
+
+@pytest.fixture
+def slow_calibration_rig():
+    """The emulated rig with the firmware's own 4 s stable time, and a long way to go."""
+    config = load_config(EMULATED)
+    emu = make_rig_emulator(config, boot_s=0.05, stable_ms=20_000).start()
+    port = free_port()
+    publisher = UdpPositionPublisher(emu.position_m, "127.0.0.1", port).start()
+    yield emu, port
+    publisher.close()
+    emu.stop()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("when", ["in the discard window", "while calibrating"])
+def test_sigterm_during_calibration_stops_both_pumps_confirmed(tmp_path, slow_calibration_rig,
+                                                               when):
+    """The issue's defect: SIGTERM right after the handshake, when the firmware swallows
+    what it reads, used to leave both boards calibrating and then active."""
+    emu, udp_port = slow_calibration_rig
+    proc = _host(emu, udp_port, tmp_path / "run.csv")
+    pumps = list(emu.pumps.values())
+    if when == "in the discard window":
+        _wait(lambda: all(p.firmware.discarding for p in pumps), 30, proc)
+    else:
+        _wait(lambda: all(p.state == "calibrating" and not p.firmware.discarding
+                          for p in pumps), 30, proc)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, (out, err)
+    assert "pumps stopped (confirmed)" in err
+    assert all(_confirmed_stop(p) for p in pumps), [(p.key, p.state) for p in pumps]
+    assert not (tmp_path / "run.csv").exists()  # no run started
+
+
+@pytest.mark.slow
+def test_a_pump_that_never_confirms_exits_3_naming_it(tmp_path, emulated_rig):
+    emu, udp_port = emulated_rig
+    log = tmp_path / "run.csv"
+    proc = _host(emu, udp_port, log, "--set", "firmware.stop_timeout_s=2.0")
+    _wait_rows(proc, log, 40)
+    emu.pumps[1].stop_answering()
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 3, (out, err)
+    lhs = emu.pumps[1]
+    assert f"pump {lhs.key} on {lhs.port}: STOP NOT CONFIRMED" in err
+    assert "its driver may still be enabled -- cut its power" in err
+    assert _confirmed_stop(emu.pumps[2])
+    meta = json.loads(sidecar_path(log).read_text())
+    assert "STOP NOT CONFIRMED" in meta["end_reason"] and "watchdog fault" in meta["end_reason"]

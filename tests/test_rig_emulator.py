@@ -1,13 +1,16 @@
 """The rig emulator end to end: real ptys, pyserial, the legacy protocol, and the physics
 moving the pressures and the payload for physical reasons."""
 
+import re
 import threading
 import time
 
 import pytest
+import serial
 
+from bellowpair.firmware_host.legacy_emulator import SENSOR_MAX_DMBAR
 from bellowpair.firmware_host.physics import RigPhysics
-from bellowpair.firmware_host.protocol import LegacyAsciiProtocol
+from bellowpair.firmware_host.protocol import BAUDRATE, LegacyAsciiProtocol, wrap_pressure_field
 from bellowpair.firmware_host.rig_emulator import RigEmulator
 from bellowpair.firmware_host.transport import discover
 from bellowpair.model import PhysicalParams
@@ -21,12 +24,17 @@ DISCOVERY = dict(reset_wait_s=0.05, resend_interval_s=0.1, handshake_timeout_s=2
 # beyond the sensor's range.  These tests move one plunger at a time, so their rig is
 # compliant: an effective bulk modulus of 2e7 Pa (tubing, bellows, air), ~0.18 bar a step.
 COMPLIANT = PhysicalParams().replace(Gamma0=2e7)
+# The newer firmware's calibration moves the plunger until 830 < P < 840 mbar; a step here is
+# far more than that band, so the rigs start in it (835 mbar) and calibrate in place.
+IN_BAND_PA = 835e2 - 1.01325e5
+IN_BAND = [0.0, 0.0, IN_BAND_PA, IN_BAND_PA]
+REST = 8350  # the sensors' reading there [0.1 mbar]
 
 
 @pytest.fixture
 def rig():
-    emu = RigEmulator(RigPhysics(phys=COMPLIANT), boot_s=0.02, stable_ms=150,
-                      max_steps=MAX_STEPS).start()
+    emu = RigEmulator(RigPhysics(phys=COMPLIANT, state=list(IN_BAND)), boot_s=0.02,
+                      stable_ms=150, max_steps=MAX_STEPS).start()
     yield emu
     emu.stop()
     assert not emu.is_alive()
@@ -46,8 +54,8 @@ def pumps(rig):
 def test_pumps_calibrate_against_the_emulated_rest_pressure(rig, pumps):
     assert set(pumps) == {"LHS", "RHS"}
     reply = pumps["LHS"].exchange(10)
-    # At rest both sensors read the atmosphere (1013.25 mbar = 10132-10133 dmbar).
-    assert abs(reply.pressure_dmbar - 10133) <= 1
+    # At rest in the band both sensors read 835 mbar.
+    assert abs(reply.pressure_dmbar - REST) <= 1
 
 
 def test_filling_actuator_1_raises_P1_and_pushes_the_payload_to_minus_x(rig, pumps):
@@ -64,7 +72,7 @@ def test_filling_actuator_1_raises_P1_and_pushes_the_payload_to_minus_x(rig, pum
     assert end["x"] < start["x"] - 1e-6           # m: its contraction pulls towards -x
     reply = pumps["LHS"].exchange(target, timeout_s=1.0)
     # The firmware reports the physics' pressure in its frames (absolute, 0.1 mbar).
-    assert reply.pressure_dmbar > 10133 + 1
+    assert reply.pressure_abs_pa > (REST + 1) * 10  # (the 16-bit field may have wrapped)
     assert reply.steps == target
 
 
@@ -73,25 +81,41 @@ def test_position_channel_reports_the_physics(rig):
     assert t > 0 and x == rig.snapshot()["x"]
 
 
-def test_water_makes_a_blocked_step_an_over_pressure():
-    """The same single-sided fill with water: the pressure leaves the sensor's range, and the
-    host's parser refuses the frame rather than using it."""
-    from bellowpair.firmware_host.errors import FrameError, PumpError
+def _read_until(port, pattern, timeout_s=3.0):
+    data = b""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        data += port.read(port.in_waiting or 1)
+        if re.search(pattern, data):
+            return data
+    raise AssertionError(f"{pattern!r} not seen within {timeout_s} s: got {data!r}")
 
-    with RigEmulator(RigPhysics(pressure_max_pa=1e7), boot_s=0.02, stable_ms=150,
-                     max_steps=MAX_STEPS) as rig:
-        found = discover(list(rig.ports.values()), ["LHS", "RHS"], PROTO, **DISCOVERY)
+
+def test_water_saturates_the_sensor_and_the_16_bit_field_aliases_it():
+    """The same single-sided fill with water: the pressure leaves the sensor's 14 bar range
+    (the physics stops at 100 bar), and the frames carry the saturated reading's 16-bit wrap,
+    8928: a plausible-looking 892.8 mbar (raw pyserial: what the wire says)."""
+    with RigEmulator(RigPhysics(pressure_max_pa=1e7, state=list(IN_BAND)), boot_s=0.02,
+                     stable_ms=150, discard_s=0.2, max_steps=MAX_STEPS) as rig:
+        ports = {k: serial.Serial(p, BAUDRATE, timeout=0.05) for k, p in rig.ports.items()}
         try:
-            for pump in found.values():
-                pump.wait_calibration(5.0)
-            with pytest.raises((FrameError, PumpError), match="implausible pressure|outside"):
-                for _ in range(10):
-                    found["LHS"].exchange(200, timeout_s=1.0)
-                    found["RHS"].exchange(10, timeout_s=1.0)
-                    time.sleep(0.05)
+            time.sleep(0.1)
+            for key, port in ports.items():
+                port.write(key.encode() + b"\n")
+            for key, port in ports.items():
+                _read_until(port, rb"000000%s,8350," % key.encode())
+            ports["LHS"].write(b"S0012\n")
+            _read_until(ports["LHS"], rb"000000,8350,\d+E")
+            time.sleep(0.3)
+            ports["LHS"].write(b"S0012\n")
+            reply = _read_until(ports["LHS"], rb"000012,-?\d+,\d+E")
         finally:
-            for pump in found.values():
-                pump.close(timeout_s=0.5, check=False)
+            for port in ports.values():
+                port.close()
+        snap = rig.snapshot()
+    assert snap["P1"] + 1.01325e5 > 14e5 and "P1 = " in snap["fault"]
+    field = int(re.search(rb"000012,(-?\d+),", reply).group(1))
+    assert field == wrap_pressure_field(SENSOR_MAX_DMBAR) == 8928
 
 
 def test_the_coupling_refuses_what_it_cannot_couple():

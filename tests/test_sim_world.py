@@ -18,7 +18,8 @@ from bellowpair.firmware_host.legacy_emulator import (EARLIER, NEWER, TICK_HZ, L
 from bellowpair.firmware_host.physics import RigPhysics
 from bellowpair.firmware_host.position import CallablePosition
 from bellowpair.firmware_host.protocol import (BAUDRATE, CalibrationDone, LegacyAsciiProtocol,
-                                               LimitFrame, StepReply, encode_frame)
+                                               LimitFrame, StepReply, encode_frame,
+                                               wrap_pressure_field)
 from bellowpair.firmware_host.sim_world import RX_BUFFER_BYTES, InProcessRig, SimClock
 from bellowpair.firmware_host.transport import SerialTransport, discover
 from bellowpair.model import ParameterError, PhysicalParams
@@ -32,10 +33,20 @@ PERIOD_S = 1.0 / TICK_HZ
 # step resolves (omega_h dt = 0.16 <= 0.2).
 COMPLIANT = PhysicalParams().replace(Gamma0=2e7)
 SHORT = dict(boot_s=0.02, stable_ms=250)
+# The newer firmware's calibration moves the plunger until 830 < P < 840 mbar.  A step of
+# this rig is ~0.1-0.2 bar, far more than that band: these rigs start in it, at 835 mbar, and
+# calibrate in place (the motion is tested on a softer rig in test_legacy_firmware).
+IN_BAND_PA = 835e2 - 1.01325e5
+REST = 8350  # the sensors' reading there [0.1 mbar]
+
+
+def in_band(**kwargs) -> dict:
+    kwargs.setdefault("state", [0.0, 0.0, IN_BAND_PA, IN_BAND_PA])
+    return kwargs
 
 
 def compliant_physics(**kwargs) -> RigPhysics:
-    return RigPhysics(phys=COMPLIANT, dt_s=1e-4, **kwargs)
+    return RigPhysics(phys=COMPLIANT, dt_s=1e-4, **in_band(**kwargs))
 
 
 @pytest.fixture
@@ -90,23 +101,25 @@ def test_discover_handshake_and_calibration_at_the_real_timings(rigs, transports
     # each a few bytes on the wire.
     assert PROTO.reset_wait_s <= t_found < PROTO.reset_wait_s + 0.01
     for key, sim in rig.pumps.items():
-        assert sim.received == [b"?", key.encode()] and sim.state == "calibrating"
+        assert sim.received == [PROTO.probe_request().strip(), key.encode()]
+        assert sim.state == "calibrating" and sim.firmware.discarding
 
     frames = {key: [] for key in pumps}
     done = {key: pump.wait_calibration(60.0, on_frame=frames[key].append)
             for key, pump in pumps.items()}
     # The firmware's rule: a frame per tick while stable time remains (4000 ms at 48 ms a
-    # tick, counted from the first tick in band), then the done frame.
+    # tick, counted from the first tick in band, after the 1 s discard), then the done frame.
     expected = math.ceil(4000 / (1000 * PERIOD_S))
     for key, pump in pumps.items():
         remaining = [f.remaining_ms for f in frames[key]]
         assert len(remaining) == expected
         assert remaining[0] == 4000 and remaining == sorted(remaining, reverse=True)
         rest = rig.physics.pressure_abs_dmbar(1 if key == "LHS" else 2)
+        assert rest == REST
         assert done[key] == CalibrationDone(0, key, rest, done[key].millis_ms)
         assert pump.phase == "active" and rig.pumps[key].state == "active"
     simulated = rig.clock.now()
-    assert simulated > PROTO.reset_wait_s + expected * PERIOD_S
+    assert simulated > PROTO.reset_wait_s + NEWER.handshake_discard_s + expected * PERIOD_S
     wall = time.perf_counter() - wall0
     print(f"\ndiscovery + calibration: {simulated:.3f} s simulated in {wall:.3f} s wall")
 
@@ -118,7 +131,7 @@ def test_discovery_reports_a_silent_in_process_pump(rigs):
         discover(rig.ports.values(), ["LHS", "RHS"], PROTO, clock=rig.clock,
                  handshake_timeout_s=3.0)
     assert info.value.outcomes[rig.ports["RHS"]] == \
-        "no key line within 3 s (probe b'?\\n' sent every 0.5 s)"
+        f"no key line within 3 s (probe {PROTO.probe_request()!r} sent every 0.5 s)"
     # Nothing was started, and the waits were simulated: 2 s reset + 3 s of probing RHS.
     assert rig.pumps["LHS"].state == "handshake"
     assert rig.clock.now() == pytest.approx(PROTO.reset_wait_s + 3.0, abs=0.01)
@@ -139,7 +152,8 @@ def _script(pumps, emu, wait):
     frames = []
     calibration = []
     frames.append(_normal(pump.wait_calibration(10.0, on_frame=calibration.append)))
-    assert calibration and {(f.key, f.pressure_dmbar) for f in calibration} == {("LHS", 8500)}
+    pressure = emu.variant.calibrated_pressure_dmbar
+    assert calibration and {(f.key, f.pressure_dmbar) for f in calibration} == {("LHS", pressure)}
     for target in (50, 200, 120):
         frames.append(_normal(pump.exchange(target, timeout_s=1.0)))
         wait(0.4)  # enough for the count to reach the target, at either step rate
@@ -160,11 +174,14 @@ def _script(pumps, emu, wait):
 @pytest.mark.parametrize("variant", [EARLIER, NEWER], ids=lambda v: v.name)
 def test_a_command_sequence_gives_the_same_frames_on_the_pty_and_in_process(
         rigs, transports, variant):
-    options = dict(SHORT, variant=variant, max_steps=400, set_point_dmbar=8500)
+    pressure = variant.calibrated_pressure_dmbar  # earlier 850, newer 835 mbar: in band
+    options = dict(SHORT, variant=variant, max_steps=400)
+    if variant.calibration_band_dmbar is None:
+        options["set_point_dmbar"] = pressure
     protocol = LegacyAsciiProtocol(max_steps=400)
     discovery = dict(reset_wait_s=0.05, resend_interval_s=0.1, handshake_timeout_s=2.0)
 
-    with LegacyFirmwareEmulator("LHS", pressure_dmbar=8500, **options) as emu:
+    with LegacyFirmwareEmulator("LHS", pressure_dmbar=pressure, **options) as emu:
         pumps = discover([emu.port], ["LHS"], protocol, **discovery)
         transports.extend(pumps.values())
         on_pty = _script(pumps, emu, time.sleep)
@@ -172,7 +189,7 @@ def test_a_command_sequence_gives_the_same_frames_on_the_pty_and_in_process(
 
     rig = rigs(**options)
     sim = rig.pumps["LHS"]
-    sim.override_pressure(8500)  # the pty emulator's fixed reading, whatever the physics
+    sim.override_pressure(pressure)  # the pty emulator's fixed reading, whatever the physics
     pumps = discover([rig.ports["LHS"]], ["LHS"], protocol, clock=rig.clock, **discovery)
     transports.extend(pumps.values())
     in_process = _script(pumps, sim, lambda s: rig.clock.sleep_until(rig.clock.now() + s))
@@ -183,18 +200,20 @@ def test_a_command_sequence_gives_the_same_frames_on_the_pty_and_in_process(
     replies = [f for f in on_pty if f[0] == "StepReply"]
     assert [r[2] for r in replies] == [0, 50, 50, 200, 200, 120, 120, 10, 400]
     assert on_pty[-1] == (("LimitFrame" if variant.limit_faults else "DisabledFrame"),
-                          "LHS", None, 8500)
+                          "LHS", None, pressure)
 
 
 # ------------------------------------------------------------------------------ timing
 
 @pytest.mark.parametrize("variant", [EARLIER, NEWER], ids=lambda v: v.name)
 def test_reply_latency_in_simulated_time(rigs, transports, variant):
-    """The earlier firmware answers as soon as the command is in; the newer one at its next
-    tick, so its reply comes up to one tick period (plus the wire) after the command."""
-    rig = rigs(variant=variant, **SHORT)
+    """The earlier firmware answers as soon as the command is in; the newer one 15 ms after
+    its next tick, so its reply comes 15 ms to one tick period + 15 ms (plus the wires)
+    after the command (slips off: see test_legacy_firmware)."""
+    rig = rigs(variant=variant, slip_probability=0.0, **SHORT)
     pump = active_pumps(rig, transports)["LHS"]
     fw = rig.pumps["LHS"].firmware
+    rig.clock.sleep_until(rig.clock.now() + 1.0)  # past any quiet time the host keeps
     latencies = []
     for i in range(24):
         # Commands at phases spread over the tick: 2 ms apart modulo the period.
@@ -206,10 +225,11 @@ def test_reply_latency_in_simulated_time(rigs, transports, variant):
         wires = wire_s(PROTO.step_request(target)) + \
             wire_s(encode_frame(reply, step_width=variant.step_width))
         if variant.serial_on_tick:
-            assert wires < latency <= PERIOD_S + wires + 1e-9
-            # The reply left at a tick: the firmware's next tick is one period after it.
+            delay = variant.reply_delay_s
+            assert wires + delay < latency <= PERIOD_S + delay + wires + 1e-9
+            # The reply left 15 ms after a tick: the next tick is one period after that tick.
             assert fw.next_event_s() - PERIOD_S == pytest.approx(
-                rig.clock.now() - wire_s(encode_frame(reply, step_width=6)), abs=1e-9)
+                rig.clock.now() - wire_s(encode_frame(reply, step_width=6)) - delay, abs=1e-9)
         else:
             assert latency == pytest.approx(wires, rel=1e-9)
         latencies.append(latency)
@@ -238,8 +258,9 @@ def test_two_newer_pumps_exchanged_one_after_the_other_take_two_ticks_a_cycle(
     """discover starts the pumps one start-echo apart (< 1 ms), so their ticks are nearly
     in phase: the second command misses the second pump's tick by the first reply's wire
     time, and a loop of exchange(LHS); exchange(RHS) runs at half the tick rate.  Sending
-    both commands before reading both replies keeps the 20.83 Hz."""
-    rig = rigs(**SHORT)
+    both commands before reading both replies keeps the 20.83 Hz.  (Slips off: a slipped
+    tick makes a cycle a tick longer.)"""
+    rig = rigs(slip_probability=0.0, **SHORT)
     pumps = active_pumps(rig, transports)
     ticks = {k: rig.pumps[k].firmware.next_event_s() for k in pumps}
     phase = (ticks["RHS"] - ticks["LHS"]) % PERIOD_S
@@ -307,6 +328,8 @@ def test_the_newer_firmware_reports_an_over_pressure_without_a_fault(rigs, trans
     rig.pumps["LHS"].override_pressure(40_000)
     rig.clock.sleep_until(rig.clock.now() + 0.2)  # physics updates do not undo an override
     reply = pump.exchange(10)  # the floor: 10 steps, ~2 bar in the closed pair
+    # The 16-bit field wraps: 4000 mbar is sent as -25536.
+    assert reply.pressure_dmbar == wrap_pressure_field(40_000) == -25536
     assert reply.pressure_abs_pa == 400_000.0 and rig.pumps["LHS"].state == "active"
     rig.pumps["LHS"].override_pressure(None)
     rig.clock.sleep_until(rig.clock.now() + 0.01)
@@ -379,9 +402,12 @@ def test_filling_actuator_1_raises_P1_and_moves_the_payload_to_minus_x(rigs, tra
     assert end["P1"] > start["P1"] + 100.0  # Pa
     assert end["x"] < start["x"] - 1e-6  # m
     # The firmware reports the physics' reading (absolute, 0.1 mbar) of the last update.
-    assert rig.pumps["LHS"].pressure_dmbar == rig.physics.pressure_abs_dmbar(1) > 10133 + 1
+    assert rig.pumps["LHS"].pressure_dmbar == rig.physics.pressure_abs_dmbar(1) > REST + 1
     reply = pumps["LHS"].exchange(target, timeout_s=1.0)
-    assert reply.steps == target and reply.pressure_dmbar > 10133 + 1
+    # 18 steps: ~4.3 bar, above 3276.7 mbar, where the 16-bit field wraps to a negative one.
+    assert reply.steps == target
+    assert rig.pumps["LHS"].pressure_dmbar > 32767 and reply.pressure_dmbar < 0
+    assert reply.pressure_abs_pa > (REST + 1) * 10
     # The position channel: the physics' state at its own (simulated) time.
     position = CallablePosition(rig.position_m, rig.clock.now)
     sample = position.read()
@@ -396,32 +422,48 @@ def _fill_then_wait(rigs, transports, reopen):
     rig.clock.sleep_until(rig.clock.now() + 0.3)
     assert pumps["LHS"].exchange(40).steps == 40
     t_filled = rig.clock.now()
+    port = None
     if reopen:
-        # Closing leaves the plunger where it is; reopening resets the step count to 0 (and
-        # the firmware calibrates again): a change of the count's origin, not a motion.
+        # Stopped (SClosed: the driver off), the port closed and opened again: the board
+        # resets (DTR) and its count restarts at 0 -- a change of the count's origin, not a
+        # motion.  Nothing is sent: it waits in its handshake state.
         pumps["LHS"].close()
-        transports.extend(discover([rig.ports["LHS"]], ["LHS"], PROTO,
-                                   clock=rig.clock).values())
+        port = serial.serial_for_url(rig.ports["LHS"], timeout=0)
     rig.clock.sleep_until(t_filled + 5.0)
-    return rig.snapshot()
+    return rig, port, rig.snapshot()
 
 
-def test_fluid_moves_only_while_the_firmware_is_active(rigs, transports):
-    kept = _fill_then_wait(rigs, transports, reopen=False)
-    reset = _fill_then_wait(rigs, transports, reopen=True)
+def test_the_count_reset_moves_no_fluid_the_calibration_motion_does(rigs, transports):
+    _, _, kept = _fill_then_wait(rigs, transports, reopen=False)
+    rig, port, reset = _fill_then_wait(rigs, transports, reopen=True)
     assert kept["pumps"]["LHS"]["steps"] == 40
     assert reset["pumps"]["LHS"]["steps"] == 0
-    assert reset["pumps"]["LHS"]["state"] == "calibrating"
+    assert reset["pumps"]["LHS"]["state"] == "handshake"
+    # The plunger is where it was: 40 steps in, on the fixed axis.
+    assert kept["pumps"]["LHS"]["plunger_steps"] == reset["pumps"]["LHS"]["plunger_steps"] \
+        == 40.0
     # 40 steps (57 mm^3) into the closed pair, shared by both sides: ~3.6 bar each.
     assert kept["P1"] > 2e5 and kept["P2"] > 2e5
     # The physics did not see the count jump 40 -> 0: the same state to the last bit.
     assert [reset[k] for k in ("t_s", "x", "p", "P1", "P2")] == \
         [kept[k] for k in ("t_s", "x", "p", "P1", "P2")]
+    # A new handshake starts a calibration: at ~1.2 bar absolute it moves the plunger out
+    # (after the 1 s discard, 41.7 steps/s), and the fluid with it, back to the band.
+    try:
+        port.write(b"LHS\n")
+        rig.clock.sleep_until(rig.clock.now() + 3.0)
+        after = rig.snapshot()
+    finally:
+        port.close()
+    assert after["fault"] is None and after["pumps"]["LHS"]["state"] == "active"
+    assert after["pumps"]["LHS"]["steps"] == 0  # calibrated again, the count zeroed again
+    assert after["pumps"]["LHS"]["plunger_steps"] < 10.0
+    assert after["P1"] < kept["P1"] - 1.5e5
 
 
 def test_leaving_the_envelope_stops_the_physics_and_the_pumps_go_on_answering(
         rigs, transports):
-    rig = rigs(RigPhysics(), **SHORT)  # water: one blocked step is ~18 bar
+    rig = rigs(RigPhysics(**in_band()), **SHORT)  # water: one blocked step is ~18 bar
     pumps = active_pumps(rig, transports)
     pumps["LHS"].exchange(60, timeout_s=1.0)
     pumps["RHS"].exchange(10, timeout_s=1.0)
@@ -440,7 +482,7 @@ def test_leaving_the_envelope_stops_the_physics_and_the_pumps_go_on_answering(
 
 def _noisy_run(rigs, transports, seed):
     rig = rigs(compliant_physics(), noise_std_mbar=0.5, position_noise_m=1e-5, seed=seed,
-               **SHORT)
+               slip_probability=0.0, **SHORT)
     pumps = active_pumps(rig, transports)
     replies, positions = [], []
     t0 = rig.clock.now()
@@ -464,7 +506,37 @@ def test_same_seed_same_run(rigs, transports):
     pressures = lambda run: [r.pressure_dmbar for r in run[0]]  # noqa: E731
     assert pressures(a) != pressures(c)
     steps = lambda run: [r.steps for r in run[0] if isinstance(r, StepReply)]  # noqa: E731
-    assert steps(a) == steps(c)  # the noise reaches the sensors only
+    assert steps(a) == steps(c)  # the noise reaches the sensors only (slips are off)
+
+
+def _slipping_run(rigs, seed):
+    rig = rigs(seed=seed, slip_probability=0.25, **SHORT)
+    port = serial.serial_for_url(rig.ports["LHS"], timeout=0)
+    try:
+        rig.run_until(0.05)
+        port.write(b"LHS\n")
+        rig.run_until(1.5)
+        port.read(10_000)
+        times = []
+        for k in range(30):
+            port.write(b"S0010\n")
+            t_sent = rig.now_s
+            port.timeout = 1.0
+            assert port.read_until(b"E").endswith(b"E")
+            times.append(round(rig.now_s - t_sent, 9))
+            rig.run_until(rig.now_s + 0.0313)  # phases spread over the tick
+        return times, rig.pumps["LHS"].slipped_ticks, rig.pumps["RHS"].firmware.seed
+    finally:
+        port.close()
+
+
+def test_the_rig_seed_sets_the_firmwares_slips(rigs):
+    a, b, c = (_slipping_run(rigs, seed) for seed in (7, 7, 8))
+    assert a == b and a[1] > 0  # the same seed, the same slipped ticks
+    assert a[0] != c[0] and a[2] != c[2]
+    assert max(a[0]) > PERIOD_S + NEWER.reply_delay_s  # a slipped reply waits a tick more
+    lhs, rhs = (rigs(seed=7).pumps[k].firmware.seed for k in ("LHS", "RHS"))
+    assert lhs != rhs  # each pump its own
 
 
 # ------------------------------------------------------------------------------ the long loop
@@ -521,8 +593,12 @@ def test_the_port_behaves_as_a_pyserial_port_in_simulated_time(rigs):
         assert port.in_waiting == 0
         port.write(b"LHS\n")
         assert port.read_until(b"\n") == b"LHS\n"
+        t_echo = rig.clock.now()
+        port.timeout = 1.5  # the first frame comes ~1.015 s after the echo (the discard)
         frame = port.read_until(b"E")
         assert frame.endswith(b"E") and b"LHS," in frame
+        assert rig.clock.now() - t_echo == pytest.approx(1.0 + 0.015 + wire_s(frame),
+                                                         abs=1e-3)
         port.timeout = None
         with pytest.raises(serial.SerialException, match=r"timeout=None would wait forever"):
             port.read(1000)
@@ -532,7 +608,8 @@ def test_the_port_behaves_as_a_pyserial_port_in_simulated_time(rigs):
     finally:
         port.close()
     assert not port.is_open
-    assert rig.pumps["LHS"].state == "handshake"  # the newer firmware saw the port close
+    # The newer firmware does not notice the port close: it calibrates on, driver enabled.
+    assert rig.pumps["LHS"].state == "calibrating" and rig.pumps["LHS"].driver_enabled
     with pytest.raises(serial.PortNotOpenError):
         port.read(1)
 
@@ -661,7 +738,9 @@ def test_the_firmware_core_gives_its_output_the_uart_time_on_the_wire():
 
 
 def test_the_firmware_core_ticks_once_per_call_when_late():
-    fw = LegacyFirmware("LHS", boot_s=0.0, stable_ms=10_000)
+    # (No discard and no reply delay here: the first tick a period after the key, its frame
+    # written at the tick.)
+    fw = LegacyFirmware("LHS", boot_s=0.0, stable_ms=10_000, discard_s=0.0, reply_delay_s=0.0)
     sent = []
     fw.sink = lambda data, t: sent.append(data)
     fw.on_open(0.0)
@@ -681,11 +760,14 @@ def test_two_calibrations_are_followed_in_turn_and_no_frame_is_lost():
     from bellowpair.firmware_host.transport import SerialTransport, discover
     from bellowpair.model import PhysicalParams
 
-    sim = InProcessRig(RigPhysics(phys=PhysicalParams().replace(Gamma0=2e7)),
-                       boot_s=0.05, stable_ms=4000)
+    # Both start in the newer firmware's band (835 mbar); LHS's sensor is held at 900 mbar,
+    # out of it, with a plunger that does not move (calibration_rate 0: the physics stays
+    # valid meanwhile), then let go after 15 s.
+    sim = InProcessRig(RigPhysics(phys=PhysicalParams().replace(Gamma0=2e7), **in_band()),
+                       boot_s=0.05, stable_ms=4000, calibration_rate_steps_per_s=0.0)
     found = discover(list(sim.ports.values()), ["LHS", "RHS"], LegacyAsciiProtocol(16000),
                      clock=sim.clock, reset_wait_s=0.1)
-    sim.pumps["LHS"].override_pressure(9000)  # 900 mbar: 50 mbar off the rest pressure
+    sim.pumps["LHS"].override_pressure(9000)  # 900 mbar: 60 mbar above the band
     sim.at(sim.now_s + 15.0, lambda: sim.pumps["LHS"].override_pressure(None))
     seen = {"LHS": 0, "RHS": 0}
 

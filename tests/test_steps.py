@@ -129,3 +129,23 @@ def test_refuses_bad_settings_and_inputs():
     with pytest.raises(ParameterError, match=r"plunger target_m = 1e\+305 .*finite"):
         acc.to_target(1e305)
     assert (acc.steps, acc.remainder_steps) == before
+
+
+def test_a_move_beyond_what_the_board_makes_in_a_cycle_is_clamped_and_said():
+    """The newer firmware really makes ~62 steps per tick: a larger move is clamped to it
+    (limit "max_move"), the remainder dropped, so that it does not wind up."""
+    acc = StepAccumulator(400e3, 10, 2526, initial_steps=1000, max_move_steps=62)
+    cmd = acc.to_target(1100 / 400e3)
+    assert (cmd.steps, cmd.limit, cmd.clamped, cmd.remainder_steps) == (1062, "max_move", True,
+                                                                        0.0)
+    assert acc.position_m == pytest.approx(1062 / 400e3)  # Remark 2's next x_s0
+    cmd = acc.to_target(1000 / 400e3)
+    assert (cmd.steps, cmd.limit) == (1000, None)  # exactly 62 steps back: allowed
+    cmd = acc.to_target(900.4 / 400e3)
+    assert (cmd.steps, cmd.limit) == (938, "max_move")
+    acc.reset(1000)
+    cmd = acc.advance(61.6 / 400e3)
+    assert (cmd.steps, cmd.limit) == (1062, None)
+    assert acc.clamp_count == 2
+    with pytest.raises(ParameterError, match=r"max_move_steps = 0"):
+        StepAccumulator(400e3, 10, 2526, max_move_steps=0)

@@ -2,6 +2,7 @@
 pseudo-terminals and pyserial: discovery by handshake key, calibration, the step exchange,
 closing, and the faults (silence, L frame, garbage, truncation, the port vanishing)."""
 
+import re
 import threading
 import time
 
@@ -11,12 +12,13 @@ import serial
 from bellowpair.firmware_host.clock import MonotonicClock
 from bellowpair.firmware_host.errors import (FrameError, HandshakeError, MalformedFrame,
                                              PortError, PumpError, PumpFault, PumpTimeout,
-                                             UnexpectedFrame)
+                                             StopUnconfirmed, UnexpectedFrame)
 from bellowpair.firmware_host.legacy_emulator import EARLIER, NEWER, LegacyFirmwareEmulator
 from bellowpair.firmware_host.protocol import (CalibrationDone, CalibrationFrame,
                                                DisabledFrame, LegacyAsciiProtocol,
                                                LimitFrame, StepReply)
-from bellowpair.firmware_host.transport import Deadline, SerialTransport, discover
+from bellowpair.firmware_host.transport import (Deadline, SerialTransport, discover,
+                                                stop_pumps)
 
 MAX_STEPS = 400
 PROTO = LegacyAsciiProtocol(max_steps=MAX_STEPS)
@@ -50,7 +52,7 @@ def transports():
     opened = []
     yield opened
     for t in opened:
-        t.close(timeout_s=0.3, check=False)
+        t.close(check=False)  # the protocol's bound: the firmware may need seconds
 
 
 def _active(emu, transports):
@@ -89,9 +91,10 @@ def test_discovery_learns_which_port_holds_which_pump(emulators, transports, rev
     assert (pumps["LHS"].port, pumps["RHS"].port) == (lhs.port, rhs.port)
     assert all(p.phase == "calibrating" for p in pumps.values())
     assert lhs.wait_for_state("calibrating") and rhs.wait_for_state("calibrating")
-    # Each pump saw probes (which start nothing) and then its own key, nothing else.
+    # Each pump saw probes (the stop request: in the handshake state it starts nothing) and
+    # then its own key, nothing else.
     for emu in (lhs, rhs):
-        assert set(emu.received) == {b"?", emu.key.encode()}
+        assert set(emu.received) == {b"SClosed", emu.key.encode()}
         assert emu.received[-1] == emu.key.encode()
 
 
@@ -105,7 +108,7 @@ def test_discovery_without_activation_starts_nothing(emulators, transports):
     assert {k: p.protocol.max_steps for k, p in pumps.items()} == {"LHS": 400, "RHS": 200}
     assert all(p.phase == "identified" for p in pumps.values())
     assert lhs.state == rhs.state == "handshake"
-    assert set(lhs.received) == set(rhs.received) == {b"?"}
+    assert set(lhs.received) == set(rhs.received) == {b"SClosed"}
 
 
 def test_discovery_fails_when_a_pump_is_missing_and_starts_none(emulators):
@@ -126,7 +129,7 @@ def test_discovery_reports_a_silent_port_within_its_bound(emulators):
     elapsed = time.monotonic() - t0
     assert 0.4 <= elapsed < 0.4 + DISCOVERY["reset_wait_s"] + SLACK_S
     assert info.value.outcomes[rhs.port] == \
-        "no key line within 0.4 s (probe b'?\\n' sent every 0.1 s)"
+        "no key line within 0.4 s (probe b'SClosed\\n' sent every 0.1 s)"
     assert rhs.port in str(info.value) and "no port answered key(s) RHS" in str(info.value)
     assert lhs.state == "handshake"
 
@@ -142,7 +145,7 @@ def test_discovery_ignores_other_pumps(emulators, transports):
     pumps = discover([top.port, lhs.port], ["LHS"], PROTO, **DISCOVERY)
     transports.extend(pumps.values())
     assert list(pumps) == ["LHS"] and pumps["LHS"].port == lhs.port
-    assert top.received == [b"?"] and top.state == "handshake"
+    assert top.received == [b"SClosed"] and top.state == "handshake"
 
 
 def test_discovery_re_sends_probes_lost_while_the_board_boots(emulators, transports):
@@ -177,7 +180,10 @@ def test_calibration_frames_then_done(emulators, transports, variant):
     remaining = [f.remaining_ms for f in frames]
     assert remaining == sorted(remaining, reverse=True) and len(set(remaining)) == len(frames)
     assert remaining[0] <= 250
-    assert done == CalibrationDone(0, "LHS", 8500, done.millis_ms)
+    if variant is NEWER:  # it stops once 830 < P < 840 mbar
+        assert done.key == "LHS" and done.steps == 0 and 8300 < done.pressure_dmbar < 8400
+    else:
+        assert done == CalibrationDone(0, "LHS", 8500, done.millis_ms)
     assert done.millis_ms >= frames[-1].millis_ms
     assert pump.phase == "active" and emu.wait_for_state("active")
     # The done frame's step count has the variant's width on the wire.
@@ -186,15 +192,18 @@ def test_calibration_frames_then_done(emulators, transports, variant):
 
 
 def test_calibration_waits_while_the_pressure_is_out_of_band(emulators, transports):
-    emu = emulators("LHS", pressure_dmbar=9000)  # 900 mbar: outside 850 +- 10 mbar
+    # 900 mbar: above the newer firmware's 830-840 mbar stop band (no physics here: the
+    # plunger moves, the reading stays).
+    emu = emulators("LHS", pressure_dmbar=9000)
     pump = discover([emu.port], ["LHS"], PROTO, **DISCOVERY)["LHS"]
     transports.append(pump)
     frames = []
     with pytest.raises(PumpTimeout, match=r"no end of calibration \(CalibrationDone frame\) "
-                                          r"within 0.5 s"):
-        pump.wait_calibration(0.5, on_frame=frames.append)
+                                          r"within 1.6 s"):
+        pump.wait_calibration(1.6, on_frame=frames.append)
     assert frames and {f.remaining_ms for f in frames} == {250}
-    emu.pressure_dmbar = 8450
+    assert emu.steps < 0  # it withdrew the plunger, ~2 steps a tick
+    emu.pressure_dmbar = 8350
     assert isinstance(pump.wait_calibration(5.0), CalibrationDone)
 
 
@@ -202,7 +211,7 @@ def test_a_calibration_that_stops_sending_frames_times_out(emulators, transports
     emu = emulators("LHS", stable_ms=10_000)
     pump = discover([emu.port], ["LHS"], PROTO, **DISCOVERY)["LHS"]
     transports.append(pump)
-    pump.read_frame(1.0)
+    pump.read_frame(2.0)  # the first frame comes a second after the echo
     emu.stop_answering()
     t0 = time.monotonic()
     with pytest.raises(PumpTimeout, match=r"pump LHS on .*: no calibration frame within 0.2 s"):
@@ -276,7 +285,7 @@ def test_close_gets_the_d_frame(emulators, transports, variant):
     final = pump.close()
     assert isinstance(final, DisabledFrame) and final.key == "RHS"
     assert pump.phase == "closed" and not pump.is_open
-    assert pump.close() is None  # idempotent
+    assert pump.close() is final  # idempotent: the stop's confirmation
     assert emu.received[-1] == b"SClosed"
     assert not emu.driver_enabled
 
@@ -284,7 +293,7 @@ def test_close_gets_the_d_frame(emulators, transports, variant):
 def test_close_during_calibration_stops_it(emulators):
     emu = emulators("LHS", stable_ms=10_000)
     pump = discover([emu.port], ["LHS"], PROTO, **DISCOVERY)["LHS"]
-    assert isinstance(pump.read_frame(1.0), CalibrationFrame)
+    assert isinstance(pump.read_frame(2.0), CalibrationFrame)
     assert isinstance(pump.close(), DisabledFrame)
     assert not emu.driver_enabled
 
@@ -293,7 +302,7 @@ def test_close_before_start_sends_nothing(emulators):
     emu = emulators("LHS")
     pump = discover([emu.port], ["LHS"], PROTO, activate=False, **DISCOVERY)["LHS"]
     assert pump.close() is None
-    assert emu.received == [b"?"]
+    assert emu.received == [b"SClosed"]  # the probe: in the handshake state, only the key
 
 
 def test_after_close_the_pump_can_be_discovered_again(emulators, transports):
@@ -318,7 +327,8 @@ def test_a_silent_pump_times_out_within_the_bound(emulators, transports):
     assert isinstance(info.value, TimeoutError) and info.value.timeout_s == 0.3
     assert (info.value.port, info.value.key) == (emu.port, "LHS")
     t0 = time.monotonic()
-    with pytest.raises(PumpTimeout, match=r"no D frame in answer to b'SClosed\\n' within 0.2 s"):
+    with pytest.raises(StopUnconfirmed, match=r"STOP NOT CONFIRMED: no D frame within 0.2 s "
+                                              r"\(1 SClosed sent\)"):
         pump.close(timeout_s=0.2)
     assert time.monotonic() - t0 < 0.2 + SLACK_S
     assert not pump.is_open
@@ -345,14 +355,22 @@ def test_l_frame_is_a_pump_fault_naming_port_and_key(emulators, transports, caus
 def test_the_newer_firmware_sends_no_l_frame_and_a_limit_is_silent(emulators, transports):
     emu = emulators("LHS", variant="newer")
     pump = _active(emu, transports)
-    emu.pressure_dmbar = 40_000  # no over-pressure check: the host's limit must catch this
+    # No over-pressure check, and 4000 mbar does not fit the 16-bit field: it wraps.  The
+    # transport hands the frame on; the host's checks (safety.py) name it.
+    emu.pressure_dmbar = 40_000
     reply = pump.exchange(300)
-    assert isinstance(reply, StepReply) and reply.pressure_abs_pa == 400_000.0
-    steps = _exchange_until(pump, 300)[-1].steps
+    assert isinstance(reply, StepReply) and reply.pressure_dmbar == 40_000 - 65_536
+    assert reply.wrapped and reply.pressure_abs_pa == 400_000.0
+    emu.pressure_dmbar = 9000
+    _exchange_until(pump, 300)
     emu.trigger_limit()
-    # The driver is off: the step count no longer follows a new target.
-    replies = [pump.exchange(10) for _ in range(5)]
-    assert {r.steps for r in replies} == {steps}
+    # No L frame: the board freezes, its count jumps 2 mm (800 steps) back, then runs back
+    # up to the target with the driver off, and the plunger stays back.
+    jumped = pump.exchange(300, timeout_s=1.0)
+    assert jumped.steps < 300 - 600
+    replies = _exchange_until(pump, 300)
+    assert replies[-1].steps == 300 and not emu.driver_enabled
+    assert emu.plunger_steps() == pytest.approx(300 - 800, abs=2)
     assert emu.state == "active"
 
 
@@ -375,7 +393,7 @@ def test_a_truncated_calibration_frame_is_surfaced(emulators, transports):
     emu = emulators("LHS", stable_ms=10_000)
     pump = discover([emu.port], ["LHS"], PROTO, **DISCOVERY)["LHS"]
     transports.append(pump)
-    pump.read_frame(1.0)
+    pump.read_frame(2.0)  # the first frame comes a second after the echo
     emu.truncate_next_frame()
     with pytest.raises(MalformedFrame, match=rf"pump LHS on {emu.port}: malformed frame"):
         pump.wait_calibration(2.0)
@@ -499,3 +517,124 @@ def test_a_clock_must_be_a_clock(emulators):
     with pytest.raises(TypeError, match=r"clock must be a Clock"):
         discover([emu.port], ["LHS"], PROTO, clock=time.monotonic, **DISCOVERY)
     assert emu.received == []  # refused before any port was opened
+
+
+# ------------------------------------------------- the real firmware's timing (reference v2)
+
+def test_the_first_calibration_frame_comes_a_second_after_the_echo(emulators, transports):
+    """The firmware discards one line for 1 s after its key echo: the first calibration
+    frame is ~1.0 s late, and the host waits for it (it used to give up after 0.5 s)."""
+    emu = emulators("LHS")
+    pump = discover([emu.port], ["LHS"], PROTO, **DISCOVERY)["LHS"]
+    transports.append(pump)
+    echo_s = pump._echo_s
+    assert pump.quiet_remaining() > 0.5  # nothing may be sent yet
+    first = []
+    pump.wait_calibration(10.0, frame_timeout_s=0.5,
+                          on_frame=lambda f: first.append(time.monotonic()) if not first else None)
+    assert pump.phase == "active"
+    assert 0.9 <= first[0] - echo_s <= 1.0 + SLACK_S
+
+
+def test_a_stop_sent_in_the_discard_window_is_swallowed_and_the_host_re_sends_it(
+        emulators, transports):
+    """The defect the real firmware showed: SClosed right after the handshake is discarded
+    unanswered, and the boards went on.  The host's stop is confirmed by the D frame."""
+    emu = emulators("LHS", stable_ms=30_000)
+    pump = discover([emu.port], ["LHS"], PROTO, **DISCOVERY)["LHS"]
+    transports.append(pump)
+    pump._serial.write(b"SClosed\n")  # behind the transport's back, in the window
+    time.sleep(1.3)
+    assert emu.state == "calibrating" and emu.driver_enabled  # swallowed: it goes on
+    final = pump.close()
+    assert isinstance(final, DisabledFrame) and final.key == "LHS"
+    assert pump.stop_confirmation is final and pump.stop_error is None
+    assert emu.state == "handshake" and not emu.driver_enabled
+
+
+def test_a_stop_right_after_the_start_waits_for_the_window_then_is_confirmed(emulators):
+    emu = emulators("RHS", stable_ms=30_000)
+    pump = discover([emu.port], ["RHS"], PROTO, **DISCOVERY)["RHS"]
+    t0 = time.monotonic()
+    final = pump.close()  # inside the quiet window
+    assert isinstance(final, DisabledFrame)
+    assert time.monotonic() - t0 >= 0.5  # it waited for the window to pass
+    assert emu.state == "handshake" and not emu.driver_enabled
+    # In calibration SClosed is read a byte a tick; the answer is the tick's calibration
+    # frame, then the D frame.
+    sent = b"".join(emu.sent)
+    assert re.search(rb"\d{4}RHS,\d+,\d+ED RHS,\d+,\d+E", sent), sent[-80:]
+
+
+def test_stop_pumps_confirms_each_and_consumes_the_trailing_step_reply(emulators,
+                                                                      transports):
+    lhs, rhs = emulators("LHS"), emulators("RHS")
+    pumps = discover([lhs.port, rhs.port], ["LHS", "RHS"], PROTO, **DISCOVERY)
+    transports.extend(pumps.values())
+    SerialTransport.wait_calibrations(list(pumps.values()), 10.0)
+    for p in pumps.values():
+        p.exchange(100)
+    stopped = stop_pumps(pumps.values())
+    assert set(stopped) == {f"LHS on {lhs.port}", f"RHS on {rhs.port}"}
+    assert all(isinstance(f, DisabledFrame) for f in stopped.values())
+    assert all(p.phase == "identified" for p in pumps.values())
+    # The step reply the firmware sends right after D was taken off the stream: nothing
+    # is left to be mistaken for the next answer.
+    for p in pumps.values():
+        assert not p._pending and p._parser.pending == b""
+    # Back in the handshake state, the pumps can be started again on the same ports.
+    for p in pumps.values():
+        p.start()
+    SerialTransport.wait_calibrations(list(pumps.values()), 10.0)
+
+
+def test_a_pump_that_never_confirms_is_reported_loudly(emulators, caplog):
+    emu = emulators("LHS")
+    pump = discover([emu.port], ["LHS"], LegacyAsciiProtocol(
+        max_steps=MAX_STEPS, stop_timeout_s=1.5), **DISCOVERY)["LHS"]
+    pump.wait_calibration(10.0)
+    emu.stop_answering()
+    with caplog.at_level("CRITICAL"):
+        with pytest.raises(StopUnconfirmed, match=rf"pump LHS on {re.escape(emu.port)}: STOP "
+                           r"NOT CONFIRMED: no D frame within 1.5 s \(3 SClosed sent\): its "
+                           r"driver may still be enabled -- cut its power") as err:
+            pump.close()
+    assert err.value.sent == 3 and err.value.key == "LHS"
+    assert pump.stop_error is err.value and not pump.is_open
+    assert "STOP NOT CONFIRMED" in caplog.text
+    assert emu.driver_enabled  # as the message says
+
+
+def test_a_live_board_is_stopped_before_the_handshake_and_said_so(emulators, transports):
+    """A board opened without a reset (no DTR pulse, or a host restarted after a crash) is
+    in its active phase: the probe (SClosed) stops it and does not move it; the host says
+    it found it live, then hand-shakes."""
+    emu = emulators("LHS", reset_on_open=False)
+    first = _active(emu, transports)
+    first.exchange(300)
+    time.sleep(0.5)
+    first._serial.close()  # the host dies: the port closes, the firmware does not notice
+    first._serial = None
+    assert emu.state == "active" and emu.driver_enabled
+    again = discover([emu.port], ["LHS"], PROTO, activate=False, **DISCOVERY)["LHS"]
+    transports.append(again)
+    assert again.found_live in ("running", "active")
+    assert isinstance(again.stop_confirmation, DisabledFrame)
+    assert emu.state == "handshake" and not emu.driver_enabled
+    assert emu.target == 300  # the probe moved nothing
+    assert again.phase == "identified"
+    again.start()
+    assert again.wait_calibration(10.0).steps == 0
+
+
+def test_a_live_calibrating_board_is_stopped_before_the_handshake(emulators, transports):
+    emu = emulators("RHS", reset_on_open=False, stable_ms=30_000)
+    first = discover([emu.port], ["RHS"], PROTO, **DISCOVERY)["RHS"]
+    time.sleep(1.5)  # past the discard: calibrating
+    first._serial.close()
+    first._serial = None
+    assert emu.state == "calibrating"
+    again = discover([emu.port], ["RHS"], PROTO, activate=False, **DISCOVERY)["RHS"]
+    transports.append(again)
+    assert again.found_live == "calibrating"
+    assert emu.state == "handshake" and not emu.driver_enabled
