@@ -164,10 +164,13 @@ def run_rig(args) -> int:
                                 duration_s=args.duration_s)
             except (ParameterError, ValueError, FileExistsError) as exc:
                 print(f"{prog}: refusing to start: {exc}", file=sys.stderr)
-                return 2
-            print(f"{prog}: pumps calibrated ({', '.join(f'{p.key} on {p.port}' for p in rig.pumps.values())}); "
-                  f"logging to {log_path}", flush=True)
-            result = loop.run()
+                loop = None
+            if loop is not None:
+                print(f"{prog}: pumps calibrated ({', '.join(f'{p.key} on {p.port}' for p in rig.pumps.values())}); "
+                      f"logging to {log_path}", flush=True)
+                result = loop.run()
+        if loop is None:  # refused after the handshake: the pumps were stopped on exit
+            return _unconfirmed(prog, rig.unconfirmed) if rig.unconfirmed else 2
     except StopUnconfirmed as exc:  # the loudest outcome: a pump may still be running
         return _unconfirmed(prog, [exc], exc.__cause__)
     except TuningRefused as exc:

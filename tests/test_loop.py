@@ -456,6 +456,47 @@ def test_a_refused_loop_leaves_no_log_behind(tmp_path):
         assert rig.run(tmp_path / "run.csv", duration_s=0.5).status == "completed"
 
 
+def test_a_start_refused_after_the_handshake_is_a_confirmed_stop(tmp_path):
+    """The pumps are calibrated (and live) when the loop is refused: leaving the rig stops
+    them, each confirmed by its D frame."""
+    config = _config(tmp_path)
+    from bellowpair.firmware_host.emulated import make_in_process_rig
+
+    sim = make_in_process_rig(config, boot_s=0.05, stable_ms=200)
+    with Rig(config, clock=sim.clock, position=CallablePosition(sim.position_m, sim.clock.now),
+             ports=list(sim.ports.values()), discovery=DISCOVERY) as rig:
+        assert all(p.state == "active" for p in sim.pumps.values())
+        with pytest.raises(ValueError, match=r"duration_s = -1"):
+            rig.loop(tmp_path / "run.csv", duration_s=-1)
+    assert _stopped_confirmed(sim) and rig.unconfirmed == []
+
+
+def test_a_failed_calibration_is_a_confirmed_stop_or_a_loud_one(tmp_path):
+    """A calibration that times out stops both pumps, confirmed; if one cannot confirm, the
+    rig raises StopUnconfirmed (chained to the timeout) instead of the timeout."""
+    from bellowpair.firmware_host.emulated import make_in_process_rig
+    from bellowpair.firmware_host.errors import PumpTimeout, StopUnconfirmed
+
+    config = _config(tmp_path)
+    for hang in (False, True):
+        sim = make_in_process_rig(config, boot_s=0.05, stable_ms=60_000)
+        if hang:
+            sim.at(3.0, sim.pumps["RHS"].stop_answering)
+        rig = Rig(config, clock=sim.clock,
+                  position=CallablePosition(sim.position_m, sim.clock.now),
+                  ports=list(sim.ports.values()), discovery=DISCOVERY,
+                  calibration_timeout_s=10.0)
+        with pytest.raises(StopUnconfirmed if hang else PumpTimeout) as err:
+            rig.__enter__()
+        if hang:
+            assert err.value.key == "RHS" and isinstance(err.value.__cause__, PumpTimeout)
+            assert sim.pumps["LHS"].state == "handshake"
+            assert not sim.pumps["LHS"].driver_enabled
+            assert [e.key for e in rig.unconfirmed] == ["RHS"]
+        else:
+            assert _stopped_confirmed(sim) and rig.unconfirmed == []
+
+
 def test_the_faulting_cycle_has_its_row(tmp_path):
     """Over-pressure in the control phase: the row of the cycle whose reply was refused is
     there, with the targets that were sent."""
