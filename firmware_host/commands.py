@@ -402,7 +402,8 @@ def run_rig_demo(args) -> int:
         finally:
             emu.stop()
     print(f"{prog}: {result.status}: {result.message} ({result.cycles} cycles, "
-          f"{result.overruns} overruns, {time.monotonic() - t0:.1f} s)")
+          f"{result.overruns} overruns, {result.slipped} slipped replies, "
+          f"{time.monotonic() - t0:.1f} s)")
     if result.control_cycles:
         data = read_log(csv_path)
         stats = error_statistics(data)

@@ -89,7 +89,7 @@ from bellowpair.model import GAIN_PRESETS, Envelope, Gains, PhysicalParams
 from bellowpair.model.errors import ParameterError, check
 
 from .protocol import (CLOSE_COMMAND, FIRMWARE_MIN_STEPS, MAX_NUMBER_DIGITS,
-                       MAX_PRESSURE_DMBAR, check_key)
+                       MAX_PRESSURE_DMBAR, LegacyAsciiProtocol, check_key)
 from .schedule import SetpointSchedule
 
 __all__ = ["RigConfig", "PumpConfig", "SyringeConfig", "ControlConfig", "FilterConfig",
@@ -473,9 +473,10 @@ class FirmwareConfig:
 
     tick_hz: float = 125.0 / 6.0
     steps_per_tick: int = 62
-    quiet_after_key_s: float = 1.0
-    stop_timeout_s: float = 5.0
-    stop_resend_s: float = 0.5
+    # The protocol's defaults (one registry): what the transport does without a config.
+    quiet_after_key_s: float = LegacyAsciiProtocol.quiet_after_key_s
+    stop_timeout_s: float = LegacyAsciiProtocol.stop_timeout_s
+    stop_resend_s: float = LegacyAsciiProtocol.stop_resend_s
     calibration_rate_steps_per_s: float = 41.7
     calibration_stable_s: float = 4.0
     calibration_travel_steps: object = TRAVEL_MAX_STEPS
@@ -513,12 +514,17 @@ class FirmwareConfig:
         [steps]: at least one tick's worth (a command is serviced on a tick)."""
         return int(self.steps_per_tick * max(1.0, period_s * self.tick_hz + 1e-9))
 
+    def calibration_travel(self, max_steps: int) -> int:
+        """The longest travel calibration may need [steps] (``calibration_travel_steps``,
+        or ``max_steps`` for ``"max_steps"``)."""
+        return max_steps if self.calibration_travel_steps == TRAVEL_MAX_STEPS \
+            else self.calibration_travel_steps
+
     def calibration_timeout_s(self, max_steps: int) -> float:
         """The bound on a calibration [s]: the discard, the longest travel at the
         calibration speed, the stable time, with a margin of 25 % and 5 s."""
-        travel = max_steps if self.calibration_travel_steps == TRAVEL_MAX_STEPS \
-            else self.calibration_travel_steps
-        nominal = (self.quiet_after_key_s + travel / self.calibration_rate_steps_per_s
+        nominal = (self.quiet_after_key_s
+                   + self.calibration_travel(max_steps) / self.calibration_rate_steps_per_s
                    + self.calibration_stable_s)
         return 1.25 * nominal + 5.0
 

@@ -190,18 +190,17 @@ class Rig:
                 p = frame.pressure_abs_pa / 100
                 if not hasattr(frame, "remaining_ms"):
                     return f"{p:.1f} mbar, done"
-                if frame.remaining_ms >= cfg.firmware.calibration_stable_s * 1000:
-                    return f"{p:.1f} mbar, moving to 830-840 mbar"
-                return f"{p:.1f} mbar, stable, {frame.remaining_s:.1f} s to go"
+                return f"{p:.1f} mbar, {frame.remaining_s:.1f} s of stable time to go"
             self.progress(f"calibrating ({elapsed_s:.0f} s of at most {bound_s:.0f} s): "
                           + "; ".join(f"{k} {state(f)}" for k, f in latest.items()))
 
         sides = sorted(self.pumps)
         self.progress(f"calibrating pumps {', '.join(self.pumps[j].key for j in sides)} "
                       f"(at most {self.calibration_timeout_s:.0f} s: up to "
-                      f"{cfg.firmware.calibration_travel_steps} steps at "
-                      f"{cfg.firmware.calibration_rate_steps_per_s:g} steps/s, then "
-                      f"{cfg.firmware.calibration_stable_s:g} s stable)")
+                      f"{cfg.firmware.calibration_travel(cfg.syringe.max_steps)} steps at "
+                      f"{cfg.firmware.calibration_rate_steps_per_s:g} steps/s into 830-840 "
+                      f"mbar, then {cfg.firmware.calibration_stable_s:g} s stable at <= "
+                      f"{hold_max:g} mbar)")
         # Both pumps calibrate at once: follow both, in turn.
         frames = SerialTransport.wait_calibrations([self.pumps[j] for j in sides],
                                                    self.calibration_timeout_s, on_frame=check,

@@ -25,6 +25,7 @@ from bellowpair.firmware_host.protocol import BAUDRATE, wrap_pressure_field
 from bellowpair.firmware_host.rig_emulator import PlungerCoupling
 from bellowpair.firmware_host.sim_world import InProcessRig
 from bellowpair.model import ParameterError, PhysicalParams
+from serial_helpers import read_until
 
 PERIOD_S = 1.0 / TICK_HZ  # 48 ms
 DELAY_S = 0.015  # the reply comes ~15 ms after the tick
@@ -755,22 +756,13 @@ def test_the_coupling_moves_fluid_whatever_the_phase():
 PTY = dict(boot_s=0.02, stable_ms=100, slip_probability=0.0)
 
 
-def _read_until(port, pattern, timeout_s=3.0):
-    """Read from a pty until ``pattern`` (a regex) is in what was read; return it all."""
-    data = b""
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        data += port.read(port.in_waiting or 1)
-        if re.search(pattern, data):
-            return data
-    raise AssertionError(f"{pattern!r} not seen within {timeout_s} s: got {data!r}")
 
 
 def _pty_active(emu):
     port = serial.Serial(emu.port, BAUDRATE, timeout=0.05)
     time.sleep(0.1)  # the boot
     port.write(b"LHS\n")
-    _read_until(port, rb"^LHS\n")
+    read_until(port, rb"^LHS\n")
     return port
 
 
@@ -780,24 +772,24 @@ def test_pty_the_discard_swallows_a_repeated_key_then_calibration_and_one_line_a
         try:
             time.sleep(0.1)
             port.write(b"LHS\n")
-            _read_until(port, rb"^LHS\n")
+            read_until(port, rb"^LHS\n")
             t_echo = time.monotonic()
             time.sleep(0.3)
             port.write(b"LHS\n")  # swallowed: no second echo
-            data = _read_until(port, rb"000000LHS,8350,\d+E")
+            data = read_until(port, rb"000000LHS,8350,\d+E")
             t_done = time.monotonic()
             assert b"LHS\n" not in data and emu.firmware.received == [b"LHS", b"LHS"]
             # The repeated key ended the discard: the calibration (100 ms) began then.
             assert data.startswith(b"0100LHS,8350,")
             assert t_done - t_echo > 0.3  # (a lower bound only: a loaded machine is slower)
             port.write(b"S0100\nS0200\n")
-            data = _read_until(port, STEP_REPLY.pattern + rb".*?" + STEP_REPLY.pattern)
+            data = read_until(port, STEP_REPLY.pattern + rb".*?" + STEP_REPLY.pattern)
             (s1, _, m1), (s2, _, m2) = STEP_REPLY.findall(data)
             assert int(s1) == 0 and 1 <= int(s2) <= 100  # the count before the second move
             assert 40 <= int(m2) - int(m1) <= 56  # the firmware's own clock: a tick apart
             time.sleep(0.3)
             port.write(b"SClosed\n")
-            data = _read_until(port, rb"D LHS,\d+,\d+E" + STEP_REPLY.pattern)
+            data = read_until(port, rb"D LHS,\d+,\d+E" + STEP_REPLY.pattern)
             assert re.fullmatch(rb"D LHS,8350,(\d+)E000200,8350,\1E", data)
             assert emu.wait_for_state("handshake") and not emu.driver_enabled
         finally:
@@ -807,16 +799,16 @@ def test_pty_the_discard_swallows_a_repeated_key_then_calibration_and_one_line_a
 def test_pty_closing_is_not_noticed_and_a_live_board_is_found_as_it_was():
     with LegacyFirmwareEmulator("LHS", reset_on_open=False, discard_s=0.2, **PTY) as emu:
         port = _pty_active(emu)
-        _read_until(port, rb"000000LHS,")
+        read_until(port, rb"000000LHS,")
         port.write(b"S0300\n")
-        _read_until(port, STEP_REPLY.pattern)
+        read_until(port, STEP_REPLY.pattern)
         port.close()
         time.sleep(0.4)
         assert emu.state == "active" and emu.driver_enabled and emu.steps == 300
         port = serial.Serial(emu.port, BAUDRATE, timeout=0.05)  # no reset
         try:
             port.write(b"S0100\n")
-            data = _read_until(port, STEP_REPLY.pattern)
+            data = read_until(port, STEP_REPLY.pattern)
             assert steps_of(data) == 300 and emu.state == "active"
         finally:
             port.close()
@@ -826,14 +818,14 @@ def test_pty_a_limit_switch_freezes_the_board_and_the_count_jumps_back_800_steps
     with LegacyFirmwareEmulator("LHS", discard_s=0.2, **PTY) as emu:
         port = _pty_active(emu)
         try:
-            _read_until(port, rb"000000LHS,")
+            read_until(port, rb"000000LHS,")
             port.write(b"S0300\n")
-            _read_until(port, STEP_REPLY.pattern)
+            read_until(port, STEP_REPLY.pattern)
             time.sleep(0.4)
             assert emu.steps == 300
             emu.trigger_limit()
             port.write(b"S0300\n")
-            data = _read_until(port, STEP_REPLY.pattern)
+            data = read_until(port, STEP_REPLY.pattern)
             # Serviced once the freeze is over: the count is back by 800 and catching up.
             assert -800 <= steps_of(data) - 300 <= -700
             assert not emu.driver_enabled and emu.state == "active"

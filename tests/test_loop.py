@@ -4,6 +4,7 @@ log complete."""
 
 import csv
 import json
+import re
 import threading
 import time
 
@@ -664,3 +665,28 @@ def test_step_targets_respect_the_boards_steps_per_tick(tmp_path):
     moves = [int(b["steps1_target"]) - int(a["steps1_target"]) for a, b in zip(rows, rows[1:])]
     assert moves and all(m == 62 for m in moves)
     assert all(r["clamped"] == "1" for r in rows)
+
+
+def test_calibration_is_bounded_by_its_travel_and_reports_progress(tmp_path):
+    """Calibration at ~0.10 mm/s can take minutes: the bound follows from the longest
+    travel at that speed, and a progress line comes every 5 s."""
+    from bellowpair.firmware_host.emulated import make_in_process_rig
+
+    config = _config(tmp_path)
+    assert config.calibration_timeout_s == pytest.approx(
+        1.25 * (1.0 + 2526 / 41.7 + 4.0) + 5.0)
+    sim = make_in_process_rig(config, boot_s=0.05, stable_ms=12_000)
+    lines = []
+    with Rig(config, clock=sim.clock, position=CallablePosition(sim.position_m, sim.clock.now),
+             ports=list(sim.ports.values()), discovery=DISCOVERY, progress=lines.append) as rig:
+        assert rig.calibration_timeout_s == config.calibration_timeout_s
+        assert all(p.state == "active" for p in sim.pumps.values())
+    assert lines[0] == ("calibrating pumps LHS, RHS (at most 87 s: up to 2526 steps at 41.7 "
+                        "steps/s into 830-840 mbar, then 4 s stable at <= 860 mbar)")
+    ticks = [line for line in lines[1:] if line.startswith("calibrating (")]
+    assert [line.split(" s of")[0] for line in ticks] == ["calibrating (5", "calibrating (10"]
+    # The countdown runs (the plant starts in the band): ~12 - (5 - 1) s left at 5 s.
+    left = float(re.search(r"LHS 83\d\.\d mbar, ([\d.]+) s of stable time to go",
+                           ticks[0]).group(1))
+    assert 7.5 <= left <= 8.5
+    assert _stopped_confirmed(sim)

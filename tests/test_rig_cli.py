@@ -2,6 +2,7 @@
 UDP position stream: a kill mid-run leaves a readable log; SIGTERM stops the pumps and closes
 the log; bad input exits 2 before anything moves."""
 
+import contextlib
 import json
 import os
 import signal
@@ -30,15 +31,23 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture
-def emulated_rig():
-    config = load_config(EMULATED)
-    emu = make_rig_emulator(config, boot_s=0.05, stable_ms=200).start()
+@contextlib.contextmanager
+def _emulated(**firmware_options):
+    """The emulated rig on ptys and its UDP position stream: ``(emulator, udp_port)``."""
+    emu = make_rig_emulator(load_config(EMULATED), boot_s=0.05, **firmware_options).start()
     port = free_port()
     publisher = UdpPositionPublisher(emu.position_m, "127.0.0.1", port).start()
-    yield emu, port
-    publisher.close()
-    emu.stop()
+    try:
+        yield emu, port
+    finally:
+        publisher.close()
+        emu.stop()
+
+
+@pytest.fixture
+def emulated_rig():
+    with _emulated(stable_ms=200) as rig:
+        yield rig
 
 
 def _host(emu, udp_port, log, *extra):
@@ -267,14 +276,9 @@ def _wait(condition, timeout_s, proc):
 
 @pytest.fixture
 def slow_calibration_rig():
-    """The emulated rig with the firmware's own 4 s stable time, and a long way to go."""
-    config = load_config(EMULATED)
-    emu = make_rig_emulator(config, boot_s=0.05, stable_ms=20_000).start()
-    port = free_port()
-    publisher = UdpPositionPublisher(emu.position_m, "127.0.0.1", port).start()
-    yield emu, port
-    publisher.close()
-    emu.stop()
+    """The emulated rig with a calibration long enough to be interrupted (20 s stable)."""
+    with _emulated(stable_ms=20_000) as rig:
+        yield rig
 
 
 @pytest.mark.slow

@@ -14,6 +14,7 @@ from bellowpair.firmware_host.protocol import BAUDRATE, LegacyAsciiProtocol, wra
 from bellowpair.firmware_host.rig_emulator import RigEmulator
 from bellowpair.firmware_host.transport import discover
 from bellowpair.model import PhysicalParams
+from serial_helpers import read_until
 
 MAX_STEPS = 16_000
 PROTO = LegacyAsciiProtocol(max_steps=MAX_STEPS)
@@ -81,14 +82,6 @@ def test_position_channel_reports_the_physics(rig):
     assert t > 0 and x == rig.snapshot()["x"]
 
 
-def _read_until(port, pattern, timeout_s=3.0):
-    data = b""
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        data += port.read(port.in_waiting or 1)
-        if re.search(pattern, data):
-            return data
-    raise AssertionError(f"{pattern!r} not seen within {timeout_s} s: got {data!r}")
 
 
 def test_water_saturates_the_sensor_and_the_16_bit_field_aliases_it():
@@ -103,12 +96,12 @@ def test_water_saturates_the_sensor_and_the_16_bit_field_aliases_it():
             for key, port in ports.items():
                 port.write(key.encode() + b"\n")
             for key, port in ports.items():
-                _read_until(port, rb"000000%s,8350," % key.encode())
+                read_until(port, rb"000000%s,8350," % key.encode())
             ports["LHS"].write(b"S0012\n")
-            _read_until(ports["LHS"], rb"000000,8350,\d+E")
+            read_until(ports["LHS"], rb"000000,8350,\d+E")
             time.sleep(0.3)
             ports["LHS"].write(b"S0012\n")
-            reply = _read_until(ports["LHS"], rb"000012,-?\d+,\d+E")
+            reply = read_until(ports["LHS"], rb"000012,-?\d+,\d+E")
         finally:
             for port in ports.values():
                 port.close()
