@@ -262,9 +262,10 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("rig", help="run the host loop on the live rig (or an emulator)",
                        description="Find the pumps by handshake key, calibrate them, run the "
                                    "generated controller at a fixed rate and log every cycle. "
-                                   "Faults, Ctrl-C and SIGTERM stop the pumps first.  Exit 0 "
-                                   "completed, 1 fault, 2 bad input (nothing moved), 130 "
-                                   "interrupted.")
+                                   "Faults, Ctrl-C and SIGTERM stop the pumps first, each "
+                                   "stop confirmed by the pump.  Exit 0 completed, 1 fault, 2 "
+                                   "bad input (nothing moved), 3 a pump did not confirm its "
+                                   "stop (cut its power), 130 interrupted.")
     commands.add_rig_arguments(r)
     r.set_defaults(func=commands.run_rig)
 

@@ -1,8 +1,10 @@
 """The rig's command-line jobs: ``bellowpair rig``, ``bellowpair emulate`` and
 ``bellowpair rig-demo`` (argument set-up and the runs; :mod:`bellowpair.cli` wires them).
 
-Exit codes: 0 completed, 1 the loop faulted (the pumps were stopped first), 2 bad input
-(nothing moved), 130 interrupted by Ctrl-C or SIGTERM (the pumps were stopped).
+Exit codes: 0 completed, 1 the loop faulted (the pumps were stopped first, confirmed), 2 bad
+input (nothing moved), 3 a pump did not confirm its stop (its driver may still be enabled: the
+message names it; this wins over every other status), 130 interrupted by Ctrl-C or SIGTERM
+(the pumps were stopped, confirmed).
 """
 
 from __future__ import annotations
@@ -111,7 +113,7 @@ def add_rig_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calibration-timeout-s", type=float, default=None,
                    help="bound on the pumps' calibration, s (default: from the config's "
                         "[firmware]: the longest travel at the calibration speed, the stable "
-                        "time and a margin; ~82 s for maxSteps 2526 at 41.7 steps/s)")
+                        "time and a margin; ~87 s for maxSteps 2526 at 41.7 steps/s)")
 
 
 def _controller(args, config):
@@ -151,14 +153,13 @@ def run_rig(args) -> int:
         check_setpoints = getattr(controller, "check_setpoints", None)
         if callable(check_setpoints):
             check_setpoints(config.setpoint.schedule)
+        rig = Rig(config, ports=args.port, calibration_timeout_s=args.calibration_timeout_s,
+                  progress=_progress(prog))  # opens nothing yet
     except (ParameterError, ValueError, OSError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
-    rig = None
     try:
-        with _Signals(), Rig(config, ports=args.port,
-                             calibration_timeout_s=args.calibration_timeout_s,
-                             progress=_progress(prog)) as rig:
+        with _Signals(), rig:
             try:
                 loop = rig.loop(log_path, overwrite=args.overwrite, controller=controller,
                                 duration_s=args.duration_s)
@@ -172,17 +173,20 @@ def run_rig(args) -> int:
         if loop is None:  # refused after the handshake: the pumps were stopped on exit
             return _unconfirmed(prog, rig.unconfirmed) if rig.unconfirmed else 2
     except StopUnconfirmed as exc:  # the loudest outcome: a pump may still be running
-        return _unconfirmed(prog, [exc], exc.__cause__)
+        return _unconfirmed(prog, [exc], exc.__cause__ or exc.__context__)
     except TuningRefused as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
-        return _unconfirmed(prog, rig.unconfirmed) if rig and rig.unconfirmed else 2
+        return _unconfirmed(prog, rig.unconfirmed) if rig.unconfirmed else 2
     except KeyboardInterrupt:  # during discovery or calibration: Rig stopped the pumps
+        if rig.unconfirmed:
+            print(f"{prog}: interrupted", file=sys.stderr)
+            return _unconfirmed(prog, rig.unconfirmed)
         print(f"{prog}: interrupted before control; pumps stopped (confirmed)",
               file=sys.stderr)
         return 130
     except Exception as exc:  # noqa: BLE001 -- the pumps are stopped (Rig.__exit__): explain
         print(f"{prog}: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
+        return _unconfirmed(prog, rig.unconfirmed) if rig.unconfirmed else 1
     print(f"{prog}: {result.status}: {result.message} ({result.cycles} cycles, "
           f"{result.overruns} overruns, {result.slipped} slipped replies); log {log_path}")
     if result.control_cycles:
@@ -392,9 +396,9 @@ def run_rig_demo(args) -> int:
                                                         "mismatch": not args.no_mismatch,
                                                         "seed": args.seed}})
         except StopUnconfirmed as exc:
-            return _unconfirmed(prog, [exc], exc.__cause__)
+            return _unconfirmed(prog, [exc], exc.__cause__ or exc.__context__)
         except KeyboardInterrupt:
-            print(f"{prog}: interrupted; pumps stopped", file=sys.stderr)
+            print(f"{prog}: interrupted; pumps stopped (confirmed)", file=sys.stderr)
             return 130
         except Exception as exc:  # noqa: BLE001 -- discovery/calibration: Rig stopped the pumps
             print(f"{prog}: {type(exc).__name__}: {exc}", file=sys.stderr)

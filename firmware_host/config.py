@@ -430,6 +430,9 @@ class SafetyConfig:
 
 #: ``calibration_travel_steps``'s default: the plunger may start anywhere up to maxSteps.
 TRAVEL_MAX_STEPS = "max_steps"
+#: The newer firmware's calibration stops moving while 830 < P < 840 mbar absolute
+#: (measured); it then counts its stable time while P <= ``calibration_hold_max_mbar``.
+CALIBRATION_STOP_BAND_MBAR = (830.0, 840.0)
 
 
 @dataclass(frozen=True)
@@ -487,8 +490,8 @@ class FirmwareConfig:
                 ("tick_hz", lambda v: 0 < v <= 1000, "in (0, 1000] Hz"),
                 ("quiet_after_key_s", lambda v: 0 <= v <= 10, "in [0, 10] s"),
                 ("stop_resend_s", lambda v: 0 < v <= 5, "in (0, 5] s"),
-                ("calibration_rate_steps_per_s", lambda v: 0 < v < math.inf,
-                 "a finite speed > 0 steps/s"),
+                ("calibration_rate_steps_per_s", lambda v: 1 <= v <= 100_000,
+                 "in [1, 100000] steps/s (the newer firmware: 41.7)"),
                 ("calibration_stable_s", lambda v: 0 <= v <= 600, "in [0, 600] s"),
                 ("calibration_hold_max_mbar", lambda v: 0 < v < MAX_PRESSURE_DMBAR / 10,
                  f"in (0, {MAX_PRESSURE_DMBAR / 10:g}) mbar absolute")):
@@ -713,6 +716,12 @@ class RigConfig:
             raise ParameterError("safety.watchdog_s", self.safety.watchdog_s,
                                  f"> {self.control.sample_period_s:.6g} s, one loop period at "
                                  f"control.sample_rate_hz = {self.control.sample_rate_hz:g} Hz")
+        slipped = 2.5 / self.firmware.tick_hz
+        if not self.safety.watchdog_s > slipped:
+            raise ParameterError("safety.watchdog_s", self.safety.watchdog_s,
+                                 f"> {slipped:.4g} s, 2.5 ticks at firmware.tick_hz = "
+                                 f"{self.firmware.tick_hz:g} Hz (a reply that slips a tick "
+                                 "comes ~2.3 ticks after its request)")
         board_rate = self.firmware.max_step_rate_steps_per_s
         if not self.syringe.prefill_rate_steps_per_s <= board_rate:
             raise ParameterError("syringe.prefill_rate_steps_per_s",

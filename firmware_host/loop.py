@@ -73,12 +73,9 @@ by the exit status 3.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
-import signal
 import statistics
-import threading
 import time
 from dataclasses import dataclass, field
 from typing import Mapping
@@ -91,6 +88,7 @@ from .controllers import ControlInput, ControlOutput, EnergyShapingController, L
 from .errors import (EXIT_STOP_UNCONFIRMED, MalformedFrame, PortError, PressureFault,
                      PumpError, PumpFault, PumpTimeout, StopUnconfirmed, UnexpectedFrame)
 from .filters import FilteredDifferentiator, make_lowpass
+from .interrupts import Terminated, install_sigterm, interrupts_deferred
 from .position import PositionError, PositionSource
 from .protocol import StepReply
 from .runlog import RunLog
@@ -133,7 +131,7 @@ def stop_all(pumps, timeout_s: float | None = None) -> dict:
     for pump in pumps:
         name = f"{pump.key} on {pump.port}"
         try:
-            stopped[name] = pump.close(timeout_s=timeout_s, check=False)
+            stopped[name] = pump.close(check=False, stop=False)  # tried its bound above
         except Exception as exc:  # noqa: BLE001 -- go on closing the other pumps
             log.critical("stopping pump %s failed: %s", name, exc)
             stopped[name] = None
@@ -145,51 +143,6 @@ def stop_all(pumps, timeout_s: float | None = None) -> dict:
 def unconfirmed_stops(pumps) -> list:
     """The :class:`~.errors.StopUnconfirmed` of every pump whose stop was not confirmed."""
     return [p.stop_error for p in pumps if getattr(p, "stop_error", None) is not None]
-
-
-@contextlib.contextmanager
-def interrupts_deferred(*, reraise: bool = False):
-    """Ctrl-C and SIGTERM are noted, not raised, inside the block.
-
-    While the pumps are being stopped (``reraise=False``) the stop is what they ask for, and
-    an exception in the middle of it would leave a pump running: they are dropped, with a
-    warning.  Around a step that must not be split -- a log row written and counted --
-    ``reraise=True`` raises the first of them (KeyboardInterrupt, or :class:`Terminated`)
-    once the block is done.  Signal handlers can only be changed in the main thread;
-    elsewhere this does nothing."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    noted = []
-    previous = {}
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        previous[signum] = signal.signal(signum, lambda n, f: noted.append(n))
-    try:
-        yield
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
-        if noted and reraise:
-            if noted[0] == signal.SIGTERM:
-                raise Terminated("SIGTERM")
-            raise KeyboardInterrupt
-        if noted:
-            log.warning("%d interrupt(s) during the stop: the pumps were being stopped "
-                        "already", len(noted))
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised in the main thread by :func:`install_sigterm` (a KeyboardInterrupt,
-    so everything that stops the pumps on Ctrl-C does so on SIGTERM too)."""
-
-
-def install_sigterm():
-    """Make SIGTERM raise :class:`Terminated` in the main thread; returns the previous
-    handler (restore it with ``signal.signal(signal.SIGTERM, previous)``)."""
-    def _raise(signum, frame):
-        raise Terminated("SIGTERM")
-
-    return signal.signal(signal.SIGTERM, _raise)
 
 
 class LoopFault(RuntimeError):
@@ -353,7 +306,7 @@ class HostLoop:
         self._phase = None
         self.period = config.sample_period_s
 
-        syr, fw, saf = config.syringe, config.firmware, config.safety
+        syr, fw = config.syringe, config.firmware
         max_move = fw.max_move_steps(self.period)
         self._acc = {j: StepAccumulator(config.steps_per_m, syr.min_steps, syr.max_steps,
                                         initial_steps=int(initial[j].steps),
@@ -361,10 +314,7 @@ class HostLoop:
                      for j in (1, 2)}
         # A reply later than this after its request means the firmware missed a tick.
         self._slip_after_s = 1.3 / fw.tick_hz
-        self._guard = {j: PressureGuard(config.pressure_limit_abs_pa,
-                                        saf.max_pressure_rate_pa_per_s, 1.0 / fw.tick_hz,
-                                        port=self.pumps[j].port, key=self.pumps[j].key)
-                       for j in (1, 2)}
+        self._guard = {j: PressureGuard.for_pump(config, self.pumps[j]) for j in (1, 2)}
         for j in (1, 2):
             self._guard[j].check(initial[j], "the calibration's last pressure")
         self._received_s = {j: None for j in (1, 2)}  # when each latest reply was read

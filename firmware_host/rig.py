@@ -18,7 +18,7 @@ import logging
 from typing import Iterable
 
 from .clock import Clock, MonotonicClock
-from .config import RigConfig
+from .config import CALIBRATION_STOP_BAND_MBAR, RigConfig
 from bellowpair.model.errors import ParameterError
 
 from .errors import PressureFault, PumpError, StopUnconfirmed
@@ -94,10 +94,13 @@ class Rig:
         self._ports = None if ports is None else [str(p) for p in ports]
         if calibration_timeout_s is None:
             calibration_timeout_s = config.calibration_timeout_s
+        shortest = fw.quiet_after_key_s + fw.calibration_stable_s
         if not (isinstance(calibration_timeout_s, (int, float))
-                and 0 < calibration_timeout_s < float("inf")):
+                and shortest <= calibration_timeout_s < float("inf")):
             raise ParameterError("calibration_timeout_s", calibration_timeout_s,
-                                 "a finite time > 0 s")
+                                 f"a finite time >= {shortest:g} s (the firmware's "
+                                 "discard window and stable time: a shorter bound is sure to "
+                                 "time out after the plungers moved)")
         self.calibration_timeout_s = float(calibration_timeout_s)
         self.discovery = dict(discovery or {})
         self.progress = progress if progress is not None else log.info
@@ -115,7 +118,8 @@ class Rig:
         try:
             self.connect()
         except BaseException as exc:
-            self.stop()
+            with interrupts_deferred():
+                self.stop()
             if self.unconfirmed and exc is not self.unconfirmed[0]:
                 # Louder than the failure that led to the stop.
                 raise self.unconfirmed[0] from exc
@@ -173,15 +177,13 @@ class Rig:
         cfg = self.config
         # The newer firmware has no over-pressure check: the host's checks hold in
         # calibration too (the plunger moves then).
-        guards = {t.key: PressureGuard(cfg.pressure_limit_abs_pa,
-                                       cfg.safety.max_pressure_rate_pa_per_s,
-                                       1.0 / cfg.firmware.tick_hz, port=t.port, key=t.key)
-                  for t in self.pumps.values()}
+        guards = {t.key: PressureGuard.for_pump(cfg, t) for t in self.pumps.values()}
 
         def check(frame):
             guards[frame.key].check(frame, "pressure during calibration")
 
         hold_max = cfg.firmware.calibration_hold_max_mbar
+        low, high = CALIBRATION_STOP_BAND_MBAR
 
         def report(elapsed_s, bound_s, latest):
             def state(frame):
@@ -198,7 +200,7 @@ class Rig:
         self.progress(f"calibrating pumps {', '.join(self.pumps[j].key for j in sides)} "
                       f"(at most {self.calibration_timeout_s:.0f} s: up to "
                       f"{cfg.firmware.calibration_travel(cfg.syringe.max_steps)} steps at "
-                      f"{cfg.firmware.calibration_rate_steps_per_s:g} steps/s into 830-840 "
+                      f"{cfg.firmware.calibration_rate_steps_per_s:g} steps/s into {low:g}-{high:g} "
                       f"mbar, then {cfg.firmware.calibration_stable_s:g} s stable at <= "
                       f"{hold_max:g} mbar)")
         # Both pumps calibrate at once: follow both, in turn.

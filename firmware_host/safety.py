@@ -46,9 +46,13 @@ class PressureGuard:
         self.port, self.key = port, key
         self._last = None  # the last frame that passed
 
-    def reset(self) -> None:
-        """Forget the previous reading (a new phase of the board's life)."""
-        self._last = None
+    @classmethod
+    def for_pump(cls, config, pump) -> "PressureGuard":
+        """The guard a rig configuration asks for (``safety.pressure_limit_abs_mbar``,
+        ``safety.max_pressure_rate_mbar_per_s``, one ``firmware.tick_hz`` tick), for
+        ``pump`` (its ``port`` and ``key`` name the messages)."""
+        return cls(config.pressure_limit_abs_pa, config.safety.max_pressure_rate_pa_per_s,
+                   1.0 / config.firmware.tick_hz, port=pump.port, key=pump.key)
 
     def _fault(self, kind: str, message: str, frame) -> PressureFault:
         return PressureFault(kind, message, frame, port=self.port, key=self.key)

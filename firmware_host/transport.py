@@ -22,7 +22,7 @@ real time.  Callers do not change, only the port names and the clock::
 The life of a pump link::
 
     pumps = discover(["/dev/ttyACM0", "/dev/ttyACM1"], ["LHS", "RHS"],
-                     LegacyAsciiProtocol(max_steps=16000))   # identified, then started
+                     LegacyAsciiProtocol(max_steps=2526))    # identified, then started
     for pump in pumps.values():
         pump.wait_calibration(timeout_s=60)                 # -> CalibrationDone
     reply = pumps["LHS"].exchange(1200, timeout_s=0.25)     # -> StepReply
@@ -63,6 +63,7 @@ import serial
 from .clock import Clock, MonotonicClock
 from .errors import (FrameError, HandshakeError, MalformedFrame, PortError, PumpError,
                      PumpFault, PumpTimeout, StopUnconfirmed, UnexpectedFrame)
+from .interrupts import interrupts_deferred
 from .protocol import (CalibrationDone, CalibrationFrame, DisabledFrame, Frame, KeyReply,
                        LimitFrame, PumpProtocol, StepReply, check_key)
 
@@ -121,7 +122,11 @@ class Deadline:
         return f"Deadline({self.seconds:g} s, {self.remaining():.3f} s left)"
 
 
-_RUNNING = ("calibrating", "active")
+#: The phases in which a pump may be running (and needs a confirmed stop).
+_RUNNING = ("starting", "calibrating", "active")
+#: Added to the firmware's discard window after a key echo [s]: the echo read may be a
+#: stale one, a little before the real one.
+QUIET_MARGIN_S = 0.1
 
 
 def _check_clock(clock: Clock | None) -> Clock:
@@ -161,7 +166,10 @@ class SerialTransport:
     key : str or None
         The pump's key, once :meth:`identify` or :meth:`start` has learnt it.
     phase : str
-        ``"opened"``, ``"identified"``, ``"calibrating"``, ``"active"`` or ``"closed"``.
+        ``"opened"``, ``"identified"``, ``"starting"`` (the key was sent, no echo yet: the
+        pump may be running), ``"calibrating"``, ``"active"`` or ``"closed"``.
+    key_echo_s : float or None
+        When the last start's key echo was read [s, on :attr:`clock`].
     found_live : str or None
         The phase the board was found in by :meth:`identify` if it was already running
         (``"active"``, ``"calibrating"``, or ``"running"`` when the probe's ``D`` frame
@@ -190,7 +198,7 @@ class SerialTransport:
         self.stop_confirmation: Frame | None = None
         self.stop_error: StopUnconfirmed | None = None
         self._quiet_until = -math.inf  # nothing is sent before this (after a key echo)
-        self._echo_s: float | None = None
+        self.key_echo_s: float | None = None
         self.write_timeout_s = float(write_timeout_s)
         self._parser = protocol.new_parser()
         self._pending: deque = deque()  # parsed frames and FrameErrors, in stream order
@@ -286,7 +294,11 @@ class SerialTransport:
                            pending=self._parser.pending)
 
     def _check(self, item):
-        """Raise for malformed bytes and for the fault frame; pass frames through."""
+        """Raise for malformed bytes and for the fault frame; pass frames through.  A
+        calibration frame ends the quiet window: the firmware sends them only once its
+        discard is over."""
+        if isinstance(item, (CalibrationFrame, CalibrationDone)):
+            self._quiet_until = -math.inf
         if isinstance(item, FrameError):
             raise MalformedFrame(item, port=self.port, key=self.key)
         if isinstance(item, LimitFrame):
@@ -436,28 +448,40 @@ class SerialTransport:
         deadline = self._deadline(timeout_s)
         interval = resend_interval_s or self.protocol.resend_interval_s
         request = self.protocol.start_request(key)
-        while not deadline.expired:
-            self.send(request)
-            window = deadline.sooner(interval)
-            while (item := self._poll_item(window)) is not None:
-                item = self._check(item)
-                if isinstance(item, KeyReply) and item.key == key:
-                    # Its echo (or a late echo of a probe: the start line is on its way
-                    # either way, and wait_calibration skips the stale echo).  The firmware
-                    # now discards one line for up to a second: send nothing meanwhile.
-                    self.key, self.phase = key, "calibrating"
-                    self._echo_s = self.clock.now()
-                    self._quiet_until = self._echo_s + self.protocol.quiet_after_key_s
-                    self.stop_confirmation = self.stop_error = None
-                    return
-                if isinstance(item, (CalibrationFrame, CalibrationDone)) and item.key == key:
-                    self._pending.appendleft(item)  # it started: keep it for wait_calibration
-                    self.key, self.phase = key, "calibrating"
-                    self.stop_confirmation = self.stop_error = None
-                    return
-                raise self._error(UnexpectedFrame, item, f"the key line {key!r}")
-        raise self._error(HandshakeError, f"no echo of the start request {request!r} within "
-                          f"{deadline.seconds:g} s")
+        # Late answers to the probes are not the echo: drop what is already here.
+        while (stale := self._poll_item(self._deadline(0.0))) is not None:
+            log.debug("%s: skipping %r before the start", self.port, stale)
+        quiet = self.protocol.quiet_after_key_s + QUIET_MARGIN_S
+        self.stop_confirmation = self.stop_error = None
+        try:
+            while not deadline.expired:
+                # From the first key sent, the pump may be running: a failure from here on
+                # leaves the transport "starting", which every stop path stops.
+                self.phase = "starting"
+                self.send(request)
+                self._quiet_until = self.clock.now() + quiet  # until an echo says better
+                window = deadline.sooner(interval)
+                while (item := self._poll_item(window)) is not None:
+                    item = self._check(item)
+                    if isinstance(item, KeyReply) and item.key == key:
+                        # Its echo (or a late echo of a probe: the start line is on its way
+                        # either way, and wait_calibration skips the stale echo).  The
+                        # firmware now discards one line for up to a second: send nothing
+                        # meanwhile.
+                        self.key, self.phase = key, "calibrating"
+                        self.key_echo_s = self.clock.now()
+                        self._quiet_until = self.key_echo_s + quiet
+                        return
+                    if isinstance(item, (CalibrationFrame, CalibrationDone)) and item.key == key:
+                        self._pending.appendleft(item)  # it started: for wait_calibration
+                        self.key, self.phase = key, "calibrating"
+                        return
+                    raise self._error(UnexpectedFrame, item, f"the key line {key!r}")
+            raise self._error(HandshakeError, f"no echo of the start request {request!r} "
+                              f"within {deadline.seconds:g} s")
+        except BaseException:
+            self.key = key  # the stop's D frame carries it
+            raise
 
     def handshake(self, key: str, timeout_s: float = 5.0) -> None:
         """:meth:`identify`, check that the pump is ``key``, then :meth:`start` it."""
@@ -587,8 +611,8 @@ class SerialTransport:
             The target; outside the protocol's ``[min_steps, max_steps]`` it is refused
             (ValueError) and nothing is sent.
         timeout_s : Deadline or float
-            Bound on the wait for the reply (the newer firmware answers at its next tick,
-            up to ~48 ms later).
+            Bound on the wait for the reply (the newer firmware answers ~15 ms after its
+            next tick, 15-63 ms, and a tick later when it misses one).
 
         Returns
         -------
@@ -625,36 +649,25 @@ class SerialTransport:
         """The pump may be running (started and not stopped since): it needs a stop."""
         return self.phase in _RUNNING
 
-    def stop(self, timeout_s: float | None = None) -> Frame:
-        """Stop the pump, confirmed: :func:`stop_pumps` for this one pump.
-
-        Returns
-        -------
-        DisabledFrame or LimitFrame
-            The confirmation (also :attr:`stop_confirmation`); the last one if the pump was
-            not running.
-
-        Raises
-        ------
-        StopUnconfirmed
-            No confirmation within the bound (its driver may still be enabled).
-        """
-        stop_pumps([self], timeout_s=timeout_s)
-        return self.stop_confirmation
-
     def _consume_trailing_reply(self) -> None:
         """After a ``D`` frame of the active phase the legacy firmware sends a step reply at
         once: take it (and late key lines, answers to re-sent stop requests) off the
         stream, so that it is not read as the answer to the next request."""
         deadline = self._deadline(self.protocol.trailing_reply_s)
-        while (item := self._poll_item(deadline)) is not None:
-            if isinstance(item, StepReply):
-                log.debug("%s: consumed the step reply after the D frame: %r", self.port, item)
-                return
-            log.debug("%s: skipping %r after the D frame", self.port, item)
+        try:
+            while (item := self._poll_item(deadline)) is not None:
+                if isinstance(item, StepReply):
+                    log.debug("%s: consumed the step reply after the D frame: %r", self.port,
+                              item)
+                    return
+                log.debug("%s: skipping %r after the D frame", self.port, item)
+        except PumpError as exc:  # the stop is confirmed all the same
+            log.warning("%s: after the D frame: %s", self.port, exc)
 
-    def close(self, timeout_s: float | None = None, *, check: bool = True) -> Frame | None:
-        """Stop the pump (confirmed, if it was running: :meth:`stop`) and close the port.
+    def close(self, timeout_s: float | None = None, *, check: bool = True,
+              stop: bool = True) -> Frame | None:
+        """Stop the pump (confirmed, if it was running: :func:`stop_pumps`) and close the
+        port.
 
         The port is closed in every case; idempotent.  Closing it does not stop the legacy
         firmware: only a confirmed stop does.
@@ -667,6 +680,9 @@ class SerialTransport:
             Raise :class:`~.errors.StopUnconfirmed` if the pump did not confirm its stop;
             with False it is logged (and kept in :attr:`stop_error`), for shutdown paths
             that must go on.
+        stop : bool
+            False: only close the port (after a :func:`stop_pumps` of one's own, which
+            already tried its whole bound: a pump it could not stop is not tried again).
 
         Returns
         -------
@@ -676,8 +692,10 @@ class SerialTransport:
         if self._serial is None:
             return self.stop_confirmation
         try:
-            if self.running:
+            if stop and self.running:
                 stop_pumps([self], timeout_s=timeout_s)
+            elif check and self.stop_error is not None:
+                raise self.stop_error
         except StopUnconfirmed:
             if check:
                 raise
@@ -707,7 +725,8 @@ def stop_pumps(transports, *, timeout_s: float | None = None,
     Parameters
     ----------
     transports : iterable of SerialTransport
-        Pumps that are not running are left alone.
+        Pumps that are not running are left alone, and so are those whose stop already
+        failed (their ``stop_error`` stands) or whose port is closed.
     timeout_s : float, optional
         Bound on each pump's stop [s] (``protocol.stop_timeout_s``), from the end of its
         quiet window.
@@ -729,7 +748,10 @@ def stop_pumps(transports, *, timeout_s: float | None = None,
         same.
     """
     transports = list(transports)
-    todo = [t for t in transports if t.running]
+    # A pump that already failed its whole bound keeps its StopUnconfirmed (it is not tried
+    # again, and its port may be gone); a new start clears it.
+    todo = [t for t in transports if t.running and t.stop_error is None
+            and t._serial is not None]
     last = {id(t): (sent_s or {}).get(id(t), -math.inf) for t in todo}
     count = {id(t): 0 if last[id(t)] == -math.inf else 1 for t in todo}
     was_active = {id(t): t.phase == "active" for t in todo}
@@ -775,6 +797,10 @@ def stop_pumps(transports, *, timeout_s: float | None = None,
                         and (t.key is None or item.key == t.key)):
                     confirmed(t, item)
                     break
+                if isinstance(item, (CalibrationFrame, CalibrationDone)):
+                    t._quiet_until = -math.inf  # past its discard: it can hear SClosed
+                if isinstance(item, CalibrationDone):  # it went active meanwhile: its D
+                    was_active[id(t)] = True            # will be followed by a step reply
                 log.debug("%s: skipping %r while stopping", t.port, item)
                 item = t._pending.popleft() if t._pending else None
             if t in pending and bound.expired:
@@ -864,6 +890,7 @@ def discover(ports: Iterable[str], keys: Iterable[str],
     opened: dict[str, SerialTransport] = {}
     outcomes: dict[str, str] = {}
     result: dict[str, SerialTransport] = {}
+    unconfirmed: list[StopUnconfirmed] = []  # live boards found that did not stop
     try:
         for port in ports:
             try:
@@ -878,8 +905,10 @@ def discover(ports: Iterable[str], keys: Iterable[str],
         for port, transport in opened.items():
             try:
                 key = transport.identify(handshake_timeout_s, resend_interval_s=resend_interval_s)
-            except (HandshakeError, PortError) as exc:
+            except PumpError as exc:  # go on: the other ports may hold live boards too
                 outcomes[port] = exc.detail
+                if isinstance(exc, StopUnconfirmed):
+                    unconfirmed.append(exc)
                 continue
             if key not in keys:
                 outcomes[port] = f"answered key {key}, not one of {', '.join(keys)}"
@@ -892,6 +921,8 @@ def discover(ports: Iterable[str], keys: Iterable[str],
                 if transport.found_live:
                     outcomes[port] += (f" (found live in its {transport.found_live} phase: "
                                        "stopped, confirmed, before the handshake)")
+        if unconfirmed:
+            raise unconfirmed[0]
         missing = [k for k in keys if k not in found]
         if missing or duplicated:
             problems = []
@@ -912,8 +943,9 @@ def discover(ports: Iterable[str], keys: Iterable[str],
     finally:
         keep = set(map(id, result.values())) if len(result) == len(keys) else set()
         dropped = [t for t in opened.values() if id(t) not in keep]
-        try:
-            stop_pumps(dropped)  # those already started, confirmed
-        finally:
-            for transport in dropped:
-                transport.close(check=False)
+        with interrupts_deferred():  # a second Ctrl-C must not cut the stop short
+            try:
+                stop_pumps(dropped)  # those already started, confirmed
+            finally:
+                for transport in dropped:
+                    transport.close(check=False, stop=False)

@@ -787,3 +787,88 @@ def test_two_calibrations_are_followed_in_turn_and_no_frame_is_lost():
     finally:
         for t in found.values():
             t.close(check=False)
+
+
+# ------------------------------------- stops the host must not miss (the review's cases)
+
+def _live(rig, keys, wait_s=0.5):
+    """Start the pumps ``keys`` behind the host's back (an earlier host that died), then
+    close their ports: the boards (reset_on_open=False) stay as they are."""
+    for key in keys:
+        port = serial.serial_for_url(rig.ports[key], timeout=0)
+        rig.run_until(rig.now_s + 0.1)
+        port.write(key.encode() + b"\n")
+        rig.run_until(rig.now_s + wait_s)
+        port.close()
+
+
+def test_a_start_whose_echo_is_lost_is_still_stopped(rigs):
+    """The key reached the board (it calibrates) but its echo was cut by line noise: the
+    transport is 'starting', and the stop that follows is confirmed."""
+    rig = rigs(boot_s=0.05, stable_ms=30_000)
+    pump = discover([rig.ports["RHS"]], ["RHS"], PROTO, activate=False, clock=rig.clock,
+                    reset_wait_s=0.1)["RHS"]
+    rig.pumps["RHS"].truncate_next_frame(2)  # the echo "RHS\n" arrives as "RH"
+    with pytest.raises((MalformedFrame, HandshakeError, PumpTimeout)):
+        pump.start(timeout_s=0.4)
+    assert pump.phase == "starting" and pump.running
+    assert rig.pumps["RHS"].state == "calibrating"
+    final = pump.close()
+    assert final is not None and final.key == "RHS"
+    assert rig.pumps["RHS"].state == "handshake" and not rig.pumps["RHS"].driver_enabled
+
+
+def test_discovery_that_fails_on_one_start_stops_both(rigs, monkeypatch):
+    rig = rigs(boot_s=0.05, stable_ms=30_000)
+    start = SerialTransport.start
+
+    def noisy_start(self, key=None, *args, **kwargs):
+        if (key or self.key) == "RHS":
+            rig.pumps["RHS"].truncate_next_frame(2)  # line noise cuts RHS's echo
+        return start(self, key, *args, **kwargs)
+
+    monkeypatch.setattr(SerialTransport, "start", noisy_start)
+    with pytest.raises((MalformedFrame, HandshakeError, PumpTimeout)):
+        discover(list(rig.ports.values()), ["LHS", "RHS"], PROTO, clock=rig.clock,
+                 reset_wait_s=0.1)
+    rig.run_until(rig.now_s + 5.0)
+    for key, sim in rig.pumps.items():
+        assert sim.state == "handshake" and not sim.driver_enabled, key
+
+
+def test_discovery_goes_on_past_a_port_that_fails_and_stops_the_live_boards(rigs):
+    """The earlier firmware in its fault state answers every line with L (a PumpFault in
+    identify): discovery still probes the next port, whose live board it stops."""
+    rig = rigs(variant="earlier", boot_s=0.05, stable_ms=250, reset_on_open=False)
+    _live(rig, ["LHS", "RHS"], wait_s=0.6)
+    assert all(p.state == "active" for p in rig.pumps.values())
+    rig.pumps["LHS"].trigger_limit()
+    assert rig.pumps["LHS"].state == "fault"
+    with pytest.raises(HandshakeError, match=r"no port answered key\(s\) LHS") as err:
+        discover(list(rig.ports.values()), ["LHS", "RHS"], PROTO, activate=False,
+                 clock=rig.clock, reset_wait_s=0.1)
+    assert "fault frame" in err.value.outcomes[rig.ports["LHS"]]
+    assert "found live" in err.value.outcomes[rig.ports["RHS"]]
+    assert rig.pumps["RHS"].state == "handshake" and not rig.pumps["RHS"].driver_enabled
+
+
+@pytest.mark.parametrize("stable_ms", [250, 300, 350])
+def test_a_live_board_that_finishes_calibrating_during_its_stop_is_confirmed(rigs,
+                                                                            stable_ms):
+    """Found calibrating, it completes while it reads SClosed a byte a tick: its D then
+    comes with a step reply, which is consumed -- no false alarm, no second stop."""
+    rig = rigs(boot_s=0.05, reset_on_open=False, stable_ms=stable_ms)
+    for key, at_s in (("LHS", 0.1), ("RHS", 0.5)):  # an earlier host started them
+        port = serial.serial_for_url(rig.ports[key], timeout=0)
+        rig.run_until(at_s)
+        port.write(key.encode() + b"\n")
+        port.close()
+    rig.run_until(1.0)
+    pumps = discover(list(rig.ports.values()), ["LHS", "RHS"], PROTO, activate=False,
+                     clock=rig.clock, reset_wait_s=0.1)
+    for key, pump in pumps.items():
+        assert pump.found_live in ("calibrating", "running", "active"), key
+        assert pump.stop_error is None and pump.phase == "identified"
+        assert rig.pumps[key].state == "handshake" and not rig.pumps[key].driver_enabled
+        assert not pump._pending  # nothing left over for the next answer
+        pump.close()

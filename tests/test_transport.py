@@ -527,7 +527,7 @@ def test_the_first_calibration_frame_comes_a_second_after_the_echo(emulators, tr
     emu = emulators("LHS")
     pump = discover([emu.port], ["LHS"], PROTO, **DISCOVERY)["LHS"]
     transports.append(pump)
-    echo_s = pump._echo_s
+    echo_s = pump.key_echo_s
     assert pump.quiet_remaining() > 0.5  # nothing may be sent yet
     first = []
     pump.wait_calibration(10.0, frame_timeout_s=0.5,
