@@ -4,9 +4,11 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 BP     := $(VENV)/bin/bellowpair
 STAMP  := $(VENV)/.installed
-# Anything that changes the installed package (the extension is built from generated/).
-SOURCES := pyproject.toml setup.py MANIFEST.in $(wildcard model/*.py codegen/*.py \
-           bellowpair/*.py bellowpair/*.c bellowpair/*.h bellowpair/verify/*.py firmware_host/*.py generated/*)
+# The install is editable: Python files are imported from the tree, an edit needs nothing.
+# Only what builds the extension (its C sources, generated/) or the package's metadata asks
+# for a reinstall (which rebuilds the extension).
+SOURCES := pyproject.toml setup.py MANIFEST.in $(wildcard src/bellowpair/*.c \
+           src/bellowpair/*.h generated/*)
 
 .PHONY: install generate generate-check verify simulate test bench demo rig-demo experiments clean distclean
 
@@ -16,7 +18,7 @@ $(STAMP): $(SOURCES)
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip "setuptools>=68" wheel
 	@rm -rf build/setuptools build/lib.* build/temp.* build/bdist.*
-	$(PY) -m pip install --quiet --no-build-isolation ".[test]"
+	$(PY) -m pip install --quiet --no-build-isolation --editable ".[test]"
 	@touch $@
 
 # Regenerate the C from model/ + codegen/, then rebuild the extension from it.

@@ -6,11 +6,11 @@ setup(
     ext_modules=[
         Extension(
             "bellowpair._bellowpair",
-            sources=["bellowpair/_bellowpair.c", "generated/bellowpair_gen.c"],
+            sources=["src/bellowpair/_bellowpair.c", "generated/bellowpair_gen.c"],
             include_dirs=["generated"],
             # The headers carry the function table and the model hash: a change must rebuild.
             depends=["generated/bellowpair_gen.h", "generated/bellowpair_registry.h",
-                     "bellowpair/_dopri5.h"],
+                     "src/bellowpair/_dopri5.h"],
             extra_compile_args=["-O2", "-Wall", "-Wextra", "-Wno-unused-parameter"],
         )
     ],

@@ -1,5 +1,6 @@
-"""Shared fixtures.  Tests run against the *installed* package (make install), never the
-source folders directly, so they exercise the extension that users get."""
+"""Shared fixtures.  Tests run against the project's editable install (make install): the
+package from src/bellowpair/ with its subpackages mapped from model/, codegen/ and
+firmware_host/, and the extension compiled from generated/ -- what users get."""
 
 from pathlib import Path
 

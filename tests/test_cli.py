@@ -14,14 +14,28 @@ def run(*args, cwd=None):
     return subprocess.run([EXE, *args], capture_output=True, text=True, cwd=cwd, timeout=300)
 
 
-def test_installed_package_is_what_tests_import(repo):
+def test_the_package_imports_from_the_repository_root_as_installed(repo):
+    """No folder at the root shadows the package: ``python`` started in the root (as
+    ``python -m pytest`` is) imports the editable install, with its mapped subpackages and
+    the compiled extension."""
     import bellowpair
     import bellowpair.model
 
-    # The tests must exercise the installed artifact, not the source folders.
-    assert "site-packages" in Path(bellowpair.__file__).resolve().parts
-    assert not (repo / "bellowpair" / "model").exists()
-    assert Path(bellowpair.model.__file__).resolve().parent.name == "model"
+    assert not (repo / "bellowpair").exists()  # the root package is src/bellowpair
+    assert Path(bellowpair.__file__).resolve() == repo / "src" / "bellowpair" / "__init__.py"
+    assert Path(bellowpair.model.__file__).resolve() == repo / "model" / "__init__.py"
+    code = ("import bellowpair.model, bellowpair.firmware_host, bellowpair._bellowpair as ext;"
+            "print(bellowpair.firmware_host.__file__, ext.__file__)")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=repo, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    firmware_host, ext = proc.stdout.split()
+    assert Path(firmware_host).resolve() == repo / "firmware_host" / "__init__.py"
+    assert Path(ext).resolve().parent == repo / "src" / "bellowpair"
+    proc = subprocess.run([sys.executable, "-m", "pytest", "--co", "-q",
+                           "tests/test_steps.py"], cwd=repo, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0 and "tests collected" in proc.stdout, proc.stdout + proc.stderr
 
 
 def test_help_lists_subcommands():
@@ -84,3 +98,20 @@ def test_extension_was_built_from_installed_model():
     from bellowpair.codegen.fingerprint import model_source_hash
 
     assert compiled.MODEL_HASH == model_source_hash(), "stale extension: run make generate"
+
+
+def test_a_python_edit_needs_no_reinstall_a_c_or_generated_change_does(repo):
+    """The install is editable: make's install stamp depends only on what builds the
+    extension (its C sources, generated/) and the package metadata."""
+    if not (repo / ".venv" / ".installed").exists():
+        pytest.skip("not installed by make (no .venv/.installed stamp)")
+
+    def up_to_date(*what_if):
+        args = ["make", "-q", "install"] + [f"--what-if={p}" for p in what_if]
+        return subprocess.run(args, cwd=repo, capture_output=True, timeout=60).returncode == 0
+
+    assert up_to_date()
+    assert up_to_date("firmware_host/loop.py", "model/plant.py", "src/bellowpair/cli.py")
+    assert not up_to_date("generated/bellowpair_gen.c")
+    assert not up_to_date("src/bellowpair/_bellowpair.c")
+    assert not up_to_date("pyproject.toml")
