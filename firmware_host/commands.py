@@ -133,6 +133,7 @@ def _controller(args, config):
 def run_rig(args) -> int:
     """``bellowpair rig``: discover and calibrate the pumps, run the host loop, log."""
     from .config import TuningRefused
+    from .loop import HostLoop
     from .rig import Rig
     from bellowpair.model.errors import ParameterError
 
@@ -150,9 +151,8 @@ def run_rig(args) -> int:
                                  "(or --overwrite)")
         if config.setpoint is None:
             raise ParameterError("setpoint", None, "a --schedule or a [setpoint] section")
-        check_setpoints = getattr(controller, "check_setpoints", None)
-        if callable(check_setpoints):
-            check_setpoints(config.setpoint.schedule)
+        if controller is not None:
+            HostLoop.check_controller(config, controller, config.setpoint.schedule)
         rig = Rig(config, ports=args.port, calibration_timeout_s=args.calibration_timeout_s,
                   progress=_progress(prog))  # opens nothing yet
     except (ParameterError, ValueError, OSError) as exc:

@@ -81,6 +81,7 @@ from dataclasses import dataclass, field
 from typing import Mapping
 
 from bellowpair.model import EnvelopeError
+from bellowpair.model.errors import ParameterError
 
 from .clock import Clock
 from .config import RigConfig
@@ -153,7 +154,8 @@ class LoopFault(RuntimeError):
     kind : str
         ``"watchdog"``, ``"malformed"``, ``"limit_frame"``, ``"limit_switch"``,
         ``"over_pressure"``, ``"pressure_jump"``, ``"step_follow"``, ``"implausible"``,
-        ``"unexpected"``, ``"port"``, ``"position"``, ``"non_finite"`` or ``"envelope"``.
+        ``"unexpected"``, ``"port"``, ``"position"``, ``"non_finite"``, ``"envelope"`` or
+        ``"refused"`` (the controller refused the state it was given).
     port, key : str or None
         Where it happened (None for host-side faults).
     detail : str
@@ -293,9 +295,7 @@ class HostLoop:
             margin = config.setpoint.stroke_margin_m if config.setpoint else 0.0
         # Refuse before anything moves.
         self.schedule = schedule.validate(config.envelope, margin)
-        check_setpoints = getattr(self.controller, "check_setpoints", None)
-        if callable(check_setpoints):  # e.g. an open-loop table's calibrated range
-            check_setpoints(self.schedule)
+        self.check_controller(config, self.controller, self.schedule, prefill=prefill)
         if duration_s is None:
             duration_s = getattr(self.controller, "duration_s", None) or schedule.end_s + 10.0
         if not (isinstance(duration_s, (int, float)) and 0 < duration_s < math.inf):
@@ -334,6 +334,26 @@ class HostLoop:
     # ------------------------------------------------------------------ public
 
     @staticmethod
+    def check_controller(config: RigConfig, controller, schedule: SetpointSchedule, *,
+                         prefill: bool = True) -> None:
+        """What a controller can refuse before anything moves: the setpoints (an open-loop
+        table's calibrated range) and, with the pre-fill, where it will leave the plungers
+        (``syringe.start_steps``, which a table or a sweep is relative to).
+
+        Raises
+        ------
+        ParameterError
+            Naming the quantity, its value and what is allowed.
+        """
+        check_setpoints = getattr(controller, "check_setpoints", None)
+        if callable(check_setpoints):
+            check_setpoints(schedule)
+        check_start = getattr(controller, "check_start", None)
+        if callable(check_start) and prefill:
+            start_m = config.syringe.start_steps / config.steps_per_m
+            check_start((start_m, start_m))
+
+    @staticmethod
     def _controller_columns(controller) -> tuple:
         return tuple(getattr(controller, "log_columns", ()) or ())
 
@@ -344,12 +364,17 @@ class HostLoop:
         ``log_columns``, if it has them) and the configuration as metadata."""
         meta = {"config": config.as_dict(),
                 "controller": getattr(controller, "name", "energy_shaping")}
+        ctl = config.control
+        reference = (f"the atmosphere, control.atmosphere_mbar = {ctl.atmosphere_mbar:g} mbar"
+                     if ctl.pressure_reference == "atmosphere" else
+                     "each sensor's mean reading over the start hold")
+        units = {name: f"Pa (relative to {reference})" for name in ("P1", "P2")}
         describe = getattr(controller, "describe", None)
         if callable(describe):
             meta["controller_details"] = describe()
         meta.update(metadata or {})
         return RunLog(path, EXTRA_COLUMNS + cls._controller_columns(controller),
-                      metadata=meta, overwrite=overwrite)
+                      metadata=meta, overwrite=overwrite, units=units)
 
     def run(self) -> LoopResult:
         """Run to the end of the schedule (or a fault, or Ctrl-C/SIGTERM); the pumps are
@@ -536,6 +561,8 @@ class HostLoop:
                 out = self.controller.step(inp)
             except EnvelopeError as exc:
                 raise LoopFault("envelope", f"{exc}", cycle=cycle) from exc
+            except ParameterError as exc:  # the controller refuses this state (e.g. a start
+                raise LoopFault("refused", f"{exc}", cycle=cycle) from exc  # away from its table's)
             if not isinstance(out, ControlOutput):
                 raise TypeError(f"controller {self.controller!r} returned {out!r}, not a "
                                 "ControlOutput")

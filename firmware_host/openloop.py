@@ -474,14 +474,16 @@ class SweepController:
 
     # ------------------------------------------------------------ controller
 
+    def check_start(self, plunger_m) -> None:
+        """Refuse plungers that do not start at ``start_m`` (the sweep's d is relative to
+        it); the host loop calls it with the pre-fill's start before anything moves."""
+        _check_start(plunger_m, self.start_m, self.start_tolerance_m, "the sweep",
+                     f"start_m = {self.start_m!r} m", "the sweep's displacements are "
+                     "relative to the pre-filled start")
+
     def reset(self, first: ControlInput) -> None:
-        """Check that both plungers start at ``start_m`` (the sweep's d is relative to it)."""
-        for j, p in enumerate(first.plunger_m, 1):
-            if not (math.isfinite(p) and abs(p - self.start_m) <= self.start_tolerance_m):
-                raise ParameterError(
-                    f"plunger {j} position at the start of the sweep", p,
-                    f"start_m = {self.start_m!r} m within {self.start_tolerance_m!r} m (the "
-                    "sweep's displacements are relative to the pre-filled start)")
+        """Check that both plungers start at ``start_m`` (:meth:`check_start`)."""
+        self.check_start(first.plunger_m)
         self._last = (self.start_m, self.start_m)
 
     def step(self, inp: ControlInput) -> ControlOutput:
@@ -1092,6 +1094,15 @@ def table_from_log(log_path, sweep: SweepController, *, steps_per_m: float | Non
 # ============================================================================ the controller
 
 
+def _check_start(plunger_m, start_m: float, tolerance_m: float, what: str, expected: str,
+                 why: str) -> None:
+    """Both plungers at ``start_m`` within ``tolerance_m`` [m], else a ParameterError."""
+    for j, p in enumerate(plunger_m, 1):
+        if not (math.isfinite(p) and abs(p - start_m) <= tolerance_m):
+            raise ParameterError(f"plunger {j} position at the start of {what}", p,
+                                 f"{expected} within {tolerance_m!r} m ({why})")
+
+
 class OpenLoopController:
     """A :class:`~.controllers.LoopController`: the plunger targets from the table.
 
@@ -1174,15 +1185,17 @@ class OpenLoopController:
             return self.table(self.table.clamp(x_star_m))
         return self.table(x_star_m)
 
+    def check_start(self, plunger_m) -> None:
+        """Refuse plungers that do not start where the table was calibrated from; the host
+        loop calls it with the pre-fill's start before anything moves."""
+        _check_start(plunger_m, self.table.start_m, self.start_tolerance_m,
+                     "open-loop control", f"the table's start_m = {self.table.start_m!r} m",
+                     "the table holds only from the pre-filled start it was calibrated from")
+
     def reset(self, first: ControlInput) -> None:
-        """Check that both plungers start where the table was calibrated from."""
-        for j, p in enumerate(first.plunger_m, 1):
-            if not (math.isfinite(p) and abs(p - self.table.start_m) <= self.start_tolerance_m):
-                raise ParameterError(
-                    f"plunger {j} position at the start of open-loop control", p,
-                    f"the table's start_m = {self.table.start_m!r} m within "
-                    f"{self.start_tolerance_m!r} m (the table holds only from the pre-filled "
-                    "start it was calibrated from)")
+        """Check that both plungers start where the table was calibrated from
+        (:meth:`check_start`)."""
+        self.check_start(first.plunger_m)
         self._last = tuple(float(p) for p in first.plunger_m)
         self.clamped_cycles = 0
 

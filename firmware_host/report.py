@@ -836,6 +836,14 @@ class Fig4Series:
     settled_at_s: tuple
 
 
+def _reference(data, column: str) -> str:
+    """What the log says ``column`` (a pressure) is relative to: its unit's parenthesis
+    (``"Pa (relative to the atmosphere, ...)"`` -> ``"relative to the atmosphere, ..."``)."""
+    unit = data.units.get(column, "")
+    inside = unit[unit.find("(") + 1:unit.rfind(")")] if "(" in unit else ""
+    return inside or "relative"
+
+
 def fig4_series(data: RunLogData, stats: RunStatistics | None = None) -> Fig4Series:
     """The data of the paper's Fig. 4 panels, in the units they are drawn in.
 
@@ -850,7 +858,7 @@ def fig4_series(data: RunLogData, stats: RunStatistics | None = None) -> Fig4Ser
     Fig4Series
         (a) ``x`` and ``x*`` [mm]; (b) the force estimate ``F_tilde`` (the paper's
         :math:`\\tilde F = \\hat F + \\beta`) and the observer state ``F_hat`` [N]; (c) ``P1``,
-        (d) ``P2`` [kPa, relative to the atmosphere]; (e) ``steps1`` and ``steps1_target``,
+        (d) ``P2`` [kPa, relative to the reference the log's units name]; (e) ``steps1`` and ``steps1_target``,
         (f) ``steps2`` and ``steps2_target`` [steps].
     """
     if not isinstance(data, RunLogData):
@@ -868,10 +876,10 @@ def fig4_series(data: RunLogData, stats: RunStatistics | None = None) -> Fig4Ser
             Fig4Line(r"$\tilde F = \hat F + \beta$ (estimate)", c["F_tilde"], "measured"),
             Fig4Line(r"$\hat F$ (observer state)", c["F_hat"], "secondary"))),
         Fig4Panel("c", "pressure $P_1$", "$P_1$ [kPa]", (
-            Fig4Line("$P_1$ (relative to the atmosphere)", c["P1"] * _PA_TO_KPA,
+            Fig4Line(f"$P_1$ ({_reference(data, 'P1')})", c["P1"] * _PA_TO_KPA,
                      "measured"),)),
         Fig4Panel("d", "pressure $P_2$", "$P_2$ [kPa]", (
-            Fig4Line("$P_2$ (relative to the atmosphere)", c["P2"] * _PA_TO_KPA,
+            Fig4Line(f"$P_2$ ({_reference(data, 'P2')})", c["P2"] * _PA_TO_KPA,
                      "measured"),)),
         Fig4Panel("e", "stepper position $x_{s1}$", "$x_{s1}$ [steps]", (
             Fig4Line("steps1 (position)", c["steps1"], "measured"),

@@ -1,7 +1,8 @@
 """The host loop's per-cycle CSV log, written so that it survives a crash or a kill.
 
 :class:`RunLog` writes one CSV row per cycle: the SI columns of :data:`COLUMNS` (times in s,
-pressures in Pa relative to the atmosphere, as everywhere in bellowpair), then the raw frame
+pressures in Pa relative to a reference the writer names in their units: the host loop's is
+the atmosphere or the start, as configured), then the raw frame
 values in their own units (:data:`RAW_COLUMNS`, each named with its unit), then any extra
 columns the caller declares.  Every row is flushed and ``os.fsync``-ed before
 :meth:`RunLog.write` returns, so a row that ``write`` returned for is on disk whatever
@@ -35,7 +36,8 @@ __all__ = ["RunLog", "COLUMNS", "RAW_COLUMNS", "UNITS", "sidecar_path"]
 #: SI columns, with units.
 _SI = (
     ("t", "s"), ("x", "m"), ("xdot", "m/s"), ("x_star", "m"),
-    ("P1", "Pa (relative to the atmosphere)"), ("P2", "Pa (relative to the atmosphere)"),
+    # The reference is the run's (the host loop says which: RunLog(units=...)).
+    ("P1", "Pa (relative)"), ("P2", "Pa (relative)"),
     ("F_hat", "N"), ("F_tilde", "N"), ("U1", "m^3/s"), ("U2", "m^3/s"),
     ("steps1_target", "steps"), ("steps2_target", "steps"), ("steps1", "steps"),
     ("steps2", "steps"), ("period", "s"), ("compute", "s"),
@@ -106,6 +108,9 @@ class RunLog:
         JSON-serialisable data for the sidecar (e.g. ``RigConfig.as_dict()``).
     overwrite : bool
         Replace an existing file.
+    units : dict, optional
+        Column -> unit for standard columns whose unit the writer makes precise (e.g. what
+        ``P1`` and ``P2`` are relative to).
 
     Attributes
     ----------
@@ -127,13 +132,13 @@ class RunLog:
     """
 
     def __init__(self, path, extra_columns=(), *, metadata: dict | None = None,
-                 overwrite: bool = False):
+                 overwrite: bool = False, units: dict | None = None):
         self.path = Path(path)
         self.sidecar = sidecar_path(self.path)
         if self.path.suffix.lower() == ".json":
             raise ParameterError("run log path", str(path), "a path not ending in .json "
                                  "(that name is the metadata sidecar's)")
-        extra, units = [], dict(UNITS)
+        overrides, extra, units = dict(units or {}), [], dict(UNITS)
         if isinstance(extra_columns, str):
             raise ParameterError("extra_columns", extra_columns,
                                  "a sequence of column names, not one string")
@@ -149,6 +154,11 @@ class RunLog:
             if not isinstance(unit, str):
                 raise ParameterError(f"extra column {name} unit", unit, "a string")
             extra.append(name)
+            units[name] = unit
+        for name, unit in overrides.items():  # a standard column's unit, made precise
+            if name not in UNITS or not isinstance(unit, str):
+                raise ParameterError("units", {name: unit}, "a unit string for one of the "
+                                     f"standard columns {', '.join(UNITS)}")
             units[name] = unit
         self.columns = COLUMNS + RAW_COLUMNS + tuple(extra)
         self._column_set = frozenset(self.columns)

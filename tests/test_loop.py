@@ -19,6 +19,7 @@ from bellowpair.firmware_host.position import CallablePosition
 from bellowpair.firmware_host.rig import Rig
 from bellowpair.firmware_host.runlog import COLUMNS, RAW_COLUMNS, sidecar_path
 from bellowpair.firmware_host.schedule import SetpointSchedule
+from bellowpair.model.errors import ParameterError
 from pathlib import Path
 
 # The emulated rig of `make rig-demo` (firmware_host/rig_emulated.toml): a compliant rig
@@ -689,4 +690,60 @@ def test_calibration_is_bounded_by_its_travel_and_reports_progress(tmp_path):
     left = float(re.search(r"LHS 83\d\.\d mbar, ([\d.]+) s of stable time to go",
                            ticks[0]).group(1))
     assert 7.5 <= left <= 8.5
+    assert _stopped_confirmed(sim)
+
+
+@pytest.mark.parametrize("reference, says", [
+    ("atmosphere", "relative to the atmosphere, control.atmosphere_mbar = 1013.25 mbar"),
+    ("start", "relative to each sensor's mean reading over the start hold")])
+def test_the_logs_pressure_unit_says_what_it_is_relative_to(tmp_path, reference, says):
+    """The review's defect: the unit said 'relative to the atmosphere' whatever
+    control.pressure_reference was."""
+    from bellowpair.firmware_host.report import fig4_series, read_log
+
+    config = load_config(EMULATED, {"control.pressure_reference": reference,
+                                    "control.start_hold_s": 0.3, "setpoint.schedule": "0"})
+    sim, result = _in_process(config, duration_s=0.5, log_path=tmp_path / "run.csv")
+    assert result.status == "completed", result.message
+    units = json.loads(sidecar_path(tmp_path / "run.csv").read_text())["units"]
+    assert units["P1"] == units["P2"] == f"Pa ({says})"
+    series = fig4_series(read_log(tmp_path / "run.csv"))
+    labels = [line.label for panel in series.panels for line in panel.lines]
+    assert f"$P_1$ ({says})" in labels and f"$P_2$ ({says})" in labels
+
+
+def _table(start_m):
+    from bellowpair.firmware_host.openloop import OpenLoopTable
+
+    return OpenLoopTable.from_points([-1e-3, 0.0, 2e-3], [start_m + 3e-4, start_m,
+                                                          start_m - 6e-4],
+                                     [start_m - 3e-4, start_m, start_m + 6e-4],
+                                     start_m=start_m)
+
+
+def test_an_open_loop_table_from_another_start_is_refused_before_anything_moves(tmp_path):
+    """The review's defect: the table's start check ended as a host error with a traceback.
+    With the pre-fill the start is known: refused at once (nothing was sent to the pumps
+    after calibration); without it, a clean loop fault."""
+    from bellowpair.firmware_host.emulated import make_in_process_rig
+    from bellowpair.firmware_host.openloop import OpenLoopController
+
+    config = _config(tmp_path)  # start_steps 200: 0.5 mm
+    controller = OpenLoopController(_table(1e-3), syringe_area_m2=config.syringe_area_m2)
+    with pytest.raises(ParameterError, match=r"plunger 1 position at the start of open-loop "
+                                             r"control = 0.0005 is not allowed: expected "
+                                             r"the table's start_m = 0.001 m within 1e-05 m"):
+        HostLoop.check_controller(config, controller, SetpointSchedule.parse("0"))
+    sim = make_in_process_rig(config, boot_s=0.05, stable_ms=200)
+    with Rig(config, clock=sim.clock, position=CallablePosition(sim.position_m, sim.clock.now),
+             ports=list(sim.ports.values()), discovery=DISCOVERY) as rig:
+        sent = {k: len(p.received) for k, p in sim.pumps.items()}
+        with pytest.raises(ParameterError, match=r"the table's start_m = 0.001 m"):
+            rig.loop(tmp_path / "run.csv", controller=controller)
+        assert {k: len(p.received) for k, p in sim.pumps.items()} == sent  # nothing sent
+        # Without the pre-fill the plungers' start is only known when control starts.
+        result = rig.run(tmp_path / "run.csv", controller=controller, prefill=False,
+                         duration_s=1.0)
+    assert result.status == "fault" and result.fault.kind == "refused", result.message
+    assert "start of open-loop control" in result.message and result.exit_code == 1
     assert _stopped_confirmed(sim)

@@ -203,3 +203,14 @@ def test_log_survives_sigkill_mid_run(tmp_path):
     assert reported <= len(rows) <= reported + 1, (reported, len(rows))
     meta = json.loads(sidecar_path(path).read_text())
     assert meta["end_reason"] is None and meta["metadata"] == {"child": True}  # never closed
+
+
+def test_a_writer_makes_a_standard_columns_unit_precise(tmp_path):
+    log = RunLog(tmp_path / "run.csv", units={"P1": "Pa (relative to the start)"})
+    log.close("completed")
+    units = json.loads(sidecar_path(tmp_path / "run.csv").read_text())["units"]
+    assert units["P1"] == "Pa (relative to the start)" and units["P2"] == "Pa (relative)"
+    with pytest.raises(ParameterError, match=r"units = \{'bogus': 'm'\} is not allowed: "
+                                             r"expected a unit string for one of the standard"):
+        RunLog(tmp_path / "other.csv", units={"bogus": "m"})
+    assert not (tmp_path / "other.csv").exists()
