@@ -293,12 +293,16 @@ class SerialTransport:
         return self._error(PumpTimeout, waited_for, deadline.seconds, deadline.elapsed(),
                            pending=self._parser.pending)
 
-    def _check(self, item):
-        """Raise for malformed bytes and for the fault frame; pass frames through.  A
-        calibration frame ends the quiet window: the firmware sends them only once its
-        discard is over."""
+    def _note_past_discard(self, item) -> None:
+        """A calibration frame ends the quiet window: the firmware sends them only once its
+        post-handshake discard is over."""
         if isinstance(item, (CalibrationFrame, CalibrationDone)):
             self._quiet_until = -math.inf
+
+    def _check(self, item):
+        """Raise for malformed bytes and for the fault frame; pass frames through (a
+        calibration frame ends the quiet window: :meth:`_note_past_discard`)."""
+        self._note_past_discard(item)
         if isinstance(item, FrameError):
             raise MalformedFrame(item, port=self.port, key=self.key)
         if isinstance(item, LimitFrame):
@@ -797,8 +801,7 @@ def stop_pumps(transports, *, timeout_s: float | None = None,
                         and (t.key is None or item.key == t.key)):
                     confirmed(t, item)
                     break
-                if isinstance(item, (CalibrationFrame, CalibrationDone)):
-                    t._quiet_until = -math.inf  # past its discard: it can hear SClosed
+                t._note_past_discard(item)  # then it can hear SClosed
                 if isinstance(item, CalibrationDone):  # it went active meanwhile: its D
                     was_active[id(t)] = True            # will be followed by a step reply
                 log.debug("%s: skipping %r while stopping", t.port, item)
