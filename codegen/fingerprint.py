@@ -15,7 +15,7 @@ __all__ = ["source_files", "model_source_hash"]
 
 def source_files() -> list:
     """``[(relative_name, Path), ...]`` of the hashed files, sorted."""
-    from .. import codegen, model
+    from bellowpair import codegen, model
 
     files = []
     for pkg in (model, codegen):

@@ -7,10 +7,10 @@ velocity, and wraps the result in ``casadi.Function`` with the registry's port n
 
 from __future__ import annotations
 
-from ..model import controller as ctl
-from ..model import plant, stepper
-from ..model.backend import casadi_backend
-from ..model.params import PARAM_LAYOUT, symbolic_params
+from bellowpair.model import controller as ctl
+from bellowpair.model import plant, stepper
+from bellowpair.model.backend import casadi_backend
+from bellowpair.model.params import PARAM_LAYOUT, symbolic_params
 from .registry import FUNCTIONS, FunctionSpec
 
 __all__ = ["FUNCTION_OPTIONS", "build", "build_all"]

@@ -24,7 +24,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from ..model.params import GAIN_PRESETS, PARAM_LAYOUT, PhysicalParams, param_vector
+from bellowpair.model.params import GAIN_PRESETS, PARAM_LAYOUT, PhysicalParams, param_vector
 from .fingerprint import model_source_hash, source_files
 from .functions import FUNCTION_OPTIONS, build_all
 from .registry import C_PREFIX, FUNCTIONS, GEN_BASENAME
@@ -98,7 +98,7 @@ TUNING_RECORD_KEYS = ("gains", "verified", "failures", "margin", "binding")
 def default_tuning_record() -> dict:
     """The tuning record of the simulation preset for the paper's parameters: what
     ``bellowpair generate`` (and ``make generate``) writes without gain options."""
-    from ..verify.tuning import check_tuning
+    from bellowpair.verify.tuning import check_tuning
 
     return check_tuning(GAIN_PRESETS["simulation"], PhysicalParams()).manifest_record()
 

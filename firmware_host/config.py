@@ -82,8 +82,8 @@ import dataclasses
 import math
 import operator
 import tomllib
-from dataclasses import dataclass, field
 from pathlib import Path
+from dataclasses import dataclass, field
 
 from bellowpair.model import GAIN_PRESETS, Envelope, Gains, PhysicalParams
 from bellowpair.model.errors import ParameterError, check
@@ -92,11 +92,16 @@ from .protocol import (CLOSE_COMMAND, FIRMWARE_MIN_STEPS, MAX_NUMBER_DIGITS,
                        MAX_PRESSURE_DMBAR, LegacyAsciiProtocol, check_key)
 from .schedule import SetpointSchedule
 
-__all__ = ["RigConfig", "PumpConfig", "SyringeConfig", "ControlConfig", "FilterConfig",
+__all__ = ["EMULATED_CONFIG", "EXAMPLE_CONFIG", "RigConfig", "PumpConfig", "SyringeConfig", "ControlConfig", "FilterConfig",
            "SafetyConfig", "FirmwareConfig", "PositionConfig", "SetpointConfig", "TuningRefused", "load_config",
            "parse_override", "STEPPER_MAPPINGS", "POSITION_SOURCES", "AXES"]
 
 STEPPER_MAPPINGS = ("gain", "min_jerk_2dt")
+#: The emulated rig's configuration (``bellowpair emulate``, ``rig-demo``, ``experiments``).
+EMULATED_CONFIG = Path(__file__).with_name("rig_emulated.toml")
+#: A complete, commented configuration for the paper's rig.
+EXAMPLE_CONFIG = Path(__file__).with_name("rig_example.toml")
+
 #: What the pressures P1, P2 are relative to (ControlConfig.pressure_reference).
 PRESSURE_REFERENCES = ("start", "atmosphere")
 POSITION_SOURCES = ("emulator", "natnet")

@@ -10,7 +10,7 @@ buffer is never flushed (flushing would throw away frames the firmware sent).
 
 The clock (``clock=``, a :class:`~bellowpair.firmware_host.clock.Clock`) is real time by
 default (:class:`~bellowpair.firmware_host.clock.MonotonicClock`: the rig, the pty
-emulator).  The in-process emulator (:mod:`~bellowpair.firmware_host.sim_world`) passes its
+emulator).  The in-process emulator (:mod:`~bellowpair.firmware_host.emulator.world`) passes its
 simulated clock with its ports, which are pyserial URLs (``bpsim://<rig-id>/<KEY>``, a
 handler registered with pyserial's ``protocol_handler_packages`` when ``sim_world`` is
 imported): its reads block in simulated time, and the same transport code runs faster than

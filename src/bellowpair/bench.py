@@ -127,9 +127,9 @@ def _plain_python_law(phys, gains):
 
     import sympy as sp
 
-    from .model import controller as ctl
-    from .model.backend import sympy_backend
-    from .model.plant import mass
+    from bellowpair.model import controller as ctl
+    from bellowpair.model.backend import sympy_backend
+    from bellowpair.model.plant import mass
 
     be = sympy_backend()
     prm = SimpleNamespace(**asdict(phys), **asdict(gains))  # numeric, like a script's constants
@@ -162,10 +162,10 @@ def _bench_simulation(phys, gains, quick: bool) -> dict:
     import casadi
     from scipy.integrate import solve_ivp
 
-    from . import _bellowpair
-    from .codegen.functions import build
-    from .codegen.registry import by_name
-    from .model import Envelope, param_vector
+    from bellowpair import _bellowpair
+    from bellowpair.codegen.functions import build
+    from bellowpair.codegen.registry import by_name
+    from bellowpair.model import Envelope, param_vector
     from .sim import _ATOL, FORCES
 
     params = param_vector(phys, gains)
@@ -275,9 +275,9 @@ def serial_link_limit(max_steps: int, *, step_width: int = 4, baudrate: int | No
     ValueError, TypeError
         ``max_steps``/``min_steps`` the protocol refuses.
     """
-    from .model.errors import check
+    from bellowpair.model.errors import check
 
-    from .firmware_host.protocol import (BAUDRATE, FIRMWARE_MIN_STEPS, MAX_MILLIS_MS,
+    from bellowpair.firmware_host.protocol import (BAUDRATE, FIRMWARE_MIN_STEPS, MAX_MILLIS_MS,
                                          MIN_PRESSURE_FIELD, LegacyAsciiProtocol, StepReply,
                                          encode_frame)
 
@@ -304,9 +304,9 @@ def _host_loop_config(rate_hz: float):
     filter's cut-off below a fifth of the rate (both as configured where that holds)."""
     import bellowpair.firmware_host as fh
 
-    from .firmware_host.config import load_config
+    from bellowpair.firmware_host.config import EMULATED_CONFIG, load_config
 
-    base = load_config(Path(fh.__file__).with_name("rig_emulated.toml"))
+    base = load_config(EMULATED_CONFIG)
     return load_config(base.source, {
         "control.sample_rate_hz": rate_hz,
         "control.start_hold_s": 0.3,  # only the zero offsets need it; keeps runs short
@@ -328,14 +328,14 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
     control phase (see the module docstring)."""
     import csv
 
-    from .firmware_host.clock import MonotonicClock
-    from .firmware_host.emulated import make_rig_emulator
-    from .firmware_host.legacy_emulator import VARIANTS
-    from .firmware_host.loop import EXTRA_COLUMNS, HostLoop
-    from .firmware_host.position import CallablePosition
-    from .firmware_host.protocol import StepReply, encode_frame
-    from .firmware_host.rig import Rig
-    from .firmware_host.runlog import RunLog
+    from bellowpair.firmware_host.clock import MonotonicClock
+    from bellowpair.firmware_host.emulator.plant import make_rig_emulator
+    from bellowpair.firmware_host.emulator.firmware import VARIANTS
+    from bellowpair.firmware_host.loop import EXTRA_COLUMNS, HostLoop
+    from bellowpair.firmware_host.position import CallablePosition
+    from bellowpair.firmware_host.protocol import StepReply, encode_frame
+    from bellowpair.firmware_host.rig import Rig
+    from bellowpair.firmware_host.runlog import RunLog
 
     class TimedRunLog(RunLog):
         """The real run log; each write (format, flush, fsync) timed on perf_counter."""
@@ -420,7 +420,7 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
 
 def _request(config, steps: int) -> bytes:
     """The bytes of the step request the host sends for ``steps`` on ``config``'s rig."""
-    from .firmware_host.protocol import LegacyAsciiProtocol
+    from bellowpair.firmware_host.protocol import LegacyAsciiProtocol
 
     syr = config.syringe
     return LegacyAsciiProtocol(syr.max_steps, min_steps=syr.min_steps).step_request(steps)
@@ -429,7 +429,7 @@ def _request(config, steps: int) -> bytes:
 def _bench_host_loop(quick: bool, workdir: Path, extension_ns: float) -> dict:
     import logging
 
-    from .firmware_host.legacy_emulator import VARIANTS
+    from bellowpair.firmware_host.emulator.firmware import VARIANTS
 
     variant = "earlier"
     config = _host_loop_config(PAPER_RATE_HZ)
@@ -540,9 +540,9 @@ def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quic
     import casadi
 
     from . import compiled
-    from .codegen.functions import build
-    from .codegen.registry import by_name
-    from .model import GAIN_PRESETS, PhysicalParams, param_vector
+    from bellowpair.codegen.functions import build
+    from bellowpair.codegen.registry import by_name
+    from bellowpair.model import GAIN_PRESETS, PhysicalParams, param_vector
 
     phys, gains = PhysicalParams(), GAIN_PRESETS["simulation"]
     params = param_vector(phys, gains)

@@ -16,12 +16,12 @@ from __future__ import annotations
 import math
 import warnings
 
-from . import _bellowpair
-from .codegen.fingerprint import model_source_hash
-from .codegen.registry import by_name
-from .model import (GAIN_PRESETS, Envelope, EnvelopeError, EvaluationError, Gains,
+from bellowpair import _bellowpair
+from bellowpair.codegen.fingerprint import model_source_hash
+from bellowpair.codegen.registry import by_name
+from bellowpair.model import (GAIN_PRESETS, Envelope, EnvelopeError, EvaluationError, Gains,
                     PhysicalParams, param_vector)
-from .model.controller import LAWS
+from bellowpair.model.controller import LAWS
 
 __all__ = ["CompiledFunction", "Controller", "Plant", "Geometry", "Stepper",
            "StaleExtensionWarning", "MODEL_HASH", "CASADI_VERSION"]

@@ -24,10 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import _bellowpair
+from bellowpair import _bellowpair
 from .compiled import MODEL_HASH, Controller, Geometry, Plant
-from .model import GAIN_PRESETS, Envelope, Gains, PhysicalParams, param_vector
-from .model.errors import EnvelopeError, ParameterError, check
+from bellowpair.model import GAIN_PRESETS, Envelope, Gains, PhysicalParams, param_vector
+from bellowpair.model.errors import EnvelopeError, ParameterError, check
 
 __all__ = ["FORCES", "ENGINES", "ForceLaw", "SimConfig", "SimResult", "simulate",
            "robustness_batch", "perturbed_plant",

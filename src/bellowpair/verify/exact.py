@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import sympy as sp
 
-from ..model import controller as ctl
-from ..model import plant, stepper
-from ..model.plant import areas, mass, volumes
+from bellowpair.model import controller as ctl
+from bellowpair.model import plant, stepper
+from bellowpair.model.plant import areas, mass, volumes
 from .claims import Claim
 from .symbolic import find_counterexample, is_zero, specialise, symbols
 

@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..model import GAIN_PRESETS, Gains, PhysicalParams
+from bellowpair.model import GAIN_PRESETS, Gains, PhysicalParams
 from . import exact, structural, tuning
 from .claims import Claim
 
@@ -98,7 +98,7 @@ def write_json(path: Path, claims, rep, elapsed_s: float) -> None:
 
 
 def write_markdown(path: Path, claims, rep, gains: Gains, elapsed_s: float) -> None:
-    from .. import compiled
+    from bellowpair import compiled
 
     printed_fail = [c for c in claims if c.subject == "printed" and not c.holds]
     shipped_fail = [c for c in claims if c.subject == "shipped" and not c.holds]

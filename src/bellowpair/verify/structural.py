@@ -17,11 +17,11 @@ import mpmath
 import numpy as np
 import sympy as sp
 
-from ..model import Envelope, param_vector
-from ..model import controller as ctl
-from ..model.backend import casadi_backend
-from ..model.params import PARAM_LAYOUT, symbolic_params
-from ..model.plant import mass
+from bellowpair.model import Envelope, param_vector
+from bellowpair.model import controller as ctl
+from bellowpair.model.backend import casadi_backend
+from bellowpair.model.params import PARAM_LAYOUT, symbolic_params
+from bellowpair.model.plant import mass
 from .claims import Claim
 
 __all__ = ["check_skew_structural", "check_theta_minors", "check_generated_c"]
@@ -78,7 +78,7 @@ def _shipped_exprs(s):
 
 def check_generated_c(gains, phys, n: int = 150, seed: int = 3):
     """The compiled controller (generated C) equals the shipped law evaluated exactly."""
-    from .. import compiled
+    from bellowpair import compiled
     from .symbolic import symbols
 
     s = symbols(generic=False)

@@ -16,10 +16,10 @@ from types import SimpleNamespace
 import mpmath
 import sympy as sp
 
-from ..model import GAIN_PRESETS, PhysicalParams
-from ..model.backend import sympy_backend, sympy_generic_backend
-from ..model.params import PARAM_LAYOUT, param_vector, symbolic_params
-from ..model.plant import volumes
+from bellowpair.model import GAIN_PRESETS, PhysicalParams
+from bellowpair.model.backend import sympy_backend, sympy_generic_backend
+from bellowpair.model.params import PARAM_LAYOUT, param_vector, symbolic_params
+from bellowpair.model.plant import volumes
 
 __all__ = ["Symbols", "symbols", "is_zero", "specialise", "evaluate", "CounterExample",
            "find_counterexample", "DEFAULT_STATE"]

@@ -36,8 +36,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
 
-from ..model.errors import ParameterError, check
-from ..model.params import GAIN_PRESETS, Gains, PhysicalParams
+from bellowpair.model.errors import ParameterError, check
+from bellowpair.model.params import GAIN_PRESETS, Gains, PhysicalParams
 
 __all__ = [
     "MassEnclosure",
@@ -243,8 +243,8 @@ def _mass_interval_function(phys: PhysicalParams):
     """
     import sympy
 
-    from ..model.backend import sympy_backend
-    from ..model.plant import mass
+    from bellowpair.model.backend import sympy_backend
+    from bellowpair.model.plant import mass
 
     x = sympy.Symbol("x", real=True)
     expr = sympy.sympify(mass(x, _exact_params(phys), sympy_backend()))

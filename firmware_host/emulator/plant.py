@@ -16,7 +16,7 @@ import math
 from bellowpair.model import PhysicalParams
 from bellowpair.model.errors import ParameterError, check
 
-from .config import RigConfig
+from bellowpair.firmware_host.config import RigConfig
 from .physics import Load, RigPhysics, hydraulic_frequency
 
 __all__ = ["MISMATCH", "CALIBRATED_ABS_PA", "plant_params", "make_physics", "make_rig_emulator", "make_in_process_rig", "LoadSwitch"]
@@ -98,7 +98,7 @@ def make_rig_emulator(config: RigConfig, *, mismatch: bool = True, factors: dict
     """A :class:`~.rig_emulator.RigEmulator` (two ptys + physics) for ``config``'s rig
     (``factors``: the mismatch, default :data:`MISMATCH`); the firmwares' ``max_steps`` and
     ``min_steps`` are the configuration's, ``options`` any other firmware options."""
-    from .rig_emulator import RigEmulator
+    from .pty_rig import RigEmulator
 
     keys = tuple(config.pump(j).key for j in (1, 2))
     return RigEmulator(make_physics(config, mismatch=mismatch, factors=factors), keys,
@@ -113,7 +113,7 @@ def make_in_process_rig(config: RigConfig, *, mismatch: bool = True,
                         seed: int = 0, variant: str = "newer", **options):
     """An :class:`~.sim_world.InProcessRig` (simulated time) for ``config``'s rig: the same
     firmware, transport and physics as :func:`make_rig_emulator`, faster than real time."""
-    from .sim_world import InProcessRig
+    from .world import InProcessRig
 
     keys = tuple(config.pump(j).key for j in (1, 2))
     return InProcessRig(make_physics(config, mismatch=mismatch), keys,

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from bellowpair.firmware_host.physics import Load, RigPhysics, hydraulic_frequency
+from bellowpair.firmware_host.emulator.physics import Load, RigPhysics, hydraulic_frequency
 from bellowpair.model import EnvelopeError, ParameterError, PhysicalParams
 
 

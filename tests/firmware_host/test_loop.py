@@ -14,7 +14,7 @@ from bellowpair.firmware_host.clock import MonotonicClock
 from bellowpair.firmware_host.config import load_config
 from bellowpair.firmware_host.loop import EXTRA_COLUMNS, HostLoop
 import bellowpair.firmware_host as fh
-from bellowpair.firmware_host.emulated import make_rig_emulator
+from bellowpair.firmware_host.emulator.plant import make_rig_emulator
 from bellowpair.firmware_host.position import CallablePosition
 from bellowpair.firmware_host.rig import Rig
 from bellowpair.firmware_host.runlog import COLUMNS, RAW_COLUMNS, sidecar_path
@@ -215,8 +215,8 @@ def test_the_loop_refuses_a_log_without_its_columns(tmp_path, emulator):
 def test_the_closed_loop_settles_at_the_setpoint_with_50_g_through_the_ptys(tmp_path):
     """The issue's acceptance run, in real time: the shipped law from the generated C, the
     emulated rig with model mismatch, 50 g hung when control starts."""
-    from bellowpair.firmware_host.emulated import LoadSwitch
-    from bellowpair.firmware_host.report import error_statistics, read_log
+    from bellowpair.firmware_host.emulator.plant import LoadSwitch
+    from bellowpair.firmware_host.analysis.report import error_statistics, read_log
 
     config = load_config(EMULATED, {"setpoint.schedule": "0:0.001",
                                     "control.start_hold_s": 0.5})
@@ -247,7 +247,7 @@ def test_the_closed_loop_settles_at_the_setpoint_with_50_g_through_the_ptys(tmp_
 
 def _in_process(config, *, seed=0, mass_kg=0.0, controller=None, duration_s=10.0,
                 inject=None, schedule=None, position=None, log_path):
-    from bellowpair.firmware_host.emulated import LoadSwitch, make_in_process_rig
+    from bellowpair.firmware_host.emulator.plant import LoadSwitch, make_in_process_rig
 
     sim = make_in_process_rig(config, seed=seed, boot_s=0.05, stable_ms=200)
     if inject is not None:
@@ -261,7 +261,7 @@ def _in_process(config, *, seed=0, mass_kg=0.0, controller=None, duration_s=10.0
 
 
 def test_the_same_loop_runs_in_simulated_time_and_settles(tmp_path):
-    from bellowpair.firmware_host.report import error_statistics, read_log
+    from bellowpair.firmware_host.analysis.report import error_statistics, read_log
 
     config = load_config(EMULATED, {"setpoint.schedule": "0:0.001"})
     sim, result = _in_process(config, mass_kg=0.1, duration_s=25.0,
@@ -340,7 +340,7 @@ def test_overruns_are_logged_and_warned(tmp_path, caplog):
     with caplog.at_level(logging.WARNING, logger="bellowpair.firmware_host.loop"):
         sim, result = _in_process(config, duration_s=20.0, log_path=tmp_path / "run.csv")
     assert result.status == "completed", result.message
-    from bellowpair.firmware_host.report import read_log
+    from bellowpair.firmware_host.analysis.report import read_log
 
     data = read_log(tmp_path / "run.csv")
     # A row's flag says the cycle before it overran; the last cycle has no row after it.
@@ -378,9 +378,9 @@ def test_the_loop_absorbs_a_geometry_mismatch_on_the_compliant_rig(tmp_path):
     leaves a damping term ~Gamma0 A dA / V.  On the compliant rig Gamma0 / V is ~3e4 times
     smaller, and a plant whose bellows are 5 % larger (K0 via k0), 3 % longer and whose
     diameter is 5 % smaller (on top of the Gamma0/V0/R mismatch) still settles, 100 g."""
-    from bellowpair.firmware_host.emulated import LoadSwitch, MISMATCH, make_physics
-    from bellowpair.firmware_host.report import error_statistics, read_log
-    from bellowpair.firmware_host.sim_world import InProcessRig
+    from bellowpair.firmware_host.emulator.plant import LoadSwitch, MISMATCH, make_physics
+    from bellowpair.firmware_host.analysis.report import error_statistics, read_log
+    from bellowpair.firmware_host.emulator.world import InProcessRig
 
     config = load_config(EMULATED, {"setpoint.schedule": "0:0.001,20:-0.001"})
     factors = dict(MISMATCH, k0=1.05, L0=1.03, D_s=0.95)
@@ -401,7 +401,7 @@ def test_the_loop_absorbs_a_geometry_mismatch_on_the_compliant_rig(tmp_path):
 def test_stop_all_tells_every_pump_before_waiting_for_any(tmp_path):
     """The order of the stop: SClosed to all, then the confirmations -- a pump that never
     confirms must not delay the other's stop; it is reported, and the ports are closed."""
-    from bellowpair.firmware_host.emulated import make_in_process_rig
+    from bellowpair.firmware_host.emulator.plant import make_in_process_rig
     from bellowpair.firmware_host.loop import stop_all
     from bellowpair.firmware_host.protocol import LegacyAsciiProtocol
     from bellowpair.firmware_host.transport import SerialTransport, discover
@@ -447,7 +447,7 @@ def test_interrupts_during_the_stop_are_noted_not_raised(caplog):
 
 def test_a_refused_loop_leaves_no_log_behind(tmp_path):
     config = _config(tmp_path)
-    from bellowpair.firmware_host.emulated import make_in_process_rig
+    from bellowpair.firmware_host.emulator.plant import make_in_process_rig
 
     sim = make_in_process_rig(config, boot_s=0.05, stable_ms=200)
     with Rig(config, clock=sim.clock, position=CallablePosition(sim.position_m, sim.clock.now),
@@ -462,7 +462,7 @@ def test_a_start_refused_after_the_handshake_is_a_confirmed_stop(tmp_path):
     """The pumps are calibrated (and live) when the loop is refused: leaving the rig stops
     them, each confirmed by its D frame."""
     config = _config(tmp_path)
-    from bellowpair.firmware_host.emulated import make_in_process_rig
+    from bellowpair.firmware_host.emulator.plant import make_in_process_rig
 
     sim = make_in_process_rig(config, boot_s=0.05, stable_ms=200)
     with Rig(config, clock=sim.clock, position=CallablePosition(sim.position_m, sim.clock.now),
@@ -476,7 +476,7 @@ def test_a_start_refused_after_the_handshake_is_a_confirmed_stop(tmp_path):
 def test_a_failed_calibration_is_a_confirmed_stop_or_a_loud_one(tmp_path):
     """A calibration that times out stops both pumps, confirmed; if one cannot confirm, the
     rig raises StopUnconfirmed (chained to the timeout) instead of the timeout."""
-    from bellowpair.firmware_host.emulated import make_in_process_rig
+    from bellowpair.firmware_host.emulator.plant import make_in_process_rig
     from bellowpair.firmware_host.errors import PumpTimeout, StopUnconfirmed
 
     config = _config(tmp_path)
@@ -597,7 +597,7 @@ def test_a_limit_switch_is_recognised_and_the_pumps_stopped(tmp_path):
 
 def test_slipped_ticks_are_counted_not_faulted(tmp_path):
     config = _config(tmp_path)
-    from bellowpair.firmware_host.emulated import make_in_process_rig
+    from bellowpair.firmware_host.emulator.plant import make_in_process_rig
 
     sim = make_in_process_rig(config, boot_s=0.05, stable_ms=200, slip_probability=0.05,
                               seed=4)
@@ -671,7 +671,7 @@ def test_step_targets_respect_the_boards_steps_per_tick(tmp_path):
 def test_calibration_is_bounded_by_its_travel_and_reports_progress(tmp_path):
     """Calibration at ~0.10 mm/s can take minutes: the bound follows from the longest
     travel at that speed, and a progress line comes every 5 s."""
-    from bellowpair.firmware_host.emulated import make_in_process_rig
+    from bellowpair.firmware_host.emulator.plant import make_in_process_rig
 
     config = _config(tmp_path)
     assert config.calibration_timeout_s == pytest.approx(
@@ -699,7 +699,7 @@ def test_calibration_is_bounded_by_its_travel_and_reports_progress(tmp_path):
 def test_the_logs_pressure_unit_says_what_it_is_relative_to(tmp_path, reference, says):
     """The review's defect: the unit said 'relative to the atmosphere' whatever
     control.pressure_reference was."""
-    from bellowpair.firmware_host.report import fig4_series, read_log
+    from bellowpair.firmware_host.analysis.report import fig4_series, read_log
 
     config = load_config(EMULATED, {"control.pressure_reference": reference,
                                     "control.start_hold_s": 0.3, "setpoint.schedule": "0"})
@@ -725,7 +725,7 @@ def test_an_open_loop_table_from_another_start_is_refused_before_anything_moves(
     """The review's defect: the table's start check ended as a host error with a traceback.
     With the pre-fill the start is known: refused at once (nothing was sent to the pumps
     after calibration); without it, a clean loop fault."""
-    from bellowpair.firmware_host.emulated import make_in_process_rig
+    from bellowpair.firmware_host.emulator.plant import make_in_process_rig
     from bellowpair.firmware_host.openloop import OpenLoopController
 
     config = _config(tmp_path)  # start_steps 200: 0.5 mm

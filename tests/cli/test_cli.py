@@ -33,7 +33,7 @@ def test_the_package_imports_from_the_repository_root_as_installed(repo):
     assert Path(firmware_host).resolve() == repo / "firmware_host" / "__init__.py"
     assert Path(ext).resolve().parent == repo / "src" / "bellowpair"
     proc = subprocess.run([sys.executable, "-m", "pytest", "--co", "-q",
-                           "tests/test_steps.py"], cwd=repo, capture_output=True, text=True,
+                           "tests/firmware_host/test_steps.py"], cwd=repo, capture_output=True, text=True,
                           timeout=300)
     assert proc.returncode == 0 and "tests collected" in proc.stdout, proc.stdout + proc.stderr
 

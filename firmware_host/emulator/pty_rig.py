@@ -1,17 +1,17 @@
 """The rig emulator: two legacy firmware emulators on real pseudo-terminals, driven by the
 physics of eq. (7) in real time.
 
-Each pump is a :class:`~bellowpair.firmware_host.legacy_emulator.LegacyFirmwareEmulator`
+Each pump is a :class:`~bellowpair.firmware_host.emulator.firmware.LegacyFirmwareEmulator`
 (the protocol byte for byte, the step spreading and step-rate limit).  A physics thread
 reads both plungers' positions every ``period_s`` (:meth:`plunger_steps`, so the motion
 between the firmware's wake-ups is seen as the smooth flow it is), turns their velocities into
-flows ``U_j = S v_j`` and advances :class:`~bellowpair.firmware_host.physics.RigPhysics`; the
+flows ``U_j = S v_j`` and advances :class:`~bellowpair.firmware_host.emulator.physics.RigPhysics`; the
 sensors' readings (absolute pressure in tenths of a mbar, quantised, with noise) go back to
 the firmware emulators, which put them into their frames.  The payload position is
 :meth:`position_m` (the position channel).
 
 That coupling is :class:`PlungerCoupling`, which the in-process emulator
-(:mod:`~bellowpair.firmware_host.sim_world`) drives in simulated time: one implementation.
+(:mod:`~bellowpair.firmware_host.emulator.world`) drives in simulated time: one implementation.
 
 A plunger moves the fluid whenever it moves physically, in every phase: the newer firmware's
 calibration motion (41.7 steps/s until the pressure is in its 830-840 mbar stop band, as
@@ -35,9 +35,9 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from ..model import EnvelopeError
-from ..model.errors import check
-from .legacy_emulator import LegacyFirmwareEmulator, resolve_variant
+from bellowpair.model import EnvelopeError
+from bellowpair.model.errors import check
+from .firmware import LegacyFirmwareEmulator, resolve_variant
 from .physics import RigPhysics
 
 __all__ = ["PlungerCoupling", "RigEmulator", "firmware_seed"]
@@ -51,7 +51,7 @@ def firmware_seed(seed: int, j: int) -> int:
 
 class PlungerCoupling:
     """The plungers -> the fluid -> the sensors: how a rig emulator couples two firmwares
-    to :class:`~bellowpair.firmware_host.physics.RigPhysics`.
+    to :class:`~bellowpair.firmware_host.emulator.physics.RigPhysics`.
 
     Each :meth:`update` reads both plungers' physical positions, turns their displacement
     since the previous update into a constant velocity over that interval (``steps /

@@ -32,7 +32,7 @@ from bellowpair.verify.tuning import (ALPHA_BELOW_R_OVER_M, K_I_POSITIVE, SYLVES
                                       mass_range)
 
 EXE = Path(sys.executable).parent / "bellowpair"
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 PHYS = PhysicalParams()
 SIM, EXP = GAIN_PRESETS["simulation"], GAIN_PRESETS["experiment"]
 DIGITS = 50

@@ -79,16 +79,16 @@ import numpy as np
 from bellowpair.model import GAIN_PRESETS
 from bellowpair.model.errors import ParameterError, check
 
-from .config import RigConfig, load_config
-from .emulated import MISMATCH, LoadSwitch
-from .errors import PumpError
-from .position import PositionError
-from .commands import EMULATED_CONFIG, add_config_arguments, config_from_args
-from .openloop import _is_real, _real, _sha256, _write_atomic  # shared with openloop
-from .openloop import OpenLoopController, OpenLoopTable, SweepController, staircase_levels, \
+from bellowpair.firmware_host.config import RigConfig, load_config
+from bellowpair.firmware_host.emulator.plant import MISMATCH, LoadSwitch
+from bellowpair.firmware_host.errors import PumpError
+from bellowpair.firmware_host.position import PositionError
+from bellowpair.cli.rig import EMULATED_CONFIG, add_config_arguments, config_from_args
+from bellowpair.firmware_host.openloop import _is_real, _real, _sha256, _write_atomic  # shared with openloop
+from bellowpair.firmware_host.openloop import OpenLoopController, OpenLoopTable, SweepController, staircase_levels, \
     table_from_log
 from .report import DEFAULT_BAND_M, DEFAULT_HOLD_S, error_statistics, read_log
-from .schedule import SetpointSchedule
+from bellowpair.firmware_host.schedule import SetpointSchedule
 
 __all__ = [
     "EMULATED_CONFIG", "PAPER", "ExperimentError", "EmulatedRig", "CalibrationResult",
@@ -201,10 +201,10 @@ class EmulatedRig:
 
     @contextlib.contextmanager
     def __call__(self, config: RigConfig):
-        from .clock import MonotonicClock
-        from .emulated import make_in_process_rig, make_rig_emulator
-        from .position import CallablePosition
-        from .rig import Rig
+        from bellowpair.firmware_host.clock import MonotonicClock
+        from bellowpair.firmware_host.emulator.plant import make_in_process_rig, make_rig_emulator
+        from bellowpair.firmware_host.position import CallablePosition
+        from bellowpair.firmware_host.rig import Rig
 
         if not isinstance(config, RigConfig):
             raise ParameterError("config", config, "a RigConfig (load_config(...))")
@@ -546,7 +546,7 @@ def plan_runs(plan: ExperimentPlan) -> list:
 def _execute(job: tuple) -> dict:
     """Run one :class:`RunSpec` on a fresh in-process emulator (a process pool's task)."""
     spec, config, log_path, table_path, rig_options = job
-    from .controllers import EnergyShapingController
+    from bellowpair.firmware_host.controllers import EnergyShapingController
 
     wall = time.perf_counter()
     try:
@@ -1061,7 +1061,7 @@ def _markdown(s: dict) -> str:
     mismatch = ", ".join(f"{k} x{v:g}" for k, v in (setup.get("mismatch_factors") or {}).items())
     lines = ["# Section IV-B on the emulator", "",
              "Computed from the run logs under `logs/` (listed at the end with their "
-             "sha256) by `bellowpair.firmware_host.experiments.summarize`; errors "
+             "sha256) by `bellowpair.firmware_host.analysis.experiments.summarize`; errors "
              "`e = x - x*`, in mm.  Set-up, as the logs record it: "
              f"{setup.get('emulator_kind', '-')}, model mismatch "
              f"{mismatch or 'none'}, "
@@ -1380,7 +1380,7 @@ def run_calibrate(args) -> int:
               ">= 0 g")
         config = config_from_args(args)
         if args.rig == "hardware":
-            from .rig import Rig
+            from bellowpair.firmware_host.rig import Rig
 
             rig = Rig
             load = (f"{args.load_g:g} g on the pulley (stated on the command line)"

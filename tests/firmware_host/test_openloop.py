@@ -20,7 +20,7 @@ from bellowpair.firmware_host.controllers import ControlInput, LoopController
 from bellowpair.firmware_host.openloop import (TABLE_FORMAT, TABLE_UNITS, OpenLoopController,
                                                OpenLoopTable, SweepController,
                                                staircase_levels, table_from_log)
-from bellowpair.firmware_host.physics import Load, RigPhysics
+from bellowpair.firmware_host.emulator.physics import Load, RigPhysics
 from bellowpair.firmware_host.runlog import RunLog
 from bellowpair.firmware_host.schedule import SetpointSchedule
 from bellowpair.firmware_host.steps import StepAccumulator

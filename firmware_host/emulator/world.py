@@ -65,12 +65,12 @@ import numpy as np
 import serial
 from serial.serialutil import PortNotOpenError, SerialBase, SerialException, to_bytes
 
-from ..model.errors import ParameterError, check
-from .legacy_emulator import (FIRMWARE_OPTIONS, FirmwareVariant, FirmwareView, LegacyFirmware,
+from bellowpair.model.errors import ParameterError, check
+from .firmware import (FIRMWARE_OPTIONS, FirmwareVariant, FirmwareView, LegacyFirmware,
                               resolve_variant)
 from .physics import RigPhysics
-from .protocol import check_key
-from .rig_emulator import PlungerCoupling, firmware_seed
+from bellowpair.firmware_host.protocol import check_key
+from .pty_rig import PlungerCoupling, firmware_seed
 
 __all__ = ["SimClock", "SimSerial", "SimPump", "InProcessRig", "SCHEME", "RX_BUFFER_BYTES"]
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from bellowpair.firmware_host.config import load_config
-from bellowpair.firmware_host.experiments import (EMULATED_CONFIG, EmulatedRig, ExperimentError,
+from bellowpair.firmware_host.analysis.experiments import (EMULATED_CONFIG, EmulatedRig, ExperimentError,
                                                   ExperimentPlan, add_calibrate_arguments,
                                                   add_experiments_arguments, calibrate,
                                                   plan_runs, run_calibrate, run_experiments,

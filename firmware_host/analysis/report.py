@@ -67,7 +67,7 @@ import numpy as np
 
 from bellowpair.model.errors import ParameterError, check
 
-from .runlog import COLUMNS, UNITS, sidecar_path
+from bellowpair.firmware_host.runlog import COLUMNS, UNITS, sidecar_path
 
 __all__ = [
     "RunLogError", "RunLogMissing", "RunLogData", "read_log",

@@ -13,14 +13,14 @@ import serial
 from bellowpair.firmware_host.clock import Clock
 from bellowpair.firmware_host.errors import (HandshakeError, MalformedFrame, PortError,
                                              PumpFault, PumpTimeout)
-from bellowpair.firmware_host.legacy_emulator import (EARLIER, NEWER, TICK_HZ, LegacyFirmware,
+from bellowpair.firmware_host.emulator.firmware import (EARLIER, NEWER, TICK_HZ, LegacyFirmware,
                                                       LegacyFirmwareEmulator)
-from bellowpair.firmware_host.physics import RigPhysics
+from bellowpair.firmware_host.emulator.physics import RigPhysics
 from bellowpair.firmware_host.position import CallablePosition
 from bellowpair.firmware_host.protocol import (BAUDRATE, CalibrationDone, LegacyAsciiProtocol,
                                                LimitFrame, StepReply, encode_frame,
                                                wrap_pressure_field)
-from bellowpair.firmware_host.sim_world import RX_BUFFER_BYTES, InProcessRig, SimClock
+from bellowpair.firmware_host.emulator.world import RX_BUFFER_BYTES, InProcessRig, SimClock
 from bellowpair.firmware_host.transport import SerialTransport, discover
 from bellowpair.model import ParameterError, PhysicalParams
 
@@ -754,9 +754,9 @@ def test_two_calibrations_are_followed_in_turn_and_no_frame_is_lost():
     """LHS stays out of its band for 15 s (its plunger still on its way); RHS finishes after
     its 4 s and keeps nothing unread meanwhile.  Read one after the other, RHS's frames would
     have overflowed the 4 KiB input buffer (~10 s of frames)."""
-    from bellowpair.firmware_host.physics import RigPhysics
+    from bellowpair.firmware_host.emulator.physics import RigPhysics
     from bellowpair.firmware_host.protocol import LegacyAsciiProtocol
-    from bellowpair.firmware_host.sim_world import InProcessRig
+    from bellowpair.firmware_host.emulator.world import InProcessRig
     from bellowpair.firmware_host.transport import SerialTransport, discover
     from bellowpair.model import PhysicalParams
 

@@ -21,9 +21,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from .. import _bellowpair
-from ..model import GAIN_PRESETS, Envelope, EnvelopeError, PhysicalParams, param_vector
-from ..model.errors import check
+from bellowpair import _bellowpair
+from bellowpair.model import GAIN_PRESETS, Envelope, EnvelopeError, PhysicalParams, param_vector
+from bellowpair.model.errors import check
 
 __all__ = ["Load", "RigPhysics", "hydraulic_frequency", "G_M_PER_S2"]
 
@@ -65,7 +65,7 @@ class Load:
 
 def hydraulic_frequency(phys: PhysicalParams, x: float = 0.0) -> float:
     """``omega_h`` in rad/s at position ``x``: the fluid columns' stiffness over the mass."""
-    from ..compiled import Geometry
+    from bellowpair.compiled import Geometry
 
     M, V1, V2, A1, A2 = Geometry(phys).eval(x)
     return math.sqrt((phys.Gamma0 * A1 ** 2 / V1 + phys.Gamma0 * A2 ** 2 / V2) / M)
@@ -164,7 +164,7 @@ class RigPhysics:
 
     @property
     def velocity_mps(self) -> float:
-        from ..compiled import Geometry
+        from bellowpair.compiled import Geometry
 
         return self.state[1] / Geometry(self.phys).eval(self.state[0])[0]
 

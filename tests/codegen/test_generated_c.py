@@ -5,7 +5,7 @@ What is checked, with real gcc, real CasADi and the installed extension:
 1. ``bellowpair_gen.c`` compiles as strict C99 with every warning an error;
 2. the object needs nothing at run time but libm: no allocator, no CasADi; and its header
    names the pinned CasADi version;
-3. under AddressSanitizer and UBSan, a plain-C harness (``tests/c/bp_harness.c``) calls every
+3. under AddressSanitizer and UBSan, a plain-C harness (``tests/codegen/c/bp_harness.c``) calls every
    registered function through its CasADi C API over states sampled from the validity
    envelope: no report, and the outputs equal CasADi's own evaluation of the same Functions;
 4. generation is deterministic, the committed ``generated/`` equals a fresh generation, and
@@ -45,7 +45,7 @@ from bellowpair.codegen.registry import C_PREFIX, FUNCTIONS, by_name
 from bellowpair.model import (PARAM_LAYOUT, Envelope, EnvelopeError, Gains, PhysicalParams,
                               param_vector)
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 GENERATED = REPO / "generated"
 GEN_C = GENERATED / "bellowpair_gen.c"
 HARNESS_C = Path(__file__).resolve().parent / "c" / "bp_harness.c"
@@ -341,7 +341,7 @@ def test_generated_by_pinned_casadi():
 
 @pytest.fixture(scope="module")
 def harness(tmp_path_factory) -> Path:
-    """tests/c/bp_harness.c + generated/bellowpair_gen.c under ASan and UBSan."""
+    """tests/codegen/c/bp_harness.c + generated/bellowpair_gen.c under ASan and UBSan."""
     exe = tmp_path_factory.mktemp("sanitized") / "bp_harness"
     gcc(*STRICT_FLAGS, *SANITIZE_FLAGS, f"-I{GENERATED}", HARNESS_C, GEN_C, "-lm", "-o", exe)
     return exe

@@ -12,9 +12,9 @@ from test_natnet_source import FakeMotive, Marker, frame
 
 import bellowpair.firmware_host as fh
 from bellowpair.firmware_host.config import load_config
-from bellowpair.firmware_host.emulated import make_rig_emulator
+from bellowpair.firmware_host.emulator.plant import make_rig_emulator
 from bellowpair.firmware_host.natnet_source import NatNetPosition
-from bellowpair.firmware_host.report import read_log
+from bellowpair.firmware_host.analysis.report import read_log
 from bellowpair.firmware_host.rig import Rig
 
 EMULATED = Path(fh.__file__).with_name("rig_emulated.toml")

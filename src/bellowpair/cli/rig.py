@@ -18,27 +18,23 @@ import threading
 import time
 from pathlib import Path
 
-from .errors import EXIT_STOP_UNCONFIRMED, StopUnconfirmed
+from bellowpair.firmware_host.config import EMULATED_CONFIG, EXAMPLE_CONFIG
+from bellowpair.firmware_host.errors import EXIT_STOP_UNCONFIRMED, StopUnconfirmed
 
 __all__ = ["add_config_arguments", "config_from_args", "add_rig_arguments", "run_rig", "add_emulate_arguments", "run_emulate",
            "add_rig_demo_arguments", "run_rig_demo", "EMULATED_CONFIG", "EXAMPLE_CONFIG"]
-
-#: The emulated rig's configuration (``make rig-demo``, ``bellowpair emulate``).
-EMULATED_CONFIG = Path(__file__).with_name("rig_emulated.toml")
-#: The annotated example of every key.
-EXAMPLE_CONFIG = Path(__file__).with_name("rig_example.toml")
 
 log = logging.getLogger("bellowpair.rig")
 
 
 def _overrides(items) -> dict:
-    from .config import parse_override
+    from bellowpair.firmware_host.config import parse_override
 
     return dict(parse_override(text) for text in items or ())
 
 
 def config_from_args(args):
-    from .config import load_config
+    from bellowpair.firmware_host.config import load_config
 
     overrides = _overrides(args.set)
     if getattr(args, "schedule", None) is not None:
@@ -55,7 +51,7 @@ def add_config_arguments(p: argparse.ArgumentParser, default=None) -> None:
 
 
 def _print_statistics(path) -> None:
-    from .report import error_statistics, format_statistics, read_log
+    from bellowpair.firmware_host.analysis.report import error_statistics, format_statistics, read_log
 
     try:
         data = read_log(path)
@@ -68,7 +64,7 @@ class _Signals:
     """SIGTERM raises in the main thread (as Ctrl-C does), restored on exit."""
 
     def __enter__(self):
-        from .loop import install_sigterm
+        from bellowpair.firmware_host.loop import install_sigterm
 
         self._previous = install_sigterm()
         return self
@@ -121,7 +117,7 @@ def _controller(args, config):
         if args.table is None:
             raise ValueError("--controller open_loop needs --table FILE (from bellowpair "
                              "calibrate)")
-        from .openloop import OpenLoopController, OpenLoopTable
+        from bellowpair.firmware_host.openloop import OpenLoopController, OpenLoopTable
 
         return OpenLoopController(OpenLoopTable.load(args.table),
                                   syringe_area_m2=config.syringe_area_m2)
@@ -132,9 +128,9 @@ def _controller(args, config):
 
 def run_rig(args) -> int:
     """``bellowpair rig``: discover and calibrate the pumps, run the host loop, log."""
-    from .config import TuningRefused
-    from .loop import HostLoop
-    from .rig import Rig
+    from bellowpair.firmware_host.config import TuningRefused
+    from bellowpair.firmware_host.loop import HostLoop
+    from bellowpair.firmware_host.rig import Rig
     from bellowpair.model.errors import ParameterError
 
     prog = "bellowpair rig"
@@ -265,9 +261,9 @@ def run_emulate(args) -> int:
     stream, until Ctrl-C / SIGTERM (or ``--duration-s``)."""
     from bellowpair.model.errors import ParameterError
 
-    from .emulated import make_rig_emulator
-    from .physics import Load
-    from .udp_position import UdpPositionPublisher
+    from bellowpair.firmware_host.emulator.plant import make_rig_emulator
+    from bellowpair.firmware_host.emulator.physics import Load
+    from bellowpair.firmware_host.udp_position import UdpPositionPublisher
 
     prog = "bellowpair emulate"
     try:
@@ -361,11 +357,11 @@ def run_rig_demo(args) -> int:
     the host loop against it, in real time, in one process."""
     from bellowpair.model.errors import ParameterError
 
-    from .clock import MonotonicClock
-    from .emulated import LoadSwitch, make_rig_emulator
-    from .position import CallablePosition
-    from .report import error_statistics, format_statistics, plot_fig4, read_log
-    from .rig import Rig
+    from bellowpair.firmware_host.clock import MonotonicClock
+    from bellowpair.firmware_host.emulator.plant import LoadSwitch, make_rig_emulator
+    from bellowpair.firmware_host.position import CallablePosition
+    from bellowpair.firmware_host.analysis.report import error_statistics, format_statistics, plot_fig4, read_log
+    from bellowpair.firmware_host.rig import Rig
 
     prog = "bellowpair rig-demo"
     try:

@@ -13,7 +13,7 @@ from bellowpair.firmware_host.clock import MonotonicClock
 from bellowpair.firmware_host.errors import (FrameError, HandshakeError, MalformedFrame,
                                              PortError, PumpError, PumpFault, PumpTimeout,
                                              StopUnconfirmed, UnexpectedFrame)
-from bellowpair.firmware_host.legacy_emulator import EARLIER, NEWER, LegacyFirmwareEmulator
+from bellowpair.firmware_host.emulator.firmware import EARLIER, NEWER, LegacyFirmwareEmulator
 from bellowpair.firmware_host.protocol import (CalibrationDone, CalibrationFrame,
                                                DisabledFrame, LegacyAsciiProtocol,
                                                LimitFrame, StepReply)

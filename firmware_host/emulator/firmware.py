@@ -14,7 +14,7 @@ the UART's timing is a delivery delay, not a pause of the firmware).  Two driver
 - :class:`LegacyFirmwareEmulator` -- a real pseudo-terminal and a thread on the monotonic
   clock; a host opens :attr:`~LegacyFirmwareEmulator.port` with pyserial as it would open
   ``/dev/ttyACM0``;
-- :mod:`~bellowpair.firmware_host.sim_world` -- simulated time, in-process ports.
+- :mod:`~bellowpair.firmware_host.emulator.world` -- simulated time, in-process ports.
 
 There is no physics here: the pressure is whatever :attr:`~LegacyFirmware.pressure_dmbar` is
 set to.  The firmware has two positions: its printed step count (:attr:`~LegacyFirmware.steps`)
@@ -107,8 +107,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from ..model.errors import ParameterError, check
-from .protocol import (BAUDRATE, FIRMWARE_MIN_STEPS, CalibrationDone, CalibrationFrame,
+from bellowpair.model.errors import ParameterError, check
+from bellowpair.firmware_host.protocol import (BAUDRATE, FIRMWARE_MIN_STEPS, CalibrationDone, CalibrationFrame,
                        DisabledFrame, KeyReply, LimitFrame, StepReply, check_key,
                        encode_frame, wrap_pressure_field)
 

@@ -23,7 +23,7 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
-from bellowpair.firmware_host.report import (
+from bellowpair.firmware_host.analysis.report import (
     DEFAULT_BAND_M, FIG4_DPI, FIG4_SIZE_IN, RunLogData, RunLogError, RunLogMissing,
     RunStatistics, add_plot_arguments, default_plot_path, error_statistics, fig4_series,
     format_statistics, plot_fig4, read_log, run_plot, setpoint_segments)

@@ -16,7 +16,7 @@ from bellowpair.firmware_host.schedule import SetpointSchedule
 from bellowpair.model import GAIN_PRESETS, PhysicalParams
 from bellowpair.model.errors import ParameterError
 
-EXAMPLE = Path(__file__).resolve().parents[1] / "firmware_host" / "rig_example.toml"
+EXAMPLE = Path(__file__).resolve().parents[2] / "firmware_host" / "rig_example.toml"
 
 MINIMAL = """\
 [[pumps]]

@@ -8,10 +8,10 @@ import time
 import pytest
 import serial
 
-from bellowpair.firmware_host.legacy_emulator import SENSOR_MAX_DMBAR
-from bellowpair.firmware_host.physics import RigPhysics
+from bellowpair.firmware_host.emulator.firmware import SENSOR_MAX_DMBAR
+from bellowpair.firmware_host.emulator.physics import RigPhysics
 from bellowpair.firmware_host.protocol import BAUDRATE, LegacyAsciiProtocol, wrap_pressure_field
-from bellowpair.firmware_host.rig_emulator import RigEmulator
+from bellowpair.firmware_host.emulator.pty_rig import RigEmulator
 from bellowpair.firmware_host.transport import discover
 from bellowpair.model import PhysicalParams
 from serial_helpers import read_until
@@ -112,8 +112,8 @@ def test_water_saturates_the_sensor_and_the_16_bit_field_aliases_it():
 
 
 def test_the_coupling_refuses_what_it_cannot_couple():
-    from bellowpair.firmware_host.legacy_emulator import LegacyFirmware
-    from bellowpair.firmware_host.rig_emulator import PlungerCoupling
+    from bellowpair.firmware_host.emulator.firmware import LegacyFirmware
+    from bellowpair.firmware_host.emulator.pty_rig import PlungerCoupling
     from bellowpair.model import ParameterError
 
     physics = RigPhysics(phys=COMPLIANT)
@@ -138,7 +138,7 @@ def test_the_coupling_refuses_what_it_cannot_couple():
 
 def test_the_rig_emulator_is_driven_by_the_shared_coupling(rig):
     """RigEmulator and the in-process rig share one coupling implementation."""
-    from bellowpair.firmware_host.rig_emulator import PlungerCoupling
+    from bellowpair.firmware_host.emulator.pty_rig import PlungerCoupling
 
     assert isinstance(rig._coupling, PlungerCoupling)
     assert rig._coupling.pumps == rig.pumps and rig.fault is None

@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 import serial
 
-from bellowpair.firmware_host.legacy_emulator import (EARLIER, FIRMWARE_OPTIONS, NEWER,
+from bellowpair.firmware_host.emulator.firmware import (EARLIER, FIRMWARE_OPTIONS, NEWER,
                                                       SENSOR_MAX_DMBAR, TICK_HZ,
                                                       LegacyFirmware, LegacyFirmwareEmulator)
-from bellowpair.firmware_host.physics import RigPhysics
+from bellowpair.firmware_host.emulator.physics import RigPhysics
 from bellowpair.firmware_host.protocol import BAUDRATE, wrap_pressure_field
-from bellowpair.firmware_host.rig_emulator import PlungerCoupling
-from bellowpair.firmware_host.sim_world import InProcessRig
+from bellowpair.firmware_host.emulator.pty_rig import PlungerCoupling
+from bellowpair.firmware_host.emulator.world import InProcessRig
 from bellowpair.model import ParameterError, PhysicalParams
 from serial_helpers import read_until
 
@@ -570,8 +570,8 @@ def _read(rig, port, until_s):
 def _emulated_rig(start_abs_pa=None, **options):
     """The emulated rig of the experiments (their boot_s and stable_ms), in process."""
     from bellowpair.firmware_host.config import load_config
-    from bellowpair.firmware_host.emulated import make_in_process_rig, make_physics
-    from bellowpair.firmware_host.experiments import EMULATED_CONFIG
+    from bellowpair.firmware_host.emulator.plant import make_in_process_rig, make_physics
+    from bellowpair.firmware_host.analysis.experiments import EMULATED_CONFIG
 
     config = load_config(EMULATED_CONFIG, {})
     options = {"boot_s": 0.05, "stable_ms": 300, **options}

@@ -1,0 +1,62 @@
+"""Durable file writes: the one atomic write of the package, and what it builds on.
+
+Every file that a reader must see whole or not at all (a run log's sidecar, an open-loop
+table, a summary, a manifest, a bench result) is written by :func:`write_atomic`: into a
+temporary file beside the target, flushed and fsynced, renamed over the target, and the rename
+made durable by an fsync of the folder.  A crash at any point leaves either the old file or
+the new one, never a torn one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+__all__ = ["write_atomic", "fsync_dir", "sha256_file"]
+
+
+def fsync_dir(folder) -> None:
+    """Make a new directory entry in ``folder`` durable (POSIX; a no-op where directories
+    cannot be opened)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_atomic(path, data: str | bytes) -> Path:
+    """Write ``data`` (text as UTF-8 with ``\\n`` line ends, or bytes) to ``path`` atomically.
+
+    The parent folder is created when missing.  Returns ``path`` as a :class:`~pathlib.Path`.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = data.encode("utf-8") if isinstance(data, str) else bytes(data)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(payload)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    fsync_dir(path.parent)
+    return path
+
+
+def sha256_file(path) -> str:
+    """The SHA-256 of a file's bytes, as hex."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 16), b""):
+            digest.update(block)
+    return digest.hexdigest()
