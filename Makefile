@@ -10,7 +10,7 @@ STAMP  := $(VENV)/.installed
 SOURCES := pyproject.toml setup.py MANIFEST.in $(wildcard src/bellowpair/*.c \
            src/bellowpair/*.h generated/*)
 
-.PHONY: install generate generate-check verify simulate test bench demo rig-demo experiments clean distclean
+.PHONY: install generate generate-check verify simulate test test-fast bench demo rig-demo experiments clean distclean
 
 install: $(STAMP)
 
@@ -37,8 +37,15 @@ verify: install
 simulate: install
 	$(BP) simulate --out build/sim
 
+# Everything (CI's command), on TEST_WORKERS processes: the real-time tests mostly wait on the
+# emulators' clocks, so more workers than cores (tests sharing an expensive fixture stay on one).
+TEST_WORKERS ?= 4
 test: install
-	$(VENV)/bin/pytest
+	$(VENV)/bin/pytest -n $(TEST_WORKERS) --dist loadgroup
+
+# The edit loop (under a minute): no real-time, subprocess or slow tests (tests/conftest.py).
+test-fast: install
+	$(VENV)/bin/pytest --fast -n 2 --dist loadgroup
 
 # Benchmarks: never part of `make test` (tests do not assert on timing).
 bench: install

@@ -10,6 +10,7 @@ from __future__ import annotations
 from bellowpair.model import controller as ctl
 from bellowpair.model import plant, stepper
 from bellowpair.model.backend import casadi_backend
+from bellowpair.model.errors import ModelError
 from bellowpair.model.params import PARAM_LAYOUT, symbolic_params
 from .registry import FUNCTIONS, FunctionSpec
 
@@ -91,23 +92,37 @@ _BUILDERS = {
 
 
 def build(spec: FunctionSpec):
-    """The ``casadi.Function`` named ``spec.c_symbol`` with the registry's port names."""
+    """The ``casadi.Function`` named ``spec.c_symbol`` with the registry's port names.
+
+    Raises
+    ------
+    ModelError
+        If the model's expressions cannot be built in CasADi (an edit to ``model/`` that
+        breaks a derivation, a free symbol, a wrong number of outputs): one line naming the
+        function and the cause.
+    """
     import casadi as ca
 
+    what = f"building {spec.c_symbol} from model/ in CasADi"
     be = casadi_backend()
     syms = _symbols(spec)
-    outs = _BUILDERS[spec.name](spec, syms, be)
-    if len(outs) != len(spec.outputs):
-        raise RuntimeError(f"{spec.name}: built {len(outs)} outputs, registry lists "
-                           f"{len(spec.outputs)}")
-    return ca.Function(
-        spec.c_symbol,
-        [syms[p.name] for p in spec.inputs],
-        [ca.SX(o) for o in outs],
-        [p.name for p in spec.inputs],
-        [p.name for p in spec.outputs],
-        dict(FUNCTION_OPTIONS),
-    )
+    try:
+        outs = _BUILDERS[spec.name](spec, syms, be)
+        if len(outs) != len(spec.outputs):
+            raise ModelError(what, f"built {len(outs)} outputs, the registry lists "
+                                   f"{len(spec.outputs)}")
+        return ca.Function(
+            spec.c_symbol,
+            [syms[p.name] for p in spec.inputs],
+            [ca.SX(o) for o in outs],
+            [p.name for p in spec.inputs],
+            [p.name for p in spec.outputs],
+            dict(FUNCTION_OPTIONS),
+        )
+    except ModelError:
+        raise
+    except Exception as exc:
+        raise ModelError.wrap(what, exc) from exc
 
 
 def build_all():

@@ -80,6 +80,15 @@ def _registry_header(model_hash: str) -> str:
         f'#define BP_CASADI_VERSION "{CASADI_VERSION}"',
         f"#define BP_N_PARAMS {len(PARAM_LAYOUT)}",
         f"#define BP_N_FUNCTIONS {len(FUNCTIONS)}",
+        "/* Ports of each function (BP_N_IN_<name>, BP_N_OUT_<name>) and the largest counts,",
+        " * for arrays sized at compile time; work sizes: CasADi's <c_symbol>_SZ_* macros. */",
+    ]
+    for spec in FUNCTIONS:
+        lines.append(f"#define BP_N_IN_{spec.name} {len(spec.inputs)}")
+        lines.append(f"#define BP_N_OUT_{spec.name} {len(spec.outputs)}")
+    lines += [
+        f"#define BP_MAX_N_IN {max(len(spec.inputs) for spec in FUNCTIONS)}",
+        f"#define BP_MAX_N_OUT {max(len(spec.outputs) for spec in FUNCTIONS)}",
         "/* X(name, c_symbol, n_in, n_out, params_index or -1) */",
         "#define BP_FUNCTION_TABLE(X) \\",
     ]

@@ -1,22 +1,33 @@
-"""The rig: the host loop that runs the generated controller on two syringe pumps, the pumps'
-serial protocol, position sources, and emulators to test all of it without hardware.
+"""The rig: the host loop that runs the generated controller on the syringe pumps, the pumps'
+serial protocol, position sources, and (in subpackages) the emulators and the analysis.
+
+The host runtime, at the top of this package:
 
 - :mod:`.loop` -- :class:`~.loop.HostLoop`, the fixed-rate cycle (clock, transports, position
-  source and controller are parameters); :mod:`.rig` -- :class:`~.rig.Rig`, discovery and
-  calibration, every pump stopped on exit;
+  source and controller are parameters) and its :class:`~.loop.CycleRecord`; :mod:`.rig` --
+  :class:`~.rig.Rig`, discovery and calibration; :mod:`.shutdown` -- every pump stopped,
+  confirmed, on every way out (faults, Ctrl-C, SIGTERM);
 - :mod:`.protocol`, :mod:`.transport`, :mod:`.errors` -- the legacy firmware's frames (pure
   functions on bytes), the pyserial transport with bounded waits, port discovery by key;
-- :mod:`.controllers`, :mod:`.openloop` -- the energy-shaping controller (generated C) and the
-  open-loop lookup table with its calibration sweep;
+- :mod:`.controllers` (the controller contract and the energy-shaping controller on the
+  generated C), :mod:`.sweep` (the calibration sweep), :mod:`.openloop` (the open-loop table
+  and its controller);
 - :mod:`.position`, :mod:`.natnet_source`, :mod:`.udp_position` -- OptiTrack over NatNet and
   the emulator's position stream;
-- :mod:`.config`, :mod:`.filters`, :mod:`.steps`, :mod:`.schedule`, :mod:`.runlog`,
-  :mod:`.report` -- the rig's TOML, filters, whole-step targets, setpoint schedules, the
-  crash-safe log and its statistics and plots;
-- emulators (POSIX; not imported here): :mod:`.legacy_emulator` (one firmware),
-  :mod:`.rig_emulator` (two on pseudo-terminals with :mod:`.physics`, real time),
-  :mod:`.sim_world` (the same in simulated time), :mod:`.emulated` (the emulated rig's plant);
-- :mod:`.commands` -- ``bellowpair rig``, ``emulate``, ``rig-demo``.
+- :mod:`.config` (the rig's TOML), :mod:`.filters`, :mod:`.steps` (whole-step targets),
+  :mod:`.schedule` (setpoint schedules), :mod:`.safety` (pressure and limit checks),
+  :mod:`.runlog` (the crash-safe log, its writer and its one reader), :mod:`.clock`.
+
+Subpackages (not imported here):
+
+- :mod:`.emulator` -- the firmware state machine (``firmware``), two of them on
+  pseudo-terminals in real time (``pty_rig``) or in simulated time behind ``bpsim://`` URLs
+  (``world``), the physics of eq. (7) (``physics``), the emulated plant (``plant``) and rigs
+  (``rigs``); POSIX;
+- :mod:`.analysis` -- segment statistics, Fig. 4, the open-loop table builder, the
+  experiments of Section IV-B and their summaries and figures.
+
+The command line for all of it is :mod:`bellowpair.cli`.
 """
 
 from .errors import (FrameError, HandshakeError, MalformedFrame, PortError, PumpError,

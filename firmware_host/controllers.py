@@ -3,17 +3,23 @@
 The loop builds a :class:`ControlInput` from its measurements (filtered, zero-offset
 corrected, SI) and calls :meth:`LoopController.step`; the :class:`ControlOutput` either
 requests flows ``U1, U2`` (which the loop maps to plunger targets with Remark 2), or gives
-the plunger targets themselves (an open-loop table).  Controllers never talk to the pumps,
+the plunger targets themselves (an open-loop table).  Every controller derives from
+:class:`LoopController`, which declares the optional hooks the loop calls (log columns and
+values, setpoint and start checks, duration, description) with their defaults.  Controllers never talk to the pumps,
 the clock or the log: the loop does, the same way for every controller.
 """
 
 from __future__ import annotations
 
+import abc
 import math
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
 
-__all__ = ["ControlInput", "ControlOutput", "LoopController", "EnergyShapingController"]
+from bellowpair.model.errors import ParameterError
+from bellowpair.model.validate import real
+
+__all__ = ["ControlInput", "ControlOutput", "LoopController", "EnergyShapingController",
+           "check_start_position", "implied_flow"]
 
 
 @dataclass(frozen=True)
@@ -85,28 +91,77 @@ class ControlOutput:
         return None
 
 
-@runtime_checkable
-class LoopController(Protocol):
-    """A controller the host loop can run.
+class LoopController(abc.ABC):
+    """What the host loop runs: the base of every controller.
+
+    A controller defines :meth:`step` (required); every other hook has a default here, and
+    the loop calls each of them, the same way for every controller:
+
+    =========================  ================================================  ============
+    hook                       the loop calls it                                 default
+    =========================  ================================================  ============
+    :attr:`name`               for the log's metadata                            class name
+    :meth:`reset`              once, with the first control cycle's input        nothing
+    :meth:`step`               every control cycle                               (required)
+    :attr:`log_columns`        when the run log is opened: extra columns         ``()``
+    :meth:`log_values`         every control cycle: those columns' values        ``{}``
+    :meth:`check_setpoints`    before anything moves, with the schedule          accepts all
+    :meth:`check_start`        before anything moves, with the pre-fill's start  accepts all
+    :attr:`duration_s`         when no duration is given: the control time       None
+    :meth:`describe`           when the run log is opened: its details           None
+    =========================  ================================================  ============
 
     Attributes
     ----------
-    name : str
-        Written to the log's sidecar (``"energy_shaping"``, ``"open_loop"``, ...).
+    log_columns : tuple of (str, str)
+        Extra run-log columns ``(name, unit)`` whose values :meth:`log_values` gives (before
+        control starts they are logged as -1).
+    duration_s : float or None
+        How long control should run [s] (e.g. a sweep's whole length); None: the loop's
+        default (the schedule's last breakpoint plus 10 s).
     """
 
-    name: str
+    log_columns: tuple = ()
+    duration_s: float | None = None
+
+    @property
+    def name(self) -> str:
+        """Written to the log's sidecar (``"energy_shaping"``, ``"open_loop"``, ...);
+        default: the class name."""
+        return type(self).__name__
 
     def reset(self, first: ControlInput) -> None:
-        """Called once, with the first cycle's measurements, before the first step."""
-        ...
+        """Called once, with the first control cycle's measurements, before the first
+        :meth:`step`; may refuse the state (:class:`~bellowpair.model.errors.ParameterError`,
+        a clean loop fault).  Default: nothing."""
 
+    @abc.abstractmethod
     def step(self, inp: ControlInput) -> ControlOutput:
         """One cycle.  Must not raise for finite inputs inside the validity envelope."""
-        ...
+
+    def log_values(self, t_s: float) -> dict:
+        """The values of :attr:`log_columns` at ``t_s`` [s since control started].
+        Default: ``{}`` (no columns)."""
+        return {}
+
+    def check_setpoints(self, schedule) -> None:
+        """Refuse, before anything moves, setpoints this controller cannot follow (raise
+        :class:`~bellowpair.model.errors.ParameterError`).  Default: every setpoint is
+        accepted."""
+
+    def check_start(self, plunger_m) -> None:
+        """Refuse, before anything moves, the plungers' start ``(p1, p2)`` [m from step
+        zero] that the pre-fill will leave (raise
+        :class:`~bellowpair.model.errors.ParameterError`).  Default: any start is
+        accepted."""
+
+    def describe(self) -> dict | None:
+        """JSON-ready details for the run log's metadata (``controller_details``), or None
+        (the default: nothing to add)."""
+        return None
 
 
-class EnergyShapingController:
+class EnergyShapingController(LoopController):
     """The paper's energy-shaping controller with its force observer, from the generated C
     (nothing of the law is written here).
 
@@ -130,7 +185,7 @@ class EnergyShapingController:
         Gamma0``); outside it :meth:`step` raises EnvelopeError.
     """
 
-    name = "energy_shaping"
+    name = "energy_shaping"  # (a class attribute overrides the base's property)
 
     def __init__(self, phys, gains, *, law: str = "shipped", F_hat0_n: float = 0.0,
                  envelope=None):
@@ -157,3 +212,21 @@ class EnergyShapingController:
             inp.x_m, inp.xdot_mps, inp.P1_pa, inp.P2_pa, self.F_hat_n, inp.x_star_m)
         self._F_hat_dot = F_hat_dot
         return ControlOutput(U1, U2, self.F_hat_n, F_tilde)
+
+
+def check_start_position(plunger_m, start_m: float, tolerance_m: float, what: str, expected: str,
+                 why: str) -> None:
+    """Both plungers at ``start_m`` within ``tolerance_m`` [m], else a ParameterError."""
+    for j, p in enumerate(plunger_m, 1):
+        if not (math.isfinite(p) and abs(p - start_m) <= tolerance_m):
+            raise ParameterError(f"plunger {j} position at the start of {what}", p,
+                                 f"{expected} within {tolerance_m!r} m ({why})")
+
+
+def implied_flow(area_m2: float, targets: tuple, last: tuple, dt_s) -> tuple:
+    """The flows ``U_j`` [m^3/s] that move plungers from ``last`` to ``targets`` [m] in
+    ``dt_s`` [s] through a bore of ``area_m2`` (zero for ``dt_s = 0``)."""
+    dt = real("dt_s", dt_s, lambda v: v >= 0, ">= 0 s")
+    if dt == 0.0:
+        return 0.0, 0.0
+    return tuple(area_m2 * (p - q) / dt for p, q in zip(targets, last))

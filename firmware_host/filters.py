@@ -26,24 +26,15 @@ from __future__ import annotations
 
 import math
 
-from bellowpair.model.errors import ParameterError, check
+from bellowpair.model.errors import ParameterError
+from bellowpair.model.validate import real
 
 __all__ = ["LowPass", "FilteredDifferentiator", "Passthrough", "LegacyTustinFilter",
            "LEGACY_VELOCITY", "LEGACY_PRESSURE", "make_lowpass", "time_constant_s"]
 
 
-def _real(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def _finite(name: str, value, unit: str) -> float:
-    check(name, value, _real(value) or hasattr(value, "__float__"), f"a finite number [{unit}]")
-    return float(value)
-
-
 def _cutoff(name: str, cutoff_hz) -> float:
-    check(name, cutoff_hz, _real(cutoff_hz) and cutoff_hz > 0, "> 0 Hz (finite)")
-    return float(cutoff_hz)
+    return real(name, cutoff_hz, lambda f: f > 0, "> 0 Hz")
 
 
 def time_constant_s(cutoff_hz: float) -> float:
@@ -98,7 +89,7 @@ class LowPass:
         if hold not in ("linear", "step"):
             raise ParameterError("LowPass.hold", hold, "'linear' or 'step'")
         self.hold = hold
-        self._initial = None if initial is None else _finite("LowPass.initial", initial, "")
+        self._initial = None if initial is None else real("LowPass.initial", initial)
         self.reset()
 
     def __repr__(self) -> str:
@@ -126,13 +117,13 @@ class LowPass:
             ``value`` not finite, or ``dt_s`` not a finite positive time; the state is then
             unchanged.
         """
-        u = _finite("LowPass input", value, "signal unit")
+        u = real("LowPass input", value)
         first = self._last_input is None
         if first and self.value is None:
             self.value, self._last_input = u, u
             return u
-        check("LowPass dt_s", dt_s, _real(dt_s) and dt_s > 0, "a finite time > 0 s since the "
-              "previous sample")
+        dt_s = real("LowPass dt_s", dt_s, lambda dt: dt > 0, "a finite time > 0 s since the "
+                    "previous sample")
         a = math.exp(-dt_s / self.tau_s)
         b = -math.expm1(-dt_s / self.tau_s)  # 1 - a, accurate for dt << tau
         y = a * self.value + b * u
@@ -158,7 +149,7 @@ class Passthrough:
 
     def update(self, value: float, dt_s: float | None = None) -> float:
         """Return ``value`` (checked finite); ``dt_s`` is ignored."""
-        self.value = _finite("Passthrough input", value, "signal unit")
+        self.value = real("Passthrough input", value)
         return self.value
 
 
@@ -206,7 +197,7 @@ class FilteredDifferentiator:
     def __init__(self, cutoff_hz: float, *, initial_mps: float = 0.0):
         self.cutoff_hz = _cutoff("FilteredDifferentiator.cutoff_hz", cutoff_hz)
         self.tau_s = 1.0 / (2.0 * math.pi * self.cutoff_hz)
-        self._initial = _finite("FilteredDifferentiator.initial_mps", initial_mps, "m/s")
+        self._initial = real("FilteredDifferentiator.initial_mps", initial_mps, allowed="[m/s]")
         self.reset()
 
     def __repr__(self) -> str:
@@ -233,8 +224,8 @@ class FilteredDifferentiator:
             or out-of-order frame: a stale position source is the caller's business, and
             must not produce a zero or infinite velocity); the state is then unchanged.
         """
-        t = _finite("FilteredDifferentiator t_s", t_s, "s")
-        x = _finite("FilteredDifferentiator x_m", x_m, "m")
+        t = real("FilteredDifferentiator t_s", t_s, allowed="[s]")
+        x = real("FilteredDifferentiator x_m", x_m, allowed="[m]")
         if self._t is None:
             self._t, self._x, self.samples = t, x, 1
             return self.value
@@ -295,11 +286,10 @@ class LegacyTustinFilter:
     """
 
     def __init__(self, a: float, b: float, *, initial: float | None = None):
-        check("LegacyTustinFilter.a", a, _real(a) and abs(a) < 1, "|a| < 1 (a stable pole)")
-        check("LegacyTustinFilter.b", b, _real(b) and b != 0, "a finite b != 0")
-        self.a, self.b = float(a), float(b)
+        self.a = real("LegacyTustinFilter.a", a, lambda v: abs(v) < 1, "|a| < 1 (a stable pole)")
+        self.b = real("LegacyTustinFilter.b", b, lambda v: v != 0, "b != 0")
         self._initial = (None if initial is None
-                         else _finite("LegacyTustinFilter.initial", initial, ""))
+                         else real("LegacyTustinFilter.initial", initial))
         self.reset()
 
     @classmethod
@@ -338,7 +328,7 @@ class LegacyTustinFilter:
 
     def update(self, value: float) -> float:
         """Feed one sample (at the filter's fixed rate); return the filtered value."""
-        u = _finite("LegacyTustinFilter input", value, "signal unit")
+        u = real("LegacyTustinFilter input", value)
         if self.value is None:
             self.value = self._last_input = u
             return u

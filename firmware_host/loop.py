@@ -52,9 +52,9 @@ One cycle (period ``T = 1 / control.sample_rate_hz``, on a grid ``t0 + k T`` of 
    that tick falls late in it; re-anchored, the tick falls mid-cycle, and the two clocks
    (20.84 vs 20.83 Hz) take about a minute to drift back into the bad phase.
 
-Row ``k`` is the controller's view and decision: the measurements it used (``P1, P2``,
-``steps1, steps2`` and the raw fields come from the replies of the previous exchange) and the
-targets it sent.  A cycle whose exchange faults still gets its row (its targets were sent);
+Row ``k`` (a :class:`CycleRecord`) is the controller's view and decision: the measurements it
+used (``P1, P2``, ``steps1, steps2`` and the raw fields come from the replies of the previous
+exchange) and the targets it sent.  A cycle whose exchange faults still gets its row (its targets were sent);
 the faulting reply is described in the end reason.  ``compute`` is the host's own work in the cycle (position, filters,
 controller, mapping; not the waits for the pumps or the log's fsync), ``io`` the time spent
 in the exchange.
@@ -62,17 +62,24 @@ in the exchange.
 Faults (:class:`LoopFault`): a reply missing beyond the watchdog, a malformed or implausible
 frame, an ``L`` frame, a pressure beyond the limit, a non-finite estimate, a state outside the
 model's validity envelope, a failed position source, a vanished port.  On a fault, and on
-Ctrl-C / SIGTERM (:func:`install_sigterm`), and at the end of the run, every pump is
-stopped *before* anything else, and the stop is confirmed, never assumed
-(:func:`~.transport.stop_pumps`: ``SClosed`` re-sent until each pump's ``D`` frame, bounded);
+Ctrl-C / SIGTERM (:func:`~.shutdown.install_sigterm`), and at the end of the run, every pump
+is stopped *before* anything else, and the stop is confirmed, never assumed
+(:func:`~.shutdown.stop_all`: ``SClosed`` re-sent until each pump's ``D`` frame, bounded);
 then the log is closed with the reason, and :meth:`HostLoop.run` returns a
 :class:`LoopResult` that says what happened on which port.  A pump that never confirms is
 reported at CRITICAL, in the log's end reason ("STOP NOT CONFIRMED ... cut its power") and
 by the exit status 3.
+
+The contracts of the cycle are explicit: the controller is a
+:class:`~.controllers.LoopController`, whose hooks (log columns and values, setpoint and start
+checks, duration, description) the loop calls directly; the step exchange is the transport's
+(:meth:`~.transport.SerialTransport.send_step`, :meth:`~.transport.SerialTransport.receive_step`);
+each cycle is one :class:`CycleRecord`, which also says the run log's columns and units.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import statistics
@@ -82,68 +89,139 @@ from typing import Mapping
 
 from bellowpair.model import EnvelopeError
 from bellowpair.model.errors import ParameterError
+from bellowpair.stats import percentile
+from bellowpair.model.validate import real
 
 from .clock import Clock
-from .config import RigConfig
+from bellowpair.firmware_host.config import RigConfig
 from .controllers import ControlInput, ControlOutput, EnergyShapingController, LoopController
 from .errors import (EXIT_STOP_UNCONFIRMED, MalformedFrame, PortError, PressureFault,
-                     PumpError, PumpFault, PumpTimeout, StopUnconfirmed, UnexpectedFrame)
+                     PumpError, PumpFault, PumpTimeout, UnexpectedFrame)
 from .filters import FilteredDifferentiator, make_lowpass
-from .interrupts import Terminated, install_sigterm, interrupts_deferred
 from .position import PositionError, PositionSource
-from .protocol import StepReply
-from .runlog import RunLog
+from .runlog import COLUMNS, RAW_COLUMNS, UNITS, RunLog
 from .safety import PressureGuard, limit_switch_hit
 from .schedule import SetpointSchedule
+from .shutdown import Terminated, interrupts_deferred, stop_all, unconfirmed_stops
 from .steps import StepAccumulator
-from .transport import Deadline, stop_pumps
 
-__all__ = ["HostLoop", "LoopFault", "LoopResult", "Terminated", "install_sigterm",
-           "interrupts_deferred", "stop_all", "unconfirmed_stops",
-           "EXTRA_COLUMNS", "PHASES"]
+__all__ = ["HostLoop", "LoopFault", "LoopResult", "CycleRecord", "PHASES"]
 
 log = logging.getLogger(__name__)
 
 #: The loop's phases, in order.
 PHASES = ("prefill", "hold", "control")
-#: Columns the loop adds to :data:`~.runlog.COLUMNS`.
-EXTRA_COLUMNS = (("phase", "prefill | hold | control"),
-                 ("overrun", "1 if the previous cycle ended after this one was due"),
-                 ("io", "s (waiting for the step replies)"),
-                 ("clamped", "1 if a step target was clamped to the firmware's limits or to "
-                             "the move the board makes in one cycle"),
-                 ("slipped", "1 if a reply came later than one firmware tick after its "
-                             "request (the firmware missed a tick)"))
 
 
-def stop_all(pumps, timeout_s: float | None = None) -> dict:
-    """Stop every pump, confirmed (:func:`~.transport.stop_pumps`: ``SClosed`` to every pump
-    first, re-sent until each ``D`` frame, bounded), then close the ports; never raises.
-    Returns "KEY on PORT" -> the confirmation frame, or None for a pump that was never
-    started or did not confirm (then its ``stop_error`` says so, logged at CRITICAL)."""
-    pumps = list(pumps)
-    try:
-        stop_pumps(pumps, timeout_s=timeout_s)
-    except StopUnconfirmed:
-        pass  # each one is logged, and kept in its transport's stop_error
-    except Exception as exc:  # noqa: BLE001 -- the ports must still be closed
-        log.critical("stopping the pumps failed: %s", exc)
-    stopped = {}
-    for pump in pumps:
-        name = f"{pump.key} on {pump.port}"
-        try:
-            stopped[name] = pump.close(check=False, stop=False)  # tried its bound above
-        except Exception as exc:  # noqa: BLE001 -- go on closing the other pumps
-            log.critical("stopping pump %s failed: %s", name, exc)
-            stopped[name] = None
-        if getattr(pump, "stop_error", None) is not None:
-            stopped[name] = None
-    return stopped
+def _loop_column(unit: str):
+    """A :class:`CycleRecord` field that is one of the loop's own columns, with its unit."""
+    return field(metadata={"unit": unit})
 
 
-def unconfirmed_stops(pumps) -> list:
-    """The :class:`~.errors.StopUnconfirmed` of every pump whose stop was not confirmed."""
-    return [p.stop_error for p in pumps if getattr(p, "stop_error", None) is not None]
+@dataclass(frozen=True)
+class CycleRecord:
+    """One cycle of the loop, as it is logged: one record, one row of the run log.
+
+    The fields are the run log's columns, in file order: the run log's standard ones
+    (:data:`~.runlog.COLUMNS`, then :data:`~.runlog.RAW_COLUMNS`: the record is checked
+    against them), then the loop's own (each with its unit), then the controller's own
+    columns (:attr:`~.controllers.LoopController.log_columns`, values in :attr:`controller`).
+    :meth:`extra_columns` and :meth:`standard_units` are what the run log is opened with
+    (:meth:`HostLoop.open_log`), :meth:`row` what is written.
+
+    Row ``k`` is the controller's view and decision: the measurements it used (``P1, P2``,
+    ``steps1, steps2`` and the raw fields come from the replies of the previous exchange)
+    and the targets it sent.
+
+    Attributes
+    ----------
+    t, x, xdot, x_star, P1, P2, F_hat, F_tilde, U1, U2 : float
+        See :data:`~.runlog.UNITS`; ``P1, P2`` relative to the configured reference
+        (:meth:`standard_units`).
+    steps1_target, steps2_target, steps1, steps2 : int
+    period, compute : float
+    p1_raw_dmbar, p2_raw_dmbar, millis1_ms, millis2_ms : int
+        The raw fields of the replies the measurements came from.
+    phase : str
+        ``"prefill"``, ``"hold"`` or ``"control"``.
+    overrun, clamped, slipped : int
+        0 or 1.
+    io : float
+        Time spent in the exchange [s].
+    controller : dict
+        The controller's own columns -> values (-1 before control).
+    """
+
+    t: float
+    x: float
+    xdot: float
+    x_star: float
+    P1: float
+    P2: float
+    F_hat: float
+    F_tilde: float
+    U1: float
+    U2: float
+    steps1_target: int
+    steps2_target: int
+    steps1: int
+    steps2: int
+    period: float
+    compute: float
+    p1_raw_dmbar: int
+    p2_raw_dmbar: int
+    millis1_ms: int
+    millis2_ms: int
+    phase: str = _loop_column("prefill | hold | control")
+    overrun: int = _loop_column("1 if the previous cycle ended after this one was due")
+    io: float = _loop_column("s (waiting for the step replies)")
+    clamped: int = _loop_column("1 if a step target was clamped to the firmware's limits "
+                                "or to the move the board makes in one cycle")
+    slipped: int = _loop_column("1 if a reply came later than one firmware tick after its "
+                                "request (the firmware missed a tick)")
+    controller: dict = field(default_factory=dict)
+
+    @classmethod
+    def columns(cls, controller: LoopController | None = None) -> tuple:
+        """Every column of the run log, in file order (with ``controller``'s own)."""
+        return COLUMNS + RAW_COLUMNS + tuple(name for name, _ in cls.extra_columns(controller))
+
+    @classmethod
+    def extra_columns(cls, controller: LoopController | None = None) -> tuple:
+        """The ``(name, unit)`` of the columns after the run log's standard ones: the
+        loop's, then ``controller``'s own (:attr:`~.controllers.LoopController.log_columns`;
+        None: the default controller's, none)."""
+        own = tuple((f.name, f.metadata["unit"]) for f in dataclasses.fields(cls)
+                    if "unit" in f.metadata)
+        return own + (tuple(controller.log_columns) if controller is not None else ())
+
+    @staticmethod
+    def standard_units(config: RigConfig) -> dict:
+        """The units of the standard columns that the loop makes precise: ``P1, P2``
+        relative to ``control.pressure_reference`` (the atmosphere, or each sensor's mean
+        reading over the start hold)."""
+        ctl = config.control
+        reference = (f"the atmosphere, control.atmosphere_mbar = {ctl.atmosphere_mbar:g} mbar"
+                     if ctl.pressure_reference == "atmosphere" else
+                     "each sensor's mean reading over the start hold")
+        return {name: f"Pa (relative to {reference})" for name in ("P1", "P2")}
+
+    @classmethod
+    def units(cls, config: RigConfig, controller: LoopController | None = None) -> dict:
+        """Column -> unit, for every column (:meth:`columns`)."""
+        return {**{c: UNITS[c] for c in COLUMNS + RAW_COLUMNS}, **cls.standard_units(config),
+                **dict(cls.extra_columns(controller))}
+
+    def row(self) -> dict:
+        """The run log's row: column -> value."""
+        values = dataclasses.asdict(self)
+        values.update(values.pop("controller"))
+        return values
+
+
+# The run log's standard columns are the record's first fields, in order.
+assert tuple(f.name for f in dataclasses.fields(CycleRecord))[:len(COLUMNS + RAW_COLUMNS)] \
+    == COLUMNS + RAW_COLUMNS, "CycleRecord's fields must begin with the run log's columns"
 
 
 class LoopFault(RuntimeError):
@@ -178,8 +256,13 @@ _PUMP_ERRORS = ((PressureFault, None), (PumpTimeout, "watchdog"), (MalformedFram
 
 def _fault_from(exc: PumpError, cycle: int) -> LoopFault:
     kind = next(k or exc.kind for cls, k in _PUMP_ERRORS if isinstance(exc, cls))
-    return LoopFault(kind, exc.detail if hasattr(exc, "detail") else str(exc),
-                     port=exc.port, key=exc.key, cycle=cycle)
+    return LoopFault(kind, exc.detail, port=exc.port, key=exc.key, cycle=cycle)
+
+
+def _check_controller_type(controller) -> None:
+    if controller is not None and not isinstance(controller, LoopController):
+        raise TypeError(f"controller must be a LoopController (bellowpair.firmware_host."
+                        f"controllers), got {controller!r}")
 
 
 @dataclass
@@ -236,25 +319,27 @@ class HostLoop:
     config : RigConfig
     pumps : mapping
         Actuator side (1, 2) -> a started, calibrated pump transport
-        (:class:`~.transport.SerialTransport` or one of the same interface: ``port``,
-        ``key``, ``protocol.step_request``, ``send``, ``read_frame``, ``close``).
+        (:class:`~.transport.SerialTransport`, or one of the same interface: ``port``,
+        ``key``, ``send_step``, ``receive_step``, ``close``, ``stop_error``).
     position : PositionSource
     clock : Clock
         Real or simulated; every wait and timestamp of the loop comes from it.
     log : RunLog
-        Opened with :data:`EXTRA_COLUMNS` (see :meth:`open_log`); closed by :meth:`run`.
+        Opened with the columns of :class:`CycleRecord` (see :meth:`open_log`); closed by
+        :meth:`run`.
     initial : mapping
         Side -> the last frame each pump sent (its ``CalibrationDone``): the step count and
         pressure before the first exchange.
     controller : LoopController, optional
-        Default: :class:`~.controllers.EnergyShapingController` with the configuration's
+        Any subclass of :class:`~.controllers.LoopController`.  Default: :class:`~.controllers.EnergyShapingController` with the configuration's
         gains and the shipped law.
     schedule : SetpointSchedule, optional
         Default: the configuration's ``[setpoint]``; validated against the stroke here,
         before anything moves.
     duration_s : float, optional
-        Control time [s]; default: the schedule's last breakpoint plus 10 s (a constant
-        setpoint needs it).
+        Control time [s]; default: the controller's
+        :attr:`~.controllers.LoopController.duration_s`, else the schedule's last breakpoint
+        plus 10 s (a constant setpoint needs it).
     prefill : bool
         Run the pre-fill and hold phases (False: control starts at once, from the current
         plunger positions, with the first readings as zero offsets).
@@ -278,8 +363,8 @@ class HostLoop:
         self.position = position
         self.clock = clock
         self.log = log
-        missing = [c for c, _ in EXTRA_COLUMNS + self._controller_columns(controller)
-                   if c not in log.columns]
+        _check_controller_type(controller)
+        missing = [c for c in CycleRecord.columns(controller) if c not in log.columns]
         if missing:
             raise ValueError(f"the run log lacks the loop's columns {missing}: open it with "
                              "HostLoop.open_log")
@@ -297,10 +382,8 @@ class HostLoop:
         self.schedule = schedule.validate(config.envelope, margin)
         self.check_controller(config, self.controller, self.schedule, prefill=prefill)
         if duration_s is None:
-            duration_s = getattr(self.controller, "duration_s", None) or schedule.end_s + 10.0
-        if not (isinstance(duration_s, (int, float)) and 0 < duration_s < math.inf):
-            raise ValueError(f"duration_s = {duration_s!r}: expected a finite time > 0 s")
-        self.duration_s = float(duration_s)
+            duration_s = self.controller.duration_s or schedule.end_s + 10.0
+        self.duration_s = real("duration_s", duration_s, lambda v: v > 0, "> 0 s")
         self.prefill = bool(prefill)
         self.on_phase = on_phase
         self._phase = None
@@ -317,9 +400,8 @@ class HostLoop:
         self._guard = {j: PressureGuard.for_pump(config, self.pumps[j]) for j in (1, 2)}
         for j in (1, 2):
             self._guard[j].check(initial[j], "the calibration's last pressure")
-        self._received_s = {j: None for j in (1, 2)}  # when each latest reply was read
-        self._previous_received_s = dict(self._received_s)
         self._last = {j: initial[j] for j in (1, 2)}  # latest frame with steps and pressure
+        self._last_received_s = {j: None for j in (1, 2)}  # when each of those was read
         self._sent = {j: int(initial[j].steps) for j in (1, 2)}  # the firmware's target
         self._millis = {j: initial[j].millis_ms for j in (1, 2)}
         # Until the hold has measured the start, pressures are relative to calibration's end.
@@ -334,8 +416,8 @@ class HostLoop:
     # ------------------------------------------------------------------ public
 
     @staticmethod
-    def check_controller(config: RigConfig, controller, schedule: SetpointSchedule, *,
-                         prefill: bool = True) -> None:
+    def check_controller(config: RigConfig, controller: LoopController,
+                         schedule: SetpointSchedule, *, prefill: bool = True) -> None:
         """What a controller can refuse before anything moves: the setpoints (an open-loop
         table's calibrated range) and, with the pre-fill, where it will leave the plungers
         (``syringe.start_steps``, which a table or a sweep is relative to).
@@ -345,36 +427,37 @@ class HostLoop:
         ParameterError
             Naming the quantity, its value and what is allowed.
         """
-        check_setpoints = getattr(controller, "check_setpoints", None)
-        if callable(check_setpoints):
-            check_setpoints(schedule)
-        check_start = getattr(controller, "check_start", None)
-        if callable(check_start) and prefill:
+        controller.check_setpoints(schedule)
+        if prefill:
             start_m = config.syringe.start_steps / config.steps_per_m
-            check_start((start_m, start_m))
-
-    @staticmethod
-    def _controller_columns(controller) -> tuple:
-        return tuple(getattr(controller, "log_columns", ()) or ())
+            controller.check_start((start_m, start_m))
 
     @classmethod
     def open_log(cls, path, config: RigConfig, *, controller=None,
                  metadata: dict | None = None, overwrite: bool = False) -> RunLog:
-        """A :class:`RunLog` with the loop's columns (and the controller's own
-        ``log_columns``, if it has them) and the configuration as metadata."""
+        """A :class:`RunLog` with the columns and units of :class:`CycleRecord` (the
+        controller's own ``log_columns`` included) and the configuration as metadata.
+
+        Parameters
+        ----------
+        path : str or Path
+        config : RigConfig
+        controller : LoopController, optional
+            The controller the loop will run (None: the default, energy shaping).
+        metadata : dict, optional
+            Merged into the sidecar's metadata.
+        overwrite : bool
+        """
+        _check_controller_type(controller)
         meta = {"config": config.as_dict(),
-                "controller": getattr(controller, "name", "energy_shaping")}
-        ctl = config.control
-        reference = (f"the atmosphere, control.atmosphere_mbar = {ctl.atmosphere_mbar:g} mbar"
-                     if ctl.pressure_reference == "atmosphere" else
-                     "each sensor's mean reading over the start hold")
-        units = {name: f"Pa (relative to {reference})" for name in ("P1", "P2")}
-        describe = getattr(controller, "describe", None)
-        if callable(describe):
-            meta["controller_details"] = describe()
+                "controller": (controller.name if controller is not None
+                               else EnergyShapingController.name)}
+        details = controller.describe() if controller is not None else None
+        if details is not None:
+            meta["controller_details"] = details
         meta.update(metadata or {})
-        return RunLog(path, EXTRA_COLUMNS + cls._controller_columns(controller),
-                      metadata=meta, overwrite=overwrite, units=units)
+        return RunLog(path, CycleRecord.extra_columns(controller), metadata=meta,
+                      overwrite=overwrite, units=CycleRecord.standard_units(config))
 
     def run(self) -> LoopResult:
         """Run to the end of the schedule (or a fault, or Ctrl-C/SIGTERM); the pumps are
@@ -580,34 +663,33 @@ class HostLoop:
         compute = time.perf_counter() - t0
 
         seen = dict(self._last)
+        # The targets in force while the replies below were made: those sent last cycle.
+        in_force = dict(self._sent)
+        steps = {j: c.steps for j, c in commands.items()}
         t_io = self.clock.now()
         fault = None
         slipped = 0
         try:
-            replies, latency = self._exchange(cycle, {j: c.steps for j, c in commands.items()})
+            replies, received_s, latency = self._exchange(cycle, steps)
+            self._sent = steps
             slipped = int(latency > self._slip_after_s)
-            self._check_replies(cycle, replies)
+            self._check_replies(cycle, replies, received_s, in_force)
         except LoopFault as exc:
             fault = exc  # the targets were sent: the cycle's row is written, then it stops
         io = self.clock.now() - t_io
-        row = {
-            "t": t_log, "x": x, "xdot": xdot, "x_star": x_star, "P1": P[1], "P2": P[2],
-            "F_hat": out.F_hat_n, "F_tilde": out.F_tilde_n, "U1": out.U1_m3ps,
-            "U2": out.U2_m3ps, "steps1_target": commands[1].steps,
-            "steps2_target": commands[2].steps, "steps1": seen[1].steps,
-            "steps2": seen[2].steps, "period": period, "compute": compute,
-            "p1_raw_dmbar": seen[1].pressure_dmbar, "p2_raw_dmbar": seen[2].pressure_dmbar,
-            "millis1_ms": seen[1].millis_ms, "millis2_ms": seen[2].millis_ms,
-            "phase": phase, "overrun": self._overrun, "io": io, "clamped": clamped,
-            "slipped": slipped,
-        }
-        columns = self._controller_columns(self.controller)
-        if columns:
-            # The controller's own columns (e.g. a sweep's level); -1 before control.
-            row.update(self.controller.log_values(t_log) if phase == "control"
-                       else {name: -1 for name, _ in columns})
+        # The controller's own columns (e.g. a sweep's level); -1 before control.
+        own = (self.controller.log_values(t_log) if phase == "control"
+               else {name: -1 for name, _ in self.controller.log_columns})
+        record = CycleRecord(
+            t=t_log, x=x, xdot=xdot, x_star=x_star, P1=P[1], P2=P[2], F_hat=out.F_hat_n,
+            F_tilde=out.F_tilde_n, U1=out.U1_m3ps, U2=out.U2_m3ps,
+            steps1_target=steps[1], steps2_target=steps[2], steps1=seen[1].steps,
+            steps2=seen[2].steps, period=period, compute=compute,
+            p1_raw_dmbar=seen[1].pressure_dmbar, p2_raw_dmbar=seen[2].pressure_dmbar,
+            millis1_ms=seen[1].millis_ms, millis2_ms=seen[2].millis_ms, phase=phase,
+            overrun=self._overrun, io=io, clamped=clamped, slipped=slipped, controller=own)
         with interrupts_deferred(reraise=True):  # a row on disk is a row counted
-            self.log.write(row)
+            self.log.write(record.row())
             r.cycles += 1
             r.slipped += slipped
             r.period_s.append(period)
@@ -636,33 +718,45 @@ class HostLoop:
         return commands
 
     def _exchange(self, cycle: int, steps: dict) -> tuple:
-        """Send both targets, then read both replies, each within the watchdog; returns the
-        replies and the longest time from a request to its reply being read [s]."""
+        """Send both targets, then read both replies, each within the watchdog (the
+        transport's :meth:`~.transport.SerialTransport.send_step` and
+        :meth:`~.transport.SerialTransport.receive_step`).
+
+        Returns
+        -------
+        replies : dict
+            Side -> its :class:`~.protocol.StepReply`.
+        received_s : dict
+            Side -> when its reply was read [s, on the loop's clock].
+        latency_s : float
+            The longest time from a request to its reply being read [s].
+        """
         watchdog = self.config.safety.watchdog_s
-        sent_at = {}
-        latency = 0.0
+        replies, received_s, latency = {}, {}, 0.0
         try:
-            for j, n in steps.items():
-                pump = self.pumps[j]
-                pump.send(pump.protocol.step_request(n))
-                sent_at[j] = Deadline(watchdog, clock=self.clock.now)
-            replies = {}
+            sent = {j: self.pumps[j].send_step(n, watchdog) for j, n in steps.items()}
             for j, pump in self.pumps.items():
-                frame = pump.read_frame(sent_at[j], waited_for=f"step reply to S{steps[j]}")
-                self._received_s[j] = self.clock.now()
-                latency = max(latency, sent_at[j].elapsed())
-                if not isinstance(frame, StepReply):
-                    raise UnexpectedFrame(frame, f"the step reply to S{steps[j]}",
-                                          port=pump.port, key=pump.key)
-                replies[j] = frame
+                replies[j] = pump.receive_step(sent[j])
+                received_s[j] = self.clock.now()
+                latency = max(latency, sent[j].deadline.elapsed())
         except PumpError as exc:
             raise _fault_from(exc, cycle) from exc
-        previous = dict(self._sent)
-        self._sent.update(steps)
-        self._previous_targets = previous
-        return replies, latency
+        return replies, received_s, latency
 
-    def _check_replies(self, cycle: int, replies: dict) -> None:
+    def _check_replies(self, cycle: int, replies: dict, received_s: dict,
+                       targets: dict) -> None:
+        """Check each reply; accept it as the side's latest frame.
+
+        Parameters
+        ----------
+        cycle : int
+        replies, received_s : dict
+            As :meth:`_exchange` returns them.
+        targets : dict
+            Side -> the target in force while the reply was made (the one sent in the
+            previous exchange) [steps]: the step count moves from the last reply's towards
+            it.
+        """
         tol = self.config.safety.step_follow_tolerance_steps
         for j, frame in replies.items():
             pump = self.pumps[j]
@@ -671,15 +765,15 @@ class HostLoop:
                 raise LoopFault("implausible", f"the board's millis() went back from "
                                 f"{self._millis[j]} to {frame.millis_ms} ms (did it reset?)",
                                 **where)
-            before, target = self._last[j].steps, self._previous_targets[j]
+            before, target = self._last[j].steps, targets[j]
             if limit_switch_hit(before, target, frame.steps, tol):
                 detail = (f"probable limit-switch hit: the step count jumped to "
                           f"{frame.steps} from {before} (target {target}, tolerance {tol} "
                           "steps), as the newer firmware's count does when a limit switch "
                           "backs the plunger off 2 mm and disables the driver")
-                previous_s = self._previous_received_s[j]
+                previous_s = self._last_received_s[j]
                 if previous_s is not None:
-                    stall = ((self._received_s[j] - previous_s)
+                    stall = ((received_s[j] - previous_s)
                              - (frame.millis_ms - self._millis[j]) / 1000.0)
                     if stall > 0.2:
                         detail += f"; the board's clock stalled {stall:.2f} s"
@@ -689,29 +783,24 @@ class HostLoop:
                 self._guard[j].check(frame, f"actuator {j}'s pressure")
             except PressureFault as exc:
                 raise _fault_from(exc, cycle) from exc
-            lag = abs(frame.steps - self._previous_targets[j])
+            lag = abs(frame.steps - target)
             if lag > tol:
                 raise LoopFault("step_follow", f"step count {frame.steps} is {lag} steps from "
-                                f"its target {self._previous_targets[j]} (tolerance {tol}: "
+                                f"its target {target} (tolerance {tol}: "
                                 "a limit switch may have stopped the driver)", **where)
             self._millis[j] = frame.millis_ms
             self._last[j] = frame
-        self._previous_received_s = dict(self._received_s)
+            self._last_received_s[j] = received_s[j]
 
     def _summary(self, r: LoopResult) -> dict:
-        def pct(values, q):
-            if not values:
-                return None
-            s = sorted(values)
-            return s[min(len(s) - 1, int(round(q * (len(s) - 1))))]
-
         return {"status": r.status, "cycles": r.cycles, "control_cycles": r.control_cycles,
                 "overruns": r.overruns, "slipped_cycles": r.slipped,
                 "sample_rate_hz": self.config.control.sample_rate_hz,
                 "unconfirmed_stops": [{"key": e.key, "port": e.port} for e in r.unconfirmed],
-                "compute_p50_s": pct(r.compute_s, 0.5), "compute_p99_s": pct(r.compute_s, 0.99),
+                "compute_p50_s": percentile(r.compute_s, 50),
+                "compute_p99_s": percentile(r.compute_s, 99),
                 "zero_offsets_pa": {str(j): self._zero[j] for j in (1, 2)},
-                "controller": getattr(self.controller, "name", type(self.controller).__name__),
+                "controller": self.controller.name,
                 "fault": None if r.fault is None else {
                     "kind": r.fault.kind, "port": r.fault.port, "key": r.fault.key,
                     "cycle": r.fault.cycle, "detail": r.fault.detail}}

@@ -60,9 +60,10 @@ from natnet.exceptions import NatNetNetworkError
 from natnet.packet_buffer import PacketBuffer
 
 from bellowpair.model.errors import ParameterError
+from bellowpair.model.validate import flag, port, real
 
 from .clock import MonotonicClock
-from .config import AXES, PositionConfig
+from bellowpair.firmware_host.config import AXES, PositionConfig
 from .position import PositionError, PositionSample, PositionUnavailable
 
 __all__ = ["NatNetPosition", "PositionStale", "NATNET_COMMAND_PORT", "NATNET_DATA_PORT",
@@ -132,12 +133,6 @@ class _Latest:
     received_s: float
     sample: PositionSample | None
     problem: str | None
-
-
-def _port(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 65535:
-        raise ParameterError(name, value, "a UDP port, an integer in [1, 65535]")
-    return value
 
 
 def _ipv4(name: str, value: str) -> str:
@@ -257,15 +252,11 @@ class NatNetPosition:
             raise ParameterError("NatNetPosition multicast_address", multicast_address,
                                  "an IPv4 multicast address in 224.0.0.0/4, e.g. "
                                  f"'{NATNET_MULTICAST_ADDRESS}'")
-        if (isinstance(connect_timeout_s, bool)
-                or not isinstance(connect_timeout_s, (int, float))
-                or not 0 < connect_timeout_s <= 60):
-            raise ParameterError("NatNetPosition connect_timeout_s", connect_timeout_s,
-                                 "a number of seconds in (0, 60]")
-        if not isinstance(start, bool):
-            raise ParameterError("NatNetPosition start", start, "True or False")
-        command_port = _port("NatNetPosition command_port", command_port)
-        data_port = _port("NatNetPosition data_port", data_port)
+        connect_timeout_s = real("NatNetPosition connect_timeout_s", connect_timeout_s,
+                                 lambda t: 0 < t <= 60, "in (0, 60] s")
+        flag("NatNetPosition start", start)
+        command_port = port("NatNetPosition command_port", command_port)
+        data_port = port("NatNetPosition data_port", data_port)
 
         self.config = config
         self.command_port = command_port

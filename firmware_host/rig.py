@@ -5,7 +5,7 @@ stopped first, confirmed), starts them, follows their calibration (bounded by th
 travel at the firmware's ~0.10 mm/s, with a progress line), and hands the calibrated
 transports to the host loop.  Leaving the ``with`` block -- normally, on an exception, on
 Ctrl-C or SIGTERM -- stops every pump, confirmed by its ``D`` frame
-(:func:`~.transport.stop_pumps`), and closes the ports and the position source.  A pump that
+(:func:`~.shutdown.stop_all`), and closes the ports and the position source.  A pump that
 does not confirm is in :attr:`Rig.unconfirmed`, logged at CRITICAL, and a failed start
 raises :class:`~.errors.StopUnconfirmed` instead of its own error (chained).  Safety lives
 here and in :class:`~.loop.HostLoop` (which stops the pumps itself on a fault); nothing else
@@ -17,15 +17,16 @@ from __future__ import annotations
 import logging
 from typing import Iterable
 
-from .clock import Clock, MonotonicClock
-from .config import CALIBRATION_STOP_BAND_MBAR, RigConfig
-from bellowpair.model.errors import ParameterError
+from bellowpair.model.validate import real
 
-from .errors import PressureFault, PumpError, StopUnconfirmed
-from .loop import HostLoop, LoopResult, interrupts_deferred, stop_all, unconfirmed_stops
+from .clock import Clock, MonotonicClock
+from bellowpair.firmware_host.config import CALIBRATION_STOP_BAND_MBAR, RigConfig
+from .errors import PressureFault, StopUnconfirmed
+from .loop import HostLoop, LoopResult
 from .position import PositionSource
-from .protocol import LegacyAsciiProtocol, PumpProtocol
+from .protocol import CalibrationDone, LegacyAsciiProtocol, PumpProtocol
 from .safety import PressureGuard
+from .shutdown import interrupts_deferred, stop_all, unconfirmed_stops
 from .transport import SerialTransport, discover
 
 __all__ = ["Rig", "candidate_ports"]
@@ -95,13 +96,10 @@ class Rig:
         if calibration_timeout_s is None:
             calibration_timeout_s = config.calibration_timeout_s
         shortest = fw.quiet_after_key_s + fw.calibration_stable_s
-        if not (isinstance(calibration_timeout_s, (int, float))
-                and shortest <= calibration_timeout_s < float("inf")):
-            raise ParameterError("calibration_timeout_s", calibration_timeout_s,
-                                 f"a finite time >= {shortest:g} s (the firmware's "
-                                 "discard window and stable time: a shorter bound is sure to "
-                                 "time out after the plungers moved)")
-        self.calibration_timeout_s = float(calibration_timeout_s)
+        self.calibration_timeout_s = real(
+            "calibration_timeout_s", calibration_timeout_s, lambda v: v >= shortest,
+            f">= {shortest:g} s (the firmware's discard window and stable time: a shorter "
+            "bound is sure to time out after the plungers moved)")
         self.discovery = dict(discovery or {})
         self.progress = progress if progress is not None else log.info
         self.unconfirmed: list = []
@@ -190,7 +188,7 @@ class Rig:
                 if frame is None:
                     return "no frame yet"
                 p = frame.pressure_abs_pa / 100
-                if not hasattr(frame, "remaining_ms"):
+                if isinstance(frame, CalibrationDone):
                     return f"{p:.1f} mbar, done"
                 return f"{p:.1f} mbar, {frame.remaining_s:.1f} s of stable time to go"
             self.progress(f"calibrating ({elapsed_s:.0f} s of at most {bound_s:.0f} s): "

@@ -17,21 +17,34 @@ killed) and replaced atomically on close; the CSV itself never gets anything but
 
 Floats are written with ``repr`` (the shortest string that reads back to the same double),
 integers as integers, non-finite values as ``nan``/``inf``/``-inf``.
+
+:func:`read_log` reads such a log back (the one reader of the package: the Fig. 4 report,
+the experiments' summaries and the open-loop table builder all use it) into a
+:class:`RunLogData` of read-only arrays, with the sidecar's units, metadata and end reason;
+what it cannot read is a :class:`RunLogError` naming the file, the line and the column.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import datetime as _dt
+import io
 import json
 import numbers
 import os
 import re
+import types
+from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
+from bellowpair.files import fsync_dir, write_atomic
 from bellowpair.model.errors import ParameterError
 
-__all__ = ["RunLog", "COLUMNS", "RAW_COLUMNS", "UNITS", "sidecar_path"]
+__all__ = ["RunLog", "COLUMNS", "RAW_COLUMNS", "UNITS", "sidecar_path",
+           "RunLogError", "RunLogMissing", "RunLogData", "read_log"]
 
 #: SI columns, with units.
 _SI = (
@@ -76,21 +89,6 @@ def _format(name: str, value) -> str:
         return value
     raise ParameterError(f"run log column {name}", value,
                          "a number (or a string without line breaks)")
-
-
-def _fsync_dir(folder: Path) -> None:
-    """Make a new directory entry durable (POSIX; a no-op where directories cannot be
-    opened)."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 class RunLog:
@@ -177,7 +175,7 @@ class RunLog:
             self._writer = csv.writer(self._file, lineterminator="\n")
             self._writer.writerow(self.columns)
             self._sync()
-            _fsync_dir(self.path.parent)
+            fsync_dir(self.path.parent)
             self._write_sidecar()
         except BaseException:
             self._file.close()
@@ -250,14 +248,8 @@ class RunLog:
             "end_reason": self.end_reason,
             "metadata": self.metadata,
         }
-        text = json.dumps(meta, indent=2, sort_keys=True, default=str) + "\n"
-        tmp = self.sidecar.with_name(self.sidecar.name + ".tmp")
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.sidecar)
-        _fsync_dir(self.sidecar.parent)
+        write_atomic(self.sidecar, json.dumps(meta, indent=2, sort_keys=True, default=str)
+                     + "\n")
 
     def close(self, reason: str, metadata: dict | None = None) -> None:
         """End the run: close the CSV (nothing is appended to it) and write the sidecar with
@@ -287,3 +279,324 @@ class RunLog:
             if metadata:
                 self.metadata.update(metadata)
             self._write_sidecar()
+
+
+# ============================================================================ reading
+
+
+class RunLogError(ParameterError):
+    """A run log (or its sidecar) that cannot be analysed.
+
+    Attributes
+    ----------
+    path : Path
+        The file at fault (the CSV, or the ``.json`` sidecar).
+    problem : str
+        What is wrong and what was expected.
+    line : int or None
+        1-based line of the CSV (the header is line 1), where one is at fault.
+    column : str or None
+        The column at fault, where one is.
+    name, value, allowed
+        As for :class:`~bellowpair.model.errors.ParameterError`.
+    """
+
+    def __init__(self, path, problem: str, *, name: str, value, allowed: str,
+                 line: int | None = None, column: str | None = None):
+        self.path = Path(path)
+        self.problem = problem
+        self.line = line
+        self.column = column
+        self.name = name
+        self.value = value
+        self.allowed = allowed
+        where = f"run log {self.path}"
+        if line is not None:
+            where += f" line {line}"
+        if column is not None:
+            where += f", column {column}"
+        ValueError.__init__(self, f"{where}: {problem}")
+
+
+class RunLogMissing(RunLogError, FileNotFoundError):
+    """The run log does not exist (a :class:`RunLogError` and a ``FileNotFoundError``)."""
+
+
+@dataclass(frozen=True)
+class RunLogData:
+    """A run log read back: one read-only numpy array per column, and its sidecar.
+
+    Attributes
+    ----------
+    path : Path
+        The CSV.
+    columns : Mapping[str, ndarray]
+        Column -> values, shape ``(n_rows,)``, in file order.  Float for every standard
+        column (:data:`~bellowpair.firmware_host.runlog.UNITS`) and for extra columns that
+        hold numbers only; an extra column with text (``RunLog`` allows strings there) is a
+        ``str`` array.  ``nan``/``inf`` read as such.
+    units : Mapping[str, str]
+        Column -> unit: the sidecar's, else the standard ones (``""`` for unknown extras).
+    metadata : dict
+        The sidecar's ``metadata`` (``{}`` without a sidecar).
+    end_reason : str or None
+        Why the run ended; ``None``: never closed (still running, or killed), or no sidecar.
+    started, ended : str or None
+        ISO times from the sidecar.
+    sidecar_rows : int or None
+        The row count the sidecar recorded at close.
+    n_rows : int
+        Complete rows read (>= 1).
+    torn_line : str or None
+        The incomplete last line (no line break: the writer stopped mid-row), which is not
+        read; ``None`` if the file ends with a line break.
+    notes : tuple of str
+        Remarks for the reader: the torn line, a missing sidecar, a run not closed, a row
+        count differing from the sidecar's.
+    """
+
+    path: Path
+    columns: types.MappingProxyType
+    units: types.MappingProxyType
+    metadata: dict
+    end_reason: str | None
+    started: str | None
+    ended: str | None
+    sidecar_rows: int | None
+    n_rows: int
+    torn_line: str | None
+    notes: tuple
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        try:
+            return self.columns[name]
+        except KeyError:
+            raise ParameterError(f"run log {self.path} column", name,
+                                 f"one of {', '.join(self.columns)}") from None
+
+    def __contains__(self, name) -> bool:
+        return name in self.columns
+
+    @property
+    def names(self) -> tuple:
+        """The columns, in file order."""
+        return tuple(self.columns)
+
+    def control_only(self) -> "RunLogData":
+        """The rows of the host loop's ``control`` phase (its log's ``phase`` column), or
+        this log itself if it has no ``phase`` column.  The pre-fill and hold rows come
+        before the setpoint applies: statistics are about control."""
+        if "phase" not in self.columns:
+            return self
+        keep = np.asarray(self.columns["phase"]) == "control"
+        if not keep.any():
+            raise ParameterError(f"run log {self.path} phase", "no 'control' rows",
+                                 "a log whose run reached the control phase")
+        cols = {}
+        for name, values in self.columns.items():
+            sub = np.asarray(values)[keep]
+            sub.setflags(write=False)
+            cols[name] = sub
+        return dataclasses.replace(self, columns=types.MappingProxyType(cols),
+                                   n_rows=int(keep.sum()))
+
+
+def _parse_floats(path, column: str, values: list, first_line: int) -> np.ndarray:
+    try:
+        return np.fromiter((float(v) for v in values), dtype=float, count=len(values))
+    except ValueError:
+        for k, v in enumerate(values):
+            try:
+                float(v)
+            except ValueError:
+                raise RunLogError(
+                    path, f"{v!r} is not a number (expected a decimal number, nan or inf; "
+                          f"the column's unit is {UNITS.get(column, 'unknown')})",
+                    name=f"run log column {column}", value=v,
+                    allowed="a decimal number, nan or inf", line=first_line + k,
+                    column=column) from None
+        raise  # unreachable: some value failed above
+
+
+def _read_sidecar(path: Path, header: list) -> dict | None:
+    side = sidecar_path(path)
+    try:
+        text = side.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise RunLogError(side, f"the sidecar cannot be read ({exc})", name="run log sidecar",
+                          value=str(side), allowed="a readable UTF-8 JSON file") from exc
+    try:
+        meta = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise RunLogError(side, f"the sidecar is not valid JSON ({exc})",
+                          name="run log sidecar", value=str(side),
+                          allowed="the JSON a RunLog writes") from None
+    if not isinstance(meta, dict):
+        raise RunLogError(side, f"the sidecar holds a {type(meta).__name__}, expected a JSON "
+                                "object", name="run log sidecar", value=type(meta).__name__,
+                          allowed="a JSON object")
+    cols = meta.get("columns")
+    if cols is not None and list(cols) != header:
+        raise RunLogError(side, f"the sidecar lists the columns {', '.join(map(str, cols))} "
+                                f"but the CSV's header is {', '.join(header)} (the sidecar "
+                                "belongs to another log?)", name="run log sidecar columns",
+                          value=cols, allowed=f"the CSV's header {header}")
+    return meta
+
+
+def read_log(path) -> RunLogData:
+    """Read a run log written by :class:`~bellowpair.firmware_host.runlog.RunLog`.
+
+    Parameters
+    ----------
+    path : str or Path
+        The CSV; its sidecar ``NAME.json`` is read if present.
+
+    Returns
+    -------
+    RunLogData
+
+    Raises
+    ------
+    RunLogMissing
+        No such file.
+    RunLogError
+        The file is empty, not UTF-8, has no complete header line, repeats a column, lacks
+        any of :data:`~bellowpair.firmware_host.runlog.COLUMNS` (all missing ones named),
+        has no complete row, has a row with the wrong number of fields or an empty line, or
+        a standard column holding something that is not a number (line, column and value
+        named); the sidecar is unreadable or lists other columns.
+
+    Notes
+    -----
+    A last line without a line break is a row the writer did not finish (``RunLog`` puts
+    every row on disk whole, so this takes a crash of the machine, a full disk, or another
+    writer): it is left out, kept in :attr:`RunLogData.torn_line` and noted.  The raw
+    columns (:data:`~bellowpair.firmware_host.runlog.RAW_COLUMNS`) are read when present
+    but not required: nothing here uses them.
+    """
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise RunLogMissing(path, "no such file (expected the CSV of a RunLog)",
+                            name="run log path", value=str(path),
+                            allowed="an existing CSV file") from None
+    except OSError as exc:
+        raise RunLogError(path, f"cannot be read ({exc.strerror or exc})",
+                          name="run log path", value=str(path),
+                          allowed="a readable CSV file") from exc
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise RunLogError(path, f"is not UTF-8 text (byte {exc.start}: "
+                                f"{raw[exc.start:exc.start + 1]!r})",
+                          name="run log encoding", value=raw[exc.start:exc.start + 1],
+                          allowed="UTF-8 text") from None
+    required = ", ".join(COLUMNS)
+    if not text:
+        raise RunLogError(path, f"the file is empty (expected a header line with the columns "
+                                f"{required}, then rows)", name="run log size", value=0,
+                          allowed="a header line and at least one row")
+    cut = text.rfind("\n")
+    if cut < 0:
+        raise RunLogError(path, f"no complete header line ({len(text)} characters, no line "
+                                f"break; expected the columns {required})",
+                          name="run log header", value=text[:80],
+                          allowed="a header line ending in a line break")
+    complete, torn = text[:cut + 1], text[cut + 1:]
+    reader = csv.reader(io.StringIO(complete, newline=""))
+    try:
+        header = next(reader)
+        body = list(reader)
+    except csv.Error as exc:  # e.g. a NUL byte: not something a RunLog writes
+        raise RunLogError(path, f"is not a CSV file ({exc})", name="run log format",
+                          value=str(exc), allowed="the CSV a RunLog writes",
+                          line=reader.line_num) from None
+    seen, repeated = set(), []
+    for name in header:
+        if name in seen and name not in repeated:
+            repeated.append(name)
+        seen.add(name)
+    if repeated:
+        raise RunLogError(path, f"the header repeats the column(s) {', '.join(repeated)} "
+                                "(expected each column once)", name="run log header",
+                          value=header, allowed="distinct column names", line=1)
+    missing = [c for c in COLUMNS if c not in seen]
+    if missing:
+        raise RunLogError(path, f"missing required column(s) {', '.join(missing)} (the header "
+                                f"has {', '.join(header) or 'nothing'}; required: {required})",
+                          name="run log columns", value=missing,
+                          allowed=f"a header with {required}", line=1,
+                          column=missing[0])
+    rows = []
+    # RunLog writes one line per row (no line breaks inside values), so row i is line i + 2
+    # unless an unbalanced quote swallowed line breaks -- which the field count then catches.
+    for i, row in enumerate(body):
+        if len(row) != len(header):
+            got = ("an empty line" if not row else
+                   f"{len(row)} field{'s' if len(row) != 1 else ''}")
+            raise RunLogError(path, f"{got}, expected {len(header)} (one per header column)",
+                              name="run log row", value=row,
+                              allowed=f"{len(header)} fields", line=i + 2)
+        rows.append(row)
+    n_rows = len(rows)
+    torn_line = torn if torn else None
+    torn_no = complete.count("\n") + 1
+    if n_rows == 0:
+        extra = (f"; line {torn_no} is incomplete ({len(torn)} characters, no line break)"
+                 if torn_line else "")
+        raise RunLogError(path, f"no data rows (expected at least one complete row after the "
+                                f"header){extra}", name="run log rows", value=0,
+                          allowed="at least one complete row")
+
+    columns = {}
+    for j, name in enumerate(header):
+        values = [r[j] for r in rows]
+        if name in UNITS:
+            arr = _parse_floats(path, name, values, first_line=2)
+        else:
+            try:
+                arr = np.fromiter((float(v) for v in values), dtype=float, count=n_rows)
+            except ValueError:
+                arr = np.array(values, dtype=str)  # an extra text column: allowed by RunLog
+        arr.setflags(write=False)
+        columns[name] = arr
+
+    notes = []
+    if torn_line is not None:
+        notes.append(f"line {torn_no} is incomplete ({len(torn)} characters, no line break: "
+                     f"the writer stopped mid-row) and was not read; {n_rows} complete rows "
+                     "read")
+    meta = _read_sidecar(path, header)
+    side = sidecar_path(path)
+    if meta is None:
+        notes.append(f"no sidecar {side.name}: standard units assumed, no metadata or end "
+                     "reason")
+        meta = {}
+    elif meta.get("end_reason") is None:
+        notes.append(f"the sidecar {side.name} has no end reason: the run was still running "
+                     "or was killed")
+    sidecar_rows = meta.get("rows")
+    if sidecar_rows is not None and sidecar_rows != n_rows:
+        notes.append(f"the sidecar records {sidecar_rows} rows, the CSV has {n_rows} complete "
+                     "rows")
+    if meta.get("csv") not in (None, path.name):
+        notes.append(f"the sidecar was written for {meta['csv']!r} (renamed since?)")
+    side_units = meta.get("units") or {}
+    units = {c: str(side_units.get(c, UNITS.get(c, ""))) for c in header}
+    return RunLogData(
+        path=path,
+        columns=types.MappingProxyType(columns),
+        units=types.MappingProxyType(units),
+        metadata=dict(meta.get("metadata") or {}),
+        end_reason=meta.get("end_reason"),
+        started=meta.get("started"),
+        ended=meta.get("ended"),
+        sidecar_rows=sidecar_rows,
+        n_rows=n_rows,
+        torn_line=torn_line,
+        notes=tuple(notes),
+    )

@@ -17,6 +17,8 @@ value and its target by more than the tolerance can only be that.
 
 from __future__ import annotations
 
+from bellowpair.model.validate import real
+
 from .errors import PressureFault
 
 __all__ = ["PressureGuard", "limit_switch_hit"]
@@ -40,9 +42,11 @@ class PressureGuard:
 
     def __init__(self, limit_abs_pa: float, max_rate_pa_per_s: float, min_dt_s: float, *,
                  port: str | None = None, key: str | None = None):
-        self.limit_abs_pa = float(limit_abs_pa)
-        self.max_rate_pa_per_s = float(max_rate_pa_per_s)
-        self.min_dt_s = float(min_dt_s)
+        self.limit_abs_pa = real("PressureGuard.limit_abs_pa", limit_abs_pa, lambda v: v > 0,
+                                 "> 0 Pa")
+        self.max_rate_pa_per_s = real("PressureGuard.max_rate_pa_per_s", max_rate_pa_per_s,
+                                      lambda v: v > 0, "> 0 Pa/s")
+        self.min_dt_s = real("PressureGuard.min_dt_s", min_dt_s, lambda v: v > 0, "> 0 s")
         self.port, self.key = port, key
         self._last = None  # the last frame that passed
 

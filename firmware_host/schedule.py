@@ -16,10 +16,11 @@ from __future__ import annotations
 
 import bisect
 import math
-from dataclasses import dataclass
+from dataclasses import InitVar, KW_ONLY, dataclass
 
 from bellowpair.model.envelope import Bound, Envelope
-from bellowpair.model.errors import ParameterError, check
+from bellowpair.model.errors import ParameterError
+from bellowpair.model.validate import is_real, real
 
 __all__ = ["SetpointSchedule", "SYNTAX"]
 
@@ -35,10 +36,6 @@ def _number(text: str) -> float:
     return value
 
 
-def _real(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
 @dataclass(frozen=True)
 class SetpointSchedule:
     """Setpoint breakpoints ``(t_s, x_star_m)``, piecewise constant or with linear ramps.
@@ -52,6 +49,10 @@ class SetpointSchedule:
         Duration of the linear ramp that starts at each breakpoint after the first, from the
         previous value to the breakpoint's [s]; 0 (default): steps.  At most the shortest
         gap between two breakpoints, so every ramp ends before the next one starts.
+    name, ramp_name : str, keyword only
+        What errors call the schedule and its ramp (not stored): ``"setpoint schedule"``
+        (a breakpoint is ``"setpoint schedule, breakpoint 2 t_s"``) and ``"setpoint
+        ramp_s"``; a rig file's loader passes its keys.
 
     Raises
     ------
@@ -63,39 +64,39 @@ class SetpointSchedule:
 
     breakpoints: tuple
     ramp_s: float = 0.0
+    _: KW_ONLY
+    name: InitVar[str] = "setpoint schedule"
+    ramp_name: InitVar[str] = "setpoint ramp_s"
 
-    def __post_init__(self):
+    def __post_init__(self, name: str, ramp_name: str):
         try:
             points = tuple(tuple(p) for p in self.breakpoints)
         except TypeError:
-            raise ParameterError("setpoint breakpoints", self.breakpoints,
+            raise ParameterError(name, self.breakpoints,
                                  "a sequence of (t_s, x_star_m) pairs") from None
         if not points:
-            raise ParameterError("setpoint breakpoints", self.breakpoints,
-                                 "at least one (t_s, x_star_m) pair")
+            raise ParameterError(name, self.breakpoints, "at least one (t_s, x_star_m) pair")
         clean = []
         for i, p in enumerate(points, 1):
             if len(p) != 2:
-                raise ParameterError(f"setpoint breakpoint {i}", p, "a (t_s, x_star_m) pair")
-            t, x = p
-            check(f"setpoint breakpoint {i} t_s", t, _real(t), "a finite time [s]")
-            check(f"setpoint breakpoint {i} x_star_m", x, _real(x), "a finite position [m]")
+                raise ParameterError(f"{name}, breakpoint {i}", p, "a (t_s, x_star_m) pair")
+            t = real(f"{name}, breakpoint {i} t_s", p[0], allowed="[s]")
+            x = real(f"{name}, breakpoint {i} x_star_m", p[1], allowed="[m]")
             if i == 1 and t != 0:
-                raise ParameterError("setpoint breakpoint 1 t_s", t,
+                raise ParameterError(f"{name}, breakpoint 1 t_s", p[0],
                                      "0 s (the schedule must say x* from the start of the run)")
             if clean and not t > clean[-1][0]:
-                raise ParameterError(f"setpoint breakpoint {i} t_s", t,
+                raise ParameterError(f"{name}, breakpoint {i} t_s", p[0],
                                      f"a time after breakpoint {i - 1}'s t_s = "
                                      f"{clean[-1][0]!r} s (times must increase strictly)")
-            clean.append((float(t), float(x)))
+            clean.append((t, x))
         object.__setattr__(self, "breakpoints", tuple(clean))
-        check("setpoint ramp_s", self.ramp_s, _real(self.ramp_s) and self.ramp_s >= 0,
-              ">= 0 s")
-        object.__setattr__(self, "ramp_s", float(self.ramp_s))
+        object.__setattr__(self, "ramp_s", real(ramp_name, self.ramp_s, lambda v: v >= 0,
+                                                ">= 0 s"))
         for i in range(1, len(clean)):
             gap = clean[i][0] - clean[i - 1][0]
             if self.ramp_s > gap:
-                raise ParameterError("setpoint ramp_s", self.ramp_s,
+                raise ParameterError(ramp_name, self.ramp_s,
                                      f"<= {gap!r} s, the gap between breakpoints {i} and "
                                      f"{i + 1} (a ramp must end before the next begins)")
         object.__setattr__(self, "_times", tuple(t for t, _ in clean))
@@ -108,7 +109,8 @@ class SetpointSchedule:
         return cls(((0.0, x_star_m),))
 
     @classmethod
-    def parse(cls, text: str, *, ramp_s: float = 0.0) -> "SetpointSchedule":
+    def parse(cls, text: str, *, ramp_s: float = 0.0, name: str = "setpoint schedule",
+              ramp_name: str = "setpoint ramp_s") -> "SetpointSchedule":
         """From text: ``"0.001"`` (a constant, m) or ``"0:0.001,30:-0.001,60:0"``
         (``t_s:x_star_m`` breakpoints, seconds:metres; spaces allowed around items).
 
@@ -116,55 +118,59 @@ class SetpointSchedule:
         ------
         ParameterError
             Bad syntax (the message names the item and says the syntax), or a schedule
-            :class:`SetpointSchedule` refuses.
+            :class:`SetpointSchedule` refuses (``name`` and ``ramp_name`` as there).
         """
+        names = dict(ramp_s=ramp_s, name=name, ramp_name=ramp_name)
         if not isinstance(text, str):
-            raise ParameterError("setpoint schedule", text, f"a string: {SYNTAX}")
+            raise ParameterError(name, text, f"a string: {SYNTAX}")
         stripped = text.strip()
         if not stripped:
-            raise ParameterError("setpoint schedule", text, f"{SYNTAX} (got an empty string)")
+            raise ParameterError(name, text, f"{SYNTAX} (got an empty string)")
         if ":" not in stripped and "," not in stripped:
             try:
-                return cls(((0.0, _number(stripped)),), ramp_s=ramp_s)
+                constant = _number(stripped)
             except ValueError:
-                raise ParameterError("setpoint schedule", text,
+                raise ParameterError(name, text,
                                      f"{SYNTAX} ({stripped!r} is not a finite number)") from None
+            return cls(((0.0, constant),), **names)
         points = []
         for i, item in enumerate(stripped.split(","), 1):
             fields = item.split(":")
             if len(fields) != 2:
                 problem = ("is empty" if not item.strip()
                            else "is not one t_s:x_star_m pair")
-                raise ParameterError("setpoint schedule", text,
+                raise ParameterError(name, text,
                                      f"{SYNTAX} (item {i}, {item.strip()!r}, {problem})")
             try:
                 t = _number(fields[0])
             except ValueError:
-                raise ParameterError("setpoint schedule", text,
+                raise ParameterError(name, text,
                                      f"{SYNTAX} (item {i}, {item.strip()!r}: the time "
                                      f"{fields[0].strip()!r} is not a finite number of "
                                      "seconds)") from None
             try:
                 x = _number(fields[1])
             except ValueError:
-                raise ParameterError("setpoint schedule", text,
+                raise ParameterError(name, text,
                                      f"{SYNTAX} (item {i}, {item.strip()!r}: the setpoint "
                                      f"{fields[1].strip()!r} is not a finite number of "
                                      "metres)") from None
             points.append((t, x))
-        return cls(tuple(points), ramp_s=ramp_s)
+        return cls(tuple(points), **names)
 
     @classmethod
-    def from_value(cls, value, *, ramp_s: float = 0.0) -> "SetpointSchedule":
+    def from_value(cls, value, *, ramp_s: float = 0.0, name: str = "setpoint schedule",
+                   ramp_name: str = "setpoint ramp_s") -> "SetpointSchedule":
         """From a TOML value: a number (constant, m), a string (:meth:`parse`) or an array of
-        ``[t_s, x_star_m]`` pairs."""
-        if _real(value):
-            return cls(((0.0, value),), ramp_s=ramp_s)
+        ``[t_s, x_star_m]`` pairs (``name`` and ``ramp_name`` as for the class)."""
+        names = dict(ramp_s=ramp_s, name=name, ramp_name=ramp_name)
+        if is_real(value):
+            return cls(((0.0, value),), **names)
         if isinstance(value, str):
-            return cls.parse(value, ramp_s=ramp_s)
+            return cls.parse(value, **names)
         if isinstance(value, (list, tuple)):
-            return cls(tuple(value), ramp_s=ramp_s)
-        raise ParameterError("setpoint schedule", value,
+            return cls(tuple(value), **names)
+        raise ParameterError(name, value,
                              f"{SYNTAX}, or an array of [t_s, x_star_m] pairs")
 
     # ---------------------------------------------------------------- use
@@ -200,7 +206,7 @@ class SetpointSchedule:
         ParameterError
             ``t_s`` negative or not finite.
         """
-        check("setpoint time t_s", t_s, _real(t_s) and t_s >= 0, ">= 0 s since the start")
+        t_s = real("setpoint time t_s", t_s, lambda t: t >= 0, ">= 0 s since the start")
         i = bisect.bisect_right(self._times, t_s) - 1
         t_i, x_i = self.breakpoints[i]
         if i > 0 and t_s < t_i + self.ramp_s:
@@ -208,7 +214,9 @@ class SetpointSchedule:
             return x_prev + (x_i - x_prev) * (t_s - t_i) / self.ramp_s
         return x_i
 
-    def validate(self, stroke: Envelope | Bound, margin_m: float = 0.0) -> "SetpointSchedule":
+    def validate(self, stroke: Envelope | Bound, margin_m: float = 0.0, *,
+                 name: str = "setpoint schedule",
+                 margin_name: str = "setpoint margin_m") -> "SetpointSchedule":
         """Check every breakpoint against the stroke; return ``self``.
 
         Parameters
@@ -219,6 +227,8 @@ class SetpointSchedule:
             Distance to keep from each end [m], >= 0.  With 0 the allowed interval is the
             stroke itself (open, as the envelope); with a margin ``m`` it is
             ``[low + m, high - m]``.
+        name, margin_name : str
+            What errors call the schedule and the margin.
 
         Raises
         ------
@@ -230,7 +240,7 @@ class SetpointSchedule:
         if not isinstance(bound, Bound):
             raise ParameterError("setpoint stroke", stroke,
                                  "a bellowpair.model.Envelope or Bound [m]")
-        check("setpoint margin_m", margin_m, _real(margin_m) and margin_m >= 0, ">= 0 m")
+        margin_m = real(margin_name, margin_m, lambda m: m >= 0, ">= 0 m")
         low, high = bound.low + margin_m, bound.high - margin_m
         if margin_m > 0:
             allowed = Bound(low, high, bound.unit, True, True)
@@ -239,7 +249,7 @@ class SetpointSchedule:
         else:
             allowed, where = bound, "the stroke"
         if not low < high:
-            raise ParameterError("setpoint margin_m", margin_m,
+            raise ParameterError(margin_name, margin_m,
                                  f"< {(bound.high - bound.low) / 2!r} m, half of the stroke "
                                  f"({bound.low!r}, {bound.high!r}) {bound.unit}")
         lo_br = "[" if allowed.low_closed else "("
@@ -247,7 +257,7 @@ class SetpointSchedule:
         for i, (t, x) in enumerate(self.breakpoints, 1):
             if not allowed.contains(x):
                 raise ParameterError(
-                    f"setpoint breakpoint {i} (t_s = {t!r} s) x_star_m", x,
+                    f"{name}, breakpoint {i} (t_s = {t!r} s) x_star_m", x,
                     f"a setpoint in {lo_br}{allowed.low!r}, {allowed.high!r}{hi_br} "
                     f"{allowed.unit} ({where})")
         return self

@@ -34,10 +34,10 @@ Positions are measured from the firmware's step zero (the end of calibration), i
 from __future__ import annotations
 
 import math
-import operator
 from dataclasses import dataclass
 
-from bellowpair.model.errors import ParameterError, check
+from bellowpair.model.errors import ParameterError
+from bellowpair.model.validate import choice, integer, real
 
 __all__ = ["StepCommand", "StepAccumulator", "ROUNDINGS", "LEGACY_DEADBAND_STEPS"]
 
@@ -76,15 +76,6 @@ class StepCommand:
         return self.limit is not None
 
 
-def _index(name: str, value) -> int:
-    if isinstance(value, bool):
-        raise ParameterError(name, value, "an integer number of steps")
-    try:
-        return operator.index(value)
-    except TypeError:
-        raise ParameterError(name, value, "an integer number of steps") from None
-
-
 class StepAccumulator:
     """Whole step targets from plunger targets, carrying the fractional remainder.
 
@@ -117,22 +108,21 @@ class StepAccumulator:
     def __init__(self, steps_per_m: float, min_steps: int, max_steps: int, *,
                  initial_steps: int = 0, rounding: str = "remainder",
                  max_move_steps: int | None = None):
-        check("StepAccumulator.steps_per_m", steps_per_m,
-              not isinstance(steps_per_m, bool) and steps_per_m > 0, "> 0 steps/m")
-        self.steps_per_m = float(steps_per_m)
-        self.min_steps = _index("StepAccumulator.min_steps", min_steps)
-        self.max_steps = _index("StepAccumulator.max_steps", max_steps)
+        self.steps_per_m = real("StepAccumulator.steps_per_m", steps_per_m, lambda v: v > 0,
+                                "> 0 steps/m")
+        self.min_steps = integer("StepAccumulator.min_steps", min_steps,
+                                 allowed="(a number of steps)")
+        self.max_steps = integer("StepAccumulator.max_steps", max_steps,
+                                 allowed="(a number of steps)")
         if self.min_steps < 0:
             raise ParameterError("StepAccumulator.min_steps", self.min_steps, ">= 0 steps")
         if self.max_steps < self.min_steps:
             raise ParameterError("StepAccumulator.max_steps", self.max_steps,
                                  f">= min_steps = {self.min_steps} steps")
-        if rounding not in ROUNDINGS:
-            raise ParameterError("StepAccumulator.rounding", rounding,
-                                 f"one of {', '.join(map(repr, ROUNDINGS))}")
-        self.rounding = rounding
+        self.rounding = choice("StepAccumulator.rounding", rounding, ROUNDINGS)
         if max_move_steps is not None:
-            max_move_steps = _index("StepAccumulator.max_move_steps", max_move_steps)
+            max_move_steps = integer("StepAccumulator.max_move_steps", max_move_steps,
+                                     allowed="(a number of steps), or None")
             if max_move_steps < 1:
                 raise ParameterError("StepAccumulator.max_move_steps", max_move_steps,
                                      ">= 1 step, or None")
@@ -148,7 +138,7 @@ class StepAccumulator:
     def reset(self, steps: int) -> None:
         """Start again from the whole step count ``steps`` (remainder 0), e.g. the count a
         pump reported; ``0 <= steps <= max_steps``."""
-        steps = _index("StepAccumulator steps", steps)
+        steps = integer("StepAccumulator steps", steps, allowed="(a number of steps)")
         if not 0 <= steps <= self.max_steps:
             raise ParameterError("StepAccumulator steps", steps,
                                  f"a step count in [0, max_steps = {self.max_steps}]")
@@ -169,9 +159,8 @@ class StepAccumulator:
         ParameterError
             A non-finite increment (nothing changes).
         """
-        check("plunger increment_m", increment_m,
-              not isinstance(increment_m, bool), "a finite increment [m]")
-        n = float(increment_m) * self.steps_per_m
+        n = real("plunger increment_m", increment_m, allowed="(an increment in m)") \
+            * self.steps_per_m
         if self.rounding == "legacy":
             return self._legacy(n)
         return self._carry(self.remainder_steps + n)
@@ -188,9 +177,8 @@ class StepAccumulator:
         ParameterError
             A non-finite target (nothing changes).
         """
-        check("plunger target_m", target_m, not isinstance(target_m, bool),
-              "a finite plunger position [m]")
-        exact = float(target_m) * self.steps_per_m
+        exact = real("plunger target_m", target_m, allowed="(a plunger position in m)") \
+            * self.steps_per_m
         if not math.isfinite(exact):
             raise ParameterError("plunger target_m", target_m, "a plunger position whose step "
                                  "count is finite")

@@ -26,6 +26,8 @@ The life of a pump link::
     for pump in pumps.values():
         pump.wait_calibration(timeout_s=60)                 # -> CalibrationDone
     reply = pumps["LHS"].exchange(1200, timeout_s=0.25)     # -> StepReply
+    sent = pumps["RHS"].send_step(1200, timeout_s=0.25)     # -> StepRequest, then later
+    reply = pumps["RHS"].receive_step(sent)                 # -> StepReply
     stop_pumps(pumps.values())                              # SClosed until each D frame
     for pump in pumps.values():
         pump.close()
@@ -56,6 +58,7 @@ import logging
 import math
 import time
 from collections import deque
+from dataclasses import dataclass
 from collections.abc import Callable, Iterable, Mapping
 
 import serial
@@ -63,11 +66,11 @@ import serial
 from .clock import Clock, MonotonicClock
 from .errors import (FrameError, HandshakeError, MalformedFrame, PortError, PumpError,
                      PumpFault, PumpTimeout, StopUnconfirmed, UnexpectedFrame)
-from .interrupts import interrupts_deferred
+from .shutdown import interrupts_deferred
 from .protocol import (CalibrationDone, CalibrationFrame, DisabledFrame, Frame, KeyReply,
                        LimitFrame, PumpProtocol, StepReply, check_key)
 
-__all__ = ["Deadline", "SerialTransport", "discover", "stop_pumps"]
+__all__ = ["Deadline", "SerialTransport", "StepRequest", "discover", "stop_pumps"]
 
 log = logging.getLogger(__name__)
 
@@ -120,6 +123,26 @@ class Deadline:
 
     def __repr__(self) -> str:
         return f"Deadline({self.seconds:g} s, {self.remaining():.3f} s left)"
+
+
+@dataclass(frozen=True)
+class StepRequest:
+    """A step target sent by :meth:`SerialTransport.send_step`, its reply not yet read.
+
+    Attributes
+    ----------
+    steps : int
+        The target sent [steps].
+    request : bytes
+        The request as written (``b"S0100\\n"``).
+    deadline : Deadline
+        The bound on its reply, from when it was written; ``deadline.elapsed()`` is the time
+        since.
+    """
+
+    steps: int
+    request: bytes
+    deadline: Deadline
 
 
 #: The phases in which a pump may be running (and needs a confirmed stop).
@@ -607,13 +630,13 @@ class SerialTransport:
         raise self._error(UnexpectedFrame, frame, "a calibration frame", hint=hint)
 
     def exchange(self, steps: int, timeout_s: Deadline | float = 0.5) -> StepReply:
-        """Send a step target and wait for the reply: one command, one reply.
+        """Send a step target and wait for the reply: one command, one reply
+        (:meth:`send_step`, then :meth:`receive_step`).
 
         Parameters
         ----------
         steps : int
-            The target; outside the protocol's ``[min_steps, max_steps]`` it is refused
-            (ValueError) and nothing is sent.
+            As :meth:`send_step`.
         timeout_s : Deadline or float
             Bound on the wait for the reply (the newer firmware answers ~15 ms after its
             next tick, 15-63 ms, and a tick later when it misses one).
@@ -625,19 +648,67 @@ class SerialTransport:
 
         Raises
         ------
-        PumpTimeout, MalformedFrame, PumpFault, PortError
-            As :meth:`read_frame`.
-        UnexpectedFrame
-            A frame other than a step reply: e.g. its key line (the pump is back in its
-            handshake state) or a ``D`` frame (driver disabled).
+        RuntimeError, ValueError, PumpError
+            As :meth:`send_step` and :meth:`receive_step`.
+        """
+        return self.receive_step(self.send_step(steps, timeout_s))
+
+    def send_step(self, steps: int, timeout_s: Deadline | float = 0.5) -> StepRequest:
+        """Send a step target; its reply is read by :meth:`receive_step`.
+
+        Sending the targets of several pumps first and reading their replies after keeps
+        the waits in parallel (the host loop does: the newer firmware answers on its own
+        tick).
+
+        Parameters
+        ----------
+        steps : int
+            The target; outside the protocol's ``[min_steps, max_steps]`` it is refused
+            (ValueError) and nothing is sent.
+        timeout_s : Deadline or float
+            Bound on the wait for the reply; a float is seconds from when the request was
+            written.
+
+        Returns
+        -------
+        StepRequest
+            What was sent, and the deadline of its reply.
+
+        Raises
+        ------
+        RuntimeError
+            The pump is not in its active phase (nothing is sent).
+        PumpTimeout, PortError
+            As :meth:`send`.
         """
         if self.phase != "active":
             raise RuntimeError(f"{self.port}: exchange() needs the active phase, not "
                                f"{self.phase!r}")
         request = self.protocol.step_request(steps)
         self.send(request)
-        deadline = self._deadline(timeout_s)
-        frame = self.read_frame(deadline, waited_for=f"step reply to {request!r}")
+        return StepRequest(int(steps), request, self._deadline(timeout_s))
+
+    def receive_step(self, sent: StepRequest) -> StepReply:
+        """The reply to a step target sent with :meth:`send_step`, within its deadline.
+
+        Parameters
+        ----------
+        sent : StepRequest
+
+        Returns
+        -------
+        StepReply
+
+        Raises
+        ------
+        PumpTimeout, MalformedFrame, PumpFault, PortError
+            As :meth:`read_frame`.
+        UnexpectedFrame
+            A frame other than a step reply: e.g. its key line (the pump is back in its
+            handshake state) or a ``D`` frame (driver disabled).
+        """
+        waited_for = f"step reply to {sent.request!r}"
+        frame = self.read_frame(sent.deadline, waited_for=waited_for)
         if isinstance(frame, StepReply):
             return frame
         if isinstance(frame, KeyReply):
@@ -646,7 +717,8 @@ class SerialTransport:
             hint = "the pump disabled its driver"
         else:
             hint = ""
-        raise self._error(UnexpectedFrame, frame, f"the step reply to {request!r}", hint=hint)
+        raise self._error(UnexpectedFrame, frame, f"the step reply to {sent.request!r}",
+                          hint=hint)
 
     @property
     def running(self) -> bool:

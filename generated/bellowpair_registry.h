@@ -3,10 +3,30 @@
 #ifndef BELLOWPAIR_REGISTRY_H
 #define BELLOWPAIR_REGISTRY_H
 #include "bellowpair_gen.h"
-#define BP_MODEL_HASH "c2bd0fd37c7ec3f3b584c2cf9964388dcc938450d244280fb7eb87d40aa11537"
+#define BP_MODEL_HASH "3cb7c20ffea5ebce0d0912f7c567b099e624e467dbac050cdf8c00b5e4bbe93c"
 #define BP_CASADI_VERSION "3.8.2"
 #define BP_N_PARAMS 16
 #define BP_N_FUNCTIONS 8
+/* Ports of each function (BP_N_IN_<name>, BP_N_OUT_<name>) and the largest counts,
+ * for arrays sized at compile time; work sizes: CasADi's <c_symbol>_SZ_* macros. */
+#define BP_N_IN_controller 7
+#define BP_N_OUT_controller 4
+#define BP_N_IN_controller_matching 7
+#define BP_N_OUT_controller_matching 4
+#define BP_N_IN_controller_printed 7
+#define BP_N_OUT_controller_printed 4
+#define BP_N_IN_plant 8
+#define BP_N_OUT_plant 4
+#define BP_N_IN_closed_loop 11
+#define BP_N_OUT_closed_loop 5
+#define BP_N_IN_geometry 2
+#define BP_N_OUT_geometry 5
+#define BP_N_IN_stepper_min_jerk 5
+#define BP_N_OUT_stepper_min_jerk 1
+#define BP_N_IN_stepper_gain 5
+#define BP_N_OUT_stepper_gain 1
+#define BP_MAX_N_IN 11
+#define BP_MAX_N_OUT 5
 /* X(name, c_symbol, n_in, n_out, params_index or -1) */
 #define BP_FUNCTION_TABLE(X) \
   X(controller, bp_controller, 7, 4, 6) \

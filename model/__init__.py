@@ -6,7 +6,7 @@ its inputs and of a backend (:mod:`.backend`), so it evaluates on CasADi and sym
 """
 
 from .envelope import Bound, Envelope
-from .errors import EnvelopeError, EvaluationError, ParameterError
+from .errors import EnvelopeError, EvaluationError, ModelError, ParameterError, SimulationError
 from .params import GAIN_PRESETS, PARAM_LAYOUT, Gains, PhysicalParams, param_vector
 
 __all__ = [
@@ -14,7 +14,9 @@ __all__ = [
     "Envelope",
     "EnvelopeError",
     "EvaluationError",
+    "ModelError",
     "ParameterError",
+    "SimulationError",
     "GAIN_PRESETS",
     "PARAM_LAYOUT",
     "Gains",

@@ -13,7 +13,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from .errors import EnvelopeError, check
+from .errors import EnvelopeError
+from .validate import real
 from .params import PhysicalParams
 
 __all__ = ["Bound", "Envelope"]
@@ -65,7 +66,7 @@ class Envelope:
     @classmethod
     def from_params(cls, phys: PhysicalParams, pressure_ratio: float = 1e-3) -> "Envelope":
         """The envelope of ``phys``; ``pressure_ratio`` sets ``P_max = ratio * Gamma0``."""
-        check("Envelope.pressure_ratio", pressure_ratio, 0 < pressure_ratio < 1, "in (0, 1)")
+        real("Envelope.pressure_ratio", pressure_ratio, lambda v: 0 < v < 1, "in (0, 1)")
         return cls(
             x=Bound(-phys.x0, phys.x_M - phys.x0, "m"),
             pressure=Bound(-phys.P_atm, pressure_ratio * phys.Gamma0, "Pa", True, True),

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["ParameterError", "EnvelopeError", "EvaluationError", "check"]
+__all__ = ["ParameterError", "EnvelopeError", "EvaluationError", "ModelError",
+           "SimulationError"]
 
 
 class ParameterError(ValueError):
@@ -64,11 +65,33 @@ class EvaluationError(ArithmeticError):
     """A compiled function returned a non-finite output for inputs inside the envelope."""
 
 
-def check(name: str, value, ok: bool, allowed: str) -> None:
-    """Raise :class:`ParameterError` unless ``ok``; non-finite values are never ok."""
-    try:
-        finite = math.isfinite(value)
-    except TypeError:
-        raise ParameterError(name, value, f"a real number {allowed}") from None
-    if not finite or not ok:
-        raise ParameterError(name, value, allowed)
+class ModelError(ValueError):
+    """The model in ``model/`` cannot be derived, generated or checked as it is written.
+
+    Raised where the model's equations are evaluated (CasADi code generation, the sympy
+    checks, the interval enclosure of the mass), so that an edit to ``model/`` that breaks a
+    step ends in one line naming the step and the cause, not in a traceback.
+
+    Attributes
+    ----------
+    what : str
+        The step or quantity, e.g. ``"the mass M(x) of eq. (5)"``.
+    problem : str
+        What went wrong, in words.
+    """
+
+    def __init__(self, what: str, problem: str):
+        self.what = what
+        self.problem = problem
+        super().__init__(f"{what}: {problem}")
+
+    @classmethod
+    def wrap(cls, what: str, exc: BaseException) -> "ModelError":
+        """A :class:`ModelError` for ``what`` caused by ``exc`` (its type and message)."""
+        text = " ".join(str(exc).split()) or "(no message)"
+        return cls(what, f"{type(exc).__name__}: {text}")
+
+
+class SimulationError(RuntimeError):
+    """An integration of the model stopped before its end (step size, step count, a
+    non-finite rate); the message says where and why."""

@@ -7,10 +7,11 @@ vector of the generated C functions is laid out by :data:`PARAM_LAYOUT`.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, fields
+from dataclasses import InitVar, KW_ONLY, dataclass, fields
 from types import SimpleNamespace
 
-from .errors import ParameterError, check
+from .errors import ParameterError
+from .validate import real
 
 __all__ = [
     "PhysicalParams",
@@ -20,6 +21,9 @@ __all__ = [
     "param_vector",
     "symbolic_params",
     "K0_of",
+    "GAIN_NAMES",
+    "GAIN_UNITS",
+    "gains_table",
 ]
 
 _L0_PAPER = 30e-3
@@ -64,6 +68,9 @@ class PhysicalParams:
         Maximum contraction of the actuators, m.  Paper: L0/4.
     P_atm : float
         Atmospheric pressure, Pa: relative pressures cannot go below -P_atm.
+    name : str, keyword only
+        What errors call the parameters (not stored): ``"PhysicalParams"`` (the default)
+        names ``PhysicalParams.R``; a rig file's loader passes ``"model"``.
     """
 
     Gamma0: float = 2e9
@@ -79,35 +86,36 @@ class PhysicalParams:
     x0: float = _L0_PAPER / 8
     x_M: float = _L0_PAPER / 4
     P_atm: float = 1e5
+    _: KW_ONLY
+    name: InitVar[str] = "PhysicalParams"
 
-    def __post_init__(self):
+    def __post_init__(self, name: str):
         positive = {
             "Gamma0": "Pa", "rho": "kg/m^3", "m": "kg", "L0": "m", "V0": "m^3",
             "n_L": "", "D_s": "m", "d_c": "m", "k0": "", "x_M": "m", "P_atm": "Pa",
         }
-        for name, unit in positive.items():
-            value = getattr(self, name)
-            check(f"PhysicalParams.{name}", value, _is_real(value) and value > 0,
-                  f"> 0 {unit}".rstrip())
+        for field, unit in positive.items():
+            value = getattr(self, field)
+            real(f"{name}.{field}", value, lambda v: v > 0, f"> 0 {unit}".rstrip())
         # R = 0 is a legitimate (frictionless) model; the stability conditions then fail,
         # which is for the verifier to report, not for the constructor to forbid.
-        check("PhysicalParams.R", self.R, _is_real(self.R) and self.R >= 0, ">= 0 N*s/m")
+        real(f"{name}.R", self.R, lambda v: v >= 0, ">= 0 N*s/m")
         # Eq. (3) needs 0 < x + x0 < x_M for both square roots, so x0 must lie inside (0, x_M).
-        check("PhysicalParams.x0", self.x0, _is_real(self.x0) and 0 < self.x0 < self.x_M,
-              f"0 < x0 < x_M = {self.x_M!r} m")
+        real(f"{name}.x0", self.x0, lambda v: 0 < v < self.x_M, f"0 < x0 < x_M = {self.x_M!r} m")
         # dV/ds of eq. (3) vanishes at s = 4 L0/9; beyond it A_j changes sign and the control
         # law (which divides by A_j) breaks down.
-        check("PhysicalParams.x_M", self.x_M, self.x_M < 4 * self.L0 / 9,
-              f"x_M < 4*L0/9 = {4 * self.L0 / 9!r} m (A_j = dV_j/dx must keep its sign)")
+        if not self.x_M < 4 * self.L0 / 9:
+            raise ParameterError(f"{name}.x_M", self.x_M, f"x_M < 4*L0/9 = {4 * self.L0 / 9!r} "
+                                 "m (A_j = dV_j/dx must keep its sign)")
 
     @property
     def K0(self) -> float:
         """Volume scaling factor of eq. (3), m^3 (see :func:`K0_of`)."""
         return K0_of(self)
 
-    def replace(self, **changes) -> "PhysicalParams":
-        """A copy with some fields changed (validated again)."""
-        return dataclasses.replace(self, **changes)
+    def replace(self, *, name: str = "PhysicalParams", **changes) -> "PhysicalParams":
+        """A copy with some fields changed (validated again; errors call them ``name.FIELD``)."""
+        return dataclasses.replace(self, name=name, **changes)
 
 
 @dataclass(frozen=True)
@@ -137,10 +145,9 @@ class Gains:
     alpha: float
 
     def __post_init__(self):
-        units = {"k_p": "N/m", "k_m": "", "k_i": "1/s", "alpha": "1/s"}
-        for name, unit in units.items():
+        for name in GAIN_NAMES:
             value = getattr(self, name)
-            check(f"Gains.{name}", value, _is_real(value) and value > 0, f"> 0 {unit}".rstrip())
+            real(f"Gains.{name}", value, lambda v: v > 0, f"> 0{_unit(name)}")
 
     @classmethod
     def preset(cls, name: str) -> "Gains":
@@ -156,8 +163,13 @@ class Gains:
         return dataclasses.replace(self, **changes)
 
 
-def _is_real(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
+#: The gains, in the order of :class:`Gains`' fields, and their units.
+GAIN_NAMES = ("k_p", "k_m", "k_i", "alpha")
+GAIN_UNITS = {"k_p": "N/m", "k_m": "1", "k_i": "1/s", "alpha": "1/s"}
+
+
+def _unit(gain: str) -> str:
+    return "" if GAIN_UNITS[gain] == "1" else f" {GAIN_UNITS[gain]}"
 
 
 GAIN_PRESETS = {
@@ -166,6 +178,54 @@ GAIN_PRESETS = {
     # Section IV-B, the experiments.
     "experiment": Gains(k_p=4.0, k_m=4.0, k_i=10.0, alpha=10.0),
 }
+
+
+def gains_table(name: str, value) -> tuple:
+    """Read a gains table (a rig file's ``control.gains``, a ``--gains-file``'s ``[gains]``).
+
+    The one format: a preset's name (``"experiment"``), or a table with ``preset = "..."``
+    and/or any of ``k_p, k_m, k_i, alpha`` (each a finite real number > 0).
+
+    Parameters
+    ----------
+    name : str
+        The table's dotted name in errors (``"control.gains"``); a key is ``name.KEY``.
+    value
+        The table as read (a ``str`` or a ``dict``).
+
+    Returns
+    -------
+    preset : str or None
+        The preset the table names, if any.
+    changes : dict
+        ``{gain: float}``, the gains the table gives (what to change in the preset).
+
+    Raises
+    ------
+    ParameterError
+        Not a preset name or a table, an unknown key (the known keys listed), an unknown
+        preset, a gain that is not a finite real number > 0.
+    """
+    keys = ("preset",) + GAIN_NAMES
+    presets = ", ".join(sorted(GAIN_PRESETS))
+    if isinstance(value, str):
+        value = {"preset": value}
+        where = name
+    elif isinstance(value, dict):
+        where = f"{name}.preset"
+    else:
+        raise ParameterError(name, value, f"a preset name ({presets}) or a table of "
+                             f"{', '.join(GAIN_NAMES)}")
+    for key, v in value.items():
+        if key not in keys:
+            raise ParameterError(f"{name}.{key}", v, f"a key of a gains table: "
+                                 f"{', '.join(keys)} (unknown key {key!r})")
+    preset = value.get("preset")
+    if preset is not None and (not isinstance(preset, str) or preset not in GAIN_PRESETS):
+        raise ParameterError(where, preset, f"a preset: one of {presets}")
+    changes = {key: real(f"{name}.{key}", value[key], lambda v: v > 0, f"> 0{_unit(key)}")
+               for key in GAIN_NAMES if key in value}
+    return preset, changes
 
 # The runtime parameter vector of every generated function that takes ``params``:
 # (name, unit, owner).  Order is part of the C interface (recorded in generated/manifest.json).

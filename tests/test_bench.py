@@ -1,36 +1,62 @@
-"""bench: `bellowpair bench --quick` runs every path and writes every figure.  No assertion
-on timing (that is for `make bench` to report, never for a test to judge): the host loop's
-figures are checked for structure and consistency only (p50 <= p99, the sweep's verdicts
-follow from its overrun counts, the link limit from its byte counts)."""
+"""bench: the benchmarks' structure, in process and in seconds (the real ``bellowpair bench
+--quick`` is never part of ``make test``).  ``bench --quick`` runs in process, every path at its
+quick sizes but the host-loop runs cut to half a second of control each (one sweep rate after
+the paper's); what it writes and prints is checked as the command's output was.
+No assertion on timing (that is for ``make bench`` to report, never for a test to judge): the
+host loop's figures are checked for structure and consistency only (p50 <= p99, the sweep's
+verdicts follow from its overrun counts, the link limit from its byte counts)."""
 
+import contextlib
+import io
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
+from bellowpair import bench
 from bellowpair.bench import (HARNESS_C, MAX_OVERRUN_FRACTION, PAPER_RATE_HZ,
                               serial_link_limit)
 from bellowpair.firmware_host.protocol import (BAUDRATE, FrameError, LegacyAsciiProtocol,
                                                StepReply)
 from bellowpair.model.errors import ParameterError
 
+#: Seconds of control per host-loop run in the smoke run (the command's --quick: 3 s and 1.5 s).
+CONTROL_S = 0.5
+SWEEP_RATES_HZ = (400.0,)
 
-@pytest.mark.slow
-def test_bench_quick_writes_every_figure(tmp_path, repo):
-    out = tmp_path / "bench.json"
-    exe = Path(sys.executable).parent / "bellowpair"
-    proc = subprocess.run([str(exe), "bench", "--quick", "--repo", str(repo), "--out", str(out)],
-                          capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr
-    doc = json.loads(out.read_text())
+
+@pytest.fixture(scope="module")
+def quick_bench(tmp_path_factory, repo):
+    """``bellowpair bench --quick`` in process (the console script's ``main``), its host-loop
+    runs shortened: ``(the JSON it wrote, what it printed)``."""
+    from bellowpair.cli import main
+
+    real_run = bench._host_loop_run
+    out = tmp_path_factory.mktemp("bench") / "bench.json"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(bench, "_host_loop_run", lambda rate_hz, control_s, workdir, variant:
+                   real_run(rate_hz, min(control_s, CONTROL_S), workdir, variant))
+        mp.setattr(bench, "QUICK_SWEEP_RATES_HZ", SWEEP_RATES_HZ)
+        printed = io.StringIO()
+        with contextlib.redirect_stdout(printed):
+            status = main(["bench", "--quick", "--repo", str(repo), "--out", str(out)])
+    assert status == 0
+    return json.loads(out.read_text()), printed.getvalue()
+
+
+@pytest.mark.realtime    # the host loop on the pty emulator
+@pytest.mark.subprocess  # the raw-C floor is compiled, `bellowpair generate` timed
+def test_bench_quick_writes_every_figure(quick_bench):
+    doc, stdout = quick_bench
     step = doc["controller_step"]
     for key in ("extension_ns", "casadi_ns", "python_ns", "raw_c_ns"):
         assert step[key] > 0
     assert set(step["detail"]) == {"extension", "casadi", "python", "raw_c"}
+    for s in step["detail"].values():
+        assert 0 < s["p10"] <= s["median"] <= s["p90"] and s["n_repeats"] == 3
+    assert step["casadi_over_extension"] == pytest.approx(step["casadi_ns"] / step["extension_ns"])
     assert doc["toolchain"]["generate_s"] > 0
     assert {"cpu", "cores", "python", "casadi", "numpy", "compiler"} <= set(doc["machine"])
+    assert doc["quick"] is True
     sim = doc["simulation"]
     assert sim["fast_s"] > 0 and sim["baseline_s"] > 0 and sim["speedup"] > 0
     # The two paths integrate the same closed loop at the same tolerances.
@@ -40,11 +66,14 @@ def test_bench_quick_writes_every_figure(tmp_path, repo):
     assert batch["settled_fraction"] == 1.0 and batch["worst_final_error_m"] < 1e-6
     assert batch["mismatch_study"]["mismatch"] is True
     assert "not_measured" not in doc
-    assert "controller step: raw generated C" in proc.stdout
+    assert "controller step: raw generated C" in stdout
     _check_host_loop(doc["host_loop"], doc["controller_step"]["extension_ns"])
-    assert f"host loop at {PAPER_RATE_HZ:g} Hz: compute per control cycle" in proc.stdout
-    assert "serial link limit: 6 + 23 bytes at 115200 baud" in proc.stdout  # S2526, -32768
-    assert "highest rate with < 1% overruns" in proc.stdout
+    assert f"host loop at {PAPER_RATE_HZ:g} Hz: compute per control cycle" in stdout
+    assert "serial link limit: 6 + 23 bytes at 115200 baud" in stdout  # S2526, -32768
+    assert "highest rate with < 1% overruns" in stdout
+    # The quick run tries the paper's rate, then each sweep rate (no bisection).
+    assert [r["rate_hz"] for r in doc["host_loop"]["sweep"]] == [PAPER_RATE_HZ, *SWEEP_RATES_HZ]
+    assert stdout.splitlines()[-1].startswith("wrote ")
 
 
 def _check_host_loop(hl, extension_ns):
@@ -53,8 +82,8 @@ def _check_host_loop(hl, extension_ns):
     assert 0 < hl["compute_p50_s"] <= hl["compute_p99_s"]
     paper = hl["paper_rate"]
     assert paper["rate_hz"] == PAPER_RATE_HZ and paper["status"] == "completed"
-    # 3 s of control (--quick) at 20.84 Hz, every cycle logged.
-    assert paper["control_cycles"] == pytest.approx(3.0 * PAPER_RATE_HZ, abs=2)
+    # CONTROL_S of control at 20.84 Hz, every cycle logged.
+    assert paper["control_cycles"] == pytest.approx(CONTROL_S * PAPER_RATE_HZ, abs=2)
     assert (hl["compute_p50_s"], hl["compute_p99_s"]) == (paper["compute_p50_s"],
                                                           paper["compute_p99_s"])
     for part in ("compute", "io", "log_write"):
@@ -134,9 +163,10 @@ def test_link_limit_is_the_worst_case_exchange_on_the_wire():
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    (dict(baudrate=0), r"baudrate = 0 is not allowed: expected an integer > 0 bit/s"),
-    (dict(baudrate=115200.0), r"baudrate = 115200\.0 is not allowed"),
-    (dict(step_width=0), r"step_width = 0 is not allowed: expected an integer > 0 digits"),
+    (dict(baudrate=0), r"baudrate = 0 is not allowed: expected > 0 bit/s$"),
+    (dict(baudrate=115200.0), r"baudrate = 115200\.0 is not allowed: expected an integer > 0 "
+                              r"bit/s$"),
+    (dict(step_width=0), r"step_width = 0 is not allowed: expected > 0 digits$"),
 ])
 def test_link_limit_refuses_a_bad_line(kwargs, match):
     with pytest.raises(ParameterError, match=match):

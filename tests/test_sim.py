@@ -183,3 +183,79 @@ def test_mismatched_plant_still_settles_and_the_observer_absorbs_it():
     assert res.final("F_tilde") == pytest.approx(0.01, abs=2e-4)
     with pytest.raises(ParameterError, match=r"SimConfig.plant_phys .* engine 'c'"):
         sim.SimConfig(plant_phys=plant)
+
+
+# --- the C integrator's step control is SciPy's RK45 ------------------------------------
+
+_DOPRI5_HARNESS = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include "_dopri5.h"
+static double mu;
+/* Van der Pol: its relaxation fronts make the step control reject steps. */
+static int vdp(double t, const double *y, double *dydt, void *ctx) {
+    (void)ctx;
+    printf("f %.17g\n", t);
+    dydt[0] = y[1];
+    dydt[1] = mu * (1.0 - y[0] * y[0]) * y[1] - y[0];
+    return 0;
+}
+int main(int argc, char **argv) {
+    if (argc != 4) return 2;
+    mu = atof(argv[1]);
+    double rtol = atof(argv[2]), y[2] = {2.0, 0.0}, atol[2] = {1e-6, 1e-6};
+    double t_out[2] = {0.0, atof(argv[3])}, y_out[4];
+    bp_dopri5_stats st;
+    int rc = bp_dopri5(2, vdp, NULL, y, t_out, 2, y_out, rtol, atol, 1000000, &st);
+    printf("rc %d nfev %ld naccept %ld nreject %ld y %.17g %.17g\n", rc, st.nfev, st.naccept,
+           st.nreject, y_out[2], y_out[3]);
+    return 0;
+}
+"""
+
+
+@pytest.fixture(scope="module")
+def dopri5_harness(tmp_path_factory):
+    """``_dopri5.h`` (as the extension compiles it) driving a plain-C van der Pol."""
+    src_dir = Path(sim.__file__).resolve().parent
+    out = tmp_path_factory.mktemp("dopri5")
+    (out / "harness.c").write_text(_DOPRI5_HARNESS)
+    gcc = shutil.which("gcc") or pytest.fail("gcc not found")
+    proc = subprocess.run([gcc, "-std=c99", "-O2", "-Wall", "-Wextra", "-Wpedantic", "-Werror",
+                           f"-I{src_dir}", str(out / "harness.c"), "-lm", "-o",
+                           str(out / "harness")], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    return out / "harness"
+
+
+@pytest.mark.parametrize("mu, rtol, t_end", [(5.0, 1e-6, 10.0), (50.0, 1e-4, 20.0),
+                                             (1.0, 1e-9, 30.0)])
+def test_c_integrator_takes_scipy_rk45s_steps(dopri5_harness, mu, rtol, t_end):
+    """Same problem, same tolerances: the C Dormand-Prince takes the steps SciPy's RK45 takes
+    (every right-hand-side evaluation at the same time), rejections included.  The cases
+    reject 11, 106 and 77 steps: a step control that grows the step right after a rejection,
+    or accepts an error norm of 1, takes other steps (the earlier one made 710, 4712 and 1898
+    evaluations here instead of 704, 5108 and 1904)."""
+    from scipy.integrate import solve_ivp
+
+    calls = []
+
+    def f(t, y):
+        calls.append(t)
+        return [y[1], mu * (1.0 - y[0] * y[0]) * y[1] - y[0]]
+
+    ref = solve_ivp(f, (0.0, t_end), [2.0, 0.0], method="RK45", rtol=rtol, atol=[1e-6, 1e-6])
+    assert ref.success
+    proc = subprocess.run([str(dopri5_harness), repr(mu), repr(rtol), repr(t_end)],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    c_calls = [float(line.split()[1]) for line in lines if line.startswith("f ")]
+    summary = lines[-1].split()
+    assert summary[:2] == ["rc", "0"]
+    nfev, naccept, nreject = int(summary[3]), int(summary[5]), int(summary[7])
+    assert nfev == ref.nfev == len(c_calls)
+    assert nreject > 0 and naccept + nreject == (nfev - 2) // 6
+    assert c_calls == pytest.approx(calls, rel=1e-9, abs=1e-12)
+    assert [float(v) for v in summary[9:11]] == pytest.approx(ref.y[:, -1], rel=1e-8,
+                                                              abs=1e-10)

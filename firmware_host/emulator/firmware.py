@@ -97,7 +97,6 @@ import errno
 import heapq
 import itertools
 import math
-import numbers
 import os
 import random
 import re
@@ -107,7 +106,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from bellowpair.model.errors import ParameterError, check
+from bellowpair.model.errors import ParameterError
+from bellowpair.model.validate import flag, integer, real
 from bellowpair.firmware_host.protocol import (BAUDRATE, FIRMWARE_MIN_STEPS, CalibrationDone, CalibrationFrame,
                        DisabledFrame, KeyReply, LimitFrame, StepReply, check_key,
                        encode_frame, wrap_pressure_field)
@@ -236,15 +236,6 @@ def _to_int(text: bytes) -> int:
     return int(match.group(1)) if match else 0
 
 
-def _integer(name: str, value, ok, allowed: str) -> int:
-    """``value`` as an int if it is a whole number that ``ok`` accepts, else ParameterError."""
-    whole = (isinstance(value, numbers.Integral) and not isinstance(value, bool)) or \
-        (isinstance(value, float) and value.is_integer())
-    if not (whole and ok(int(value))):
-        raise ParameterError(name, value, allowed)
-    return int(value)
-
-
 def _sign(value) -> int:
     return (value > 0) - (value < 0)
 
@@ -356,14 +347,14 @@ class LegacyFirmware:
                  on_state: Callable[[str], None] | None = None, t0_s: float = 0.0):
         self.key = check_key(key)
         self.variant = variant = resolve_variant(variant)
-        self.min_steps = _integer("min_steps", min_steps, lambda v: v >= 0, "an integer >= 0")
+        self.min_steps = integer("min_steps", min_steps, lambda v: v >= 0, "an integer >= 0")
         if max_steps is None:
             max_steps = max(variant.max_steps, self.min_steps)
-        self.max_steps = _integer("max_steps", max_steps, lambda v: v >= self.min_steps,
+        self.max_steps = integer("max_steps", max_steps, lambda v: v >= self.min_steps,
                                   f"an integer >= min_steps = {self.min_steps}")
-        check("tick_hz", tick_hz, tick_hz > 0, "> 0 Hz")
+        real("tick_hz", tick_hz, lambda v: v > 0, "> 0 Hz")
         self.period_s = 1.0 / float(tick_hz)
-        self.stable_ms = _integer("stable_ms", stable_ms, lambda v: v >= 0, "an integer >= 0 ms")
+        self.stable_ms = integer("stable_ms", stable_ms, lambda v: v >= 0, "an integer >= 0 ms")
         fixed_band = variant.calibration_band_dmbar is not None
         for name, value, default in (("set_point_dmbar", set_point_dmbar, 8500),
                                      ("band_dmbar", band_dmbar, 100)):
@@ -372,49 +363,46 @@ class LegacyFirmware:
                 raise ParameterError(name, value, f"None (the {variant.name} firmware's "
                                      f"calibration band is fixed: {lo} < P < {hi} dmbar)")
             value = default if value is None else value
-            setattr(self, name, None if fixed_band else _integer(
+            setattr(self, name, None if fixed_band else integer(
                 name, value, lambda v: v >= 0, "an integer >= 0 (0.1 mbar)"))
         if pressure_dmbar is None:
             pressure_dmbar = variant.calibrated_pressure_dmbar
-        self.pressure_dmbar = _integer("pressure_dmbar", pressure_dmbar, lambda v: True,
+        self.pressure_dmbar = integer("pressure_dmbar", pressure_dmbar, lambda v: True,
                                        "an integer (0.1 mbar absolute)")
-        check("boot_s", boot_s, boot_s >= 0, ">= 0 s")
+        real("boot_s", boot_s, lambda v: v >= 0, ">= 0 s")
         self.boot_s = float(boot_s)
-        check("baudrate", baudrate, baudrate > 0, "> 0 bit/s")
+        real("baudrate", baudrate, lambda v: v > 0, "> 0 bit/s")
         self.byte_time_s = 10.0 / baudrate if baud_timing else 0.0  # 8N1: 10 bits a byte
         rate = variant.max_step_rate_hz if max_step_rate_hz is None else max_step_rate_hz
-        check("max_step_rate_hz", rate, rate > 0, "> 0 steps/s")
+        real("max_step_rate_hz", rate, lambda v: v > 0, "> 0 steps/s")
         self.max_step_rate_hz = float(rate)
         discard = variant.handshake_discard_s if discard_s is None else discard_s
-        check("discard_s", discard, discard >= 0, ">= 0 s")
+        real("discard_s", discard, lambda v: v >= 0, ">= 0 s")
         self.discard_s = float(discard)
         if calibration_rate_steps_per_s is None:
             calibration_rate_steps_per_s = variant.calibration_rate_steps_per_s
         moves = fixed_band and variant.calibration_rate_steps_per_s > 0
-        check("calibration_rate_steps_per_s", calibration_rate_steps_per_s,
-              calibration_rate_steps_per_s >= 0 if moves else calibration_rate_steps_per_s == 0,
-              ">= 0 steps/s" if moves else
-              f"0 (the {variant.name} firmware's calibration does not move the plunger)")
-        self.calibration_rate_steps_per_s = float(calibration_rate_steps_per_s)
+        self.calibration_rate_steps_per_s = real(
+            "calibration_rate_steps_per_s", calibration_rate_steps_per_s,
+            (lambda v: v >= 0) if moves else (lambda v: v == 0),
+            ">= 0 steps/s" if moves else
+            f"0 (the {variant.name} firmware's calibration does not move the plunger)")
         delay = variant.reply_delay_s if reply_delay_s is None else reply_delay_s
-        check("reply_delay_s", delay, delay >= 0, ">= 0 s")
+        real("reply_delay_s", delay, lambda v: v >= 0, ">= 0 s")
         self.reply_delay_s = float(delay)
         slip = variant.slip_probability if slip_probability is None else slip_probability
-        check("slip_probability", slip, 0 <= slip < 1, "a probability in [0, 1)")
+        real("slip_probability", slip, lambda v: 0 <= v < 1, "a probability in [0, 1)")
         self.slip_probability = float(slip)
-        self.seed = _integer("seed", seed, lambda v: v >= 0, "an integer >= 0")
-        if not isinstance(reset_on_open, bool):
-            raise ParameterError("reset_on_open", reset_on_open, "True or False")
-        self.reset_on_open = reset_on_open
-        check("limit_freeze_s", limit_freeze_s, limit_freeze_s >= 0, ">= 0 s")
+        self.seed = integer("seed", seed, lambda v: v >= 0, "an integer >= 0")
+        self.reset_on_open = flag("reset_on_open", reset_on_open)
+        real("limit_freeze_s", limit_freeze_s, lambda v: v >= 0, ">= 0 s")
         self.limit_freeze_s = float(limit_freeze_s)
-        check("limit_clock_loss_s", limit_clock_loss_s,
-              0 <= limit_clock_loss_s <= self.limit_freeze_s,
-              f"in [0, limit_freeze_s = {self.limit_freeze_s!r}] s")
-        self.limit_clock_loss_s = float(limit_clock_loss_s)
-        self.limit_backoff_steps = _integer("limit_backoff_steps", limit_backoff_steps,
+        self.limit_clock_loss_s = real(
+            "limit_clock_loss_s", limit_clock_loss_s, lambda v: 0 <= v <= self.limit_freeze_s,
+            f"in [0, limit_freeze_s = {self.limit_freeze_s!r}] s")
+        self.limit_backoff_steps = integer("limit_backoff_steps", limit_backoff_steps,
                                             lambda v: v >= 0, "an integer >= 0 steps")
-        check("t0_s", t0_s, True, "a finite time in s")
+        real("t0_s", t0_s, None, "a finite time in s")
         self.sink = sink
         self._on_state = on_state
         self._rng = random.Random(self.seed)
@@ -653,7 +641,7 @@ class LegacyFirmware:
     def truncate_next_frame(self, keep: int | None = None) -> None:
         """Cut the next frame to its first ``keep`` bytes (default: half of it)."""
         if keep is not None:
-            keep = _integer("keep", keep, lambda v: v >= 0, "an integer >= 0 bytes or None")
+            keep = integer("keep", keep, lambda v: v >= 0, "an integer >= 0 bytes or None")
         self._truncate = -1 if keep is None else keep
 
     def stop_answering(self, now: float) -> None:
@@ -1106,7 +1094,7 @@ class LegacyFirmwareEmulator(FirmwareView):
         if unknown:
             raise TypeError(f"unknown firmware option(s) {sorted(unknown)}: expected some of "
                             f"{', '.join(FIRMWARE_OPTIONS)}")
-        check("closed_poll_s", closed_poll_s, closed_poll_s > 0, "> 0 s")
+        real("closed_poll_s", closed_poll_s, lambda v: v > 0, "> 0 s")
         self._cond = threading.Condition()
         self.firmware = LegacyFirmware(key, **firmware_options, sink=self._deliver,
                                        on_state=self._state_changed, t0_s=time.monotonic())

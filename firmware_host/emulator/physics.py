@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 from bellowpair import _bellowpair
 from bellowpair.model import GAIN_PRESETS, Envelope, EnvelopeError, PhysicalParams, param_vector
-from bellowpair.model.errors import check
+from bellowpair.model.validate import real
 
 __all__ = ["Load", "RigPhysics", "hydraulic_frequency", "G_M_PER_S2"]
 
@@ -50,7 +50,7 @@ class Load:
     @classmethod
     def hanging_mass(cls, mass_kg: float) -> "Load":
         """A mass on a pulley: a constant force ``m g`` in -x."""
-        check("Load.mass_kg", mass_kg, mass_kg >= 0, ">= 0 kg")
+        real("Load.mass_kg", mass_kg, lambda v: v >= 0, ">= 0 kg")
         return cls(F_0=mass_kg * G_M_PER_S2, doc=f"{mass_kg * 1e3:g} g on a pulley")
 
     @classmethod
@@ -116,16 +116,13 @@ class RigPhysics:
     t_s: float = 0.0
 
     def __post_init__(self):
-        check("RigPhysics.syringe_area_m2", self.syringe_area_m2, self.syringe_area_m2 > 0,
-              "> 0 m^2")
+        real("RigPhysics.syringe_area_m2", self.syringe_area_m2, lambda v: v > 0, "> 0 m^2")
         omega = hydraulic_frequency(self.phys, self.state[0])
-        check("RigPhysics.dt_s", self.dt_s, 0 < self.dt_s <= 0.2 / omega,
-              f"in (0, {0.2 / omega:.3g}] s (omega_h dt <= 0.2 with omega_h = "
-              f"{omega:.4g} rad/s)")
+        real("RigPhysics.dt_s", self.dt_s, lambda v: 0 < v <= 0.2 / omega,
+             f"in (0, {0.2 / omega:.3g}] s (omega_h dt <= 0.2 with omega_h = {omega:.4g} rad/s)")
         self._params = param_vector(self.phys, GAIN_PRESETS["simulation"])
-        check("RigPhysics.pressure_max_pa", self.pressure_max_pa,
-              0 < self.pressure_max_pa < self.phys.Gamma0, f"in (0, Gamma0 = "
-              f"{self.phys.Gamma0!r}) Pa")
+        real("RigPhysics.pressure_max_pa", self.pressure_max_pa,
+             lambda v: 0 < v < self.phys.Gamma0, f"in (0, Gamma0 = {self.phys.Gamma0!r}) Pa")
         env = Envelope.from_params(self.phys, pressure_ratio=self.pressure_max_pa /
                                    self.phys.Gamma0)
         self._env = env
@@ -142,7 +139,7 @@ class RigPhysics:
             If the payload or a pressure leaves the validity envelope (the rig would hit
             its stroke end or over-pressure): the state is left where it was.
         """
-        check("duration_s", duration_s, duration_s >= 0, ">= 0 s")
+        real("duration_s", duration_s, lambda v: v >= 0, ">= 0 s")
         n = max(1, int(math.ceil(duration_s / self.dt_s - 1e-9))) if duration_s > 0 else 0
         if n == 0:
             return

@@ -14,7 +14,8 @@ import dataclasses
 import math
 
 from bellowpair.model import PhysicalParams
-from bellowpair.model.errors import ParameterError, check
+from bellowpair.model.errors import ParameterError
+from bellowpair.model.validate import real
 
 from bellowpair.firmware_host.config import RigConfig
 from .physics import Load, RigPhysics, hydraulic_frequency
@@ -36,7 +37,7 @@ def plant_params(config: RigConfig, *, mismatch: bool = True,
     for name, factor in factors.items():
         if name not in names:
             raise ParameterError("mismatch factor", name, f"one of {', '.join(names)}")
-        check(f"mismatch factor {name}", factor, math.isfinite(factor) and factor > 0, "> 0")
+        real(f"mismatch factor {name}", factor, lambda v: v > 0, "> 0")
     return phys.replace(**{k: getattr(phys, k) * f for k, f in factors.items()})
 
 
@@ -68,7 +69,7 @@ def make_physics(config: RigConfig, *, mismatch: bool = True, factors: dict | No
         dt_s = min(2e-5, 0.1 / omega)
     physics = RigPhysics(phys=plant, syringe_area_m2=config.syringe_area_m2, dt_s=dt_s,
                          pressure_max_pa=min(13e5, 0.5 * plant.Gamma0))
-    check("start_abs_pa", start_abs_pa, start_abs_pa > 0, "> 0 Pa absolute")
+    real("start_abs_pa", start_abs_pa, lambda v: v > 0, "> 0 Pa absolute")
     start = start_abs_pa - physics.P_atm_pa
     physics.state = [0.0, 0.0, start, start]
     return physics

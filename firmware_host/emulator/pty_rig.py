@@ -36,7 +36,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from bellowpair.model import EnvelopeError
-from bellowpair.model.errors import check
+from bellowpair.model.validate import real
 from .firmware import LegacyFirmwareEmulator, resolve_variant
 from .physics import RigPhysics
 
@@ -88,9 +88,9 @@ class PlungerCoupling:
             raise TypeError(f"physics must be a RigPhysics, got {physics!r}")
         if sorted(pumps) != [1, 2]:
             raise ValueError(f"pumps must be given for actuators 1 and 2, got {sorted(pumps)}")
-        check("steps_per_m", steps_per_m, steps_per_m > 0, "> 0 steps/m")
-        check("noise_std_mbar", noise_std_mbar, noise_std_mbar >= 0, ">= 0 mbar")
-        check("position_noise_m", position_noise_m, position_noise_m >= 0, ">= 0 m")
+        real("steps_per_m", steps_per_m, lambda v: v > 0, "> 0 steps/m")
+        real("noise_std_mbar", noise_std_mbar, lambda v: v >= 0, ">= 0 mbar")
+        real("position_noise_m", position_noise_m, lambda v: v >= 0, ">= 0 m")
         self.physics = physics
         self.pumps = {j: pumps[j] for j in (1, 2)}
         self.steps_per_m = float(steps_per_m)
@@ -183,7 +183,7 @@ class RigEmulator:
                  noise_std_mbar: float = 0.0, position_noise_m: float = 0.0, seed: int = 0,
                  **emulator_options):
         self.physics = physics if physics is not None else RigPhysics()
-        check("RigEmulator.period_s", period_s, period_s > 0, "> 0 s")
+        real("RigEmulator.period_s", period_s, lambda v: v > 0, "> 0 s")
         self.period_s = float(period_s)
         self.pumps = {}
         for j, key in zip((1, 2), keys):

@@ -53,7 +53,6 @@ from __future__ import annotations
 import heapq
 import itertools
 import math
-import numbers
 import sys
 import types
 import weakref
@@ -65,7 +64,7 @@ import numpy as np
 import serial
 from serial.serialutil import PortNotOpenError, SerialBase, SerialException, to_bytes
 
-from bellowpair.model.errors import ParameterError, check
+from bellowpair.model.validate import integer, real
 from .firmware import (FIRMWARE_OPTIONS, FirmwareVariant, FirmwareView, LegacyFirmware,
                               resolve_variant)
 from .physics import RigPhysics
@@ -445,13 +444,8 @@ class SimPump(FirmwareView):
         the physics says (a stuck or failed sensor, an over-pressure); None: the physics'
         readings again, from its next update."""
         if pressure_dmbar is not None:
-            whole = (isinstance(pressure_dmbar, numbers.Integral)
-                     and not isinstance(pressure_dmbar, bool)) or \
-                (isinstance(pressure_dmbar, float) and pressure_dmbar.is_integer())
-            if not whole:
-                raise ParameterError(f"{self.key} pressure override", pressure_dmbar,
-                                     "an integer in 0.1 mbar absolute, or None")
-            pressure_dmbar = int(pressure_dmbar)
+            pressure_dmbar = integer(f"{self.key} pressure override", pressure_dmbar,
+                                     allowed="in 0.1 mbar absolute, or None")
             self.firmware.pressure_dmbar = pressure_dmbar
         self._link.override_dmbar = pressure_dmbar
 
@@ -545,7 +539,7 @@ class InProcessRig:
         if unknown:
             raise TypeError(f"unknown firmware option(s) {sorted(unknown)}: expected some of "
                             f"{', '.join(FIRMWARE_OPTIONS)}")
-        check("InProcessRig.physics_period_s", physics_period_s, physics_period_s > 0, "> 0 s")
+        real("InProcessRig.physics_period_s", physics_period_s, lambda v: v > 0, "> 0 s")
         self.physics = physics
         self.physics_period_s = float(physics_period_s)
         self.id = f"rig{next(_IDS)}"
@@ -647,8 +641,8 @@ class InProcessRig:
         The action runs inside whatever call advanced the rig (a port's read, the clock's
         ``sleep_until``); it must not wait itself, and what it raises comes out of that call.
         """
-        check("InProcessRig.at t_s", t_s, t_s >= self.now_s,
-              f">= the rig's time now, {self.now_s!r} s")
+        real("InProcessRig.at t_s", t_s, lambda v: v >= self.now_s,
+             f">= the rig's time now, {self.now_s!r} s")
         if not callable(action):
             raise TypeError(f"action must be callable, got {action!r}")
         heapq.heappush(self._actions, (float(t_s), next(self._order), action))

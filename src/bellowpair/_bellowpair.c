@@ -14,7 +14,20 @@
 #include "bellowpair_registry.h"
 #include "_dopri5.h"
 
-#define BP_MAX_PORTS 16
+/* Every array below is sized at compile time from the generated sizes: the registry's port
+ * counts (BP_N_IN_<name>, BP_N_OUT_<name>, BP_MAX_N_IN, BP_MAX_N_OUT) and CasADi's work
+ * sizes (<c_symbol>_SZ_ARG, _SZ_RES, _SZ_IW, _SZ_W); a generated/ that no longer fits the
+ * code fails to compile.  At import, every function's <c_symbol>_work() is checked against
+ * its SZ_ macros (they can disagree for some CasADi options; see casadi issue #3697). */
+#define BP_MAX2(a, b) ((a) > (b) ? (a) : (b))
+
+/* Each table entry's ports fit the Function type's arrays and match the registry macros. */
+#define BP_PORTS_FIT(name, sym, nin, nout, pidx)                                            \
+    _Static_assert(nin == BP_N_IN_##name && nout == BP_N_OUT_##name && nin <= BP_MAX_N_IN &&  \
+                       nout <= BP_MAX_N_OUT && sym##_SZ_ARG >= nin && sym##_SZ_RES >= nout,  \
+                   #name ": ports or work sizes do not fit the wrapper's arrays");
+BP_FUNCTION_TABLE(BP_PORTS_FIT)
+#undef BP_PORTS_FIT
 
 typedef int (*bp_eval_t)(const casadi_real **, casadi_real **, casadi_int *, casadi_real *, int);
 typedef int (*bp_work_t)(casadi_int *, casadi_int *, casadi_int *, casadi_int *);
@@ -28,11 +41,12 @@ typedef struct {
     bp_sparsity_t sparsity_in, sparsity_out;
     bp_name_t name_in, name_out;
     int n_in, n_out, params_index;
+    casadi_int sz_arg, sz_res, sz_iw, sz_w; /* the header's SZ_ macros */
 } bp_entry;
 
 #define BP_ENTRY(name, sym, nin, nout, pidx) \
     {#name, sym, sym##_work, sym##_sparsity_in, sym##_sparsity_out, sym##_name_in, \
-     sym##_name_out, nin, nout, pidx},
+     sym##_name_out, nin, nout, pidx, sym##_SZ_ARG, sym##_SZ_RES, sym##_SZ_IW, sym##_SZ_W},
 static const bp_entry bp_table[] = {BP_FUNCTION_TABLE(BP_ENTRY)};
 #undef BP_ENTRY
 
@@ -41,8 +55,8 @@ typedef struct {
     const bp_entry *entry;
     int n_scalar; /* inputs other than the parameter vector */
     double params[BP_N_PARAMS];
-    double lo[BP_MAX_PORTS], hi[BP_MAX_PORTS];
-    char lo_closed[BP_MAX_PORTS], hi_closed[BP_MAX_PORTS];
+    double lo[BP_MAX_N_IN], hi[BP_MAX_N_IN];
+    char lo_closed[BP_MAX_N_IN], hi_closed[BP_MAX_N_IN];
     PyObject *names;  /* tuple of str, one per scalar input */
     PyObject *units;  /* tuple of str */
     PyObject *envelope_error;   /* callable(name, value, lo, hi, unit, lo_closed, hi_closed) */
@@ -51,9 +65,24 @@ typedef struct {
     casadi_real **res;
     casadi_int *iw;
     casadi_real *w;
-    double in[BP_MAX_PORTS];
-    double out[BP_MAX_PORTS];
+    double in[BP_MAX_N_IN];
+    double out[BP_MAX_N_OUT];
 } BPFunction;
+
+/* A new tuple of n floats, or NULL with the exception set. */
+static PyObject *tuple_of_doubles(const double *v, Py_ssize_t n) {
+    PyObject *t = PyTuple_New(n);
+    if (t == NULL) return NULL;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *f = PyFloat_FromDouble(v[i]);
+        if (f == NULL) {
+            Py_DECREF(t);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(t, i, f);
+    }
+    return t;
+}
 
 static int sparsity_is_dense(const casadi_int *sp, casadi_int nrow, casadi_int ncol) {
     /* CasADi's compressed column storage: nrow, ncol, colind[ncol + 1], row[nnz]; a dense
@@ -130,10 +159,6 @@ static int BPFunction_init(BPFunction *self, PyObject *args, PyObject *kwds) {
         PyErr_Format(PyExc_ValueError, "generated function '%s' is not in this extension", name);
         return -1;
     }
-    if (entry->n_in > BP_MAX_PORTS || entry->n_out > BP_MAX_PORTS) {
-        PyErr_Format(PyExc_RuntimeError, "%s has too many ports for this wrapper", name);
-        return -1;
-    }
     self->n_scalar = entry->n_in - (entry->params_index >= 0 ? 1 : 0);
     for (int i = 0; i < entry->n_in; i++) {
         casadi_int rows = (i == entry->params_index) ? BP_N_PARAMS : 1;
@@ -162,10 +187,17 @@ static int BPFunction_init(BPFunction *self, PyObject *args, PyObject *kwds) {
     PyObject *names = PyTuple_New(self->n_scalar), *units = PyTuple_New(self->n_scalar);
     if (names == NULL || units == NULL) goto fail;
     for (int i = 0; i < self->n_scalar; i++) {
-        PyObject *bname, *bunit;
+        PyObject *bname, *bunit, *item = PySequence_Fast_GET_ITEM(seq, i);
         int loc, hic;
-        if (!PyArg_ParseTuple(PySequence_Fast_GET_ITEM(seq, i), "UUddpp", &bname, &bunit,
-                              &self->lo[i], &self->hi[i], &loc, &hic))
+        if (!PyTuple_Check(item)) {
+            PyErr_Format(PyExc_TypeError,
+                         "%s: bounds[%d] must be a tuple (name, unit, lo, hi, lo_closed, "
+                         "hi_closed), not %.100s",
+                         name, i, Py_TYPE(item)->tp_name);
+            goto fail;
+        }
+        if (!PyArg_ParseTuple(item, "UUddpp", &bname, &bunit, &self->lo[i], &self->hi[i],
+                              &loc, &hic))
             goto fail;
         self->lo_closed[i] = (char)loc;
         self->hi_closed[i] = (char)hic;
@@ -248,36 +280,26 @@ static PyObject *BPFunction_eval(BPFunction *self, PyObject *const *args, Py_ssi
                      self->entry->name);
         return NULL;
     }
-    PyObject *result = PyTuple_New(self->entry->n_out);
-    if (result == NULL) return NULL;
     for (int i = 0; i < self->entry->n_out; i++) {
         if (!isfinite(self->out[i])) {
-            Py_DECREF(result);
             PyObject *value = PyFloat_FromDouble(self->out[i]);
-            PyObject *inputs = PyTuple_New(self->n_scalar);
-            if (value != NULL && inputs != NULL) {
-                for (int k = 0; k < self->n_scalar; k++)
-                    PyTuple_SET_ITEM(inputs, k, PyFloat_FromDouble(self->in[k]));
+            PyObject *inputs = value == NULL ? NULL : tuple_of_doubles(self->in, self->n_scalar);
+            if (inputs != NULL)
                 PyErr_Format(self->evaluation_error,
                              "%s: output %s = %R is not finite for inputs %R = %R",
                              self->entry->name, self->entry->name_out(i), value, self->names,
                              inputs);
-            }
             Py_XDECREF(value);
             Py_XDECREF(inputs);
             return NULL;
         }
-        PyTuple_SET_ITEM(result, i, PyFloat_FromDouble(self->out[i]));
     }
-    return result;
+    return tuple_of_doubles(self->out, self->entry->n_out);
 }
 
 static PyObject *BPFunction_get_params(BPFunction *self, void *closure) {
     if (self->entry == NULL || self->entry->params_index < 0) Py_RETURN_NONE;
-    PyObject *t = PyTuple_New(BP_N_PARAMS);
-    if (t == NULL) return NULL;
-    for (int i = 0; i < BP_N_PARAMS; i++) PyTuple_SET_ITEM(t, i, PyFloat_FromDouble(self->params[i]));
-    return t;
+    return tuple_of_doubles(self->params, BP_N_PARAMS);
 }
 
 static PyObject *BPFunction_get_name(BPFunction *self, void *closure) {
@@ -333,14 +355,41 @@ static PyObject *mod_function_names(PyObject *m, PyObject *unused) {
     size_t n = sizeof(bp_table) / sizeof(bp_table[0]);
     PyObject *t = PyTuple_New((Py_ssize_t)n);
     if (t == NULL) return NULL;
-    for (size_t i = 0; i < n; i++) PyTuple_SET_ITEM(t, (Py_ssize_t)i, PyUnicode_FromString(bp_table[i].name));
+    for (size_t i = 0; i < n; i++) {
+        PyObject *u = PyUnicode_FromString(bp_table[i].name);
+        if (u == NULL) {
+            Py_DECREF(t);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(t, (Py_ssize_t)i, u);
+    }
     return t;
 }
 
 /* ---- the closed loop, integrated in C (bp_closed_loop + Dormand-Prince 5(4)) ---------- */
 
-#define BP_CL_N 5
-#define BP_CL_MAX_WORK 4096
+#define BP_CL_N 5 /* (x, p, P1, P2, F_hat) */
+#define BP_PLANT_N 4 /* (x, p, P1, P2) */
+
+/* What the integrators pass to and expect from the functions they call. */
+_Static_assert(BP_N_IN_closed_loop == 11 && BP_N_OUT_closed_loop == BP_CL_N,
+               "bp_cl_rhs passes 11 inputs to bp_closed_loop and reads BP_CL_N rates");
+_Static_assert(BP_N_IN_controller == 7 && BP_N_OUT_controller == 4,
+               "bp_cl_rhs passes 7 inputs to bp_controller and reads 4 outputs");
+_Static_assert(BP_N_IN_plant == 8 && BP_N_OUT_plant == BP_PLANT_N,
+               "bp_eval_plant passes 8 inputs to bp_plant and reads BP_PLANT_N rates");
+_Static_assert(BP_N_IN_geometry == 2 && BP_N_OUT_geometry == 5,
+               "bp_velocity passes 2 inputs to bp_geometry and reads 5 outputs");
+_Static_assert(BP_CL_N <= BP_DOPRI5_MAX_N, "the closed loop has more states than bp_dopri5");
+
+/* Work arrays shared by the functions the integrators call: the largest generated sizes
+ * (at least 1: ISO C has no empty arrays). */
+#define BP_INT_SZ_IW                                                                        \
+    BP_MAX2(BP_MAX2(BP_MAX2(bp_closed_loop_SZ_IW, bp_controller_SZ_IW),                     \
+                    BP_MAX2(bp_plant_SZ_IW, bp_geometry_SZ_IW)), 1)
+#define BP_INT_SZ_W                                                                         \
+    BP_MAX2(BP_MAX2(BP_MAX2(bp_closed_loop_SZ_W, bp_controller_SZ_W),                       \
+                    BP_MAX2(bp_plant_SZ_W, bp_geometry_SZ_W)), 1)
 
 typedef struct {
     const double *params;       /* the controller's model */
@@ -349,16 +398,16 @@ typedef struct {
     double x_lo, x_hi, p_lo, p_hi;
     int bad_index;    /* which state left the envelope (or -1: an output not finite) */
     double bad_value, bad_t;
-    casadi_int iw[BP_CL_MAX_WORK];
-    casadi_real w[BP_CL_MAX_WORK];
+    casadi_int iw[BP_INT_SZ_IW];
+    casadi_real w[BP_INT_SZ_W];
 } bp_cl_ctx;
 
 /* The velocity p/M(x) of state y, with the geometry's mass. */
 static int bp_velocity(const double *y, const double *params, casadi_int *iw, casadi_real *w,
                        double *xdot) {
-    double geo[5];
-    const casadi_real *garg[16] = {&y[0], params};
-    casadi_real *gres[16] = {&geo[0], &geo[1], &geo[2], &geo[3], &geo[4]};
+    double geo[BP_N_OUT_geometry];
+    const casadi_real *garg[bp_geometry_SZ_ARG] = {&y[0], params};
+    casadi_real *gres[bp_geometry_SZ_RES] = {&geo[0], &geo[1], &geo[2], &geo[3], &geo[4]};
     if (bp_geometry(garg, gres, iw, w, 0) != 0) return 3;
     *xdot = y[1] / geo[0];
     return 0;
@@ -371,8 +420,9 @@ static int bp_eval_plant(const double *y, double xdot, const double *U,
                          casadi_real *w, double *dydt) {
     double force = force_coeffs[0] + force_coeffs[1] * y[0] +
                    force_coeffs[2] * tanh(force_coeffs[3] * xdot);
-    const casadi_real *arg[16] = {&y[0], &y[1], &y[2], &y[3], &U[0], &U[1], &force, params};
-    casadi_real *res[16] = {&dydt[0], &dydt[1], &dydt[2], &dydt[3]};
+    const casadi_real *arg[bp_plant_SZ_ARG] = {&y[0], &y[1], &y[2], &y[3],
+                                               &U[0], &U[1], &force, params};
+    casadi_real *res[bp_plant_SZ_RES] = {&dydt[0], &dydt[1], &dydt[2], &dydt[3]};
     return bp_plant(arg, res, iw, w, 0) != 0 ? 3 : 0;
 }
 
@@ -391,19 +441,21 @@ static int bp_cl_rhs(double t, const double *y, double *dydt, void *vctx) {
         }
     }
     if (c->plant_params == NULL) {
-        const casadi_real *arg[16] = {&y[0], &y[1], &y[2], &y[3], &y[4], &c->x_star,
-                                      &c->force[0], &c->force[1], &c->force[2], &c->force[3],
-                                      c->params};
-        casadi_real *res[16] = {&dydt[0], &dydt[1], &dydt[2], &dydt[3], &dydt[4]};
+        const casadi_real *arg[bp_closed_loop_SZ_ARG] = {
+            &y[0], &y[1], &y[2], &y[3], &y[4], &c->x_star, &c->force[0], &c->force[1],
+            &c->force[2], &c->force[3], c->params};
+        casadi_real *res[bp_closed_loop_SZ_RES] = {&dydt[0], &dydt[1], &dydt[2], &dydt[3],
+                                                   &dydt[4]};
         if (bp_closed_loop(arg, res, c->iw, c->w, 0) != 0) return 3;
     } else {
         /* Model mismatch: the controller measures the true velocity p/M_true and computes
          * with its own model; the plant evolves with the true parameters. */
-        double xdot, ctl_out[4];
+        double xdot, ctl_out[BP_N_OUT_controller];
         if (bp_velocity(y, c->plant_params, c->iw, c->w, &xdot) != 0) return 3;
-        const casadi_real *carg[16] = {&y[0], &xdot, &y[2], &y[3], &y[4], &c->x_star,
-                                       c->params};
-        casadi_real *cres[16] = {&ctl_out[0], &ctl_out[1], &ctl_out[2], &ctl_out[3]};
+        const casadi_real *carg[bp_controller_SZ_ARG] = {&y[0], &xdot, &y[2], &y[3], &y[4],
+                                                         &c->x_star, c->params};
+        casadi_real *cres[bp_controller_SZ_RES] = {&ctl_out[0], &ctl_out[1], &ctl_out[2],
+                                                   &ctl_out[3]};
         if (bp_controller(carg, cres, c->iw, c->w, 0) != 0) return 3;
         if (bp_eval_plant(y, xdot, ctl_out, c->force, c->plant_params, c->iw, c->w, dydt) != 0)
             return 3;
@@ -456,17 +508,6 @@ static PyObject *mod_integrate_closed_loop(PyObject *m, PyObject *args) {
     double params[BP_N_PARAMS], plant_params[BP_N_PARAMS], y[BP_CL_N], atol[BP_CL_N],
         bounds[4];
     if (ctx == NULL) return PyErr_NoMemory();
-    bp_work_t works[4] = {bp_closed_loop_work, bp_geometry_work, bp_controller_work,
-                          bp_plant_work};
-    for (int i = 0; i < 4; i++) {
-        casadi_int sz_arg, sz_res, sz_iw, sz_w;
-        works[i](&sz_arg, &sz_res, &sz_iw, &sz_w);
-        if (sz_arg > 16 || sz_res > 16 || sz_iw > BP_CL_MAX_WORK || sz_w > BP_CL_MAX_WORK) {
-            PyMem_Free(ctx);
-            PyErr_SetString(PyExc_RuntimeError, "a generated function needs more work space");
-            return NULL;
-        }
-    }
     if (o_plant != Py_None) {
         if (parse_doubles(o_plant, plant_params, BP_N_PARAMS, "plant_params") < 0) {
             PyMem_Free(ctx);
@@ -556,12 +597,12 @@ typedef struct {
     double x_lo, x_hi, p_lo, p_hi;
     int bad_index;
     double bad_value;
-    casadi_int iw[BP_CL_MAX_WORK];
-    casadi_real w[BP_CL_MAX_WORK];
+    casadi_int iw[BP_INT_SZ_IW];
+    casadi_real w[BP_INT_SZ_W];
 } bp_plant_ctx;
 
 static int bp_plant_rhs(const double *y, double *dydt, bp_plant_ctx *c) {
-    for (int i = 0; i < 4; i++) {
+    for (int i = 0; i < BP_PLANT_N; i++) {
         int ok = isfinite(y[i]);
         if (i == 0) ok = ok && y[i] > c->x_lo && y[i] < c->x_hi;
         if (i >= 2) ok = ok && y[i] >= c->p_lo && y[i] <= c->p_hi;
@@ -575,7 +616,7 @@ static int bp_plant_rhs(const double *y, double *dydt, bp_plant_ctx *c) {
     if (bp_velocity(y, c->params, c->iw, c->w, &xdot) != 0 ||
         bp_eval_plant(y, xdot, c->U, c->force, c->params, c->iw, c->w, dydt) != 0)
         return 3;
-    for (int i = 0; i < 4; i++) {
+    for (int i = 0; i < BP_PLANT_N; i++) {
         if (!isfinite(dydt[i])) {
             c->bad_index = -1;
             c->bad_value = dydt[i];
@@ -600,10 +641,10 @@ static PyObject *mod_integrate_plant(PyObject *m, PyObject *args) {
         return NULL;
     }
     bp_plant_ctx *c = PyMem_Calloc(1, sizeof(bp_plant_ctx));
-    double params[BP_N_PARAMS], y[4], bounds[4];
+    double params[BP_N_PARAMS], y[BP_PLANT_N], bounds[4];
     if (c == NULL) return PyErr_NoMemory();
     if (parse_doubles(o_params, params, BP_N_PARAMS, "params") < 0 ||
-        parse_doubles(o_y0, y, 4, "y0") < 0 || parse_doubles(o_force, c->force, 4, "force") < 0 ||
+        parse_doubles(o_y0, y, BP_PLANT_N, "y0") < 0 || parse_doubles(o_force, c->force, 4, "force") < 0 ||
         parse_doubles(o_bounds, bounds, 4, "bounds") < 0) {
         PyMem_Free(c);
         return NULL;
@@ -617,17 +658,18 @@ static PyObject *mod_integrate_plant(PyObject *m, PyObject *args) {
     c->p_hi = bounds[3];
     int status = 0;
     long done = 0;
-    double k1[4], k2[4], k3[4], k4[4], yt[4];
+    double k1[BP_PLANT_N], k2[BP_PLANT_N], k3[BP_PLANT_N], k4[BP_PLANT_N], yt[BP_PLANT_N];
     Py_BEGIN_ALLOW_THREADS
     for (; done < n_steps && status == 0; done++) {
         if ((status = bp_plant_rhs(y, k1, c)) != 0) break;
-        for (int i = 0; i < 4; i++) yt[i] = y[i] + 0.5 * dt * k1[i];
+        for (int i = 0; i < BP_PLANT_N; i++) yt[i] = y[i] + 0.5 * dt * k1[i];
         if ((status = bp_plant_rhs(yt, k2, c)) != 0) break;
-        for (int i = 0; i < 4; i++) yt[i] = y[i] + 0.5 * dt * k2[i];
+        for (int i = 0; i < BP_PLANT_N; i++) yt[i] = y[i] + 0.5 * dt * k2[i];
         if ((status = bp_plant_rhs(yt, k3, c)) != 0) break;
-        for (int i = 0; i < 4; i++) yt[i] = y[i] + dt * k3[i];
+        for (int i = 0; i < BP_PLANT_N; i++) yt[i] = y[i] + dt * k3[i];
         if ((status = bp_plant_rhs(yt, k4, c)) != 0) break;
-        for (int i = 0; i < 4; i++) y[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+        for (int i = 0; i < BP_PLANT_N; i++)
+            y[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
     }
     Py_END_ALLOW_THREADS
     PyObject *result = Py_BuildValue("(i(dddd)lid)", status, y[0], y[1], y[2], y[3], done,
@@ -648,7 +690,28 @@ static struct PyModuleDef moduledef = {PyModuleDef_HEAD_INIT, "_bellowpair",
                                        "Compiled bellowpair functions (from generated/).", -1,
                                        module_methods, NULL, NULL, NULL, NULL};
 
+/* No function's <c_symbol>_work() asks for more than its SZ_ macros (the arrays above are
+ * sized by the macros); 0, or -1 with ImportError set. */
+static int check_work_sizes(void) {
+    for (size_t i = 0; i < sizeof(bp_table) / sizeof(bp_table[0]); i++) {
+        const bp_entry *e = &bp_table[i];
+        casadi_int sz_arg = 0, sz_res = 0, sz_iw = 0, sz_w = 0;
+        if (e->work(&sz_arg, &sz_res, &sz_iw, &sz_w) != 0 || sz_arg > e->sz_arg ||
+            sz_res > e->sz_res || sz_iw > e->sz_iw || sz_w > e->sz_w) {
+            PyErr_Format(PyExc_ImportError,
+                         "generated/ is inconsistent: %s_work() asks for (%lld, %lld, %lld, %lld) "
+                         "but its SZ_ macros give (%lld, %lld, %lld, %lld)",
+                         e->name, (long long)sz_arg, (long long)sz_res, (long long)sz_iw,
+                         (long long)sz_w, (long long)e->sz_arg, (long long)e->sz_res,
+                         (long long)e->sz_iw, (long long)e->sz_w);
+            return -1;
+        }
+    }
+    return 0;
+}
+
 PyMODINIT_FUNC PyInit__bellowpair(void) {
+    if (check_work_sizes() < 0) return NULL;
     if (PyType_Ready(&BPFunctionType) < 0) return NULL;
     PyObject *m = PyModule_Create(&moduledef);
     if (m == NULL) return NULL;

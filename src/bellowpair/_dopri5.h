@@ -1,11 +1,17 @@
 /* _dopri5.h: an adaptive Dormand-Prince 5(4) integrator for small ODEs, in plain C99.
  *
- * The error norm and step-size control are those of SciPy's RK45 (RMS norm of the error
- * scaled by atol_i + rtol * max(|y_i|, |y_new_i|); safety 0.9, factors clamped to
- * [0.2, 10]), so that the same tolerances mean the same thing on both paths.  Outputs
- * between steps come from the method's 4th-order continuous extension (the interpolant
- * SciPy's RK45 uses); only the last step is shortened, to end exactly at the final time.
- * No allocation: the caller passes every buffer.
+ * Initial step, error norm and step-size control are those of SciPy's RK45
+ * (scipy/integrate/_ivp/rk.py, RungeKutta._step_impl, and common.select_initial_step), so
+ * that the same tolerances mean the same thing, and take the same steps, on both paths:
+ * - the error norm is the RMS of the error scaled by atol_i + rtol * max(|y_i|, |y_new_i|);
+ * - a step is accepted iff that norm is < 1 (a norm of exactly 1 is rejected);
+ * - the next step is h * min(10, 0.9 * norm^(-1/5)) (10 for a zero norm), but never larger
+ *   than h once a step has been rejected on the way to this accepted one (no growth after a
+ *   rejection); a rejected step shrinks by max(0.2, 0.9 * norm^(-1/5));
+ * - the step may not fall below 10 ulps of t (SciPy's min_step).
+ * Outputs between steps come from the method's 4th-order continuous extension (the
+ * interpolant SciPy's RK45 uses); only the last step is shortened, to end exactly at the
+ * final time.  No allocation: the caller passes every buffer.
  */
 #ifndef BELLOWPAIR_DOPRI5_H
 #define BELLOWPAIR_DOPRI5_H
@@ -47,7 +53,8 @@ static const double bp_dopri5_P[7][4] = {
 
 /* Integrate y' = f(t, y) from t_out[0] (y holds the initial state) through every t_out[k];
  * y_out receives n_out rows of n values.  Returns 0, the RHS's non-zero code, -1 if
- * max_steps is exceeded, or -2 if the step size underflows. */
+ * max_steps is exceeded, -2 if the step size falls below SciPy's min_step, or -3 if n is
+ * not in [1, BP_DOPRI5_MAX_N] or n_out < 1. */
 static int bp_dopri5(int n, bp_rhs_t f, void *ctx, double *y, const double *t_out, long n_out,
                      double *y_out, double rtol, const double *atol, long max_steps,
                      bp_dopri5_stats *stats) {
@@ -67,7 +74,7 @@ static int bp_dopri5(int n, bp_rhs_t f, void *ctx, double *y, const double *t_ou
         k5[BP_DOPRI5_MAX_N], k6[BP_DOPRI5_MAX_N], k7[BP_DOPRI5_MAX_N];
     double yt[BP_DOPRI5_MAX_N], yn[BP_DOPRI5_MAX_N], err[BP_DOPRI5_MAX_N], sc[BP_DOPRI5_MAX_N];
     int rc;
-    if (n > BP_DOPRI5_MAX_N || n_out < 1) return -3;
+    if (n < 1 || n > BP_DOPRI5_MAX_N || n_out < 1) return -3;
     stats->nfev = stats->naccept = stats->nreject = 0;
     double t = t_out[0];
     stats->t = t;
@@ -79,7 +86,10 @@ static int bp_dopri5(int n, bp_rhs_t f, void *ctx, double *y, const double *t_ou
     /* Initial step as in SciPy's select_initial_step (order 5). */
     for (int i = 0; i < n; i++) sc[i] = atol[i] + rtol * fabs(y[i]);
     double d0 = bp_rms(n, y, sc), d1 = bp_rms(n, k1, sc);
+    const double t_end = t_out[n_out - 1];
+    const double interval = t_end - t;
     double h0 = (d0 < 1e-5 || d1 < 1e-5) ? 1e-6 : 0.01 * d0 / d1;
+    h0 = fmin(h0, interval);
     for (int i = 0; i < n; i++) yt[i] = y[i] + h0 * k1[i];
     if ((rc = f(t + h0, yt, k2, ctx)) != 0) return rc;
     stats->nfev++;
@@ -87,19 +97,26 @@ static int bp_dopri5(int n, bp_rhs_t f, void *ctx, double *y, const double *t_ou
     double d2 = bp_rms(n, err, sc);
     double dmax = d1 > d2 ? d1 : d2;
     double h1 = dmax <= 1e-15 ? fmax(1e-6, h0 * 1e-3) : pow(0.01 / dmax, 1.0 / 5);
-    double h = fmin(100 * h0, h1);
+    double h = fmin(fmin(100 * h0, h1), interval);
 
     long k = 1;
-    const double t_end = t_out[n_out - 1];
+    int rejected = 0; /* a step was rejected since the last accepted one */
     while (k < n_out) {
         if (stats->naccept + stats->nreject >= max_steps) return -1;
+        /* SciPy's min_step = 10 |nextafter(t, +inf) - t|: a new step starts at least that
+         * long; a step that rejections shrink below it fails.  Checked before the last
+         * step is shortened to land on t_end. */
+        const double min_step = 10 * fabs(nextafter(t, INFINITY) - t);
+        if (h < min_step) {
+            if (rejected) return -2;
+            h = min_step;
+        }
         int lands = 0;
         double step = h;
         if (t + step >= t_end) {
             step = t_end - t;
             lands = 1;
         }
-        if (step < 1e-14 * fabs(t) + 1e-300) return -2;
         for (int i = 0; i < n; i++) yt[i] = y[i] + step * a21 * k1[i];
         if ((rc = f(t + c2 * step, yt, k2, ctx)) != 0) return rc;
         for (int i = 0; i < n; i++) yt[i] = y[i] + step * (a31 * k1[i] + a32 * k2[i]);
@@ -125,7 +142,7 @@ static int bp_dopri5(int n, bp_rhs_t f, void *ctx, double *y, const double *t_ou
             sc[i] = atol[i] + rtol * fmax(fabs(y[i]), fabs(yn[i]));
         }
         double en = bp_rms(n, err, sc);
-        if (en <= 1.0) {
+        if (en < 1.0) {
             stats->naccept++;
             double t_new = lands ? t_end : t + step;
             /* Outputs inside (t, t_new]: the continuous extension; the end point exactly. */
@@ -158,9 +175,12 @@ static int bp_dopri5(int n, bp_rhs_t f, void *ctx, double *y, const double *t_ou
                 k1[i] = k7[i]; /* first same as last */
             }
             double fac = en == 0.0 ? 10.0 : fmin(10.0, 0.9 * pow(en, -1.0 / 5));
+            if (rejected) fac = fmin(1.0, fac); /* no growth right after a rejection */
+            rejected = 0;
             h = step * fac;
         } else {
             stats->nreject++;
+            rejected = 1;
             h = step * fmax(0.2, 0.9 * pow(en, -1.0 / 5));
         }
     }

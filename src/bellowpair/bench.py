@@ -36,7 +36,6 @@ import math
 import os
 import platform
 import shutil
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -44,6 +43,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from .files import write_atomic
+from .stats import percentile, percentiles
+from bellowpair.model.validate import integer
 
 __all__ = ["run_bench", "format_table", "serial_link_limit", "HARNESS_C", "PAPER_RATE_HZ",
            "MAX_OVERRUN_FRACTION"]
@@ -115,8 +118,8 @@ def _timeit(fn, n: int, repeats: int, extra=()) -> list:
 
 
 def _stats(samples) -> dict:
-    q = np.percentile(samples, [10, 50, 90])
-    return {"median": float(q[1]), "p10": float(q[0]), "p90": float(q[2]),
+    q = percentiles(samples, (10, 50, 90))
+    return {"median": q[1], "p10": q[0], "p90": q[2],
             "n_repeats": len(samples)}
 
 
@@ -201,7 +204,7 @@ def _bench_simulation(phys, gains, quick: bool) -> dict:
         t0 = time.perf_counter()
         y_fast, nfev_fast = fast()
         fast_times.append(time.perf_counter() - t0)
-    fast_s, base_s = statistics.median(fast_times), statistics.median(base_times)
+    fast_s, base_s = percentile(fast_times, 50), percentile(base_times, 50)
     diff = np.abs(y_fast - y_base)
     return {
         "fast_s": fast_s, "baseline_s": base_s, "speedup": base_s / fast_s,
@@ -209,8 +212,7 @@ def _bench_simulation(phys, gains, quick: bool) -> dict:
         "final_state_diff_max_over_atol": float(np.max(diff / np.asarray(_ATOL))),
         "nfev": {"fast": int(nfev_fast), "baseline": int(nfev_base)},
         "rtol": rtol, "atol": list(_ATOL),
-        "fast_p10_p90_s": [float(np.percentile(fast_times, 10)),
-                           float(np.percentile(fast_times, 90))],
+        "fast_p10_p90_s": list(percentiles(fast_times, (10, 90))),
     }
 
 
@@ -275,17 +277,14 @@ def serial_link_limit(max_steps: int, *, step_width: int = 4, baudrate: int | No
     ValueError, TypeError
         ``max_steps``/``min_steps`` the protocol refuses.
     """
-    from bellowpair.model.errors import check
 
     from bellowpair.firmware_host.protocol import (BAUDRATE, FIRMWARE_MIN_STEPS, MAX_MILLIS_MS,
                                          MIN_PRESSURE_FIELD, LegacyAsciiProtocol, StepReply,
                                          encode_frame)
 
     baudrate = BAUDRATE if baudrate is None else baudrate
-    check("baudrate", baudrate, isinstance(baudrate, int) and not isinstance(baudrate, bool)
-          and baudrate > 0, "an integer > 0 bit/s")
-    check("step_width", step_width, isinstance(step_width, int)
-          and not isinstance(step_width, bool) and step_width > 0, "an integer > 0 digits")
+    baudrate = integer("baudrate", baudrate, lambda b: b > 0, "> 0 bit/s")
+    step_width = integer("step_width", step_width, lambda w: w > 0, "> 0 digits")
     protocol = LegacyAsciiProtocol(max_steps, min_steps=FIRMWARE_MIN_STEPS
                                    if min_steps is None else min_steps)
     request = protocol.step_request(max_steps)
@@ -302,8 +301,6 @@ def serial_link_limit(max_steps: int, *, step_width: int = 4, baudrate: int | No
 def _host_loop_config(rate_hz: float):
     """The emulated rig at ``rate_hz``: the watchdog above two periods, the velocity
     filter's cut-off below a fifth of the rate (both as configured where that holds)."""
-    import bellowpair.firmware_host as fh
-
     from bellowpair.firmware_host.config import EMULATED_CONFIG, load_config
 
     base = load_config(EMULATED_CONFIG)
@@ -316,10 +313,8 @@ def _host_loop_config(rate_hz: float):
 
 
 def _pcts(values) -> dict:
-    if len(values) == 0:
-        return {"p50_s": None, "p99_s": None, "max_s": None}
-    q = np.percentile(np.asarray(values, dtype=float), [50, 99, 100])
-    return {"p50_s": float(q[0]), "p99_s": float(q[1]), "max_s": float(q[2])}
+    q = percentiles(values, (50, 99, 100)) or (None, None, None)
+    return {"p50_s": q[0], "p99_s": q[1], "max_s": q[2]}
 
 
 def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
@@ -331,7 +326,7 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
     from bellowpair.firmware_host.clock import MonotonicClock
     from bellowpair.firmware_host.emulator.plant import make_rig_emulator
     from bellowpair.firmware_host.emulator.firmware import VARIANTS
-    from bellowpair.firmware_host.loop import EXTRA_COLUMNS, HostLoop
+    from bellowpair.firmware_host.loop import CycleRecord, HostLoop
     from bellowpair.firmware_host.position import CallablePosition
     from bellowpair.firmware_host.protocol import StepReply, encode_frame
     from bellowpair.firmware_host.rig import Rig
@@ -363,7 +358,8 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
         with Rig(config, position=CallablePosition(read_position, clock.now),
                  ports=list(emu.ports.values()), discovery=_DISCOVERY,
                  calibration_timeout_s=5.0) as rig:
-            log = TimedRunLog(log_path, EXTRA_COLUMNS, overwrite=True, metadata={
+            log = TimedRunLog(log_path, CycleRecord.extra_columns(), overwrite=True,
+                              units=CycleRecord.standard_units(config), metadata={
                 "config": config.as_dict(), "controller": "energy_shaping",
                 "bench": {"rate_hz": rate_hz, "variant": variant}})
             log.spans = []
@@ -601,8 +597,8 @@ def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quic
         "simulation": simulation,
         "batch": batch,
         "toolchain": {
-            "generate_s": statistics.median(gen_s),
-            "verify_s": statistics.median(ver_s) if ver_s else None,
+            "generate_s": percentile(gen_s, 50),
+            "verify_s": percentile(ver_s, 50),
         },
         "host_loop": host_loop,
         "machine": {
@@ -616,7 +612,7 @@ def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quic
         },
         "quick": quick,
     }
-    out.write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
+    write_atomic(out, json.dumps(result, indent=2, sort_keys=True) + "\n")
     print(format_table(result))
     print(f"wrote {out}")
     return result

@@ -27,7 +27,8 @@ import numpy as np
 from bellowpair import _bellowpair
 from .compiled import MODEL_HASH, Controller, Geometry, Plant
 from bellowpair.model import GAIN_PRESETS, Envelope, Gains, PhysicalParams, param_vector
-from bellowpair.model.errors import EnvelopeError, ParameterError, check
+from bellowpair.model.errors import EnvelopeError, ParameterError, SimulationError
+from bellowpair.model.validate import real
 
 __all__ = ["FORCES", "ENGINES", "ForceLaw", "SimConfig", "SimResult", "simulate",
            "robustness_batch", "perturbed_plant",
@@ -62,6 +63,9 @@ FORCES = {
 }
 
 ENGINES = ("scipy", "c")
+
+#: The ``solve_ivp`` methods engine ``"scipy"`` accepts.
+SCIPY_METHODS = ("RK45", "RK23", "DOP853", "Radau", "BDF", "LSODA")
 
 #: Header of the simulation CSVs (all SI: s, m, m/s, Pa, Pa, N, N, m^3/s, m^3/s).
 CSV_COLUMNS = ("t", "x", "xdot", "P1", "P2", "F_hat", "F_tilde", "U1", "U2")
@@ -121,10 +125,13 @@ class SimConfig:
             raise ParameterError("SimConfig.law", self.law,
                                  "'shipped' with engine 'c' (bp_closed_loop is the shipped "
                                  "law; use engine 'scipy' for the others)")
-        check("SimConfig.duration", self.duration, self.duration > 0, "> 0 s")
-        check("SimConfig.output_dt", self.output_dt,
-              0 < self.output_dt <= min(0.01, self.duration), "in (0, min(0.01, duration)] s")
-        check("SimConfig.rtol", self.rtol, 0 < self.rtol < 1, "in (0, 1)")
+        if self.engine == "scipy" and self.method not in SCIPY_METHODS:
+            raise ParameterError("SimConfig.method", self.method,
+                                 f"a solve_ivp method, one of {list(SCIPY_METHODS)}")
+        real("SimConfig.duration", self.duration, lambda v: v > 0, "> 0 s")
+        real("SimConfig.output_dt", self.output_dt, lambda v: 0 < v <= min(0.01, self.duration),
+             "in (0, min(0.01, duration)] s")
+        real("SimConfig.rtol", self.rtol, lambda v: 0 < v < 1, "in (0, 1)")
 
 
 @dataclass
@@ -146,8 +153,8 @@ def simulate(force, config: SimConfig = SimConfig()) -> SimResult:
     ------
     EnvelopeError
         If the trajectory leaves the validity envelope (the compiled functions check it).
-    RuntimeError
-        If the integrator fails.
+    SimulationError
+        If the integrator fails (a ``RuntimeError``).
     """
     if isinstance(force, str):
         if force not in FORCES:
@@ -186,7 +193,7 @@ def _integrate_scipy(law, config, ctl, t_eval):
                     method=config.method, t_eval=t_eval, rtol=config.rtol,
                     atol=list(config.atol))
     if not sol.success:
-        raise RuntimeError(f"solve_ivp ({config.method}) failed: {sol.message}")
+        raise SimulationError(f"solve_ivp ({config.method}) failed: {sol.message}")
     return sol.t, sol.y.T, {"name": "scipy.integrate.solve_ivp", "method": config.method,
                             "nfev": int(sol.nfev)}
 
@@ -216,7 +223,7 @@ def _integrate_c(law, config, ctl, t_eval):
                       "grows without bound, the closed loop becomes infinitely stiff)"}
         state = ", ".join(f"{n}={v:.6g} {u}" for n, v, u in
                           zip(_STATE_NAMES, y_reached, _STATE_UNITS))
-        raise RuntimeError(f"C integrator stopped at t = {t_reached:.6g} s ({state}): "
+        raise SimulationError(f"C integrator stopped at t = {t_reached:.6g} s ({state}): "
                            f"{reason.get(status, f'status {status}')}")
     return t_eval, np.asarray(rows), {"name": "bellowpair C Dormand-Prince 5(4)",
                                       "method": "RK45", "nfev": int(nfev),

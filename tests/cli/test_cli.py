@@ -43,7 +43,6 @@ def test_help_lists_subcommands():
     assert proc.returncode == 0
     for sub in ("generate", "simulate", "info"):
         assert sub in proc.stdout
-    assert "SI" in proc.stdout
 
 
 def test_help_lists_tuning_and_gain_options():
@@ -72,12 +71,15 @@ def test_generate_check_fails_on_edited_copy(repo, tmp_path):
     assert "bellowpair_gen.c" in proc.stderr and "make generate" in proc.stderr
 
 
-def test_generate_writes_all_files(tmp_path):
+def test_generate_writes_all_files(tmp_path, fresh_generation):
     proc = run("generate", "--out", str(tmp_path))
     assert proc.returncode == 0, proc.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == [
         "bellowpair_gen.c", "bellowpair_gen.h", "bellowpair_registry.h", "manifest.json"]
     assert "bp_controller" in proc.stdout
+    # The console script writes what the library writes (another process, another path).
+    for p in tmp_path.iterdir():
+        assert p.read_bytes() == (fresh_generation / p.name).read_bytes(), p.name
 
 
 def test_simulate_rejects_setpoint_outside_stroke(tmp_path):

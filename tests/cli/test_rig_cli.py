@@ -17,8 +17,7 @@ import pytest
 import bellowpair.firmware_host as fh
 from bellowpair.firmware_host.config import load_config
 from bellowpair.firmware_host.emulator.plant import make_rig_emulator
-from bellowpair.firmware_host.analysis.report import read_log
-from bellowpair.firmware_host.runlog import sidecar_path
+from bellowpair.firmware_host.runlog import read_log, sidecar_path
 from bellowpair.firmware_host.udp_position import UdpPositionPublisher
 
 EMULATED = Path(fh.__file__).with_name("rig_emulated.toml")
@@ -213,7 +212,8 @@ def test_rig_demo_writes_its_log_and_figure(tmp_path):
 def test_bellowpair_rig_runs_the_open_loop_table_on_the_same_loop(tmp_path, emulated_rig):
     """`--controller open_loop --table`: the lookup table, through the same loop, log and
     safety as the energy-shaping controller."""
-    from bellowpair.firmware_host.analysis.experiments import EmulatedRig, calibrate
+    from bellowpair.firmware_host.analysis.experiments import calibrate
+    from bellowpair.firmware_host.emulator.rigs import EmulatedRig
 
     table = tmp_path / "table.json"
     calibrate(load_config(EMULATED), table, rig=EmulatedRig(seed=1), d_max_m=0.5e-3,

@@ -39,8 +39,8 @@ import pytest
 
 from bellowpair import compiled
 from bellowpair.codegen import generate as gen
-from bellowpair.codegen.fingerprint import model_source_hash, source_files
-from bellowpair.codegen.functions import FUNCTION_OPTIONS, build
+from bellowpair.codegen.fingerprint import source_files
+from bellowpair.codegen.functions import build
 from bellowpair.codegen.registry import C_PREFIX, FUNCTIONS, by_name
 from bellowpair.model import (PARAM_LAYOUT, Envelope, EnvelopeError, Gains, PhysicalParams,
                               param_vector)
@@ -405,15 +405,16 @@ def test_sanitized_outputs_equal_casadi(harness, casadi_functions, spec):
 # 4. determinism, sync with the committed files, manifest
 
 
-def test_generation_is_deterministic(tmp_path):
-    gen.generate(tmp_path / "a")
-    gen.generate(tmp_path / "b")
-    for d in ("a", "b"):
-        assert sorted(p.name for p in (tmp_path / d).iterdir()) == sorted(gen.REQUIRED_FILES)
+def test_generation_is_deterministic(tmp_path, fresh_generation):
+    gen.generate(tmp_path / "b")  # the session's generation is the first run
+    for d in (fresh_generation, tmp_path / "b"):
+        assert sorted(p.name for p in d.iterdir()) == sorted(gen.REQUIRED_FILES)
     for name in gen.REQUIRED_FILES:
-        a = (tmp_path / "a" / name).read_bytes()
-        assert a == (tmp_path / "b" / name).read_bytes(), f"{name} differs between two runs"
-        assert str(tmp_path).encode() not in a, f"{name} contains the output path"
+        a = (fresh_generation / name).read_bytes()
+        b = (tmp_path / "b" / name).read_bytes()
+        assert a == b, f"{name} differs between two runs"
+        assert str(fresh_generation).encode() not in a, f"{name} contains the output path"
+        assert str(tmp_path).encode() not in b, f"{name} contains the output path"
 
 
 def test_installed_model_is_the_repository_source():
@@ -424,57 +425,111 @@ def test_installed_model_is_the_repository_source():
                        f"reinstall it (make install) before testing")
 
 
-def test_committed_generated_is_fresh(tmp_path):
-    gen.generate(tmp_path)
+def test_committed_generated_is_fresh(fresh_generation):
+    fresh = fresh_generation
     differ = [name for name in gen.REQUIRED_FILES
               if not (GENERATED / name).is_file()
-              or (GENERATED / name).read_bytes() != (tmp_path / name).read_bytes()]
+              or (GENERATED / name).read_bytes() != (fresh / name).read_bytes()]
     if differ:
         committed = (GENERATED / differ[0])
         diff = difflib.unified_diff(
             committed.read_text().splitlines() if committed.is_file() else [],
-            (tmp_path / differ[0]).read_text().splitlines(),
+            (fresh / differ[0]).read_text().splitlines(),
             f"generated/{differ[0]}", "fresh", lineterm="", n=1)
         pytest.fail(f"generated/ is out of date with model/ and codegen/ ({', '.join(differ)} "
                     f"differ from a fresh generation): run make generate\n"
                     + "\n".join(itertools.islice(diff, 30)))
 
 
+@pytest.fixture(scope="module")
+def c_api(harness):
+    """``{name: {"in": [(port, size)], "out": [...]}}`` as the generated C's API reports it
+    (``bp_*_name_in``, sparsity), read through the harness -- not from the registry."""
+    proc = run_harness(harness, "describe\n")
+    assert proc.returncode == 0, proc.stderr
+    api = {}
+    for block in proc.stdout.split("function ")[1:]:
+        rows = block.strip().splitlines()
+        name = rows[0].split()[1]
+        ports = {"in": [], "out": []}
+        for row in rows[2:]:
+            kind, port, nrow, ncol, _nnz = row.split()
+            ports[kind].append((port, int(nrow) * int(ncol)))
+        api[name] = ports
+    return api
+
+
 @pytest.mark.parametrize("spec", FUNCTIONS, ids=lambda s: s.name)
-def test_manifest_function(manifest, spec):
+def test_manifest_function(manifest, spec, c_api, casadi_functions):
+    """Each manifest entry describes the C that was generated: its ports and sizes are the C
+    API's, its instruction count that of a fresh CasADi build from the model."""
     entries = {f["name"]: f for f in manifest["functions"]}
     f = entries[spec.name]
-    assert f["c_symbol"] == spec.c_symbol == C_PREFIX + spec.name
-    assert f["doc"] == spec.doc
-    assert [(p["name"], p["unit"], p["bound"], p["size"]) for p in f["inputs"]] == [
-        (p.name, p.unit, p.bound, len(PARAM_LAYOUT) if p.bound == "params" else 1)
-        for p in spec.inputs]
-    assert [(p["name"], p["unit"], p["size"]) for p in f["outputs"]] == [
-        (p.name, p.unit, 1) for p in spec.outputs]
-    assert isinstance(f["n_instructions"], int) and f["n_instructions"] > 0
+    assert f["c_symbol"] == C_PREFIX + spec.name
+    assert re.search(rf"\bint {f['c_symbol']}\(const casadi_real\*\* arg", GEN_C.read_text())
+    assert [(p["name"], p["size"]) for p in f["inputs"]] == c_api[spec.name]["in"]
+    assert [(p["name"], p["size"]) for p in f["outputs"]] == c_api[spec.name]["out"]
+    assert f["n_instructions"] == casadi_functions[spec.name].n_instructions()
+    assert [(p["unit"], p["bound"]) for p in f["inputs"]] == [(p.unit, p.bound)
+                                                              for p in spec.inputs]
 
 
-def test_manifest_lists_the_registry_in_order(manifest):
-    assert [f["name"] for f in manifest["functions"]] == [s.name for s in FUNCTIONS]
+def test_manifest_lists_the_generated_functions_in_order(manifest):
+    """The order of the C's function table (the registry header the extension compiles)."""
+    table = re.findall(r"^  X\((\w+), ", (GENERATED / "bellowpair_registry.h").read_text(), re.M)
+    assert [f["name"] for f in manifest["functions"]] == table
+    assert table == [s.name for s in FUNCTIONS]
+
+
+#: Section IV-A's values and the units of the runtime parameter vector, transcribed from the
+#: paper (not from model/params.py).
+SECTION_IV_A = [("Gamma0", "Pa", 2e9), ("rho", "kg/m^3", 1e3), ("R", "N*s/m", 5.0),
+                ("m", "kg", 0.25), ("L0", "m", 30e-3), ("V0", "m^3", 1e-7), ("n_L", "1", 3.0),
+                ("D_s", "m", 12e-3), ("d_c", "m", 9e-3), ("k0", "1", 1.05),
+                ("x0", "m", 30e-3 / 8), ("x_M", "m", 30e-3 / 4), ("k_p", "N/m", 1.0),
+                ("k_m", "1", 2.0), ("k_i", "1/s", 10.0), ("alpha", "1/s", 10.0)]
 
 
 def test_manifest_param_layout(manifest):
-    assert manifest["param_layout"] == [
-        {"index": i, "name": name, "unit": unit, "owner": owner, "default_simulation": PARAMS[i]}
-        for i, (name, unit, owner) in enumerate(PARAM_LAYOUT)]
-    assert len(PARAMS) == 16
+    layout = manifest["param_layout"]
+    assert [(p["name"], p["unit"], p["default_simulation"]) for p in layout] == SECTION_IV_A
+    assert [p["index"] for p in layout] == list(range(len(SECTION_IV_A)))
+    assert f"#define BP_N_PARAMS {len(SECTION_IV_A)}" in (
+        GENERATED / "bellowpair_registry.h").read_text()
 
 
 def test_manifest_versions_and_options(manifest):
-    assert manifest["casadi_version"] == gen.CASADI_VERSION
-    assert manifest["codegen_options"] == gen.CODEGEN_OPTIONS
-    assert manifest["function_options"] == FUNCTION_OPTIONS
-    assert manifest["c_prefix"] == C_PREFIX
-    assert manifest["model_hash_inputs"] == [name for name, _ in source_files()]
+    """What the manifest says about the generator is what the generated files show."""
+    import casadi
+
+    c_text, h_text = GEN_C.read_text(), (GENERATED / "bellowpair_gen.h").read_text()
+    named = re.match(r"/\* This file was automatically generated by CasADi (\S+)\.", c_text)
+    assert named and manifest["casadi_version"] == named.group(1) == casadi.__version__
+    opts = manifest["codegen_options"]
+    assert f"#define casadi_real {opts['casadi_real']}" in h_text
+    assert f"#define casadi_int {opts['casadi_int']}" in h_text
+    assert opts["with_header"] and opts["include_math"] and "#include <math.h>" in c_text
+    assert opts["with_export"] and "CASADI_SYMBOL_EXPORT int bp_controller(" in c_text
+    assert not opts["main"] and not re.search(r"^int main\(", c_text, re.M)
+    assert not opts["mex"] and "mexFunction" not in c_text
+    body = re.search(r"^CASADI_SYMBOL_EXPORT int bp_plant\(.*?\n(\s+)\S", c_text, re.M | re.S)
+    assert body and len(body.group(1).strip("\n")) == opts["indent"]
+    assert manifest["c_prefix"] == C_PREFIX and all(
+        f["c_symbol"].startswith(manifest["c_prefix"]) for f in manifest["functions"])
+    on_disk = sorted(f"{d}/{p.name}" for d in ("codegen", "model")
+                     for p in (REPO / d).glob("*.py"))
+    assert manifest["model_hash_inputs"] == on_disk
 
 
 def test_manifest_model_hash(manifest):
-    assert manifest["model_hash"] == model_source_hash(), (
+    """The hash is recomputed here from the repository's model/ and codegen/ sources (name,
+    length and bytes of each file, sorted), so a manifest that records another source, or a
+    hash function that forgets a file, fails."""
+    digest = hashlib.sha256()
+    for name in manifest["model_hash_inputs"]:
+        data = (REPO / name).read_bytes()
+        digest.update(name.encode() + b"\0" + str(len(data)).encode() + b"\0" + data)
+    assert manifest["model_hash"] == digest.hexdigest(), (
         "generated/ was generated from another model source: run make generate")
     registry_h = (GENERATED / "bellowpair_registry.h").read_text()
     assert f'#define BP_MODEL_HASH "{manifest["model_hash"]}"' in registry_h
@@ -542,12 +597,61 @@ def test_controller_binds_law_and_params(law, name):
     assert ctl.output_names == ("U1", "U2", "F_hat_dot", "F_tilde")
 
 
-def test_laws_differ():
-    """The laws are different functions (none is silently another)."""
-    row = (1e-3, 0.05, 1e4, 2e4, 1.0, 0.0)
-    outs = {law: compiled.Controller(law=law).eval(*row)[:2]
-            for law in ("shipped", "matching", "printed")}
-    assert len(set(outs.values())) == 3, outs
+def _laws_by_hand(x, xdot, P1, P2, F_hat, x_star, phys=PHYS, gains=GAINS, h=1e-7):
+    """The three laws and the observer, transcribed from the paper (not from model/), with
+    the geometry (V_j, A_j, M) of the compiled ``geometry`` and dA_j/dx by central
+    differences of it.
+
+    - printed, eq. (16): U_j = A_j p/M - V_j/Gamma0 ((1 + k_m d_x varsigma)/(2 A_j) p/M
+      + k_i varsigma/A_j);
+    - matching, rows 3-4 of (17): the same with p/M_d = p/(k_m M) in the middle term;
+    - shipped: matching + V_j/Gamma0 dF_hat/dt / (2 A_j) (the observer feed-forward);
+    - observer, eq. (9): dF_hat/dt = alpha (-d_x H - R d_p H + Gamma0 A1/V1 d_P1 H
+      + Gamma0 A2/V2 d_P2 H - F_hat - beta), beta = -alpha p.
+    """
+    geom = compiled.Geometry(phys)
+    M, V1, V2, A1, A2 = geom.eval(x)
+    dA1 = (geom.eval(x + h)[3] - geom.eval(x - h)[3]) / (2 * h)
+    dA2 = (geom.eval(x + h)[4] - geom.eval(x - h)[4]) / (2 * h)
+    G, k_p, k_m, k_i, alpha = phys.Gamma0, gains.k_p, gains.k_m, gains.k_i, gains.alpha
+    p = M * xdot
+    varsigma = P1 * A1 + P2 * A2 - F_hat + k_p * k_m * (x - x_star)
+    ds_dx = P1 * dA1 + P2 * dA2 + k_p * k_m
+    phi = [(-P + G * math.expm1(P / G)) for P in (P1, P2)]  # Phi_j / V_j
+    dM_dx = phys.rho * (A1 + A2)
+    dxH = -p ** 2 / (2 * M ** 2) * dM_dx + phi[0] * A1 + phi[1] * A2
+    F_hat_dot = alpha * (-dxH - phys.R * p / M + G * A1 / V1 * math.expm1(P1 / G) * V1
+                         + G * A2 / V2 * math.expm1(P2 / G) * V2 - F_hat + alpha * p)
+
+    def law(c):
+        return tuple(A * p / M - V / G * ((1 + k_m * ds_dx) / (2 * A) * p / M * c
+                                           + k_i * varsigma / A)
+                     for A, V in ((A1, V1), (A2, V2)))
+
+    printed, matching = law(1.0), law(1 / k_m)
+    shipped = tuple(U + V / G * F_hat_dot / (2 * A)
+                    for U, A, V in zip(matching, (A1, A2), (V1, V2)))
+    return {"printed": printed, "matching": matching, "shipped": shipped}, F_hat_dot
+
+
+@pytest.mark.parametrize("row", [(1e-3, 0.05, 1e4, 2e4, 1.0, 0.0),
+                                 (-2e-3, -0.02, -3e4, 5e3, -0.3, 1.5e-3),
+                                 (3e-3, 0.01, 2e5, -5e4, 0.2, -1e-3)])
+def test_each_law_is_the_law_it_names(row):
+    """Each compiled law equals its equation transcribed by hand, and the terms that tell the
+    laws apart are far larger than the tolerance: a law that is silently another one, or
+    wrong in any of those terms, fails."""
+    by_hand, F_hat_dot = _laws_by_hand(*row)
+    for law, (U1, U2) in by_hand.items():
+        got = compiled.Controller(law=law).eval(*row)
+        assert got[0] == pytest.approx(U1, rel=1e-9), law
+        assert got[1] == pytest.approx(U2, rel=1e-9), law
+        assert got[2] == pytest.approx(F_hat_dot, rel=1e-9), law
+    # The V_j/Gamma0 terms are small next to A_j p/M, but 100x the tolerance above.
+    for a, b in (("printed", "matching"), ("matching", "shipped")):
+        for j in range(2):
+            gap = abs(by_hand[a][j] - by_hand[b][j])
+            assert gap > 1e-7 * max(abs(by_hand[a][j]), abs(by_hand[b][j])), (a, b, j)
 
 
 # --------------------------------------------------------------------------------------
@@ -704,3 +808,20 @@ def test_failed_reinit_leaves_a_refusing_object():
         f.eval(*([0.0] * 7))
     with pytest.raises(ValueError, match="'nope' is not in this extension"):
         _bellowpair.Function("nope", None, [], EnvelopeError, compiled.EvaluationError)
+
+
+def test_a_list_where_a_bound_tuple_is_expected_is_a_type_error():
+    """Each bound is a tuple (name, unit, lo, hi, lo_closed, hi_closed); a list there is the
+    caller's mistake: a TypeError that says so (PyArg_ParseTuple would raise SystemError)."""
+    from bellowpair import _bellowpair
+
+    with pytest.raises(TypeError, match=r"geometry: bounds\[0\] must be a tuple \(name, unit, "
+                                        r"lo, hi, lo_closed, hi_closed\), not list"):
+        _bellowpair.Function("geometry", compiled.Geometry().params,
+                             [["x", "m", -1.0, 1.0, False, False]], EnvelopeError,
+                             compiled.EvaluationError)
+    # The same bound as a tuple is accepted.
+    f = _bellowpair.Function("geometry", compiled.Geometry().params,
+                             [("x", "m", -1.0, 1.0, False, False)], EnvelopeError,
+                             compiled.EvaluationError)
+    assert f.eval(0.0) == compiled.Geometry().eval(0.0)

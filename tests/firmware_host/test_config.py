@@ -178,7 +178,7 @@ def test_missing_sections(rig):
 
 
 @pytest.mark.parametrize("old, new, key, rest", [
-    ("steps_per_mm = 100", 'steps_per_mm = "100"', "syringe.steps_per_mm", r"a number"),
+    ("steps_per_mm = 100", 'steps_per_mm = "100"', "syringe.steps_per_mm", r"a real number"),
     ("steps_per_mm = 100", "steps_per_mm = 100000", "syringe.steps_per_mm", r"\(0, 10000\]"),
     ("inner_diameter_mm = 27", "inner_diameter_mm = 0", "syringe.inner_diameter_mm",
      r"in \(0, 100\] mm"),
@@ -196,7 +196,10 @@ def test_missing_sections(rig):
      "control.sample_rate_hz", r"in \(0, 1000\] Hz"),
     ('gains = "experiment"', 'gains = "experiment"\nstepper_mapping = "min_jerk"',
      "control.stepper_mapping", r"one of 'gain', 'min_jerk_2dt'"),
-    ('gains = "experiment"', 'gains = "experiment"\nk_U = true', "control.k_U", r"a number"),
+    ('gains = "experiment"', 'gains = "experiment"\nk_U = true', "control.k_U", r"a real number"),
+    ("side = 2", "side = 2.0", "pumps.LHS.side", r"an integer 1 or 2"),  # 2.0 is a float
+    ('gains = "experiment"', 'gains = "experiment"\nsample_rate_hz = inf',
+     "control.sample_rate_hz", r"a finite real number"),
     ('gains = "experiment"', 'gains = "experiment"\nallow_unstable = "yes"',
      "control.allow_unstable", r"true or false"),
     ('source = "emulator"', 'source = "vicon"', "position.source",
@@ -210,7 +213,7 @@ def test_missing_sections(rig):
     ('source = "emulator"', 'source = "natnet"\nrigid_body_id = 1\naxis = "x"',
      "position.server_address", r"required with source = 'natnet'"),
     ('source = "emulator"', 'source = "natnet"\nserver_address = "optitrack.local"',
-     "position.server_address", r"not host names"),
+     "position.server_address", r"not a host name"),
     ('source = "emulator"', 'source = "natnet"\nserver_address = "10.0.0.1"\n'
      'local_address = "10.0.0.2"', "position.rigid_body_id", r"marker_ids"),
     ('source = "emulator"', 'source = "emulator"\nsign = 2', "position.sign", r"1 or -1"),
@@ -345,7 +348,7 @@ def test_a_marginal_tuning_names_its_binding_condition(rig):
 
 def test_a_gain_the_model_refuses(rig):
     path = rig()
-    with pytest.raises(ParameterError, match=r"control.gains.k_p = -1.0 .*> 0 N/m"):
+    with pytest.raises(ParameterError, match=r"override control.gains.k_p = -1 .*> 0 N/m"):
         load_config(path, {"control.gains.k_p": -1})
     path = rig(replace=[('gains = "experiment"', "")],
                append="\n[control.gains]\nk_p = 3\nk_m = 4\nk_i = 10\n")
@@ -424,3 +427,46 @@ def test_the_dataclasses_validate_without_a_file():
     # another model: a heavier payload lowers R/M below alpha = 10
     with pytest.raises(TuningRefused, match=r"alpha < R/M"):
         load_config(EXAMPLE, phys=PhysicalParams(m=0.6))
+
+
+# ---------------------------------------------------------------------- one gains parser
+
+@pytest.mark.parametrize("table, key, value, allowed", [
+    ("k_m = -2.0\n", "k_m", -2.0, "> 0"),
+    ("k_p = 'two'\n", "k_p", "two", "a real number > 0 N/m"),
+    ("k_i = true\n", "k_i", True, "a real number > 0 1/s"),
+    ("alpha = inf\n", "alpha", math.inf, "a finite real number > 0 1/s"),
+    ("preset = 'fast'\n", "preset", "fast", "a preset: one of experiment, simulation"),
+    ("kp = 1.0\n", "kp", 1.0, "a key of a gains table: preset, k_p, k_m, k_i, alpha "
+                              "(unknown key 'kp')"),
+])
+def test_a_bad_gains_table_is_the_same_error_in_a_rig_file_and_a_gains_file(
+        rig, tmp_path, table, key, value, allowed):
+    from bellowpair.verify.tuning import gains_from_file
+
+    path = rig(replace=[('gains = "experiment"', "")], append="\n[control.gains]\n" + table)
+    with pytest.raises(ParameterError) as in_rig:
+        load_config(path)
+    gains_file = tmp_path / "gains.toml"
+    gains_file.write_text("[gains]\n" + table)
+    with pytest.raises(ParameterError) as in_gains_file:
+        gains_from_file(gains_file)
+    assert in_rig.value.name == f"{path}: control.gains.{key}"
+    assert in_gains_file.value.name == f"{gains_file}: [gains].{key}"
+    for error in (in_rig.value, in_gains_file.value):
+        assert (error.value, error.allowed) == (value, allowed)
+
+
+def test_the_tables_keys_and_defaults_are_the_dataclasses_fields(rig):
+    # A key the dataclass has is a key of the file, with the dataclass's default.
+    cfg = load_config(rig())
+    for section in ("syringe", "control", "filters", "safety", "firmware", "position"):
+        values = cfg.as_dict()[section]
+        obj = getattr(cfg, section)
+        for f in dataclasses.fields(obj):
+            assert f.name in values
+            if (f.default is not dataclasses.MISSING and f.name not in MINIMAL
+                    and f.metadata.get("file", True)):
+                assert getattr(obj, f.name) == f.default, (section, f.name)
+    with pytest.raises(ParameterError, match=r"unknown key 'gains_preset'"):
+        load_config(rig(), {"control.gains_preset": "experiment"})  # not a key of the file

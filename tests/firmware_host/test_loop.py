@@ -1,18 +1,19 @@
-"""The host loop against the rig emulator through real pseudo-terminals and pyserial, in real
-time: the phases, the log, and every fault ending with the pumps commanded to stop and the
-log complete."""
+"""The host loop against the rig emulator: through real pseudo-terminals and pyserial in real
+time (a few smoke tests), and the fault suite once over both backends -- the ptys and the
+in-process ``bpsim://`` world in simulated time: the phases, the log, and every fault ending
+with the pumps commanded to stop and the log complete."""
 
 import csv
 import json
 import re
 import threading
-import time
 
 import pytest
 
 from bellowpair.firmware_host.clock import MonotonicClock
 from bellowpair.firmware_host.config import load_config
-from bellowpair.firmware_host.loop import EXTRA_COLUMNS, HostLoop
+from bellowpair.firmware_host.controllers import ControlOutput, LoopController
+from bellowpair.firmware_host.loop import CycleRecord, HostLoop
 import bellowpair.firmware_host as fh
 from bellowpair.firmware_host.emulator.plant import make_rig_emulator
 from bellowpair.firmware_host.position import CallablePosition
@@ -79,12 +80,15 @@ def _rows(path):
         return list(csv.DictReader(f))
 
 
-def _stopped(emu, side):
+def _stopped_pump(pump):
     """The pump's stop was confirmed: it sent its D frame and is back in its handshake state
     with its driver off (every pump reads SClosed at discovery: that alone says nothing)."""
-    pump = emu.pumps[side]
     return (pump.state == "handshake" and not pump.driver_enabled
             and any(b"D " + pump.key.encode() in s for s in pump.sent))
+
+
+def _stopped(emu, side):
+    return _stopped_pump(emu.pumps[side])
 
 
 def test_a_run_goes_through_prefill_hold_and_control_and_logs_every_cycle(tmp_path,
@@ -95,7 +99,8 @@ def test_a_run_goes_through_prefill_hold_and_control_and_logs_every_cycle(tmp_pa
     assert result.status == "completed", result.message
     rows = _rows(path)
     assert len(rows) == result.cycles > 20
-    assert list(rows[0]) == list(COLUMNS + RAW_COLUMNS + tuple(c for c, _ in EXTRA_COLUMNS))
+    assert list(rows[0]) == list(COLUMNS + RAW_COLUMNS) + [
+        "phase", "overrun", "io", "clamped", "slipped"] == list(CycleRecord.columns())
     phases = [r["phase"] for r in rows]
     # The phases come in order, each at least once.
     assert phases == sorted(phases, key=("prefill", "hold", "control").index)
@@ -123,36 +128,106 @@ def test_a_run_goes_through_prefill_hold_and_control_and_logs_every_cycle(tmp_pa
     assert _stopped(emu, 1) and _stopped(emu, 2)
 
 
+class _Backend:
+    """The emulated rig on one backend: ``"pty"`` (two pseudo-terminals, real time) or
+    ``"bpsim"`` (the in-process world, simulated time); the same Rig and HostLoop on both."""
+
+    def __init__(self, kind):
+        self.kind = kind
+        self.made = []
+
+    def make(self, variant="newer"):
+        from bellowpair.firmware_host.emulator.plant import make_in_process_rig
+
+        if self.kind == "pty":
+            self.rig = make_rig_emulator(_config_cache(), boot_s=0.02, stable_ms=150,
+                                         variant=variant).start()
+            self.made.append(self.rig)
+            self.clock = MonotonicClock()
+        else:
+            self.rig = make_in_process_rig(_config_cache(), boot_s=0.05, stable_ms=200,
+                                           variant=variant)
+            self.clock = self.rig.clock
+        return self
+
+    def pump(self, side):
+        """The emulated pump on actuator ``side``."""
+        return list(self.rig.pumps.values())[side - 1]
+
+    def run(self, config, tmp_path, *, duration_s, inject=None, at_s=None):
+        """One run of the loop; ``inject`` is called ``at_s`` after the loop was made."""
+        position = CallablePosition(self.rig.position_m, self.clock.now)
+        log_path = tmp_path / "run.csv"
+        with Rig(config, clock=self.clock, position=position,
+                 ports=list(self.rig.ports.values()), discovery=DISCOVERY,
+                 calibration_timeout_s=5.0) as rig:
+            loop = rig.loop(log_path, duration_s=duration_s)
+            timer = None
+            if inject is not None and self.kind == "pty":
+                timer = threading.Timer(at_s, inject)
+                timer.start()
+            elif inject is not None:
+                self.rig.at(self.rig.now_s + at_s, inject)
+            result = loop.run()
+            if timer is not None:
+                timer.join()
+        return result, log_path
+
+    def stopped(self, side):
+        """The pump's stop was confirmed: it sent its D frame and is back in its handshake
+        state with its driver off."""
+        return _stopped_pump(self.pump(side))
+
+    def close(self):
+        for emu in self.made:
+            emu.stop()
+
+
+@pytest.fixture(params=["pty", "bpsim"])
+def backend(request):
+    made = _Backend(request.param)
+    yield made
+    made.close()
+
+
 @pytest.mark.parametrize("fault, kind, side", [
     ("close_port", "port", 1),
     ("garbage", "malformed", 2),
     ("truncate", "watchdog", 1),
     ("silence", "watchdog", 2),
 ])
-def test_a_pump_fault_stops_every_pump_and_the_log_is_complete(tmp_path, emulator, fault,
+def test_a_pump_fault_stops_every_pump_and_the_log_is_complete(tmp_path, backend, fault,
                                                                kind, side):
-    emu = emulator()
-    pump = emu.pumps[side]
+    backend.make()
+    pump = backend.pump(side)
     inject = {"close_port": pump.close_port,
               "garbage": lambda: pump.send_raw(b"\x00#garbage!"),
               "truncate": pump.truncate_next_frame,
               "silence": pump.stop_answering}[fault]
-    result, path = _run(_config(tmp_path), emu, tmp_path, duration_s=5.0, inject=inject,
-                        at_s=1.2)
+    port = backend.rig.ports[pump.key]
+    result, path = backend.run(_config(tmp_path), tmp_path, duration_s=5.0, inject=inject,
+                               at_s=1.2)
     assert result.status == "fault"
     assert result.fault.kind == kind
+    reason = _end_reason(path)
     if fault in ("close_port", "silence"):
         # A vanished or hung board cannot confirm its stop: said loudly, exit status 3.
-        assert [(e.key, e.port) for e in result.unconfirmed] == [(pump.key, pump.port)]
+        assert [(e.key, e.port) for e in result.unconfirmed] == [(pump.key, port)]
         assert result.exit_code == 3 and "STOP NOT CONFIRMED" in result.message
+        assert f"pump {pump.key} on {port}" in reason and "STOP NOT CONFIRMED" in reason
+        assert "its driver may still be enabled -- cut its power" in reason
+        meta = json.loads(sidecar_path(path).read_text())
+        assert meta["metadata"]["loop"]["unconfirmed_stops"][0]["key"] == pump.key
+        if fault == "silence":
+            assert pump.driver_enabled  # as the message says
     else:
         assert result.exit_code == 1 and not result.unconfirmed
-    assert result.fault.key == pump.key and result.fault.port == pump.port
-    assert pump.key in result.message and pump.port in result.message
-    other = emu.pumps[3 - side]
-    assert _stopped(emu, 3 - side), other.received[-3:]
-    if fault != "close_port":  # a vanished port cannot be told anything
-        assert _stopped(emu, side) or pump.state == "handshake" or fault == "silence"
+    assert result.fault.key == pump.key and result.fault.port == port
+    assert pump.key in result.message and port in result.message
+    other = backend.pump(3 - side)
+    assert backend.stopped(3 - side), other.received[-3:]
+    if fault in ("garbage", "truncate"):  # a vanished or hung port cannot be told anything
+        assert backend.stopped(side)
     rows = _rows(path)
     assert len(rows) == result.cycles
     meta = json.loads(sidecar_path(path).read_text())
@@ -160,14 +235,14 @@ def test_a_pump_fault_stops_every_pump_and_the_log_is_complete(tmp_path, emulato
     assert meta["metadata"]["loop"]["fault"]["kind"] == kind
 
 
-def test_an_L_frame_stops_every_pump(tmp_path, emulator):
-    emu = emulator("earlier")
-    result, path = _run(_config(tmp_path), emu, tmp_path, duration_s=5.0,
-                        inject=emu.pumps[1].trigger_limit, at_s=1.2)
+def test_an_L_frame_stops_every_pump(tmp_path, backend):
+    backend.make("earlier")
+    result, path = backend.run(_config(tmp_path), tmp_path, duration_s=5.0,
+                               inject=backend.pump(1).trigger_limit, at_s=1.2)
     assert result.status == "fault" and result.fault.kind == "limit_frame"
     assert result.fault.key == "LHS"
-    assert _stopped(emu, 2)
-    names = {f"{p.key} on {p.port}": p for p in emu.pumps.values()}
+    assert backend.stopped(2)
+    names = {f"{p.key} on {backend.rig.ports[p.key]}": p for p in backend.rig.pumps.values()}
     assert set(result.stopped) == set(names)
     rhs = next(n for n in names if n.startswith("RHS"))
     assert result.stopped[rhs] is not None  # the D frame confirmed it
@@ -216,7 +291,8 @@ def test_the_closed_loop_settles_at_the_setpoint_with_50_g_through_the_ptys(tmp_
     """The issue's acceptance run, in real time: the shipped law from the generated C, the
     emulated rig with model mismatch, 50 g hung when control starts."""
     from bellowpair.firmware_host.emulator.plant import LoadSwitch
-    from bellowpair.firmware_host.analysis.report import error_statistics, read_log
+    from bellowpair.firmware_host.analysis.segments import error_statistics
+    from bellowpair.firmware_host.runlog import read_log
 
     config = load_config(EMULATED, {"setpoint.schedule": "0:0.001",
                                     "control.start_hold_s": 0.5})
@@ -261,7 +337,8 @@ def _in_process(config, *, seed=0, mass_kg=0.0, controller=None, duration_s=10.0
 
 
 def test_the_same_loop_runs_in_simulated_time_and_settles(tmp_path):
-    from bellowpair.firmware_host.analysis.report import error_statistics, read_log
+    from bellowpair.firmware_host.analysis.segments import error_statistics
+    from bellowpair.firmware_host.runlog import read_log
 
     config = load_config(EMULATED, {"setpoint.schedule": "0:0.001"})
     sim, result = _in_process(config, mass_kg=0.1, duration_s=25.0,
@@ -275,7 +352,7 @@ def test_the_same_loop_runs_in_simulated_time_and_settles(tmp_path):
     assert sum(periods) / len(periods) == pytest.approx(1 / 20.84, rel=0.02)
 
 
-class _Broken:
+class _Broken(LoopController):
     """A controller that returns a non-finite flow after a few cycles (a numerical fault)."""
 
     name = "broken"
@@ -283,12 +360,7 @@ class _Broken:
     def __init__(self):
         self.cycles = 0
 
-    def reset(self, first):
-        pass
-
     def step(self, inp):
-        from bellowpair.firmware_host.controllers import ControlOutput
-
         self.cycles += 1
         return ControlOutput(float("nan") if self.cycles > 5 else 0.0, 0.0)
 
@@ -340,7 +412,7 @@ def test_overruns_are_logged_and_warned(tmp_path, caplog):
     with caplog.at_level(logging.WARNING, logger="bellowpair.firmware_host.loop"):
         sim, result = _in_process(config, duration_s=20.0, log_path=tmp_path / "run.csv")
     assert result.status == "completed", result.message
-    from bellowpair.firmware_host.analysis.report import read_log
+    from bellowpair.firmware_host.runlog import read_log
 
     data = read_log(tmp_path / "run.csv")
     # A row's flag says the cycle before it overran; the last cycle has no row after it.
@@ -379,7 +451,8 @@ def test_the_loop_absorbs_a_geometry_mismatch_on_the_compliant_rig(tmp_path):
     smaller, and a plant whose bellows are 5 % larger (K0 via k0), 3 % longer and whose
     diameter is 5 % smaller (on top of the Gamma0/V0/R mismatch) still settles, 100 g."""
     from bellowpair.firmware_host.emulator.plant import LoadSwitch, MISMATCH, make_physics
-    from bellowpair.firmware_host.analysis.report import error_statistics, read_log
+    from bellowpair.firmware_host.analysis.segments import error_statistics
+    from bellowpair.firmware_host.runlog import read_log
     from bellowpair.firmware_host.emulator.world import InProcessRig
 
     config = load_config(EMULATED, {"setpoint.schedule": "0:0.001,20:-0.001"})
@@ -398,53 +471,6 @@ def test_the_loop_absorbs_a_geometry_mismatch_on_the_compliant_rig(tmp_path):
     assert all(abs(s.final_error_m) <= 0.05e-3 for s in segments)
 
 
-def test_stop_all_tells_every_pump_before_waiting_for_any(tmp_path):
-    """The order of the stop: SClosed to all, then the confirmations -- a pump that never
-    confirms must not delay the other's stop; it is reported, and the ports are closed."""
-    from bellowpair.firmware_host.emulator.plant import make_in_process_rig
-    from bellowpair.firmware_host.loop import stop_all
-    from bellowpair.firmware_host.protocol import LegacyAsciiProtocol
-    from bellowpair.firmware_host.transport import SerialTransport, discover
-
-    config = _config(tmp_path)
-    sim = make_in_process_rig(config, boot_s=0.05, stable_ms=200)
-    proto = LegacyAsciiProtocol(config.syringe.max_steps, stop_timeout_s=3.0)
-    pumps = discover(list(sim.ports.values()), ["LHS", "RHS"], proto, clock=sim.clock,
-                     **DISCOVERY)
-    SerialTransport.wait_calibrations(list(pumps.values()), 30.0)
-    sim.pumps["LHS"].stop_answering()
-    confirmed_at = []
-    rhs = sim.pumps["RHS"]
-    t0 = sim.now_s
-    for dt in [k * 0.01 for k in range(1, 300)]:  # note when RHS is stopped, in rig time
-        sim.at(t0 + dt, lambda: confirmed_at.append(sim.now_s)
-               if rhs.state == "handshake" and not confirmed_at else None)
-    stopped = stop_all(pumps.values())
-    assert stopped == {f"LHS on {pumps['LHS'].port}": None,
-                       f"RHS on {pumps['RHS'].port}": pumps["RHS"].stop_confirmation}
-    assert confirmed_at and confirmed_at[0] - t0 < 0.5  # not after LHS's 3 s
-    assert sim.now_s - t0 >= 3.0  # LHS was tried for its whole bound
-    assert pumps["LHS"].stop_error is not None and pumps["RHS"].stop_error is None
-    assert not pumps["LHS"].is_open and not pumps["RHS"].is_open
-
-
-def test_interrupts_during_the_stop_are_noted_not_raised(caplog):
-    import logging
-    import os
-    import signal
-
-    from bellowpair.firmware_host.loop import interrupts_deferred
-
-    with caplog.at_level(logging.WARNING, logger="bellowpair.firmware_host.loop"):
-        with interrupts_deferred():
-            os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(0.05)
-            os.kill(os.getpid(), signal.SIGTERM)
-            time.sleep(0.05)
-    assert "2 interrupt(s) during the stop" in caplog.text
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
-
-
 def test_a_refused_loop_leaves_no_log_behind(tmp_path):
     config = _config(tmp_path)
     from bellowpair.firmware_host.emulator.plant import make_in_process_rig
@@ -452,7 +478,8 @@ def test_a_refused_loop_leaves_no_log_behind(tmp_path):
     sim = make_in_process_rig(config, boot_s=0.05, stable_ms=200)
     with Rig(config, clock=sim.clock, position=CallablePosition(sim.position_m, sim.clock.now),
              ports=list(sim.ports.values()), discovery=DISCOVERY) as rig:
-        with pytest.raises(ValueError, match=r"duration_s = nan: expected a finite time > 0 s"):
+        with pytest.raises(ValueError, match=r"duration_s = nan is not allowed: expected a "
+                                             r"finite real number > 0 s"):
             rig.loop(tmp_path / "run.csv", duration_s=float("nan"))
         assert not (tmp_path / "run.csv").exists() and not (tmp_path / "run.json").exists()
         assert rig.run(tmp_path / "run.csv", duration_s=0.5).status == "completed"
@@ -516,22 +543,6 @@ def test_the_faulting_cycle_has_its_row(tmp_path):
     last_sent = [line for line in sim.pumps["RHS"].received if line.startswith(b"S")
                  and line != b"SClosed"][-1]
     assert int(last_sent[1:]) == int(rows[-1]["steps2_target"])
-
-
-def test_an_interrupt_inside_a_log_write_is_raised_after_it():
-    import os
-    import signal
-
-    from bellowpair.firmware_host.loop import Terminated, interrupts_deferred
-
-    done = []
-    with pytest.raises(Terminated, match="SIGTERM"):
-        with interrupts_deferred(reraise=True):
-            os.kill(os.getpid(), signal.SIGTERM)
-            time.sleep(0.05)
-            done.append("row written and counted")
-    assert done == ["row written and counted"]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
 # ------------------------------------- the real firmware's faults and quirks (reference v2)
@@ -615,27 +626,6 @@ def test_slipped_ticks_are_counted_not_faulted(tmp_path):
     assert max(float(r["io"]) for r in rows) > 0.0625
 
 
-def test_a_pump_that_never_confirms_its_stop_exits_3_and_says_cut_its_power(tmp_path):
-    config = _config(tmp_path)
-
-    def inject(sim):
-        sim.at(6.0, sim.pumps["LHS"].stop_answering)
-
-    sim, result = _in_process(config, inject=inject, log_path=tmp_path / "run.csv")
-    assert result.status == "fault" and result.fault.kind == "watchdog"
-    assert [e.key for e in result.unconfirmed] == ["LHS"]
-    assert result.exit_code == 3
-    reason = _end_reason(tmp_path / "run.csv")
-    assert "pump LHS on bpsim://" in reason and "STOP NOT CONFIRMED" in reason
-    assert "its driver may still be enabled -- cut its power" in reason
-    # The other pump was stopped all the same, confirmed.
-    rhs = sim.pumps["RHS"]
-    assert rhs.state == "handshake" and not rhs.driver_enabled
-    assert sim.pumps["LHS"].driver_enabled  # as the message says
-    meta = json.loads(sidecar_path(tmp_path / "run.csv").read_text())
-    assert meta["metadata"]["loop"]["unconfirmed_stops"][0]["key"] == "LHS"
-
-
 def test_the_end_of_a_run_is_a_confirmed_stop(tmp_path):
     config = _config(tmp_path)
     sim, result = _in_process(config, duration_s=1.0, log_path=tmp_path / "run.csv")
@@ -647,13 +637,8 @@ def test_the_end_of_a_run_is_a_confirmed_stop(tmp_path):
 def test_step_targets_respect_the_boards_steps_per_tick(tmp_path):
     """A controller asking for more than the board makes in one cycle is clamped to the
     firmware's ~62 steps per tick, and the clamped column says so."""
-    from bellowpair.firmware_host.controllers import ControlOutput
-
-    class Jumpy:
+    class Jumpy(LoopController):
         name = "jumpy"
-
-        def reset(self, first):
-            pass
 
         def step(self, inp):
             return ControlOutput(0.0, 0.0, plunger_target_m=(
@@ -699,7 +684,8 @@ def test_calibration_is_bounded_by_its_travel_and_reports_progress(tmp_path):
 def test_the_logs_pressure_unit_says_what_it_is_relative_to(tmp_path, reference, says):
     """The review's defect: the unit said 'relative to the atmosphere' whatever
     control.pressure_reference was."""
-    from bellowpair.firmware_host.analysis.report import fig4_series, read_log
+    from bellowpair.firmware_host.analysis.fig4 import fig4_series
+    from bellowpair.firmware_host.runlog import read_log
 
     config = load_config(EMULATED, {"control.pressure_reference": reference,
                                     "control.start_hold_s": 0.3, "setpoint.schedule": "0"})
@@ -747,3 +733,111 @@ def test_an_open_loop_table_from_another_start_is_refused_before_anything_moves(
     assert result.status == "fault" and result.fault.kind == "refused", result.message
     assert "start of open-loop control" in result.message and result.exit_code == 1
     assert _stopped_confirmed(sim)
+
+
+# ------------------------------------------------------------- the controller protocol's hooks
+
+class _Minimal(LoopController):
+    """Only what a controller must define: step."""
+
+    def step(self, inp):
+        return ControlOutput(0.0, 0.0)
+
+
+def test_a_minimal_controller_runs_through_the_loop_on_the_hooks_defaults(tmp_path):
+    config = _config(tmp_path)
+    sim, result = _in_process(config, controller=_Minimal(), duration_s=0.5,
+                              log_path=tmp_path / "run.csv")
+    assert result.status == "completed", result.message
+    assert result.control_cycles >= 10
+    meta = json.loads(sidecar_path(tmp_path / "run.csv").read_text())
+    assert meta["metadata"]["controller"] == meta["metadata"]["loop"]["controller"] == \
+        "_Minimal"
+    assert "controller_details" not in meta["metadata"]
+    assert meta["columns"] == list(CycleRecord.columns())
+    assert _stopped_confirmed(sim)
+
+
+class _Leveled(LoopController):
+    """Every optional hook overridden: its own columns, a duration, details, checks."""
+
+    name = "leveled"
+    log_columns = (("level", "index"),)
+    duration_s = 0.4
+
+    def __init__(self):
+        self.checked = []
+
+    def step(self, inp):
+        return ControlOutput(0.0, 0.0)
+
+    def log_values(self, t_s):
+        return {"level": 7}
+
+    def check_setpoints(self, schedule):
+        self.checked.append(("setpoints", schedule.values_m))
+
+    def check_start(self, plunger_m):
+        self.checked.append(("start", tuple(plunger_m)))
+
+    def describe(self):
+        return {"levels": 1}
+
+
+def test_the_loop_calls_every_hook_of_the_controller(tmp_path):
+    config = _config(tmp_path)
+    controller = _Leveled()
+    sim, result = _in_process(config, controller=controller, duration_s=None,
+                              log_path=tmp_path / "run.csv")
+    assert result.status == "completed", result.message
+    start_m = 200 / config.steps_per_m
+    assert controller.checked == [("setpoints", (0.0,)), ("start", (start_m, start_m))]
+    rows = _rows(tmp_path / "run.csv")
+    # Its duration, 0.4 s of control (not the default: the schedule's end plus 10 s).
+    t_control = [float(r["t"]) for r in rows if r["phase"] == "control"]
+    assert len(t_control) == result.control_cycles
+    assert max(t_control) < 0.4 <= max(t_control) + 2 / 20.84
+    assert {r["level"] for r in rows if r["phase"] == "control"} == {"7"}
+    assert {r["level"] for r in rows if r["phase"] != "control"} == {"-1"}
+    meta = json.loads(sidecar_path(tmp_path / "run.csv").read_text())
+    assert meta["units"]["level"] == "index"
+    assert meta["metadata"]["controller_details"] == {"levels": 1}
+    assert meta["metadata"]["controller"] == "leveled"
+
+
+def test_a_controller_must_be_a_loop_controller(tmp_path):
+    class Duck:
+        name = "duck"
+
+        def reset(self, first):
+            pass
+
+        def step(self, inp):
+            return ControlOutput(0.0, 0.0)
+
+    config = _config(tmp_path)
+    log = HostLoop.open_log(tmp_path / "x.csv", config)
+    with pytest.raises(TypeError, match=r"controller must be a LoopController"):
+        HostLoop(config, {1: None, 2: None}, None, clock=MonotonicClock(), log=log,
+                 initial={1: None, 2: None}, controller=Duck())
+    with pytest.raises(TypeError, match=r"controller must be a LoopController"):
+        HostLoop.open_log(tmp_path / "y.csv", config, controller=Duck())
+    with pytest.raises(TypeError, match=r"abstract method.*step"):
+        type("NoStep", (LoopController,), {})()
+
+
+def test_the_summary_percentiles_are_the_packages(tmp_path):
+    """compute p50/p99 in the sidecar are bellowpair.stats.percentile (linear), not a
+    nearest rank."""
+    from bellowpair.stats import percentile
+
+    config = _config(tmp_path)
+    sim, result = _in_process(config, duration_s=0.5, log_path=tmp_path / "run.csv")
+    loop_meta = json.loads(sidecar_path(tmp_path / "run.csv").read_text())["metadata"]["loop"]
+    assert loop_meta["compute_p50_s"] == percentile(result.compute_s, 50)
+    assert loop_meta["compute_p99_s"] == percentile(result.compute_s, 99)
+    ordered = sorted(result.compute_s)
+    h = (len(ordered) - 1) * 0.99
+    lo = int(h)
+    expected = ordered[lo] + (h - lo) * (ordered[min(lo + 1, len(ordered) - 1)] - ordered[lo])
+    assert loop_meta["compute_p99_s"] == pytest.approx(expected, rel=1e-12)

@@ -14,7 +14,7 @@ import bellowpair.firmware_host as fh
 from bellowpair.firmware_host.config import load_config
 from bellowpair.firmware_host.emulator.plant import make_rig_emulator
 from bellowpair.firmware_host.natnet_source import NatNetPosition
-from bellowpair.firmware_host.analysis.report import read_log
+from bellowpair.firmware_host.runlog import read_log
 from bellowpair.firmware_host.rig import Rig
 
 EMULATED = Path(fh.__file__).with_name("rig_emulated.toml")

@@ -687,13 +687,17 @@ BASE = dict(server_address=LOOPBACK, local_address=LOOPBACK, rigid_body_id=1, ax
                                  r"an IPv4 address \(NatNet is IPv4 only\)"),
     (dict(local_address="motive.local"), r"position\.local_address = 'motive\.local' is not "
                                          r"allowed: expected an IP address"),
-    (dict(command_port=0), r"NatNetPosition command_port = 0 is not allowed: expected a UDP "
+    (dict(command_port=0), r"NatNetPosition command_port = 0 is not allowed: expected a "
                            r"port, an integer in \[1, 65535\]"),
+    (dict(command_port=1510.0), r"NatNetPosition command_port = 1510.0 is not allowed: "
+                                r"expected an integer"),
     (dict(data_port=True), r"NatNetPosition data_port = True is not allowed"),
     (dict(multicast_address="10.0.0.1"), r"NatNetPosition multicast_address = '10\.0\.0\.1' "
                                          r"is not allowed: expected an IPv4 multicast"),
     (dict(connect_timeout_s=0.0), r"NatNetPosition connect_timeout_s = 0\.0 is not allowed: "
-                                  r"expected a number of seconds in \(0, 60\]"),
+                                  r"expected in \(0, 60\] s"),
+    (dict(connect_timeout_s=True), r"NatNetPosition connect_timeout_s = True is not allowed: "
+                                   r"expected a real number in \(0, 60\] s"),
     (dict(clock=object()), r"NatNetPosition clock = <object object at .*> is not allowed: "
                            r"expected an object with now\(\)"),
 ])

@@ -1,5 +1,5 @@
 """firmware_host.runlog: the crash-safe CSV log and its JSON sidecar, including a writer
-killed with SIGKILL mid-run."""
+killed with SIGKILL mid-run; and reading logs back (torn last line, bad files)."""
 
 import csv
 import json
@@ -14,8 +14,12 @@ import time
 import numpy as np
 import pytest
 
-from bellowpair.firmware_host.runlog import COLUMNS, RAW_COLUMNS, UNITS, RunLog, sidecar_path
+from bellowpair.firmware_host.runlog import (COLUMNS, RAW_COLUMNS, UNITS, RunLog, RunLogData,
+                                             RunLogError, RunLogMissing, read_log,
+                                             sidecar_path)
+from bellowpair.firmware_host.schedule import SetpointSchedule
 from bellowpair.model.errors import ParameterError
+from runlog_helpers import log_rows, make_run, write_log
 
 REQUIRED = ("t, x, xdot, x_star, P1, P2, F_hat, F_tilde, U1, U2, steps1_target, "
             "steps2_target, steps1, steps2, period, compute").split(", ")
@@ -214,3 +218,178 @@ def test_a_writer_makes_a_standard_columns_unit_precise(tmp_path):
                                              r"expected a unit string for one of the standard"):
         RunLog(tmp_path / "other.csv", units={"bogus": "m"})
     assert not (tmp_path / "other.csv").exists()
+
+
+# ---------------------------------------------------------------------------- read_log
+
+
+def test_a_closed_log_reads_back_exactly(tmp_path, rng):
+    t, x, x_star, _ = make_run(SetpointSchedule.constant(1e-3), 5.0, rng)
+    path = tmp_path / "run.csv"
+    log = RunLog(path, extra_columns=[("x_raw_m", "m"), "note"],
+                 metadata={"gains": {"k_p": 4.0}})
+    for k, row in enumerate(log_rows(t, x, x_star, rng)):
+        log.write({**row, "x_raw_m": x[k] + 1e-4, "note": f"cycle {k}, ok"})
+    log.close("completed")
+
+    data = read_log(path)
+    assert isinstance(data, RunLogData)
+    assert data.n_rows == t.size and data.names == log.columns
+    assert np.array_equal(data["t"], t) and np.array_equal(data["x"], x)  # repr round trip
+    assert np.array_equal(data["x_star"], x_star)
+    assert data["steps1"].dtype == float and data["millis2_ms"][-1] == int(1000 * t[-1]) + 3
+    assert np.array_equal(data["x_raw_m"], x + 1e-4)
+    assert data["note"][7] == "cycle 7, ok"  # a text column stays text
+    assert data.units["x_raw_m"] == "m" and data.units["P1"].startswith("Pa")
+    assert data.metadata == {"gains": {"k_p": 4.0}} and data.end_reason == "completed"
+    assert data.sidecar_rows == t.size and data.torn_line is None and data.notes == ()
+    with pytest.raises(ValueError):
+        data["x"][0] = 1.0  # read-only
+    with pytest.raises(ParameterError, match=r"column = 'speed' .*one of t, x, xdot"):
+        data["speed"]
+
+
+def test_a_live_log_reads_and_says_it_has_not_ended(tmp_path, rng):
+    t, x, x_star, _ = make_run(SetpointSchedule.constant(1e-3), 2.0, rng)
+    log = write_log(tmp_path / "live.csv", t, x, x_star, rng, close=None)
+    try:
+        data = read_log(log.path)  # plotting a run in progress
+        assert data.n_rows == t.size and data.end_reason is None
+        assert data.notes == ("the sidecar live.json has no end reason: the run was still "
+                              "running or was killed",)
+    finally:
+        log.close("completed")
+
+
+_KILLED_CHILD = textwrap.dedent("""
+    import os, signal, sys
+    from bellowpair.firmware_host.runlog import RunLog
+    log = RunLog(sys.argv[1])
+    for i in range(int(sys.argv[2])):
+        row = {c: 0.0 for c in log.columns}
+        row.update(t=i * 0.048, x=1e-3 + i * 1e-6, x_star=1e-3)
+        log.write(row)
+    with open(sys.argv[1], "a") as torn:  # the machine went down in the middle of a row
+        torn.write(sys.argv[3])
+    os.kill(os.getpid(), signal.SIGKILL)
+""")
+
+
+@pytest.mark.parametrize("rows", [25, 0])
+def test_a_torn_last_line_is_left_out_and_reported(tmp_path, rows):
+    path = tmp_path / "killed.csv"
+    fragment = "1.2,0.0010250000000000001,0.0,0.0"
+    child = subprocess.run([sys.executable, "-c", _KILLED_CHILD, str(path), str(rows),
+                            fragment], capture_output=True, text=True, cwd=tmp_path,
+                           timeout=60)
+    assert child.returncode == -signal.SIGKILL, child.stderr
+    assert path.read_text().endswith(fragment)
+    if rows == 0:
+        with pytest.raises(RunLogError, match=r"killed.csv: no data rows \(expected at least "
+                                              r"one complete row after the header\); line 2 "
+                                              r"is incomplete \(33 characters"):
+            read_log(path)
+        return
+    data = read_log(path)
+    assert data.n_rows == rows and data.torn_line == fragment
+    assert np.array_equal(data["t"], np.arange(rows) * 0.048)
+    assert data["x"][-1] == 1e-3 + (rows - 1) * 1e-6
+    assert data.end_reason is None
+    assert data.notes[0] == (f"line {rows + 2} is incomplete (33 characters, no line break: "
+                             f"the writer stopped mid-row) and was not read; {rows} complete "
+                             "rows read")
+    assert "no end reason" in data.notes[1]
+
+
+def _plain_csv(path, header, rows):
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(header)
+        w.writerows(rows)
+
+
+def test_missing_required_columns_are_all_named(tmp_path):
+    header = [c for c in COLUMNS if c not in ("x_star", "P2")]
+    path = tmp_path / "old.csv"
+    _plain_csv(path, header, [[0.0] * len(header)])
+    with pytest.raises(RunLogError, match=r"old.csv line 1, column x_star: missing required "
+                                          r"column\(s\) x_star, P2 \(the header has t, x, "
+                                          r"xdot, P1, F_hat") as err:
+        read_log(path)
+    assert err.value.column == "x_star" and err.value.value == ["x_star", "P2"]
+    # the raw columns are not required: a log of the standard columns alone reads
+    _plain_csv(path, COLUMNS, [[0.1] * len(COLUMNS)])
+    data = read_log(path)
+    assert data.n_rows == 1 and not set(RAW_COLUMNS) & set(data.names)
+    assert data.notes == ("no sidecar old.json: standard units assumed, no metadata or end "
+                          "reason",)
+    assert data.units["x"] == "m" and data.metadata == {} and data.end_reason is None
+
+
+def test_a_log_without_rows_is_refused(tmp_path):
+    RunLog(tmp_path / "empty.csv").close("pump LHS on /dev/ttyACM0: no key line")
+    with pytest.raises(RunLogError, match=r"empty.csv: no data rows \(expected at least one "
+                                          r"complete row after the header\)$"):
+        read_log(tmp_path / "empty.csv")
+
+
+def test_a_value_that_is_not_a_number_is_named(tmp_path, rng):
+    t, x, x_star, _ = make_run(SetpointSchedule.constant(1e-3), 1.0, rng)
+    path = tmp_path / "edited.csv"
+    write_log(path, t, x, x_star, rng)
+    lines = path.read_text().split("\n")
+    fields_ = lines[3].split(",")
+    fields_[COLUMNS.index("x")] = "1.0e-3mm"
+    lines[3] = ",".join(fields_)
+    path.write_text("\n".join(lines))
+    with pytest.raises(RunLogError, match=r"edited.csv line 4, column x: '1.0e-3mm' is not a "
+                                          r"number \(expected a decimal number, nan or inf; "
+                                          r"the column's unit is m\)") as err:
+        read_log(path)
+    assert err.value.line == 4 and isinstance(err.value, ParameterError)
+
+
+def test_a_missing_file_is_a_clear_error(tmp_path):
+    with pytest.raises(RunLogMissing, match=r"run log .*nowhere.csv: no such file") as err:
+        read_log(tmp_path / "nowhere.csv")
+    assert isinstance(err.value, FileNotFoundError) and isinstance(err.value, ValueError)
+
+
+def _sidecar_bad_json(path):
+    sidecar_path(path).write_text("{\"columns\": [")
+
+
+def _sidecar_other_columns(path):
+    meta = json.loads(sidecar_path(path).read_text())
+    meta["columns"] = meta["columns"][:-1]
+    sidecar_path(path).write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda p: p.write_text(""), r"the file is empty \(expected a header line"),
+    (lambda p: p.write_text("t,x,x_st"), r"no complete header line \(8 characters, no line "
+                                         r"break"),
+    (lambda p: p.write_text(p.read_text().replace("\n", "\n1.0,2.0\n", 1)),
+     r"line 2: 2 fields, expected 20 \(one per header column\)"),
+    (lambda p: p.write_text(p.read_text().replace("\n", "\n\n", 1)), r"line 2: an empty line, "
+                                                                    r"expected 20"),
+    (lambda p: p.write_text(p.read_text().replace("\n0.", "\n\"0.", 2).replace(
+        "\n\"0.", "\n0.", 1)), r"line 3: 1 field, expected 20"),  # a quote swallows the rest
+    (lambda p: p.write_text(p.read_text().replace("\n0.", "\n" + "9" * 200_000 + "0.", 2)
+                            .replace("\n" + "9" * 200_000, "\n", 1)),
+     r"bad.csv line 3: is not a CSV file \(field larger than field limit"),
+    (lambda p: p.write_text(p.read_text().replace("xdot", "x", 1)),
+     r"line 1: the header repeats the column\(s\) x"),
+    (lambda p: p.write_bytes(p.read_bytes().replace(b"x_star", b"x_st\xe4r", 1)),
+     r"is not UTF-8 text \(byte \d+"),
+    (_sidecar_bad_json, r"bad.json: the sidecar is not valid JSON"),
+    (_sidecar_other_columns, r"bad.json: the sidecar lists the columns .* but the CSV's header "
+                             r"is .*belongs to another log"),
+])
+def test_damaged_files_are_refused_by_name(tmp_path, rng, damage, message):
+    t, x, x_star, _ = make_run(SetpointSchedule.constant(1e-3), 1.0, rng)
+    path = tmp_path / "bad.csv"
+    write_log(path, t, x, x_star, rng)
+    damage(path)
+    with pytest.raises(RunLogError, match=message):
+        read_log(path)

@@ -4,7 +4,7 @@ the limit, an aliased jump, and the newer firmware's limit-switch jump of the st
 import pytest
 
 from bellowpair.firmware_host.errors import PressureFault, PumpError
-from bellowpair.firmware_host.protocol import StepReply, parse_frame, wrap_pressure_field
+from bellowpair.firmware_host.protocol import parse_frame, wrap_pressure_field
 from bellowpair.firmware_host.safety import PressureGuard, limit_switch_hit
 
 TICK_S = 6 / 125
@@ -82,3 +82,13 @@ def test_a_rejected_frame_is_not_the_new_reference():
 ])
 def test_the_limit_switch_signature(previous, target, steps, hit):
     assert limit_switch_hit(previous, target, steps, 200) is hit
+
+
+@pytest.mark.parametrize("field, values", [
+    (0, (0.0, 1e5, 0.048)), (1, (3e5, True, 0.048)), (2, (3e5, 1e5, float("nan")))])
+def test_a_guard_refuses_settings_that_are_not_positive_reals(field, values):
+    from bellowpair.model.errors import ParameterError
+
+    name = ("limit_abs_pa", "max_rate_pa_per_s", "min_dt_s")[field]
+    with pytest.raises(ParameterError, match=rf"PressureGuard.{name} = "):
+        PressureGuard(*values)

@@ -64,12 +64,14 @@ def test_bad_syntax_is_named(text, item):
 
 @pytest.mark.parametrize("points, message", [
     ((), r"at least one"),
-    (((5, 0.001),), r"setpoint breakpoint 1 t_s = 5 .*0 s \(the schedule must say x\* from "
-                    r"the start"),
-    (((0, 0.0), (10, 0.001), (10, 0.0)), r"setpoint breakpoint 3 t_s = 10 .*after breakpoint "
-                                         r"2's t_s = 10.0 s"),
-    (((0, 0.0), (10, float("inf"))), r"setpoint breakpoint 2 x_star_m = inf"),
-    (((0, 0.0, 1),), r"setpoint breakpoint 1 = \(0, 0.0, 1\) .*pair"),
+    (((5, 0.001),), r"setpoint schedule, breakpoint 1 t_s = 5 .*0 s \(the schedule must say "
+                    r"x\* from the start"),
+    (((0, 0.0), (10, 0.001), (10, 0.0)), r"setpoint schedule, breakpoint 3 t_s = 10 .*after "
+                                         r"breakpoint 2's t_s = 10.0 s"),
+    (((0, True),), r"setpoint schedule, breakpoint 1 x_star_m = True .*a real number"),
+    (((0, "0.001"),), r"setpoint schedule, breakpoint 1 x_star_m = '0.001' .*a real number"),
+    (((0, 0.0), (10, float("inf"))), r"setpoint schedule, breakpoint 2 x_star_m = inf"),
+    (((0, 0.0, 1),), r"setpoint schedule, breakpoint 1 = \(0, 0.0, 1\) .*pair"),
 ])
 def test_bad_breakpoints_are_named(points, message):
     with pytest.raises(ParameterError, match=message):
@@ -84,6 +86,21 @@ def test_a_ramp_longer_than_a_gap_is_refused():
         SetpointSchedule(((0, 0.0),), ramp_s=-1)
 
 
+def test_errors_take_the_names_the_caller_gives():
+    # A rig file's loader names the keys it read the values from.
+    names = dict(name="setpoint.schedule", ramp_name="setpoint.ramp_s")
+    with pytest.raises(ParameterError, match=r"^setpoint.schedule, breakpoint 2 t_s = 0 "):
+        SetpointSchedule.from_value([[0, 0.0], [0, 0.001]], **names)
+    with pytest.raises(ParameterError, match=r"^setpoint.ramp_s = 40.0 .*<= 30.0 s"):
+        SetpointSchedule.parse("0:0.001,30:0", ramp_s=40.0, **names)
+    with pytest.raises(ParameterError, match=r"^setpoint.schedule = '0:1;2' .*item 1"):
+        SetpointSchedule.parse("0:1;2", **names)
+    s = SetpointSchedule.from_value(0.001, **names)
+    assert s == SetpointSchedule.constant(0.001)  # the names are not part of the value
+    with pytest.raises(ParameterError, match=r"^rig.margin = -1 .*>= 0 m"):
+        s.validate(Bound(-0.1, 0.1, "m"), -1, margin_name="rig.margin")
+
+
 def test_at_refuses_negative_times():
     with pytest.raises(ParameterError, match=r"setpoint time t_s = -0.1 .*>= 0 s"):
         SetpointSchedule.constant(0.0).at(-0.1)
@@ -94,7 +111,7 @@ def test_validated_against_the_stroke(stroke):
     assert ok.validate(stroke) is ok
     assert ok.validate(stroke, margin_m=0.0005) is ok
     bad = SetpointSchedule.parse("0:0.001,30:-0.004,60:0")
-    with pytest.raises(ParameterError, match=r"setpoint breakpoint 2 \(t_s = 30.0 s\) x_star_m "
+    with pytest.raises(ParameterError, match=r"setpoint schedule, breakpoint 2 \(t_s = 30.0 s\) x_star_m "
                                              r"= -0.004 .*in \(-0.00375, 0.00375\) m \(the "
                                              r"stroke\)"):
         bad.validate(stroke)
@@ -106,7 +123,7 @@ def test_validated_against_the_stroke(stroke):
 def test_the_margin_from_the_stroke_ends(stroke):
     s = SetpointSchedule.parse("0:0,10:0.0033")
     s.validate(stroke, margin_m=0.0004)
-    with pytest.raises(ParameterError, match=r"setpoint breakpoint 2 \(t_s = 10.0 s\) "
+    with pytest.raises(ParameterError, match=r"setpoint schedule, breakpoint 2 \(t_s = 10.0 s\) "
                                              r"x_star_m = 0.0033 .*in \[-0.00325, 0.00325\] m "
                                              r"\(the stroke \(-0.00375, 0.00375\) m less a "
                                              r"margin of 0.0005 m"):

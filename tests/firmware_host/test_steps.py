@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 
 from bellowpair.firmware_host.steps import StepAccumulator, StepCommand
@@ -149,3 +150,19 @@ def test_a_move_beyond_what_the_board_makes_in_a_cycle_is_clamped_and_said():
     assert acc.clamp_count == 2
     with pytest.raises(ParameterError, match=r"max_move_steps = 0"):
         StepAccumulator(400e3, 10, 2526, max_move_steps=0)
+
+
+def test_the_settings_follow_the_packages_validators():
+    """bellowpair.model.validate: an integer refuses a bool and a float (even 3.0), a real a bool
+    and non-finite values."""
+    for bad in (True, 3.0):
+        with pytest.raises(ParameterError, match=r"StepAccumulator.max_steps = .* integer"):
+            StepAccumulator(1e5, 1, bad)
+    with pytest.raises(ParameterError, match=r"StepAccumulator.steps_per_m = True"):
+        StepAccumulator(True, 1, 100)
+    with pytest.raises(ParameterError, match=r"StepAccumulator.steps_per_m = inf"):
+        StepAccumulator(math.inf, 1, 100)
+    acc = StepAccumulator(1e5, 1, 100, initial_steps=np.int64(5))
+    assert acc.steps == 5 and type(acc.steps) is int
+    with pytest.raises(ParameterError, match=r"plunger increment_m = False"):
+        acc.advance(False)

@@ -1,6 +1,8 @@
-"""firmware_host.transport against firmware_host.legacy_emulator, through real
-pseudo-terminals and pyserial: discovery by handshake key, calibration, the step exchange,
-closing, and the faults (silence, L frame, garbage, truncation, the port vanishing)."""
+"""firmware_host.transport against the emulated firmware: discovery by handshake key,
+calibration, the step exchange and closing through real pseudo-terminals and pyserial; the
+fault suite (silence, L frame, garbage, truncation, the port vanishing, a pump reset) once,
+parametrized over both backends: the ptys in real time and the in-process ``bpsim://`` world
+in simulated time."""
 
 import re
 import threading
@@ -64,9 +66,11 @@ def _active(emu, transports):
 
 
 def _exchange_until(pump, target, *, send=None, limit_s=5.0):
-    """Exchange until the reply's step count is ``target``; return the replies."""
+    """Exchange until the reply's step count is ``target``; return the replies.  At the host
+    loop's pace, on the pump's clock (real or simulated)."""
     replies = []
-    deadline = Deadline(limit_s)
+    clock = pump.clock
+    deadline = Deadline(limit_s, clock=clock.now)
     while not replies or replies[-1].steps != target:
         assert not replies or not deadline.expired, \
             f"step count stuck at {[r.steps for r in replies]}"
@@ -75,8 +79,92 @@ def _exchange_until(pump, target, *, send=None, limit_s=5.0):
         else:
             pump.send(send)
             replies.append(pump.read_frame(1.0))
-        time.sleep(1 / 20.84)  # the host loop's pace
+        clock.sleep_until(clock.now() + 1 / 20.84)
     return replies
+
+
+# ------------------------------------------------------------------- the two backends
+
+class _PtyPump:
+    """A pump emulator on a pseudo-terminal, in real time."""
+
+    def __init__(self, emu):
+        self.emu = emu
+        self.port, self.key = emu.port, emu.key
+
+    def __getattr__(self, name):  # state, driver_enabled, target, received, fault injection
+        return getattr(self.emu, name)
+
+    def set_pressure(self, dmbar):
+        self.emu.pressure_dmbar = dmbar
+
+    def wait_for_state(self, state):
+        return self.emu.wait_for_state(state)
+
+
+class _SimPump:
+    """A pump of an in-process rig (``bpsim://``), in simulated time."""
+
+    def __init__(self, rig, key):
+        self.rig, self.sim = rig, rig.pumps[key]
+        self.port, self.key = rig.ports[key], key
+
+    def __getattr__(self, name):
+        return getattr(self.sim, name)
+
+    def set_pressure(self, dmbar):
+        self.sim.override_pressure(dmbar)
+
+    def wait_for_state(self, state, timeout_s=2.0):
+        """Let the rig run (simulated time) until the pump is in ``state``."""
+        end = self.rig.now_s + timeout_s
+        while self.sim.state != state and self.rig.now_s < end:
+            self.rig.clock.sleep_until(self.rig.now_s + 0.01)
+        return self.sim.state == state
+
+    def plunger_steps(self):
+        return self.sim.plunger_steps()
+
+
+def _soft_rig(**options):
+    """An in-process rig whose plant starts in the newer firmware's calibration band
+    (835 mbar: it calibrates in place) and is soft enough (an effective bulk modulus of
+    2e6 Pa, ~0.02 bar a step) for a few hundred steps into the closed pair."""
+    from bellowpair.firmware_host.emulator.physics import RigPhysics
+    from bellowpair.firmware_host.emulator.world import InProcessRig
+    from bellowpair.model import PhysicalParams
+
+    in_band = 835e2 - 1.01325e5
+    physics = RigPhysics(phys=PhysicalParams().replace(Gamma0=2e6), dt_s=1e-4,
+                         state=[0.0, 0.0, in_band, in_band])
+    return InProcessRig(physics, ("LHS", "RHS"), **{**FAST, **options})
+
+
+@pytest.fixture(params=["pty", "bpsim"])
+def backend(request, emulators, transports):
+    """``active(variant=..., **firmware_options)`` -> (an active transport to pump LHS, its
+    emulated pump) on a pseudo-terminal or in process."""
+    rigs = []
+
+    def active(**options):
+        if request.param == "pty":
+            emu = emulators("LHS", **options)
+            return _active(emu, transports), _PtyPump(emu)
+        rig = _soft_rig(**options)
+        rigs.append(rig)
+        pump = discover([rig.ports["LHS"]], ["LHS"], PROTO, clock=rig.clock,
+                        **DISCOVERY)["LHS"]
+        transports.append(pump)
+        pump.wait_calibration(5.0)
+        assert pump.phase == "active"
+        return pump, _SimPump(rig, "LHS")
+
+    active.kind = request.param
+    yield active
+    for t in transports:  # before the rigs are unplugged
+        t.close(check=False)
+    for rig in rigs:
+        rig.close()
 
 
 # ------------------------------------------------------------------------------ discovery
@@ -265,16 +353,6 @@ def test_exchange_needs_the_active_phase(emulators, transports):
         pump.exchange(100)
 
 
-def test_a_pump_back_in_its_handshake_state_is_noticed(emulators, transports):
-    emu = emulators("LHS", variant="earlier")
-    pump = _active(emu, transports)
-    pump.send(b"SClosed\n")  # behind the transport's back
-    frame = pump.read_frame(1.0)
-    assert isinstance(frame, DisabledFrame) and frame.key == "LHS"
-    with pytest.raises(UnexpectedFrame, match=r"the pump is in its handshake state"):
-        pump.exchange(100)
-
-
 # ------------------------------------------------------------------------------ closing
 
 @pytest.mark.parametrize("variant", [EARLIER, NEWER], ids=lambda v: v.name)
@@ -314,37 +392,73 @@ def test_after_close_the_pump_can_be_discovered_again(emulators, transports):
 
 # ------------------------------------------------------------------------------ faults
 
-def test_a_silent_pump_times_out_within_the_bound(emulators, transports):
-    emu = emulators("LHS")
-    pump = _active(emu, transports)
+def test_a_truncated_calibration_frame_is_surfaced(emulators, transports):
+    emu = emulators("LHS", stable_ms=10_000)
+    pump = discover([emu.port], ["LHS"], PROTO, **DISCOVERY)["LHS"]
+    transports.append(pump)
+    pump.read_frame(2.0)  # the first frame comes a second after the echo
+    emu.truncate_next_frame()
+    with pytest.raises(MalformedFrame, match=rf"pump LHS on {emu.port}: malformed frame"):
+        pump.wait_calibration(2.0)
+
+
+# ------------------------------------------------------- faults: one suite, both backends
+
+def test_send_step_then_receive_step_is_one_exchange(backend):
+    """The transport owns the step exchange: send both targets first, read both replies
+    after (the host loop's way), each reply validated within its own deadline."""
+    pump, emu = backend()
+    sent = pump.send_step(120, timeout_s=1.0)
+    assert (sent.steps, sent.request) == (120, b"S0120\n")
+    assert sent.deadline.seconds == 1.0
+    reply = pump.receive_step(sent)
+    assert isinstance(reply, StepReply) and reply.steps == 0  # the count before the move
+    assert emu.received[-1] == b"S0120"
+    assert 0 < sent.deadline.elapsed() < 1.0
+    with pytest.raises(ValueError, match=r"step target 9 is outside \[10, 400\] steps"):
+        pump.send_step(9)
+    assert emu.received[-1] == b"S0120"  # nothing sent for the refused one
+
+
+def test_a_pump_back_in_its_handshake_state_is_noticed(backend):
+    pump, emu = backend(variant="earlier")
+    pump.send(b"SClosed\n")  # behind the transport's back
+    frame = pump.read_frame(1.0)
+    assert isinstance(frame, DisabledFrame) and frame.key == "LHS"
+    with pytest.raises(UnexpectedFrame, match=r"the pump is in its handshake state"):
+        pump.exchange(100)
+
+
+def test_a_silent_pump_times_out_within_the_bound(backend):
+    pump, emu = backend()
     emu.stop_answering()
-    t0 = time.monotonic()
-    with pytest.raises(PumpTimeout, match=rf"pump LHS on {emu.port}: no step reply to "
-                                          r"b'S0100\\n' within 0.3 s") as info:
+    clock = pump.clock
+    t0 = clock.now()
+    with pytest.raises(PumpTimeout, match=rf"pump LHS on {re.escape(emu.port)}: no step reply "
+                                          r"to b'S0100\\n' within 0.3 s") as info:
         pump.exchange(100, timeout_s=0.3)
-    elapsed = time.monotonic() - t0
+    elapsed = clock.now() - t0
     assert 0.3 <= elapsed < 0.3 + SLACK_S
     assert isinstance(info.value, TimeoutError) and info.value.timeout_s == 0.3
     assert (info.value.port, info.value.key) == (emu.port, "LHS")
-    t0 = time.monotonic()
+    t0 = clock.now()
     with pytest.raises(StopUnconfirmed, match=r"STOP NOT CONFIRMED: no D frame within 0.2 s "
                                               r"\(1 SClosed sent\)"):
         pump.close(timeout_s=0.2)
-    assert time.monotonic() - t0 < 0.2 + SLACK_S
+    assert clock.now() - t0 < 0.2 + SLACK_S
     assert not pump.is_open
 
 
 @pytest.mark.parametrize("cause", ["over-pressure", "limit switch"])
-def test_l_frame_is_a_pump_fault_naming_port_and_key(emulators, transports, cause):
-    emu = emulators("LHS", variant="earlier")
-    pump = _active(emu, transports)
+def test_l_frame_is_a_pump_fault_naming_port_and_key(backend, cause):
+    pump, emu = backend(variant="earlier")
     if cause == "over-pressure":
-        emu.pressure_dmbar = 35_010  # above 3500 mbar absolute
+        emu.set_pressure(35_010)  # above 3500 mbar absolute
     else:
         emu.trigger_limit()
     assert emu.wait_for_state("fault")
-    with pytest.raises(PumpFault, match=rf"pump LHS on {emu.port}: fault frame .*limit switch "
-                                        r"or over-pressure") as info:
+    with pytest.raises(PumpFault, match=rf"pump LHS on {re.escape(emu.port)}: fault frame "
+                                        r".*limit switch or over-pressure") as info:
         pump.exchange(100)
     assert isinstance(info.value.frame, LimitFrame) and info.value.frame.key == "LHS"
     assert isinstance(info.value, RuntimeError)
@@ -352,16 +466,16 @@ def test_l_frame_is_a_pump_fault_naming_port_and_key(emulators, transports, caus
     assert isinstance(pump.close(), LimitFrame)
 
 
-def test_the_newer_firmware_sends_no_l_frame_and_a_limit_is_silent(emulators, transports):
-    emu = emulators("LHS", variant="newer")
-    pump = _active(emu, transports)
+def test_the_newer_firmware_sends_no_l_frame_and_a_limit_is_silent(backend):
+    pump, emu = backend(variant="newer")
     # No over-pressure check, and 4000 mbar does not fit the 16-bit field: it wraps.  The
     # transport hands the frame on; the host's checks (safety.py) name it.
-    emu.pressure_dmbar = 40_000
+    emu.set_pressure(40_000)
+    pump.clock.sleep_until(pump.clock.now() + 0.1)  # the sensor's next reading
     reply = pump.exchange(300)
     assert isinstance(reply, StepReply) and reply.pressure_dmbar == 40_000 - 65_536
     assert reply.wrapped and reply.pressure_abs_pa == 400_000.0
-    emu.pressure_dmbar = 9000
+    emu.set_pressure(9000)
     _exchange_until(pump, 300)
     emu.trigger_limit()
     # No L frame: the board freezes, its count jumps 2 mm (800 steps) back, then runs back
@@ -374,13 +488,12 @@ def test_the_newer_firmware_sends_no_l_frame_and_a_limit_is_silent(emulators, tr
     assert emu.state == "active"
 
 
-def test_garbage_is_surfaced_then_the_link_resynchronises(emulators, transports):
-    emu = emulators("LHS", variant="earlier")
-    pump = _active(emu, transports)
+def test_garbage_is_surfaced_then_the_link_resynchronises(backend):
+    pump, emu = backend(variant="earlier")
     emu.send_raw(b"\xff\x00garbage!")
-    with pytest.raises(MalformedFrame, match=rf"pump LHS on {emu.port}: malformed frame at "
-                                             r"byte \d+: byte b'\\xff' cannot start a frame") \
-            as info:
+    with pytest.raises(MalformedFrame, match=rf"pump LHS on {re.escape(emu.port)}: malformed "
+                                             r"frame at byte \d+: byte b'\\xff' cannot start "
+                                             r"a frame") as info:
         pump.exchange(100)
     assert isinstance(info.value, FrameError) and isinstance(info.value, PumpError)
     assert info.value.data == b"\xff\x00garbage!"
@@ -389,39 +502,27 @@ def test_garbage_is_surfaced_then_the_link_resynchronises(emulators, transports)
     assert isinstance(pump.exchange(100), StepReply)
 
 
-def test_a_truncated_calibration_frame_is_surfaced(emulators, transports):
-    emu = emulators("LHS", stable_ms=10_000)
-    pump = discover([emu.port], ["LHS"], PROTO, **DISCOVERY)["LHS"]
-    transports.append(pump)
-    pump.read_frame(2.0)  # the first frame comes a second after the echo
-    emu.truncate_next_frame()
-    with pytest.raises(MalformedFrame, match=rf"pump LHS on {emu.port}: malformed frame"):
-        pump.wait_calibration(2.0)
-
-
 @pytest.mark.parametrize("variant", [EARLIER, NEWER], ids=lambda v: v.name)
-def test_a_truncated_reply_times_out_then_is_surfaced(emulators, transports, variant):
-    emu = emulators("LHS", variant=variant)
-    pump = _active(emu, transports)
+def test_a_truncated_reply_times_out_then_is_surfaced(backend, variant):
+    pump, emu = backend(variant=variant)
     emu.truncate_next_frame(keep=6)
     with pytest.raises(PumpTimeout, match=r"no step reply .* within 0.3 s .*6 bytes of an "
                                           r"incomplete frame pending") as info:
         pump.exchange(100, timeout_s=0.3)
     assert len(info.value.pending) == 6
     # The next reply completes the cut one into something malformed: an error, not a reply.
-    with pytest.raises(MalformedFrame, match=rf"pump LHS on {emu.port}: malformed frame "
-                                             r"at byte \d+: (too many fields|step count "
+    with pytest.raises(MalformedFrame, match=rf"pump LHS on {re.escape(emu.port)}: malformed "
+                                             r"frame at byte \d+: (too many fields|step count "
                                              r"field longer than 10 digits)"):
         pump.exchange(100)
 
 
-def test_the_port_closed_mid_run_is_a_port_error(emulators, transports):
-    emu = emulators("LHS")
-    pump = _active(emu, transports)
+def test_the_port_closed_mid_run_is_a_port_error(backend):
+    pump, emu = backend()
     pump.exchange(100)
     emu.close_port()
-    with pytest.raises(PortError, match=rf"pump LHS on {emu.port}: (read|write).* failed") \
-            as info:
+    with pytest.raises(PortError, match=rf"pump LHS on {re.escape(emu.port)}: (read|write).* "
+                                        r"failed") as info:
         pump.exchange(100)
     assert isinstance(info.value.__cause__, serial.SerialException)
     assert isinstance(info.value, OSError)

@@ -2,9 +2,12 @@
 
 import dataclasses
 import math
+from fractions import Fraction
 
+import numpy as np
 import pytest
 
+from bellowpair.model import validate
 from bellowpair.model import (GAIN_PRESETS, PARAM_LAYOUT, Gains, ParameterError,
                               PhysicalParams, param_vector)
 
@@ -30,9 +33,15 @@ def test_presets():
         Gains.preset("lab")
 
 
-def test_frozen(phys):
-    with pytest.raises(dataclasses.FrozenInstanceError):
-        phys.R = 1.0
+def test_replace_validates_again_and_leaves_the_original(phys):
+    before = dataclasses.asdict(phys)
+    with pytest.raises(ParameterError, match=r"^PhysicalParams.R = -5.0 .* >= 0 N\*s/m"):
+        phys.replace(R=-5.0)
+    with pytest.raises(ParameterError, match=r"^Gains.alpha = -1.0 is not allowed"):
+        GAIN_PRESETS["simulation"].replace(alpha=-1.0)
+    assert phys.replace(R=1.0).R == 1.0
+    assert dataclasses.asdict(phys) == before  # the shared defaults are unchanged
+    assert GAIN_PRESETS["simulation"] == Gains(k_p=1, k_m=2, k_i=10, alpha=10)
 
 
 @pytest.mark.parametrize("field, value, message", [
@@ -68,3 +77,29 @@ def test_param_vector_follows_layout(phys, sim_gains):
     named = dict(zip([n for n, _, _ in PARAM_LAYOUT], vec))
     assert named["Gamma0"] == 2e9 and named["k_m"] == 2.0 and named["alpha"] == 10.0
     assert "P_atm" not in named  # an envelope bound, not used by the equations
+
+
+@pytest.mark.parametrize("value", [2, 2.5, np.float64(2.0), np.int32(3), Fraction(1, 2), True,
+                                   "2", None, math.nan, math.inf, 1j])
+def test_the_model_accepts_the_real_numbers_bellowpair_validate_accepts(value):
+    # One rule for a real number: the model's constructors accept exactly what
+    # validate.real accepts (bools, strings, complex and non-finite values refused).
+    base = dict(k_p=1.0, k_m=2.0, k_i=10.0, alpha=10.0)
+    try:
+        validate.real("v", value, lambda v: v > 0)
+        expected = True
+    except ParameterError:
+        expected = False
+    for build in (lambda: Gains(**dict(base, k_p=value)), lambda: PhysicalParams(rho=value)):
+        try:
+            build()
+            accepted = True
+        except ParameterError:
+            accepted = False
+        assert accepted == expected
+
+
+def test_errors_name_the_parameters_as_the_caller_says(phys):
+    with pytest.raises(ParameterError, match=r"^model.x0 = 1 is not allowed"):
+        phys.replace(name="model", x0=1)
+    assert phys.replace(name="model", R=4.0) == phys.replace(R=4.0)  # not part of the value

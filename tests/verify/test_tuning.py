@@ -1,35 +1,24 @@
-"""verify.tuning: the mass enclosure, Proposition 2 / Remark 3 over the envelope, the gain
-options, and the `tuning` / `generate` commands that use them.
-
-Reference values of M(x) come from the model's own definition with exact rational parameters,
-evaluated by sympy at 50 digits (independent of the interval code), and from the compiled
-extension (the generated C, an independent implementation of eq. (5)).
-"""
+"""verify.tuning: Proposition 2 / Remark 3 over the envelope (on the mass enclosure of
+verify.mass, fixtures in tests/verify/conftest.py), and the `tuning` / `generate` commands
+that use them."""
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import json
 import math
 import subprocess
 import sys
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import sympy
 
-from bellowpair import compiled
-from bellowpair.model import GAIN_PRESETS, Gains, ParameterError, PhysicalParams
-from bellowpair.model.backend import sympy_backend
-from bellowpair.model.plant import mass
+from bellowpair.model import GAIN_PRESETS, ParameterError, PhysicalParams
 from bellowpair.verify import tuning
+from bellowpair.verify.mass import mass_enclosure
 from bellowpair.verify.tuning import (ALPHA_BELOW_R_OVER_M, K_I_POSITIVE, SYLVESTER,
-                                      SYLVESTER_TIME_VARYING, add_gain_arguments,
-                                      check_tuning, gains_from_args, mass_enclosure,
-                                      mass_range)
+                                      SYLVESTER_TIME_VARYING, check_tuning)
 
 EXE = Path(sys.executable).parent / "bellowpair"
 REPO = Path(__file__).resolve().parents[2]
@@ -38,99 +27,9 @@ SIM, EXP = GAIN_PRESETS["simulation"], GAIN_PRESETS["experiment"]
 DIGITS = 50
 
 
-@pytest.fixture(scope="module")
-def exact_mass():
-    """``x -> M(x)`` at 50 digits, from the model with the exact values of the floats."""
-    prm = SimpleNamespace(**{f.name: sympy.Rational(getattr(PHYS, f.name))
-                             for f in dataclasses.fields(PHYS)})
-    x = sympy.Symbol("x", real=True)
-    expr = mass(x, prm, sympy_backend())
-
-    def at(value):
-        return sympy.Float(expr.subs(x, sympy.Rational(value)).evalf(DIGITS), DIGITS)
-
-    return at
-
-
-@pytest.fixture(scope="module")
-def enclosure():
-    return mass_enclosure(PHYS)
-
-
 def _run(*args, cwd=None):
     return subprocess.run([str(EXE), *args], capture_output=True, text=True, timeout=300,
                           cwd=cwd)
-
-
-# --------------------------------------------------------------------------------------
-# 1. the mass range
-
-
-def test_mass_range_is_the_enclosure(enclosure):
-    assert mass_range(PHYS) == (enclosure.lo, enclosure.hi)
-    M_lo, M_hi = enclosure
-    assert (M_lo, M_hi) == (enclosure.lo, enclosure.hi)
-    assert enclosure.x_lo == -PHYS.x0 and enclosure.x_hi >= PHYS.x_M - PHYS.x0
-
-
-def test_mass_range_is_rigorous_at_high_precision(enclosure, exact_mass):
-    """Every M(x), computed at 50 digits, lies in [lo, hi]: the stroke's ends included, where
-    the true minimum is (lo is within 1e-12 of it, so a rounding slip would show)."""
-    lo, hi = sympy.Float(enclosure.lo, DIGITS), sympy.Float(enclosure.hi, DIGITS)
-    x_end = PHYS.x_M - PHYS.x0
-    xs = list(np.linspace(-PHYS.x0, x_end, 301)) + [-PHYS.x0, x_end, 0.0,
-                                                    math.nextafter(-PHYS.x0, 0.0),
-                                                    math.nextafter(x_end, 0.0)]
-    for x in xs:
-        value = exact_mass(x)
-        assert lo <= value <= hi, f"M({x!r}) = {value} outside [{lo}, {hi}]"
-
-
-def test_mass_range_encloses_the_generated_c(enclosure):
-    """Dense samples of M from the compiled extension (the generated C of eq. (5))."""
-    geometry = compiled.Geometry()
-    x_end = PHYS.x_M - PHYS.x0
-    xs = np.linspace(math.nextafter(-PHYS.x0, 0.0), math.nextafter(x_end, 0.0), 20001)
-    values = np.array([geometry.eval(float(x))[0] for x in xs])
-    slack = 4 * np.finfo(float).eps * enclosure.hi  # the C's own rounding
-    assert values.min() >= enclosure.lo - slack
-    assert values.max() <= enclosure.hi + slack
-    # ... and the enclosure is not wider than what the samples reach (plus the sampling gap
-    # at the steep ends, where M grows like sqrt(x + x0)).
-    assert enclosure.hi - values.max() < 1e-12 * enclosure.hi
-    assert values.min() - enclosure.lo < 1e-6 * enclosure.hi
-
-
-def test_mass_range_is_tight(enclosure, exact_mass):
-    """The true extrema are M(0) (symmetric, concave) and M(-x0) = M(x_M - x0); the bounds
-    are within 1e-12 (relative) of them, and the inner bounds bracket them too."""
-    M_max, M_min = exact_mass(0.0), exact_mass(-PHYS.x0)
-    assert float(M_max) == pytest.approx(0.2531666782738391, rel=1e-15)
-    assert enclosure.max_lower <= M_max <= enclosure.hi
-    assert enclosure.lo <= M_min <= enclosure.min_upper
-    assert float(enclosure.hi - M_max) <= 1e-12 * enclosure.hi
-    assert float(M_min - enclosure.lo) <= 1e-12 * enclosure.hi
-    assert enclosure.width == pytest.approx(float(M_max - M_min), rel=1e-8)
-    # The mass really varies over the stroke (by ~0.4 %): "for all x" is not a formality.
-    assert 1e-3 < enclosure.width < 2e-3
-
-
-def test_mass_range_records_a_sampled_estimate(enclosure):
-    assert enclosure.lo <= enclosure.sampled_lo <= enclosure.sampled_hi <= enclosure.hi
-    assert enclosure.x_sampled_hi == pytest.approx(0.0, abs=1e-5)
-    assert abs(enclosure.x_sampled_lo) == pytest.approx(PHYS.x0)
-    assert enclosure.hi - enclosure.sampled_hi < 1e-11
-    d = enclosure.as_dict()
-    assert d["lo"] <= enclosure.lo and d["hi"] >= enclosure.hi  # rounded outward
-    assert d["sampled"]["n"] == enclosure.n_samples
-
-
-def test_mass_range_follows_the_parameters():
-    heavier = PHYS.replace(m=0.5, rho=2e3)
-    lo, hi = mass_range(heavier)
-    base_lo, base_hi = mass_range(PHYS)
-    assert lo == pytest.approx(0.5 + 2 * (base_lo - 0.25), rel=1e-10)
-    assert hi == pytest.approx(0.5 + 2 * (base_hi - 0.25), rel=1e-10)
 
 
 # --------------------------------------------------------------------------------------
@@ -300,63 +199,6 @@ def test_region_plot_refuses_non_gains(tmp_path):
 
 
 # --------------------------------------------------------------------------------------
-# 4. gains from the command line
-
-
-def _parse(*argv):
-    parser = argparse.ArgumentParser()
-    add_gain_arguments(parser)
-    return gains_from_args(parser.parse_args(list(argv)))
-
-
-def test_gains_default_and_presets():
-    assert _parse() == SIM
-    assert _parse("--gains", "experiment") == EXP
-    with pytest.raises(SystemExit):
-        _parse("--gains", "fast")
-
-
-def test_gains_overrides():
-    assert _parse("--alpha", "5") == SIM.replace(alpha=5.0)
-    assert _parse("--gains", "experiment", "--k-p", "2", "--k-m", "3", "--k-i", "7",
-                  "--alpha", "1.5") == Gains(k_p=2.0, k_m=3.0, k_i=7.0, alpha=1.5)
-    with pytest.raises(ParameterError, match=r"Gains\.k_m = -1\.0 is not allowed"):
-        _parse("--k-m", "-1")
-
-
-def test_gains_file(tmp_path):
-    f = tmp_path / "g.toml"
-    f.write_text("# a tuning\n[gains]\nk_m = 3\nalpha = 8.5\n")
-    assert _parse("--gains-file", str(f)) == SIM.replace(k_m=3.0, alpha=8.5)
-    g = _parse("--gains", "experiment", "--gains-file", str(f), "--alpha", "2")
-    assert g == EXP.replace(k_m=3.0, alpha=2.0)  # preset < file < flags
-    assert isinstance(g.k_m, float)
-
-
-@pytest.mark.parametrize("text, pattern", [
-    ("[gains]\nk_d = 1.0\n", r"\[gains\]\.k_d = 1\.0 is not allowed: .*unknown key 'k_d'"),
-    ("[gains]\nk_m = 'two'\n", r"\[gains\]\.k_m = 'two' is not allowed: expected a number"),
-    ("[gains]\nk_m = true\n", r"\[gains\]\.k_m = True is not allowed: expected a number"),
-    ("[gains]\nk_m = -2.0\n", r"Gains\.k_m = -2\.0 is not allowed"),
-    ("[gain]\nk_m = 2.0\n", r"top-level key 'gain' .* expected only a \[gains\] table"),
-    ("gains = 3\n", r"\[gains\] = 3 is not allowed: expected a table"),
-    ("[gains\nk_m = 2.0\n", r"--gains-file = '.*' is not allowed: expected valid TOML"),
-], ids=["unknown-key", "string", "bool", "negative", "wrong-table", "not-a-table", "syntax"])
-def test_gains_file_errors(tmp_path, text, pattern):
-    f = tmp_path / "bad.toml"
-    f.write_text(text)
-    with pytest.raises(ParameterError, match=pattern):
-        _parse("--gains-file", str(f))
-
-
-def test_gains_file_missing(tmp_path):
-    missing = tmp_path / "nope.toml"
-    with pytest.raises(ParameterError, match=rf"--gains-file = '{missing}' is not allowed: "
-                                             rf"expected an existing TOML file"):
-        _parse("--gains-file", str(missing))
-
-
-# --------------------------------------------------------------------------------------
 # 5. the commands
 
 
@@ -368,7 +210,10 @@ def test_tuning_command_passes(tmp_path):
     for name, row in zip((K_I_POSITIVE, ALPHA_BELOW_R_OVER_M, SYLVESTER),
                          lines[header + 1:header + 4]):
         assert row.startswith(name) and row.rstrip().endswith("yes"), row
-    assert "range over envelope" in lines[header] and "required" in lines[header]
+    # Each row prints the report's own range and bound for its condition.
+    for c, row in zip(check_tuning(SIM, PHYS).conditions, lines[header + 1:header + 4]):
+        assert row.startswith(c.name), row
+        assert f"[{c.value_lo:.6g}, {c.value_hi:.6g}]" in row and f"> {c.required:.6g}" in row
     assert f"binding: {ALPHA_BELOW_R_OVER_M}" in proc.stdout
     assert "[49.3667, 49.5839]" in proc.stdout  # the product over the envelope
     png = (tmp_path / "tuning_region.png").read_bytes()

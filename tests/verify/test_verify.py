@@ -2,9 +2,11 @@
 and `bellowpair verify` writes the report and exits non-zero only for shipped failures."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -243,9 +245,8 @@ EXE = Path(sys.executable).parent / "bellowpair"
 
 
 @pytest.mark.slow
-def test_verify_command_writes_report(tmp_path):
-    proc = subprocess.run([str(EXE), "verify", "--out", str(tmp_path)], capture_output=True,
-                          text=True, timeout=300)
+def test_verify_command_writes_report(verify_report):
+    proc, tmp_path = verify_report  # `bellowpair verify --out DIR`, once per session
     assert proc.returncode == 0, proc.stdout + proc.stderr
     doc = json.loads((tmp_path / "verify.json").read_text())
     assert set(doc) >= {"claims", "tuning", "margin"}
@@ -272,3 +273,173 @@ def test_verify_command_fails_for_unstable_tuning(tmp_path):
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 1
     assert "tuning.stability" in proc.stderr
+
+
+# --- float constants in the model ---------------------------------------------------------
+
+_VOLUME = plant._bellow_volume
+
+
+@pytest.fixture
+def volume_term(monkeypatch):
+    """``use(term)``: eq. (3)'s volume plus ``term(s, be)`` for the rest of the test, as a
+    user's edit of model/plant.py would make it (through the real derivations)."""
+    from bellowpair.verify.mass import mass_enclosure
+
+    def use(term):
+        mass_enclosure.cache_clear()
+        monkeypatch.setattr(plant, "_bellow_volume",
+                            lambda s, prm, be: _VOLUME(s, prm, be) + term(s, be))
+
+    yield use
+    mass_enclosure.cache_clear()
+
+
+def test_a_float_constant_in_the_volume_generates_as_the_exact_number_would(tmp_path,
+                                                                           volume_term):
+    from bellowpair.codegen import generate as gen
+    from bellowpair.verify.mass import mass_enclosure
+    from bellowpair.verify.tuning import check_tuning
+
+    gains, phys = GAIN_PRESETS["simulation"], PhysicalParams()
+    plain = mass_enclosure(phys)
+    records = {}
+    for label, term in (("float", lambda s, be: 1.5e-4 * s),
+                        ("rational", lambda s, be: be.rational(3, 20000) * s)):
+        volume_term(term)
+        report = check_tuning(gains, phys)
+        records[label] = report.manifest_record()
+        gen.generate(tmp_path / label, tuning=records[label])
+        if label == "float":
+            # V1 + V2 gains 1.5e-4 (x_M - x - x0 + x + x0) = 1.5e-4 x_M: M shifts by rho times it.
+            shift = phys.rho * 1.5e-4 * phys.x_M
+            assert report.mass.lo == pytest.approx(plain.lo + shift, rel=1e-12)
+            assert report.mass.hi == pytest.approx(plain.hi + shift, rel=1e-12)
+    assert records["float"] == records["rational"]
+    c_file = "bellowpair_gen.c"
+    float_c = (tmp_path / "float" / c_file).read_bytes()
+    assert float_c == (tmp_path / "rational" / c_file).read_bytes()
+    committed = Path(gen.__file__).resolve().parents[1] / "generated" / c_file
+    assert float_c != committed.read_bytes()
+
+
+@pytest.mark.slow
+def test_a_float_constant_in_the_volume_verifies_as_the_exact_number_would(volume_term):
+    from bellowpair.verify.report import collect
+
+    gains, phys = GAIN_PRESETS["simulation"], PhysicalParams()
+    verdicts = {}
+    for label, term in (("float", lambda s, be: 1.5e-4 * s),
+                        ("rational", lambda s, be: be.rational(3, 20000) * s)):
+        volume_term(term)
+        claims, _rep = collect(gains, phys)
+        verdicts[label] = {(c.id, c.subject): c.holds for c in claims}
+    assert verdicts["float"] == verdicts["rational"]
+    failing = {k for k, holds in verdicts["float"].items() if k[1] == "shipped" and not holds}
+    # The compiled C is the committed (unmodified) model: the one shipped claim that must see
+    # the difference does, so the checks really ran on the edited model.
+    assert failing == {("shipped.generated_c", "shipped")}
+    assert verdicts["float"][("prop2.global.proviso", "printed")] is False
+
+
+def test_the_proviso_detail_is_computed_for_the_parameters_at_hand():
+    paper = by_key(exact.check_global())[("prop2.global.proviso", "printed")]
+    assert not paper.holds and paper.method == "exact"
+    assert "mid-stroke x = x_M/2 - x0 = 0 m" in paper.detail
+    assert "the start position x = 0" in paper.detail
+    moved = by_key(exact.check_global(phys=PhysicalParams(x0=0.003)))
+    c = moved[("prop2.global.proviso", "printed")]
+    assert "x = x_M/2 - x0 = 0.00075 m" in c.detail and "x0 = 0.003 m" in c.detail
+    assert "start position" not in c.detail and "L0/8" not in c.detail
+
+
+def test_the_proviso_finds_the_zero_of_an_asymmetric_pair(monkeypatch):
+    """With actuator 2 stiffened (V2 + 2e-5 (x + x0)), A1 + A2 = 0 moves off mid-stroke; the
+    check finds it by a sign change (and it is a zero of this model's A1 + A2)."""
+    import sympy
+
+    from bellowpair.model.backend import sympy_backend
+
+    volumes = plant.volumes
+
+    def asymmetric(x, prm, be):
+        V1, V2 = volumes(x, prm, be)
+        return V1, V2 + 2e-5 * (x + prm.x0)
+
+    monkeypatch.setattr(plant, "volumes", asymmetric)
+    phys = PhysicalParams()
+    c = by_key(exact.check_global(phys=phys))[("prop2.global.proviso", "printed")]
+    assert not c.holds and c.method == "numeric-sampled" and "bisection" in c.detail
+    z = float(c.detail.split("at x = ")[1].split(" m")[0])
+    assert 0 < z < phys.x_M - phys.x0
+    x = sympy.Symbol("x", real=True)
+    prm = SimpleNamespace(**{f: getattr(phys, f) for f in vars(phys)})
+    A1, A2 = plant.areas(x, prm, sympy_backend())
+    total = sympy.lambdify(x, A1 + A2)
+    assert total(z * (1 - 1e-4)) * total(z * (1 + 1e-4)) < 0
+
+
+# --- failures: one line, exit 2, never a traceback ---------------------------------------
+
+_BROKEN_MODEL = """
+import math
+import bellowpair.model.plant as plant
+# A volume written with math.sqrt: a float function, not the backend's, so the symbolic
+# derivations cannot evaluate it.
+plant._bellow_volume = lambda s, prm, be: math.sqrt(s)
+"""
+
+
+def run_cli(*args, env=None):
+    return subprocess.run([str(EXE), *args], capture_output=True, text=True, timeout=300,
+                          env=env)
+
+
+def assert_one_line_exit_2(proc, prefix):
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if "StaleExtensionWarning" not in line
+             and not line.startswith("  from ")]
+    assert len(lines) == 1 and lines[0].startswith(prefix), proc.stderr
+
+
+@pytest.fixture
+def broken_model_env(tmp_path):
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(_BROKEN_MODEL)
+    return {**os.environ, "PYTHONPATH": str(site)}
+
+
+@pytest.mark.parametrize("command", ["generate", "tuning", "simulate"])
+def test_a_broken_model_is_one_line_exit_2(command, broken_model_env, tmp_path):
+    out = tmp_path / "out"
+    args = [command, "--out", str(out)] + (["--forces", "F1", "--duration", "0.1"]
+                                           if command == "simulate" else [])
+    proc = run_cli(*args, env=broken_model_env)
+    assert_one_line_exit_2(proc, f"bellowpair {command}: the mass M(x) of eq. (5)")
+    assert "TypeError" in proc.stderr
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_a_broken_model_in_verify_is_one_line_exit_2(broken_model_env, tmp_path):
+    proc = run_cli("verify", "--out", str(tmp_path / "v"), env=broken_model_env)
+    assert_one_line_exit_2(proc, "bellowpair verify: verify: exact.check_")
+    assert "cannot evaluate the model: TypeError: Cannot convert expression to float" in \
+        proc.stderr
+
+
+@pytest.mark.parametrize("command", ["generate", "verify", "tuning", "simulate"])
+def test_an_unwritable_out_is_one_line_exit_2(command, tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    proc = run_cli(command, "--out", str(blocker / "sub"))
+    assert_one_line_exit_2(proc, f"bellowpair {command}: --out = '{blocker / 'sub'}' is not "
+                                 f"allowed: expected a folder that can be created ({blocker} "
+                                 f"is not a folder)")
+
+
+def test_a_non_finite_epsilon_is_one_line_exit_2(tmp_path):
+    proc = run_cli("tuning", "--epsilon", "nan", "--out", str(tmp_path))
+    assert_one_line_exit_2(proc, "bellowpair tuning: epsilon = nan is not allowed")

@@ -32,9 +32,30 @@ def _tuning_refusal(report) -> str:
             "to generate anyway (manifest.json then records verified: false)")
 
 
+def _output_folder(path, option: str = "--out") -> Path:
+    """``path`` if it is, or can be created as, a writable folder; else a
+    :class:`~bellowpair.model.errors.ParameterError` -- before any work, nothing created."""
+    import os
+
+    from bellowpair.model.errors import ParameterError
+
+    folder = Path(path)
+    probe = folder
+    while not probe.exists() and probe.parent != probe:  # the ancestor that gets the folders
+        probe = probe.parent
+    if not probe.is_dir():
+        raise ParameterError(option, str(path), f"a folder that can be created ({probe} is "
+                                                f"not a folder)")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise ParameterError(option, str(path), f"a folder that can be written ({probe} is "
+                                                f"not writable)")
+    return folder
+
+
 def _cmd_generate(args) -> int:
     from bellowpair.codegen.generate import REQUIRED_FILES, generate
-    from bellowpair.verify.tuning import check_tuning, gains_from_args
+    from .gains import gains_from_args
+    from bellowpair.verify.tuning import check_tuning
 
     out = Path(args.out)
     gains = gains_from_args(args)
@@ -60,7 +81,7 @@ def _cmd_generate(args) -> int:
             return 1
         print(f"{out}/ matches a fresh generation ({len(REQUIRED_FILES)} files)")
         return 0
-    manifest = generate(out, tuning=tuning)
+    manifest = generate(_output_folder(out), tuning=tuning)
     for f in manifest["functions"]:
         ins = ", ".join(p["name"] for p in f["inputs"])
         outs = ", ".join(p["name"] for p in f["outputs"])
@@ -76,10 +97,12 @@ def _cmd_generate(args) -> int:
 
 def _cmd_tuning(args) -> int:
     from bellowpair.model import PhysicalParams
-    from bellowpair.verify.tuning import admissible_region_plot, check_tuning, gains_from_args
+    from .gains import gains_from_args
+    from bellowpair.verify.tuning import admissible_region_plot, check_tuning
 
     phys = PhysicalParams()
     gains = gains_from_args(args)
+    _output_folder(args.out)
     report = check_tuning(gains, phys, epsilon=args.epsilon)
     m = report.mass
     print(f"tuning k_p={gains.k_p:g} N/m, k_m={gains.k_m:g}, k_i={gains.k_i:g} 1/s, "
@@ -114,15 +137,17 @@ def _cmd_tuning(args) -> int:
 def _cmd_verify(args) -> int:
     from bellowpair.model import PhysicalParams
     from bellowpair.verify.report import run_verify
-    from bellowpair.verify.tuning import gains_from_args
+    from .gains import gains_from_args
 
-    return run_verify(gains=gains_from_args(args), phys=PhysicalParams(), out_dir=Path(args.out))
+    return run_verify(gains=gains_from_args(args), phys=PhysicalParams(),
+                      out_dir=_output_folder(args.out))
 
 
 def _cmd_simulate(args) -> int:
     from bellowpair import sim
     from bellowpair.model import PhysicalParams
-    from bellowpair.verify.tuning import check_tuning, gains_from_args
+    from .gains import gains_from_args
+    from bellowpair.verify.tuning import check_tuning
 
     gains = gains_from_args(args)
     report = check_tuning(gains)
@@ -140,7 +165,7 @@ def _cmd_simulate(args) -> int:
         rtol=args.rtol,
         engine=args.engine,
     )
-    out = Path(args.out)
+    out = _output_folder(args.out)
     results = []
     for force in args.forces:
         res = sim.simulate(force, config)
@@ -182,7 +207,7 @@ def _cmd_info(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from bellowpair.verify.tuning import add_gain_arguments
+    from .gains import add_gain_arguments
 
     parser = argparse.ArgumentParser(
         prog="bellowpair",
@@ -256,8 +281,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="few repetitions: checks the benchmark runs, numbers are rough")
     b.set_defaults(func=_cmd_bench)
 
+    from . import analysis
     from . import rig as commands
-    from bellowpair.firmware_host.analysis.report import add_plot_arguments, run_plot
 
     r = sub.add_parser("rig", help="run the host loop on the live rig (or an emulator)",
                        description="Find the pumps by handshake key, calibrate them, run the "
@@ -287,41 +312,63 @@ def build_parser() -> argparse.ArgumentParser:
     commands.add_rig_demo_arguments(d)
     d.set_defaults(func=commands.run_rig_demo)
 
-    from bellowpair.firmware_host.analysis import experiments
-
     ca = sub.add_parser("calibrate", help="calibration sweep -> open-loop lookup table",
                         description="Run the open-loop calibration sweep on the emulator or "
                                     "the rig (same host loop, logging and safety) and save "
                                     "the lookup table x* -> stepper positions with its "
                                     "provenance.")
-    experiments.add_calibrate_arguments(ca)
-    ca.set_defaults(func=experiments.run_calibrate)
+    analysis.add_calibrate_arguments(ca)
+    ca.set_defaults(func=analysis.run_calibrate)
 
     ex = sub.add_parser("experiments", help="Section IV-B on the emulator (make experiments)",
                         description="Fig. 5b (loads, energy shaping vs open loop), Fig. 5a "
                                     "(five repetitions), Fig. 6 (setpoints on both sides), and "
                                     "a summary next to the paper's numbers, computed from the "
                                     "run logs; faster than real time.")
-    experiments.add_experiments_arguments(ex)
-    ex.set_defaults(func=experiments.run_experiments_cli)
+    analysis.add_experiments_arguments(ex)
+    ex.set_defaults(func=analysis.run_experiments_cli)
 
     pl = sub.add_parser("plot", help="Fig. 4 panels and error statistics of a run log")
-    add_plot_arguments(pl)
-    pl.set_defaults(func=run_plot)
+    analysis.add_plot_arguments(pl)
+    pl.set_defaults(func=analysis.run_plot)
 
     i = sub.add_parser("info", help="what the installed extension was built from")
     i.set_defaults(func=_cmd_info)
     return parser
 
 
+#: Commands whose every failure ends in one line on stderr and exit 2, never a traceback
+#: (set BELLOWPAIR_TRACEBACK=1 to see the traceback of an unexpected one).
+_ONE_LINE_FAILURES = ("generate", "verify", "tuning", "simulate")
+
+
+def _failure_text(exc) -> str:
+    """One line for an unexpected failure: what could not be done and why."""
+    if isinstance(exc, OSError) and exc.filename is not None:
+        return f"cannot write or read {str(exc.filename)!r}: {exc.strerror or exc}"
+    text = " ".join(str(exc).split()) or "(no message)"
+    return f"{type(exc).__name__}: {text}"
+
+
 def main(argv=None) -> int:
-    from bellowpair.model.errors import EnvelopeError, ParameterError
+    import os
+
+    from bellowpair.model.errors import (EnvelopeError, ModelError, ParameterError,
+                                         SimulationError)
 
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except (EnvelopeError, ParameterError) as exc:
         print(f"bellowpair {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except (ModelError, SimulationError) as exc:
+        print(f"bellowpair {args.command}: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+    except Exception as exc:
+        if args.command not in _ONE_LINE_FAILURES or os.environ.get("BELLOWPAIR_TRACEBACK"):
+            raise
+        print(f"bellowpair {args.command}: {_failure_text(exc)}", file=sys.stderr)
         return 2
 
 

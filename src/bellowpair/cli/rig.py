@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 from bellowpair.firmware_host.config import EMULATED_CONFIG, EXAMPLE_CONFIG
+from bellowpair.model.validate import real
 from bellowpair.firmware_host.errors import EXIT_STOP_UNCONFIRMED, StopUnconfirmed
 
 __all__ = ["add_config_arguments", "config_from_args", "add_rig_arguments", "run_rig", "add_emulate_arguments", "run_emulate",
@@ -51,7 +52,8 @@ def add_config_arguments(p: argparse.ArgumentParser, default=None) -> None:
 
 
 def _print_statistics(path) -> None:
-    from bellowpair.firmware_host.analysis.report import error_statistics, format_statistics, read_log
+    from bellowpair.firmware_host.analysis.segments import error_statistics, format_statistics
+    from bellowpair.firmware_host.runlog import read_log
 
     try:
         data = read_log(path)
@@ -64,7 +66,7 @@ class _Signals:
     """SIGTERM raises in the main thread (as Ctrl-C does), restored on exit."""
 
     def __enter__(self):
-        from bellowpair.firmware_host.loop import install_sigterm
+        from bellowpair.firmware_host.shutdown import install_sigterm
 
         self._previous = install_sigterm()
         return self
@@ -75,12 +77,10 @@ class _Signals:
 
 
 def _positive(option: str, value, *, optional: bool = False) -> None:
-    from bellowpair.model.errors import ParameterError
-
+    """A duration option: a finite real > 0 s (``None`` allowed when ``optional``)."""
     if value is None and optional:
         return
-    if not (isinstance(value, (int, float)) and 0 < value < float("inf")):
-        raise ParameterError(option, value, "a finite number > 0")
+    real(option, value, lambda v: v > 0, "> 0 s")
 
 
 def _default_log() -> Path:
@@ -360,7 +360,9 @@ def run_rig_demo(args) -> int:
     from bellowpair.firmware_host.clock import MonotonicClock
     from bellowpair.firmware_host.emulator.plant import LoadSwitch, make_rig_emulator
     from bellowpair.firmware_host.position import CallablePosition
-    from bellowpair.firmware_host.analysis.report import error_statistics, format_statistics, plot_fig4, read_log
+    from bellowpair.firmware_host.analysis.fig4 import plot_fig4
+    from bellowpair.firmware_host.analysis.segments import error_statistics, format_statistics
+    from bellowpair.firmware_host.runlog import read_log
     from bellowpair.firmware_host.rig import Rig
 
     prog = "bellowpair rig-demo"

@@ -10,19 +10,23 @@ it is checked, so that the check compares the print with the derivation.
 
 from __future__ import annotations
 
+import dataclasses
+
+import mpmath
 import sympy as sp
 
+from bellowpair.model import PhysicalParams
 from bellowpair.model import controller as ctl
 from bellowpair.model import plant, stepper
 from bellowpair.model.plant import areas, mass, volumes
 from .claims import Claim
-from .symbolic import find_counterexample, is_zero, specialise, symbols
+from .symbolic import exact_rationals, find_counterexample, is_zero, symbols
 
 __all__ = [
     "check_eq6", "check_eq10", "check_prop1", "check_eq12", "check_lemma1", "check_eq17_row2",
     "check_remark1", "check_eq19_20",
     "check_skew", "check_damping", "check_theta_pd", "check_lyapunov", "check_equilibrium",
-    "check_global", "check_remark3", "check_remark2", "ALL_EXACT",
+    "check_global", "check_remark3", "check_remark2", "ALL_EXACT", "PHYS_CHECKS",
 ]
 
 LAW_FUNCTIONS = {"shipped": ctl.control_law, "matching": ctl.control_law_matching,
@@ -386,7 +390,64 @@ def check_equilibrium(shipped_law=ctl.control_law, dynamics=plant.dynamics,
     return out
 
 
-def check_global(varsigma=ctl.varsigma):
+def _numeric_areas(s, phys):
+    """``A1(x) + A2(x)`` and ``(A1, A2)`` of eq. (3) for the physical parameters ``phys``,
+    as exact sympy expressions in ``s.x`` (float constants at their exact values)."""
+    A1, A2 = areas(s.x, s.prm, s.be)
+    values = {getattr(s.prm, f.name): sp.Rational(getattr(phys, f.name))
+              for f in dataclasses.fields(phys) if hasattr(s.prm, f.name)}
+    A1, A2 = (exact_rationals(a).xreplace(values) for a in (A1, A2))
+    return A1, A2
+
+
+def _sampled(expr, x, points, dps: int = 40):
+    f = sp.lambdify(x, expr, modules="mpmath")
+    with mpmath.workdps(dps):
+        return [f(mpmath.mpf(p)) for p in points]
+
+
+def _area_sum_zeros(s, phys, n: int = 400):
+    """Where ``A1 + A2 = 0`` on the open stroke ``(-x0, x_M - x0)`` of ``phys``.
+
+    Returns ``(zeros, exact_mid, ranges)``: the zeros found (the mid-stroke point
+    ``x_M/2 - x0``, where both actuators are contracted by ``x_M/2``, tested exactly, and
+    every sign change over ``n`` interior points, refined by bisection), whether the mid-stroke
+    zero is exact, and the sampled ranges of ``A1`` and ``A2``, m^2.
+    """
+    A1, A2 = _numeric_areas(s, phys)
+    total = A1 + A2
+    lo, hi = sp.Rational(-phys.x0), sp.Rational(phys.x_M) - sp.Rational(phys.x0)
+    mid = sp.Rational(phys.x_M) / 2 - sp.Rational(phys.x0)
+    exact_mid = is_zero(total.xreplace({s.x: mid}))
+    points = [lo + (hi - lo) * sp.Rational(k, n + 1) for k in range(1, n + 1)]
+    values = _sampled(total, s.x, points)
+    zeros = [float(mid)] if exact_mid else []
+    f = sp.lambdify(s.x, total, modules="mpmath")
+    with mpmath.workdps(40):
+        for a, b, fa, fb in zip(points, points[1:], values, values[1:]):
+            if fa == 0 and not exact_mid:
+                zeros.append(float(a))
+            if fa * fb >= 0:
+                continue
+            a, b = mpmath.mpf(a), mpmath.mpf(b)
+            for _ in range(80):
+                m = (a + b) / 2
+                if (f(m) > 0) == (fa > 0):
+                    a = m
+                else:
+                    b = m
+            z = float((a + b) / 2)
+            if not (exact_mid and abs(z - float(mid)) <= 1e-9 * float(hi - lo)):
+                zeros.append(z)
+    a1 = [float(v) for v in _sampled(A1, s.x, points)]
+    a2 = [float(v) for v in _sampled(A2, s.x, points)]
+    return sorted(zeros), exact_mid, ((min(a1), max(a1)), (min(a2), max(a2)))
+
+
+def check_global(varsigma=ctl.varsigma, phys=None):
+    """Proposition 2's radial unboundedness, and its proviso ``A1 != -A2`` for the physical
+    parameters at hand (``phys``, default :class:`PhysicalParams`)."""
+    phys = PhysicalParams() if phys is None else phys
     s = symbols(generic=False)
     x, P1, P2, prm, be = s.x, s.P1, s.P2, s.prm, s.be
     A1, A2 = areas(x, prm, be)
@@ -394,22 +455,47 @@ def check_global(varsigma=ctl.varsigma):
     varsig = varsigma(x, P1, P2, s.F_hat, s.x_star, prm, be)
     along = varsig.subs({P1: P1 + t * A2, P2: P2 - t * A1}, simultaneous=True) - varsig
     unbounded_fails = is_zero(along)
-    proviso = sp.simplify((A1 + A2).subs(x, 0).subs(prm.x0, prm.x_M / 2))
+    zeros, exact_mid, ((a1_lo, a1_hi), (a2_lo, a2_hi)) = _area_sum_zeros(s, phys)
+    stroke = f"(-x0, x_M - x0) = ({-phys.x0:.6g}, {phys.x_M - phys.x0:.6g}) m"
+    areas_text = (f"A1 in [{a1_lo:.4g}, {a1_hi:.4g}] m^2, A2 in [{a2_lo:.4g}, {a2_hi:.4g}] "
+                  f"m^2 over the stroke (sampled)")
+    if a1_hi < 0 < a2_lo:
+        growth = f"{areas_text}: both pressures grow without bound"
+    else:
+        growth = f"{areas_text}: the pressures leave every bounded set"
+    if zeros:
+        mid = phys.x_M / 2 - phys.x0
+        others = [z for z in zeros if not (exact_mid and z == float(sp.Rational(phys.x_M) / 2
+                                                                   - sp.Rational(phys.x0)))]
+        parts = []
+        if exact_mid:
+            parts.append(f"exactly at the mid-stroke x = x_M/2 - x0 = {mid:.6g} m, where both "
+                         f"actuators are contracted by x_M/2 = {phys.x_M / 2:.6g} m (x0 = "
+                         f"{phys.x0:.6g} m, x_M = {phys.x_M:.6g} m)"
+                         + (", i.e. at the start position x = 0" if mid == 0 else ""))
+        if others:
+            parts.append("at " + ", ".join(f"x = {z:.6g} m" for z in others)
+                         + " (sign changes, refined by bisection)")
+        proviso_detail = (f"A1 + A2 = 0 {'; and '.join(parts)}: the proviso fails inside the "
+                          f"stroke {stroke}")
+        proviso_method = "exact" if exact_mid else "numeric-sampled"
+    else:
+        proviso_detail = (f"A1 + A2 keeps its sign at 400 points of the stroke {stroke} and "
+                          f"is not 0 at the mid-stroke x = {phys.x_M / 2 - phys.x0:.6g} m "
+                          f"(sampled, not proven)")
+        proviso_method = "numeric-sampled"
     return [
         Claim("prop2.global", "printed",
               "P1, P2 -> infinity implies varsigma -> infinity provided A1 != -A2, so Psi is "
               "radially unbounded", "exact", not unbounded_fails,
               "false for every x: along (P1, P2) + t (A2, -A1), t -> infinity, varsigma is "
-              "constant (verified exactly) and, since A1 < 0 < A2, both pressures grow "
-              "without bound; Psi is not radially unbounded in (P1, P2)"
-              if unbounded_fails else "varsigma grows along every direction",
+              f"constant (verified exactly); with {growth}, so Psi is not radially unbounded "
+              "in (P1, P2)" if unbounded_fails else "varsigma grows along every direction",
               correction="claim radial unboundedness in (x - x*, p, varsigma, zeta) and "
                          "convergence to the equilibrium set, not to a point"),
         Claim("prop2.global.proviso", "printed",
-              "A1 != -A2 holds on the validity envelope", "exact", proviso != 0,
-              "A1 + A2 = 0 exactly at x = 0 when x0 = x_M/2 (the paper's L0/8 and L0/4): the "
-              "proviso fails at the start position" if proviso == 0 else
-              f"A1 + A2 at x = 0 is {proviso}"),
+              "A1 != -A2 holds on the validity envelope", proviso_method, not zeros,
+              proviso_detail),
     ]
 
 
@@ -554,6 +640,10 @@ def check_remark1(s_matrix=ctl.s_matrix):
                   "no longer matches, as the remark says" if needs_s13 else
                   "the alternative varsigma does not behave as Remark 1 states")]
 
+
+#: The exact checks whose details are computed for the physical parameters at hand: they
+#: take ``phys=`` (a :class:`PhysicalParams`).
+PHYS_CHECKS = (check_global,)
 
 #: Every exact check, in report order.
 ALL_EXACT = (check_eq6, check_eq10, check_prop1, check_eq12, check_lemma1, check_eq17_row2,

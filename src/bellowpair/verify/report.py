@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from bellowpair.model import GAIN_PRESETS, Gains, PhysicalParams
+from bellowpair.model.errors import EnvelopeError, ModelError, ParameterError
 from . import exact, structural, tuning
 from .claims import Claim
 
@@ -32,13 +33,20 @@ def _tuning_claims(gains: Gains, phys: PhysicalParams):
                          rep.summary()))
     sim = tuning.check_tuning(GAIN_PRESETS["simulation"], phys)
     lo, hi = sim.product_range
+    attained = lo - 0.5 <= PRINTED_SIM_MARGIN <= hi + 0.5
+    if attained:
+        verdict = f"the printed {PRINTED_SIM_MARGIN:g} is attained (within 0.5)"
+    else:
+        verdict = (f"the printed {PRINTED_SIM_MARGIN:g} is not attained ("
+                   + ("the computed range still clears 1/4)" if lo > 0.25
+                      else "and the computed range does not clear 1/4)"))
     out.append(Claim("sec4.sim_tuning.value", "printed",
                      f"(R - alpha M) alpha k_m = {PRINTED_SIM_MARGIN:g} for the simulation "
-                     "tuning", "interval", lo - 0.5 <= PRINTED_SIM_MARGIN <= hi + 0.5,
+                     "tuning", "interval", attained,
                      f"computed [{lo:.6g}, {hi:.6g}] over the envelope (M in "
-                     f"[{sim.mass_range[0]:.7g}, {sim.mass_range[1]:.7g}] kg); the printed "
-                     f"{PRINTED_SIM_MARGIN:g} is not attained (still > 1/4)",
-                     correction=f"(R - alpha M) alpha k_m ~ {lo:.4g}"))
+                     f"[{sim.mass_range[0]:.7g}, {sim.mass_range[1]:.7g}] kg, R = "
+                     f"{phys.R:g} N*s/m); {verdict}",
+                     correction=None if attained else f"(R - alpha M) alpha k_m ~ {lo:.4g}"))
     rep = tuning.check_tuning(gains, phys)
     out.append(Claim("tuning.stability", "shipped",
                      f"the tuning under test (k_p={gains.k_p:g}, k_m={gains.k_m:g}, "
@@ -61,15 +69,33 @@ def _tuning_claims(gains: Gains, phys: PhysicalParams):
     return out, rep
 
 
+def _run(check, *args, **kwargs):
+    """The claims of one check; a model that the check cannot evaluate (an edit to ``model/``
+    that breaks a derivation) is a :class:`ModelError` naming the check and the cause."""
+    try:
+        return check(*args, **kwargs)
+    except (ModelError, ParameterError, EnvelopeError):
+        raise
+    except Exception as exc:
+        raise ModelError.wrap(f"verify: {check.__module__.rsplit('.', 1)[-1]}."
+                              f"{check.__name__} cannot evaluate the model", exc) from exc
+
+
 def collect(gains: Gains, phys: PhysicalParams):
-    """Every claim, in report order, and the tuning report of ``gains``."""
+    """Every claim, in report order, and the tuning report of ``gains``.
+
+    Raises
+    ------
+    ModelError
+        If a check cannot evaluate the model as written in ``model/``.
+    """
     claims = []
     for check in exact.ALL_EXACT:
-        claims.extend(check())
-    claims.extend(structural.check_skew_structural())
-    claims.extend(structural.check_theta_minors(gains, phys))
-    claims.extend(structural.check_generated_c(gains, phys))
-    tuning_claims, rep = _tuning_claims(gains, phys)
+        claims.extend(_run(check, phys=phys) if check in exact.PHYS_CHECKS else _run(check))
+    claims.extend(_run(structural.check_skew_structural))
+    claims.extend(_run(structural.check_theta_minors, gains, phys))
+    claims.extend(_run(structural.check_generated_c, gains, phys))
+    tuning_claims, rep = _run(_tuning_claims, gains, phys)
     claims.extend(tuning_claims)
     return claims, rep
 

@@ -5,7 +5,7 @@ functions), so a proof holds for any differentiable volumes — in particular eq
 the expressions stay small.  The zero test expands, and only if that is not already zero
 puts the expression over one denominator and expands the numerator: no blanket
 ``simplify``.  A claim that fails gets a concrete state where it fails, evaluated at
-40 digits with the real eq. (3) geometry and the paper's parameters.
+40 digits with the real eq. (3) geometry and the default :class:`PhysicalParams`.
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from bellowpair.model.backend import sympy_backend, sympy_generic_backend
 from bellowpair.model.params import PARAM_LAYOUT, param_vector, symbolic_params
 from bellowpair.model.plant import volumes
 
-__all__ = ["Symbols", "symbols", "is_zero", "specialise", "evaluate", "CounterExample",
-           "find_counterexample", "DEFAULT_STATE"]
+__all__ = ["Symbols", "symbols", "is_zero", "exact_rationals", "specialise", "evaluate",
+           "CounterExample", "find_counterexample", "DEFAULT_STATE"]
 
 _STATE_NAMES = ("x", "p", "P1", "P2", "F_hat", "x_star", "F")
 
@@ -53,11 +53,26 @@ def symbols(generic: bool = True) -> Symbols:
     return Symbols(be, prm, *(be.sym(n) for n in _STATE_NAMES))
 
 
+def exact_rationals(expr):
+    """``expr`` with every float constant replaced by the exact rational value it holds.
+
+    A Python float in the model's source (``1.5e-4 * s``) reaches sympy as a ``Float``; the
+    generated C computes with the same double, so its exact value is the double's exact binary
+    value (``Rational(Float)`` is exact).  Interval arithmetic and the zero test then work on
+    exact numbers, as they do for the rest of the model.
+    """
+    expr = sp.sympify(expr)
+    floats = expr.atoms(sp.Float)
+    if not floats:
+        return expr
+    return expr.xreplace({f: sp.Rational(f) for f in floats})
+
+
 def is_zero(expr) -> bool:
-    """Whether ``expr`` is identically zero (exact, rational-function arithmetic)."""
-    e = sp.expand(sp.sympify(expr))
-    # A float zero (0.0) is a Float, which sympy does not consider equal to Integer 0.
-    if e == 0 or (e.is_Number and e.is_zero):
+    """Whether ``expr`` is identically zero (exact, rational-function arithmetic; float
+    constants are taken at their exact values, see :func:`exact_rationals`)."""
+    e = sp.expand(exact_rationals(expr))
+    if e == 0:
         return True
     num = sp.numer(sp.together(e))
     return sp.expand(num) == 0
@@ -78,7 +93,8 @@ DEFAULT_STATE = (1.0e-3, 2.0e-4, 1.5e3, -8.0e2, 0.02, 1.5e-3, 0.05)
 
 
 def evaluate(expr, s: Symbols, state=DEFAULT_STATE, phys=None, gains=None, dps: int = 40):
-    """``expr`` at a numeric state (paper parameters by default), to ``dps`` digits."""
+    """``expr`` at a numeric state (default :class:`PhysicalParams` and the simulation
+    gains unless given), to ``dps`` digits."""
     phys = phys if phys is not None else PhysicalParams()
     gains = gains if gains is not None else GAIN_PRESETS["simulation"]
     values = dict(zip(s.state, state))
@@ -100,7 +116,7 @@ class CounterExample:
 
     def __str__(self):
         st = ", ".join(f"{k}={v:g}" for k, v in self.state.items())
-        return f"residual {self.value:.6g} at {st} (paper parameters, simulation gains)"
+        return f"residual {self.value:.6g} at {st} (default PhysicalParams, simulation gains)"
 
 
 def find_counterexample(expr, s: Symbols, state=DEFAULT_STATE) -> CounterExample:

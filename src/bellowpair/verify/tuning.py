@@ -14,7 +14,7 @@ negative) and, for a force with ``dF/dt = c xdot``, ``0 <= c <= epsilon``, repla
 ``(1 + epsilon k_m)^2 / 4`` (eq. (21)).
 
 The mass ``M(x) = m + rho (V1(x) + V2(x))`` of eq. (5) changes with the position, so every
-condition must hold for every ``x`` of the envelope.  :func:`mass_range` encloses ``M(x)``
+condition must hold for every ``x`` of the envelope.  :func:`~.mass.mass_enclosure` encloses ``M(x)``
 rigorously with interval arithmetic (``mpmath.iv``) over the closed stroke
 ``[-x0, x_M - x0]``; :func:`check_tuning` evaluates the conditions on that enclosure, again
 in interval arithmetic, and decides "holds" only when the whole interval clears the bound
@@ -26,32 +26,25 @@ SI units throughout: kg, N*s/m, 1/s; ``epsilon`` in N/m.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import decimal
-import functools
-import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from types import SimpleNamespace
 
-from bellowpair.model.errors import ParameterError, check
-from bellowpair.model.params import GAIN_PRESETS, Gains, PhysicalParams
+from bellowpair.model.errors import ParameterError
+from bellowpair.model.params import GAIN_PRESETS, Gains, PhysicalParams, gains_table
+from bellowpair.model.validate import real
+
+from .mass import (JSON_DIGITS, MassEnclosure, interval_precision, lower_bound, mass_enclosure,
+                   round_significant, upper_bound)
 
 __all__ = [
-    "MassEnclosure",
     "Condition",
     "TuningReport",
-    "mass_range",
-    "mass_enclosure",
     "check_tuning",
     "admissible_region_plot",
-    "add_gain_arguments",
-    "gains_from_args",
     "gains_from_file",
     "GAIN_NAMES",
-    "JSON_DIGITS",
     "K_I_POSITIVE",
     "ALPHA_BELOW_R_OVER_M",
     "SYLVESTER",
@@ -70,330 +63,6 @@ SYLVESTER_TIME_VARYING = "(R - alpha M) alpha k_m > (1 + epsilon k_m)^2/4"
 
 #: The gains a ``[gains]`` table or the command line may set, in :class:`Gains` order.
 GAIN_NAMES = tuple(f.name for f in dataclasses.fields(Gains))
-
-#: Significant digits of the interval-derived numbers in :meth:`TuningReport.as_dict`
-#: (and hence in ``generated/manifest.json``): enough to show the enclosure, few enough that
-#: the last bits of the interval arithmetic never reach the file.
-JSON_DIGITS = 12
-
-#: Working precision of the interval arithmetic, bits.  More than a double's 53: at the ends
-#: of the stroke the square roots of eq. (3) turn a rounding width ``w`` of their argument
-#: into ``sqrt(w)``, so at 53 bits even a point enclosure of ``M`` is ~2e-11 kg wide.  Ends
-#: are converted to floats with directed rounding (:func:`_lo`, :func:`_hi`).
-_IV_PREC = 113
-
-#: mpmath.iv functions the lambdified mass may call (anything else is refused).
-_IV_NAMES = ("mpf", "sqrt")
-
-
-# --------------------------------------------------------------------------------------
-# interval arithmetic helpers
-
-
-@functools.lru_cache(maxsize=1)
-def _iv():
-    from mpmath import iv
-
-    return iv
-
-
-class _ivprec:
-    """Run a block with ``mpmath.iv`` at :data:`_IV_PREC` bits (iv has no ``workprec``)."""
-
-    def __enter__(self):
-        iv = _iv()
-        self._saved = iv.prec
-        iv.prec = _IV_PREC
-        return iv
-
-    def __exit__(self, *exc):
-        _iv().prec = self._saved
-        return False
-
-
-def _lo(z) -> float:
-    """Lower end of an mpmath interval, as a float rounded toward -inf."""
-    from mpmath.libmp import round_floor, to_float
-
-    return to_float(z._mpi_[0], rnd=round_floor)
-
-
-def _hi(z) -> float:
-    """Upper end of an mpmath interval, as a float rounded toward +inf."""
-    from mpmath.libmp import round_ceiling, to_float
-
-    return to_float(z._mpi_[1], rnd=round_ceiling)
-
-
-def _iv_sqrt_in_domain(z):
-    """``sqrt`` over an interval whose exact values are known to be >= 0.
-
-    Pieces of the stroke are rounded outward, so the argument of eq. (3)'s square roots (a
-    dimensionless ``6 s / L0`` of order 1) may reach a few ulps below zero at the ends of the
-    stroke although every exact value is >= 0; that sliver is cut off.  Anything more
-    negative is a real domain violation and raises.
-    """
-    iv = _iv()
-    if z.a >= 0:
-        return iv.sqrt(z)
-    if z.b < 0 or z.a < -1e-12 * max(1.0, abs(_hi(z))):
-        raise ArithmeticError(f"square root of {z} in the mass of eq. (5): the interval "
-                              f"leaves the stroke where eq. (3) is real")
-    return iv.sqrt(iv.mpf([0, z.b]))
-
-
-# --------------------------------------------------------------------------------------
-# 1. the mass over the stroke
-
-
-@dataclass(frozen=True)
-class MassEnclosure:
-    """A rigorous enclosure of the mass ``M(x)`` of eq. (5) over the closed stroke.
-
-    ``lo <= M(x) <= hi`` for every ``x`` in ``[x_lo, x_hi]`` (exact arithmetic on the float
-    parameter values, proven with outward-rounded interval arithmetic), and the bounds are
-    tight: the true minimum lies in ``[lo, min_upper]`` and the true maximum in
-    ``[max_lower, hi]``.
-
-    Attributes
-    ----------
-    lo, hi : float
-        The enclosure, kg.
-    min_upper, max_lower : float
-        Rigorous inner bounds: ``M`` at some stroke point is ``<= min_upper``, at another
-        ``>= max_lower``, kg.
-    x_lo, x_hi : float
-        The stroke ``[-x0, x_M - x0]``, m (``x_hi`` rounded up when ``x_M - x0`` is not a
-        double: the enclosure covers a superset).
-    rtol : float
-        Requested tightness: ``min_upper - lo`` and ``hi - max_lower`` are at most
-        ``rtol * hi``.
-    pieces : int
-        Number of interval evaluations used.
-    sampled_lo, sampled_hi : float
-        Minimum and maximum of ``M`` over ``n_samples`` equispaced points (an estimate, for
-        comparison), kg.
-    x_sampled_lo, x_sampled_hi : float
-        Where the sampled minimum and maximum were found, m.
-    n_samples : int
-    """
-
-    lo: float
-    hi: float
-    min_upper: float
-    max_lower: float
-    x_lo: float
-    x_hi: float
-    rtol: float
-    pieces: int
-    sampled_lo: float
-    sampled_hi: float
-    x_sampled_lo: float
-    x_sampled_hi: float
-    n_samples: int
-
-    def __iter__(self):
-        # ``M_lo, M_hi = mass_enclosure(phys)`` reads like mass_range.
-        return iter((self.lo, self.hi))
-
-    @property
-    def width(self) -> float:
-        """``hi - lo``, kg."""
-        return self.hi - self.lo
-
-    def as_dict(self, digits: int = JSON_DIGITS) -> dict:
-        """JSON-ready; bounds rounded outward, estimates to nearest, ``digits`` significant."""
-        return {
-            "unit": "kg",
-            "lo": _round(self.lo, digits, "down"),
-            "hi": _round(self.hi, digits, "up"),
-            "min_upper": _round(self.min_upper, digits, "up"),
-            "max_lower": _round(self.max_lower, digits, "down"),
-            "x_range_m": [_round(self.x_lo, digits, "down"), _round(self.x_hi, digits, "up")],
-            "rtol": self.rtol,
-            "method": "mpmath.iv interval arithmetic, branch and bound over the closed stroke",
-            "sampled": {"lo": _round(self.sampled_lo, digits),
-                        "hi": _round(self.sampled_hi, digits),
-                        "x_lo_m": _round(self.x_sampled_lo, digits),
-                        "x_hi_m": _round(self.x_sampled_hi, digits),
-                        "n": self.n_samples},
-        }
-
-
-def _exact_params(phys: PhysicalParams) -> SimpleNamespace:
-    """The parameters as exact sympy Rationals (the exact values of the floats)."""
-    import sympy
-
-    return SimpleNamespace(**{f.name: sympy.Rational(getattr(phys, f.name))
-                              for f in dataclasses.fields(phys)})
-
-
-def _mass_interval_function(phys: PhysicalParams):
-    """``M(x)`` of :func:`bellowpair.model.plant.mass` and ``dM/dx``, as functions of an
-    mpmath interval.
-
-    The expression is built by the model's own definition on the sympy backend with exact
-    rational parameters (so no float folding happens in sympy), differentiated by sympy, and
-    lambdified with every name bound to ``mpmath.iv``: rational constants become
-    ``iv.mpf(p)/iv.mpf(q)`` (enclosures), square roots ``iv.sqrt``.
-
-    Returns
-    -------
-    (M, dM_dx, expr, x)
-    """
-    import sympy
-
-    from bellowpair.model.backend import sympy_backend
-    from bellowpair.model.plant import mass
-
-    x = sympy.Symbol("x", real=True)
-    expr = sympy.sympify(mass(x, _exact_params(phys), sympy_backend()))
-    if expr.free_symbols - {x}:
-        raise ParameterError("mass M(x)", str(expr),
-                             "an expression in x alone (numeric PhysicalParams)")
-    iv = _iv()
-    names = {"mpf": iv.mpf, "sqrt": _iv_sqrt_in_domain}
-    functions = []
-    for e in (expr, sympy.diff(expr, x)):
-        if e.atoms(sympy.Float):
-            raise ArithmeticError(f"the mass of eq. (5) contains float constants "
-                                  f"{sorted(map(str, e.atoms(sympy.Float)))}: the interval "
-                                  f"enclosure needs exact ones")
-        f = sympy.lambdify(x, e, modules=[names, "mpmath"])
-        # Refuse any name that would evaluate in mpmath's point context (not rigorous).
-        unknown = set(f.__code__.co_names) - set(_IV_NAMES)
-        if unknown:
-            raise ArithmeticError(f"the mass of eq. (5) uses {sorted(unknown)}, which have "
-                                  f"no interval version bound here ({', '.join(_IV_NAMES)})")
-        functions.append(f)
-    return functions[0], functions[1], expr, x
-
-
-@functools.lru_cache(maxsize=32)
-def mass_enclosure(phys: PhysicalParams, rtol: float = 1e-12, pieces: int = 256,
-                   n_samples: int = 1025, max_rounds: int = 200) -> MassEnclosure:
-    """Enclose ``M(x)`` (eq. (5)) rigorously over the closed stroke ``[-x0, x_M - x0]``.
-
-    Parameters
-    ----------
-    phys : PhysicalParams
-    rtol : float
-        Tightness: stop when both inner/outer gaps are at most ``rtol * hi``.
-    pieces : int
-        Initial number of equal subintervals.
-    n_samples : int
-        Equispaced points of the sampled estimate (ends included).
-    max_rounds : int
-        Refinement rounds before giving up (``RuntimeError``).
-
-    Returns
-    -------
-    MassEnclosure
-
-    Notes
-    -----
-    Branch and bound: each piece ``X`` of the stroke gets an interval enclosing ``M(X)``
-    (outward rounding; the natural interval extension intersected with the mean-value form
-    ``M(c) + M'(X) (X - c)``, ``M'`` by sympy's derivative of the same expression).
-    Interval evaluations at stroke points give rigorous inner bounds ``max_lower`` (some
-    ``M(x)`` is at least this) and ``min_upper``.
-    A piece whose upper end is below ``max_lower`` cannot hold the maximum and is dropped
-    from the maximum's candidates (likewise for the minimum); the remaining candidates are
-    bisected until the gaps are below ``rtol * hi``.  The enclosure is
-    ``[min of candidate lower ends, max of candidate upper ends]``; dropped pieces lie
-    inside it by construction, so every ``M(x)`` does.
-    """
-    check("mass_enclosure.rtol", rtol, 0 < rtol < 1, "in (0, 1)")
-    check("mass_enclosure.pieces", pieces, isinstance(pieces, int) and pieces >= 1, ">= 1")
-    check("mass_enclosure.n_samples", n_samples,
-          isinstance(n_samples, int) and n_samples >= 2, ">= 2")
-    f, df, _expr, _x = _mass_interval_function(phys)
-    with _ivprec() as iv:
-        x_lo = -float(phys.x0)  # negation is exact
-        x_end = iv.mpf(phys.x_M) - iv.mpf(phys.x0)  # the exact end x_M - x0 lies inside
-        x_hi, x_hi_inner = _hi(x_end), _lo(x_end)
-
-        def clip(v: float) -> float:
-            # A stroke point, for the inner bounds (must be inside the exact stroke).
-            return min(max(v, x_lo), x_hi_inner)
-
-        def at(v: float):
-            return f(iv.mpf(clip(v)))
-
-        count = 0
-
-        def enclose(a: float, b: float) -> tuple:
-            # Natural extension, intersected with the mean-value form
-            # M(c) + M'(X) (X - c), which is second order where M' is small (the flat
-            # maximum) and useless where M' is unbounded (the ends of the stroke).
-            nonlocal count
-            count += 1
-            X = iv.mpf([a, b])
-            nat = f(X)
-            lo, hi = _lo(nat), _hi(nat)
-            c = (a + b) / 2
-            mv = f(iv.mpf(c)) + df(X) * (X - c)
-            mv_lo, mv_hi = _lo(mv), _hi(mv)
-            if not math.isnan(mv_lo) and mv_lo > lo:
-                lo = mv_lo
-            if not math.isnan(mv_hi) and mv_hi < hi:
-                hi = mv_hi
-            return lo, hi
-
-        edges = [x_lo + (x_hi - x_lo) * k / pieces for k in range(pieces)] + [x_hi]
-        cells = [(a, b, *enclose(a, b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
-        # Sampled estimate (and the first inner bounds): interval values at points.
-        xs = [clip(x_lo + (x_hi_inner - x_lo) * k / (n_samples - 1)) for k in range(n_samples)]
-        values = [at(v) for v in xs]
-        mids = [(_lo(v) + _hi(v)) / 2 for v in values]
-        k_lo = min(range(n_samples), key=mids.__getitem__)
-        k_hi = max(range(n_samples), key=mids.__getitem__)
-        min_upper = min(_hi(v) for v in values)
-        max_lower = max(_lo(v) for v in values)
-
-        # Cells are (a, b, lower, upper).
-        cand_min, cand_max = list(cells), list(cells)
-        for _round_no in range(max_rounds):
-            lo = min(c[2] for c in cand_min)
-            hi = max(c[3] for c in cand_max)
-            tol = rtol * abs(hi)
-            todo = [side for side, gap in (("min", min_upper - lo), ("max", hi - max_lower))
-                    if gap > tol]
-            if not todo:
-                break
-            for side in todo:
-                refined = []
-                for a, b, c_lo, c_hi in (cand_min if side == "min" else cand_max):
-                    m = (a + b) / 2
-                    if not a < m < b:  # cannot split further (adjacent doubles)
-                        refined.append((a, b, c_lo, c_hi))
-                        continue
-                    for p in (a, m, b):
-                        pv = at(p)
-                        min_upper = min(min_upper, _hi(pv))
-                        max_lower = max(max_lower, _lo(pv))
-                    refined.append((a, m, *enclose(a, m)))
-                    refined.append((m, b, *enclose(m, b)))
-                if side == "min":
-                    cand_min = [c for c in refined if c[2] <= min_upper]
-                else:
-                    cand_max = [c for c in refined if c[3] >= max_lower]
-        else:
-            raise RuntimeError(f"mass enclosure did not reach rtol = {rtol!r} in {max_rounds} "
-                               f"rounds (gaps {min_upper - lo!r}, {hi - max_lower!r} kg)")
-    return MassEnclosure(lo=lo, hi=hi, min_upper=min_upper, max_lower=max_lower,
-                         x_lo=x_lo, x_hi=x_hi, rtol=rtol, pieces=count,
-                         sampled_lo=mids[k_lo], sampled_hi=mids[k_hi],
-                         x_sampled_lo=xs[k_lo], x_sampled_hi=xs[k_hi], n_samples=n_samples)
-
-
-def mass_range(phys: PhysicalParams) -> tuple:
-    """``(M_lo, M_hi)``, kg: a rigorous, tight enclosure of ``M(x)`` over the stroke.
-
-    See :func:`mass_enclosure` (which also records a sampled estimate).
-    """
-    enc = mass_enclosure(phys)
-    return enc.lo, enc.hi
 
 
 # --------------------------------------------------------------------------------------
@@ -447,10 +116,10 @@ class Condition:
             "source": self.source,
             "quantity": self.quantity,
             "unit": self.unit,
-            "range": [_round(self.value_lo, digits, "down"), _round(self.value_hi, digits, "up")],
-            "required": _round(self.required, digits, "up"),
-            "slack": _round(self.slack, digits),
-            "relative_slack": _round(self.relative_slack, digits),
+            "range": [round_significant(self.value_lo, digits, "down"), round_significant(self.value_hi, digits, "up")],
+            "required": round_significant(self.required, digits, "up"),
+            "slack": round_significant(self.slack, digits),
+            "relative_slack": round_significant(self.relative_slack, digits),
             "holds": self.holds,
         }
 
@@ -537,12 +206,12 @@ class TuningReport:
             "R": self.R,
             "epsilon": self.epsilon,
             "mass_range": self.mass.as_dict(digits),
-            "product_R_minus_alpha_M_alpha_k_m": [_round(self.product_lo, digits, "down"),
-                                                  _round(self.product_hi, digits, "up")],
+            "product_R_minus_alpha_M_alpha_k_m": [round_significant(self.product_lo, digits, "down"),
+                                                  round_significant(self.product_hi, digits, "up")],
             "conditions": [c.as_dict(digits) for c in self.conditions],
             "holds": self.holds,
             "failures": [c.name for c in self.failures],
-            "margin": _round(self.margin, digits),
+            "margin": round_significant(self.margin, digits),
             "binding": self.binding,
         }
 
@@ -554,10 +223,10 @@ class TuningReport:
             "epsilon": self.epsilon,
             "verified": self.holds,
             "failures": [c.name for c in self.failures],
-            "margin": _round(self.margin, digits),
+            "margin": round_significant(self.margin, digits),
             "binding": self.binding,
-            "mass_range_kg": [_round(self.mass.lo, digits, "down"),
-                              _round(self.mass.hi, digits, "up")],
+            "mass_range_kg": [round_significant(self.mass.lo, digits, "down"),
+                              round_significant(self.mass.hi, digits, "up")],
             "checked_by": "bellowpair.verify.tuning.check_tuning",
         }
 
@@ -568,7 +237,7 @@ def _gains_dict(gains: Gains) -> dict:
 
 def _condition(name, expression, source, quantity, unit, value, required) -> Condition:
     """A condition ``value > required`` from interval enclosures."""
-    v_lo, v_hi, req = _lo(value), _hi(value), _hi(required)
+    v_lo, v_hi, req = lower_bound(value), upper_bound(value), upper_bound(required)
     holds = bool(value.a > required.b)
     slack = v_lo - req
     scale = max(abs(v_lo), abs(req))
@@ -616,9 +285,9 @@ def check_tuning(gains: Gains, phys: PhysicalParams | None = None,
     phys = PhysicalParams() if phys is None else phys
     if not isinstance(phys, PhysicalParams):
         raise ParameterError("phys", phys, "a bellowpair.model.PhysicalParams")
-    check("epsilon", epsilon, not isinstance(epsilon, bool) and epsilon >= 0, ">= 0 N/m")
+    epsilon = real("epsilon", epsilon, lambda e: e >= 0, ">= 0 N/m")
     enc = mass_enclosure(phys)
-    with _ivprec() as iv:
+    with interval_precision() as iv:
         M = iv.mpf([enc.lo, enc.hi])
         R, alpha, k_m, k_i = (iv.mpf(v) for v in (phys.R, gains.alpha, gains.k_m, gains.k_i))
         eps = iv.mpf(epsilon)
@@ -639,8 +308,8 @@ def check_tuning(gains: Gains, phys: PhysicalParams | None = None,
         )
     binding = min(conditions, key=lambda c: c.relative_slack)
     return TuningReport(gains=gains, R=float(phys.R), epsilon=float(epsilon), mass=enc,
-                        conditions=conditions, product_lo=_lo(product),
-                        product_hi=_hi(product), holds=all(c.holds for c in conditions),
+                        conditions=conditions, product_lo=lower_bound(product),
+                        product_hi=upper_bound(product), holds=all(c.holds for c in conditions),
                         margin=binding.relative_slack, binding=binding.name)
 
 
@@ -706,7 +375,7 @@ def admissible_region_plot(phys: PhysicalParams | None, path, gains_marks=None,
     import numpy as np
 
     phys = PhysicalParams() if phys is None else phys
-    check("epsilon", epsilon, not isinstance(epsilon, bool) and epsilon >= 0, ">= 0 N/m")
+    epsilon = real("epsilon", epsilon, lambda e: e >= 0, ">= 0 N/m")
     enc = mass_enclosure(phys)
     R, M_lo, M_hi = float(phys.R), enc.lo, enc.hi
     marks = dict(GAIN_PRESETS)
@@ -787,40 +456,22 @@ def admissible_region_plot(phys: PhysicalParams | None, path, gains_marks=None,
 
 
 # --------------------------------------------------------------------------------------
-# 4. gains from the command line
-
-
-def add_gain_arguments(parser: argparse.ArgumentParser, default: str = "simulation"):
-    """Add ``--gains``, ``--gains-file``, ``--k-p``, ``--k-m``, ``--k-i``, ``--alpha``.
-
-    Precedence: the preset (``--gains``, default ``default``), then the ``[gains]`` table of
-    ``--gains-file`` (any subset of the four gains), then the single-gain options.  Read them
-    back with :func:`gains_from_args`.
-    """
-    group = parser.add_argument_group(
-        "gains", "tuning: a preset, then a TOML file's [gains] table, then single overrides")
-    group.add_argument("--gains", default=default, choices=sorted(GAIN_PRESETS),
-                       metavar="PRESET",
-                       help=f"gains preset: {' or '.join(sorted(GAIN_PRESETS))} "
-                            f"(default: {default})")
-    group.add_argument("--gains-file", metavar="PATH",
-                       help="TOML file with a [gains] table of k_p, k_m, k_i, alpha "
-                            "(overrides the preset)")
-    units = {"k_p": "N/m", "k_m": "1", "k_i": "1/s", "alpha": "1/s"}
-    for name in GAIN_NAMES:
-        group.add_argument(f"--{name.replace('_', '-')}", dest=name, type=float, default=None,
-                           metavar="VALUE", help=f"{name}, {units[name]} (overrides)")
-    return group
+# 4. gains from a file
 
 
 def gains_from_file(path) -> dict:
     """The ``[gains]`` table of a TOML file, as ``{name: float}`` (a subset of the gains).
 
+    The table is read by :func:`bellowpair.model.params.gains_table`, as a rig file's
+    ``control.gains`` is: some of ``k_p, k_m, k_i, alpha``, perhaps with ``preset = "..."``
+    (then every gain: the preset's, changed by the table's).
+
     Raises
     ------
     ParameterError
         Missing or unreadable file, invalid TOML, no ``[gains]`` table, an unknown key (in
-        the table or at the top level) or a value that is not a number.
+        the table or at the top level), an unknown preset, or a gain that is not a finite
+        real number > 0.
     """
     path = Path(path)
     if not path.is_file():
@@ -839,49 +490,5 @@ def gains_from_file(path) -> dict:
     if not isinstance(table, dict):
         raise ParameterError(f"{path}: [gains]", table,
                              f"a table with some of {', '.join(GAIN_NAMES)}")
-    out = {}
-    for key, value in table.items():
-        if key not in GAIN_NAMES:
-            raise ParameterError(f"{path}: [gains].{key}", value,
-                                 f"a key among {', '.join(GAIN_NAMES)} (unknown key {key!r})")
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ParameterError(f"{path}: [gains].{key}", value, "a number")
-        out[key] = float(value)
-    return out
-
-
-def gains_from_args(args: argparse.Namespace) -> Gains:
-    """The :class:`Gains` that :func:`add_gain_arguments`' options describe.
-
-    Raises
-    ------
-    ParameterError
-        Unknown preset, a bad ``--gains-file`` (see :func:`gains_from_file`), or a gain that
-        :class:`Gains` refuses (not > 0, not finite).
-    """
-    preset = getattr(args, "gains", None) or "simulation"
-    gains = Gains.preset(preset)
-    changes = {}
-    if getattr(args, "gains_file", None):
-        changes.update(gains_from_file(args.gains_file))
-    for name in GAIN_NAMES:
-        value = getattr(args, name, None)
-        if value is not None:
-            changes[name] = float(value)
-    return gains.replace(**changes) if changes else gains
-
-
-# --------------------------------------------------------------------------------------
-# rounding for JSON
-
-
-def _round(value: float, digits: int = JSON_DIGITS, direction: str = "nearest") -> float:
-    """``value`` to ``digits`` significant digits; ``direction`` "down"/"up" rounds toward
-    -inf/+inf (so a rounded enclosure still encloses)."""
-    if not math.isfinite(value) or value == 0:
-        return float(value)
-    mode = {"nearest": decimal.ROUND_HALF_EVEN, "down": decimal.ROUND_FLOOR,
-            "up": decimal.ROUND_CEILING}[direction]
-    d = decimal.Decimal(value)  # exact
-    quantum = decimal.Decimal(1).scaleb(d.adjusted() - digits + 1)
-    return float(d.quantize(quantum, rounding=mode))
+    preset, changes = gains_table(f"{path}: [gains]", table)
+    return dict(_gains_dict(GAIN_PRESETS[preset]), **changes) if preset else changes

@@ -1,4 +1,5 @@
-"""firmware_host.experiments: Section IV-B on the emulator.  The calibration on the real
+"""firmware_host.analysis.experiments and .summary: Section IV-B on the emulator (run through
+the CLI glue of bellowpair.cli.analysis).  The calibration on the real
 in-process rig (and once over real pseudo-terminals in real time), the open loop's error
 under load against energy shaping's, and a summary whose every figure is recomputed here from
 the logs it names -- and changes when a log does."""
@@ -13,17 +14,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bellowpair.firmware_host.config import load_config
-from bellowpair.firmware_host.analysis.experiments import (EMULATED_CONFIG, EmulatedRig, ExperimentError,
-                                                  ExperimentPlan, add_calibrate_arguments,
-                                                  add_experiments_arguments, calibrate,
-                                                  plan_runs, run_calibrate, run_experiments,
-                                                  run_experiments_cli, summarize)
+from bellowpair.cli.analysis import (add_calibrate_arguments, add_experiments_arguments,
+                                    run_calibrate, run_experiments_cli)
+from bellowpair.firmware_host.analysis.experiments import (ExperimentPlan, calibrate, plan_runs,
+                                                           run_experiments)
+from bellowpair.firmware_host.analysis.summary import ExperimentError, summarize
+from bellowpair.firmware_host.config import EMULATED_CONFIG, load_config
+from bellowpair.firmware_host.emulator.rigs import EmulatedRig
 from bellowpair.firmware_host.openloop import OpenLoopTable
 from bellowpair.model.errors import ParameterError
 
-BAND_M = 0.05e-3   # report.DEFAULT_BAND_M, restated: the tests' own settling rule
-HOLD_S = 1.0       # report.DEFAULT_HOLD_S
+BAND_M = 0.05e-3   # segments.DEFAULT_BAND_M, restated: the tests' own settling rule
+HOLD_S = 1.0       # segments.DEFAULT_HOLD_S
 QUICK_LOADS_G = (50.0, 100.0)
 
 
@@ -344,6 +346,7 @@ def test_calibrate_refuses_bad_input_before_anything_moves(tmp_path, config):
 
 
 @pytest.mark.slow
+@pytest.mark.realtime  # EmulatedRig(realtime=True): the pty emulator
 def test_calibrate_on_the_pty_emulator_in_real_time(tmp_path, config):
     """The same calibrate() on a Rig in real time, over real pseudo-terminals and pyserial:
     its table agrees with the in-process one of the same sweep."""

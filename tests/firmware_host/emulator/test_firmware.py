@@ -523,8 +523,8 @@ def test_the_earlier_limit_switch_is_the_fault_state():
     (dict(slip_probability=1.0), r"slip_probability = 1.0 is not allowed: expected a "
                                  r"probability in \[0, 1\)"),
     (dict(seed=-1), r"seed = -1 is not allowed: expected an integer >= 0"),
-    (dict(reset_on_open="no"), r"reset_on_open = 'no' is not allowed: expected True or "
-                               r"False"),
+    (dict(reset_on_open="no"), r"reset_on_open = 'no' is not allowed: expected true or "
+                               r"false"),
     (dict(limit_freeze_s=-0.1), r"limit_freeze_s = -0.1 is not allowed"),
     (dict(limit_clock_loss_s=0.5), r"limit_clock_loss_s = 0.5 is not allowed: expected in "
                                    r"\[0, limit_freeze_s = 0.43\] s"),
@@ -571,7 +571,7 @@ def _emulated_rig(start_abs_pa=None, **options):
     """The emulated rig of the experiments (their boot_s and stable_ms), in process."""
     from bellowpair.firmware_host.config import load_config
     from bellowpair.firmware_host.emulator.plant import make_in_process_rig, make_physics
-    from bellowpair.firmware_host.analysis.experiments import EMULATED_CONFIG
+    from bellowpair.firmware_host.config import EMULATED_CONFIG
 
     config = load_config(EMULATED_CONFIG, {})
     options = {"boot_s": 0.05, "stable_ms": 300, **options}
@@ -833,3 +833,12 @@ def test_pty_a_limit_switch_freezes_the_board_and_the_count_jumps_back_800_steps
             assert emu.steps == 300 and emu.plunger_steps() == -500.0
         finally:
             port.close()
+
+
+@pytest.mark.parametrize("option, value", [("seed", 3.0), ("max_steps", 400.0),
+                                           ("stable_ms", True), ("pressure_dmbar", "8500")])
+def test_integer_options_refuse_floats_and_bools(option, value):
+    # bellowpair.model.validate's integer: a float is not an integer, not even 3.0.
+    with pytest.raises(ParameterError, match=rf"^{option} = {value!r} is not allowed: "
+                                             r"expected an integer"):
+        LegacyFirmware("LHS", **{option: value})

@@ -41,15 +41,26 @@ def test_result_does_not_change_when_the_step_is_halved():
 
 
 def test_plunger_flow_compresses_the_fluid_at_the_bulk_modulus():
-    rig = RigPhysics()
-    v = 1e-5  # 10 um/s into actuator 1 for 1 ms, actuator 2 still
-    rig.advance(1e-3, v, 0.0)
+    """Eq. (6) integrated by hand: with ``P_j dot = Gamma0 (U_j - A_j xdot)/V_j`` and
+    ``A_j = dV_j/dx``, ``P_j = Gamma0 (U_j t - (V_j(x) - V_j(0)))/V_j(0)`` to first order in
+    ``dV_j/V_j`` (~1e-6 here): what the syringe pushed in less what the bellows gave way,
+    over the column's volume, at the bulk modulus."""
     from bellowpair.compiled import Geometry
-    _M, V1, _V2, _A1, _A2 = Geometry(rig.phys).eval(0.0)
-    # The payload hardly moves in 1 ms, so P1 ~ Gamma0 dV/V (order of magnitude check).
-    expected = rig.phys.Gamma0 * rig.syringe_area_m2 * v * 1e-3 / V1
-    assert 0.2 * expected < rig.state[2] < 1.2 * expected
-    assert rig.state[2] > 0
+
+    rig = RigPhysics()
+    v, t = 1e-5, 1e-3  # 10 um/s into actuator 1 for 1 ms, actuator 2 still
+    rig.advance(t, v, 0.0)
+    x, _p, P1, P2 = rig.state
+    geometry = Geometry(rig.phys)
+    _M, V1_0, V2_0, _A1, _A2 = geometry.eval(0.0)
+    _M, V1, V2, _A1, _A2 = geometry.eval(x)
+    G, injected = rig.phys.Gamma0, rig.syringe_area_m2 * v * t
+    assert P1 == pytest.approx(G * (injected - (V1 - V1_0)) / V1_0, rel=1e-4)
+    assert P2 == pytest.approx(G * -(V2 - V2_0) / V2_0, rel=1e-4)
+    # The payload gave way by about half the injected volume: P1 is near half of what a
+    # blocked actuator would reach (a factor of 2 either way is outside the tolerances).
+    blocked = G * injected / V1_0
+    assert 0.45 * blocked < P1 < 0.55 * blocked and P2 > 0
 
 
 def test_hanging_mass_pulls_in_minus_x():

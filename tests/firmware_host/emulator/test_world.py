@@ -18,7 +18,7 @@ from bellowpair.firmware_host.emulator.firmware import (EARLIER, NEWER, TICK_HZ,
 from bellowpair.firmware_host.emulator.physics import RigPhysics
 from bellowpair.firmware_host.position import CallablePosition
 from bellowpair.firmware_host.protocol import (BAUDRATE, CalibrationDone, LegacyAsciiProtocol,
-                                               LimitFrame, StepReply, encode_frame,
+                                               StepReply, encode_frame,
                                                wrap_pressure_field)
 from bellowpair.firmware_host.emulator.world import RX_BUFFER_BYTES, InProcessRig, SimClock
 from bellowpair.firmware_host.transport import SerialTransport, discover
@@ -272,6 +272,9 @@ def test_two_newer_pumps_exchanged_one_after_the_other_take_two_ticks_a_cycle(
 
 
 # ------------------------------------------------------------------------------ faults
+# The link faults (L frames, garbage, truncated replies, silence, a closed port) are in the
+# transport's fault suite, which runs on both backends (tests/firmware_host/test_transport.py);
+# here: what only the in-process world has (simulated time, an unplugged device, overrides).
 
 def test_a_vanished_device_is_a_port_error_and_cannot_be_reopened(rigs, transports):
     rig = rigs(**SHORT)
@@ -305,23 +308,6 @@ def test_a_hung_pump_times_out_after_the_deadline_in_simulated_time(rigs, transp
     assert isinstance(pump.exchange(100, timeout_s=0.5), StepReply)
 
 
-@pytest.mark.parametrize("cause", ["limit switch", "over-pressure"])
-def test_l_frame_is_a_pump_fault(rigs, transports, cause):
-    rig = rigs(variant="earlier", **SHORT)
-    pump = active_pumps(rig, transports)["LHS"]
-    sim = rig.pumps["LHS"]
-    if cause == "limit switch":
-        sim.trigger_limit()
-    else:
-        sim.override_pressure(35_010)  # above the earlier firmware's 3500 mbar
-        rig.clock.sleep_until(rig.clock.now() + PERIOD_S)  # its check runs on the tick
-    assert sim.state == "fault"
-    with pytest.raises(PumpFault, match=r"pump LHS on bpsim://rig\d+/LHS: fault frame") as info:
-        pump.exchange(100)
-    assert isinstance(info.value.frame, LimitFrame) and info.value.frame.key == "LHS"
-    assert isinstance(pump.close(), LimitFrame)
-
-
 def test_the_newer_firmware_reports_an_over_pressure_without_a_fault(rigs, transports):
     rig = rigs(**SHORT)
     pump = active_pumps(rig, transports)["LHS"]
@@ -336,31 +322,6 @@ def test_the_newer_firmware_reports_an_over_pressure_without_a_fault(rigs, trans
     # The physics' reading again, from the same (last) physics state.
     assert rig.pumps["LHS"].pressure_dmbar == rig.physics.pressure_abs_dmbar(1) != 40_000
     assert pump.exchange(10).pressure_dmbar < 40_000
-
-
-def test_garbage_is_a_malformed_frame_then_the_link_resynchronises(rigs, transports):
-    rig = rigs(variant="earlier", **SHORT)
-    pump = active_pumps(rig, transports)["LHS"]
-    rig.pumps["LHS"].send_raw(b"\xff\x00garbage!")
-    with pytest.raises(MalformedFrame, match=r"pump LHS on bpsim://rig\d+/LHS: malformed "
-                                             r"frame at byte \d+: byte b'\\xff' cannot start "
-                                             r"a frame") as info:
-        pump.exchange(100)
-    assert info.value.data == b"\xff\x00garbage!"
-    assert isinstance(pump.read_frame(1.0), StepReply)  # the reply behind the garbage
-    assert isinstance(pump.exchange(100), StepReply)
-
-
-def test_a_truncated_reply_times_out_then_is_malformed(rigs, transports):
-    rig = rigs(**SHORT)
-    pump = active_pumps(rig, transports)["LHS"]
-    rig.pumps["LHS"].truncate_next_frame(keep=6)
-    with pytest.raises(PumpTimeout, match=r"within 0.3 s .*6 bytes of an incomplete frame "
-                                          r"pending") as info:
-        pump.exchange(100, timeout_s=0.3)
-    assert len(info.value.pending) == 6
-    with pytest.raises(MalformedFrame, match=r"pump LHS on bpsim://rig\d+/LHS: malformed frame"):
-        pump.exchange(100)
 
 
 def test_faults_scheduled_mid_run(rigs, transports):

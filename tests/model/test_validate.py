@@ -1,11 +1,11 @@
-"""The validators' one semantics (bellowpair.validate), decided once and pinned here."""
+"""The validators' one semantics (bellowpair.model.validate), decided once and pinned here."""
 
 from fractions import Fraction
 
 import numpy as np
 import pytest
 
-from bellowpair import validate as v
+from bellowpair.model import validate as v
 from bellowpair.model.errors import ParameterError
 
 

@@ -3,7 +3,7 @@
 Every function takes the value's dotted ``name`` (``"control.rate_hz"``, ``"--duration-s"``),
 the value as given, and what is allowed, and either returns the value in its canonical type or
 raises :class:`~bellowpair.model.errors.ParameterError` naming the three.  The rules, decided
-once (``tests/test_validate.py`` pins them):
+once (``tests/model/test_validate.py`` pins them):
 
 - a **real** is any :class:`numbers.Real` (``int``, ``float``, NumPy scalars, ``Fraction``)
   except ``bool``, and finite; it is returned as ``float``;
@@ -29,7 +29,7 @@ import ipaddress
 import math
 import numbers
 
-from bellowpair.model.errors import ParameterError
+from .errors import ParameterError
 
 __all__ = ["is_real", "is_integer", "real", "integer", "choice", "string", "address", "port",
            "flag"]

@@ -1,0 +1,341 @@
+"""Reading a rig's TOML file: the tables, their keys and defaults (derived from the section
+dataclasses), overrides, and errors that say where a value came from.
+
+A section's dataclass names a bad value by its dotted key (``control.sample_rate_hz``) where it
+checks it; the loader puts the file in front (``rig.toml: control.sample_rate_hz = ...``), or
+``override`` when the value came from one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import tomllib
+from pathlib import Path
+
+from bellowpair.firmware_host.schedule import SetpointSchedule
+from bellowpair.model import GAIN_PRESETS, Gains, PhysicalParams
+from bellowpair.model.errors import ParameterError
+from bellowpair.model.params import GAIN_NAMES, gains_table
+
+from .rig import RigConfig, TuningRefused
+from .sections import (ControlConfig, FilterConfig, FirmwareConfig, PositionConfig,
+                       PumpConfig, SafetyConfig, SetpointConfig, SyringeConfig)
+
+__all__ = ["EMULATED_CONFIG", "EXAMPLE_CONFIG", "load_config", "parse_override"]
+
+_HERE = Path(__file__).resolve().parent.parent
+#: The emulated rig's configuration (``bellowpair emulate``, ``rig-demo``, ``experiments``).
+EMULATED_CONFIG = _HERE / "rig_emulated.toml"
+#: A complete, commented configuration for the paper's rig.
+EXAMPLE_CONFIG = _HERE / "rig_example.toml"
+
+_REQUIRED = object()
+
+
+def _keys(cls) -> dict:
+    """``{key: default}`` of a section's dataclass (``_REQUIRED``: no default), the fields
+    that are keys of the file (``metadata={"file": False}`` ones are not)."""
+    out = {}
+    for f in dataclasses.fields(cls):
+        if not f.metadata.get("file", True):
+            continue
+        if f.default is not dataclasses.MISSING:
+            out[f.name] = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            out[f.name] = f.default_factory()
+        else:
+            out[f.name] = _REQUIRED
+    return out
+
+
+_SECTIONS = {"pumps": PumpConfig, "syringe": SyringeConfig, "control": ControlConfig,
+             "filters": FilterConfig, "safety": SafetyConfig, "firmware": FirmwareConfig,
+             "position": PositionConfig, "setpoint": SetpointConfig}
+#: Every key each table may have, with its default (``_REQUIRED``: no default).
+_SCHEMA = {name: _keys(cls) for name, cls in _SECTIONS.items()}
+# [setpoint] also has the schedule's own ramp_s; [model] is the controller's model, as changes
+# to the given PhysicalParams, and the envelope's pressure ratio.
+_SCHEMA["setpoint"]["ramp_s"] = _keys(SetpointSchedule)["ramp_s"]
+_SCHEMA["model"] = dict(_keys(PhysicalParams), pressure_ratio=_keys(RigConfig)["pressure_ratio"])
+_OPTIONAL_SECTIONS = ("filters", "safety", "firmware", "setpoint", "model")
+_GAINS_TABLE_KEYS = ("preset",) + GAIN_NAMES
+
+
+def _known(keys) -> str:
+    return ", ".join(keys)
+
+
+class _Loader:
+    """Reads one file's dict; knows which dotted keys came from overrides (for messages)."""
+
+    def __init__(self, path: Path, overrides: dict):
+        self.path = path
+        self.overridden: set[str] = set()
+        self.overrides = dict(overrides)
+
+    def where(self, name: str) -> str:
+        """``name`` with where its value came from: the file, or an override.  A name is a
+        dotted key, perhaps with a detail after a comma (``setpoint.schedule, breakpoint 2``)."""
+        key, comma, detail = name.partition(", ")
+        if comma:
+            return self.where(key) + comma + detail
+        if name in self.overridden:
+            return f"override {name}"
+        within = sorted(o for o in self.overridden if o.startswith(name + "."))
+        if within:  # e.g. control.gains, changed by control.gains.k_p
+            return f"{self.path} with override {', '.join(within)}: {name}"
+        return f"{self.path}: {name}"
+
+    def error(self, name: str, value, allowed: str) -> ParameterError:
+        return ParameterError(self.where(name), value, allowed)
+
+    @contextlib.contextmanager
+    def located(self):
+        """Put where the value came from in front of a section's error (it names the key)."""
+        try:
+            yield
+        except TuningRefused as exc:
+            raise TuningRefused(self.where(exc.name), exc.value, exc.allowed,
+                                exc.report) from exc
+        except ParameterError as exc:
+            raise self.error(exc.name, exc.value, exc.allowed) from exc
+
+    # ---------------------------------------------------------------- overrides
+
+    def apply_overrides(self, data: dict) -> None:
+        for dotted, value in self.overrides.items():
+            if not isinstance(dotted, str) or not all(dotted.split(".")):
+                raise ParameterError("override", dotted, "a dotted key such as "
+                                     "'control.sample_rate_hz'")
+            parts = dotted.split(".")
+            self.overridden.add(dotted)
+            section = parts[0]
+            if section not in _SCHEMA:
+                raise ParameterError(f"override {dotted}", value,
+                                     f"a key in one of the sections {_known(_SCHEMA)} "
+                                     f"(unknown section {section!r})")
+            if section == "pumps":
+                self._override_pump(data, dotted, parts, value)
+                continue
+            if len(parts) == 3 and parts[:2] == ["control", "gains"]:
+                self._override_gain(data, dotted, parts[2], value)
+                continue
+            if len(parts) != 2:
+                raise ParameterError(f"override {dotted}", value,
+                                     f"'{section}.KEY' with KEY one of "
+                                     f"{_known(_SCHEMA[section])}")
+            if parts[1] not in _SCHEMA[section]:
+                raise ParameterError(f"override {dotted}", value,
+                                     f"a key of [{section}]: {_known(_SCHEMA[section])} "
+                                     f"(unknown key {parts[1]!r})")
+            table = data.setdefault(section, {})
+            if not isinstance(table, dict):
+                raise self.error(section, table, "a table")
+            table[parts[1]] = value
+
+    def _override_pump(self, data, dotted, parts, value):
+        if len(parts) != 3 or parts[2] not in _SCHEMA["pumps"]:
+            raise ParameterError(f"override {dotted}", value,
+                                 f"'pumps.KEY.FIELD' with KEY a pump's key and FIELD one of "
+                                 f"{_known(_SCHEMA['pumps'])}")
+        pumps = data.get("pumps")
+        matches = ([p for p in pumps if isinstance(p, dict) and p.get("key") == parts[1]]
+                   if isinstance(pumps, list) else [])
+        if not matches:
+            keys = [p.get("key") for p in pumps if isinstance(p, dict)] \
+                if isinstance(pumps, list) else []
+            raise ParameterError(f"override {dotted}", value,
+                                 f"the key of a pump in {self.path} (pumps: "
+                                 f"{', '.join(map(str, keys)) or 'none'})")
+        matches[0][parts[2]] = value
+        self.overridden.add(f"pumps.{parts[1]}.{parts[2]}")
+
+    def _override_gain(self, data, dotted, name, value):
+        if name not in _GAINS_TABLE_KEYS:
+            raise ParameterError(f"override {dotted}", value,
+                                 f"a key of control.gains: {_known(_GAINS_TABLE_KEYS)} "
+                                 f"(unknown key {name!r})")
+        control = data.setdefault("control", {})
+        if not isinstance(control, dict):
+            raise self.error("control", control, "a table")
+        gains = control.get("gains")
+        if isinstance(gains, str):
+            gains = {"preset": gains}
+        elif not isinstance(gains, dict):
+            gains = {}
+        gains[name] = value
+        control["gains"] = gains
+
+    # ---------------------------------------------------------------- sections
+
+    def table(self, data: dict, section: str) -> dict:
+        """The section's table with defaults filled in; unknown or missing keys raise."""
+        raw = data.get(section)
+        if raw is None:
+            raw = {}
+            if section not in _OPTIONAL_SECTIONS:
+                missing = [k for k, v in _SCHEMA[section].items() if v is _REQUIRED]
+                raise self.error(section, None, f"a [{section}] table (required; it needs "
+                                 f"{_known(missing)})")
+        if not isinstance(raw, dict):
+            raise self.error(section, raw, f"a [{section}] table")
+        return self.fill(raw, _SCHEMA[section], section, section)
+
+    def fill(self, raw: dict, schema: dict, prefix: str, table: str) -> dict:
+        """``raw`` with the defaults of ``schema`` filled in; its keys are ``prefix.KEY`` in
+        errors, and the table is ``[table]``."""
+        for key, value in raw.items():
+            if key not in schema:
+                raise self.error(f"{prefix}.{key}", value, f"a key of [{table}]: "
+                                 f"{_known(schema)} (unknown key {key!r})")
+        out = {}
+        for key, default in schema.items():
+            if key in raw:
+                out[key] = raw[key]
+            elif default is _REQUIRED:
+                raise self.error(f"{prefix}.{key}", None, "a value (required key missing)")
+            else:
+                out[key] = default
+        return out
+
+    def gains(self, value) -> tuple:
+        """``control.gains``: ``(Gains, preset or None)``; a table without a preset gives all
+        four gains."""
+        with self.located():
+            preset, changes = gains_table("control.gains", value)
+        if preset is not None:
+            return GAIN_PRESETS[preset].replace(**changes), preset
+        missing = [k for k in GAIN_NAMES if k not in changes]
+        if missing:
+            raise self.error(f"control.gains.{missing[0]}", None,
+                             f"a value: a gains table without 'preset' needs all of "
+                             f"{_known(GAIN_NAMES)}")
+        return Gains(**changes), None
+
+    def pumps(self, data: dict) -> tuple:
+        """``[[pumps]]``: an array of tables; an entry is ``pumps[N]`` until its key is known."""
+        raw_pumps = data.get("pumps")
+        if raw_pumps is None:
+            raise self.error("pumps", None, "two [[pumps]] tables (required) with "
+                             f"{_known(_SCHEMA['pumps'])}")
+        if not isinstance(raw_pumps, list) or not all(isinstance(p, dict) for p in raw_pumps):
+            raise self.error("pumps", raw_pumps, "an array of tables: [[pumps]] entries")
+        pumps = []
+        for n, raw in enumerate(raw_pumps, 1):
+            entry = self.fill(raw, _SCHEMA["pumps"], f"pumps[{n}]", "pumps")
+            with self.located():
+                pumps.append(PumpConfig(**entry, name=f"pumps[{n}]"))
+        return tuple(pumps)
+
+    def model(self, data: dict, phys: PhysicalParams) -> tuple:
+        """``[model]``: changes to the controller's model, and the envelope's pressure ratio."""
+        self.table(data, "model")  # a table of known keys
+        changes = dict(data.get("model") or {})
+        ratio = changes.pop("pressure_ratio", _SCHEMA["model"]["pressure_ratio"])
+        with self.located():
+            return phys.replace(name="model", **changes), ratio
+
+    def setpoint(self, data: dict):
+        """``[setpoint]`` (optional: the command line may give the schedule instead)."""
+        if data.get("setpoint") is None:
+            return None
+        spt = self.table(data, "setpoint")
+        with self.located():
+            schedule = SetpointSchedule.from_value(spt["schedule"], ramp_s=spt["ramp_s"],
+                                                   name="setpoint.schedule",
+                                                   ramp_name="setpoint.ramp_s")
+            return SetpointConfig(schedule, spt["stroke_margin_m"])
+
+    def build(self, data: dict, phys: PhysicalParams) -> RigConfig:
+        for key, value in data.items():
+            if key not in _SCHEMA:
+                raise self.error(key, value, f"one of the sections {_known(_SCHEMA)} "
+                                 f"(unknown key {key!r})")
+        pumps = self.pumps(data)
+        phys, pressure_ratio = self.model(data, phys)
+        tables = {name: self.table(data, name)
+                  for name in ("syringe", "control", "filters", "safety", "firmware",
+                               "position")}
+        gains, preset = self.gains(tables["control"].pop("gains"))
+        with self.located():
+            sections = {name: _SECTIONS[name](**table) for name, table in tables.items()
+                        if name != "control"}
+            control = ControlConfig(gains=gains, gains_preset=preset, **tables["control"])
+        setpoint = self.setpoint(data)
+        with self.located():
+            return RigConfig(pumps=pumps, control=control, setpoint=setpoint, phys=phys,
+                             pressure_ratio=pressure_ratio, source=str(self.path), **sections)
+
+
+def load_config(path, overrides: dict | None = None, *,
+                phys: PhysicalParams | None = None) -> RigConfig:
+    """Read and validate one rig's TOML file.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+    overrides : dict, optional
+        ``{"section.key": value}`` (pumps: ``"pumps.KEY.field"``; gains:
+        ``"control.gains.k_p"`` etc.), applied to the file's contents before validation.
+    phys : PhysicalParams, optional
+        The controller's model (default: the paper's); the stroke and the tuning check come
+        from it.
+
+    Returns
+    -------
+    RigConfig
+
+    Raises
+    ------
+    ParameterError
+        Unreadable file, invalid TOML, an unknown section or key (named, with the file), a
+        missing required key, a value of the wrong type or out of range, inconsistent
+        sections, a setpoint outside the stroke.  The message begins with the file (or
+        ``override KEY``) and the dotted key.
+    TuningRefused
+        The tuning fails a stability condition and ``control.allow_unstable`` is false.
+    """
+    path = Path(path)
+    if overrides is None:
+        overrides = {}
+    if not isinstance(overrides, dict):
+        raise ParameterError("overrides", overrides, "a dict of {'section.key': value}")
+    if phys is None:
+        phys = PhysicalParams()
+    elif not isinstance(phys, PhysicalParams):
+        raise ParameterError("phys", phys, "a bellowpair.model.PhysicalParams")
+    if not path.is_file():
+        raise ParameterError("rig configuration", str(path), "an existing TOML file")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ParameterError("rig configuration", str(path),
+                             f"a readable UTF-8 file ({exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ParameterError("rig configuration", str(path), f"valid TOML ({exc})") from None
+    loader = _Loader(path, overrides)
+    loader.apply_overrides(data)
+    return loader.build(data, phys)
+
+
+def parse_override(text: str) -> tuple:
+    """``"section.key=VALUE"`` (a command-line override) as ``(key, value)``.
+
+    ``VALUE`` is read as a TOML value (``40``, ``2.5``, ``true``, ``"auto"``, ``[3, 7]``);
+    anything that is not one is taken as a string (``/dev/ttyACM0``, ``off``,
+    ``0:0.001,30:0``).
+    """
+    if not isinstance(text, str) or "=" not in text:
+        raise ParameterError("override", text, "KEY=VALUE, e.g. control.sample_rate_hz=40")
+    key, _, raw = text.partition("=")
+    key, raw = key.strip(), raw.strip()
+    if not key or not all(key.split(".")):
+        raise ParameterError("override", text, "KEY=VALUE with a dotted KEY, e.g. "
+                             "control.sample_rate_hz=40")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key, value

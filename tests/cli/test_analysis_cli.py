@@ -1,0 +1,73 @@
+"""bellowpair.cli.analysis: ``bellowpair plot`` on logged synthetic runs (statistics printed,
+Fig. 4 written, a torn log noted, bad input refused with exit 2), and the ``calibrate`` and
+``experiments`` glue (in tests/firmware_host/analysis/test_experiments.py, which runs them
+on the emulator)."""
+
+import argparse
+import re
+
+import pytest
+
+from bellowpair.cli.analysis import add_plot_arguments, default_plot_path, run_plot
+from bellowpair.firmware_host.schedule import SetpointSchedule
+from runlog_helpers import _step_run, make_run, png_size, step_log, write_log  # noqa: F401
+
+
+def _args(*argv):
+    return add_plot_arguments(argparse.ArgumentParser(prog="bellowpair plot")).parse_args(
+        [str(a) for a in argv])
+
+
+def test_run_plot_prints_the_statistics_and_writes_the_png(step_log, capsys):
+    path = step_log[0]
+    args = _args(path)
+    assert (args.band_mm, args.hold_s, args.after_s, args.out) == (0.05, 1.0, None, None)
+    assert run_plot(args) == 0
+    out = capsys.readouterr()
+    png = default_plot_path(path)
+    assert png == path.with_name("step_fig4.png") and png_size(png) == (1000, 900)
+    assert out.err == ""
+    lines = out.out.splitlines()
+    t = step_log[1]
+    assert lines[0] == (f"{path}: {t.size} rows, {t[-1] - t[0]:.3f} s, 1 setpoint "
+                        "segment(s), end reason: completed")
+    assert lines[1].startswith("error e = x - x* in mm")
+    assert lines[-1] == f"wrote {png}"
+    # the paper's fixed-instant rule, another band, an explicit output
+    assert run_plot(_args(path, "--after-s", 20, "--band-mm", 0.1, "--out",
+                          path.parent / "p.png")) == 0
+    out = capsys.readouterr().out
+    assert "|e| <= 0.1000 mm" in out and "statistics from 20 s after each segment's start" \
+        in out
+    assert png_size(path.parent / "p.png") == (1000, 900)
+
+
+def test_run_plot_notes_a_torn_log(tmp_path, rng, capsys):
+    t, x, x_star, _ = make_run(SetpointSchedule.constant(1e-3), 3.0, rng)
+    path = tmp_path / "torn.csv"
+    write_log(path, t, x, x_star, rng, close=None)
+    with open(path, "a") as f:
+        f.write("3.1,0.00099")
+    assert run_plot(_args(path)) == 0
+    err = capsys.readouterr().err
+    assert f"bellowpair plot: note: line {t.size + 2} is incomplete (11 characters" in err
+    assert default_plot_path(path).is_file()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["{missing}"], r"^bellowpair plot: run log .*missing.csv: no such file"),
+    (["{log}", "--band-mm", "0"], r"^bellowpair plot: --band-mm = 0.0 is not allowed: "
+                                  r"expected > 0 mm"),
+    (["{log}", "--band-mm", "nan"], r"^bellowpair plot: --band-mm = nan"),
+    (["{log}", "--hold-s", "-1"], r"^bellowpair plot: --hold-s = -1.0"),
+    (["{log}", "--after-s", "-2"], r"^bellowpair plot: --after-s = -2.0"),
+    (["{log}", "--out", "{log}/x.png"], r"^bellowpair plot: cannot write the PNG: "),
+    (["{log}", "--out", "fig.svg"], r"^bellowpair plot: plot output path = 'fig.svg'"),
+])
+def test_run_plot_bad_input_exits_2_with_a_message(step_log, capsys, argv, message):
+    path = step_log[0]
+    argv = [a.format(log=path, missing=path.parent / "missing.csv") for a in argv]
+    assert run_plot(_args(*argv)) == 2
+    out = capsys.readouterr()
+    assert re.search(message, out.err), out.err
+    assert not default_plot_path(path).exists()
