@@ -1,4 +1,4 @@
-"""CasADi Functions built from the model, one per entry of :data:`registry.FUNCTIONS`.
+"""CasADi Functions built from the model, one per entry of :data:`.registry.FUNCTIONS`.
 
 Only this module and :mod:`.generate` import CasADi.  The model supplies the expressions;
 this module only chooses symbols, substitutes ``p = M(x) xdot`` where an input is a measured

@@ -20,17 +20,17 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 import tempfile
 from pathlib import Path
 
+from bellowpair.files import write_atomic
 from bellowpair.model.params import GAIN_PRESETS, PARAM_LAYOUT, PhysicalParams, param_vector
 from .fingerprint import model_source_hash, source_files
 from .functions import FUNCTION_OPTIONS, build_all
 from .registry import C_PREFIX, FUNCTIONS, GEN_BASENAME
 
 __all__ = ["CASADI_VERSION", "CODEGEN_OPTIONS", "generate", "manifest_of", "REQUIRED_FILES",
-           "TUNING_RECORD_KEYS", "default_tuning_record"]
+           "TUNING_RECORD_KEYS"]
 
 #: The CasADi version the committed C was generated with (it is written into the C header).
 CASADI_VERSION = "3.8.2"
@@ -104,17 +104,7 @@ def _registry_header(model_hash: str) -> str:
 TUNING_RECORD_KEYS = ("gains", "verified", "failures", "margin", "binding")
 
 
-def default_tuning_record() -> dict:
-    """The tuning record of the simulation preset for the paper's parameters: what
-    ``bellowpair generate`` (and ``make generate``) writes without gain options."""
-    from bellowpair.verify.tuning import check_tuning
-
-    return check_tuning(GAIN_PRESETS["simulation"], PhysicalParams()).manifest_record()
-
-
 def _checked_tuning(tuning) -> dict:
-    if tuning is None:
-        return default_tuning_record()
     if not isinstance(tuning, dict):
         raise TypeError(f"tuning = {tuning!r}: expected a dict (TuningReport.manifest_record())")
     missing = [k for k in TUNING_RECORD_KEYS if k not in tuning]
@@ -170,20 +160,20 @@ def manifest_of(functions: dict, model_hash: str, file_hashes: dict,
     return manifest
 
 
-def generate(out_dir, tuning: dict | None = None) -> dict:
+def generate(out_dir, *, tuning: dict) -> dict:
     """Generate everything into ``out_dir`` (replacing the files listed in REQUIRED_FILES).
 
     Parameters
     ----------
     out_dir : str or Path
-    tuning : dict, optional
+    tuning : dict
         The record of the tuning the generation was checked for, written as
         ``manifest["tuning"]``: ``{"gains", "verified", "failures", "margin", "binding", ...}``
         as made by :meth:`bellowpair.verify.tuning.TuningReport.manifest_record` (it must be
-        deterministic: no timestamps, rounded floats).  Default: the simulation preset's
-        record (:func:`default_tuning_record`).  Refusing an unverified tuning is the
-        caller's decision (``bellowpair generate`` refuses unless ``--allow-unstable``);
-        this function only records it.
+        deterministic: no timestamps, rounded floats).  The check is the caller's (codegen
+        does not depend on the verifier): ``bellowpair generate`` checks the tuning and
+        refuses an unverified one unless ``--allow-unstable``; this function only records
+        it.
 
     Returns
     -------
@@ -212,5 +202,5 @@ def generate(out_dir, tuning: dict | None = None) -> dict:
             # Leave identical files untouched, so their mtime does not trigger rebuilds.
             target = out_dir / name
             if not target.is_file() or target.read_bytes() != (tmp / name).read_bytes():
-                shutil.copyfile(tmp / name, target)
+                write_atomic(target, (tmp / name).read_bytes())
     return manifest

@@ -5,8 +5,9 @@ corrected, SI) and calls :meth:`LoopController.step`; the :class:`ControlOutput`
 requests flows ``U1, U2`` (which the loop maps to plunger targets with Remark 2), or gives
 the plunger targets themselves (an open-loop table).  Every controller derives from
 :class:`LoopController`, which declares the optional hooks the loop calls (log columns and
-values, setpoint and start checks, duration, description) with their defaults.  Controllers never talk to the pumps,
-the clock or the log: the loop does, the same way for every controller.
+values, setpoint and start checks, duration, description) with their defaults.  Controllers
+never talk to the pumps, the clock or the log: the loop does, the same way for every
+controller.
 """
 
 from __future__ import annotations
@@ -35,7 +36,9 @@ class ControlInput:
     x_m, xdot_mps : float
         Payload position [m] and its filtered velocity estimate [m/s].
     P1_pa, P2_pa : float
-        Actuator pressures relative to their values at the start [Pa] (optionally filtered).
+        Actuator pressures [Pa] (optionally filtered), relative to the configured
+        ``control.pressure_reference``: each sensor's reading at the start (``"start"``) or
+        the atmosphere, ``control.atmosphere_mbar`` (``"atmosphere"``).
     x_star_m : float
         The setpoint [m].
     plunger_m : tuple of float

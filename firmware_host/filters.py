@@ -273,9 +273,9 @@ class LegacyTustinFilter:
     pressure        0.854      0.5213 Hz            3.002 Hz
     ==============  =========  ===================  ===================
 
-    (``tests/firmware_host/test_filters.py`` checks these against the measured gain of the filter.)  The
-    coefficients fix ``f_c / f_s``: run at another rate, the same code filters at another
-    cut-off, which is why the host loop uses :class:`LowPass` instead.
+    (``tests/firmware_host/test_filters.py`` checks these against the measured gain of the
+    filter.) The coefficients fix ``f_c / f_s``: run at another rate, the same code filters
+    at another cut-off, which is why the host loop uses :class:`LowPass` instead.
 
     Parameters
     ----------

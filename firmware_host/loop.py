@@ -54,10 +54,10 @@ One cycle (period ``T = 1 / control.sample_rate_hz``, on a grid ``t0 + k T`` of 
 
 Row ``k`` (a :class:`CycleRecord`) is the controller's view and decision: the measurements it
 used (``P1, P2``, ``steps1, steps2`` and the raw fields come from the replies of the previous
-exchange) and the targets it sent.  A cycle whose exchange faults still gets its row (its targets were sent);
-the faulting reply is described in the end reason.  ``compute`` is the host's own work in the cycle (position, filters,
-controller, mapping; not the waits for the pumps or the log's fsync), ``io`` the time spent
-in the exchange.
+exchange) and the targets it sent. A cycle whose exchange faults still gets its row (its
+targets were sent); the faulting reply is described in the end reason. ``compute`` is the
+host's own work in the cycle (position, filters, controller, mapping; not the waits for the
+pumps or the log's fsync), ``io`` the time spent in the exchange.
 
 Faults (:class:`LoopFault`): a reply missing beyond the watchdog, a malformed or implausible
 frame, an ``L`` frame, a pressure beyond the limit, a non-finite estimate, a state outside the
@@ -331,8 +331,9 @@ class HostLoop:
         Side -> the last frame each pump sent (its ``CalibrationDone``): the step count and
         pressure before the first exchange.
     controller : LoopController, optional
-        Any subclass of :class:`~.controllers.LoopController`.  Default: :class:`~.controllers.EnergyShapingController` with the configuration's
-        gains and the shipped law.
+        Any subclass of :class:`~.controllers.LoopController`.  Default:
+        :class:`~.controllers.EnergyShapingController` with the configuration's gains and the
+        shipped law.
     schedule : SetpointSchedule, optional
         Default: the configuration's ``[setpoint]``; validated against the stroke here,
         before anything moves.

@@ -76,7 +76,7 @@ from __future__ import annotations
 import bisect
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import KW_ONLY, InitVar, dataclass, field
 from pathlib import Path
 
 from bellowpair.files import write_atomic
@@ -102,6 +102,18 @@ TABLE_UNITS = {
     "p2_m": "m (plunger 2 from the firmware's step zero)",
     "start_m": "m (both plungers at the pre-filled start, from the firmware's step zero)",
 }
+
+
+#: The names an :class:`OpenLoopTable`'s refusals carry, by quantity (``point`` is followed
+#: by the point's index); :meth:`OpenLoopTable.load` names the file's keys instead.
+_TABLE_NAMES = {"x_m": "OpenLoopTable.x_m", "p1_m": "OpenLoopTable.p1_m",
+                "p2_m": "OpenLoopTable.p2_m", "points": "OpenLoopTable points",
+                "point": "OpenLoopTable point ", "start_m": "OpenLoopTable.start_m",
+                "provenance": "OpenLoopTable.provenance"}
+#: The same quantities by their keys in a saved table.
+_FILE_NAMES = {"x_m": "points.x_m", "p1_m": "points.p1_m", "p2_m": "points.p2_m",
+               "points": "points", "point": "points, point ", "start_m": "start_m",
+               "provenance": "provenance"}
 
 
 def _json_normalised(name: str, value):
@@ -134,6 +146,9 @@ class OpenLoopTable:
         zero]; the table's ``x`` and volumes are relative to it.
     provenance : dict
         JSON-ready data: where the points come from (stored as it reads back from JSON).
+    names : dict, optional, keyword only
+        The dotted names a refusal carries, by quantity (default: ``OpenLoopTable.x_m``
+        and so on; :meth:`load` names the file's keys).  Not stored.
 
     Notes
     -----
@@ -145,51 +160,52 @@ class OpenLoopTable:
     p2_m: tuple
     start_m: float
     provenance: dict = field(default_factory=dict, hash=False, repr=False)
+    _: KW_ONLY
+    names: InitVar[dict | None] = None
 
-    def __post_init__(self):
+    def __post_init__(self, names):
+        names = _TABLE_NAMES if names is None else names
         columns = {}
         for name in ("x_m", "p1_m", "p2_m"):
             values = getattr(self, name)
             if isinstance(values, (str, bytes)) or not hasattr(values, "__iter__"):
-                raise ParameterError(f"OpenLoopTable.{name}", values,
-                                     "a sequence of positions in m")
+                raise ParameterError(names[name], values, "a sequence of positions in m")
             values = tuple(values)
             for i, v in enumerate(values):
-                _real(f"OpenLoopTable.{name}[{i}]", v, lambda v: True,
-                      "a finite position in m")
+                _real(f"{names[name]}[{i}]", v, lambda v: True, "a finite position in m")
             columns[name] = tuple(float(v) for v in values)
             object.__setattr__(self, name, columns[name])
         x, p1, p2 = columns["x_m"], columns["p1_m"], columns["p2_m"]
         if not len(x) == len(p1) == len(p2) or len(x) < 2:
-            raise ParameterError("OpenLoopTable points", (len(x), len(p1), len(p2)),
+            raise ParameterError(names["points"], (len(x), len(p1), len(p2)),
                                  "x_m, p1_m and p2_m of one length >= 2")
         for i in range(1, len(x)):
             if not x[i] > x[i - 1]:
                 raise ParameterError(
-                    f"OpenLoopTable.x_m[{i}]", x[i],
+                    f"{names['x_m']}[{i}]", x[i],
                     f"> x_m[{i - 1}] = {x[i - 1]!r} m: the positions must strictly increase "
                     "(x(d) must be monotone to be inverted)")
             if not p1[i] <= p1[i - 1]:
                 raise ParameterError(
-                    f"OpenLoopTable.p1_m[{i}]", p1[i],
+                    f"{names['p1_m']}[{i}]", p1[i],
                     f"<= p1_m[{i - 1}] = {p1[i - 1]!r} m: plunger 1 must not advance as x "
                     "increases (filling actuator 1 moves the payload towards -x)")
             if not p2[i] >= p2[i - 1]:
                 raise ParameterError(
-                    f"OpenLoopTable.p2_m[{i}]", p2[i],
+                    f"{names['p2_m']}[{i}]", p2[i],
                     f">= p2_m[{i - 1}] = {p2[i - 1]!r} m: plunger 2 must not retract as x "
                     "increases (filling actuator 2 moves the payload towards +x)")
             if p1[i] == p1[i - 1] and p2[i] == p2[i - 1]:
                 raise ParameterError(
-                    f"OpenLoopTable point {i}", (p1[i], p2[i]),
+                    f"{names['point']}{i}", (p1[i], p2[i]),
                     f"a plunger pair other than point {i - 1}'s: positions {x[i - 1]!r} m "
                     f"and {x[i]!r} m cannot both come from one pair")
-        object.__setattr__(self, "start_m", _real("OpenLoopTable.start_m", self.start_m,
+        object.__setattr__(self, "start_m", _real(names["start_m"], self.start_m,
                                                   lambda v: v > 0, "> 0 m from step zero"))
         if not isinstance(self.provenance, dict):
-            raise ParameterError("OpenLoopTable.provenance", self.provenance, "a dict")
+            raise ParameterError(names["provenance"], self.provenance, "a dict")
         object.__setattr__(self, "provenance",
-                           _json_normalised("OpenLoopTable.provenance", self.provenance))
+                           _json_normalised(names["provenance"], self.provenance))
 
     @classmethod
     def from_points(cls, x_m, p1_m, p2_m, *, start_m: float,
@@ -318,14 +334,9 @@ class OpenLoopTable:
                 raise err(f"points.{key}", values, "a list of positions in m")
         if not isinstance(data["provenance"], dict):
             raise err("provenance", data["provenance"], "an object")
-        try:
-            return cls(points["x_m"], points["p1_m"], points["p2_m"], data["start_m"],
-                       data["provenance"])
-        except ParameterError as exc:
-            name = exc.name.replace("OpenLoopTable.", "points.", 1)
-            if name == "points.start_m":
-                name = "start_m"
-            raise err(name, exc.value, exc.allowed) from None
+        return cls(points["x_m"], points["p1_m"], points["p2_m"], data["start_m"],
+                   data["provenance"],
+                   names={key: f"{path}: {name}" for key, name in _FILE_NAMES.items()})
 
 
 def _refuse_constant(name: str):

@@ -16,6 +16,8 @@ import math
 from dataclasses import dataclass
 from typing import Callable, Protocol, runtime_checkable
 
+from bellowpair.model.validate import real
+
 __all__ = ["PositionSample", "PositionSource", "PositionError", "PositionUnavailable",
            "CallablePosition"]
 
@@ -64,10 +66,7 @@ class PositionSample:
 
     def __post_init__(self):
         for name in ("t_s", "x_m", "received_s"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value)):
-                raise ValueError(f"PositionSample.{name} = {value!r}: expected a finite "
-                                 "number")
+            object.__setattr__(self, name, real(f"PositionSample.{name}", getattr(self, name)))
 
 
 @runtime_checkable

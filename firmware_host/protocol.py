@@ -59,6 +59,8 @@ from collections import deque
 from dataclasses import dataclass
 from typing import ClassVar, Protocol as _TypingProtocol, Union, runtime_checkable
 
+from bellowpair.model.validate import integer, real
+
 from .errors import FrameError
 
 __all__ = [
@@ -98,6 +100,9 @@ def wrap_pressure_field(pressure_dmbar: int) -> int:
 
 
 _DIGITS = frozenset(b"0123456789")
+#: The bytes inside a frame's numeric fields: a frame cut by malformed bytes goes on with
+#: these up to its ``E`` (:class:`FrameParser`'s resynchronisation).
+_FIELD_BYTES = _DIGITS | frozenset(b",-")
 _LETTERS = frozenset(b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz")
 _SIGNS = frozenset(b"+-")
 _KEY_LEN = 3
@@ -473,10 +478,12 @@ class FrameParser:
     Malformed bytes become a :class:`FrameError` carrying them, the reason and their offset in
     the stream; adjacent malformed bytes in one call are reported as one error.  The parser
     then resynchronises: it resumes at the first byte that could not belong to the malformed
-    frame, since that byte may start the next frame.  One exception keeps a number that was
-    cut in two from being read as a different number: when the malformed bytes end in a
-    digit, the digits that follow them belong to the error too, and so does an ``E`` right
-    after those (it ends the malformed frame: an ``E`` after a digit never starts a frame).
+    frame, since that byte may start the next frame.  One exception keeps the rest of a frame
+    that was cut from being read as a frame of its own: when the malformed bytes end inside
+    the numeric fields (a digit, a ``,`` or a ``-``), the field bytes that follow them belong
+    to the error too, and so does the ``E`` right after those (it ends the malformed frame:
+    an ``E`` after a field never starts a frame).  So a reply cut short and run into the next
+    one is one error, and the frame after it (a ``D``, say) is read intact.
     A frame longer than ``max_frame_len`` without a terminator is malformed.  Frames are
     never invented and previous values are never reused: a malformed frame yields an error,
     never a frame.
@@ -507,7 +514,7 @@ class FrameParser:
         self.max_pressure_dmbar = int(max_pressure_dmbar)
         self._buf = bytearray()
         self._base = 0  # stream offset of self._buf[0]
-        self._skip_digits = False  # inside the rest of a number cut by an error
+        self._skip_digits = False  # inside the rest of the fields of a frame cut by an error
         self._ready: deque = deque()  # parsed items not yet handed out
 
     @property
@@ -574,10 +581,10 @@ class FrameParser:
 
         while pos < len(buf):
             if self._skip_digits:
-                # The rest of a number cut by the error, and the 'E' that ends its frame
-                # (an 'E' right after a digit never starts a frame).
+                # The rest of the fields cut by the error, and the 'E' that ends their frame
+                # (an 'E' right after a field never starts a frame).
                 j = pos
-                while j < len(buf) and buf[j] in _DIGITS:
+                while j < len(buf) and buf[j] in _FIELD_BYTES:
                     j += 1
                 if j < len(buf):
                     self._skip_digits = False
@@ -594,7 +601,7 @@ class FrameParser:
                 break
             except _Malformed as bad:
                 add_error(pos, bad.end, bad.reason)
-                self._skip_digits = buf[bad.end - 1] in _DIGITS
+                self._skip_digits = buf[bad.end - 1] in _FIELD_BYTES
                 pos = bad.end
                 continue
             flush_error()
@@ -738,7 +745,8 @@ class LegacyAsciiProtocol(PumpProtocol):
                  reset_wait_s: float | None = None, resend_interval_s: float | None = None,
                  quiet_after_key_s: float | None = None, stop_timeout_s: float | None = None,
                  stop_resend_s: float | None = None, trailing_reply_s: float | None = None):
-        min_steps, max_steps = operator.index(min_steps), operator.index(max_steps)
+        min_steps = integer("min_steps", min_steps)
+        max_steps = integer("max_steps", max_steps)
         if min_steps < FIRMWARE_MIN_STEPS:
             raise ValueError(f"min_steps = {min_steps} is below the firmware's floor of "
                              f"{FIRMWARE_MIN_STEPS} steps (it would clamp such targets)")
@@ -748,18 +756,22 @@ class LegacyAsciiProtocol(PumpProtocol):
             raise ValueError(f"max_steps = {max_steps} has more than {MAX_NUMBER_DIGITS} digits")
         self.min_steps = min_steps
         self.max_steps = max_steps
-        self.max_pressure_dmbar = int(max_pressure_dmbar)
-        self.max_frame_len = int(max_frame_len)
+        self.max_pressure_dmbar = integer(
+            "max_pressure_dmbar", max_pressure_dmbar, lambda p: 0 <= p <= MAX_PRESSURE_DMBAR,
+            f"in [0, {MAX_PRESSURE_DMBAR}] dmbar")
+        self.max_frame_len = integer("max_frame_len", max_frame_len, lambda n: n >= 2,
+                                     ">= 2 bytes")
         if reset_wait_s is not None:
-            self.reset_wait_s = _nonneg("reset_wait_s", reset_wait_s)
+            self.reset_wait_s = _seconds("reset_wait_s", reset_wait_s)
         if resend_interval_s is not None:
-            self.resend_interval_s = _nonneg("resend_interval_s", resend_interval_s, positive=True)
+            self.resend_interval_s = _seconds("resend_interval_s", resend_interval_s,
+                                              positive=True)
         for name, value, positive in (("quiet_after_key_s", quiet_after_key_s, False),
                                       ("stop_timeout_s", stop_timeout_s, True),
                                       ("stop_resend_s", stop_resend_s, True),
                                       ("trailing_reply_s", trailing_reply_s, False)):
             if value is not None:
-                setattr(self, name, _nonneg(name, value, positive=positive))
+                setattr(self, name, _seconds(name, value, positive=positive))
 
     def __repr__(self) -> str:
         return (f"LegacyAsciiProtocol(max_steps={self.max_steps}, min_steps={self.min_steps}, "
@@ -782,9 +794,7 @@ class LegacyAsciiProtocol(PumpProtocol):
         return encode_close()
 
 
-def _nonneg(name: str, value: float, positive: bool = False) -> float:
-    value = float(value)
-    if not (value > 0 if positive else value >= 0) or value == float("inf"):
-        kind = "positive" if positive else "non-negative"
-        raise ValueError(f"{name} = {value!r} s must be a finite {kind} time")
-    return value
+def _seconds(name: str, value, positive: bool = False) -> float:
+    if positive:
+        return real(name, value, lambda v: v > 0, "> 0 s")
+    return real(name, value, lambda v: v >= 0, ">= 0 s")

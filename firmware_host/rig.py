@@ -198,13 +198,13 @@ class Rig:
         self.progress(f"calibrating pumps {', '.join(self.pumps[j].key for j in sides)} "
                       f"(at most {self.calibration_timeout_s:.0f} s: up to "
                       f"{cfg.firmware.calibration_travel(cfg.syringe.max_steps)} steps at "
-                      f"{cfg.firmware.calibration_rate_steps_per_s:g} steps/s into {low:g}-{high:g} "
-                      f"mbar, then {cfg.firmware.calibration_stable_s:g} s stable at <= "
-                      f"{hold_max:g} mbar)")
+                      f"{cfg.firmware.calibration_rate_steps_per_s:g} steps/s into "
+                      f"{low:g}-{high:g} mbar, then {cfg.firmware.calibration_stable_s:g} s "
+                      f"stable at <= {hold_max:g} mbar)")
         # Both pumps calibrate at once: follow both, in turn.
-        frames = SerialTransport.wait_calibrations([self.pumps[j] for j in sides],
-                                                   self.calibration_timeout_s, on_frame=check,
-                                                   on_progress=report)
+        frames = SerialTransport.wait_calibrations(
+            [self.pumps[j] for j in sides], self.calibration_timeout_s, on_frame=check,
+            on_progress=report, frame_timeout_s=cfg.firmware.calibration_frame_gap_s)
         for side, done in zip(sides, frames):
             check(done)
             if done.pressure_abs_pa > hold_max * 100:

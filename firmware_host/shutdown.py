@@ -17,7 +17,7 @@ import threading
 
 from .errors import StopUnconfirmed
 
-__all__ = ["Terminated", "install_sigterm", "interrupts_deferred", "stop_all",
+__all__ = ["Terminated", "install_sigterm", "sigterm_raises", "interrupts_deferred", "stop_all",
            "unconfirmed_stops"]
 
 log = logging.getLogger(__name__)
@@ -77,6 +77,17 @@ def install_sigterm():
         raise Terminated("SIGTERM")
 
     return signal.signal(signal.SIGTERM, _raise)
+
+
+@contextlib.contextmanager
+def sigterm_raises():
+    """A block in which SIGTERM raises :class:`Terminated` in the main thread (as Ctrl-C
+    raises KeyboardInterrupt), the previous handler restored on exit."""
+    previous = install_sigterm()
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def stop_all(pumps, timeout_s: float | None = None) -> dict:

@@ -13,12 +13,11 @@ a ramp and held for a dwell, and declares which log rows are steady
 from __future__ import annotations
 
 import dataclasses
-import numbers
 from dataclasses import dataclass
 
 from bellowpair.model import Envelope, PhysicalParams
 from bellowpair.model.errors import ParameterError
-from bellowpair.model.validate import real as _real
+from bellowpair.model.validate import integer as _integer, real as _real
 
 from .controllers import (ControlInput, ControlOutput, LoopController, check_start_position,
                           implied_flow)
@@ -50,10 +49,7 @@ def staircase_levels(d_max_m: float, n_per_side: int) -> list:
     list of float, length ``4 n_per_side + 1`` [m]
     """
     d_max_m = _real("d_max_m", d_max_m, lambda v: v > 0, "> 0 m")
-    if isinstance(n_per_side, bool) or not isinstance(n_per_side, numbers.Integral) \
-            or n_per_side < 1:
-        raise ParameterError("n_per_side", n_per_side, "an integer >= 1")
-    n = int(n_per_side)
+    n = _integer("n_per_side", n_per_side, lambda i: i >= 1, ">= 1")
     order = list(range(0, n + 1)) + list(range(n - 1, -n - 1, -1)) + list(range(-n + 1, 1))
     # 12 significant digits (far below a step): the levels print as written, 0.0004 rather
     # than 0.00039999999999999996, and -i gives exactly the negative of i.

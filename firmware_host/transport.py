@@ -12,7 +12,7 @@ The clock (``clock=``, a :class:`~bellowpair.firmware_host.clock.Clock`) is real
 default (:class:`~bellowpair.firmware_host.clock.MonotonicClock`: the rig, the pty
 emulator).  The in-process emulator (:mod:`~bellowpair.firmware_host.emulator.world`) passes its
 simulated clock with its ports, which are pyserial URLs (``bpsim://<rig-id>/<KEY>``, a
-handler registered with pyserial's ``protocol_handler_packages`` when ``sim_world`` is
+handler registered with pyserial's ``protocol_handler_packages`` when ``emulator.world`` is
 imported): its reads block in simulated time, and the same transport code runs faster than
 real time.  Callers do not change, only the port names and the clock::
 
@@ -34,7 +34,7 @@ The life of a pump link::
 
 Phases (``SerialTransport.phase``): ``"opened"`` -> :meth:`~SerialTransport.identify` ->
 ``"identified"`` -> :meth:`~SerialTransport.start` -> ``"calibrating"`` ->
-:meth:`~SerialTransport.wait_calibration` -> ``"active"`` -> :meth:`~SerialTransport.stop`
+:meth:`~SerialTransport.wait_calibration` -> ``"active"`` -> :func:`stop_pumps`
 -> ``"identified"`` (the board is back in its handshake state) -> :meth:`~SerialTransport.close`
 -> ``"closed"``.
 
@@ -361,15 +361,6 @@ class SerialTransport:
             raise self._timeout(waited_for, deadline)
         return self._check(item)
 
-    def read_frames(self, deadline: Deadline | float) -> list[Frame]:
-        """Wait (bounded) for at least one frame; return it and every frame already received
-        after it, up to (not including) malformed bytes or a fault frame, which the next call
-        raises.  Raises as :meth:`read_frame`."""
-        frames = [self.read_frame(deadline, waited_for="frame")]
-        while self._pending and not isinstance(self._pending[0], (FrameError, LimitFrame)):
-            frames.append(self._pending.popleft())
-        return frames
-
     # ------------------------------------------------------------------ the protocol's phases
 
     def identify(self, timeout_s: Deadline | float = 5.0, *,
@@ -383,7 +374,7 @@ class SerialTransport:
         A board that answers with anything else is live (the port was opened without a
         reset): a ``D`` frame means the probe has just stopped it; the frames of its active
         or calibrating phase mean the probe is still on its way (the calibrating firmware
-        reads one byte per tick), and it is stopped with :meth:`stop`, confirmed.  Then the
+        reads one byte per tick), and it is stopped with :func:`stop_pumps`, confirmed.  Then the
         probing goes on, with a new bound, until the key line comes.  :attr:`found_live`
         says what was found, and a warning is logged.
 
@@ -682,8 +673,8 @@ class SerialTransport:
             As :meth:`send`.
         """
         if self.phase != "active":
-            raise RuntimeError(f"{self.port}: exchange() needs the active phase, not "
-                               f"{self.phase!r}")
+            raise RuntimeError(f"{self.port}: a step request (send_step, exchange) needs the "
+                               f"active phase, not {self.phase!r}")
         request = self.protocol.step_request(steps)
         self.send(request)
         return StepRequest(int(steps), request, self._deadline(timeout_s))

@@ -20,6 +20,8 @@ import struct
 import threading
 import time
 
+from bellowpair.model.validate import real
+
 from .clock import MonotonicClock
 from .position import PositionError, PositionSample, PositionUnavailable
 
@@ -65,7 +67,7 @@ class UdpPositionPublisher:
     Parameters
     ----------
     read_fn : callable
-        The position channel (e.g. :meth:`~.rig_emulator.RigEmulator.position_m`).
+        The position channel (e.g. :meth:`~.emulator.pty_rig.RigEmulator.position_m`).
     address : str
         Destination IPv4 address (``"127.0.0.1"``).
     port : int
@@ -142,10 +144,9 @@ class UdpPosition:
 
     def __init__(self, address: str = "127.0.0.1", port: int = DEFAULT_PORT, *,
                  stale_after_s: float = 0.1, clock=None, sender: str | None = None):
-        if not (isinstance(stale_after_s, (int, float)) and 0 < stale_after_s < math.inf):
-            raise ValueError(f"stale_after_s = {stale_after_s!r}: expected a time > 0 s")
+        stale_after_s = real("stale_after_s", stale_after_s, lambda s: s > 0, "> 0 s")
         self.clock = clock if clock is not None else MonotonicClock()
-        self.stale_after_s = float(stale_after_s)
+        self.stale_after_s = stale_after_s
         self.sender = sender
         self.name = f"emulator stream udp://{address}:{port}"
         self.frames = 0

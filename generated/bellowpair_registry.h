@@ -3,7 +3,7 @@
 #ifndef BELLOWPAIR_REGISTRY_H
 #define BELLOWPAIR_REGISTRY_H
 #include "bellowpair_gen.h"
-#define BP_MODEL_HASH "3cb7c20ffea5ebce0d0912f7c567b099e624e467dbac050cdf8c00b5e4bbe93c"
+#define BP_MODEL_HASH "05f394ee6354e4d6ab8b9eaa917579167619c95660549e30695324348bcda717"
 #define BP_CASADI_VERSION "3.8.2"
 #define BP_N_PARAMS 16
 #define BP_N_FUNCTIONS 8

@@ -199,13 +199,23 @@ def rng():
 # --- generate and verify, once per session ----------------------------------------------
 
 @pytest.fixture(scope="session")
-def fresh_generation(tmp_path_factory) -> Path:
+def shipped_tuning() -> dict:
+    """The tuning record ``bellowpair generate`` writes without gain options: the simulation
+    preset checked for the paper's parameters."""
+    from bellowpair.model import GAIN_PRESETS, PhysicalParams
+    from bellowpair.verify.tuning import check_tuning
+
+    return check_tuning(GAIN_PRESETS["simulation"], PhysicalParams()).manifest_record()
+
+
+@pytest.fixture(scope="session")
+def fresh_generation(tmp_path_factory, shipped_tuning) -> Path:
     """One fresh generation (``bellowpair.codegen.generate``, in process, the shipped tuning)
     per session, into a directory of its own: the directory.  Read it, never write to it."""
     from bellowpair.codegen.generate import generate
 
     out = tmp_path_factory.mktemp("generated")
-    generate(out)
+    generate(out, tuning=shipped_tuning)
     return out
 
 

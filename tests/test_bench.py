@@ -1,7 +1,7 @@
-"""bench: the benchmarks' structure, in process and in seconds (the real ``bellowpair bench
---quick`` is never part of ``make test``).  ``bench --quick`` runs in process, every path at its
-quick sizes but the host-loop runs cut to half a second of control each (one sweep rate after
-the paper's); what it writes and prints is checked as the command's output was.
+"""bench: the benchmarks' structure, in a smoke run of a few seconds, never the benchmark
+itself (``make bench`` is never part of ``make test``).  The smoke run calls the command in
+process with ``--quick`` sizes and its host-loop runs cut to half a second of control each
+(one sweep rate after the paper's), and checks what it writes and prints.
 No assertion on timing (that is for ``make bench`` to report, never for a test to judge): the
 host loop's figures are checked for structure and consistency only (p50 <= p99, the sweep's
 verdicts follow from its overrun counts, the link limit from its byte counts)."""

@@ -40,23 +40,37 @@ def _modules():
 MODULES = _modules()
 
 
-def _imports(name: str, path: Path, is_pkg: bool):
-    """``[(line, level, absolute target, node)]`` of every ``from … import`` and ``import``."""
+def _imports(name: str, source: str, is_pkg: bool):
+    """``[(line, level, module, node)]``: every module an import statement of module ``name``
+    (source text ``source``) names, resolved to an absolute name.  ``from pkg import x``
+    names ``pkg.x`` when that is a module of the tree (or the extension), else ``pkg``."""
     package = name if is_pkg else name.rsplit(".", 1)[0]
-    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+    for node in ast.walk(ast.parse(source)):
         if isinstance(node, ast.ImportFrom):
             if node.level:
                 base = package.split(".")[:len(package.split(".")) - node.level + 1]
                 target = ".".join(base + ([node.module] if node.module else []))
             else:
                 target = node.module or ""
-            yield node.lineno, node.level, target, node
+            if target in MODULES and not MODULES[target][1]:
+                yield node.lineno, node.level, target, node
+                continue
+            for alias in node.names:
+                sub = f"{target}.{alias.name}"
+                yield (node.lineno, node.level,
+                       sub if sub in MODULES or sub == EXTENSION else target, node)
         elif isinstance(node, ast.Import):
             for alias in node.names:
                 yield node.lineno, 0, alias.name, node
 
 
+#: The compiled extension (a shared object, not a source module): the ``compiled`` layer.
+EXTENSION = "bellowpair._bellowpair"
+
+
 def _layer(module: str) -> str:
+    if module == EXTENSION:
+        return "compiled"
     parts = module.split(".")
     if parts[:2] == ["bellowpair", "firmware_host"]:
         if len(parts) > 2 and parts[2] in ("emulator", "analysis"):
@@ -71,7 +85,7 @@ ALLOWED = {
     "files": set(),
     "stats": set(),
     "model": set(),
-    "codegen": {"model", "verify"},  # generate records the tuning verdict in the manifest
+    "codegen": {"model"},
     "compiled": {"model", "codegen"},
     "verify": {"model", "compiled"},
     "sim": {"model", "compiled", "verify"},
@@ -87,54 +101,88 @@ ALLOWED = {
 UTILITIES = {"files", "stats", "bellowpair"}
 
 
-def test_relative_imports_only_name_sibling_modules():
+def _sibling_violations(name: str, source: str, is_pkg: bool) -> list:
+    """The import rule: ``from .x import y`` only when ``x`` is a sibling module (a ``.py``
+    in the same folder), a sibling module always so, everything else absolute, never
+    ``..``."""
+    package = name if is_pkg else name.rsplit(".", 1)[0]
     bad = []
-    for name, (path, is_pkg) in MODULES.items():
-        for line, level, target, node in _imports(name, path, is_pkg):
-            if level > 1:
-                bad.append(f"{path.relative_to(REPO)}:{line}: '..' import")
-            elif level == 1:
-                names = ([target] if node.module else
-                         [f"{target}.{a.name}" for a in node.names])
-                for t in names:
-                    if t not in MODULES or MODULES[t][1]:
-                        bad.append(f"{path.relative_to(REPO)}:{line}: relative import of "
-                                   f"{t!r}, which is not a sibling module")
-    assert not bad, "\n".join(bad)
+    for line, level, target, node in _imports(name, source, is_pkg):
+        sibling = (target in MODULES and not MODULES[target][1]
+                   and target.rsplit(".", 1)[0] == package)
+        if level > 1:
+            bad.append(f"{line}: '..' import")
+        elif level == 1 and not sibling:
+            bad.append(f"{line}: relative import of {target!r}, which is not a sibling module")
+        elif level == 0 and sibling:
+            bad.append(f"{line}: absolute import of the sibling module {target!r}")
+    return bad
 
 
-def test_a_sibling_module_is_imported_relatively():
-    # The other half of the one rule: ``from bellowpair.pkg.sibling import x`` inside pkg
-    # is written ``from .sibling import x``.
+def _layer_violations(name: str, source: str, is_pkg: bool) -> list:
+    """The layers: a module imports only its own layer, the layers :data:`ALLOWED` for it,
+    and the root's utility modules."""
+    mine = _layer(name)
     bad = []
-    for name, (path, is_pkg) in MODULES.items():
-        package = name if is_pkg else name.rsplit(".", 1)[0]
-        for line, level, target, node in _imports(name, path, is_pkg):
-            if level == 0 and isinstance(node, ast.ImportFrom) and target in MODULES \
-                    and not MODULES[target][1] and target.rsplit(".", 1)[0] == package:
-                bad.append(f"{path.relative_to(REPO)}:{line}: absolute import of the sibling "
-                           f"module {target!r}")
+    for line, _, target, _ in _imports(name, source, is_pkg):
+        if not target.startswith("bellowpair"):
+            continue
+        theirs = _layer(target)
+        if theirs == mine or (theirs in UTILITIES and mine not in UTILITIES):
+            continue
+        if theirs not in ALLOWED.get(mine, set()):
+            bad.append(f"{line}: {mine} imports {target} ({theirs})")
+    return bad
+
+
+def _scan(rule) -> list:
+    return [f"{path.relative_to(REPO)}:{v}" for name, (path, is_pkg) in MODULES.items()
+            for v in rule(name, path.read_text(encoding="utf-8"), is_pkg)]
+
+
+def test_every_import_follows_the_one_rule():
+    bad = _scan(_sibling_violations)
     assert not bad, "\n".join(bad)
 
 
 def test_packages_import_only_the_layers_below_them():
-    bad = []
-    for name, (path, is_pkg) in MODULES.items():
-        mine = _layer(name)
-        for line, _, target, node in _imports(name, path, is_pkg):
-            if not target.startswith("bellowpair"):
-                continue
-            targets = [target] if target in MODULES else [
-                f"{target}.{a.name}" for a in getattr(node, "names", [])
-                if f"{target}.{a.name}" in MODULES] or [target]
-            for t in targets:
-                theirs = _layer(t)
-                if theirs == mine or (theirs in UTILITIES and mine not in UTILITIES):
-                    continue
-                if theirs not in ALLOWED.get(mine, set()):
-                    bad.append(f"{path.relative_to(REPO)}:{line}: {mine} imports {t} "
-                               f"({theirs})")
+    bad = _scan(_layer_violations)
     assert not bad, "\n".join(bad)
+
+
+@pytest.mark.parametrize("module, source, violations", [
+    # the import rule
+    ("bellowpair.firmware_host.loop", "from .protocol import StepReply", 0),
+    ("bellowpair.firmware_host.loop", "from . import protocol", 0),
+    ("bellowpair.firmware_host.loop", "from bellowpair.firmware_host.protocol import X", 1),
+    ("bellowpair.firmware_host.loop", "from bellowpair.firmware_host import protocol", 1),
+    ("bellowpair.firmware_host.loop", "import bellowpair.firmware_host.protocol", 1),
+    ("bellowpair.firmware_host.loop", "from .config import RigConfig", 1),  # a package
+    ("bellowpair.firmware_host.loop", "from .emulator import world", 1),
+    ("bellowpair.firmware_host.emulator.world", "from ..config import RigConfig", 1),
+    ("bellowpair.firmware_host.emulator.world", "from .physics import RigPhysics", 0),
+    ("bellowpair.firmware_host.emulator.world",
+     "from bellowpair.firmware_host.config import RigConfig", 0),
+])
+def test_the_import_rule_catches_what_it_should(module, source, violations):
+    assert len(_sibling_violations(module, source, MODULES[module][1])) == violations
+
+
+@pytest.mark.parametrize("module, source, violations", [
+    ("bellowpair.model.plant", "from bellowpair import cli", 1),
+    ("bellowpair.model.plant", "from bellowpair.cli import main", 1),
+    ("bellowpair.model.plant", "import bellowpair.firmware_host.loop", 1),
+    ("bellowpair.model.plant", "from bellowpair import files", 0),
+    ("bellowpair.firmware_host.loop", "from bellowpair.firmware_host import analysis", 1),
+    ("bellowpair.firmware_host.loop", "from bellowpair.firmware_host.emulator import world", 1),
+    ("bellowpair.firmware_host.loop", "from bellowpair import _bellowpair", 0),
+    ("bellowpair.codegen.generate", "from bellowpair.verify.tuning import check_tuning", 1),
+    ("bellowpair.firmware_host.analysis.segments", "from bellowpair.firmware_host import runlog",
+     0),
+    ("bellowpair.bench", "from bellowpair.cli import main", 1),
+])
+def test_the_layer_rule_catches_what_it_should(module, source, violations):
+    assert len(_layer_violations(module, source, MODULES[module][1])) == violations
 
 
 def test_every_package_folder_is_installed():

@@ -7,64 +7,17 @@ override), the key, the value and what is allowed.  A tuning that fails Proposit
 Remark 3 over the envelope is refused (:class:`TuningRefused`, naming the binding condition)
 unless ``control.allow_unstable = true``.
 
-The file (``firmware_host/rig_example.toml`` is a complete, commented example)::
-
-    [[pumps]]                  # exactly two: one per actuator
-    key = "LHS"                # the firmware's three-letter key
-    port = "auto"              # a device path, or "auto": found by handshake key
-    side = 1                   # which actuator it fills: 1 or 2 (P1/U1 or P2/U2)
-
-    [syringe]
-    inner_diameter_mm = 27.0   # required (the paper: ID 27 mm)
-    steps_per_mm = 400         # required (earlier firmware 100, newer 400)
-    min_steps = 10             # >= the firmware's floor of 10
-    max_steps = 2526           # required: the firmware's maxSteps (newer: 2526) or less
-
-    [control]
-    gains = "experiment"       # required: a preset, or a table (below)
-    stepper_mapping = "gain"   # "gain" (the experiments: x_s0 + k_U * Remark 2 increment)
-                               # or "min_jerk_2dt" (Remark 2 as written; k_U unused)
-    k_U = 6.0
-    sample_rate_hz = 20.84
-    allow_unstable = false
-
-    [filters]
-    velocity_cutoff_hz = 2.0   # the filtered differentiator's -3 dB cut-off
-    pressure_cutoff_hz = "off" # or a cut-off in Hz
-
-    [firmware]                 # optional: what the pumps' firmware does (measured)
-    tick_hz = 20.8333          # its service tick (125 Hz / 6)
-    steps_per_tick = 62        # how far it really moves the plunger in one tick
-    quiet_after_key_s = 1.0    # it discards the first line for 1 s after its key echo
-    stop_timeout_s = 5.0       # SClosed is re-sent until D, at most this long
-    stop_resend_s = 0.5
-    calibration_rate_steps_per_s = 41.7
-    calibration_stable_s = 4.0
-    calibration_travel_steps = "max_steps"   # worst start position (or a number)
-    calibration_hold_max_mbar = 860.0
-
-    [safety]
-    pressure_limit_abs_mbar = 3000.0   # < 3276.7: the 16-bit field cannot show more
-    watchdog_s = 0.75
-    step_follow_tolerance_steps = 200
-    max_pressure_rate_mbar_per_s = 10000.0
-
-    [position]
-    source = "natnet"          # or "emulator"
-    server_address = "..."     # natnet: required
-    local_address = "..."      # natnet: required
-    multicast = false
-    rigid_body_id = 1          # either this (with axis) ...
-    axis = "y"
-    # marker_ids = [3, 7]      # ... or the distance between two markers
-    sign = 1                   # +1 or -1: x = sign * (measured - zero_offset)
-    zero_offset_mm = 0.0
-    stale_after_s = 0.1
-
-    [setpoint]                 # optional (the command line may give it instead)
-    schedule = "0:0.001,30:-0.001,60:0"   # or a number [m], or [[t_s, x_star_m], ...]
-    ramp_s = 0.0
-    stroke_margin_m = 0.0
+The file has one table per section: ``[[pumps]]`` (exactly two: each pump's handshake key,
+its port or ``"auto"``, the actuator it fills), ``[syringe]`` (bore, steps per mm, the step
+range, the pre-fill), ``[control]`` (gains, stepper mapping, loop rate, the start hold,
+what the pressures are relative to), ``[position]`` (the position source: NatNet or the
+emulator's UDP stream) and, optional, ``[filters]``, ``[firmware]`` (what the pumps'
+firmware does, as measured), ``[safety]``, ``[setpoint]`` (the command line may give it
+instead) and ``[model]`` (changes to the controller's model, and the envelope's pressure
+ratio).  Every key, its unit, range and default is documented once, on the section's
+dataclass in :mod:`.sections` (``[model]``: :class:`~bellowpair.model.PhysicalParams`);
+``firmware_host/rig_example.toml`` is a complete, commented example file.  Unknown keys
+are refused.
 
 A gains table: ``[control.gains]`` with ``k_p, k_m, k_i, alpha`` (all four), or with
 ``preset = "..."`` and any of them as changes to that preset.

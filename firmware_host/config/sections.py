@@ -213,13 +213,13 @@ class ControlConfig:
 
 @dataclass(frozen=True)
 class FilterConfig:
-    """Filter cut-offs (first-order low-passes, see :mod:`.filters`).
+    """Filter cut-offs (first-order low-passes, see :mod:`bellowpair.firmware_host.filters`).
 
     Attributes
     ----------
     velocity_cutoff_hz : float
         -3 dB cut-off of the filtered differentiator [Hz], > 0 (below the loop's Nyquist
-        frequency, checked by :class:`RigConfig`).  Default 2 Hz: about six times the
+        frequency, checked by :class:`~.rig.RigConfig`).  Default 2 Hz: about six times the
         closed loop's natural frequency with the experiment tuning
         (``sqrt(k_p / (k_m M)) = 2 rad/s``, 0.32 Hz) and a fifth of the Nyquist frequency
         at 20.84 Hz.  (The experiments' fixed filter had 0.21 Hz at 20.84 Hz.)
@@ -257,10 +257,10 @@ class SafetyConfig:
         check of its own, so this is the only protection there.
     watchdog_s : float
         Longest wait for a reply or a position frame [s], longer than one loop period
-        (checked by :class:`RigConfig`) and at most 60.  Default 0.75 s: the newer firmware's
-        replies take up to ~62 ms and now and then slip a tick (~110 ms), and a limit switch
-        freezes the board for ~0.43 s, after which its reply shows the hit (a watchdog
-        shorter than that would report a limit switch as a silent board).
+        (checked by :class:`~.rig.RigConfig`) and at most 60.  Default 0.75 s: the newer
+        firmware's replies take up to ~62 ms and now and then slip a tick (~110 ms), and a
+        limit switch freezes the board for ~0.43 s, after which its reply shows the hit (a
+        watchdog shorter than that would report a limit switch as a silent board).
     step_follow_tolerance_steps : int
         How far a pump's reported step count may lie outside the span from its previous
         count to its target before it is a fault [steps], >= 1.  Default 200 (~3 firmware
@@ -347,6 +347,10 @@ class FirmwareConfig:
         The firmware counts its stable time while the pressure is at most this [mbar
         absolute] (860; it stops moving between 830 and 840): a calibration that ends above
         it is refused.
+    calibration_frame_gap_s : float
+        The longest silence between two calibration frames before the pump counts as hung
+        [s], in (0, 10] (the firmware sends one every ~48 ms; the first comes after the
+        quiet window, which the bound is counted from).
     """
 
     tick_hz: float = 125.0 / 6.0
@@ -359,6 +363,7 @@ class FirmwareConfig:
     calibration_stable_s: float = 4.0
     calibration_travel_steps: object = TRAVEL_MAX_STEPS
     calibration_hold_max_mbar: float = 860.0
+    calibration_frame_gap_s: float = 0.5
 
     def __post_init__(self):
         for name, ok, allowed in (
@@ -369,7 +374,8 @@ class FirmwareConfig:
                  "in [1, 100000] steps/s (the newer firmware: 41.7)"),
                 ("calibration_stable_s", lambda v: 0 <= v <= 600, "in [0, 600] s"),
                 ("calibration_hold_max_mbar", lambda v: 0 < v < MAX_PRESSURE_DMBAR / 10,
-                 f"in (0, {MAX_PRESSURE_DMBAR / 10:g}) mbar absolute")):
+                 f"in (0, {MAX_PRESSURE_DMBAR / 10:g}) mbar absolute"),
+                ("calibration_frame_gap_s", lambda v: 0 < v <= 10, "in (0, 10] s")):
             object.__setattr__(self, name, real(f"firmware.{name}", getattr(self, name), ok,
                                                 allowed))
         integer("firmware.steps_per_tick", self.steps_per_tick, lambda v: v >= 1, ">= 1 step")
@@ -508,7 +514,7 @@ class SetpointConfig:
     schedule : SetpointSchedule
     stroke_margin_m : float
         Distance every setpoint keeps from the stroke ends [m], >= 0 (checked against the
-        envelope by :class:`RigConfig`).
+        envelope by :class:`~.rig.RigConfig`).
     """
 
     schedule: SetpointSchedule

@@ -68,8 +68,8 @@ The two firmware versions differ as :data:`EARLIER` and :data:`NEWER` say (see
   ~1300 steps/s: ``S1000`` from 500 is at ~810 after 5 ticks).
   Earlier: lines answered as soon as read, ``%04d`` counts, non-``S`` lines ignored.
 - Pressure field: the sensor value (clamped to ``[0, 14 bar]``) times 10, printed as a signed
-  16-bit integer (:func:`~.protocol.wrap_pressure_field`: 3300 mbar -> ``-32536``, 7000 mbar
-  -> ``4464``), both variants.
+  16-bit integer (:func:`~bellowpair.firmware_host.protocol.wrap_pressure_field`: 3300 mbar
+  -> ``-32536``, 7000 mbar -> ``4464``), both variants.
 - Faults.  Earlier firmware: above 3500 mbar absolute (the sensor value), or on
   :meth:`~LegacyFirmware.trigger_limit`, it enters its fault state, sends nothing more on
   its own and answers every line with ``L KEY,...E``.  Newer firmware (measured): no
@@ -108,9 +108,10 @@ from dataclasses import dataclass
 
 from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import flag, integer, real
-from bellowpair.firmware_host.protocol import (BAUDRATE, FIRMWARE_MIN_STEPS, CalibrationDone, CalibrationFrame,
-                       DisabledFrame, KeyReply, LimitFrame, StepReply, check_key,
-                       encode_frame, wrap_pressure_field)
+from bellowpair.firmware_host.protocol import (BAUDRATE, FIRMWARE_MIN_STEPS, CalibrationDone,
+                                               CalibrationFrame, DisabledFrame, KeyReply,
+                                               LimitFrame, StepReply, check_key, encode_frame,
+                                               wrap_pressure_field)
 
 __all__ = ["FirmwareView", "FirmwareVariant", "EARLIER", "NEWER", "VARIANTS", "TICK_HZ",
            "SENSOR_MAX_DMBAR", "FIRMWARE_OPTIONS", "resolve_variant", "LegacyFirmware",

@@ -159,12 +159,6 @@ class RigPhysics:
         self.state = list(y)
         self.t_s += duration_s
 
-    @property
-    def velocity_mps(self) -> float:
-        from bellowpair.compiled import Geometry
-
-        return self.state[1] / Geometry(self.phys).eval(self.state[0])[0]
-
     def pressure_abs_dmbar(self, j: int, rng=None, noise_std_mbar: float = 0.0) -> int:
         """Actuator ``j``'s (1 or 2) pressure as the sensor reports it: absolute, in tenths
         of a mbar, quantised to 0.1 mbar, with Gaussian noise; clamped at 0 as the firmware

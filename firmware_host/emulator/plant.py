@@ -1,5 +1,5 @@
 """The emulated rig's plant: the controller's model with a configurable mismatch, a hanging
-mass switched on when control starts, and a :class:`~.rig_emulator.RigEmulator` built from a
+mass switched on when control starts, and a :class:`~.pty_rig.RigEmulator` built from a
 rig configuration.
 
 Mismatch (``mismatch=True``): the plant's effective bulk modulus is 20 % stiffer, its dead
@@ -20,7 +20,8 @@ from bellowpair.model.validate import real
 from bellowpair.firmware_host.config import RigConfig
 from .physics import Load, RigPhysics, hydraulic_frequency
 
-__all__ = ["MISMATCH", "CALIBRATED_ABS_PA", "plant_params", "make_physics", "make_rig_emulator", "make_in_process_rig", "LoadSwitch"]
+__all__ = ["MISMATCH", "CALIBRATED_ABS_PA", "plant_params", "make_physics", "make_rig_emulator",
+           "make_in_process_rig", "LoadSwitch"]
 
 #: Plant parameter = model parameter * factor, with ``mismatch=True``.
 MISMATCH = {"Gamma0": 1.2, "V0": 0.9, "R": 1.5}
@@ -78,8 +79,8 @@ def make_physics(config: RigConfig, *, mismatch: bool = True, factors: dict | No
 class LoadSwitch:
     """Hangs ``mass_kg`` on the pulley (a constant force in -x) when the host loop enters
     the phase ``at_phase``: the experiments attached the masses after the start.  Pass it as
-    ``HostLoop(on_phase=...)``; ``rig`` is a :class:`~.rig_emulator.RigEmulator` or an
-    :class:`~.sim_world.InProcessRig` (anything with ``set_load``)."""
+    ``HostLoop(on_phase=...)``; ``rig`` is a :class:`~.pty_rig.RigEmulator` or an
+    :class:`~.world.InProcessRig` (anything with ``set_load``)."""
 
     def __init__(self, rig, mass_kg: float, *, at_phase: str = "control"):
         if not (math.isfinite(mass_kg) and mass_kg >= 0):
@@ -96,7 +97,7 @@ class LoadSwitch:
 def make_rig_emulator(config: RigConfig, *, mismatch: bool = True, factors: dict | None = None,
                       noise_std_mbar: float = 0.5, position_noise_m: float = 1e-5,
                       seed: int = 0, variant: str = "newer", **options):
-    """A :class:`~.rig_emulator.RigEmulator` (two ptys + physics) for ``config``'s rig
+    """A :class:`~.pty_rig.RigEmulator` (two ptys + physics) for ``config``'s rig
     (``factors``: the mismatch, default :data:`MISMATCH`); the firmwares' ``max_steps`` and
     ``min_steps`` are the configuration's, ``options`` any other firmware options."""
     from .pty_rig import RigEmulator
@@ -112,7 +113,7 @@ def make_rig_emulator(config: RigConfig, *, mismatch: bool = True, factors: dict
 def make_in_process_rig(config: RigConfig, *, mismatch: bool = True,
                         noise_std_mbar: float = 0.5, position_noise_m: float = 1e-5,
                         seed: int = 0, variant: str = "newer", **options):
-    """An :class:`~.sim_world.InProcessRig` (simulated time) for ``config``'s rig: the same
+    """An :class:`~.world.InProcessRig` (simulated time) for ``config``'s rig: the same
     firmware, transport and physics as :func:`make_rig_emulator`, faster than real time."""
     from .world import InProcessRig
 

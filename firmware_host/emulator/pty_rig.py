@@ -5,9 +5,10 @@ Each pump is a :class:`~bellowpair.firmware_host.emulator.firmware.LegacyFirmwar
 (the protocol byte for byte, the step spreading and step-rate limit).  A physics thread
 reads both plungers' positions every ``period_s`` (:meth:`plunger_steps`, so the motion
 between the firmware's wake-ups is seen as the smooth flow it is), turns their velocities into
-flows ``U_j = S v_j`` and advances :class:`~bellowpair.firmware_host.emulator.physics.RigPhysics`; the
-sensors' readings (absolute pressure in tenths of a mbar, quantised, with noise) go back to
-the firmware emulators, which put them into their frames.  The payload position is
+flows ``U_j = S v_j`` and advances
+:class:`~bellowpair.firmware_host.emulator.physics.RigPhysics`; the sensors' readings (absolute
+pressure in tenths of a mbar, quantised, with noise) go back to the firmware emulators, which
+put them into their frames.  The payload position is
 :meth:`position_m` (the position channel).
 
 That coupling is :class:`PlungerCoupling`, which the in-process emulator
@@ -160,7 +161,7 @@ class RigEmulator:
         The plant (its parameters may differ from the controller's: model mismatch).  The
         default, water at rest at the atmosphere, suits the earlier firmware only: the newer
         one's calibration (2 steps a tick into its 10 mbar band) needs a plant that starts
-        in the band (:func:`~.emulated.make_physics`, :data:`~.emulated.CALIBRATED_ABS_PA`).
+        in the band (:func:`~.plant.make_physics`, :data:`~.plant.CALIBRATED_ABS_PA`).
     keys : tuple of str
         Handshake keys of the pumps on actuator 1 and actuator 2.
     steps_per_m : float

@@ -116,8 +116,8 @@ class EmulatedRig:
 
 
 class _Session:
-    """A connected emulated rig: :meth:`run` is :meth:`Rig.run` with the load switched on
-    when control starts."""
+    """A connected emulated rig: :meth:`run` is :meth:`~bellowpair.firmware_host.rig.Rig.run`
+    with the load switched on when control starts."""
 
     def __init__(self, rig, plant, factory: EmulatedRig):
         self.rig, self.plant, self.factory = rig, plant, factory

@@ -1,14 +1,14 @@
 """The rig in one process and in simulated time: minutes of rig time in seconds.
 
-:class:`InProcessRig` is the pty rig emulator (:class:`~.rig_emulator.RigEmulator`) with the
+:class:`InProcessRig` is the pty rig emulator (:class:`~.pty_rig.RigEmulator`) with the
 pseudo-terminals and real time replaced, and nothing else: the same firmware state machine
-(:class:`~.legacy_emulator.LegacyFirmware`), the same plunger -> fluid -> sensor coupling
-(:class:`~.rig_emulator.PlungerCoupling`) and physics (:class:`~.physics.RigPhysics`), and on
-the host side the same :class:`~.transport.SerialTransport`, parser and protocol, and the same
-host loop, given :attr:`InProcessRig.clock` instead of a
-:class:`~.clock.MonotonicClock`::
+(:class:`~.firmware.LegacyFirmware`), the same plunger -> fluid -> sensor coupling
+(:class:`~.pty_rig.PlungerCoupling`) and physics (:class:`~.physics.RigPhysics`), and on
+the host side the same :class:`~bellowpair.firmware_host.transport.SerialTransport`, parser
+and protocol, and the same host loop, given :attr:`InProcessRig.clock` instead of a
+:class:`~bellowpair.firmware_host.clock.MonotonicClock`::
 
-    rig = make_in_process_rig(load_config(EMULATED_CONFIG))  # (~/emulated.py)
+    rig = make_in_process_rig(load_config(EMULATED_CONFIG))  # (emulator/plant.py)
     pumps = discover(rig.ports.values(), ["LHS", "RHS"], LegacyAsciiProtocol(2526),
                      clock=rig.clock)
     for pump in pumps.values():
@@ -23,14 +23,16 @@ bytes arriving at a firmware, the firmwares' events (boot ends, the end of the p
 discard, the 20.83 Hz ticks, the replies written 15 ms after them, the end of a limit
 freeze), the physics update every ``physics_period_s``, and bytes arriving at the host.  A
 write takes no time for the host; its bytes arrive at the firmware after their wire time
-(115200 baud, 10 bits a byte), as the firmware's replies arrive at the host after theirs.  Everything is single-threaded and
-deterministic: the same host calls on a rig with the same seed give the same run (the seed
-sets the sensor noise and, per pump, the firmwares' slipped ticks).
+(115200 baud, 10 bits a byte), as the firmware's replies arrive at the host after theirs.
+Everything is single-threaded and deterministic: the same host calls on a rig with the same
+seed give the same run (the seed sets the sensor noise and, per pump, the firmwares' slipped
+ticks).
 
 The ports.  An in-process pump's port is the pyserial URL ``bpsim://<rig-id>/<KEY>``
 (:attr:`InProcessRig.ports`); importing this module registers its handler with pyserial's
 ``serial.protocol_handler_packages``, so :func:`serial.serial_for_url` -- and therefore
-:class:`~.transport.SerialTransport` and :func:`~.transport.discover`, unchanged -- open it
+:class:`~bellowpair.firmware_host.transport.SerialTransport` and
+:func:`~bellowpair.firmware_host.transport.discover`, unchanged -- open it
 like any port: the URL mechanism keeps every caller as it is, where injecting port objects
 would have changed ``discover``'s signature.  :class:`SimSerial` is a pyserial ``SerialBase``:
 ``write``, ``read(size)`` (blocking in simulated time up to ``timeout``; a ``timeout`` of None
@@ -87,7 +89,7 @@ _IDS = itertools.count(1)
 
 class SimClock:
     """The simulated time of one :class:`InProcessRig` (the
-    :class:`~.clock.Clock` protocol).
+    :class:`~bellowpair.firmware_host.clock.Clock` protocol).
 
     :meth:`now` is the rig's time [s] (0 when the rig is made); :meth:`sleep_until` runs the
     whole rig -- firmwares, wires, physics, scheduled actions -- up to ``t_s`` and returns at
@@ -436,7 +438,7 @@ class SimPump(FirmwareView):
 
     def plunger_steps(self, now: float | None = None) -> float:
         """The plunger's physical position [steps] at ``now`` (default: the rig's time); see
-        :meth:`~.legacy_emulator.LegacyFirmware.plunger_steps`."""
+        :meth:`~.firmware.LegacyFirmware.plunger_steps`."""
         return self.firmware.plunger_steps(self._rig.now_s if now is None else now)
 
     def override_pressure(self, pressure_dmbar: int | None) -> None:
@@ -471,7 +473,7 @@ class SimPump(FirmwareView):
 
     def trigger_limit(self) -> None:
         """A limit switch: the fault state (earlier) or a freeze, a 2 mm back-off and the
-        driver off (newer); see :meth:`~.legacy_emulator.LegacyFirmware.trigger_limit`."""
+        driver off (newer); see :meth:`~.firmware.LegacyFirmware.trigger_limit`."""
         self.firmware.trigger_limit(self._rig.now_s)
 
 
@@ -485,8 +487,8 @@ class InProcessRig:
         The plant (its parameters may differ from the controller's: model mismatch).  Its
         ``dt_s`` sets the cost: a compliant ``Gamma0`` (e.g. 2e7 Pa) allows ``dt_s`` ~ 1e-4 s.
         The newer firmware's calibration moves the plungers 2 steps a tick until the reading
-        is in its 830-840 mbar band: start the plant in it (:func:`~.emulated.make_physics`:
-        835 mbar; see :data:`~.emulated.CALIBRATED_ABS_PA` for why), or near it and soft
+        is in its 830-840 mbar band: start the plant in it (:func:`~.plant.make_physics`:
+        835 mbar; see :data:`~.plant.CALIBRATED_ABS_PA` for why), or near it and soft
         enough for that.
     keys : tuple of str
         Handshake keys of the pumps on actuator 1 and actuator 2.
@@ -501,7 +503,7 @@ class InProcessRig:
         Physics update period in simulated time [s]: the plungers' positions are sampled and
         the sensors read this often.
     **firmware_options
-        Passed to both :class:`~.legacy_emulator.LegacyFirmware` (``variant``, ``max_steps``,
+        Passed to both :class:`~.firmware.LegacyFirmware` (``variant``, ``max_steps``,
         ``min_steps``, ``stable_ms``, ``boot_s``, ``discard_s``, ``reply_delay_s``,
         ``slip_probability``, ``reset_on_open``, ...; not ``seed``: see above).  The initial
         reading defaults to each sensor's reading at the physics' initial state.  The newer
@@ -514,7 +516,8 @@ class InProcessRig:
     id : str
         The rig's id in its ports' URLs.
     clock : SimClock
-        Its time: give it to :func:`~.transport.discover`, the transports and the host loop.
+        Its time: give it to :func:`~bellowpair.firmware_host.transport.discover`, the
+        transports and the host loop.
     ports : dict
         ``{key: "bpsim://<id>/<key>"}``.
     pumps : dict
@@ -596,7 +599,8 @@ class InProcessRig:
 
     @property
     def ports(self) -> dict:
-        """``{key: URL}`` of the two pumps, for :func:`~.transport.discover`."""
+        """``{key: URL}`` of the two pumps, for
+        :func:`~bellowpair.firmware_host.transport.discover`."""
         return {key: link.url for key, link in self._links.items()}
 
     @property
@@ -613,8 +617,9 @@ class InProcessRig:
     def position_m(self) -> tuple:
         """``(t_s, x_m)``: the simulated time of the physics state [s] and the tracker's
         reading of the payload position [m] (with its noise).  For
-        :class:`~.position.CallablePosition` with :attr:`clock`'s ``now``.  Once the physics
-        has stopped (:attr:`fault`) the time no longer advances: a stale source."""
+        :class:`~bellowpair.firmware_host.position.CallablePosition` with :attr:`clock`'s
+        ``now``.  Once the physics has stopped (:attr:`fault`) the time no longer advances: a
+        stale source."""
         return self._state_time_s, self._coupling.position_m()
 
     def snapshot(self) -> dict:

@@ -680,7 +680,7 @@ static PyObject *mod_integrate_plant(PyObject *m, PyObject *args) {
 
 static PyMethodDef module_methods[] = {
     {"integrate_plant", mod_integrate_plant, METH_VARARGS,
-     "eq. (7) with constant flows, fixed-step RK4 in C; see bellowpair.firmware_host.physics"},
+     "eq. (7) with constant flows, fixed-step RK4 in C; see bellowpair.firmware_host.emulator.physics"},
     {"function_names", mod_function_names, METH_NOARGS, "names of the compiled functions"},
     {"integrate_closed_loop", mod_integrate_closed_loop, METH_VARARGS,
      "integrate the shipped closed loop in C (Dormand-Prince 5(4)); see bellowpair.sim"},

@@ -21,12 +21,12 @@ Measured (median over repeats after a warm-up, p10-p90 alongside):
   answers at once; the newer one answers only on its 20.83 Hz tick).  Per control cycle:
   ``compute`` (the loop's own column: position, filters, controller, step mapping), ``io``
   (the exchange with both pumps), the log write (row formatting, flush and fsync, timed
-  around :meth:`RunLog.write`) and ``busy`` (the cycle from its position read to the end of
-  its log write), as p50 and p99.  At the paper's rate (20.84 Hz), then a sweep of higher
-  rates and a bisection between the highest rate with fewer than 1 % overruns and the lowest
-  with more; the overrun fraction of every rate tried.  Beside them the serial link's own
-  limit (:func:`serial_link_limit`): exchanges per second at 115200 baud for the worst-case
-  request and reply.
+  around :meth:`~bellowpair.firmware_host.runlog.RunLog.write`) and ``busy`` (the cycle from
+  its position read to the end of its log write), as p50 and p99.  At the paper's rate
+  (20.84 Hz), then a sweep of higher rates and a bisection between the highest rate with
+  fewer than 1 % overruns and the lowest with more; the overrun fraction of every rate tried.
+  Beside them the serial link's own limit (:func:`serial_link_limit`): exchanges per second
+  at 115200 baud for the worst-case request and reply.
 """
 
 from __future__ import annotations
@@ -532,7 +532,8 @@ def _wall(cmd, repeats: int) -> list:
 
 
 def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quick: bool = False):
-    """Run every benchmark, print the table, write ``out``; return the result dict."""
+    """Run every benchmark and write ``out`` (JSON); return the result dict (the command
+    prints it with :func:`format_table`)."""
     import casadi
 
     from . import compiled
@@ -613,8 +614,6 @@ def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quic
         "quick": quick,
     }
     write_atomic(out, json.dumps(result, indent=2, sort_keys=True) + "\n")
-    print(format_table(result))
-    print(f"wrote {out}")
     return result
 
 

@@ -15,6 +15,7 @@ The engine, method and tolerances go into each CSV's companion ``.json``.
 from __future__ import annotations
 
 import csv
+import io
 import os
 import time
 import json
@@ -26,6 +27,7 @@ import numpy as np
 
 from bellowpair import _bellowpair
 from .compiled import MODEL_HASH, Controller, Geometry, Plant
+from .files import write_atomic
 from bellowpair.model import GAIN_PRESETS, Envelope, Gains, PhysicalParams, param_vector
 from bellowpair.model.errors import EnvelopeError, ParameterError, SimulationError
 from bellowpair.model.validate import real
@@ -278,15 +280,15 @@ def settling_time(t, x, x_star: float, band: float = 0.02) -> float:
 def write_csv(result: SimResult, path) -> Path:
     """Write ``path`` (header :data:`CSV_COLUMNS`) and its metadata beside it as ``.json``."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     cols = [result.columns[name] for name in CSV_COLUMNS]
-    with path.open("w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(CSV_COLUMNS)
-        for row in zip(*cols):
-            writer.writerow([repr(float(v)) for v in row])
+    text = io.StringIO(newline="")
+    writer = csv.writer(text, lineterminator="\n")
+    writer.writerow(CSV_COLUMNS)
+    for row in zip(*cols):
+        writer.writerow([repr(float(v)) for v in row])
+    write_atomic(path, text.getvalue())
     meta = dict(result.metadata, csv=path.name)
-    path.with_suffix(".json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    write_atomic(path.with_suffix(".json"), json.dumps(meta, indent=2, sort_keys=True) + "\n")
     return path
 
 

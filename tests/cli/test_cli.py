@@ -2,6 +2,7 @@
 
 import shutil
 import subprocess
+import textwrap
 import sys
 from pathlib import Path
 
@@ -62,6 +63,29 @@ def test_generate_check_passes_on_committed_tree(repo):
     assert proc.returncode == 0, proc.stderr
 
 
+def test_generate_needs_no_extension(repo):
+    """`bellowpair generate` comes before the extension it rebuilds: the parser and the
+    command run with the extension unimportable (as after a model edit that breaks it)."""
+    code = textwrap.dedent("""
+        import sys
+
+        class NoExtension:
+            def find_spec(self, name, path=None, target=None):
+                if name == "bellowpair._bellowpair":
+                    raise ImportError("the extension is not importable in this test")
+
+        sys.meta_path.insert(0, NoExtension())
+        from bellowpair.cli import main
+        status = main(["generate", "--check", "--out", sys.argv[1]])
+        assert "bellowpair._bellowpair" not in sys.modules
+        sys.exit(status)
+    """)
+    proc = subprocess.run([sys.executable, "-c", code, str(repo / "generated")],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "matches a fresh generation" in proc.stdout
+
+
 def test_generate_check_fails_on_edited_copy(repo, tmp_path):
     shutil.copytree(repo / "generated", tmp_path / "g")
     c_file = tmp_path / "g" / "bellowpair_gen.c"
@@ -113,7 +137,10 @@ def test_a_python_edit_needs_no_reinstall_a_c_or_generated_change_does(repo):
         return subprocess.run(args, cwd=repo, capture_output=True, timeout=60).returncode == 0
 
     assert up_to_date()
-    assert up_to_date("firmware_host/loop.py", "model/plant.py", "src/bellowpair/cli.py")
+    python_files = ["firmware_host/loop.py", "firmware_host/emulator/world.py",
+                    "model/plant.py", "src/bellowpair/cli/__init__.py", "src/bellowpair/sim.py"]
+    assert all((repo / f).is_file() for f in python_files)  # a what-if of nothing proves nothing
+    assert up_to_date(*python_files)
     assert not up_to_date("generated/bellowpair_gen.c")
     assert not up_to_date("src/bellowpair/_bellowpair.c")
     assert not up_to_date("pyproject.toml")

@@ -67,3 +67,20 @@ def test_gains_file_missing(tmp_path):
     with pytest.raises(ParameterError, match=rf"--gains-file = '{missing}' is not allowed: "
                                              rf"expected an existing TOML file"):
         _parse("--gains-file", str(missing))
+
+
+def test_the_gain_names_and_units_are_the_models(monkeypatch):
+    from bellowpair.model import params
+    from bellowpair.verify import tuning
+
+    # One definition, in bellowpair.model.params; tuning uses it and does not re-export it.
+    assert tuning.GAIN_NAMES is params.GAIN_NAMES
+    assert "GAIN_NAMES" not in tuning.__all__
+    # The options' units are the model's GAIN_UNITS (no copy of the table here).
+    monkeypatch.setitem(params.GAIN_UNITS, "k_p", "N/m (patched)")
+    parser = argparse.ArgumentParser()
+    add_gain_arguments(parser)
+    helps = {a.dest: a.help for a in parser._actions if a.dest in params.GAIN_NAMES}
+    assert helps == {name: f"{name}, {params.GAIN_UNITS[name]} (overrides)"
+                     for name in params.GAIN_NAMES}
+    assert helps["k_p"] == "k_p, N/m (patched) (overrides)"

@@ -193,6 +193,25 @@ def test_bad_emulator_and_plot_options_exit_2(tmp_path):
     assert main(["plot", str(tmp_path / "missing.csv")]) == 2
 
 
+def test_mismatch_factors_are_validated_by_the_shared_validators():
+    from bellowpair.cli.rig import _factors
+    from bellowpair.model.errors import ParameterError
+
+    assert _factors(None) is None
+    assert _factors(" Gamma0=1.2, R=1.5") == {"Gamma0": 1.2, "R": 1.5}
+    # Each factor by name, with the shared messages (the type in front only when wrong).
+    for text, message in (
+            ("Gamma0=1.2,R=-1", r"--mismatch.R = -1.0 is not allowed: expected > 0$"),
+            ("R=abc", r"--mismatch.R = 'abc' is not allowed: expected a real number > 0$"),
+            ("R=", r"--mismatch.R = '' is not allowed: expected a real number > 0$"),
+            ("V0=nan", r"--mismatch.V0 = nan is not allowed: expected a finite real number > 0"),
+            ("V0=inf", r"--mismatch.V0 = inf is not allowed: expected a finite real number > 0"),
+            ("Gamma0", r"--mismatch = 'Gamma0' is not allowed: expected NAME=FACTOR pairs"),
+            ("=2", r"--mismatch = '=2' is not allowed: expected NAME=FACTOR pairs")):
+        with pytest.raises(ParameterError, match=message):
+            _factors(text)
+
+
 @pytest.mark.slow
 def test_rig_demo_writes_its_log_and_figure(tmp_path):
     """`bellowpair rig-demo` end to end, shortened (the make target runs 57 s of control)."""
@@ -231,6 +250,29 @@ def test_bellowpair_rig_runs_the_open_loop_table_on_the_same_loop(tmp_path, emul
     assert control["steps2_target"][-1] > 200 > control["steps1_target"][-1]
     assert abs(control["x"][-1] - 2e-4) < 0.05e-3  # no load: the table is accurate
     assert (control["F_hat"] == 0).all()
+
+
+def test_an_open_loop_table_from_another_start_exits_2_before_anything_moves(tmp_path,
+                                                                            emulated_rig):
+    """The table is relative to syringe.start_steps: a rig pre-filled elsewhere is refused
+    before a board is opened (exit 2, no log), not found out mid-run."""
+    from bellowpair.firmware_host.analysis.experiments import calibrate
+    from bellowpair.firmware_host.emulator.rigs import EmulatedRig
+
+    table = tmp_path / "table.json"
+    calibrate(load_config(EMULATED), table, rig=EmulatedRig(seed=1), d_max_m=0.5e-3,
+              n_per_side=2, dwell_s=2.0, ramp_s=0.5)
+    start = load_config(EMULATED).syringe.start_steps
+    emu, udp_port = emulated_rig
+    log = tmp_path / "run.csv"
+    proc = _host(emu, udp_port, log, "--controller", "open_loop", "--table", str(table),
+                 "--set", f"syringe.start_steps={start + 400}")
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2, (out, err)
+    assert "plunger 1 position at the start" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1, err
+    assert all(p.steps == 0 and not p.received for p in emu.pumps.values())
+    assert not log.exists()
 
 
 def test_open_loop_without_a_table_is_refused():

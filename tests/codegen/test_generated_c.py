@@ -405,8 +405,8 @@ def test_sanitized_outputs_equal_casadi(harness, casadi_functions, spec):
 # 4. determinism, sync with the committed files, manifest
 
 
-def test_generation_is_deterministic(tmp_path, fresh_generation):
-    gen.generate(tmp_path / "b")  # the session's generation is the first run
+def test_generation_is_deterministic(tmp_path, fresh_generation, shipped_tuning):
+    gen.generate(tmp_path / "b", tuning=shipped_tuning)  # the session's generation is the first run
     for d in (fresh_generation, tmp_path / "b"):
         assert sorted(p.name for p in d.iterdir()) == sorted(gen.REQUIRED_FILES)
     for name in gen.REQUIRED_FILES:

@@ -526,6 +526,29 @@ def test_a_failed_calibration_is_a_confirmed_stop_or_a_loud_one(tmp_path):
             assert _stopped_confirmed(sim) and rig.unconfirmed == []
 
 
+@pytest.mark.parametrize("gap_s", [0.5, 2.0])
+def test_a_pump_silent_in_calibration_is_hung_after_the_configured_gap(tmp_path, gap_s):
+    """firmware.calibration_frame_gap_s bounds the silence the rig waits through in
+    calibration (measured in simulated time from the last frame)."""
+    import dataclasses
+
+    from bellowpair.firmware_host.emulator.plant import make_in_process_rig
+    from bellowpair.firmware_host.errors import PumpTimeout, StopUnconfirmed
+
+    config = _config(tmp_path)
+    config = dataclasses.replace(config, firmware=dataclasses.replace(
+        config.firmware, calibration_frame_gap_s=gap_s))
+    sim = make_in_process_rig(config, boot_s=0.05, stable_ms=60_000)
+    sim.at(3.0, sim.pumps["RHS"].stop_answering)
+    rig = Rig(config, clock=sim.clock, position=CallablePosition(sim.position_m, sim.clock.now),
+              ports=list(sim.ports.values()), discovery=DISCOVERY, calibration_timeout_s=30.0)
+    with pytest.raises(StopUnconfirmed) as err:  # the hung pump cannot confirm its stop
+        rig.__enter__()
+    timeout = err.value.__cause__
+    assert isinstance(timeout, PumpTimeout) and "calibration frame" in str(timeout)
+    assert timeout.key == "RHS" and timeout.elapsed_s == pytest.approx(gap_s, abs=0.1)
+
+
 def test_the_faulting_cycle_has_its_row(tmp_path):
     """Over-pressure in the control phase: the row of the cycle whose reply was refused is
     there, with the targets that were sent."""

@@ -2,6 +2,7 @@
 round trip, refusals) built from real run logs, and the open-loop controller, including a
 calibration and open-loop run on the emulator's compiled plant."""
 
+import dataclasses
 import datetime as dt
 import json
 import math
@@ -142,6 +143,25 @@ def test_non_monotone_points_are_refused():
                                   provenance={"when": dt.datetime.now()})
 
 
+def test_the_table_names_its_refusals_as_it_is_told():
+    names = {"x_m": "t.x", "p1_m": "t.p1", "p2_m": "t.p2", "points": "t", "point": "t#",
+             "start_m": "t.start", "provenance": "t.prov"}
+    x, p1, p2 = [-1e-3, 0.0, 1e-3], [5.3e-3, 5e-3, 4.7e-3], [4.7e-3, 5e-3, 5.3e-3]
+    with pytest.raises(ParameterError, match=r"^t.x\[2\] = 0.0 is not allowed"):
+        OpenLoopTable([-1e-3, 0.0, 0.0], p1, p2, START, names=names)
+    with pytest.raises(ParameterError, match=r"^t.p1\[0\] = 'a' is not allowed"):
+        OpenLoopTable(x, ["a", 5e-3, 4.7e-3], p2, START, names=names)
+    with pytest.raises(ParameterError, match=r"^t#2 = \(0.005, 0.005\) is not allowed"):
+        OpenLoopTable(x, [5.3e-3, 5e-3, 5e-3], [4.7e-3, 5e-3, 5e-3], START, names=names)
+    with pytest.raises(ParameterError, match=r"^t.start = 0 is not allowed"):
+        OpenLoopTable(x, p1, p2, 0, names=names)
+    with pytest.raises(ParameterError, match=r"^t.prov = 1 is not allowed: expected a dict"):
+        OpenLoopTable(x, p1, p2, START, 1, names=names)
+    # The names are not part of the table.
+    assert OpenLoopTable(x, p1, p2, START, names=names) == OpenLoopTable(x, p1, p2, START)
+    assert "names" not in {f.name for f in dataclasses.fields(OpenLoopTable)}
+
+
 @settings(max_examples=60, deadline=None)
 @given(points=monotone_points(), note=st.text(max_size=20))
 def test_save_load_round_trips_values_and_bytes(tmp_path_factory, points, note):
@@ -204,6 +224,21 @@ def test_load_refuses_bad_files(tmp_path):
         load_with({**good, "points": {"x_m": [0.0, 1.0]}})
     with pytest.raises(ParameterError, match=rf"{where}: start_m = 'five' is not allowed"):
         load_with({**good, "start_m": "five"})
+    # Every refusal of the points names the file's keys (the table is told the names; no
+    # error is renamed afterwards).
+    with pytest.raises(ParameterError, match=rf"^{where}: points = \(3, 2, 3\) is not allowed: "
+                                             r"expected x_m, p1_m and p2_m of one length"):
+        load_with({**good, "points": {**good["points"], "p1_m": [5.3e-3, 5e-3]}})
+    with pytest.raises(ParameterError, match=rf"^{where}: points, point 2 = \(0.005, 0.005\) "
+                                             r"is not allowed: expected a plunger pair"):
+        load_with({**good, "points": {**good["points"], "p1_m": [5.3e-3, 5e-3, 5e-3],
+                                      "p2_m": [4.7e-3, 5e-3, 5e-3]}})
+    with pytest.raises(ParameterError, match=rf"^{where}: points.p2_m\[1\] = True is not "
+                                             r"allowed: expected a real number"):
+        load_with({**good, "points": {**good["points"], "p2_m": [4.7e-3, True, 5.3e-3]}})
+    with pytest.raises(ParameterError, match=rf"^{where}: start_m = -1 is not allowed: "
+                                             r"expected > 0 m from step zero"):
+        load_with({**good, "start_m": -1})
     with pytest.raises(ParameterError, match=r"open-loop table = .* expected valid JSON"):
         load_with(None, raw='{"format": NaN}')
     with pytest.raises(ParameterError, match=r"open-loop table = .* expected valid JSON"):

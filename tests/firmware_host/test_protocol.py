@@ -2,10 +2,12 @@
 resynchronises and reports malformed bytes (never reusing old values), the encoders refuse
 what the firmware would clamp, and the parser survives any bytes (hypothesis)."""
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from bellowpair.model.errors import ParameterError
 from bellowpair.firmware_host import protocol as P
 from bellowpair.firmware_host.errors import FrameError
 from bellowpair.firmware_host.protocol import (CalibrationDone, CalibrationFrame,
@@ -247,6 +249,22 @@ def test_a_number_cut_by_an_error_is_not_read_as_a_number():
     assert [i for i in rest if not isinstance(i, FrameError)] == [StepReply(1, 8500, 9)]
 
 
+@pytest.mark.parametrize("chunks", [
+    (b"0000,8", b"0100,8500,679E", b"D LHS,8500,680E"),   # cut, run into the next, a stop
+    (b"0000,8", b"0100,8500,679ED LHS,8500,680E"),
+    (b"0000,8", b"0100,-25536,679E", b"D LHS,8500,680E"),  # a wrapped (negative) field
+    (b"0000,", b"0100,8500,679E", b"D LHS,8500,680E"),
+])
+def test_the_rest_of_a_cut_reply_does_not_swallow_the_next_frame(chunks):
+    # A reply cut short and run into the next one is one error; the D frame after it (the
+    # stop's confirmation) comes out intact.  (It was read as '679ED LHS,...', malformed,
+    # and the stop looked unconfirmed.)
+    parser = FrameParser()
+    items = [i for chunk in chunks for i in parser.feed_items(chunk)]
+    assert [type(i) for i in items] == [FrameError, DisabledFrame]
+    assert items[-1] == DisabledFrame("LHS", 8500, 680) and parser.pending == b""
+
+
 def test_frame_length_limit():
     parser = FrameParser(max_frame_len=12)
     with pytest.raises(FrameError, match=r"frame longer than 12 bytes without a terminator"):
@@ -323,6 +341,38 @@ def test_legacy_protocol_refuses_a_range_the_firmware_would_clamp():
         P.LegacyAsciiProtocol(max_steps=400, min_steps=5)
     with pytest.raises(ValueError, match=r"max_steps = 8 is below min_steps = 10"):
         P.LegacyAsciiProtocol(max_steps=8)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"stop_timeout_s": True},
+     r"stop_timeout_s = True is not allowed: expected a real number > 0 s"),
+    ({"reset_wait_s": "0.5"},
+     r"reset_wait_s = '0.5' is not allowed: expected a real number >= 0 s"),
+    ({"resend_interval_s": 0.0}, r"resend_interval_s = 0.0 is not allowed: expected > 0 s"),
+    ({"quiet_after_key_s": -1}, r"quiet_after_key_s = -1 is not allowed: expected >= 0 s"),
+    ({"trailing_reply_s": float("inf")},
+     r"trailing_reply_s = inf is not allowed: expected a finite real number >= 0 s"),
+    ({"max_pressure_dmbar": 30000.9},
+     r"max_pressure_dmbar = 30000.9 is not allowed: expected an integer in \[0, 32767\] dmbar"),
+    ({"max_pressure_dmbar": 40000},
+     r"max_pressure_dmbar = 40000 is not allowed: expected in \[0, 32767\] dmbar"),
+    ({"max_frame_len": 64.0}, r"max_frame_len = 64.0 is not allowed: expected an integer >= 2"),
+    ({"min_steps": 10.0}, r"min_steps = 10.0 is not allowed: expected an integer"),
+    ({"min_steps": True}, r"min_steps = True is not allowed: expected an integer"),
+])
+def test_legacy_protocol_validates_its_settings_with_the_shared_validators(kwargs, message):
+    with pytest.raises(ParameterError, match=message):
+        P.LegacyAsciiProtocol(400, **kwargs)
+
+
+def test_legacy_protocol_accepts_numpy_numbers_as_canonical_types():
+    proto = P.LegacyAsciiProtocol(np.int64(400), stop_timeout_s=np.float32(0.25),
+                                  max_pressure_dmbar=np.int16(20_000))
+    assert (type(proto.max_steps), type(proto.stop_timeout_s),
+            type(proto.max_pressure_dmbar)) == (int, float, int)
+    assert (proto.max_steps, proto.stop_timeout_s) == (400, 0.25)
+    with pytest.raises(ParameterError, match=r"max_steps = 400.0 is not allowed"):
+        P.LegacyAsciiProtocol(400.0)
 
 
 def test_the_seam_requires_every_method():

@@ -12,6 +12,7 @@ import pytest
 import bellowpair.firmware_host as fh
 from bellowpair.firmware_host.config import load_config
 from bellowpair.firmware_host.shutdown import (Terminated, install_sigterm, interrupts_deferred,
+                                              sigterm_raises,
                                                stop_all, unconfirmed_stops)
 
 EMULATED = Path(fh.__file__).with_name("rig_emulated.toml")
@@ -86,6 +87,15 @@ def test_sigterm_raises_terminated_once_installed_and_is_restored():
     finally:
         signal.signal(signal.SIGTERM, previous)
     assert signal.getsignal(signal.SIGTERM) is previous
+
+
+def test_sigterm_raises_only_inside_the_block():
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(Terminated, match="SIGTERM"):
+        with sigterm_raises():
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.05)
+    assert signal.getsignal(signal.SIGTERM) is before  # restored, also after the raise
 
 
 def test_stop_all_of_pumps_never_started_sends_nothing_and_closes_them(tmp_path):

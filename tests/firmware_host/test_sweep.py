@@ -1,6 +1,7 @@
 """firmware_host.sweep: the calibration sweep's staircase, timing, flows, the geometry split
 against eq. (3) written out independently, and its refusals."""
 
+import numpy as np
 import pytest
 
 from bellowpair.firmware_host.config import load_config
@@ -20,9 +21,15 @@ def test_staircase_levels_go_up_and_down_on_both_sides():
     a, b, c = 0.4e-3, 0.8e-3, 1.2e-3
     assert levels == [0.0, a, b, c, b, a, 0.0, -a, -b, -c, -b, -a, 0.0]
     assert levels[1] == levels[5] and levels[7] == -levels[1]  # repeated visits: equal floats
-    with pytest.raises(ParameterError, match=r"n_per_side = 0 is not allowed: expected an "
-                                             r"integer >= 1"):
+    with pytest.raises(ParameterError, match=r"n_per_side = 0 is not allowed: expected >= 1$"):
         staircase_levels(1e-3, 0)
+    # The shared validators' rules: no bool, no float (not even 2.0); the type in front only
+    # when the type is wrong; NumPy integers are integers.
+    for wrong in (True, 2.0, "2"):
+        with pytest.raises(ParameterError, match=r"n_per_side = .* is not allowed: expected an "
+                                                 r"integer >= 1$"):
+            staircase_levels(1e-3, wrong)
+    assert staircase_levels(1e-3, np.int64(1)) == [0.0, 1e-3, 0.0, -1e-3, 0.0]
     with pytest.raises(ParameterError, match=r"d_max_m = -0.001 is not allowed"):
         staircase_levels(-1e-3, 2)
 

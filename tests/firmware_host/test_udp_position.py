@@ -3,9 +3,11 @@
 import socket
 import time
 
+import numpy as np
 import pytest
 
-from bellowpair.firmware_host.position import PositionUnavailable
+from bellowpair.model.errors import ParameterError
+from bellowpair.firmware_host.position import PositionSample, PositionUnavailable
 from bellowpair.firmware_host.udp_position import (DATAGRAM, PositionStaleError, UdpPosition,
                                                    UdpPositionPublisher, decode_position,
                                                    encode_position)
@@ -105,3 +107,39 @@ def test_datagrams_from_another_sender_are_refused():
         stray.close()
         expected.close()
         source.close()
+
+
+@pytest.mark.parametrize("value, message", [
+    (True, r"stale_after_s = True is not allowed: expected a real number > 0 s"),
+    ("0.1", r"stale_after_s = '0.1' is not allowed: expected a real number > 0 s"),
+    (0, r"stale_after_s = 0 is not allowed: expected > 0 s"),
+    (float("inf"), r"stale_after_s = inf is not allowed: expected a finite real number > 0 s"),
+])
+def test_stale_after_s_is_validated_by_the_shared_validators(value, message):
+    with pytest.raises(ParameterError, match=message):
+        UdpPosition("127.0.0.1", free_port(), stale_after_s=value)
+
+
+def test_stale_after_s_accepts_a_numpy_float_as_a_float():
+    source = UdpPosition("127.0.0.1", free_port(), stale_after_s=np.float32(0.5))
+    try:
+        assert type(source.stale_after_s) is float and source.stale_after_s == 0.5
+    finally:
+        source.close()
+
+
+@pytest.mark.parametrize("args, message", [
+    ((True, False, True), r"PositionSample.t_s = True is not allowed: expected a real number"),
+    ((0.0, "1e-3", 0.0), r"PositionSample.x_m = '1e-3' is not allowed: expected a real number"),
+    ((0.0, 0.0, float("nan")),
+     r"PositionSample.received_s = nan is not allowed: expected a finite real number"),
+])
+def test_position_sample_refuses_what_is_not_a_finite_real(args, message):
+    with pytest.raises(ParameterError, match=message):
+        PositionSample(*args)
+
+
+def test_position_sample_takes_numpy_reals_as_floats():
+    sample = PositionSample(np.float32(1.5), np.float64(2e-4), np.int64(3), frame=7)
+    assert (sample.t_s, sample.x_m, sample.received_s, sample.frame) == (1.5, 2e-4, 3.0, 7)
+    assert {type(sample.t_s), type(sample.x_m), type(sample.received_s)} == {float}

@@ -290,4 +290,6 @@ def test_generate_function_takes_the_record(tmp_path):
         gen.generate(tmp_path / "x", tuning={"gains": {}, "failures": [], "margin": 0.0,
                                              "binding": ""})
     assert not (tmp_path / "x").exists()
-    assert gen.default_tuning_record() == check_tuning(SIM, PHYS).manifest_record()
+    with pytest.raises(TypeError, match="tuning"):
+        gen.generate(tmp_path / "x")  # the record is the caller's: codegen does not verify
+    assert not (tmp_path / "x").exists()

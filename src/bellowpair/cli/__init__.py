@@ -136,11 +136,21 @@ def _cmd_tuning(args) -> int:
 
 def _cmd_verify(args) -> int:
     from bellowpair.model import PhysicalParams
-    from bellowpair.verify.report import run_verify
+    from bellowpair.verify.report import format_table, run_verify
     from .gains import gains_from_args
 
-    return run_verify(gains=gains_from_args(args), phys=PhysicalParams(),
-                      out_dir=_output_folder(args.out))
+    claims, elapsed_s, written = run_verify(gains=gains_from_args(args), phys=PhysicalParams(),
+                                            out_dir=_output_folder(args.out))
+    print(format_table(claims))
+    shipped_fail = [c.id for c in claims if c.subject == "shipped" and not c.holds]
+    printed_fail = [c.id for c in claims if c.subject == "printed" and not c.holds]
+    print()
+    print(f"{len(claims)} claims in {elapsed_s:.1f} s: shipped {len(shipped_fail)} failing, "
+          f"printed {len(printed_fail)} findings; wrote {', '.join(map(str, written))}")
+    if shipped_fail:
+        print(f"shipped claims FAIL: {', '.join(shipped_fail)}", file=sys.stderr)
+        return 1
+    return 0
 
 
 def _cmd_simulate(args) -> int:
@@ -191,9 +201,11 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_bench(args) -> int:
-    from bellowpair.bench import run_bench
+    from bellowpair.bench import format_table, run_bench
 
-    run_bench(repo=Path(args.repo), out=Path(args.out), quick=args.quick)
+    out = Path(args.out)
+    print(format_table(run_bench(repo=Path(args.repo), out=out, quick=args.quick)))
+    print(f"wrote {out}")
     return 0
 
 

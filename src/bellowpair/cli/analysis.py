@@ -9,13 +9,11 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from bellowpair.firmware_host.analysis.experiments import calibrate, run_experiments
 from bellowpair.firmware_host.analysis.fig4 import plot_fig4
 from bellowpair.firmware_host.analysis.segments import (DEFAULT_BAND_M, DEFAULT_HOLD_S,
                                                         error_statistics, format_statistics)
 from bellowpair.firmware_host.analysis.summary import ExperimentError, format_mm, format_s
 from bellowpair.firmware_host.config import EMULATED_CONFIG
-from bellowpair.firmware_host.emulator.rigs import EmulatedRig
 from bellowpair.firmware_host.errors import PumpError
 from bellowpair.firmware_host.position import PositionError
 from bellowpair.firmware_host.runlog import read_log
@@ -160,6 +158,11 @@ def run_calibrate(args) -> int:
         0 on success; 1 if the sweep did not complete; 2 on bad input (the message, naming
         the option or file, on stderr).
     """
+    # The emulator and the experiments load the extension: imported here, when the command
+    # runs (building the parser must not need it: `bellowpair generate` comes before it).
+    from bellowpair.firmware_host.analysis.experiments import calibrate
+    from bellowpair.firmware_host.emulator.rigs import EmulatedRig
+
     prog = "bellowpair calibrate"
     try:
         real("--d-max-mm", args.d_max_mm, lambda v: v > 0, "> 0 mm")
@@ -240,6 +243,8 @@ def run_experiments_cli(args) -> int:
         0 if every run completed and the summary is complete; 1 otherwise (the problems on
         stderr); 2 on bad input.
     """
+    from bellowpair.firmware_host.analysis.experiments import run_experiments
+
     prog = "bellowpair experiments"
     try:
         seeds = None if args.seeds is None else _seeds(args.seeds)

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import argparse
 
-from bellowpair.model.params import GAIN_PRESETS, Gains
-from bellowpair.verify.tuning import GAIN_NAMES, gains_from_file
+from bellowpair.model.params import GAIN_NAMES, GAIN_PRESETS, GAIN_UNITS, Gains
+from bellowpair.verify.tuning import gains_from_file
 
 __all__ = ["add_gain_arguments", "gains_from_args"]
 
@@ -27,10 +27,9 @@ def add_gain_arguments(parser: argparse.ArgumentParser, default: str = "simulati
     group.add_argument("--gains-file", metavar="PATH",
                        help="TOML file with a [gains] table of k_p, k_m, k_i, alpha "
                             "(overrides the preset)")
-    units = {"k_p": "N/m", "k_m": "1", "k_i": "1/s", "alpha": "1/s"}
     for name in GAIN_NAMES:
         group.add_argument(f"--{name.replace('_', '-')}", dest=name, type=float, default=None,
-                           metavar="VALUE", help=f"{name}, {units[name]} (overrides)")
+                           metavar="VALUE", help=f"{name}, {GAIN_UNITS[name]} (overrides)")
     return group
 
 

@@ -12,18 +12,19 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import logging
-import signal
 import sys
 import threading
 import time
 from pathlib import Path
 
 from bellowpair.firmware_host.config import EMULATED_CONFIG, EXAMPLE_CONFIG
+from bellowpair.firmware_host.shutdown import sigterm_raises
 from bellowpair.model.validate import real
 from bellowpair.firmware_host.errors import EXIT_STOP_UNCONFIRMED, StopUnconfirmed
 
-__all__ = ["add_config_arguments", "config_from_args", "add_rig_arguments", "run_rig", "add_emulate_arguments", "run_emulate",
-           "add_rig_demo_arguments", "run_rig_demo", "EMULATED_CONFIG", "EXAMPLE_CONFIG"]
+__all__ = ["add_config_arguments", "config_from_args", "add_rig_arguments", "run_rig",
+           "add_emulate_arguments", "run_emulate", "add_rig_demo_arguments", "run_rig_demo",
+           "EMULATED_CONFIG", "EXAMPLE_CONFIG"]
 
 log = logging.getLogger("bellowpair.rig")
 
@@ -60,20 +61,6 @@ def _print_statistics(path) -> None:
         print(format_statistics(error_statistics(data)))
     except ValueError as exc:  # e.g. no control rows: the run stopped before control
         print(f"(no error statistics: {exc})")
-
-
-class _Signals:
-    """SIGTERM raises in the main thread (as Ctrl-C does), restored on exit."""
-
-    def __enter__(self):
-        from bellowpair.firmware_host.shutdown import install_sigterm
-
-        self._previous = install_sigterm()
-        return self
-
-    def __exit__(self, *exc):
-        signal.signal(signal.SIGTERM, self._previous)
-        return False
 
 
 def _positive(option: str, value, *, optional: bool = False) -> None:
@@ -155,7 +142,7 @@ def run_rig(args) -> int:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
     try:
-        with _Signals(), rig:
+        with sigterm_raises(), rig:
             try:
                 loop = rig.loop(log_path, overwrite=args.overwrite, controller=controller,
                                 duration_s=args.duration_s)
@@ -163,8 +150,8 @@ def run_rig(args) -> int:
                 print(f"{prog}: refusing to start: {exc}", file=sys.stderr)
                 loop = None
             if loop is not None:
-                print(f"{prog}: pumps calibrated ({', '.join(f'{p.key} on {p.port}' for p in rig.pumps.values())}); "
-                      f"logging to {log_path}", flush=True)
+                where = ", ".join(f"{p.key} on {p.port}" for p in rig.pumps.values())
+                print(f"{prog}: pumps calibrated ({where}); logging to {log_path}", flush=True)
                 result = loop.run()
         if loop is None:  # refused after the handshake: the pumps were stopped on exit
             return _unconfirmed(prog, rig.unconfirmed) if rig.unconfirmed else 2
@@ -219,14 +206,15 @@ def _factors(text):
     factors = {}
     for item in text.split(","):
         name, sep, value = item.partition("=")
-        try:
-            factor = float(value)
-        except ValueError:
-            factor = float("nan")
-        if not sep or not name.strip() or not (factor > 0 and factor < float("inf")):
-            raise ParameterError("--mismatch", text, "NAME=FACTOR pairs with factors > 0, "
+        name = name.strip()
+        if not sep or not name:
+            raise ParameterError("--mismatch", text, "NAME=FACTOR pairs, "
                                  "e.g. 'Gamma0=1.2,V0=0.9,R=1.5'")
-        factors[name.strip()] = factor
+        try:
+            number = float(value)
+        except ValueError:
+            number = value.strip()  # not a number: real() refuses it, the type in front
+        factors[name] = real(f"--mismatch.{name}", number, lambda f: f > 0, "> 0")
     return factors
 
 
@@ -311,7 +299,7 @@ def run_emulate(args) -> int:
             emu.set_load(Load(mass.F_0 + spring.F_0, mass.F_x + spring.F_x))
             print(f"{prog}: hung {args.load_g:g} g on the pulley", flush=True)
 
-    with _Signals():
+    with sigterm_raises():
         try:
             emu.start()
             publisher.start()
@@ -380,7 +368,7 @@ def run_rig_demo(args) -> int:
     emu = make_rig_emulator(config, mismatch=not args.no_mismatch, seed=args.seed)
     clock = MonotonicClock()
     t0 = time.monotonic()
-    with _Signals():
+    with sigterm_raises():
         try:
             emu.start()
             print(f"{prog}: emulator pumps on {', '.join(emu.ports.values())}; "

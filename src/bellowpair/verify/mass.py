@@ -24,7 +24,7 @@ from bellowpair.model.validate import integer, real
 __all__ = ["MassEnclosure", "mass_enclosure", "mass_range", "lower_bound", "upper_bound",
            "interval_precision", "round_significant", "JSON_DIGITS"]
 
-#: Significant digits of the interval-derived numbers in :meth:`TuningReport.as_dict`
+#: Significant digits of the interval-derived numbers in :meth:`.tuning.TuningReport.as_dict`
 #: (and hence in ``generated/manifest.json``): enough to show the enclosure, few enough that
 #: the last bits of the interval arithmetic never reach the file.
 JSON_DIGITS = 12
@@ -163,7 +163,8 @@ class MassEnclosure:
             "hi": round_significant(self.hi, digits, "up"),
             "min_upper": round_significant(self.min_upper, digits, "up"),
             "max_lower": round_significant(self.max_lower, digits, "down"),
-            "x_range_m": [round_significant(self.x_lo, digits, "down"), round_significant(self.x_hi, digits, "up")],
+            "x_range_m": [round_significant(self.x_lo, digits, "down"),
+                          round_significant(self.x_hi, digits, "up")],
             "rtol": self.rtol,
             "method": "mpmath.iv interval arithmetic, branch and bound over the closed stroke",
             "sampled": {"lo": round_significant(self.sampled_lo, digits),

@@ -8,11 +8,11 @@ smallest correction found.
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
 from bellowpair.model import GAIN_PRESETS, Gains, PhysicalParams
+from bellowpair.files import write_atomic
 from bellowpair.model.errors import EnvelopeError, ModelError, ParameterError
 from . import exact, structural, tuning
 from .claims import Claim
@@ -119,8 +119,7 @@ def write_json(path: Path, claims, rep, elapsed_s: float) -> None:
         "margin": rep.margin,
         "elapsed_s": round(elapsed_s, 3),
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
+    write_atomic(path, json.dumps(doc, indent=2, sort_keys=True) + "\n")
 
 
 def write_markdown(path: Path, claims, rep, gains: Gains, elapsed_s: float) -> None:
@@ -176,13 +175,22 @@ def write_markdown(path: Path, claims, rep, gains: Gains, elapsed_s: float) -> N
     for cond in rep.conditions:
         lines.append(f"- {cond.describe()}")
     lines.append("")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines))
+    write_atomic(path, "\n".join(lines))
 
 
 def run_verify(gains: Gains | None = None, phys: PhysicalParams | None = None,
-               out_dir: Path = Path("build")) -> int:
-    """Run, print, write; return the exit status (1 iff a shipped claim fails)."""
+               out_dir: Path = Path("build")) -> tuple:
+    """Check every claim and write ``verify.json``, ``verify.md`` and the tuning region plot
+    into ``out_dir``.
+
+    Returns
+    -------
+    claims : list of Claim
+    elapsed_s : float
+        How long the checks took [s].
+    written : list of Path
+        The files written.
+    """
     gains = gains if gains is not None else GAIN_PRESETS["simulation"]
     phys = phys if phys is not None else PhysicalParams()
     out_dir = Path(out_dir)
@@ -193,14 +201,4 @@ def run_verify(gains: Gains | None = None, phys: PhysicalParams | None = None,
     elapsed = time.perf_counter() - t0
     write_json(out_dir / "verify.json", claims, rep, elapsed)
     write_markdown(out_dir / "verify.md", claims, rep, gains, elapsed)
-    print(format_table(claims))
-    shipped_fail = [c.id for c in claims if c.subject == "shipped" and not c.holds]
-    printed_fail = [c.id for c in claims if c.subject == "printed" and not c.holds]
-    print()
-    print(f"{len(claims)} claims in {elapsed:.1f} s: shipped {len(shipped_fail)} failing, "
-          f"printed {len(printed_fail)} findings; wrote {out_dir / 'verify.json'}, "
-          f"{out_dir / 'verify.md'}, {plot}")
-    if shipped_fail:
-        print(f"shipped claims FAIL: {', '.join(shipped_fail)}", file=sys.stderr)
-        return 1
-    return 0
+    return claims, elapsed, [out_dir / "verify.json", out_dir / "verify.md", Path(plot)]

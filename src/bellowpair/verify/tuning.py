@@ -14,8 +14,8 @@ negative) and, for a force with ``dF/dt = c xdot``, ``0 <= c <= epsilon``, repla
 ``(1 + epsilon k_m)^2 / 4`` (eq. (21)).
 
 The mass ``M(x) = m + rho (V1(x) + V2(x))`` of eq. (5) changes with the position, so every
-condition must hold for every ``x`` of the envelope.  :func:`~.mass.mass_enclosure` encloses ``M(x)``
-rigorously with interval arithmetic (``mpmath.iv``) over the closed stroke
+condition must hold for every ``x`` of the envelope.  :func:`~.mass.mass_enclosure`
+encloses ``M(x)`` rigorously with interval arithmetic (``mpmath.iv``) over the closed stroke
 ``[-x0, x_M - x0]``; :func:`check_tuning` evaluates the conditions on that enclosure, again
 in interval arithmetic, and decides "holds" only when the whole interval clears the bound
 (an undecidable overlap counts as a failure).  Since ``(R - alpha M) alpha k_m`` and
@@ -26,13 +26,12 @@ SI units throughout: kg, N*s/m, 1/s; ``epsilon`` in N/m.
 
 from __future__ import annotations
 
-import dataclasses
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 from bellowpair.model.errors import ParameterError
-from bellowpair.model.params import GAIN_PRESETS, Gains, PhysicalParams, gains_table
+from bellowpair.model.params import GAIN_NAMES, GAIN_PRESETS, Gains, PhysicalParams, gains_table
 from bellowpair.model.validate import real
 
 from .mass import (JSON_DIGITS, MassEnclosure, interval_precision, lower_bound, mass_enclosure,
@@ -44,7 +43,6 @@ __all__ = [
     "check_tuning",
     "admissible_region_plot",
     "gains_from_file",
-    "GAIN_NAMES",
     "K_I_POSITIVE",
     "ALPHA_BELOW_R_OVER_M",
     "SYLVESTER",
@@ -60,9 +58,6 @@ ALPHA_BELOW_R_OVER_M = "alpha < R/M"
 SYLVESTER = "(R - alpha M) alpha k_m > 1/4"
 #: Remark 3, second minor of eq. (21) (``epsilon > 0``), for every x.
 SYLVESTER_TIME_VARYING = "(R - alpha M) alpha k_m > (1 + epsilon k_m)^2/4"
-
-#: The gains a ``[gains]`` table or the command line may set, in :class:`Gains` order.
-GAIN_NAMES = tuple(f.name for f in dataclasses.fields(Gains))
 
 
 # --------------------------------------------------------------------------------------
@@ -116,7 +111,8 @@ class Condition:
             "source": self.source,
             "quantity": self.quantity,
             "unit": self.unit,
-            "range": [round_significant(self.value_lo, digits, "down"), round_significant(self.value_hi, digits, "up")],
+            "range": [round_significant(self.value_lo, digits, "down"),
+                      round_significant(self.value_hi, digits, "up")],
             "required": round_significant(self.required, digits, "up"),
             "slack": round_significant(self.slack, digits),
             "relative_slack": round_significant(self.relative_slack, digits),
@@ -174,7 +170,7 @@ class TuningReport:
 
     @property
     def mass_range(self) -> tuple:
-        """``(M_lo, M_hi)``, kg (see :func:`mass_range`)."""
+        """``(M_lo, M_hi)``, kg (see :func:`.mass.mass_range`)."""
         return self.mass.lo, self.mass.hi
 
     @property
@@ -206,8 +202,9 @@ class TuningReport:
             "R": self.R,
             "epsilon": self.epsilon,
             "mass_range": self.mass.as_dict(digits),
-            "product_R_minus_alpha_M_alpha_k_m": [round_significant(self.product_lo, digits, "down"),
-                                                  round_significant(self.product_hi, digits, "up")],
+            "product_R_minus_alpha_M_alpha_k_m": [
+                round_significant(self.product_lo, digits, "down"),
+                round_significant(self.product_hi, digits, "up")],
             "conditions": [c.as_dict(digits) for c in self.conditions],
             "holds": self.holds,
             "failures": [c.name for c in self.failures],

@@ -1,6 +1,6 @@
 /* bp_harness.c: drive the CasADi-generated functions of generated/ through their C API.
  *
- * Built by tests/test_generated_c.py together with generated/bellowpair_gen.c under
+ * Built by tests/codegen/test_generated_c.py together with generated/bellowpair_gen.c under
  * -fsanitize=address,undefined.  Plain C99, and no heap: every buffer is static.
  *
  * Reads stdin line by line.  Each line is one of

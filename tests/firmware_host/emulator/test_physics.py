@@ -1,5 +1,6 @@
-"""firmware_host.physics: the emulator's plant resolves the hydraulic mode, does not change
-when its step is halved, and moves for physical reasons (flows, loads, sensors)."""
+"""firmware_host.emulator.physics: the emulator's plant resolves the hydraulic mode, does
+not change when its step is halved, and moves for physical reasons (flows, loads,
+sensors)."""
 
 import math
 

@@ -1,7 +1,8 @@
-"""firmware_host.sim_world: the rig in one process and in simulated time, driven through the
-real SerialTransport, FrameParser and LegacyAsciiProtocol (pyserial's URL mechanism), the
-real firmware state machine and the real compiled physics.  Only the pseudo-terminals and
-real time are replaced; the pty emulator is the reference the frames are compared with."""
+"""firmware_host.emulator.world: the rig in one process and in simulated time, driven
+through the real SerialTransport, FrameParser and LegacyAsciiProtocol (pyserial's URL
+mechanism), the real firmware state machine and the real compiled physics.  Only the
+pseudo-terminals and real time are replaced; the pty emulator is the reference the frames
+are compared with."""
 
 import math
 import time
@@ -272,21 +273,24 @@ def test_two_newer_pumps_exchanged_one_after_the_other_take_two_ticks_a_cycle(
 
 
 # ------------------------------------------------------------------------------ faults
-# The link faults (L frames, garbage, truncated replies, silence, a closed port) are in the
-# transport's fault suite, which runs on both backends (tests/firmware_host/test_transport.py);
-# here: what only the in-process world has (simulated time, an unplugged device, overrides).
+# The transport's behaviour -- discovery, calibration, the exchange, the stops, the link
+# faults (L frames, garbage, truncated replies, silence, a vanished port, the newer
+# firmware's wrapped over-pressure) -- is tested once on both backends
+# (tests/firmware_host/test_transport.py, the ``backend`` fixture); here: what only the
+# in-process world has (simulated time, an unplugged device, overrides, scheduled faults).
 
 def test_a_vanished_device_is_a_port_error_and_cannot_be_reopened(rigs, transports):
+    """Unplugged (close_port): the port error says the device is gone, and the URL cannot be
+    opened again.  (The port error itself, and the firmware stopped: test_transport's
+    test_the_port_closed_mid_run_is_a_port_error, on both backends.)"""
     rig = rigs(**SHORT)
     pump = active_pumps(rig, transports)["LHS"]
     pump.exchange(100)
     rig.pumps["LHS"].close_port()
     with pytest.raises(PortError, match=r"pump LHS on bpsim://rig\d+/LHS: (read|write).* "
-                                        r"failed: device disconnected") as info:
+                                        r"failed: device disconnected"):
         pump.exchange(100)
-    assert isinstance(info.value.__cause__, serial.SerialException)
-    assert rig.pumps["LHS"].state == "stopped" and not rig.pumps["LHS"].driver_enabled
-    assert pump.close(check=False) is None and not pump.is_open
+    pump.close(check=False)
     with pytest.raises(PortError, match=r"cannot open the port: could not open port "
                                         r"bpsim://rig\d+/LHS: the device has vanished"):
         SerialTransport(rig.ports["LHS"], PROTO, clock=rig.clock)
@@ -308,16 +312,23 @@ def test_a_hung_pump_times_out_after_the_deadline_in_simulated_time(rigs, transp
     assert isinstance(pump.exchange(100, timeout_s=0.5), StepReply)
 
 
-def test_the_newer_firmware_reports_an_over_pressure_without_a_fault(rigs, transports):
+def test_a_pressure_override_holds_over_the_physics_until_released(rigs, transports):
+    """override_pressure: the sensor reads the given value whatever the physics says, until
+    released.  (What the newer firmware then sends, a wrapped 16-bit field and no fault:
+    test_transport's test_the_newer_firmware_sends_no_l_frame_and_a_limit_is_silent, on
+    both backends.)"""
     rig = rigs(**SHORT)
     pump = active_pumps(rig, transports)["LHS"]
     rig.pumps["LHS"].override_pressure(40_000)
     rig.clock.sleep_until(rig.clock.now() + 0.2)  # physics updates do not undo an override
+    assert rig.pumps["LHS"].pressure_dmbar == 40_000
+    assert rig.pumps["LHS"].pressure_override_dmbar == 40_000
     reply = pump.exchange(10)  # the floor: 10 steps, ~2 bar in the closed pair
-    # The 16-bit field wraps: 4000 mbar is sent as -25536.
+    # The override on the wire: the 16-bit field wraps, 4000 mbar is sent as -25536.
     assert reply.pressure_dmbar == wrap_pressure_field(40_000) == -25536
-    assert reply.pressure_abs_pa == 400_000.0 and rig.pumps["LHS"].state == "active"
+    assert reply.pressure_abs_pa == 400_000.0
     rig.pumps["LHS"].override_pressure(None)
+    assert rig.pumps["LHS"].pressure_override_dmbar is None
     rig.clock.sleep_until(rig.clock.now() + 0.01)
     # The physics' reading again, from the same (last) physics state.
     assert rig.pumps["LHS"].pressure_dmbar == rig.physics.pressure_abs_dmbar(1) != 40_000

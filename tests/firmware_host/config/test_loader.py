@@ -1,4 +1,4 @@
-"""firmware_host.config: one TOML file per rig, validated with errors that name the file,
+"""firmware_host.config.loader: one TOML file per rig, validated with errors that name the file,
 the key, the value and what is allowed; overrides; the tuning check."""
 
 import dataclasses
@@ -9,14 +9,13 @@ from pathlib import Path
 
 import pytest
 
-from bellowpair.firmware_host.config import (ControlConfig, FirmwareConfig, PumpConfig, RigConfig,
-                                             SyringeConfig, TuningRefused, load_config,
-                                             parse_override)
+from bellowpair.firmware_host.config import (FirmwareConfig, SyringeConfig, TuningRefused,
+                                             load_config, parse_override)
 from bellowpair.firmware_host.schedule import SetpointSchedule
-from bellowpair.model import GAIN_PRESETS, PhysicalParams
+from bellowpair.model import GAIN_PRESETS
 from bellowpair.model.errors import ParameterError
 
-EXAMPLE = Path(__file__).resolve().parents[2] / "firmware_host" / "rig_example.toml"
+EXAMPLE = Path(__file__).resolve().parents[3] / "firmware_host" / "rig_example.toml"
 
 MINIMAL = """\
 [[pumps]]
@@ -407,26 +406,6 @@ def test_parse_override():
         parse_override("control")
     with pytest.raises(ParameterError, match=r"override = 'a..b=1' .*dotted KEY"):
         parse_override("a..b=1")
-
-
-# ---------------------------------------------------------------------- programmatic
-
-def test_the_dataclasses_validate_without_a_file():
-    with pytest.raises(ParameterError, match=r"syringe.steps_per_mm = -4 .*in \(0, 10000\] "
-                                             r"steps/mm"):
-        SyringeConfig(27, -4, 4000)
-    with pytest.raises(ParameterError, match=r"pumps.key = 'AB' .*three ASCII letters"):
-        PumpConfig("AB", "auto", 1)
-    with pytest.raises(ParameterError, match=r"control.k_U = 0 .*> 0"):
-        ControlConfig(GAIN_PRESETS["experiment"], k_U=0)
-    cfg = load_config(EXAMPLE)
-    with pytest.raises(TuningRefused, match=r"control.gains = .*Binding condition"):
-        RigConfig(pumps=cfg.pumps, syringe=cfg.syringe,
-                  control=ControlConfig(GAIN_PRESETS["experiment"].replace(alpha=25.0)),
-                  position=cfg.position)
-    # another model: a heavier payload lowers R/M below alpha = 10
-    with pytest.raises(TuningRefused, match=r"alpha < R/M"):
-        load_config(EXAMPLE, phys=PhysicalParams(m=0.6))
 
 
 # ---------------------------------------------------------------------- one gains parser
