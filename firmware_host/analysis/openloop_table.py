@@ -25,6 +25,7 @@ from bellowpair.firmware_host.sweep import SweepController
 from bellowpair.firmware_host.runlog import read_log
 from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import integer, is_real, real
+from bellowpair.stats import percentile
 
 __all__ = ["table_from_log"]
 
@@ -195,7 +196,7 @@ def table_from_log(log_path, sweep: SweepController, *, steps_per_m: float | Non
                 f">= {min_rows} steady rows with a finite position (dwell too short for the "
                 f"loop rate, position lost, or the run stopped early{end})")
         xs = [row[0] for row in rows_k]
-        x_med = statistics.median(xs)
+        x_med = percentile(xs, 50)
         x_std = statistics.pstdev(xs)
         follow = None
         for j, target in enumerate(sweep.targets_m[k], 1):

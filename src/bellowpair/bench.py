@@ -409,8 +409,8 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
         "compute_p50_s": parts["compute"]["p50_s"], "compute_p99_s": parts["compute"]["p99_s"],
         "busy": _pcts(busy), "parts": parts,
         "dominant": max(parts, key=lambda p: parts[p]["p50_s"] or 0.0),
-        "exchange_bytes_median": float(np.median(exchange_bytes)) if exchange_bytes else None,
-        "reply_bytes_median": float(np.median(reply_bytes)) if reply_bytes else None,
+        "exchange_bytes_median": percentile(exchange_bytes, 50),
+        "reply_bytes_median": percentile(reply_bytes, 50),
     }
 
 
