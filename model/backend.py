@@ -53,6 +53,12 @@ class Backend:
     def tanh(self, z):
         raise NotImplementedError
 
+    def log(self, z):
+        raise NotImplementedError
+
+    def tan(self, z):
+        raise NotImplementedError
+
     def diff(self, expr, var):
         """Derivative of scalar ``expr`` with respect to the scalar symbol ``var``."""
         raise NotImplementedError
@@ -107,6 +113,12 @@ class _CasadiBackend(Backend):
     def tanh(self, z):
         return self.ca.tanh(z)
 
+    def log(self, z):
+        return self.ca.log(z)
+
+    def tan(self, z):
+        return self.ca.tan(z)
+
     def diff(self, expr, var):
         return self.ca.jacobian(self.ca.SX(expr), var)
 
@@ -149,6 +161,12 @@ class _SympyBackend(Backend):
 
     def tanh(self, z):
         return self.sp.tanh(z)
+
+    def log(self, z):
+        return self.sp.log(z)
+
+    def tan(self, z):
+        return self.sp.tan(z)
 
     def diff(self, expr, var):
         return self.sp.diff(expr, var)

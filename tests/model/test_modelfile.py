@@ -1,0 +1,214 @@
+"""model.modelfile: the model file, read without running code, and its checks."""
+
+import math
+from pathlib import Path
+
+import pytest
+import sympy
+
+from bellowpair.model import PhysicalParams
+from bellowpair.model import plant
+from bellowpair.model.backend import casadi_backend, sympy_backend
+from bellowpair.model.errors import ParameterError
+from bellowpair.model.modelfile import PAPER_MODEL, compile_expression, load_model
+
+PAPER_TEXT = PAPER_MODEL.read_text()
+
+
+def _write(tmp_path, text, name="m.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def _edit(tmp_path, old, new):
+    assert old in PAPER_TEXT, old
+    return _write(tmp_path, PAPER_TEXT.replace(old, new, 1))
+
+
+# ---------------------------------------------------------------------------- the paper's file
+
+def test_the_paper_file_reads_as_written():
+    m = load_model(PAPER_MODEL)
+    assert m.name == "paper_bellows" and [a.name for a in m.actuators] == ["LHS", "RHS"]
+    phys = PhysicalParams()
+    assert (m.x_min, m.x_max) == pytest.approx((-phys.x0, phys.x_M - phys.x0), rel=0, abs=0)
+    assert m.parameters["Gamma0"] == 2e9 and m.parameters["n_L"] == 3.0
+    assert len(m.sha256) == 64
+
+
+@pytest.mark.parametrize("x", [-0.00374, -0.002, 0.0, 0.001, 0.0037])
+def test_the_paper_file_is_eq_3_to_1e_12(x):
+    """The file's volumes and areas are plant.py's eq. (3), on both backends."""
+    m = load_model(PAPER_MODEL)
+    phys = PhysicalParams()
+    sp = sympy_backend()
+    xs = sp.sym("x")
+    prm = phys
+    ours_v = [float(v.subs(xs, sympy.Rational(x)).evalf(30)) for v in m.volumes(xs, sp)]
+    ours_a = [float(a.subs(xs, sympy.Rational(x)).evalf(30)) for a in m.areas(xs, sp)]
+    ref_v = [float(sympy.sympify(v).subs(xs, sympy.Rational(x)).evalf(30))
+             for v in plant.volumes(xs, prm, sp)]
+    ref_a = [float(sympy.sympify(a).subs(xs, sympy.Rational(x)).evalf(30))
+             for a in plant.areas(xs, prm, sp)]
+    assert ours_v == pytest.approx(ref_v, rel=1e-12)
+    assert ours_a == pytest.approx(ref_a, rel=1e-12)
+    ca = casadi_backend()
+    xc = ca.sym("x")
+    import casadi
+    f = casadi.Function("f", [xc], [casadi.vertcat(*m.volumes(xc, ca), *m.areas(xc, ca))])
+    out = [float(v) for v in f(x).full().ravel()]
+    assert out == pytest.approx(ref_v + ref_a, rel=1e-12)
+
+
+def test_a_decimal_number_is_read_exactly_as_written():
+    e = compile_expression("e", "1.5e-4*x + 0.1", {"x"})
+    sp = sympy_backend()
+    x = sp.sym("x")
+    assert sympy.simplify(e.emit({"x": x}, sp) - (sympy.Rational(3, 20000) * x
+                                                  + sympy.Rational(1, 10))) == 0
+
+
+def test_pi_and_every_function_are_accepted():
+    e = compile_expression("e", "sqrt(x) + exp(x) + log(x) + sin(x) + cos(x) + tan(x) + "
+                                "tanh(x) + pi + -x + +x - x**2 / 3", {"x"})
+    value = float(e.emit({"x": sympy.Rational(1, 2)}, sympy_backend()).evalf())
+    h = 0.5
+    expect = (math.sqrt(h) + math.exp(h) + math.log(h) + math.sin(h) + math.cos(h)
+              + math.tan(h) + math.tanh(h) + math.pi - h + h - h ** 2 / 3)
+    assert value == pytest.approx(expect, rel=1e-14)
+
+
+# ---------------------------------------------------------------------------- nothing runs
+
+@pytest.mark.parametrize("volume, token", [
+    ("__import__('os').system('touch pwned')", "__import__('os').system"),
+    ("__import__('os')", "__import__"),
+    ("x.real", "x.real"),
+    ("(lambda: 1)()", "lambda: 1"),
+    ("open('f')", "open"),
+    ("[x][0]", "[x][0]"),
+    ("sqrt(x, 2)", "sqrt(x, 2)"),
+    ("sqrt(x=1)", "sqrt(x=1)"),
+    ("'x'", "'x'"),
+    ("x if x else 1", "x if x else 1"),
+    ("x < 1", "x < 1"),
+    ("y + x", "y"),
+    ("True * x", "True"),
+    ("1j * x", "1j"),
+    ("x @ x", "x @ x"),
+])
+def test_anything_but_the_grammar_is_refused_naming_the_token(tmp_path, volume, token,
+                                                               monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    path = _edit(tmp_path, 'volume = "K0*(2/3 - (x + x0)/(2*L0))*sqrt(6*(x + x0)/L0) + V0"',
+                 f'volume = """{volume}"""')
+    with pytest.raises(ParameterError) as err:
+        load_model(path)
+    message = str(err.value)
+    assert message.startswith(f"{path}: actuator[2].volume = ")
+    assert repr(token) in message and "\n" not in message
+    assert not (tmp_path / "pwned").exists()
+
+
+@pytest.mark.parametrize("volume, match", [
+    ("V0 + 9**9**9**9*x", r"actuator\[2\].volume: an exponent in .* = 387420489\.0 .*"
+                          r"magnitude <= 1000"),
+    ("V0 + x**1e6", r"an exponent .* = 1000000\.0 .*magnitude <= 1000"),
+    ("V0 + (x + 0.01)**x", r"an exponent that depends on x, 'x' is not"),
+])
+def test_a_power_that_would_not_end_is_refused(tmp_path, volume, match):
+    # Exact arithmetic on 9**9**9**9 would never finish: a colleague's file must not hang
+    # the tool any more than run code.
+    path = _edit(tmp_path, 'volume = "K0*(2/3 - (x + x0)/(2*L0))*sqrt(6*(x + x0)/L0) + V0"',
+                 f'volume = "{volume}"')
+    with pytest.raises(ParameterError, match=match):
+        load_model(path)
+
+
+@pytest.mark.parametrize("text", ["(" * 5000 + "x" + ")" * 5000, "+".join(["x"] * 50000)])
+def test_an_expression_too_deep_to_walk_is_refused_not_a_crash(text):
+    with pytest.raises(ParameterError, match=r"actuator\[1\].volume = .*(nested less deeply|"
+                                             r"too many nested parentheses)") as err:
+        compile_expression("m.toml: actuator[1].volume", text, {"x"})
+    assert len(str(err.value)) < 600  # the value is shown cut short
+
+
+def test_a_syntax_error_names_its_column(tmp_path):
+    path = _edit(tmp_path, 'K0 = "k0*L0**2/n_L*(d_c/3 + D_s/2)"', 'K0 = "k0*L0**2/(n_L"')
+    with pytest.raises(ParameterError, match=r"definitions.K0 = .*syntax error at column"):
+        load_model(path)
+
+
+# ---------------------------------------------------------------------------- the checks
+
+@pytest.mark.parametrize("old, new, match", [
+    ("Gamma0 = 2e9", "Gamma0 = nan", r"parameters.Gamma0 = nan .*finite"),
+    ("Gamma0 = 2e9", "Gamma0 = 'big'", r"parameters.Gamma0 = 'big' .*real number"),
+    ("Gamma0 = 2e9", "Gamma0 = true", r"parameters.Gamma0 = True"),
+    ("rho = 1000.0", "", r"parameters = .*missing rho"),
+    ('x_max = "x_M - x0"', 'x_max = "-x0"', r"axis = .*x_min < x_max"),
+    ('x_max = "x_M - x0"', 'x_max = "-2*x0"', r"axis = .*x_min < x_max"),
+    ('x_max = "x_M - x0"', 'x_max = "x_M"', r"actuator 'LHS'.volume = .*finite volume > 0"),
+    ('name = "RHS"', 'name = "LHS"', r"actuator\[2\].name = 'LHS' .*no other actuator"),
+    ('name = "RHS"', 'name = "2HS"', r"actuator\[2\].name = '2HS' .*identifier"),
+    ("[axis]", "[axis]\nx_mid = 0", r"\[axis\] = 'x_mid' .*unknown key"),
+    ("[model]", "[model]\nversion = 2", r"\[model\] = 'version' .*unknown key"),
+    ('K0 = "', 'x = "', r"definitions.x = 'x' .*not x"),
+    ('K0 = "', 'V0 = "', r"definitions.V0 = .*is a parameter"),
+    ('name = "paper_bellows"', 'name = "paper bellows"', r"model.name = .*identifier"),
+])
+def test_a_bad_file_is_refused_in_one_line(tmp_path, old, new, match):
+    with pytest.raises(ParameterError, match=match) as err:
+        load_model(_edit(tmp_path, old, new))
+    assert "\n" not in str(err.value) and str(err.value).startswith(str(tmp_path))
+
+
+def test_a_volume_whose_area_vanishes_on_the_axis_is_refused(tmp_path):
+    # V = V0 + K*(x - c)^2 has dV/dx = 0 at x = c, inside the axis: the law divides by A.
+    path = _edit(tmp_path, 'volume = "K0*(2/3 - (x + x0)/(2*L0))*sqrt(6*(x + x0)/L0) + V0"',
+                 'volume = "V0 + 1e-3*(x - 0.001)**2"')
+    with pytest.raises(ParameterError, match=r"actuator 'RHS'.volume = .*non-zero and of one "
+                                             r"sign .*the law divides by it"):
+        load_model(path)
+
+
+def test_no_actuator_and_a_missing_file_are_refused(tmp_path):
+    text = PAPER_TEXT[:PAPER_TEXT.index("[[actuator]]")]
+    with pytest.raises(ParameterError, match=r"actuator = None .*at least one"):
+        load_model(_write(tmp_path, text))
+    with pytest.raises(ParameterError, match=r"model file = .*an existing TOML file"):
+        load_model(tmp_path / "nope.toml")
+    with pytest.raises(ParameterError, match=r"valid TOML"):
+        load_model(_write(tmp_path, "[model\nname = 1"))
+
+
+def test_one_actuator_and_three_actuators_are_models(tmp_path):
+    one = """
+[model]
+name = "cylinder_against_a_spring"
+[parameters]
+Gamma0 = 1e9
+rho = 1000.0
+R = 5.0
+m = 0.1
+D = 0.02
+[axis]
+x_min = 0.0
+x_max = 0.01
+[[actuator]]
+name = "CYL"
+volume = "pi*D**2/4*(0.012 - x)"
+"""
+    m = load_model(_write(tmp_path, one, "one.toml"))
+    assert m.n_actuators == 1 and (m.x_min, m.x_max) == (0.0, 0.01)
+    three = one.replace('name = "CYL"', 'name = "AAA"') + """
+[[actuator]]
+name = "BBB"
+volume = "pi*D**2/4*(0.002 + x)"
+[[actuator]]
+name = "CCC"
+volume = "2*pi*D**2/4*(0.003 + x)"
+"""
+    assert [a.name for a in load_model(_write(tmp_path, three, "three.toml")).actuators] == \
+        ["AAA", "BBB", "CCC"]
