@@ -18,7 +18,8 @@ the names it is given, ``pi``, ``+ - * / **``, unary ``+ -``, parentheses and ca
 call of anything else, a keyword, a string, a comparison) is refused naming the offending
 token; the accepted tree becomes a small immutable :class:`Expr` that :meth:`Expr.emit`
 evaluates on a backend (:mod:`.backend`: CasADi or sympy), so the file's volumes are written
-once, like every equation of :mod:`.plant`.  A decimal number is read exactly
+once, like every equation of :mod:`.plant`.  A decimal number (in an expression, or a
+parameter: the shortest decimal of its double) is read exactly
 (``1.5e-4`` is ``3/20000`` on sympy), as it is written.
 
 The checks a file must pass (each refusal a one-line
@@ -317,7 +318,9 @@ class ModelFile:
 
 
 def _exact(be, value: float):
-    q = Fraction(value)
+    # The decimal the file wrote (a float's shortest round trip: 0.02 is 1/50), as the
+    # numbers inside expressions are read.
+    q = Fraction(repr(value))
     return be.rational(q.numerator, q.denominator)
 
 

@@ -212,3 +212,35 @@ volume = "2*pi*D**2/4*(0.003 + x)"
 """
     assert [a.name for a in load_model(_write(tmp_path, three, "three.toml")).actuators] == \
         ["AAA", "BBB", "CCC"]
+
+
+# ---------------------------------------------------------------------------- the examples
+
+EXAMPLES = sorted((PAPER_MODEL.parent / "examples").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
+def test_every_shipped_example_is_a_model(path):
+    m = load_model(path)
+    assert m.n_actuators >= 1 and m.x_min < m.x_max
+    # Each area keeps one sign over the axis, and the areas are not all of one sign when
+    # there are actuators on both sides (every pair and the three pistons).
+    sp = sympy_backend()
+    x = sp.sym("x")
+    mid = sympy.Rational((m.x_min + m.x_max) / 2)
+    signs = [sympy.sign(a.subs(x, mid)) for a in m.areas(x, sp)]
+    assert all(s != 0 for s in signs)
+    if m.n_actuators > 1:
+        assert set(signs) == {-1, 1}
+
+
+def test_the_worked_example_in_the_docs_is_the_shipped_file():
+    doc = (PAPER_MODEL.parents[1] / "docs" / "model-file.md").read_text()
+    block = doc.split("```toml\n", 1)[1].split("```", 1)[0]
+    shipped = PAPER_MODEL.parent / "examples" / "cylinders.toml"
+    assert block == shipped.read_text()
+    m = load_model(shipped)
+    sp = sympy_backend()
+    x = sp.sym("x")
+    S = sympy.pi * sympy.Rational(2, 100) ** 2 / 4
+    assert [sympy.simplify(a - e) for a, e in zip(m.areas(x, sp), (-S, S))] == [0, 0]
