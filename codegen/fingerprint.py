@@ -1,7 +1,8 @@
 """The hash of the model source that produced ``generated/`` (no CasADi needed).
 
-It covers every ``.py`` file of the ``model`` and ``codegen`` packages, by relative path and
-content, so the compiled extension can tell whether it was generated from the source that is
+It covers every ``.py`` file of the ``model`` and ``codegen`` packages and the model files
+beside them (``model/*.toml``: the paper's pair the volumes are read from), by relative path
+and content, so the compiled extension can tell whether it was generated from the source that is
 installed next to it.
 """
 
@@ -20,7 +21,7 @@ def source_files() -> list:
     files = []
     for pkg in (model, codegen):
         root = Path(pkg.__file__).resolve().parent
-        for path in sorted(root.glob("*.py")):
+        for path in sorted([*root.glob("*.py"), *root.glob("*.toml")]):
             files.append((f"{root.name}/{path.name}", path))
     return sorted(files)
 

@@ -12,7 +12,10 @@ State of eq. (7): position ``x`` (m), momentum ``p = M xdot`` (kg*m/s), relative
 
 from __future__ import annotations
 
+import functools
+
 from .backend import matvec
+from .modelfile import PAPER_MODEL, load_model
 from .params import K0_of
 
 __all__ = [
@@ -42,25 +45,34 @@ def volume_of_angle(theta, prm, be):
     return K0_of(prm) * (theta - be.cos(theta) * be.sin(theta)) / theta ** 2
 
 
-def _bellow_volume(s, prm, be):
-    # Eq. (3) for one actuator of contraction s: eq. (2) with the Taylor series of Section II
-    # and theta = sqrt(6 s/L0), plus the dead volume.
-    return (K0_of(prm) * (be.rational(2, 3) - s / (2 * prm.L0)) * be.sqrt(6 * s / prm.L0)
-            + prm.V0)
+#: The model file the volumes come from (the paper's pair, ``model/paper_bellows.toml``).
+MODEL_FILE = PAPER_MODEL
+
+
+@functools.lru_cache(maxsize=8)
+def _model(path):
+    return load_model(path)
 
 
 def volumes(x, prm, be):
-    """Eq. (3): volumes ``(V1, V2)`` of the pair at position ``x``, m^3.
+    """Eq. (3): volumes ``(V1, V2)`` of the pair at position ``x``, m^3, as the model file
+    :data:`MODEL_FILE` writes them (the paper's: actuator 2 is contracted by ``x + x0`` and
+    actuator 1 by ``x_M - x - x0``; both square roots need ``-x0 < x < x_M - x0``, the
+    validity envelope).
 
-    Actuator 2 is contracted by ``x + x0`` and actuator 1 by ``x_M - x - x0``; both square
-    roots need ``-x0 < x < x_M - x0`` (the validity envelope).
+    The file's parameters that :class:`~bellowpair.model.params.PhysicalParams` also has are
+    taken from ``prm`` (so they stay run-time inputs of the generated functions, or symbols
+    of the exact checks); any other is the file's constant.
     """
     generic = be.generic_volumes(x)
     if generic is not None:
         return generic
-    V1 = _bellow_volume(prm.x_M - x - prm.x0, prm, be)
-    V2 = _bellow_volume(x + prm.x0, prm, be)
-    return V1, V2
+    model = _model(MODEL_FILE)
+    if model.n_actuators != 2:
+        raise ValueError(f"{model.source}: {model.n_actuators} actuator(s); the pipeline "
+                         "takes a pair so far (issue 12)")
+    given = {name: getattr(prm, name) for name in model.parameters if hasattr(prm, name)}
+    return model.volumes(x, be, given)
 
 
 def areas(x, prm, be):

@@ -516,8 +516,9 @@ def test_manifest_versions_and_options(manifest):
     assert body and len(body.group(1).strip("\n")) == opts["indent"]
     assert manifest["c_prefix"] == C_PREFIX and all(
         f["c_symbol"].startswith(manifest["c_prefix"]) for f in manifest["functions"])
+    # The sources and the model files beside them (model/paper_bellows.toml drives eq. (3)).
     on_disk = sorted(f"{d}/{p.name}" for d in ("codegen", "model")
-                     for p in (REPO / d).glob("*.py"))
+                     for pattern in ("*.py", "*.toml") for p in (REPO / d).glob(pattern))
     assert manifest["model_hash_inputs"] == on_disk
 
 

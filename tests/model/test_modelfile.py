@@ -37,28 +37,54 @@ def test_the_paper_file_reads_as_written():
     assert len(m.sha256) == 64
 
 
+def _eq3(phys, x):
+    """Eq. (3) and its derivative written out here, in floats (independent of the file, of
+    the backends and of plant.py, which now reads the file)."""
+    K0 = phys.k0 * phys.L0 ** 2 / phys.n_L * (phys.d_c / 3 + phys.D_s / 2)
+
+    def V(s):
+        return K0 * (2 / 3 - s / (2 * phys.L0)) * math.sqrt(6 * s / phys.L0) + phys.V0
+
+    def dV(s):  # d/ds
+        r = math.sqrt(6 * s / phys.L0)
+        return K0 * (-r / (2 * phys.L0) + (2 / 3 - s / (2 * phys.L0)) * 3 / (phys.L0 * r))
+
+    s1, s2 = phys.x_M - x - phys.x0, x + phys.x0
+    return [V(s1), V(s2)], [-dV(s1), dV(s2)]
+
+
 @pytest.mark.parametrize("x", [-0.00374, -0.002, 0.0, 0.001, 0.0037])
 def test_the_paper_file_is_eq_3_to_1e_12(x):
-    """The file's volumes and areas are plant.py's eq. (3), on both backends."""
+    """The file's volumes and areas are the paper's eq. (3), on both backends; plant.py
+    (which reads the file) gives the same."""
     m = load_model(PAPER_MODEL)
     phys = PhysicalParams()
+    ref_v, ref_a = _eq3(phys, x)
     sp = sympy_backend()
     xs = sp.sym("x")
-    prm = phys
     ours_v = [float(v.subs(xs, sympy.Rational(x)).evalf(30)) for v in m.volumes(xs, sp)]
     ours_a = [float(a.subs(xs, sympy.Rational(x)).evalf(30)) for a in m.areas(xs, sp)]
-    ref_v = [float(sympy.sympify(v).subs(xs, sympy.Rational(x)).evalf(30))
-             for v in plant.volumes(xs, prm, sp)]
-    ref_a = [float(sympy.sympify(a).subs(xs, sympy.Rational(x)).evalf(30))
-             for a in plant.areas(xs, prm, sp)]
     assert ours_v == pytest.approx(ref_v, rel=1e-12)
     assert ours_a == pytest.approx(ref_a, rel=1e-12)
+    import casadi
+
     ca = casadi_backend()
     xc = ca.sym("x")
-    import casadi
-    f = casadi.Function("f", [xc], [casadi.vertcat(*m.volumes(xc, ca), *m.areas(xc, ca))])
-    out = [float(v) for v in f(x).full().ravel()]
-    assert out == pytest.approx(ref_v + ref_a, rel=1e-12)
+    for vols in (m.volumes(xc, ca), plant.volumes(xc, phys, ca)):
+        areas = [ca.diff(v, xc) for v in vols]
+        f = casadi.Function("f", [xc], [casadi.vertcat(*vols, *areas)])
+        assert [float(v) for v in f(x).full().ravel()] == pytest.approx(ref_v + ref_a,
+                                                                          rel=1e-12)
+
+
+def test_the_paper_files_parameters_are_the_default_physical_parameters():
+    # plant.py takes the parameters PhysicalParams has from it (run-time inputs of the C):
+    # the file and the defaults must agree, or the file would say one thing and the C do
+    # another.
+    m = load_model(PAPER_MODEL)
+    phys = PhysicalParams()
+    assert {k: v for k, v in m.parameters.items()} == {k: float(getattr(phys, k))
+                                                       for k in m.parameters}
 
 
 def test_a_decimal_number_is_read_exactly_as_written():
@@ -244,3 +270,21 @@ def test_the_worked_example_in_the_docs_is_the_shipped_file():
     x = sp.sym("x")
     S = sympy.pi * sympy.Rational(2, 100) ** 2 / 4
     assert [sympy.simplify(a - e) for a, e in zip(m.areas(x, sp), (-S, S))] == [0, 0]
+
+
+def test_the_plant_reads_its_volumes_from_the_model_file(tmp_path, monkeypatch):
+    """model/plant.py's eq. (3) is the model file's: an edit of the file (not of Python)
+    changes the volumes every stage derives from."""
+    edited = _edit(tmp_path, 'volume = "K0*(2/3 - (x + x0)/(2*L0))*sqrt(6*(x + x0)/L0) + V0"',
+                   'volume = "K0*(2/3 - (x + x0)/(2*L0))*sqrt(6*(x + x0)/L0) + V0 + 1e-6"')
+    phys = PhysicalParams()
+    before = [float(v) for v in plant.volumes(0.001, phys, sympy_backend())]
+    monkeypatch.setattr(plant, "MODEL_FILE", edited)
+    after = [float(v) for v in plant.volumes(0.001, phys, sympy_backend())]
+    assert after[0] == before[0] and after[1] == pytest.approx(before[1] + 1e-6, rel=1e-12)
+
+
+def test_the_model_file_is_hashed_into_generated():
+    from bellowpair.codegen.fingerprint import source_files
+
+    assert "model/paper_bellows.toml" in [name for name, _ in source_files()]

@@ -277,19 +277,25 @@ def test_verify_command_fails_for_unstable_tuning(tmp_path):
 
 # --- float constants in the model ---------------------------------------------------------
 
-_VOLUME = plant._bellow_volume
+_VOLUMES = plant.volumes
 
 
 @pytest.fixture
 def volume_term(monkeypatch):
-    """``use(term)``: eq. (3)'s volume plus ``term(s, be)`` for the rest of the test, as a
-    user's edit of model/plant.py would make it (through the real derivations)."""
+    """``use(term)``: eq. (3)'s volumes plus ``term(s, be)`` of each actuator's contraction
+    ``s`` for the rest of the test, as a user's edit of model/plant.py in Python would make
+    it (through the real derivations; a float there is a float, unlike in a model file)."""
     from bellowpair.verify.mass import mass_enclosure
 
     def use(term):
         mass_enclosure.cache_clear()
-        monkeypatch.setattr(plant, "_bellow_volume",
-                            lambda s, prm, be: _VOLUME(s, prm, be) + term(s, be))
+
+        def edited(x, prm, be):
+            V1, V2 = _VOLUMES(x, prm, be)
+            if be.generic_volumes(x) is not None:
+                return V1, V2  # the generic V_j(x) of the exact claims: no geometry to edit
+            return V1 + term(prm.x_M - x - prm.x0, be), V2 + term(x + prm.x0, be)
+        monkeypatch.setattr(plant, "volumes", edited)
 
     yield use
     mass_enclosure.cache_clear()
@@ -386,7 +392,8 @@ import math
 import bellowpair.model.plant as plant
 # A volume written with math.sqrt: a float function, not the backend's, so the symbolic
 # derivations cannot evaluate it.
-plant._bellow_volume = lambda s, prm, be: math.sqrt(s)
+_volumes = plant.volumes
+plant.volumes = lambda x, prm, be: tuple(math.sqrt(v) for v in _volumes(x, prm, be))
 """
 
 
