@@ -7,8 +7,9 @@ The host runtime, at the top of this package:
   source and controller are parameters) and its :class:`~.loop.CycleRecord`; :mod:`.rig` --
   :class:`~.rig.Rig`, discovery and calibration; :mod:`.shutdown` -- every pump stopped,
   confirmed, on every way out (faults, Ctrl-C, SIGTERM);
-- :mod:`.protocol`, :mod:`.transport`, :mod:`.errors` -- the legacy firmware's frames (pure
-  functions on bytes), the pyserial transport with bounded waits, port discovery by key;
+- :mod:`.protocol`, :mod:`.transport`, :mod:`.discovery`, :mod:`.errors` -- the legacy
+  firmware's frames (pure functions on bytes), the pyserial transport with bounded waits,
+  port discovery by key;
 - :mod:`.controllers` (the controller contract and the energy-shaping controller on the
   generated C), :mod:`.sweep` (the calibration sweep), :mod:`.openloop` (the open-loop table
   and its controller);
@@ -35,7 +36,8 @@ from .errors import (FrameError, HandshakeError, MalformedFrame, PortError, Pump
 from .protocol import (CalibrationDone, CalibrationFrame, DisabledFrame, FrameParser,
                        KeyReply, LegacyAsciiProtocol, LimitFrame, PumpProtocol, StepReply,
                        parse_frame)
-from .transport import Deadline, SerialTransport, discover
+from .discovery import discover
+from .transport import Deadline, SerialTransport
 
 __all__ = ["FrameError", "HandshakeError", "MalformedFrame", "PortError", "PumpError",
            "PumpFault", "PumpTimeout", "UnexpectedFrame", "CalibrationDone",

@@ -12,7 +12,7 @@ import math
 import time
 from typing import Protocol, runtime_checkable
 
-__all__ = ["Clock", "MonotonicClock"]
+__all__ = ["Clock", "MonotonicClock", "as_clock"]
 
 
 @runtime_checkable
@@ -47,3 +47,13 @@ class MonotonicClock:
         delay = t_s - time.monotonic()
         if delay > 0:
             time.sleep(delay)
+
+
+def as_clock(clock: "Clock | None") -> "Clock":
+    """``clock``, or real time (:class:`MonotonicClock`) for None; a ``TypeError`` for
+    anything that is not a :class:`Clock`."""
+    if clock is None:
+        return MonotonicClock()
+    if not isinstance(clock, Clock):
+        raise TypeError(f"clock must be a Clock (now() and sleep_until(t_s)), got {clock!r}")
+    return clock

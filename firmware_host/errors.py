@@ -137,7 +137,7 @@ class HandshakeError(PumpError):
     Attributes
     ----------
     outcomes : dict
-        For :func:`~bellowpair.firmware_host.transport.discover`: port -> what happened there.
+        For :func:`~bellowpair.firmware_host.discovery.discover`: port -> what happened there.
     """
 
     def __init__(self, message: str, *, port: str | None = None, key: str | None = None,

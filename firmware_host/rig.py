@@ -27,7 +27,8 @@ from .position import PositionSource
 from .protocol import CalibrationDone, LegacyAsciiProtocol, PumpProtocol
 from .safety import PressureGuard
 from .shutdown import interrupts_deferred, stop_all, unconfirmed_stops
-from .transport import SerialTransport, discover
+from .discovery import discover
+from .transport import SerialTransport
 
 __all__ = ["Rig", "candidate_ports"]
 
@@ -67,7 +68,7 @@ class Rig:
         Called with a one-line progress report during calibration (every 5 s); default: the
         module's logger at INFO.
     discovery : dict
-        Passed to :func:`~.transport.discover` (``reset_wait_s``, ``resend_interval_s``,
+        Passed to :func:`~.discovery.discover` (``reset_wait_s``, ``resend_interval_s``,
         ``handshake_timeout_s``, ...).
 
     Attributes

@@ -16,6 +16,7 @@ import signal
 import threading
 
 from .errors import StopUnconfirmed
+from .transport import stop_pumps
 
 __all__ = ["Terminated", "install_sigterm", "sigterm_raises", "interrupts_deferred", "stop_all",
            "unconfirmed_stops"]
@@ -109,9 +110,6 @@ def stop_all(pumps, timeout_s: float | None = None) -> dict:
         ``"KEY on PORT"`` -> the confirmation frame, or None for a pump that was never
         started or did not confirm (then its ``stop_error`` says so, logged at CRITICAL).
     """
-    # Here, not at the top: the transport's discovery defers interrupts with this module.
-    from .transport import stop_pumps
-
     pumps = list(pumps)
     try:
         stop_pumps(pumps, timeout_s=timeout_s)

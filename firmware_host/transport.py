@@ -19,7 +19,8 @@ real time.  Callers do not change, only the port names and the clock::
     rig = InProcessRig(physics)
     pumps = discover(rig.ports.values(), ["LHS", "RHS"], protocol, clock=rig.clock)
 
-The life of a pump link::
+The life of a pump link (:func:`~bellowpair.firmware_host.discovery.discover` finds the pumps
+by key)::
 
     pumps = discover(["/dev/ttyACM0", "/dev/ttyACM1"], ["LHS", "RHS"],
                      LegacyAsciiProtocol(max_steps=2526))    # identified, then started
@@ -59,18 +60,17 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Mapping
 
 import serial
 
-from .clock import Clock, MonotonicClock
+from .clock import Clock, as_clock
 from .errors import (FrameError, HandshakeError, MalformedFrame, PortError, PumpError,
                      PumpFault, PumpTimeout, StopUnconfirmed, UnexpectedFrame)
-from .shutdown import interrupts_deferred
 from .protocol import (CalibrationDone, CalibrationFrame, DisabledFrame, Frame, KeyReply,
                        LimitFrame, PumpProtocol, StepReply, check_key)
 
-__all__ = ["Deadline", "SerialTransport", "StepRequest", "discover", "stop_pumps"]
+__all__ = ["Deadline", "SerialTransport", "StepRequest", "stop_pumps"]
 
 log = logging.getLogger(__name__)
 
@@ -152,19 +152,12 @@ _RUNNING = ("starting", "calibrating", "active")
 QUIET_MARGIN_S = 0.1
 
 
-def _check_clock(clock: Clock | None) -> Clock:
-    if clock is None:
-        return MonotonicClock()
-    if not isinstance(clock, Clock):
-        raise TypeError(f"clock must be a Clock (now() and sleep_until(t_s)), got {clock!r}")
-    return clock
-
-
 class SerialTransport:
     """One pump's serial port, speaking a :class:`PumpProtocol`.
 
     Opening the port asserts DTR, which resets an Arduino: wait the protocol's
-    ``reset_wait_s`` before the first request (:func:`discover` does).
+    ``reset_wait_s`` before the first request
+    (:func:`~bellowpair.firmware_host.discovery.discover` does).
 
     Parameters
     ----------
@@ -212,7 +205,7 @@ class SerialTransport:
                  clock: Clock | None = None):
         if not isinstance(protocol, PumpProtocol):
             raise TypeError(f"protocol must be a PumpProtocol, got {protocol!r}")
-        self.clock = _check_clock(clock)
+        self.clock = as_clock(clock)
         self.port = str(port)
         self.protocol = protocol
         self.key: str | None = None
@@ -883,135 +876,3 @@ def stop_pumps(transports, *, timeout_s: float | None = None,
     if first is not None:
         raise first
     return {f"{t.key} on {t.port}": t.stop_confirmation for t in transports}
-
-
-def discover(ports: Iterable[str], keys: Iterable[str],
-             protocol: PumpProtocol | Mapping[str, PumpProtocol], *,
-             activate: bool = True, reset_wait_s: float | None = None,
-             handshake_timeout_s: float = 5.0, start_timeout_s: float = 2.0,
-             resend_interval_s: float | None = None,
-             write_timeout_s: float = 1.0,
-             clock: Clock | None = None) -> dict[str, SerialTransport]:
-    """Find which port holds which pump, by handshake key.
-
-    Opens every port (which resets the boards), waits once for the reset, then on each port
-    sends the protocol's probe, re-sent every ``resend_interval_s``, until the firmware
-    answers with its key.  Only when every wanted key has been found, on distinct ports, are
-    the pumps started (``activate``): a failed discovery leaves nothing moving.
-
-    Parameters
-    ----------
-    ports : iterable of str
-        Candidate ports, in any order; ports that hold other pumps or nothing are closed.
-    keys : iterable of str
-        The pumps wanted.
-    protocol : PumpProtocol or mapping of key to PumpProtocol
-        One protocol for all, or one per key (same wire format, e.g. different ``max_steps``).
-    activate : bool
-        Start each pump (it then calibrates; follow with ``wait_calibration``).  With False
-        the transports are only ``"identified"``.
-    reset_wait_s, resend_interval_s : float, optional
-        The protocol's values by default (2 s, 0.5 s).
-    handshake_timeout_s : float
-        Bound on the identification of one port.
-    start_timeout_s : float
-        Bound on the start of one pump.
-    clock : Clock, optional
-        The time base of the reset wait (``clock.sleep_until``) and of every transport's
-        waits; :class:`~bellowpair.firmware_host.clock.MonotonicClock` by default (in-process
-        ports: their rig's clock).
-
-    Returns
-    -------
-    dict
-        key -> open :class:`SerialTransport`, in the order of ``keys``.
-
-    Raises
-    ------
-    HandshakeError
-        A key was not found, or found on two ports; ``outcomes`` says what each port did.
-    ValueError
-        Invalid or duplicate keys or ports.
-    """
-    clock = _check_clock(clock)
-    keys = [check_key(k) for k in keys]
-    ports = [str(p) for p in ports]
-    if not keys:
-        raise ValueError("discover() needs at least one key")
-    for what, items in (("key", keys), ("port", ports)):
-        dup = {x for x in items if items.count(x) > 1}
-        if dup:
-            raise ValueError(f"duplicate {what}(s): {sorted(dup)}")
-    if isinstance(protocol, Mapping):
-        missing = [k for k in keys if k not in protocol]
-        if missing:
-            raise ValueError(f"no protocol given for key(s) {missing}")
-        per_key = {k: protocol[k] for k in keys}
-    else:
-        per_key = {k: protocol for k in keys}
-    probing = per_key[keys[0]]
-    reset_wait = probing.reset_wait_s if reset_wait_s is None else reset_wait_s
-    reset_wait_s = Deadline(reset_wait, clock=clock.now).seconds  # validated: finite, >= 0
-
-    opened: dict[str, SerialTransport] = {}
-    outcomes: dict[str, str] = {}
-    result: dict[str, SerialTransport] = {}
-    unconfirmed: list[StopUnconfirmed] = []  # live boards found that did not stop
-    try:
-        for port in ports:
-            try:
-                opened[port] = SerialTransport(port, probing, write_timeout_s=write_timeout_s,
-                                               clock=clock)
-            except PortError as exc:
-                outcomes[port] = exc.detail
-        if opened:  # opening the ports reset the boards: let them boot
-            clock.sleep_until(clock.now() + reset_wait_s)
-        found: dict[str, SerialTransport] = {}
-        duplicated: set[str] = set()
-        for port, transport in opened.items():
-            try:
-                key = transport.identify(handshake_timeout_s, resend_interval_s=resend_interval_s)
-            except PumpError as exc:  # go on: the other ports may hold live boards too
-                outcomes[port] = exc.detail
-                if isinstance(exc, StopUnconfirmed):
-                    unconfirmed.append(exc)
-                continue
-            if key not in keys:
-                outcomes[port] = f"answered key {key}, not one of {', '.join(keys)}"
-            elif key in found:
-                outcomes[port] = f"answered key {key}, as {found[key].port} did"
-                duplicated.add(key)
-            else:
-                found[key] = transport
-                outcomes[port] = f"answered key {key}"
-                if transport.found_live:
-                    outcomes[port] += (f" (found live in its {transport.found_live} phase: "
-                                       "stopped, confirmed, before the handshake)")
-        if unconfirmed:
-            raise unconfirmed[0]
-        missing = [k for k in keys if k not in found]
-        if missing or duplicated:
-            problems = []
-            if missing:
-                problems.append(f"no port answered key(s) {', '.join(missing)}")
-            if duplicated:
-                problems.append(f"key(s) {', '.join(sorted(duplicated))} answered on two ports")
-            detail = "; ".join(f"{p}: {o}" for p, o in outcomes.items()) or "no ports given"
-            raise HandshakeError(f"discovery failed: {'; '.join(problems)} ({detail})",
-                                 outcomes=outcomes)
-        for key in keys:
-            transport = found[key]
-            transport.protocol = per_key[key]
-            if activate:
-                transport.start(key, start_timeout_s, resend_interval_s=resend_interval_s)
-            result[key] = transport
-        return dict(result)
-    finally:
-        keep = set(map(id, result.values())) if len(result) == len(keys) else set()
-        dropped = [t for t in opened.values() if id(t) not in keep]
-        with interrupts_deferred():  # a second Ctrl-C must not cut the stop short
-            try:
-                stop_pumps(dropped)  # those already started, confirmed
-            finally:
-                for transport in dropped:
-                    transport.close(check=False, stop=False)

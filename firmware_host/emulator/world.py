@@ -32,7 +32,7 @@ The ports.  An in-process pump's port is the pyserial URL ``bpsim://<rig-id>/<KE
 (:attr:`InProcessRig.ports`); importing this module registers its handler with pyserial's
 ``serial.protocol_handler_packages``, so :func:`serial.serial_for_url` -- and therefore
 :class:`~bellowpair.firmware_host.transport.SerialTransport` and
-:func:`~bellowpair.firmware_host.transport.discover`, unchanged -- open it
+:func:`~bellowpair.firmware_host.discovery.discover`, unchanged -- open it
 like any port: the URL mechanism keeps every caller as it is, where injecting port objects
 would have changed ``discover``'s signature.  :class:`SimSerial` is a pyserial ``SerialBase``:
 ``write``, ``read(size)`` (blocking in simulated time up to ``timeout``; a ``timeout`` of None
@@ -516,7 +516,7 @@ class InProcessRig:
     id : str
         The rig's id in its ports' URLs.
     clock : SimClock
-        Its time: give it to :func:`~bellowpair.firmware_host.transport.discover`, the
+        Its time: give it to :func:`~bellowpair.firmware_host.discovery.discover`, the
         transports and the host loop.
     ports : dict
         ``{key: "bpsim://<id>/<key>"}``.
@@ -600,7 +600,7 @@ class InProcessRig:
     @property
     def ports(self) -> dict:
         """``{key: URL}`` of the two pumps, for
-        :func:`~bellowpair.firmware_host.transport.discover`."""
+        :func:`~bellowpair.firmware_host.discovery.discover`."""
         return {key: link.url for key, link in self._links.items()}
 
     @property

@@ -134,7 +134,8 @@ def test_bellowpair_emulate_serves_two_pumps_and_a_position_stream():
     import select
 
     from bellowpair.firmware_host.protocol import DisabledFrame, LegacyAsciiProtocol
-    from bellowpair.firmware_host.transport import discover, stop_pumps
+    from bellowpair.firmware_host.discovery import discover
+    from bellowpair.firmware_host.transport import stop_pumps
     from bellowpair.firmware_host.udp_position import UdpPosition
 
     port = free_port()

@@ -29,7 +29,8 @@ def test_stop_all_tells_every_pump_before_waiting_for_any(tmp_path):
     confirms must not delay the other's stop; it is reported, and the ports are closed."""
     from bellowpair.firmware_host.emulator.plant import make_in_process_rig
     from bellowpair.firmware_host.protocol import LegacyAsciiProtocol
-    from bellowpair.firmware_host.transport import SerialTransport, discover
+    from bellowpair.firmware_host.discovery import discover
+    from bellowpair.firmware_host.transport import SerialTransport
 
     config = _config()
     sim = make_in_process_rig(config, boot_s=0.05, stable_ms=200)
@@ -101,7 +102,7 @@ def test_sigterm_raises_only_inside_the_block():
 def test_stop_all_of_pumps_never_started_sends_nothing_and_closes_them(tmp_path):
     from bellowpair.firmware_host.emulator.plant import make_in_process_rig
     from bellowpair.firmware_host.protocol import LegacyAsciiProtocol
-    from bellowpair.firmware_host.transport import discover
+    from bellowpair.firmware_host.discovery import discover
 
     config = _config()
     sim = make_in_process_rig(config, boot_s=0.05, stable_ms=200)

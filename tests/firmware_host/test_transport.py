@@ -22,8 +22,8 @@ from bellowpair.firmware_host.emulator.firmware import (EARLIER, NEWER, LegacyFi
 from bellowpair.firmware_host.protocol import (CalibrationDone, CalibrationFrame,
                                                DisabledFrame, LegacyAsciiProtocol,
                                                LimitFrame, StepReply)
-from bellowpair.firmware_host.transport import (Deadline, SerialTransport, discover,
-                                                stop_pumps)
+from bellowpair.firmware_host.discovery import discover
+from bellowpair.firmware_host.transport import Deadline, SerialTransport, stop_pumps
 
 MAX_STEPS = 400
 PROTO = LegacyAsciiProtocol(max_steps=MAX_STEPS)

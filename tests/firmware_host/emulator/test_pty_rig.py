@@ -12,7 +12,7 @@ from bellowpair.firmware_host.emulator.firmware import SENSOR_MAX_DMBAR
 from bellowpair.firmware_host.emulator.physics import RigPhysics
 from bellowpair.firmware_host.protocol import BAUDRATE, LegacyAsciiProtocol, wrap_pressure_field
 from bellowpair.firmware_host.emulator.pty_rig import RigEmulator
-from bellowpair.firmware_host.transport import discover
+from bellowpair.firmware_host.discovery import discover
 from bellowpair.model import PhysicalParams
 from serial_helpers import read_until
 

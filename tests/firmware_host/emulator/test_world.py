@@ -22,7 +22,8 @@ from bellowpair.firmware_host.protocol import (BAUDRATE, CalibrationDone, Legacy
                                                StepReply, encode_frame,
                                                wrap_pressure_field)
 from bellowpair.firmware_host.emulator.world import RX_BUFFER_BYTES, InProcessRig, SimClock
-from bellowpair.firmware_host.transport import SerialTransport, discover
+from bellowpair.firmware_host.discovery import discover
+from bellowpair.firmware_host.transport import SerialTransport
 from bellowpair.model import ParameterError, PhysicalParams
 
 MAX_STEPS = 16_000
@@ -729,7 +730,8 @@ def test_two_calibrations_are_followed_in_turn_and_no_frame_is_lost():
     from bellowpair.firmware_host.emulator.physics import RigPhysics
     from bellowpair.firmware_host.protocol import LegacyAsciiProtocol
     from bellowpair.firmware_host.emulator.world import InProcessRig
-    from bellowpair.firmware_host.transport import SerialTransport, discover
+    from bellowpair.firmware_host.discovery import discover
+    from bellowpair.firmware_host.transport import SerialTransport
     from bellowpair.model import PhysicalParams
 
     # Both start in the newer firmware's band (835 mbar); LHS's sensor is held at 900 mbar,
