@@ -17,6 +17,7 @@ from bellowpair.firmware_host.config import EMULATED_CONFIG
 from bellowpair.firmware_host.errors import PumpError
 from bellowpair.firmware_host.position import PositionError
 from bellowpair.firmware_host.runlog import read_log
+from bellowpair.firmware_host.sweep import SPLITS
 from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import real
 
@@ -135,7 +136,7 @@ def add_calibrate_arguments(parser):
                         help="hold per level, s (default %(default)g)")
     parser.add_argument("--ramp-s", type=float, default=1.0,
                         help="move between levels, s (default %(default)g)")
-    parser.add_argument("--split", choices=("geometry", "symmetric"), default="geometry",
+    parser.add_argument("--split", choices=SPLITS, default="geometry",
                         help="how a displacement is shared between the plungers (default "
                              "%(default)s)")
     parser.add_argument("--load-g", type=float, default=0.0,
