@@ -294,7 +294,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=_cmd_bench)
 
     from . import analysis
-    from . import rig as commands
+    from . import rig
 
     r = sub.add_parser("rig", help="run the host loop on the live rig (or an emulator)",
                        description="Find the pumps by handshake key, calibrate them, run the "
@@ -303,16 +303,16 @@ def build_parser() -> argparse.ArgumentParser:
                                    "stop confirmed by the pump.  Exit 0 completed, 1 fault, 2 "
                                    "bad input (nothing moved), 3 a pump did not confirm its "
                                    "stop (cut its power), 130 interrupted.")
-    commands.add_rig_arguments(r)
-    r.set_defaults(func=commands.run_rig)
+    rig.add_rig_arguments(r)
+    r.set_defaults(func=rig.run_rig)
 
     e = sub.add_parser("emulate", help="emulate the rig: two pumps on pseudo-terminals",
                        description="Two legacy pump firmwares on pseudo-terminals driven by "
                                    "the plant of eq. (7) in real time, and the payload "
                                    "position as a UDP stream; run `bellowpair rig` against "
                                    "them.")
-    commands.add_emulate_arguments(e)
-    e.set_defaults(func=commands.run_emulate)
+    rig.add_emulate_arguments(e)
+    e.set_defaults(func=rig.run_emulate)
 
     d = sub.add_parser("rig-demo", help="the emulator and the host loop, real time (make "
                                         "rig-demo)",
@@ -321,8 +321,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "setpoint schedule on both sides of the start, write "
                                    "demo.csv and demo.png, print the error statistics.  Exit "
                                    "1 if the loop faulted.")
-    commands.add_rig_demo_arguments(d)
-    d.set_defaults(func=commands.run_rig_demo)
+    rig.add_rig_demo_arguments(d)
+    d.set_defaults(func=rig.run_rig_demo)
 
     ca = sub.add_parser("calibrate", help="calibration sweep -> open-loop lookup table",
                         description="Run the open-loop calibration sweep on the emulator or "
