@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-__all__ = ["source_files", "model_source_hash"]
+__all__ = ["source_files", "model_source_hash", "model_hash"]
 
 
 def source_files() -> list:
@@ -33,3 +33,13 @@ def model_source_hash() -> str:
         data = path.read_bytes()
         digest.update(name.encode() + b"\0" + str(len(data)).encode() + b"\0" + data)
     return digest.hexdigest()
+
+
+def model_hash(model=None) -> str:
+    """The hash a model's generated C is stamped with: :func:`model_source_hash` for the
+    paper's (``None``), else SHA-256 over it and the model file's own SHA-256, so that an
+    extension built on demand is rebuilt when its model file or the code generator changes."""
+    source = model_source_hash()
+    if model is None:
+        return source
+    return hashlib.sha256(f"{source}\0{model.sha256}".encode()).hexdigest()

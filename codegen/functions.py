@@ -11,10 +11,10 @@ from bellowpair.model import controller as ctl
 from bellowpair.model import plant, stepper
 from bellowpair.model.backend import casadi_backend
 from bellowpair.model.errors import ModelError
-from bellowpair.model.params import PARAM_LAYOUT, symbolic_params
-from .registry import FUNCTIONS, FunctionSpec
+from bellowpair.model.params import param_layout, symbolic_params
+from .registry import FUNCTIONS, FunctionSpec, registry_for
 
-__all__ = ["FUNCTION_OPTIONS", "build", "build_all"]
+__all__ = ["FUNCTION_OPTIONS", "build", "build_all", "functions_of"]
 
 #: Options of every generated Function (pinned: they change the emitted C).
 FUNCTION_OPTIONS = {"cse": True}
@@ -23,59 +23,67 @@ _LAWS = {"controller": ctl.control_law, "controller_matching": ctl.control_law_m
          "controller_printed": ctl.control_law_printed}
 
 
-def _symbols(spec: FunctionSpec):
+def _symbols(spec: FunctionSpec, model):
     import casadi as ca
 
     syms = {}
     for port in spec.inputs:
         if port.bound == "params":
-            syms[port.name] = ca.SX.sym(port.name, len(PARAM_LAYOUT))
+            syms[port.name] = ca.SX.sym(port.name, len(param_layout(model)))
         else:
             syms[port.name] = ca.SX.sym(port.name)
     return syms
 
 
-def _controller(spec, s, be):
+def _pressures(s, n):
+    return [s[f"P{j}"] for j in range(1, n + 1)]
+
+
+def _controller(spec, s, be, model):
     import casadi as ca
 
-    prm = symbolic_params(be, s["params"])
-    x, P1, P2, F_hat, x_star = s["x"], s["P1"], s["P2"], s["F_hat"], s["x_star"]
+    prm = symbolic_params(be, s["params"], model)
+    n = plant.n_actuators(prm)
+    x, P, F_hat, x_star = s["x"], _pressures(s, n), s["F_hat"], s["x_star"]
     # The model is written in the momentum p; the controller measures the velocity.
     p = be.sym("p")
-    U1, U2 = _LAWS[spec.name](x, p, P1, P2, F_hat, x_star, prm, be)
-    F_hat_dot = ctl.observer_rate(x, p, P1, P2, F_hat, prm, be)
+    U = _LAWS[spec.name](x, p, P, F_hat, x_star, prm, be)
+    F_hat_dot = ctl.observer_rate(x, p, P, F_hat, prm, be)
     F_tilde = ctl.force_estimate(F_hat, p, prm)
-    outs = ca.substitute([ca.SX(e) for e in (U1, U2, F_hat_dot, F_tilde)], [p],
+    outs = ca.substitute([ca.SX(e) for e in (*U, F_hat_dot, F_tilde)], [p],
                          [plant.mass(x, prm, be) * s["xdot"]])
     return list(outs)
 
 
-def _plant(spec, s, be):
-    prm = symbolic_params(be, s["params"])
-    return plant.dynamics(s["x"], s["p"], s["P1"], s["P2"], s["U1"], s["U2"], s["F"], prm, be)
+def _plant(spec, s, be, model):
+    prm = symbolic_params(be, s["params"], model)
+    n = plant.n_actuators(prm)
+    U = [s[f"U{j}"] for j in range(1, n + 1)]
+    return plant.dynamics(s["x"], s["p"], _pressures(s, n), U, s["F"], prm, be)
 
 
-def _closed_loop(spec, s, be):
-    prm = symbolic_params(be, s["params"])
-    x, p, P1, P2, F_hat = s["x"], s["p"], s["P1"], s["P2"], s["F_hat"]
-    U1, U2 = ctl.control_law(x, p, P1, P2, F_hat, s["x_star"], prm, be)
+def _closed_loop(spec, s, be, model):
+    prm = symbolic_params(be, s["params"], model)
+    n = plant.n_actuators(prm)
+    x, p, P, F_hat = s["x"], s["p"], _pressures(s, n), s["F_hat"]
+    U = ctl.control_law(x, p, P, F_hat, s["x_star"], prm, be)
     xdot = p / plant.mass(x, prm, be)
     F = s["F_0"] + s["F_x"] * x + s["F_t"] * be.tanh(s["F_v"] * xdot)
-    rates = plant.dynamics(x, p, P1, P2, U1, U2, F, prm, be)
-    return [*rates, ctl.observer_rate(x, p, P1, P2, F_hat, prm, be)]
+    rates = plant.dynamics(x, p, P, U, F, prm, be)
+    return [*rates, ctl.observer_rate(x, p, P, F_hat, prm, be)]
 
 
-def _geometry(spec, s, be):
-    prm = symbolic_params(be, s["params"])
+def _geometry(spec, s, be, model):
+    prm = symbolic_params(be, s["params"], model)
     x = s["x"]
     return [plant.mass(x, prm, be), *plant.volumes(x, prm, be), *plant.areas(x, prm, be)]
 
 
-def _stepper_min_jerk(spec, s, be):
+def _stepper_min_jerk(spec, s, be, model):
     return [stepper.stepper_target(s["U"], s["x_s0"], s["t"], s["T_f"], s["S"], be)]
 
 
-def _stepper_gain(spec, s, be):
+def _stepper_gain(spec, s, be, model):
     return [stepper.stepper_target_gain(s["U"], s["x_s0"], s["k_U"], s["dt"], s["S"], be)]
 
 
@@ -91,8 +99,9 @@ _BUILDERS = {
 }
 
 
-def build(spec: FunctionSpec):
-    """The ``casadi.Function`` named ``spec.c_symbol`` with the registry's port names.
+def build(spec: FunctionSpec, model=None):
+    """The ``casadi.Function`` named ``spec.c_symbol`` with the registry's port names, for
+    ``model`` (a :class:`~bellowpair.model.modelfile.ModelFile`; ``None``: the paper's).
 
     Raises
     ------
@@ -105,9 +114,9 @@ def build(spec: FunctionSpec):
 
     what = f"building {spec.c_symbol} from model/ in CasADi"
     be = casadi_backend()
-    syms = _symbols(spec)
+    syms = _symbols(spec, model)
     try:
-        outs = _BUILDERS[spec.name](spec, syms, be)
+        outs = _BUILDERS[spec.name](spec, syms, be, model)
         if len(outs) != len(spec.outputs):
             raise ModelError(what, f"built {len(outs)} outputs, the registry lists "
                                    f"{len(spec.outputs)}")
@@ -125,6 +134,12 @@ def build(spec: FunctionSpec):
         raise ModelError.wrap(what, exc) from exc
 
 
-def build_all():
-    """Every registered function, in registry order: ``{name: casadi.Function}``."""
-    return {spec.name: build(spec) for spec in FUNCTIONS}
+def functions_of(model=None) -> tuple:
+    """The registry of ``model``'s generated functions (:func:`.registry.registry_for` of its
+    number of actuators; the paper's pair's for ``None``)."""
+    return FUNCTIONS if model is None else registry_for(model.n_actuators)
+
+
+def build_all(model=None):
+    """Every registered function of ``model``, in registry order: ``{name: Function}``."""
+    return {spec.name: build(spec, model) for spec in functions_of(model)}

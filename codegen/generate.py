@@ -24,10 +24,11 @@ import tempfile
 from pathlib import Path
 
 from bellowpair.files import write_atomic
-from bellowpair.model.params import GAIN_PRESETS, PARAM_LAYOUT, PhysicalParams, param_vector
-from .fingerprint import model_source_hash, source_files
-from .functions import FUNCTION_OPTIONS, build_all
-from .registry import C_PREFIX, FUNCTIONS, GEN_BASENAME
+from bellowpair.model.params import (GAIN_PRESETS, ModelParams, PhysicalParams, param_layout,
+                                     param_vector)
+from .fingerprint import model_hash as hash_of_model, source_files
+from .functions import FUNCTION_OPTIONS, build_all, functions_of
+from .registry import C_PREFIX, GEN_BASENAME
 
 __all__ = ["CASADI_VERSION", "CODEGEN_OPTIONS", "generate", "manifest_of", "REQUIRED_FILES",
            "TUNING_RECORD_KEYS"]
@@ -69,7 +70,11 @@ def _check_casadi():
     return casadi
 
 
-def _registry_header(model_hash: str) -> str:
+def _registry_header(model_hash: str, model=None) -> str:
+    functions = functions_of(model)
+    layout = param_layout(model)
+    name = "paper_bellows" if model is None else model.name
+    n_act = 2 if model is None else model.n_actuators
     lines = [
         "/* bellowpair_registry.h: the generated functions, for the extension.",
         " * Written by bellowpair.codegen.generate; do not edit. */",
@@ -78,21 +83,23 @@ def _registry_header(model_hash: str) -> str:
         f'#include "{GEN_BASENAME}.h"',
         f'#define BP_MODEL_HASH "{model_hash}"',
         f'#define BP_CASADI_VERSION "{CASADI_VERSION}"',
-        f"#define BP_N_PARAMS {len(PARAM_LAYOUT)}",
-        f"#define BP_N_FUNCTIONS {len(FUNCTIONS)}",
+        f'#define BP_MODEL_NAME "{name}"',
+        f"#define BP_N_ACT {n_act} /* actuators: P1..P{n_act}, U1..U{n_act} */",
+        f"#define BP_N_PARAMS {len(layout)}",
+        f"#define BP_N_FUNCTIONS {len(functions)}",
         "/* Ports of each function (BP_N_IN_<name>, BP_N_OUT_<name>) and the largest counts,",
         " * for arrays sized at compile time; work sizes: CasADi's <c_symbol>_SZ_* macros. */",
     ]
-    for spec in FUNCTIONS:
+    for spec in functions:
         lines.append(f"#define BP_N_IN_{spec.name} {len(spec.inputs)}")
         lines.append(f"#define BP_N_OUT_{spec.name} {len(spec.outputs)}")
     lines += [
-        f"#define BP_MAX_N_IN {max(len(spec.inputs) for spec in FUNCTIONS)}",
-        f"#define BP_MAX_N_OUT {max(len(spec.outputs) for spec in FUNCTIONS)}",
+        f"#define BP_MAX_N_IN {max(len(spec.inputs) for spec in functions)}",
+        f"#define BP_MAX_N_OUT {max(len(spec.outputs) for spec in functions)}",
         "/* X(name, c_symbol, n_in, n_out, params_index or -1) */",
         "#define BP_FUNCTION_TABLE(X) \\",
     ]
-    for spec in FUNCTIONS:
+    for spec in functions:
         params_index = next((i for i, p in enumerate(spec.inputs) if p.bound == "params"), -1)
         lines.append(f"  X({spec.name}, {spec.c_symbol}, {len(spec.inputs)}, "
                      f"{len(spec.outputs)}, {params_index}) \\")
@@ -117,13 +124,16 @@ def _checked_tuning(tuning) -> dict:
 
 
 def manifest_of(functions: dict, model_hash: str, file_hashes: dict,
-                tuning: dict | None = None) -> dict:
+                tuning: dict | None = None, model=None) -> dict:
     """The manifest as a dict (JSON-ready, deterministic).  ``tuning``: see :func:`generate`
-    (omitted from the manifest when None)."""
-    phys, gains = PhysicalParams(), GAIN_PRESETS["simulation"]
-    defaults = param_vector(phys, gains)
+    (omitted from the manifest when None); ``model``: the model file (``None``: the
+    paper's)."""
+    phys = PhysicalParams() if model is None else ModelParams(model)
+    gains = GAIN_PRESETS["simulation"]
+    defaults = param_vector(phys, gains, model)
+    layout = param_layout(model)
     entries = []
-    for spec in FUNCTIONS:
+    for spec in functions_of(model):
         f = functions[spec.name]
         ports_in = []
         for i, port in enumerate(spec.inputs):
@@ -150,17 +160,20 @@ def manifest_of(functions: dict, model_hash: str, file_hashes: dict,
         "param_layout": [
             {"index": i, "name": name, "unit": unit, "owner": owner,
              "default_simulation": defaults[i]}
-            for i, (name, unit, owner) in enumerate(PARAM_LAYOUT)
+            for i, (name, unit, owner) in enumerate(layout)
         ],
         "functions": entries,
         "files": file_hashes,
     }
+    if model is not None:
+        manifest["model"] = {"name": model.name, "file": model.source.name,
+                             "file_sha256": model.sha256, "actuators": list(model.actuator_names)}
     if tuning is not None:
         manifest["tuning"] = tuning
     return manifest
 
 
-def generate(out_dir, *, tuning: dict) -> dict:
+def generate(out_dir, *, tuning: dict, model=None) -> dict:
     """Generate everything into ``out_dir`` (replacing the files listed in REQUIRED_FILES).
 
     Parameters
@@ -174,6 +187,10 @@ def generate(out_dir, *, tuning: dict) -> dict:
         does not depend on the verifier): ``bellowpair generate`` checks the tuning and
         refuses an unverified one unless ``--allow-unstable``; this function only records
         it.
+    model : ModelFile, optional
+        The model to generate (:func:`~bellowpair.model.modelfile.load_model`); ``None``:
+        the paper's pair, whose output is ``generated/``.  Another model's manifest names it
+        (``"model"``), and its hash covers the model file too.
 
     Returns
     -------
@@ -184,19 +201,19 @@ def generate(out_dir, *, tuning: dict) -> dict:
     ca = _check_casadi()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    functions = build_all()
-    model_hash = model_source_hash()
+    functions = build_all(model)
+    model_hash = hash_of_model(model)
     with tempfile.TemporaryDirectory() as tmp:
         # CasADi writes into the current directory when given a bare name; give it a path.
         gen = ca.CodeGenerator(f"{GEN_BASENAME}.c", dict(CODEGEN_OPTIONS))
-        for spec in FUNCTIONS:
+        for spec in functions_of(model):
             gen.add(functions[spec.name])
         gen.generate(tmp + os.sep)
         tmp = Path(tmp)
-        (tmp / "bellowpair_registry.h").write_text(_registry_header(model_hash))
+        (tmp / "bellowpair_registry.h").write_text(_registry_header(model_hash, model))
         file_hashes = {name: hashlib.sha256((tmp / name).read_bytes()).hexdigest()
                        for name in REQUIRED_FILES if name != "manifest.json"}
-        manifest = manifest_of(functions, model_hash, file_hashes, tuning)
+        manifest = manifest_of(functions, model_hash, file_hashes, tuning, model)
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
         for name in REQUIRED_FILES:
             # Leave identical files untouched, so their mtime does not trigger rebuilds.

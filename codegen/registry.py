@@ -9,7 +9,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["Port", "FunctionSpec", "FUNCTIONS", "by_name", "C_PREFIX", "GEN_BASENAME"]
+__all__ = ["Port", "FunctionSpec", "FUNCTIONS", "registry_for", "by_name", "C_PREFIX",
+           "GEN_BASENAME"]
 
 C_PREFIX = "bp_"
 GEN_BASENAME = "bellowpair_gen"
@@ -44,123 +45,126 @@ class FunctionSpec:
 
 _PARAMS = Port("params", "mixed (see param_layout)", "params", "runtime parameter vector")
 
-# The plant's state of eq. (7) and its rates: shared by plant and closed_loop.
-_PLANT_STATE_IN = (
-    Port("x", "m", "x", "position"),
-    Port("p", "kg*m/s", "finite", "momentum M xdot"),
-    Port("P1", "Pa", "pressure", "relative pressure in actuator 1"),
-    Port("P2", "Pa", "pressure", "relative pressure in actuator 2"),
-)
-_PLANT_RATES_OUT = (
-    Port("xdot", "m/s"),
-    Port("pdot", "N"),
-    Port("P1dot", "Pa/s"),
-    Port("P2dot", "Pa/s"),
-)
 
-_CONTROLLER_IN = (
-    Port("x", "m", "x", "measured position"),
-    Port("xdot", "m/s", "finite", "measured velocity"),
-    Port("P1", "Pa", "pressure", "relative pressure in actuator 1"),
-    Port("P2", "Pa", "pressure", "relative pressure in actuator 2"),
-    Port("F_hat", "N", "finite", "observer state of eq. (9)"),
-    Port("x_star", "m", "x", "setpoint"),
-    _PARAMS,
-)
-_CONTROLLER_OUT = (
-    Port("U1", "m^3/s", doc="flow rate into actuator 1"),
-    Port("U2", "m^3/s", doc="flow rate into actuator 2"),
-    Port("F_hat_dot", "N/s", doc="time derivative of the observer state, eq. (9)"),
-    Port("F_tilde", "N", doc="force estimate F_hat + beta"),
-)
-
-FUNCTIONS = (
-    FunctionSpec(
-        "controller",
-        "Observer (9) and the shipped energy-shaping law: solved from the corrected closed "
-        "loop (eq. (13) with the observer feed-forward the verifier requires).",
-        _CONTROLLER_IN, _CONTROLLER_OUT,
-    ),
-    FunctionSpec(
-        "controller_matching",
-        "Observer (9) and the law solved from rows 3-4 of the matching equations (17) as "
-        "printed (no observer feed-forward).",
-        _CONTROLLER_IN, _CONTROLLER_OUT,
-    ),
-    FunctionSpec(
-        "controller_printed",
-        "Observer (9) and the control law of eq. (16) exactly as printed (reproduction only).",
-        _CONTROLLER_IN, _CONTROLLER_OUT,
-    ),
-    FunctionSpec(
-        "plant",
-        "Port-Hamiltonian plant, eq. (7), with an external force input.",
-        _PLANT_STATE_IN + (
-            Port("U1", "m^3/s", "finite", "flow rate into actuator 1"),
-            Port("U2", "m^3/s", "finite", "flow rate into actuator 2"),
-            Port("F", "N", "finite", "external force (acts in -x)"),
-            _PARAMS,
-        ),
-        _PLANT_RATES_OUT,
-    ),
-    FunctionSpec(
-        "closed_loop",
-        "Plant (7) with the shipped controller and observer (9): the closed-loop vector "
-        "field, external force F = F_0 + F_x x + F_t tanh(F_v xdot).",
-        _PLANT_STATE_IN + (
-            Port("F_hat", "N", "finite", "observer state"),
-            Port("x_star", "m", "x", "setpoint"),
-            Port("F_0", "N", "finite", "constant force (a hanging mass: m g)"),
-            Port("F_x", "N/m", "finite", "spring rate of the force"),
-            Port("F_t", "N", "finite", "amplitude of the tanh (friction-like) term"),
-            Port("F_v", "s/m", "finite", "velocity scale of the tanh term"),
-            _PARAMS,
-        ),
-        _PLANT_RATES_OUT + (Port("F_hat_dot", "N/s"),),
-    ),
-    FunctionSpec(
-        "geometry",
-        "Volumes (3), areas A_j = dV_j/dx and mass (5) at a position.",
-        (Port("x", "m", "x", "position"), _PARAMS),
-        (
-            Port("M", "kg"),
-            Port("V1", "m^3"),
-            Port("V2", "m^3"),
-            Port("A1", "m^2"),
-            Port("A2", "m^2"),
-        ),
-    ),
-    FunctionSpec(
-        "stepper_min_jerk",
-        "Remark 2: plunger target whose minimum-jerk trajectory delivers U at time t.",
-        (
-            Port("U", "m^3/s", "finite", "flow rate"),
-            Port("x_s0", "m", "finite", "plunger position now"),
-            Port("t", "s", "positive", "time into the trajectory (dt in a digital loop)"),
-            Port("T_f", "s", "positive", "trajectory duration (t < T_f)"),
-            Port("S", "m^2", "positive", "syringe cross-section"),
-        ),
-        (Port("x_s_star", "m"),),
-    ),
-    FunctionSpec(
-        "stepper_gain",
-        "Section IV-B: x_s* = x_s0 + k_U * (Remark 2 increment for t = dt, T_f = 2 dt).",
-        (
-            Port("U", "m^3/s", "finite", "flow rate"),
-            Port("x_s0", "m", "finite", "plunger position now"),
-            Port("k_U", "1", "finite", "dimensionless gain (6 in the experiments)"),
-            Port("dt", "s", "positive", "sampling interval"),
-            Port("S", "m^2", "positive", "syringe cross-section"),
-        ),
-        (Port("x_s_star", "m"),),
-    ),
-)
+def _each(n, name, unit, bound, doc):
+    return tuple(Port(f"{name}{j}", unit, bound, doc.format(j=j)) for j in range(1, n + 1))
 
 
-def by_name(name: str) -> FunctionSpec:
-    """The spec of a generated function by its short name (``"controller"``, ...)."""
-    for spec in FUNCTIONS:
+def registry_for(n: int) -> tuple:
+    """The generated functions of a model of ``n >= 1`` actuators, in registry order.
+
+    Ports named per actuator are numbered from 1 in the model file's order: ``P1 ... Pn``,
+    ``U1 ... Un``, ``V1 ... Vn``, ``A1 ... An`` (so the paper's pair, ``n = 2``, keeps its
+    names).
+    """
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+        raise ValueError(f"n = {n!r}: expected an integer number of actuators >= 1")
+    pressures = _each(n, "P", "Pa", "pressure", "relative pressure in actuator {j}")
+    flows = _each(n, "U", "m^3/s", "finite", "flow rate into actuator {j}")
+    plant_state_in = (Port("x", "m", "x", "position"),
+                      Port("p", "kg*m/s", "finite", "momentum M xdot")) + pressures
+    plant_rates_out = (Port("xdot", "m/s"), Port("pdot", "N")) + tuple(
+        Port(f"P{j}dot", "Pa/s") for j in range(1, n + 1))
+    controller_in = (
+        Port("x", "m", "x", "measured position"),
+        Port("xdot", "m/s", "finite", "measured velocity"),
+        *pressures,
+        Port("F_hat", "N", "finite", "observer state of eq. (9)"),
+        Port("x_star", "m", "x", "setpoint"),
+        _PARAMS,
+    )
+    controller_out = tuple(Port(p.name, p.unit, doc=p.doc) for p in flows) + (
+        Port("F_hat_dot", "N/s", doc="time derivative of the observer state, eq. (9)"),
+        Port("F_tilde", "N", doc="force estimate F_hat + beta"),
+    )
+    rows = "rows 3-4" if n == 2 else "the pressure rows"
+    return (
+        FunctionSpec(
+            "controller",
+            "Observer (9) and the shipped energy-shaping law: solved from the corrected closed "
+            "loop (eq. (13) with the observer feed-forward the verifier requires).",
+            controller_in, controller_out,
+        ),
+        FunctionSpec(
+            "controller_matching",
+            f"Observer (9) and the law solved from {rows} of the matching equations (17) as "
+            "printed (no observer feed-forward).",
+            controller_in, controller_out,
+        ),
+        FunctionSpec(
+            "controller_printed",
+            "Observer (9) and the control law of eq. (16) exactly as printed (reproduction "
+            "only).",
+            controller_in, controller_out,
+        ),
+        FunctionSpec(
+            "plant",
+            "Port-Hamiltonian plant, eq. (7), with an external force input.",
+            plant_state_in + flows + (
+                Port("F", "N", "finite", "external force (acts in -x)"),
+                _PARAMS,
+            ),
+            plant_rates_out,
+        ),
+        FunctionSpec(
+            "closed_loop",
+            "Plant (7) with the shipped controller and observer (9): the closed-loop vector "
+            "field, external force F = F_0 + F_x x + F_t tanh(F_v xdot).",
+            plant_state_in + (
+                Port("F_hat", "N", "finite", "observer state"),
+                Port("x_star", "m", "x", "setpoint"),
+                Port("F_0", "N", "finite", "constant force (a hanging mass: m g)"),
+                Port("F_x", "N/m", "finite", "spring rate of the force"),
+                Port("F_t", "N", "finite", "amplitude of the tanh (friction-like) term"),
+                Port("F_v", "s/m", "finite", "velocity scale of the tanh term"),
+                _PARAMS,
+            ),
+            plant_rates_out + (Port("F_hat_dot", "N/s"),),
+        ),
+        FunctionSpec(
+            "geometry",
+            "Volumes (3), areas A_j = dV_j/dx and mass (5) at a position.",
+            (Port("x", "m", "x", "position"), _PARAMS),
+            (Port("M", "kg"),)
+            + tuple(Port(f"V{j}", "m^3") for j in range(1, n + 1))
+            + tuple(Port(f"A{j}", "m^2") for j in range(1, n + 1)),
+        ),
+        FunctionSpec(
+            "stepper_min_jerk",
+            "Remark 2: plunger target whose minimum-jerk trajectory delivers U at time t.",
+            (
+                Port("U", "m^3/s", "finite", "flow rate"),
+                Port("x_s0", "m", "finite", "plunger position now"),
+                Port("t", "s", "positive", "time into the trajectory (dt in a digital loop)"),
+                Port("T_f", "s", "positive", "trajectory duration (t < T_f)"),
+                Port("S", "m^2", "positive", "syringe cross-section"),
+            ),
+            (Port("x_s_star", "m"),),
+        ),
+        FunctionSpec(
+            "stepper_gain",
+            "Section IV-B: x_s* = x_s0 + k_U * (Remark 2 increment for t = dt, T_f = 2 dt).",
+            (
+                Port("U", "m^3/s", "finite", "flow rate"),
+                Port("x_s0", "m", "finite", "plunger position now"),
+                Port("k_U", "1", "finite", "dimensionless gain (6 in the experiments)"),
+                Port("dt", "s", "positive", "sampling interval"),
+                Port("S", "m^2", "positive", "syringe cross-section"),
+            ),
+            (Port("x_s_star", "m"),),
+        ),
+    )
+
+
+#: The paper's pair's registry (what ``generated/`` holds).
+FUNCTIONS = registry_for(2)
+
+
+def by_name(name: str, functions: tuple = FUNCTIONS) -> FunctionSpec:
+    """The spec of a generated function by its short name (``"controller"``, ...) in
+    ``functions`` (a :func:`registry_for`; the pair's by default)."""
+    for spec in functions:
         if spec.name == name:
             return spec
     raise KeyError(f"generated function {name!r} is not known: expected one of "
-                   f"{[s.name for s in FUNCTIONS]}")
+                   f"{[s.name for s in functions]}")

@@ -3,8 +3,10 @@
 #ifndef BELLOWPAIR_REGISTRY_H
 #define BELLOWPAIR_REGISTRY_H
 #include "bellowpair_gen.h"
-#define BP_MODEL_HASH "b9b6528b5471a2be1678c9a24633df702282e2186aa6f2d28894cef96d15920a"
+#define BP_MODEL_HASH "aa0e4eab85d939f172e1b7ae28d9e0bc0dc083b42683d40c509cf6a75d6b8bd7"
 #define BP_CASADI_VERSION "3.8.2"
+#define BP_MODEL_NAME "paper_bellows"
+#define BP_N_ACT 2 /* actuators: P1..P2, U1..U2 */
 #define BP_N_PARAMS 16
 #define BP_N_FUNCTIONS 8
 /* Ports of each function (BP_N_IN_<name>, BP_N_OUT_<name>) and the largest counts,

@@ -71,8 +71,8 @@ class Backend:
         """Whether ``expr`` depends structurally on the symbol ``var``."""
         raise NotImplementedError
 
-    def generic_volumes(self, x):
-        """``None``, or ``(V1(x), V2(x))`` as unspecified functions of ``x``.
+    def generic_volumes(self, x, n: int = 2):
+        """``None``, or ``(V_1(x), ..., V_n(x))`` as unspecified functions of ``x``.
 
         A backend that returns functions here makes eq. (3) generic, so that an identity
         proven with it holds for *any* differentiable volumes (hence for eq. (3)), with far
@@ -181,8 +181,8 @@ class _SympyBackend(Backend):
 class _SympyGenericGeometryBackend(_SympyBackend):
     name = "sympy-generic"
 
-    def generic_volumes(self, x):
-        return self.sp.Function("V_1")(x), self.sp.Function("V_2")(x)
+    def generic_volumes(self, x, n: int = 2):
+        return tuple(self.sp.Function(f"V_{j}")(x) for j in range(1, n + 1))
 
 
 @functools.lru_cache(maxsize=None)
@@ -199,7 +199,7 @@ def sympy_backend() -> Backend:
 
 @functools.lru_cache(maxsize=None)
 def sympy_generic_backend() -> Backend:
-    """The sympy backend with unspecified volume functions ``V_1(x), V_2(x)`` (see
+    """The sympy backend with unspecified volume functions ``V_1(x) ... V_N(x)`` (see
     :meth:`Backend.generic_volumes`)."""
     return _SympyGenericGeometryBackend()
 

@@ -1,6 +1,7 @@
 """The validity envelope of the model: where eqs. (3)-(7) mean something.
 
-- position: ``-x0 < x < x_M - x0`` (open), the square roots of eq. (3);
+- position: the model file's axis, open (the paper's ``-x0 < x < x_M - x0``: the square
+  roots of eq. (3));
 - pressures: ``-P_atm <= P <= P_max`` with ``P_max = pressure_ratio * Gamma0`` (Assumption 3,
   ``|P| << Gamma0``; default ratio 1e-3, i.e. 2 MPa for water);
 - every other input: finite.
@@ -15,7 +16,7 @@ from dataclasses import dataclass
 
 from .errors import EnvelopeError
 from .validate import real
-from .params import PhysicalParams
+from .params import ModelParams
 
 __all__ = ["Bound", "Envelope"]
 
@@ -64,11 +65,17 @@ class Envelope:
     pressure: Bound
 
     @classmethod
-    def from_params(cls, phys: PhysicalParams, pressure_ratio: float = 1e-3) -> "Envelope":
-        """The envelope of ``phys``; ``pressure_ratio`` sets ``P_max = ratio * Gamma0``."""
+    def from_params(cls, phys, pressure_ratio: float = 1e-3) -> "Envelope":
+        """The envelope of ``phys`` (a :class:`PhysicalParams`: the paper's pair, or a
+        :class:`~.params.ModelParams`: its model file's axis at its values);
+        ``pressure_ratio`` sets ``P_max = ratio * Gamma0``."""
         real("Envelope.pressure_ratio", pressure_ratio, lambda v: 0 < v < 1, "in (0, 1)")
+        if isinstance(phys, ModelParams):
+            x_lo, x_hi = phys.model.axis(phys.values)
+        else:
+            x_lo, x_hi = -phys.x0, phys.x_M - phys.x0
         return cls(
-            x=Bound(-phys.x0, phys.x_M - phys.x0, "m"),
+            x=Bound(x_lo, x_hi, "m"),
             pressure=Bound(-phys.P_atm, pressure_ratio * phys.Gamma0, "Pa", True, True),
         )
 
@@ -85,11 +92,11 @@ class Envelope:
         raise ValueError(f"bound kind = {kind!r} is not known: expected x, pressure, finite "
                          f"or positive")
 
-    def sample(self, n: int, rng, margin: float = 1e-3):
-        """``n`` states ``(x, xdot, P1, P2)`` drawn uniformly inside the envelope.
+    def sample(self, n: int, rng, margin: float = 1e-3, n_actuators: int = 2):
+        """``n`` states ``(x, xdot, P_1, ..., P_N)`` drawn uniformly inside the envelope.
 
         ``margin`` is the fraction of each range kept clear of its ends; velocities are drawn
-        in +-0.1 m/s.  Returns a float array of shape ``(n, 4)``.
+        in +-0.1 m/s.  Returns a float array of shape ``(n, 2 + n_actuators)``.
         """
         import numpy as np
 
@@ -100,6 +107,5 @@ class Envelope:
         return np.column_stack([
             uniform(self.x, n),
             rng.uniform(-0.1, 0.1, n),
-            uniform(self.pressure, n),
-            uniform(self.pressure, n),
+            *[uniform(self.pressure, n) for _ in range(n_actuators)],
         ])

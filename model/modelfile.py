@@ -10,6 +10,9 @@ paper's pair)::
     [definitions]  NAME = "expression"     evaluated in order
     [axis]         x_min, x_max = "expression"   the model holds on the open (x_min, x_max)
     [[actuator]]   name, volume = "expression of x"   one table per actuator, in state order
+    [potential]    energy = "expression of x"   optional: a conservative force's energy, J
+                   (a spring: "k_s*(x - x_s)**2/2"); it joins the Hamiltonian
+    [units]        NAME = "unit"            optional: a parameter's unit, for the manifest
 
 **Nothing in a file is run.**  An expression is parsed by :func:`ast.parse` into a syntax
 tree and nothing more: :func:`compile_expression` walks that tree and accepts only numbers,
@@ -62,7 +65,10 @@ PAPER_MODEL = Path(__file__).with_name("paper_bellows.toml")
 AXIS_SAMPLES = 2001
 AXIS_INSET = 1e-9
 
-_TABLES = ("model", "parameters", "definitions", "axis", "actuator")
+_TABLES = ("model", "parameters", "definitions", "axis", "actuator", "potential", "units")
+_POTENTIAL_KEYS = ("energy",)
+#: The units of the required parameters (the others' come from ``[units]``, else "SI").
+REQUIRED_UNITS = {"Gamma0": "Pa", "rho": "kg/m^3", "R": "N*s/m", "m": "kg"}
 _MODEL_KEYS = ("name", "description")
 _AXIS_KEYS = ("x_min", "x_max")
 _ACTUATOR_KEYS = ("name", "volume")
@@ -291,10 +297,42 @@ class ModelFile:
     actuators: tuple
     source: Path
     sha256: str
+    axis_exprs: tuple = (None, None)
+    potential_energy: Expr | None = None
+    units: tuple = ()
 
     @property
     def n_actuators(self) -> int:
         return len(self.actuators)
+
+    @property
+    def actuator_names(self) -> tuple:
+        return tuple(a.name for a in self.actuators)
+
+    def unit(self, parameter: str) -> str:
+        """A parameter's unit: the required ones' are known, the others' from ``[units]``."""
+        return REQUIRED_UNITS.get(parameter) or dict(self.units).get(parameter, "SI")
+
+    def axis(self, parameters: dict | None = None) -> tuple:
+        """``(x_min, x_max)`` [m] with the parameters' values replaced by ``parameters``
+        (floats); the file's own values give :attr:`x_min`, :attr:`x_max`."""
+        if not parameters:
+            return self.x_min, self.x_max
+        from .backend import sympy_backend
+
+        be = sympy_backend()
+        env = self.environment(be.sym("x"), be, {k: float(v) for k, v in parameters.items()
+                                                  if k in self.parameters})
+        ends = []
+        for expr, fixed in zip(self.axis_exprs, (self.x_min, self.x_max)):
+            ends.append(fixed if expr is None else float(expr.emit(env, be).evalf()))
+        return tuple(ends)
+
+    def potential(self, x, be, parameters: dict | None = None):
+        """The ``[potential]`` energy ``Phi(x)`` [J] on backend ``be``, or ``None``."""
+        if self.potential_energy is None:
+            return None
+        return self.potential_energy.emit(self.environment(x, be, parameters), be)
 
     def environment(self, x, be, parameters: dict | None = None) -> dict:
         """Name -> backend value for ``x``, the parameters (``parameters`` may replace
@@ -412,17 +450,37 @@ def load_model(path) -> ModelFile:
         specs.append(ActuatorSpec(act_name, compile_expression(
             f"{at}.volume", table.get("volume"), known | {AXIS_VARIABLE})))
 
-    candidate = ModelFile(name=name, description=description, parameters=parameters,
-                          definitions=tuple(definitions), x_min=math.nan, x_max=math.nan,
-                          actuators=tuple(specs), source=path,
-                          sha256=hashlib.sha256(raw).hexdigest())
+    potential = None
+    if "potential" in data:
+        table = _table(where, data, "potential")
+        _known(where, "[potential]", table, _POTENTIAL_KEYS)
+        if "energy" not in table:
+            raise ParameterError(f"{where}: potential", sorted(table),
+                                 "an energy = \"expression of x\" [J]")
+        potential = compile_expression(f"{where}: potential.energy", table["energy"],
+                                       known | {AXIS_VARIABLE})
+    units = []
+    if "units" in data:
+        for key, unit in _table(where, data, "units").items():
+            if key not in parameters:
+                raise ParameterError(f"{where}: units.{key}", unit,
+                                     f"the unit of a parameter (no parameter {key!r})")
+            if not isinstance(unit, str) or not unit or len(unit) > 40:
+                raise ParameterError(f"{where}: units.{key}", unit,
+                                     "a unit as a short string (\"m\", \"m^3\", \"N/m\")")
+            units.append((key, unit))
+
+    common = dict(name=name, description=description, parameters=parameters,
+                  definitions=tuple(definitions), actuators=tuple(specs), source=path,
+                  sha256=hashlib.sha256(raw).hexdigest(),
+                  axis_exprs=(ends["x_min"][0], ends["x_max"][0]),
+                  potential_energy=potential, units=tuple(units))
+    candidate = ModelFile(x_min=math.nan, x_max=math.nan, **common)
     x_min, x_max = (_axis_end(where, key, *ends[key], candidate) for key in _AXIS_KEYS)
     if not x_min < x_max:
         raise ParameterError(f"{where}: axis", (x_min, x_max),
                              "x_min < x_max (a non-empty interval)")
-    model_file = ModelFile(name=name, description=description, parameters=parameters,
-                           definitions=tuple(definitions), x_min=x_min, x_max=x_max,
-                           actuators=tuple(specs), source=path, sha256=candidate.sha256)
+    model_file = ModelFile(x_min=x_min, x_max=x_max, **common)
     _check_on_the_axis(where, model_file)
     return model_file
 
@@ -473,6 +531,17 @@ def _check_on_the_axis(where, model_file) -> None:
     span = model_file.x_max - model_file.x_min
     grid = np.linspace(model_file.x_min + AXIS_INSET * span, model_file.x_max - AXIS_INSET * span,
                        AXIS_SAMPLES)
+    Phi = model_file.potential(x, be)
+    if Phi is not None:
+        with np.errstate(all="ignore"):
+            e = np.asarray(sympy.lambdify(x, sympy.diff(Phi, x), "numpy")(grid),
+                           dtype=complex) * np.ones_like(grid)
+        bad = ~(np.isfinite(e) & (e.imag == 0))
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise ParameterError(f"{where}: potential.energy", model_file.potential_energy.text,
+                                 f"an energy whose force -dPhi/dx is finite and real on the "
+                                 f"axis ({e[k]:.4g} N at x = {grid[k]!r} m)")
     volumes = model_file.volumes(x, be)
     for spec, volume in zip(model_file.actuators, volumes):
         at = f"{where}: actuator {spec.name!r}"

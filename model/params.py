@@ -15,6 +15,9 @@ from .validate import real
 
 __all__ = [
     "PhysicalParams",
+    "ModelParams",
+    "param_layout",
+    "model_values",
     "Gains",
     "GAIN_PRESETS",
     "PARAM_LAYOUT",
@@ -230,7 +233,7 @@ def gains_table(name: str, value) -> tuple:
 # The runtime parameter vector of every generated function that takes ``params``:
 # (name, unit, owner).  Order is part of the C interface (recorded in generated/manifest.json).
 PARAM_LAYOUT = tuple(
-    [(f.name, unit, "PhysicalParams") for f, unit in zip(
+    [(f.name, unit, "model") for f, unit in zip(
         [f for f in fields(PhysicalParams) if f.name != "P_atm"],
         ["Pa", "kg/m^3", "N*s/m", "kg", "m", "m^3", "1", "m", "m", "1", "m", "m"],
     )]
@@ -239,30 +242,125 @@ PARAM_LAYOUT = tuple(
 )
 
 
-def param_vector(phys: PhysicalParams, gains: Gains) -> tuple:
-    """The runtime parameter vector, in the order of :data:`PARAM_LAYOUT`."""
-    values = []
-    for name, _unit, owner in PARAM_LAYOUT:
-        values.append(float(getattr(phys if owner == "PhysicalParams" else gains, name)))
-    return tuple(values)
+def param_layout(model=None) -> tuple:
+    """The runtime parameter vector of a model's generated functions: ``(name, unit, owner)``
+    for each of the model file's ``[parameters]`` in the file's order (owner ``"model"``),
+    then the gains (owner ``"Gains"``).  ``model``: a :class:`~.modelfile.ModelFile`, or
+    ``None`` for the paper's (:data:`PARAM_LAYOUT`, which this equals; tested)."""
+    if model is None:
+        return PARAM_LAYOUT
+    return (tuple((name, model.unit(name), "model") for name in model.parameters)
+            + tuple((name, GAIN_UNITS[name], "Gains") for name in GAIN_NAMES))
 
 
-def symbolic_params(be, vector=None):
-    """Symbols for every entry of :data:`PARAM_LAYOUT`, as one namespace.
+def model_values(phys, model=None) -> dict:
+    """``{parameter: float}`` of a model's parameters from ``phys``: a
+    :class:`PhysicalParams` (the paper's pair), a :class:`ModelParams` or a mapping."""
+    names = [n for n, _u, owner in param_layout(model) if owner != "Gains"]
+    if isinstance(phys, ModelParams):
+        phys = phys.values
+    if isinstance(phys, dict):
+        missing = [n for n in names if n not in phys]
+        if missing:
+            raise ParameterError("model parameters", sorted(phys),
+                                 f"values of {', '.join(missing)} too")
+        return {n: float(phys[n]) for n in names}
+    return {n: float(getattr(phys, n)) for n in names}
+
+
+def param_vector(phys, gains: Gains, model=None) -> tuple:
+    """The runtime parameter vector, in the order of :func:`param_layout` of ``model``."""
+    values = model_values(phys, model)
+    return tuple(float(values[name]) if owner != "Gains" else float(getattr(gains, name))
+                 for name, _unit, owner in param_layout(model))
+
+
+class ModelParams:
+    """The parameter values of any model file: the file's, some of them replaced.
+
+    The model's counterpart of :class:`PhysicalParams` (which is the paper's pair's, typed):
+    attribute access by parameter name (``prm.Gamma0``), plus ``P_atm`` (Pa, 1e5 unless the
+    file has a parameter ``P_atm``), and the model it belongs to.
+
+    Parameters
+    ----------
+    model : ModelFile
+    name : str, keyword only
+        What errors call the parameters (``"model"`` in a rig file).
+    **changes : float
+        Values replacing the file's (each a parameter of the file).
+
+    Raises
+    ------
+    ParameterError
+        An unknown parameter, a value that is not a finite number, ``Gamma0, rho, m`` not
+        > 0, ``R`` < 0.
+    """
+
+    _POSITIVE = {"Gamma0": "Pa", "rho": "kg/m^3", "m": "kg", "P_atm": "Pa"}
+
+    def __init__(self, model, *, name: str = "model", **changes):
+        values = dict(model.parameters)
+        for key, value in changes.items():
+            if key not in values:
+                raise ParameterError(f"{name}.{key}", value, f"a parameter of "
+                                     f"{model.name}: one of {', '.join(values)}")
+            values[key] = real(f"{name}.{key}", value, None, "a finite number (SI)")
+        for key, unit in self._POSITIVE.items():
+            if key in values:
+                real(f"{name}.{key}", values[key], lambda v: v > 0, f"> 0 {unit}")
+        real(f"{name}.R", values["R"], lambda v: v >= 0, ">= 0 N*s/m")
+        object.__setattr__(self, "model", model)
+        object.__setattr__(self, "values", values)
+        object.__setattr__(self, "_name", name)
+
+    def __getattr__(self, key):
+        values = self.__dict__.get("values", {})
+        if key in values:
+            return values[key]
+        if key == "P_atm":
+            return 1e5
+        raise AttributeError(key)
+
+    def __setattr__(self, key, value):
+        raise AttributeError("ModelParams is immutable: use replace()")
+
+    def __eq__(self, other):
+        return (isinstance(other, ModelParams) and other.model.sha256 == self.model.sha256
+                and other.values == self.values)
+
+    def __hash__(self):
+        return hash((self.model.sha256, tuple(sorted(self.values.items()))))
+
+    def __repr__(self):
+        return f"ModelParams({self.model.name}, {self.values!r})"
+
+    def replace(self, *, name: str | None = None, **changes) -> "ModelParams":
+        """A copy with some parameters changed (validated again)."""
+        base = {k: v for k, v in self.values.items() if v != self.model.parameters[k]}
+        return ModelParams(self.model, name=name or self._name, **dict(base, **changes))
+
+
+def symbolic_params(be, vector=None, model=None):
+    """Symbols for every entry of :func:`param_layout` of ``model``, as one namespace.
 
     Parameters
     ----------
     be : Backend
     vector : optional
-        For CasADi, an ``SX`` column of length ``len(PARAM_LAYOUT)`` whose entries become the
-        parameters; by default each parameter is its own symbol.
+        For CasADi, an ``SX`` column of length ``len(param_layout(model))`` whose entries
+        become the parameters; by default each parameter is its own symbol.
+    model : ModelFile, optional
+        The model (default: the paper's); the namespace carries it as ``prm.model``, which
+        is how :mod:`.plant` finds the volumes.
 
     Returns
     -------
     prm : SimpleNamespace
-        Attributes named as the fields of :class:`PhysicalParams` and :class:`Gains`.
+        Attributes named as the model's parameters and the gains, and ``model``.
     """
     prm = SimpleNamespace()
-    for i, (name, _unit, _owner) in enumerate(PARAM_LAYOUT):
+    for i, (name, _unit, _owner) in enumerate(param_layout(model)):
         setattr(prm, name, vector[i] if vector is not None else be.sym(name, positive=True))
+    prm.model = model
     return prm

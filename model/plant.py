@@ -1,13 +1,18 @@
-"""The plant: eqs. (1)-(7) of Section II, each written once over a backend ``be``.
+"""The plant: eqs. (1)-(7) of Section II, each written once over a backend ``be``, for
+``N >= 1`` actuators on one axis (the paper's pair is ``N = 2``).
 
-Arguments named ``x, p, P1, P2, ...`` are scalars of the backend (CasADi ``SX`` or sympy).
-Where a function differentiates with respect to an argument, that argument must be a *symbol*
-of the backend (not a compound expression); the docstring says which.  ``prm`` is a namespace
-with the fields of :class:`~bellowpair.model.params.PhysicalParams` (floats or symbols, see
-:func:`~bellowpair.model.params.symbolic_params`).
+Arguments named ``x, p`` are scalars of the backend (CasADi ``SX`` or sympy); ``P`` and ``U``
+are sequences of ``N`` scalars, one per actuator in the model file's order.  Where a function
+differentiates with respect to an argument, that argument must be a *symbol* of the backend
+(not a compound expression); the docstring says which.  ``prm`` is a namespace with the
+model's parameters (floats or symbols, see :func:`~bellowpair.model.params.symbolic_params`)
+and, as ``prm.model``, the :class:`~bellowpair.model.modelfile.ModelFile` whose volumes it
+uses; a :class:`~bellowpair.model.params.PhysicalParams` (no ``model``) means the paper's
+file, :data:`MODEL_FILE`.
 
 State of eq. (7): position ``x`` (m), momentum ``p = M xdot`` (kg*m/s), relative pressures
-``P1, P2`` (Pa).  Inputs: flow rates ``U1, U2`` (m^3/s), external force ``F`` (N).
+``P_1 ... P_N`` (Pa).  Inputs: flow rates ``U_1 ... U_N`` (m^3/s), external force ``F`` (N,
+acting in ``-x``).  A model file's ``[potential]`` energy ``Phi(x)`` (a spring) joins ``H``.
 """
 
 from __future__ import annotations
@@ -19,6 +24,10 @@ from .modelfile import PAPER_MODEL, load_model
 from .params import K0_of
 
 __all__ = [
+    "MODEL_FILE",
+    "model_of",
+    "n_actuators",
+    "potential",
     "length",
     "volume_of_angle",
     "volumes",
@@ -45,7 +54,7 @@ def volume_of_angle(theta, prm, be):
     return K0_of(prm) * (theta - be.cos(theta) * be.sin(theta)) / theta ** 2
 
 
-#: The model file the volumes come from (the paper's pair, ``model/paper_bellows.toml``).
+#: The default model file (the paper's pair, ``model/paper_bellows.toml``).
 MODEL_FILE = PAPER_MODEL
 
 
@@ -54,40 +63,58 @@ def _model(path):
     return load_model(path)
 
 
-def volumes(x, prm, be):
-    """Eq. (3): volumes ``(V1, V2)`` of the pair at position ``x``, m^3, as the model file
-    :data:`MODEL_FILE` writes them (the paper's: actuator 2 is contracted by ``x + x0`` and
-    actuator 1 by ``x_M - x - x0``; both square roots need ``-x0 < x < x_M - x0``, the
-    validity envelope).
+def model_of(prm):
+    """The :class:`~bellowpair.model.modelfile.ModelFile` of ``prm``: ``prm.model``, or the
+    paper's file :data:`MODEL_FILE` when ``prm`` carries none."""
+    model = getattr(prm, "model", None)
+    return model if model is not None else _model(MODEL_FILE)
 
-    The file's parameters that :class:`~bellowpair.model.params.PhysicalParams` also has are
-    taken from ``prm`` (so they stay run-time inputs of the generated functions, or symbols
-    of the exact checks); any other is the file's constant.
-    """
-    generic = be.generic_volumes(x)
+
+def n_actuators(prm) -> int:
+    """``N``, the number of actuators of ``prm``'s model."""
+    return model_of(prm).n_actuators
+
+
+def _given(model, prm) -> dict:
+    # The file's parameters that prm has (all of them for a model's own namespace; for a
+    # PhysicalParams those it has fields for) stay prm's: run-time inputs of the generated
+    # functions, or symbols of the exact checks.  Any other is the file's constant.
+    return {name: getattr(prm, name) for name in model.parameters if hasattr(prm, name)}
+
+
+def volumes(x, prm, be):
+    """Eq. (3) generalised: the volumes ``(V_1, ..., V_N)`` at position ``x``, m^3, as the
+    model file writes them (the paper's: actuator 2 is contracted by ``x + x0`` and actuator 1
+    by ``x_M - x - x0``; both square roots need ``-x0 < x < x_M - x0``, the validity
+    envelope).  A backend with generic volumes (:meth:`Backend.generic_volumes`) gives
+    unspecified functions ``V_j(x)`` instead."""
+    model = model_of(prm)
+    generic = be.generic_volumes(x, model.n_actuators)
     if generic is not None:
-        return generic
-    model = _model(MODEL_FILE)
-    if model.n_actuators != 2:
-        raise ValueError(f"{model.source}: {model.n_actuators} actuator(s); the pipeline "
-                         "takes a pair so far (issue 12)")
-    given = {name: getattr(prm, name) for name in model.parameters if hasattr(prm, name)}
-    return model.volumes(x, be, given)
+        return tuple(generic)
+    return model.volumes(x, be, _given(model, prm))
+
+
+def potential(x, prm, be):
+    """The model file's ``[potential]`` energy ``Phi(x)``, J (e.g. a spring), or ``None``."""
+    model = model_of(prm)
+    return model.potential(x, be, _given(model, prm))
 
 
 def areas(x, prm, be):
-    """``A_j = dV_j/dx`` (below eq. (6)), m^2, by differentiation of eq. (3).
+    """``A_j = dV_j/dx`` (below eq. (6)), m^2, by differentiation of the volumes.
 
     ``x`` must be a symbol of ``be``.
     """
-    V1, V2 = volumes(x, prm, be)
-    return be.diff(V1, x), be.diff(V2, x)
+    return tuple(be.diff(V, x) for V in volumes(x, prm, be))
 
 
 def mass(x, prm, be):
-    """Eq. (5): total moving mass ``M = m + rho (V1 + V2)``, kg."""
-    V1, V2 = volumes(x, prm, be)
-    return prm.m + V1 * prm.rho + V2 * prm.rho
+    """Eq. (5): total moving mass ``M = m + rho (V_1 + ... + V_N)``, kg."""
+    M = prm.m
+    for V in volumes(x, prm, be):
+        M = M + V * prm.rho
+    return M
 
 
 def internal_energy(P, V, prm, be):
@@ -95,12 +122,21 @@ def internal_energy(P, V, prm, be):
     return (-P + prm.Gamma0 * be.expm1(P / prm.Gamma0)) * V
 
 
-def hamiltonian(x, p, P1, P2, prm, be):
-    """``H = p^2/(2M) + Phi_1 + Phi_2`` (Section II), J.  (``M xdot^2/2 = p^2/(2M)``.)"""
-    V1, V2 = volumes(x, prm, be)
-    M = mass(x, prm, be)
-    return (p ** 2 / (2 * M) + internal_energy(P1, V1, prm, be)
-            + internal_energy(P2, V2, prm, be))
+def hamiltonian(x, p, P, prm, be):
+    """``H = p^2/(2M) + sum_j Phi_j (+ Phi(x))`` (Section II), J.  (``M xdot^2/2 =
+    p^2/(2M)``; ``Phi(x)``: the model file's ``[potential]``, if any.)"""
+    Vs = volumes(x, prm, be)
+    _check_count("P", P, Vs)
+    H = p ** 2 / (2 * mass(x, prm, be))
+    for Pj, Vj in zip(P, Vs):
+        H = H + internal_energy(Pj, Vj, prm, be)
+    Phi = potential(x, prm, be)
+    return H if Phi is None else H + Phi
+
+
+def _check_count(what, values, Vs):
+    if len(values) != len(Vs):
+        raise ValueError(f"{what}: {len(values)} values for a model of {len(Vs)} actuators")
 
 
 def gradient(H, variables, be):
@@ -109,45 +145,44 @@ def gradient(H, variables, be):
 
 
 def structure_matrix(x, prm, be):
-    """Eq. (7): the interconnection-minus-damping matrix ``J - R`` (4 x 4, nested lists).
-
-    Rows and columns are ordered ``(x, p, P1, P2)``.  ``x`` must be a symbol.
-    """
-    V1, V2 = volumes(x, prm, be)
-    A1, A2 = areas(x, prm, be)
-    G01 = prm.Gamma0 * A1 / V1
-    G02 = prm.Gamma0 * A2 / V2
-    return [
-        [0, 1, 0, 0],
-        [-1, -prm.R, G01, G02],
-        [0, -G01, 0, 0],
-        [0, -G02, 0, 0],
-    ]
+    """Eq. (7): the interconnection-minus-damping matrix ``J - R``, ``(N+2) x (N+2)`` nested
+    lists, rows and columns ordered ``(x, p, P_1, ..., P_N)``.  ``x`` must be a symbol."""
+    Vs = volumes(x, prm, be)
+    G0 = [prm.Gamma0 * A / V for A, V in zip(areas(x, prm, be), Vs)]
+    n = len(Vs)
+    rows = [[0, 1] + [0] * n, [-1, -prm.R] + G0]
+    for j in range(n):
+        rows.append([0, -G0[j]] + [0] * n)
+    return rows
 
 
-def input_vector(x, U1, U2, F, prm, be):
-    """Eq. (7): the input term ``(0, -F, Gamma0 U1/V1, Gamma0 U2/V2)``."""
-    V1, V2 = volumes(x, prm, be)
-    return [0, -F, prm.Gamma0 * U1 / V1, prm.Gamma0 * U2 / V2]
+def input_vector(x, U, F, prm, be):
+    """Eq. (7): the input term ``(0, -F, Gamma0 U_1/V_1, ..., Gamma0 U_N/V_N)``."""
+    Vs = volumes(x, prm, be)
+    _check_count("U", U, Vs)
+    return [0, -F] + [prm.Gamma0 * Uj / Vj for Uj, Vj in zip(U, Vs)]
 
 
-def dynamics(x, p, P1, P2, U1, U2, F, prm, be):
-    """Eq. (7): ``d/dt (x, p, P1, P2) = (J - R) grad H + g(U, F)``.
+def dynamics(x, p, P, U, F, prm, be):
+    """Eq. (7): ``d/dt (x, p, P_1..P_N) = (J - R) grad H + g(U, F)``.
 
-    ``x, p, P1, P2`` must be symbols (the gradient of ``H`` is taken with respect to them).
+    ``x, p`` and every ``P_j`` must be symbols (the gradient of ``H`` is taken with respect
+    to them).
 
     Returns
     -------
-    list of 4 scalars
-        ``(xdot, pdot, P1dot, P2dot)`` in m/s, N, Pa/s, Pa/s.
+    list of N + 2 scalars
+        ``(xdot, pdot, P_1dot, ..., P_Ndot)`` in m/s, N, Pa/s.
     """
-    H = hamiltonian(x, p, P1, P2, prm, be)
-    flow = matvec(structure_matrix(x, prm, be), gradient(H, [x, p, P1, P2], be))
-    return [f + g for f, g in zip(flow, input_vector(x, U1, U2, F, prm, be))]
+    H = hamiltonian(x, p, P, prm, be)
+    flow = matvec(structure_matrix(x, prm, be), gradient(H, [x, p, *P], be))
+    return [f + g for f, g in zip(flow, input_vector(x, U, F, prm, be))]
 
 
-def pressure_dynamics(x, xdot, U1, U2, prm, be):
-    """Eq. (6): ``P_j dot = Gamma0 (U_j - A_j xdot)/V_j``, Pa/s.  ``x`` must be a symbol."""
-    V1, V2 = volumes(x, prm, be)
-    A1, A2 = areas(x, prm, be)
-    return (prm.Gamma0 * (U1 - A1 * xdot) / V1, prm.Gamma0 * (U2 - A2 * xdot) / V2)
+def pressure_dynamics(x, xdot, U, prm, be):
+    """Eq. (6): ``P_j dot = Gamma0 (U_j - A_j xdot)/V_j``, Pa/s, ``j = 1..N``.  ``x`` must be
+    a symbol."""
+    Vs = volumes(x, prm, be)
+    _check_count("U", U, Vs)
+    return tuple(prm.Gamma0 * (Uj - Aj * xdot) / Vj
+                 for Uj, Aj, Vj in zip(U, areas(x, prm, be), Vs))

@@ -69,7 +69,8 @@ EXTENSION = "bellowpair._bellowpair"
 
 
 def _layer(module: str) -> str:
-    if module == EXTENSION:
+    # The extension, and the module that generates, builds and loads a model's own one.
+    if module in (EXTENSION, "bellowpair.extensions"):
         return "compiled"
     parts = module.split(".")
     if parts[:2] == ["bellowpair", "firmware_host"]:

@@ -5,6 +5,12 @@
  * its range) before calling the generated code, checks every output is finite, and returns a
  * tuple of floats.  Work arrays are allocated once, at construction; a call allocates only
  * its result tuple.  The generated code itself never allocates.
+ *
+ * Generic in the model's number of actuators N = BP_N_ACT (bellowpair_registry.h): the
+ * closed-loop state is (x, p, P1..PN, F_hat), the plant's (x, p, P1..PN).  The module's name
+ * is BP_MODULE (default _bellowpair, the installed bellowpair._bellowpair); an extension
+ * built on demand for another model (bellowpair.extensions) is compiled with
+ * -DBP_MODULE=_bp_<model name>, so that several models' extensions load side by side.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -12,6 +18,27 @@
 #include <string.h>
 
 #include "bellowpair_registry.h"
+
+#define BP_STR_(a) #a
+#define BP_STR(a) BP_STR_(a)
+#define BP_CAT_(a, b) a##b
+#define BP_CAT(a, b) BP_CAT_(a, b)
+
+#ifndef BP_MODULE
+#define BP_MODULE _bellowpair
+#define BP_MODULE_QUALNAME "bellowpair._bellowpair"
+#endif
+#ifndef BP_MODULE_QUALNAME
+#define BP_MODULE_QUALNAME BP_STR(BP_MODULE)
+#endif
+
+#if !defined(BP_N_ACT) || !defined(BP_MODEL_NAME)
+#error "bellowpair_registry.h names neither N nor the model: regenerate it (make generate)"
+#endif
+
+#define BP_CL_N (BP_N_ACT + 3)    /* (x, p, P1..PN, F_hat) */
+#define BP_PLANT_N (BP_N_ACT + 2) /* (x, p, P1..PN) */
+#define BP_DOPRI5_MAX_N BP_CL_N
 #include "_dopri5.h"
 
 /* Every array below is sized at compile time from the generated sizes: the registry's port
@@ -340,7 +367,7 @@ static PyGetSetDef BPFunction_getset[] = {
     {NULL, NULL, NULL, NULL, NULL}};
 
 static PyTypeObject BPFunctionType = {
-    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "bellowpair._bellowpair.Function",
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = BP_MODULE_QUALNAME ".Function",
     .tp_basicsize = sizeof(BPFunction),
     .tp_dealloc = (destructor)BPFunction_dealloc,
     .tp_flags = Py_TPFLAGS_DEFAULT,
@@ -368,18 +395,20 @@ static PyObject *mod_function_names(PyObject *m, PyObject *unused) {
 
 /* ---- the closed loop, integrated in C (bp_closed_loop + Dormand-Prince 5(4)) ---------- */
 
-#define BP_CL_N 5 /* (x, p, P1, P2, F_hat) */
-#define BP_PLANT_N 4 /* (x, p, P1, P2) */
-
-/* What the integrators pass to and expect from the functions they call. */
-_Static_assert(BP_N_IN_closed_loop == 11 && BP_N_OUT_closed_loop == BP_CL_N,
-               "bp_cl_rhs passes 11 inputs to bp_closed_loop and reads BP_CL_N rates");
-_Static_assert(BP_N_IN_controller == 7 && BP_N_OUT_controller == 4,
-               "bp_cl_rhs passes 7 inputs to bp_controller and reads 4 outputs");
-_Static_assert(BP_N_IN_plant == 8 && BP_N_OUT_plant == BP_PLANT_N,
-               "bp_eval_plant passes 8 inputs to bp_plant and reads BP_PLANT_N rates");
-_Static_assert(BP_N_IN_geometry == 2 && BP_N_OUT_geometry == 5,
-               "bp_velocity passes 2 inputs to bp_geometry and reads 5 outputs");
+/* What the integrators pass to and expect from the functions they call (N = BP_N_ACT). */
+_Static_assert(BP_N_ACT >= 1, "a model has at least one actuator");
+_Static_assert(BP_N_IN_closed_loop == BP_N_ACT + 9 && BP_N_OUT_closed_loop == BP_CL_N,
+               "bp_cl_rhs passes N + 9 inputs to bp_closed_loop (x, p, P1..PN, F_hat, x_star, "
+               "F_0, F_x, F_t, F_v, params) and reads BP_CL_N rates");
+_Static_assert(BP_N_IN_controller == BP_N_ACT + 5 && BP_N_OUT_controller == BP_N_ACT + 2,
+               "bp_cl_rhs passes N + 5 inputs to bp_controller (x, xdot, P1..PN, F_hat, x_star, "
+               "params) and reads N + 2 outputs (U1..UN, F_hat_dot, F_tilde)");
+_Static_assert(BP_N_IN_plant == 2 * BP_N_ACT + 4 && BP_N_OUT_plant == BP_PLANT_N,
+               "bp_eval_plant passes 2N + 4 inputs to bp_plant (x, p, P1..PN, U1..UN, F, params) "
+               "and reads BP_PLANT_N rates");
+_Static_assert(BP_N_IN_geometry == 2 && BP_N_OUT_geometry == 2 * BP_N_ACT + 1,
+               "bp_velocity passes 2 inputs to bp_geometry and reads 2N + 1 outputs "
+               "(M, V1..VN, A1..AN)");
 _Static_assert(BP_CL_N <= BP_DOPRI5_MAX_N, "the closed loop has more states than bp_dopri5");
 
 /* Work arrays shared by the functions the integrators call: the largest generated sizes
@@ -407,22 +436,28 @@ static int bp_velocity(const double *y, const double *params, casadi_int *iw, ca
                        double *xdot) {
     double geo[BP_N_OUT_geometry];
     const casadi_real *garg[bp_geometry_SZ_ARG] = {&y[0], params};
-    casadi_real *gres[bp_geometry_SZ_RES] = {&geo[0], &geo[1], &geo[2], &geo[3], &geo[4]};
+    casadi_real *gres[bp_geometry_SZ_RES] = {NULL};
+    for (int i = 0; i < BP_N_OUT_geometry; i++) gres[i] = &geo[i];
     if (bp_geometry(garg, gres, iw, w, 0) != 0) return 3;
     *xdot = y[1] / geo[0];
     return 0;
 }
 
-/* Eq. (7) at state y (x, p, P1, P2) moving at xdot, with flows U and the force law
- * F_0 + F_x x + F_t tanh(F_v xdot).  Shared by both integrators. */
+/* Eq. (7) at state y (x, p, P1..PN) moving at xdot, with flows U (N of them) and the force
+ * law F_0 + F_x x + F_t tanh(F_v xdot).  Shared by both integrators. */
 static int bp_eval_plant(const double *y, double xdot, const double *U,
                          const double *force_coeffs, const double *params, casadi_int *iw,
                          casadi_real *w, double *dydt) {
     double force = force_coeffs[0] + force_coeffs[1] * y[0] +
                    force_coeffs[2] * tanh(force_coeffs[3] * xdot);
-    const casadi_real *arg[bp_plant_SZ_ARG] = {&y[0], &y[1], &y[2], &y[3],
-                                               &U[0], &U[1], &force, params};
-    casadi_real *res[bp_plant_SZ_RES] = {&dydt[0], &dydt[1], &dydt[2], &dydt[3]};
+    const casadi_real *arg[bp_plant_SZ_ARG] = {NULL};
+    casadi_real *res[bp_plant_SZ_RES] = {NULL};
+    int k = 0;
+    for (int i = 0; i < BP_PLANT_N; i++) arg[k++] = &y[i]; /* x, p, P1..PN */
+    for (int j = 0; j < BP_N_ACT; j++) arg[k++] = &U[j];   /* U1..UN */
+    arg[k++] = &force;
+    arg[k] = params;
+    for (int i = 0; i < BP_PLANT_N; i++) res[i] = &dydt[i];
     return bp_plant(arg, res, iw, w, 0) != 0 ? 3 : 0;
 }
 
@@ -432,7 +467,7 @@ static int bp_cl_rhs(double t, const double *y, double *dydt, void *vctx) {
     for (int i = 0; i < BP_CL_N; i++) {
         int ok = isfinite(y[i]);
         if (i == 0) ok = ok && y[i] > c->x_lo && y[i] < c->x_hi;
-        if (i == 2 || i == 3) ok = ok && y[i] >= c->p_lo && y[i] <= c->p_hi;
+        if (i >= 2 && i < 2 + BP_N_ACT) ok = ok && y[i] >= c->p_lo && y[i] <= c->p_hi;
         if (!ok) {
             c->bad_index = i;
             c->bad_value = y[i];
@@ -441,25 +476,34 @@ static int bp_cl_rhs(double t, const double *y, double *dydt, void *vctx) {
         }
     }
     if (c->plant_params == NULL) {
-        const casadi_real *arg[bp_closed_loop_SZ_ARG] = {
-            &y[0], &y[1], &y[2], &y[3], &y[4], &c->x_star, &c->force[0], &c->force[1],
-            &c->force[2], &c->force[3], c->params};
-        casadi_real *res[bp_closed_loop_SZ_RES] = {&dydt[0], &dydt[1], &dydt[2], &dydt[3],
-                                                   &dydt[4]};
+        const casadi_real *arg[bp_closed_loop_SZ_ARG] = {NULL};
+        casadi_real *res[bp_closed_loop_SZ_RES] = {NULL};
+        int k = 0;
+        for (int i = 0; i < BP_CL_N; i++) arg[k++] = &y[i]; /* x, p, P1..PN, F_hat */
+        arg[k++] = &c->x_star;
+        for (int i = 0; i < 4; i++) arg[k++] = &c->force[i];
+        arg[k] = c->params;
+        for (int i = 0; i < BP_CL_N; i++) res[i] = &dydt[i];
         if (bp_closed_loop(arg, res, c->iw, c->w, 0) != 0) return 3;
     } else {
         /* Model mismatch: the controller measures the true velocity p/M_true and computes
          * with its own model; the plant evolves with the true parameters. */
-        double xdot, ctl_out[BP_N_OUT_controller];
+        double xdot, ctl_out[BP_N_OUT_controller]; /* U1..UN, F_hat_dot, F_tilde */
         if (bp_velocity(y, c->plant_params, c->iw, c->w, &xdot) != 0) return 3;
-        const casadi_real *carg[bp_controller_SZ_ARG] = {&y[0], &xdot, &y[2], &y[3], &y[4],
-                                                         &c->x_star, c->params};
-        casadi_real *cres[bp_controller_SZ_RES] = {&ctl_out[0], &ctl_out[1], &ctl_out[2],
-                                                   &ctl_out[3]};
+        const casadi_real *carg[bp_controller_SZ_ARG] = {NULL};
+        casadi_real *cres[bp_controller_SZ_RES] = {NULL};
+        int k = 0;
+        carg[k++] = &y[0];
+        carg[k++] = &xdot;
+        for (int j = 0; j < BP_N_ACT; j++) carg[k++] = &y[2 + j];
+        carg[k++] = &y[BP_CL_N - 1]; /* F_hat */
+        carg[k++] = &c->x_star;
+        carg[k] = c->params;
+        for (int i = 0; i < BP_N_OUT_controller; i++) cres[i] = &ctl_out[i];
         if (bp_controller(carg, cres, c->iw, c->w, 0) != 0) return 3;
         if (bp_eval_plant(y, xdot, ctl_out, c->force, c->plant_params, c->iw, c->w, dydt) != 0)
             return 3;
-        dydt[4] = ctl_out[2];
+        dydt[BP_CL_N - 1] = ctl_out[BP_N_ACT]; /* F_hat_dot */
     }
     for (int i = 0; i < BP_CL_N; i++) {
         if (!isfinite(dydt[i])) {
@@ -495,8 +539,9 @@ static int parse_doubles(PyObject *obj, double *out, Py_ssize_t n, const char *w
 /* integrate_closed_loop(params, y0, x_star, force, t_out, rtol, atol, bounds, max_steps,
  *                       plant_params=None)
  * -> (status, rows, nfev, naccept, nreject, bad_index, bad_value, bad_t, t_reached, y)
- * status 0: rows holds len(t_out) tuples of (x, p, P1, P2, F_hat); y is the state at
- * t_reached (the last accepted step), for diagnosing a failure. */
+ * status 0: rows holds len(t_out) tuples of the N + 3 states (x, p, P1..PN, F_hat); y is the
+ * state at t_reached (the last accepted step), for diagnosing a failure.  y0 and atol have
+ * N + 3 entries, bounds (x_lo, x_hi, P_lo, P_hi). */
 static PyObject *mod_integrate_closed_loop(PyObject *m, PyObject *args) {
     PyObject *o_params, *o_y0, *o_force, *o_tout, *o_atol, *o_bounds, *o_plant = Py_None;
     double x_star, rtol;
@@ -568,9 +613,7 @@ static PyObject *mod_integrate_closed_loop(PyObject *m, PyObject *args) {
     PyObject *rows = PyList_New(status == 0 ? n_out : 0);
     if (rows != NULL && status == 0) {
         for (Py_ssize_t k = 0; k < n_out; k++) {
-            PyObject *row = Py_BuildValue("(ddddd)", y_out[k * BP_CL_N], y_out[k * BP_CL_N + 1],
-                                          y_out[k * BP_CL_N + 2], y_out[k * BP_CL_N + 3],
-                                          y_out[k * BP_CL_N + 4]);
+            PyObject *row = tuple_of_doubles(&y_out[k * BP_CL_N], BP_CL_N);
             if (row == NULL) {
                 Py_CLEAR(rows);
                 break;
@@ -578,11 +621,14 @@ static PyObject *mod_integrate_closed_loop(PyObject *m, PyObject *args) {
             PyList_SET_ITEM(rows, k, row);
         }
     }
-    PyObject *result = rows == NULL ? NULL
-                                    : Py_BuildValue("(iNllliddd(ddddd))", status, rows,
-                                                    stats.nfev, stats.naccept, stats.nreject,
-                                                    ctx->bad_index, ctx->bad_value, ctx->bad_t,
-                                                    stats.t, y[0], y[1], y[2], y[3], y[4]);
+    PyObject *y_reached = rows == NULL ? NULL : tuple_of_doubles(y, BP_CL_N);
+    PyObject *result = NULL;
+    if (y_reached == NULL)
+        Py_XDECREF(rows);
+    else
+        result = Py_BuildValue("(iNlllidddN)", status, rows, stats.nfev, stats.naccept,
+                               stats.nreject, ctx->bad_index, ctx->bad_value, ctx->bad_t,
+                               stats.t, y_reached);
     PyMem_Free(t_out);
     PyMem_Free(y_out);
     PyMem_Free(ctx);
@@ -593,7 +639,7 @@ static PyObject *mod_integrate_closed_loop(PyObject *m, PyObject *args) {
 
 typedef struct {
     const double *params;
-    double U[2], force[4];
+    double U[BP_N_ACT], force[4];
     double x_lo, x_hi, p_lo, p_hi;
     int bad_index;
     double bad_value;
@@ -626,15 +672,16 @@ static int bp_plant_rhs(const double *y, double *dydt, bp_plant_ctx *c) {
     return 0;
 }
 
-/* integrate_plant(params, y0, U1, U2, force, dt, n_steps, bounds)
- *   -> (status, (x, p, P1, P2), steps_done, bad_index, bad_value)
- * Eq. (7) with the flows held constant, n_steps classical RK4 steps of dt. */
+/* integrate_plant(params, y0, U, force, dt, n_steps, bounds)
+ *   -> (status, (x, p, P1..PN), steps_done, bad_index, bad_value)
+ * Eq. (7) with the N flows U held constant, n_steps classical RK4 steps of dt; y0 has N + 2
+ * entries, bounds (x_lo, x_hi, P_lo, P_hi). */
 static PyObject *mod_integrate_plant(PyObject *m, PyObject *args) {
-    PyObject *o_params, *o_y0, *o_force, *o_bounds;
-    double U1, U2, dt;
+    PyObject *o_params, *o_y0, *o_U, *o_force, *o_bounds;
+    double dt;
     long n_steps;
-    if (!PyArg_ParseTuple(args, "OOddOdlO", &o_params, &o_y0, &U1, &U2, &o_force, &dt,
-                          &n_steps, &o_bounds))
+    if (!PyArg_ParseTuple(args, "OOOOdlO", &o_params, &o_y0, &o_U, &o_force, &dt, &n_steps,
+                          &o_bounds))
         return NULL;
     if (!(dt > 0) || !isfinite(dt) || n_steps < 0) {
         PyErr_Format(PyExc_ValueError, "dt must be > 0 and n_steps >= 0");
@@ -644,14 +691,14 @@ static PyObject *mod_integrate_plant(PyObject *m, PyObject *args) {
     double params[BP_N_PARAMS], y[BP_PLANT_N], bounds[4];
     if (c == NULL) return PyErr_NoMemory();
     if (parse_doubles(o_params, params, BP_N_PARAMS, "params") < 0 ||
-        parse_doubles(o_y0, y, BP_PLANT_N, "y0") < 0 || parse_doubles(o_force, c->force, 4, "force") < 0 ||
+        parse_doubles(o_y0, y, BP_PLANT_N, "y0") < 0 ||
+        parse_doubles(o_U, c->U, BP_N_ACT, "U (one flow per actuator)") < 0 ||
+        parse_doubles(o_force, c->force, 4, "force") < 0 ||
         parse_doubles(o_bounds, bounds, 4, "bounds") < 0) {
         PyMem_Free(c);
         return NULL;
     }
     c->params = params;
-    c->U[0] = U1;
-    c->U[1] = U2;
     c->x_lo = bounds[0];
     c->x_hi = bounds[1];
     c->p_lo = bounds[2];
@@ -672,22 +719,27 @@ static PyObject *mod_integrate_plant(PyObject *m, PyObject *args) {
             y[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
     }
     Py_END_ALLOW_THREADS
-    PyObject *result = Py_BuildValue("(i(dddd)lid)", status, y[0], y[1], y[2], y[3], done,
-                                     c->bad_index, c->bad_value);
+    PyObject *y_end = tuple_of_doubles(y, BP_PLANT_N);
+    PyObject *result = y_end == NULL ? NULL
+                                     : Py_BuildValue("(iNlid)", status, y_end, done,
+                                                     c->bad_index, c->bad_value);
     PyMem_Free(c);
     return result;
 }
 
 static PyMethodDef module_methods[] = {
     {"integrate_plant", mod_integrate_plant, METH_VARARGS,
-     "eq. (7) with constant flows, fixed-step RK4 in C; see bellowpair.firmware_host.emulator.physics"},
+     "integrate_plant(params, y0, U, force, dt, n_steps, bounds) -> (status, y, steps_done, "
+     "bad_index, bad_value): eq. (7) with the N flows U constant, fixed-step RK4 in C; see "
+     "bellowpair.firmware_host.emulator.physics"},
     {"function_names", mod_function_names, METH_NOARGS, "names of the compiled functions"},
     {"integrate_closed_loop", mod_integrate_closed_loop, METH_VARARGS,
      "integrate the shipped closed loop in C (Dormand-Prince 5(4)); see bellowpair.sim"},
     {NULL, NULL, 0, NULL}};
 
-static struct PyModuleDef moduledef = {PyModuleDef_HEAD_INIT, "_bellowpair",
-                                       "Compiled bellowpair functions (from generated/).", -1,
+static struct PyModuleDef moduledef = {PyModuleDef_HEAD_INIT, BP_STR(BP_MODULE),
+                                       "Compiled bellowpair functions of model " BP_MODEL_NAME
+                                       " (from its generated C).", -1,
                                        module_methods, NULL, NULL, NULL, NULL};
 
 /* No function's <c_symbol>_work() asks for more than its SZ_ macros (the arrays above are
@@ -710,7 +762,7 @@ static int check_work_sizes(void) {
     return 0;
 }
 
-PyMODINIT_FUNC PyInit__bellowpair(void) {
+PyMODINIT_FUNC BP_CAT(PyInit_, BP_MODULE)(void) {
     if (check_work_sizes() < 0) return NULL;
     if (PyType_Ready(&BPFunctionType) < 0) return NULL;
     PyObject *m = PyModule_Create(&moduledef);
@@ -719,7 +771,9 @@ PyMODINIT_FUNC PyInit__bellowpair(void) {
     if (PyModule_AddObject(m, "Function", (PyObject *)&BPFunctionType) < 0 ||
         PyModule_AddStringConstant(m, "MODEL_HASH", BP_MODEL_HASH) < 0 ||
         PyModule_AddStringConstant(m, "CASADI_VERSION", BP_CASADI_VERSION) < 0 ||
-        PyModule_AddIntConstant(m, "N_PARAMS", BP_N_PARAMS) < 0) {
+        PyModule_AddIntConstant(m, "N_PARAMS", BP_N_PARAMS) < 0 ||
+        PyModule_AddIntConstant(m, "N_ACTUATORS", BP_N_ACT) < 0 ||
+        PyModule_AddStringConstant(m, "MODEL_NAME", BP_MODEL_NAME) < 0) {
         Py_DECREF(m);
         return NULL;
     }

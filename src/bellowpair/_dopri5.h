@@ -18,7 +18,10 @@
 
 #include <math.h>
 
+/* The largest system: an includer may set it (the extension sets its closed loop's size). */
+#ifndef BP_DOPRI5_MAX_N
 #define BP_DOPRI5_MAX_N 8
+#endif
 
 /* f(t, y, dydt, ctx) -> 0 on success, non-zero to stop the integration with that code. */
 typedef int (*bp_rhs_t)(double t, const double *y, double *dydt, void *ctx);

@@ -138,8 +138,8 @@ def _plain_python_law(phys, gains):
     prm = SimpleNamespace(**asdict(phys), **asdict(gains))  # numeric, like a script's constants
     x, xdot, P1, P2, F_hat, x_star, p = (be.sym(n) for n in
                                          ("x", "xdot", "P1", "P2", "F_hat", "x_star", "p"))
-    U1, U2 = ctl.control_law(x, p, P1, P2, F_hat, x_star, prm, be)
-    exprs = [U1, U2, ctl.observer_rate(x, p, P1, P2, F_hat, prm, be),
+    U1, U2 = ctl.control_law(x, p, (P1, P2), F_hat, x_star, prm, be)
+    exprs = [U1, U2, ctl.observer_rate(x, p, (P1, P2), F_hat, prm, be),
              ctl.force_estimate(F_hat, p, prm)]
     exprs = [sp.sympify(e).subs(p, mass(x, prm, be) * xdot) for e in exprs]
     return sp.lambdify((x, xdot, P1, P2, F_hat, x_star), exprs, modules="math", cse=True)

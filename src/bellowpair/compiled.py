@@ -7,6 +7,13 @@ input bounds (the validity envelope) once; the hot path is the bound method ``ev
     ctl = Controller(PhysicalParams(), Gains.preset("simulation"))
     U1, U2, F_hat_dot, F_tilde = ctl.eval(x, xdot, P1, P2, F_hat, x_star)
 
+A model file other than the paper's (``model=load_model(path)``, N actuators) runs on its own
+extension, built on demand by :func:`bellowpair.extensions.extension_for` (the first time:
+CasADi and a C compiler; then neither)::
+
+    ctl = Controller(model=load_model("model/examples/three_on_one_axis.toml"))
+    U1, U2, U3, F_hat_dot, F_tilde = ctl.eval(x, xdot, P1, P2, P3, F_hat, x_star)
+
 Inputs outside the envelope or not finite raise :class:`~bellowpair.model.EnvelopeError`
 (a ``ValueError``) naming the input, its value and the allowed range.
 """
@@ -17,14 +24,18 @@ import math
 import warnings
 
 from bellowpair import _bellowpair
+from .extensions import extension_for
 from bellowpair.codegen.fingerprint import model_source_hash
-from bellowpair.codegen.registry import by_name
+from bellowpair.codegen.registry import FUNCTIONS, by_name, registry_for
 from bellowpair.model import (GAIN_PRESETS, Envelope, EnvelopeError, EvaluationError, Gains,
                     PhysicalParams, param_vector)
 from bellowpair.model.controller import LAWS
+from bellowpair.model.errors import ParameterError
+from bellowpair.model.params import ModelParams
 
 __all__ = ["CompiledFunction", "Controller", "Plant", "Geometry", "Stepper",
-           "StaleExtensionWarning", "MODEL_HASH", "CASADI_VERSION"]
+           "StaleExtensionWarning", "MODEL_HASH", "CASADI_VERSION", "resolve_model",
+           "extension_for"]
 
 MODEL_HASH = _bellowpair.MODEL_HASH
 CASADI_VERSION = _bellowpair.CASADI_VERSION
@@ -41,6 +52,28 @@ if MODEL_HASH != model_source_hash():
         "`make generate` and reinstall (`make install`)", StaleExtensionWarning, stacklevel=2)
 
 
+def resolve_model(phys, model):
+    """``(phys, model)`` made consistent: ``model`` ``None`` takes a :class:`ModelParams`'
+    own model; default ``phys``: ``PhysicalParams()`` for the paper's pair (``model`` None),
+    else ``ModelParams(model)``.
+
+    Raises
+    ------
+    ParameterError
+        ``phys`` a :class:`ModelParams` of another model file than ``model``.
+    """
+    if model is None and isinstance(phys, ModelParams):
+        model = phys.model
+    if phys is None:
+        phys = PhysicalParams() if model is None else ModelParams(model)
+    elif (model is not None and isinstance(phys, ModelParams)
+          and phys.model.sha256 != model.sha256):
+        raise ParameterError("phys", phys, f"the parameters of model {model.name!r} "
+                             f"({model.source}), not of {phys.model.name!r} "
+                             f"({phys.model.source})")
+    return phys, model
+
+
 class CompiledFunction:
     """One generated function with bound parameters and envelope-checked inputs.
 
@@ -48,20 +81,37 @@ class CompiledFunction:
     ----------
     name : str
         Short name in the registry (``"controller"``, ``"plant"``, ...).
-    phys : PhysicalParams, optional
-        Physical parameters (paper defaults).
+    phys : PhysicalParams or ModelParams, optional
+        Physical parameters (SI): by default the paper's (``PhysicalParams()``), or the model
+        file's (``ModelParams(model)``) when ``model`` is given.
     gains : Gains, optional
         Tuning gains (the simulation preset by default).
     envelope : Envelope, optional
         Bounds for the inputs (``Envelope.from_params(phys)`` by default).
+    model : ModelFile, optional, keyword only
+        The model file (:func:`~bellowpair.model.modelfile.load_model`); ``None``: the
+        paper's pair (or the model of ``phys`` if that is a :class:`ModelParams`).  Another
+        model's extension is built on demand (:func:`bellowpair.extensions.extension_for`).
+
+    Attributes
+    ----------
+    extension : module
+        The compiled extension evaluating it (``bellowpair._bellowpair`` for the paper's).
+    model : ModelFile or None
+    functions : tuple of FunctionSpec
+        The registry of the model (``registry_for(N)``).
     """
 
-    def __init__(self, name: str, phys: PhysicalParams | None = None,
-                 gains: Gains | None = None, envelope: Envelope | None = None):
-        self.phys = phys if phys is not None else PhysicalParams()
+    def __init__(self, name: str, phys: PhysicalParams | ModelParams | None = None,
+                 gains: Gains | None = None, envelope: Envelope | None = None, *,
+                 model=None):
+        self.phys, self.model = resolve_model(phys, model)
         self.gains = gains if gains is not None else GAIN_PRESETS["simulation"]
         self.envelope = envelope if envelope is not None else Envelope.from_params(self.phys)
-        self.spec = by_name(name)
+        self.functions = FUNCTIONS if self.model is None else registry_for(
+            self.model.n_actuators)
+        self.spec = by_name(name, self.functions)
+        self.extension = extension_for(self.model)
         bounds = []
         has_params = False
         for port in self.spec.inputs:
@@ -70,8 +120,8 @@ class CompiledFunction:
                 continue
             b = self.envelope.bound(port.bound, port.unit)
             bounds.append((port.name, port.unit, b.low, b.high, b.low_closed, b.high_closed))
-        params = param_vector(self.phys, self.gains) if has_params else None
-        self._f = _bellowpair.Function(name, params, bounds, EnvelopeError, EvaluationError)
+        params = param_vector(self.phys, self.gains, self.model) if has_params else None
+        self._f = self.extension.Function(name, params, bounds, EnvelopeError, EvaluationError)
         #: The hot path: ``eval(*inputs) -> tuple`` of outputs, in registry order.
         self.eval = self._f.eval
         self.input_names = tuple(p.name for p in self.spec.inputs if p.bound != "params")
@@ -96,8 +146,8 @@ class CompiledFunction:
 
 
 class Controller(CompiledFunction):
-    """Observer (9) and control law: ``eval(x, xdot, P1, P2, F_hat, x_star)``
-    -> ``(U1, U2, F_hat_dot, F_tilde)`` in m^3/s, m^3/s, N/s, N.
+    """Observer (9) and control law: ``eval(x, xdot, P1, ..., PN, F_hat, x_star)``
+    -> ``(U1, ..., UN, F_hat_dot, F_tilde)`` in m^3/s, N/s, N (the pair: ``N = 2``).
 
     ``law`` is one of :data:`~bellowpair.model.controller.LAWS`: ``"shipped"`` (default,
     the corrected law that ``make verify`` proves), ``"matching"`` (rows 3-4 of eq. (17) as
@@ -107,25 +157,27 @@ class Controller(CompiledFunction):
     FUNCTION_OF_LAW = {"shipped": "controller", "matching": "controller_matching",
                        "printed": "controller_printed"}
 
-    def __init__(self, phys=None, gains=None, law: str = "shipped", envelope=None):
+    def __init__(self, phys=None, gains=None, law: str = "shipped", envelope=None, *,
+                 model=None):
         if law not in LAWS:
             raise ValueError(f"law = {law!r} is not known: expected one of {sorted(LAWS)}")
         self.law = law
-        super().__init__(self.FUNCTION_OF_LAW[law], phys, gains, envelope)
+        super().__init__(self.FUNCTION_OF_LAW[law], phys, gains, envelope, model=model)
 
 
 class Plant(CompiledFunction):
-    """Eq. (7): ``eval(x, p, P1, P2, U1, U2, F)`` -> ``(xdot, pdot, P1dot, P2dot)``."""
+    """Eq. (7): ``eval(x, p, P1, ..., PN, U1, ..., UN, F)``
+    -> ``(xdot, pdot, P1dot, ..., PNdot)`` in m/s, N, Pa/s."""
 
-    def __init__(self, phys=None, envelope=None):
-        super().__init__("plant", phys, None, envelope)
+    def __init__(self, phys=None, envelope=None, *, model=None):
+        super().__init__("plant", phys, None, envelope, model=model)
 
 
 class Geometry(CompiledFunction):
-    """``eval(x)`` -> ``(M, V1, V2, A1, A2)`` in kg, m^3, m^3, m^2, m^2."""
+    """``eval(x)`` -> ``(M, V1, ..., VN, A1, ..., AN)`` in kg, m^3, m^2."""
 
-    def __init__(self, phys=None, envelope=None):
-        super().__init__("geometry", phys, None, envelope)
+    def __init__(self, phys=None, envelope=None, *, model=None):
+        super().__init__("geometry", phys, None, envelope, model=model)
 
 
 class Stepper:

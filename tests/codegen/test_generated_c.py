@@ -27,7 +27,6 @@ import json
 import math
 import os
 import re
-import shutil
 import subprocess
 import sys
 import textwrap
@@ -45,14 +44,13 @@ from bellowpair.codegen.registry import C_PREFIX, FUNCTIONS, by_name
 from bellowpair.model import (PARAM_LAYOUT, Envelope, EnvelopeError, Gains, PhysicalParams,
                               param_vector)
 
+from c_helpers import ALLOCATORS, LIBM, STRICT_FLAGS, run, tool, undefined_symbols
+
 REPO = Path(__file__).resolve().parents[2]
 GENERATED = REPO / "generated"
 GEN_C = GENERATED / "bellowpair_gen.c"
 HARNESS_C = Path(__file__).resolve().parent / "c" / "bp_harness.c"
 
-#: Requirement 1, verbatim.
-STRICT_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Wno-unused-parameter", "-Wpedantic",
-                "-Wconversion", "-Werror"]
 #: Requirement 3, plus float-divide-by-zero (not part of gcc's "undefined" group: inside the
 #: envelope no division may hit zero) and frame pointers for readable reports.  The harness
 #: itself is held to the strict warnings too.
@@ -64,15 +62,6 @@ SANITIZER_ENV = {
     "UBSAN_OPTIONS": "print_stacktrace=1:halt_on_error=1",
 }
 
-#: Functions of libm the generated code may call (C99 <math.h>, plus glibc's sincos, which
-#: gcc substitutes for a sin/cos pair of the same argument).
-LIBM = frozenset("""
-    sqrt cbrt hypot exp exp2 expm1 log log2 log10 log1p pow sin cos tan sincos asin acos atan
-    atan2 sinh cosh tanh asinh acosh atanh erf erfc lgamma tgamma fabs fmin fmax fmod
-    remainder floor ceil round trunc rint nearbyint copysign fma
-""".split())
-ALLOCATORS = frozenset({"malloc", "calloc", "realloc", "free", "aligned_alloc",
-                        "posix_memalign", "memalign", "valloc", "pvalloc", "reallocarray"})
 
 #: Agreement of the generated C with CasADi's evaluation: |a - b| <= REL_TOL * max(|a|, |b|)
 #: + ABS_FLOOR.  Both evaluate the same CSE'd operation sequence with the same libm, so they
@@ -97,31 +86,12 @@ N_EXTENSION = 3000      # states per function through the installed extension (r
 # helpers
 
 
-def run(cmd, *, timeout=120, **kw) -> subprocess.CompletedProcess:
-    """Run ``cmd`` (a list), capturing text output."""
-    return subprocess.run([str(c) for c in cmd], capture_output=True, text=True,
-                          timeout=timeout, **kw)
-
-
-def tool(name: str) -> str:
-    path = shutil.which(name)
-    assert path is not None, f"{name} is required for these tests and was not found on PATH"
-    return path
-
-
 def gcc(*args) -> subprocess.CompletedProcess:
     """Run gcc and fail the test with its stderr if it does not succeed."""
     proc = run([tool("gcc"), *args])
     assert proc.returncode == 0, (f"gcc {' '.join(map(str, args))} failed "
                                   f"(exit {proc.returncode}):\n{proc.stderr}")
     return proc
-
-
-def undefined_symbols(obj: Path) -> set:
-    """The undefined symbols of an object file (``nm -u``), without version suffixes."""
-    proc = run([tool("nm"), "-u", obj])
-    assert proc.returncode == 0, proc.stderr
-    return {line.split()[-1].split("@")[0] for line in proc.stdout.splitlines() if line.strip()}
 
 
 def scalar_ports(spec):

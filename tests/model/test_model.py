@@ -26,17 +26,17 @@ def _exprs(be):
     x, p, P1, P2, Fh, xs, U1, U2, F = (syms[n] for n in STATE)
     V1, V2 = plant.volumes(x, prm, be)
     A1, A2 = plant.areas(x, prm, be)
-    dyn = plant.dynamics(x, p, P1, P2, U1, U2, F, prm, be)
-    law = ctl.control_law(x, p, P1, P2, Fh, xs, prm, be)
-    law_p = ctl.control_law_printed(x, p, P1, P2, Fh, xs, prm, be)
-    law_m = ctl.control_law_matching(x, p, P1, P2, Fh, xs, prm, be)
+    dyn = plant.dynamics(x, p, (P1, P2), (U1, U2), F, prm, be)
+    law = ctl.control_law(x, p, (P1, P2), Fh, xs, prm, be)
+    law_p = ctl.control_law_printed(x, p, (P1, P2), Fh, xs, prm, be)
+    law_m = ctl.control_law_matching(x, p, (P1, P2), Fh, xs, prm, be)
     exprs = {
         "V1": V1, "V2": V2, "A1": A1, "A2": A2, "M": plant.mass(x, prm, be),
-        "H": plant.hamiltonian(x, p, P1, P2, prm, be),
+        "H": plant.hamiltonian(x, p, (P1, P2), prm, be),
         "xdot": dyn[0], "pdot": dyn[1], "P1dot": dyn[2], "P2dot": dyn[3],
-        "F_hat_dot": ctl.observer_rate(x, p, P1, P2, Fh, prm, be),
-        "varsigma": ctl.varsigma(x, P1, P2, Fh, xs, prm, be),
-        "H_d": ctl.desired_hamiltonian(x, p, P1, P2, Fh, xs, prm, be),
+        "F_hat_dot": ctl.observer_rate(x, p, (P1, P2), Fh, prm, be),
+        "varsigma": ctl.varsigma(x, (P1, P2), Fh, xs, prm, be),
+        "H_d": ctl.desired_hamiltonian(x, p, (P1, P2), Fh, xs, prm, be),
         "U1": law[0], "U2": law[1], "U1_printed": law_p[0], "U2_printed": law_p[1],
         "U1_matching": law_m[0], "U2_matching": law_m[1],
     }
@@ -126,8 +126,8 @@ def test_law_satisfies_its_matching_rows_3_and_4(envelope, rng, phys, sim_gains,
     params = ca.SX.sym("params", len(PARAM_LAYOUT))
     prm = symbolic_params(be, params)
     x, p, P1, P2, Fh, xs, F = (be.sym(n) for n in ("x", "p", "P1", "P2", "F_hat", "x_star", "F"))
-    U1, U2 = law(x, p, P1, P2, Fh, xs, prm, be)
-    res = ctl.matching_residuals(x, p, P1, P2, Fh, xs, U1, U2, F, prm, be, form=form)
+    U1, U2 = law(x, p, (P1, P2), Fh, xs, prm, be)
+    res = ctl.matching_residuals(x, p, (P1, P2), Fh, xs, (U1, U2), F, prm, be, form=form)
     V1, V2 = plant.volumes(x, prm, be)
     # Scale each residual (Pa/s) by Gamma0/V_j times the flow: the size of its terms.
     scale = [prm.Gamma0 / V1 * (ca.fabs(U1) + 1e-300), prm.Gamma0 / V2 * (ca.fabs(U2) + 1e-300)]
@@ -170,8 +170,8 @@ def test_shipped_law_is_matching_plus_observer_feed_forward(casadi_f, envelope, 
 def test_eq6_equals_rows_3_4_of_eq7(envelope, rng, phys):
     be = casadi_backend()
     x, p, P1, P2, U1, U2, F = (be.sym(n) for n in ("x", "p", "P1", "P2", "U1", "U2", "F"))
-    dyn = plant.dynamics(x, p, P1, P2, U1, U2, F, phys, be)
-    eq6 = plant.pressure_dynamics(x, p / plant.mass(x, phys, be), U1, U2, phys, be)
+    dyn = plant.dynamics(x, p, (P1, P2), (U1, U2), F, phys, be)
+    eq6 = plant.pressure_dynamics(x, p / plant.mass(x, phys, be), (U1, U2), phys, be)
     f = ca.Function("d", [x, p, P1, P2, U1, U2], [dyn[2] - eq6[0], dyn[3] - eq6[1],
                                                   ca.fabs(eq6[0]) + ca.fabs(eq6[1])])
     for row in _points(envelope, rng, 100):
@@ -183,7 +183,7 @@ def test_momentum_row_reduces_to_forces(envelope, rng, phys):
     """Row 2 of eq. (7): the fluid's internal-energy terms cancel to A1 P1 + A2 P2."""
     be = casadi_backend()
     x, p, P1, P2, F = (be.sym(n) for n in ("x", "p", "P1", "P2", "F"))
-    pdot = plant.dynamics(x, p, P1, P2, 0, 0, F, phys, be)[1]
+    pdot = plant.dynamics(x, p, (P1, P2), (0, 0), F, phys, be)[1]
     A1, A2 = plant.areas(x, phys, be)
     M = plant.mass(x, phys, be)
     expected = p ** 2 * be.diff(M, x) / (2 * M ** 2) + A1 * P1 + A2 * P2 - phys.R * p / M - F

@@ -288,3 +288,56 @@ def test_the_model_file_is_hashed_into_generated():
     from bellowpair.codegen.fingerprint import source_files
 
     assert "model/paper_bellows.toml" in [name for name, _ in source_files()]
+
+
+# ------------------------------------------------------------------ [potential] and [units]
+
+BARE_TEXT = PAPER_TEXT[:PAPER_TEXT.index("\n[units]")] + "\n"   # the issue's file, verbatim
+
+
+def _insert(tmp_path, text):
+    return _write(tmp_path, BARE_TEXT.replace("[axis]", text + "\n\n[axis]", 1))
+
+
+def test_the_shipped_file_is_the_issues_plus_units(tmp_path):
+    shipped, bare = load_model(PAPER_MODEL), load_model(_write(tmp_path, BARE_TEXT))
+    def seen(m):
+        return m.parameters, [(a.name, a.volume.text) for a in m.actuators], m.axis()
+
+    assert seen(bare) == seen(shipped)
+    assert bare.units == () and all(shipped.unit(k) != "SI" for k in shipped.parameters)
+
+def test_a_potential_and_units_are_read(tmp_path):
+    path = _insert(tmp_path, '[potential]\nenergy = "k0*(x + x0)**2/2"\n\n[units]\nL0 = "m"')
+    m = load_model(path)
+    sp = sympy_backend()
+    x = sp.sym("x")
+    assert sympy.simplify(m.potential(x, sp) - sympy.Rational(105, 100) * (x + sympy.Rational(
+        375, 100000)) ** 2 / 2) == 0
+    assert m.unit("L0") == "m" and m.unit("Gamma0") == "Pa" and m.unit("V0") == "SI"
+    assert load_model(PAPER_MODEL).potential(x, sp) is None
+
+
+@pytest.mark.parametrize("insert, match", [
+    ('[potential]\nenergy = "__import__(\'os\').system(\'touch pwned\')"',
+     r"potential.energy = .*the attribute .*is not"),
+    ('[potential]\nenergy = "k_s*x**2/2"', r"potential.energy = .*the name 'k_s' is not"),
+    ("[potential]\nspring = 1", r"\[potential\] = 'spring' .*unknown key"),
+    ("[potential]", r"potential = \[\] .*an energy"),
+    ('[potential]\nenergy = "sqrt(x)"', r"potential.energy = 'sqrt\(x\)' .*finite and real on "
+                                       r"the axis"),
+    ('[units]\nL9 = "m"', r"units.L9 = 'm' .*no parameter 'L9'"),
+    ("[units]\nL0 = 3", r"units.L0 = 3 .*a unit as a short string"),
+])
+def test_a_bad_potential_or_unit_is_refused_in_one_line(tmp_path, monkeypatch, insert, match):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ParameterError, match=match) as err:
+        load_model(_insert(tmp_path, insert))
+    assert "\n" not in str(err.value)
+    assert not (tmp_path / "pwned").exists()
+
+
+def test_the_axis_follows_replaced_parameters():
+    m = load_model(PAPER_MODEL)
+    assert m.axis() == (m.x_min, m.x_max) == (-0.00375, 0.00375)
+    assert m.axis({"x0": 0.002, "x_M": 0.006}) == pytest.approx((-0.002, 0.004), rel=1e-15)

@@ -55,11 +55,17 @@ def _output_folder(path, option: str = "--out") -> Path:
 def _cmd_generate(args) -> int:
     from bellowpair.codegen.generate import REQUIRED_FILES, generate
     from .gains import gains_from_args
+    from .models import model_from_args, model_label
     from bellowpair.verify.tuning import check_tuning
 
-    out = Path(args.out)
+    model, phys = model_from_args(args)
+    if args.out is not None:
+        out = Path(args.out)
+    else:
+        out = Path("generated") if model is None else Path("build", "models", model.name,
+                                                           "generated")
     gains = gains_from_args(args)
-    report = check_tuning(gains)
+    report = check_tuning(gains, phys)
     if not report.holds and not args.allow_unstable:
         # Before anything is written.
         print(f"bellowpair generate: {_tuning_refusal(report)}", file=sys.stderr)
@@ -71,7 +77,7 @@ def _cmd_generate(args) -> int:
     tuning = report.manifest_record()
     if args.check:
         with tempfile.TemporaryDirectory() as tmp:
-            generate(tmp, tuning=tuning)
+            generate(tmp, tuning=tuning, model=model)
             differ = [name for name in REQUIRED_FILES
                       if not (out / name).is_file()
                       or not filecmp.cmp(Path(tmp) / name, out / name, shallow=False)]
@@ -81,7 +87,7 @@ def _cmd_generate(args) -> int:
             return 1
         print(f"{out}/ matches a fresh generation ({len(REQUIRED_FILES)} files)")
         return 0
-    manifest = generate(_output_folder(out), tuning=tuning)
+    manifest = generate(_output_folder(out), tuning=tuning, model=model)
     for f in manifest["functions"]:
         ins = ", ".join(p["name"] for p in f["inputs"])
         outs = ", ".join(p["name"] for p in f["outputs"])
@@ -90,21 +96,22 @@ def _cmd_generate(args) -> int:
                else "NOT verified (--allow-unstable)")
     print(f"tuning k_p={gains.k_p:g}, k_m={gains.k_m:g}, k_i={gains.k_i:g}, "
           f"alpha={gains.alpha:g}: {verdict}")
-    print(f"wrote {', '.join(REQUIRED_FILES)} to {out}/ "
+    print(f"wrote {', '.join(REQUIRED_FILES)} to {out}/ for {model_label(model)} "
           f"(CasADi {manifest['casadi_version']}, model {manifest['model_hash'][:12]})")
     return 0
 
 
 def _cmd_tuning(args) -> int:
-    from bellowpair.model import PhysicalParams
     from .gains import gains_from_args
+    from .models import model_from_args, model_label
     from bellowpair.verify.tuning import admissible_region_plot, check_tuning
 
-    phys = PhysicalParams()
+    model, phys = model_from_args(args)
     gains = gains_from_args(args)
     _output_folder(args.out)
     report = check_tuning(gains, phys, epsilon=args.epsilon)
     m = report.mass
+    print(f"model {model_label(model)}")
     print(f"tuning k_p={gains.k_p:g} N/m, k_m={gains.k_m:g}, k_i={gains.k_i:g} 1/s, "
           f"alpha={gains.alpha:g} 1/s; R = {phys.R:g} N*s/m, epsilon = {args.epsilon:g} N/m")
     print(f"mass M(x) over the stroke [{m.x_lo:g}, {m.x_hi:g}] m: [{m.lo:.12g}, {m.hi:.12g}] kg "
@@ -135,12 +142,14 @@ def _cmd_tuning(args) -> int:
 
 
 def _cmd_verify(args) -> int:
-    from bellowpair.model import PhysicalParams
     from bellowpair.verify.report import format_table, run_verify
     from .gains import gains_from_args
+    from .models import model_from_args, model_label
 
-    claims, elapsed_s, written = run_verify(gains=gains_from_args(args), phys=PhysicalParams(),
+    model, phys = model_from_args(args)
+    claims, elapsed_s, written = run_verify(gains=gains_from_args(args), phys=phys,
                                             out_dir=_output_folder(args.out))
+    print(f"model {model_label(model)}")
     print(format_table(claims))
     shipped_fail = [c.id for c in claims if c.subject == "shipped" and not c.holds]
     printed_fail = [c.id for c in claims if c.subject == "printed" and not c.holds]
@@ -155,18 +164,20 @@ def _cmd_verify(args) -> int:
 
 def _cmd_simulate(args) -> int:
     from bellowpair import sim
-    from bellowpair.model import PhysicalParams
     from .gains import gains_from_args
+    from .models import model_from_args, model_label
     from bellowpair.verify.tuning import check_tuning
 
+    model, phys = model_from_args(args)
     gains = gains_from_args(args)
-    report = check_tuning(gains)
+    report = check_tuning(gains, phys)
     if not report.holds:
         # Simulating an unstable tuning is legitimate (to see it fail); say so up front.
         print(f"bellowpair simulate: warning: {_tuning_failures(report)}\nsimulating anyway",
               file=sys.stderr)
     config = sim.SimConfig(
-        phys=PhysicalParams(),
+        phys=phys,
+        model=model,
         gains=gains,
         law=args.law,
         x_star=args.x_star,
@@ -182,18 +193,21 @@ def _cmd_simulate(args) -> int:
         sim.write_csv(res, out / f"{force}.csv")
         results.append(res)
     sim.plot_fig2(results, out / "fig2.png")
+    print(f"model {model_label(model)}")
     print(f"closed loop, law={args.law}, gains k_p={gains.k_p:g}, k_m={gains.k_m:g}, "
           f"k_i={gains.k_i:g}, alpha={gains.alpha:g}, x* = {args.x_star!r} m, "
           f"{args.duration} s, engine {args.engine} ({config.method}) rtol={args.rtol:g}")
+    n_act = 2 if model is None else model.n_actuators
+    pressures = [f"P{j}" for j in range(1, n_act + 1)]
     header = ("force", "final x [m]", "x - x* [m]", "final F_tilde [N]", "2% settling [s]",
-              "peak |P1| [Pa]", "peak |P2| [Pa]")
+              *(f"peak |{P}| [Pa]" for P in pressures))
     print("  ".join(f"{h:>17}" for h in header))
     for res in results:
         c = res.columns
         row = (res.force, f"{res.final('x'):.9g}", f"{res.final('x') - args.x_star:.3e}",
                f"{res.final('F_tilde'):.6g}",
                f"{sim.settling_time(c['t'], c['x'], args.x_star):.3f}",
-               f"{abs(c['P1']).max():.4g}", f"{abs(c['P2']).max():.4g}")
+               *(f"{abs(c[P]).max():.4g}" for P in pressures))
         print("  ".join(f"{v:>17}" for v in row))
     print(f"wrote {', '.join(f'{f}.csv' for f in args.forces)} (+ .json metadata) and fig2.png "
           f"to {out}/")
@@ -220,6 +234,7 @@ def _cmd_info(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from .gains import add_gain_arguments
+    from .models import add_model_argument
 
     parser = argparse.ArgumentParser(
         prog="bellowpair",
@@ -230,7 +245,10 @@ def build_parser() -> argparse.ArgumentParser:
     g = sub.add_parser("generate", help="emit the controller/plant C into generated/",
                        description="Build CasADi Functions from model/ and emit C, headers and "
                                    "manifest.json (deterministic).")
-    g.add_argument("--out", default="generated", help="output folder (default: generated)")
+    g.add_argument("--out", default=None,
+                   help="output folder (default: generated for the paper's pair, "
+                        "build/models/NAME/generated for another --model)")
+    add_model_argument(g)
     g.add_argument("--check", action="store_true",
                    help="do not write: exit 1 if OUT differs from a fresh generation")
     g.add_argument("--allow-unstable", action="store_true",
@@ -244,6 +262,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Simulate eq. (7) with the compiled controller and observer "
                                    "under the forces of Section IV-A; write CSVs and fig2.png.")
     s.add_argument("--out", default="build/sim", help="output folder (default: build/sim)")
+    add_model_argument(s)
     s.add_argument("--forces", nargs="+", default=["F1", "F2", "F3"],
                    choices=["F1", "F2", "F3"], help="which external forces (default: all)")
     s.add_argument("--law", default="shipped", choices=["shipped", "matching", "printed"],
@@ -269,6 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "the admissible (alpha, k_m) region.  Exit 1 if the tuning "
                                    "fails.")
     add_gain_arguments(t)
+    add_model_argument(t)
     t.add_argument("--epsilon", type=float, default=0.0,
                    help="Remark 3: bound on c of dF/dt = c xdot, N/m (default 0)")
     t.add_argument("--out", default="build/verify",
@@ -279,6 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run every machine check of the paper's claims (as printed "
                                    "and as shipped) and write verify.json / verify.md.")
     add_gain_arguments(v)
+    add_model_argument(v)
     v.add_argument("--out", default="build", help="output folder (default: build)")
     v.set_defaults(func=_cmd_verify)
 
