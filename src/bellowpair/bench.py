@@ -531,6 +531,56 @@ def _wall(cmd, repeats: int) -> list:
     return out
 
 
+#: The models of the per-N figures: (label, file relative to model/).
+BENCH_MODELS = (("N=1 single_piston", "examples/single_piston.toml"),
+                ("N=2 paper_bellows", "paper_bellows.toml"),
+                ("N=3 three_on_one_axis", "examples/three_on_one_axis.toml"))
+
+
+def _bench_models(exe: str, quick: bool, workdir: Path, installed_ns: float) -> dict:
+    """``generate`` and ``verify`` wall time for N = 1, 2, 3 (the CLI, as a user runs it),
+    and the controller call time of a model built on demand against the installed one.
+
+    The on-demand model is a copy of the paper's file under another name: the same C, built
+    by :mod:`bellowpair.extensions` into ``workdir`` and loaded by path, so the ratio says
+    whether loading by path costs anything (it should not: same code, same call path).
+    """
+    from bellowpair import compiled, extensions
+    from bellowpair.model import GAIN_PRESETS
+    from bellowpair.model.modelfile import PAPER_MODEL, load_model
+
+    rows = []
+    for label, rel in BENCH_MODELS:
+        path = PAPER_MODEL.parent / rel
+        gen = _wall([exe, "generate", "--model", str(path), "--out",
+                     str(workdir / "gen" / path.stem)], 1 if quick else 3)
+        ver = [] if quick else _wall([exe, "verify", "--model", str(path), "--out",
+                                      str(workdir / "verify" / path.stem)], 1)
+        rows.append({"model": label, "n_actuators": load_model(path).n_actuators,
+                     "generate_s": percentile(gen, 50),
+                     "verify_s": percentile(ver, 50) if ver else None})
+    copy = workdir / "paper_copy.toml"
+    copy.write_text(PAPER_MODEL.read_text().replace('name = "paper_bellows"',
+                                                    'name = "paper_copy"', 1))
+    model = load_model(copy)
+    saved = os.environ.get(extensions.BUILD_DIR_ENV)
+    os.environ[extensions.BUILD_DIR_ENV] = str(workdir / "build")
+    try:
+        t0 = time.perf_counter()
+        ctl = compiled.Controller(None, GAIN_PRESETS["simulation"], model=model)
+        build_s = time.perf_counter() - t0
+    finally:
+        if saved is None:
+            os.environ.pop(extensions.BUILD_DIR_ENV, None)
+        else:
+            os.environ[extensions.BUILD_DIR_ENV] = saved
+    on_demand = _stats(_timeit(ctl.eval, 200_000 // (20 if quick else 1), 3 if quick else 7))
+    return {"per_model": rows, "on_demand_build_s": build_s,
+            "on_demand_controller_ns": on_demand["median"],
+            "installed_controller_ns": installed_ns,
+            "on_demand_over_installed": on_demand["median"] / installed_ns}
+
+
 def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quick: bool = False):
     """Run every benchmark and write ``out`` (JSON); return the result dict (the command
     prints it with :func:`format_table`)."""
@@ -575,6 +625,7 @@ def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quic
         simulation = _bench_simulation(phys, gains, quick)
         batch = _bench_batch(quick)
         ver_s = [] if quick else _wall([exe, "verify", "--out", str(Path(tmp) / "v")], 1)
+        models = _bench_models(exe, quick, Path(tmp) / "models", _stats(ext)["median"])
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -601,6 +652,7 @@ def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quic
             "generate_s": percentile(gen_s, 50),
             "verify_s": percentile(ver_s, 50),
         },
+        "models": models,
         "host_loop": host_loop,
         "machine": {
             "cpu": _cpu_model(),
@@ -645,6 +697,15 @@ def format_table(result) -> str:
     rows.append(("toolchain: bellowpair generate", f"{tc['generate_s']:.2f} s", "", ""))
     if tc["verify_s"] is not None:
         rows.append(("toolchain: bellowpair verify", f"{tc['verify_s']:.2f} s", "", ""))
+    md = result["models"]
+    for row in md["per_model"]:
+        verify = "" if row["verify_s"] is None else f"verify {row['verify_s']:.1f} s"
+        rows.append((f"model {row['model']}: bellowpair generate --model",
+                     f"{row['generate_s']:.2f} s", verify, ""))
+    rows.append(("controller step: a model built on demand (the paper's C, loaded by path)",
+                 f"{md['on_demand_controller_ns']:.0f} ns",
+                 f"built in {md['on_demand_build_s']:.2f} s",
+                 f"{md['on_demand_over_installed']:.2f} x installed"))
     rows += _host_loop_rows(result["host_loop"])
     widths = [max(len(r[i]) for r in rows) for i in range(4)]
     m = result["machine"]
