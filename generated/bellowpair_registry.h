@@ -3,7 +3,7 @@
 #ifndef BELLOWPAIR_REGISTRY_H
 #define BELLOWPAIR_REGISTRY_H
 #include "bellowpair_gen.h"
-#define BP_MODEL_HASH "aa0e4eab85d939f172e1b7ae28d9e0bc0dc083b42683d40c509cf6a75d6b8bd7"
+#define BP_MODEL_HASH "6e9af56edcd0892dbea6eb09b0851e97447839f9cddd0401d87c8e9df51a1599"
 #define BP_CASADI_VERSION "3.8.2"
 #define BP_MODEL_NAME "paper_bellows"
 #define BP_N_ACT 2 /* actuators: P1..P2, U1..U2 */

@@ -63,7 +63,8 @@ __all__ = [
 #: The selectable control laws: name -> one-line description.
 LAWS = {
     "shipped": "solved from the corrected closed loop (observer feed-forward); default",
-    "matching": "rows 3-4 of the matching equations (17) as printed, solved for U1, U2",
+    "matching": "the pressure rows of the matching equations (17) as printed, solved for the "
+                "flows",
     "printed": "eq. (16) exactly as printed in the paper (for reproduction)",
 }
 

@@ -328,6 +328,20 @@ class ModelFile:
             ends.append(fixed if expr is None else float(expr.emit(env, be).evalf()))
         return tuple(ends)
 
+    def check_values(self, values: dict, where: str) -> None:
+        """Refuse parameter values at which the model is not valid: the checks of
+        :func:`load_model` (a non-empty axis; on it, volumes finite and > 0, areas finite,
+        non-zero and of one sign, a finite force of the potential) at ``values`` instead of
+        the file's.  ``where`` starts each error (``"model (R = 7.0)"``)."""
+        import dataclasses
+
+        replaced = dataclasses.replace(self, parameters=dict(self.parameters, **values))
+        x_min, x_max = self.axis(values)
+        if not x_min < x_max:
+            raise ParameterError(f"{where}: axis", (x_min, x_max),
+                                 "x_min < x_max (a non-empty interval)")
+        _check_on_the_axis(where, dataclasses.replace(replaced, x_min=x_min, x_max=x_max))
+
     def potential(self, x, be, parameters: dict | None = None):
         """The ``[potential]`` energy ``Phi(x)`` [J] on backend ``be``, or ``None``."""
         if self.potential_energy is None:

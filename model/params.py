@@ -294,7 +294,8 @@ class ModelParams:
     ------
     ParameterError
         An unknown parameter, a value that is not a finite number, ``Gamma0, rho, m`` not
-        > 0, ``R`` < 0.
+        > 0, ``R`` < 0, or values at which the model file's checks fail (an empty axis, a
+        volume not > 0 or an area that vanishes on it: :meth:`ModelFile.check_values`).
     """
 
     _POSITIVE = {"Gamma0": "Pa", "rho": "kg/m^3", "m": "kg", "P_atm": "Pa"}
@@ -310,6 +311,10 @@ class ModelParams:
             if key in values:
                 real(f"{name}.{key}", values[key], lambda v: v > 0, f"> 0 {unit}")
         real(f"{name}.R", values["R"], lambda v: v >= 0, ">= 0 N*s/m")
+        changed = {k: v for k, v in values.items() if v != model.parameters[k]}
+        if changed:
+            shown = ", ".join(f"{k} = {v!r}" for k, v in changed.items())
+            model.check_values(changed, f"{name} ({model.name} with {shown})")
         object.__setattr__(self, "model", model)
         object.__setattr__(self, "values", values)
         object.__setattr__(self, "_name", name)

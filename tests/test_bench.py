@@ -38,7 +38,8 @@ def quick_bench(tmp_path_factory, repo):
         mp.setattr(bench, "QUICK_SWEEP_RATES_HZ", SWEEP_RATES_HZ)
         printed = io.StringIO()
         with contextlib.redirect_stdout(printed):
-            status = main(["bench", "--quick", "--repo", str(repo), "--out", str(out)])
+            status = main(["bench", "--quick", "--repo", str(repo), "--out", str(out),
+                           "--model", str(repo / "model" / "examples" / "cylinders.toml")])
     assert status == 0
     return json.loads(out.read_text()), printed.getvalue()
 
@@ -74,6 +75,17 @@ def test_bench_quick_writes_every_figure(quick_bench):
     # The quick run tries the paper's rate, then each sweep rate (no bisection).
     assert [r["rate_hz"] for r in doc["host_loop"]["sweep"]] == [PAPER_RATE_HZ, *SWEEP_RATES_HZ]
     assert stdout.splitlines()[-1].startswith("wrote ")
+    models = doc["models"]
+    assert [(r["model"], r["n_actuators"], r["extension"]) for r in models["per_model"]] == [
+        ("N=1 single_piston", 1, "built on demand"), ("N=2 paper_bellows", 2, "installed"),
+        ("N=3 three_on_one_axis", 3, "built on demand"),
+        ("--model cylinders.toml", 2, "built on demand")]
+    for r in models["per_model"]:
+        assert r["generate_s"] > 0 and r["controller_ns"] > 0 and r["verify_s"] is None
+    assert models["on_demand_over_installed"] == pytest.approx(
+        models["on_demand_controller_ns"] / models["installed_controller_ns"])
+    assert "model N=3 three_on_one_axis: bellowpair generate --model" in stdout
+    assert "controller step: a model built on demand" in stdout
 
 
 def _check_host_loop(hl, extension_ns):

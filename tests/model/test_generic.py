@@ -67,6 +67,12 @@ def test_model_params_are_checked_in_one_line():
         ModelParams(m, Gamma0=-1.0)
     with pytest.raises(ParameterError, match=r"rig.R = nan .*finite"):
         ModelParams(m, name="rig", R=float("nan"))
+    # Values at which the file's checks fail are refused like the file would be.
+    with pytest.raises(ParameterError, match=r"cylinder_pair with stroke = 0.08\).*actuator "
+                                             r"'LHS'.volume = .*finite volume > 0"):
+        ModelParams(m, stroke=0.08)
+    with pytest.raises(ParameterError, match=r"axis = .*x_min < x_max"):
+        ModelParams(m, stroke=-0.01)
     changed = ModelParams(m, R=7.0)
     assert changed.R == 7.0 and changed.replace(m=0.5).R == 7.0 and changed.P_atm == 1e5
     assert model_values(changed, m)["R"] == 7.0

@@ -22,36 +22,37 @@ def by_key(claims):
 
 # --- wrong variants -------------------------------------------------------------------
 
-def flipped_pressure_dynamics(x, xdot, U1, U2, prm, be):
-    P1dot, P2dot = plant.pressure_dynamics(x, xdot, U1, U2, prm, be)
-    A1, _ = plant.areas(x, prm, be)
-    V1, _ = plant.volumes(x, prm, be)
-    return P1dot + 2 * prm.Gamma0 * A1 * xdot / V1, P2dot  # sign of A_1 xdot flipped
+def flipped_pressure_dynamics(x, xdot, U, prm, be):
+    rates = list(plant.pressure_dynamics(x, xdot, U, prm, be))
+    A1 = plant.areas(x, prm, be)[0]
+    V1 = plant.volumes(x, prm, be)[0]
+    rates[0] = rates[0] + 2 * prm.Gamma0 * A1 * xdot / V1  # sign of A_1 xdot flipped
+    return tuple(rates)
 
 
-def observer_missing_alpha(x, p, P1, P2, F_hat, prm, be):
-    return ctl.observer_rate(x, p, P1, P2, F_hat, prm, be) + prm.alpha * F_hat - F_hat
+def observer_missing_alpha(x, p, P, F_hat, prm, be):
+    return ctl.observer_rate(x, p, P, F_hat, prm, be) + prm.alpha * F_hat - F_hat
 
 
-def dynamics_wrong_damping_sign(x, p, P1, P2, U1, U2, F, prm, be):
-    rows = plant.dynamics(x, p, P1, P2, U1, U2, F, prm, be)
-    return [rows[0], rows[1] + 2 * prm.R * p / plant.mass(x, prm, be), rows[2], rows[3]]
+def dynamics_wrong_damping_sign(x, p, P, U, F, prm, be):
+    rows = plant.dynamics(x, p, P, U, F, prm, be)
+    return [rows[0], rows[1] + 2 * prm.R * p / plant.mass(x, prm, be), *rows[2:]]
 
 
-def dynamics_extra_force(x, p, P1, P2, U1, U2, F, prm, be):
-    rows = plant.dynamics(x, p, P1, P2, U1, U2, F, prm, be)
-    return [rows[0], rows[1] + prm.k_p * prm.x0, rows[2], rows[3]]
+def dynamics_extra_force(x, p, P, U, F, prm, be):
+    rows = plant.dynamics(x, p, P, U, F, prm, be)
+    return [rows[0], rows[1] + prm.k_p * prm.x0, *rows[2:]]
 
 
-def s_matrix_broken_skew(x, P1, P2, F_hat, x_star, prm, be):
-    S = ctl.s_matrix(x, P1, P2, F_hat, x_star, prm, be)
+def s_matrix_broken_skew(x, P, F_hat, x_star, prm, be):
+    S = ctl.s_matrix(x, P, F_hat, x_star, prm, be)
     S[2][1] = -S[2][1]
     return S
 
 
-def s_matrix_missing_square(x, P1, P2, F_hat, x_star, prm, be):
-    S = ctl.s_matrix(x, P1, P2, F_hat, x_star, prm, be)
-    A1, _ = plant.areas(x, prm, be)
+def s_matrix_missing_square(x, P, F_hat, x_star, prm, be):
+    S = ctl.s_matrix(x, P, F_hat, x_star, prm, be)
+    A1 = plant.areas(x, prm, be)[0]
     S[2][2] = -prm.k_i / A1
     return S
 
@@ -184,8 +185,9 @@ def test_equilibrium_detects_wrong_dynamics():
 
 
 def test_global_can_hold_for_a_strictly_monotone_varsigma():
-    def varsigma_cubic(x, P1, P2, F_hat, x_star, prm, be):
+    def varsigma_cubic(x, P, F_hat, x_star, prm, be):
         A1, A2 = plant.areas(x, prm, be)
+        P1, P2 = P
         return P1 * A1 + P2 * A2 + P1 ** 3 - F_hat + prm.k_p * prm.k_m * (x - x_star)
     v = by_key(exact.check_global(varsigma=varsigma_cubic))
     assert v[("prop2.global", "printed")].holds
@@ -212,8 +214,8 @@ def test_eq20_detects_wrong_theta():
 
 
 def test_remark1_detects_wrong_s12():
-    def s_matrix_double_s12(x, P1, P2, F_hat, x_star, prm, be):
-        S = ctl.s_matrix(x, P1, P2, F_hat, x_star, prm, be)
+    def s_matrix_double_s12(x, P, F_hat, x_star, prm, be):
+        S = ctl.s_matrix(x, P, F_hat, x_star, prm, be)
         S[0][1], S[1][0] = 2 * S[0][1], 2 * S[1][0]
         return S
     (c,) = exact.check_remark1(s_matrix=s_matrix_double_s12)

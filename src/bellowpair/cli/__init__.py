@@ -153,9 +153,11 @@ def _cmd_verify(args) -> int:
     print(format_table(claims))
     shipped_fail = [c.id for c in claims if c.subject == "shipped" and not c.holds]
     printed_fail = [c.id for c in claims if c.subject == "printed" and not c.holds]
+    n_a = [c.id for c in claims if not c.applicable]
     print()
     print(f"{len(claims)} claims in {elapsed_s:.1f} s: shipped {len(shipped_fail)} failing, "
-          f"printed {len(printed_fail)} findings; wrote {', '.join(map(str, written))}")
+          f"printed {len(printed_fail)} findings, {len(n_a)} not applicable to this model; "
+          f"wrote {', '.join(map(str, written))}")
     if shipped_fail:
         print(f"shipped claims FAIL: {', '.join(shipped_fail)}", file=sys.stderr)
         return 1
@@ -218,7 +220,12 @@ def _cmd_bench(args) -> int:
     from bellowpair.bench import format_table, run_bench
 
     out = Path(args.out)
-    print(format_table(run_bench(repo=Path(args.repo), out=out, quick=args.quick)))
+    from bellowpair.model.modelfile import load_model
+
+    for path in args.model:
+        load_model(path)  # a bad file is refused before anything runs
+    print(format_table(run_bench(repo=Path(args.repo), out=out, quick=args.quick,
+                                 models=args.model)))
     print(f"wrote {out}")
     return 0
 
@@ -317,6 +324,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                "raw-C harness; default: .)")
     b.add_argument("--quick", action="store_true",
                    help="few repetitions: checks the benchmark runs, numbers are rough")
+    b.add_argument("--model", metavar="FILE", action="append", default=[],
+                   help="also measure this model file (generate, verify, controller step; "
+                        "repeatable); N = 1, 2, 3 examples are always measured")
     b.set_defaults(func=_cmd_bench)
 
     from . import analysis

@@ -1,36 +1,92 @@
-"""Exact checks (sympy) of Section III's identities, from the model's own definitions.
+"""Exact checks (sympy) of Section III's identities, from the model's own definitions, for the
+declared model: ``N >= 1`` actuators on one axis (the paper's pair is ``N = 2``).
 
 Every check takes the model functions it relies on as keyword arguments (defaulting to the
-model), so that a test can feed a deliberately wrong variant and see ``holds: false``.
-Identities are proven for unspecified volumes ``V_j(x)`` (see :mod:`.symbolic`) unless the
-claim is about eq. (3) itself.  Printed equations that are not part of the model (steps of
-the paper's proofs, such as eq. (10) or row 2 of eq. (17)) are transcribed here, each where
-it is checked, so that the check compares the print with the derivation.
+model), so that a test can feed a deliberately wrong variant and see ``holds: false``, and
+``model=`` (a :class:`~bellowpair.model.modelfile.ModelFile`, default the paper's pair).
+Identities are proven for unspecified volumes ``V_1(x) ... V_N(x)`` (see :mod:`.symbolic`;
+a model's ``[potential]`` is kept as written) unless the claim is about the model's geometry
+itself.  Printed equations that are not part of the model (steps of the paper's proofs, such
+as eq. (10) or row 2 of eq. (17)) are transcribed here, each where it is checked, so that the
+check compares the print with the derivation; for ``N != 2`` the pair's sums over two
+actuators are read as sums over ``N`` and its factor 2 (of ``2 A_j`` in eq. (16), ``2 k_i``
+in eqs. (18)-(19)) as ``N`` (as :mod:`bellowpair.model.controller` does).  A claim that means
+nothing for the model is reported as not applicable (:func:`~.claims.not_applicable`).
 """
 
 from __future__ import annotations
 
-import dataclasses
-
 import mpmath
 import sympy as sp
 
-from bellowpair.model import PhysicalParams
 from bellowpair.model import controller as ctl
 from bellowpair.model import plant, stepper
+from bellowpair.model.backend import sympy_backend
+from bellowpair.model.params import model_values
 from bellowpair.model.plant import areas, mass, volumes
-from .claims import Claim
-from .symbolic import exact_rationals, find_counterexample, is_zero, symbols
+from .claims import Claim, not_applicable
+from .symbolic import (exact_rationals, find_counterexample, is_paper, is_zero, resolve,
+                       symbols)
 
 __all__ = [
     "check_eq6", "check_eq10", "check_prop1", "check_eq12", "check_lemma1", "check_eq17_row2",
     "check_remark1", "check_eq19_20",
     "check_skew", "check_damping", "check_theta_pd", "check_lyapunov", "check_equilibrium",
     "check_global", "check_remark3", "check_remark2", "ALL_EXACT", "PHYS_CHECKS",
+    "force_text", "pressures_text", "exact_axis",
 ]
 
 LAW_FUNCTIONS = {"shipped": ctl.control_law, "matching": ctl.control_law_matching,
                  "printed": ctl.control_law_printed}
+
+
+# --------------------------------------------------------------------------------------
+# wording: the pair's where N = 2, the sum otherwise
+
+
+def pressures_text(n: int) -> str:
+    """``"P1, P2"`` for the pair, ``"P1"``, ``"P1, P2, P3"``, ``"P1, ..., P6"``."""
+    if n <= 4:
+        return ", ".join(f"P{j}" for j in range(1, n + 1))
+    return f"P1, ..., P{n}"
+
+
+def _areas_text(n: int) -> str:
+    if n <= 4:
+        return ", ".join(f"A{j}" for j in range(1, n + 1))
+    return f"A1, ..., A{n}"
+
+
+def force_text(n: int, spring: bool = False) -> str:
+    """The actuators' force as the paper writes it: ``"A1 P1 + A2 P2"`` for the pair,
+    ``"A1 P1"``, ``"A1 P1 + A2 P2 + A3 P3"``, ``"sum_j A_j P_j"`` for N > 4; ``" - dPhi/dx"``
+    appended for a model with a ``[potential]`` (the spring acts with the actuators)."""
+    text = (" + ".join(f"A{j} P{j}" for j in range(1, n + 1)) if n <= 4
+            else "sum_j A_j P_j")
+    return text + (" - dPhi/dx" if spring else "")
+
+
+def _rows(n: int) -> str:
+    """The pressure rows of eq. (7)/(13)/(17): ``"3-4"`` for the pair."""
+    return "3" if n == 1 else f"3-{n + 2}"
+
+
+def _nA(n: int, j) -> str:
+    """``"2 A_1"`` for the pair's eq. (16), ``"A_1"`` for one actuator, ``"3 A_j"``."""
+    return f"A_{j}" if n == 1 else f"{n} A_{j}"
+
+
+def _rows_require(n: int) -> str:
+    return "row 3 of (17) requires" if n == 1 else f"rows {_rows(n)} of (17) require"
+
+
+def _over(n: int, j) -> str:
+    """``"/(2 A_1)"`` for the pair, ``"/A_1"`` for one actuator."""
+    return f"/A_{j}" if n == 1 else f"/({n} A_{j})"
+
+
+def _has_spring(s) -> bool:
+    return plant.potential(s.x, s.prm, sympy_backend()) is not None
 
 
 def _fail_info(residual, s):
@@ -56,19 +112,20 @@ def _identity(cid, subject, statement, residual, s, ok_detail, fail_detail, corr
 # eq. (6), eq. (10), Proposition 1
 
 
-def check_eq6(dynamics=plant.dynamics, pressure_dynamics=plant.pressure_dynamics):
-    s = symbols()
-    x, p, P1, P2 = s.x, s.p, s.P1, s.P2
-    U1, U2 = s.be.sym("U1"), s.be.sym("U2")
-    dyn = dynamics(x, p, P1, P2, U1, U2, s.F, s.prm, s.be)
-    eq6 = pressure_dynamics(x, p / mass(x, s.prm, s.be), U1, U2, s.prm, s.be)
-    res = [sp.sympify(dyn[2] - eq6[0]), sp.sympify(dyn[3] - eq6[1])]
-    ok = all(is_zero(r) for r in res)
+def check_eq6(dynamics=plant.dynamics, pressure_dynamics=plant.pressure_dynamics, model=None):
+    s = symbols(model=model)
+    x, p, P = s.x, s.p, s.P
+    U = s.flows()
+    dyn = dynamics(x, p, P, U, s.F, s.prm, s.be)
+    eq6 = pressure_dynamics(x, p / mass(x, s.prm, s.be), U, s.prm, s.be)
+    res = [sp.sympify(dyn[2 + j] - eq6[j]) for j in range(s.n)]
+    bad = [r for r in res if not is_zero(r)]
+    ok = not bad
     claim = Claim("eq6.pressure_dynamics", "printed",
-                  "rows 3-4 of eq. (7) equal eq. (6), with xdot = p/M",
+                  f"rows {_rows(s.n)} of eq. (7) equal eq. (6), with xdot = p/M",
                   "exact", ok, "identical for any volumes V_j(x)" if ok else "rows differ")
     if not ok:
-        extra, cex = _fail_info(res[0] if not is_zero(res[0]) else res[1], s)
+        extra, cex = _fail_info(bad[0], s)
         claim.detail += f"; {cex}"
         claim.residual, claim.counterexample = extra["residual"], extra["counterexample"]
     return [claim]
@@ -76,17 +133,17 @@ def check_eq6(dynamics=plant.dynamics, pressure_dynamics=plant.pressure_dynamics
 
 def _zeta_dot(s, observer_rate, dynamics, estimation_error, law=None):
     """d zeta/dt along (7) and (9) with F constant (U only matters if zeta depends on P)."""
-    x, p, P1, P2, F_hat = s.x, s.p, s.P1, s.P2, s.F_hat
-    U1, U2 = (s.be.sym("U1"), s.be.sym("U2")) if law is None else law
-    dyn = dynamics(x, p, P1, P2, U1, U2, s.F, s.prm, s.be)
+    x, p, P, F_hat = s.x, s.p, s.P, s.F_hat
+    U = s.flows() if law is None else law
+    dyn = dynamics(x, p, P, U, s.F, s.prm, s.be)
     zeta = estimation_error(F_hat, p, s.F, s.prm)
-    rates = list(dyn) + [observer_rate(x, p, P1, P2, F_hat, s.prm, s.be)]
-    return sum(sp.diff(zeta, v) * r for v, r in zip((x, p, P1, P2, F_hat), rates)), zeta
+    rates = list(dyn) + [observer_rate(x, p, P, F_hat, s.prm, s.be)]
+    return sum(sp.diff(zeta, v) * r for v, r in zip(s.rates_of, rates)), zeta
 
 
 def check_prop1(observer_rate=ctl.observer_rate, dynamics=plant.dynamics,
-                estimation_error=ctl.estimation_error):
-    s = symbols()
+                estimation_error=ctl.estimation_error, model=None):
+    s = symbols(model=model)
     zdot, zeta = _zeta_dot(s, observer_rate, dynamics, estimation_error)
     out = []
     for subject, what in (("printed", "eq. (9)"), ("shipped", "the generated observer")):
@@ -99,21 +156,21 @@ def check_prop1(observer_rate=ctl.observer_rate, dynamics=plant.dynamics,
     return out
 
 
-def check_eq10(observer_rate=ctl.observer_rate, dynamics=plant.dynamics):
-    s = symbols()
-    x, p, P1, P2, F_hat, prm, be = s.x, s.p, s.P1, s.P2, s.F_hat, s.prm, s.be
+def check_eq10(observer_rate=ctl.observer_rate, dynamics=plant.dynamics, model=None):
+    s = symbols(model=model)
+    x, p, P, F_hat, prm, be = s.x, s.p, s.P, s.F_hat, s.prm, s.be
     zdot, zeta = _zeta_dot(s, observer_rate, dynamics, ctl.estimation_error)
-    H = plant.hamiltonian(x, p, P1, P2, prm, be)
-    dxH, dpH, dP1H, dP2H = (sp.diff(H, v) for v in (x, p, P1, P2))
-    V1, V2 = volumes(x, prm, be)
-    A1, A2 = areas(x, prm, be)
+    H = plant.hamiltonian(x, p, P, prm, be)
+    dxH, dpH = sp.diff(H, x), sp.diff(H, p)
+    V = volumes(x, prm, be)
+    A = areas(x, prm, be)
     beta = ctl.beta(p, prm)
-    # Eq. (10) as printed.
-    printed = (observer_rate(x, p, P1, P2, F_hat, prm, be)
+    # Eq. (10) as printed (the pair's two pressure terms: one per actuator).
+    pressure_terms = sum(prm.Gamma0 * Aj / Vj * sp.diff(H, Pj) for Aj, Vj, Pj in zip(A, V, P))
+    printed = (observer_rate(x, p, P, F_hat, prm, be)
                + sp.diff(beta, x) * p / mass(x, prm, be)
                + sp.diff(beta, p) * (-dxH - F_hat - beta + zeta)
-               + sp.diff(beta, p) * (prm.Gamma0 * A1 / V1 * dP1H + prm.Gamma0 * A2 / V2 * dP2H
-                                     - prm.R * dpH))
+               + sp.diff(beta, p) * (pressure_terms - prm.R * dpH))
     return [_identity("eq10.zeta_dot", "printed",
                       "eq. (10) is the time derivative of eq. (8) along (7)",
                       zdot - printed, s, "eq. (10) equals d zeta/dt identically",
@@ -125,17 +182,23 @@ def check_eq10(observer_rate=ctl.observer_rate, dynamics=plant.dynamics):
 
 
 def _residual_rows(s, law, form, matching_residuals):
-    U1, U2 = law(s.x, s.p, s.P1, s.P2, s.F_hat, s.x_star, s.prm, s.be)
-    return matching_residuals(s.x, s.p, s.P1, s.P2, s.F_hat, s.x_star, U1, U2, s.F, s.prm,
-                              s.be, form=form)
+    U = law(s.x, s.p, s.P, s.F_hat, s.x_star, s.prm, s.be)
+    return matching_residuals(s.x, s.p, s.P, s.F_hat, s.x_star, U, s.F, s.prm, s.be,
+                              form=form)
+
+
+#: The rows of eq. (13) the pair has: lemma1.row1 ... row4 are always reported (a row the
+#: model does not have, row 4 for N = 1, as not applicable); a model with more actuators
+#: adds lemma1.row5 ... row{N+2}.
+PAIR_ROWS = 4
 
 
 def check_lemma1(printed_law=ctl.control_law_printed, shipped_law=ctl.control_law,
-                 matching_residuals=ctl.matching_residuals):
-    s = symbols()
-    prm, be = s.prm, s.be
+                 matching_residuals=ctl.matching_residuals, model=None):
+    s = symbols(model=model)
+    prm, be, n = s.prm, s.be, s.n
     zeta = ctl.estimation_error(s.F_hat, s.p, s.F, prm)
-    varsig = ctl.varsigma(s.x, s.P1, s.P2, s.F_hat, s.x_star, prm, be)
+    varsig = ctl.varsigma(s.x, s.P, s.F_hat, s.x_star, prm, be)
     ds_dx = sp.diff(varsig, s.x)
     A = areas(s.x, prm, be)
     M = mass(s.x, prm, be)
@@ -143,14 +206,17 @@ def check_lemma1(printed_law=ctl.control_law_printed, shipped_law=ctl.control_la
     candidates = {
         2: (2 * zeta, "2 zeta", "eq. (13) row 2: the estimation error enters as +zeta, not -zeta "
                       "(with zeta = F_hat + beta - F of eq. (8))"),
-        3: (-(1 - 1 / prm.k_m) * (1 + prm.k_m * ds_dx) * s.p / (2 * A[0] * M),
-            "-(1 - 1/k_m)(1 + k_m d_x varsigma) p/(2 A_1 M)",
-            "eq. (16): use p/M_d = p/(k_m M), not p/M, in the term (1 + k_m d_x varsigma)"
-            "/(2 A_1) p/M, as rows 3-4 of (17) require"),
-        4: (-(1 - 1 / prm.k_m) * (1 + prm.k_m * ds_dx) * s.p / (2 * A[1] * M),
-            "-(1 - 1/k_m)(1 + k_m d_x varsigma) p/(2 A_2 M)",
-            "eq. (16): use p/M_d = p/(k_m M) in the term (1 + k_m d_x varsigma)/(2 A_2) p/M"),
     }
+    for j in range(1, n + 1):
+        shown = f"-(1 - 1/k_m)(1 + k_m d_x varsigma) p/({_nA(n, j)} M)"
+        if j == 1:
+            corr = (f"eq. (16): use p/M_d = p/(k_m M), not p/M, in the term (1 + k_m d_x "
+                    f"varsigma){_over(n, 1)} p/M, as {_rows_require(n)}")
+        else:
+            corr = (f"eq. (16): use p/M_d = p/(k_m M) in the term (1 + k_m d_x varsigma)"
+                    f"{_over(n, j)} p/M")
+        candidates[2 + j] = (-(1 - 1 / prm.k_m) * (1 + prm.k_m * ds_dx) * s.p / (n * A[j - 1] * M),
+                             shown, corr)
     out = []
     for subject, law, form, what in (
             ("printed", printed_law, "printed", "(7) with law (16) equals (13) as printed"),
@@ -174,24 +240,27 @@ def check_lemma1(printed_law=ctl.control_law_printed, shipped_law=ctl.control_la
                 detail = f"residual = {shown} (verified exactly); {cex}"
             out.append(Claim(cid, subject, stmt, "exact", False, detail, correction=correction,
                              **extra))
+        for i in range(len(rows) + 1, PAIR_ROWS + 1):
+            out.append(not_applicable(
+                f"lemma1.row{i}", subject, f"row {i}: {what}", "exact",
+                f"N = {n}: eq. (13) has {n + 2} rows (x, p and one pressure per actuator)"))
     return out
 
 
-def check_eq17_row2(dynamics=plant.dynamics, s_matrix=ctl.s_matrix):
+def check_eq17_row2(dynamics=plant.dynamics, s_matrix=ctl.s_matrix, model=None):
     """Row 2 of eq. (17) as printed, with the parameters (15)."""
-    s = symbols()
-    x, p, P1, P2, F_hat, x_star, prm, be = (s.x, s.p, s.P1, s.P2, s.F_hat, s.x_star, s.prm,
-                                            s.be)
-    open_row = dynamics(x, p, P1, P2, 0, 0, s.F, prm, be)[1]
-    S = s_matrix(x, P1, P2, F_hat, x_star, prm, be)
+    s = symbols(model=model)
+    x, p, P, F_hat, x_star, prm, be = s.x, s.p, s.P, s.F_hat, s.x_star, s.prm, s.be
+    open_row = dynamics(x, p, P, [0] * s.n, s.F, prm, be)[1]
+    S = s_matrix(x, P, F_hat, x_star, prm, be)
     M_d = prm.k_m * mass(x, prm, be)
-    varsig = ctl.varsigma(x, P1, P2, F_hat, x_star, prm, be)
+    varsig = ctl.varsigma(x, P, F_hat, x_star, prm, be)
     Omega_d = prm.k_p * (x_star - x) ** 2 / 2
     zeta = ctl.estimation_error(F_hat, p, s.F, prm)
-    A1, A2 = areas(x, prm, be)
+    A = areas(x, prm, be)
     common = (-S[0][1] * (sp.diff(Omega_d, x) + sp.diff(p ** 2 / M_d, x) / 2
                           + varsig * sp.diff(varsig, x))
-              - (-S[1][1]) * p / M_d + S[1][2] * varsig * A1 + S[1][3] * varsig * A2)
+              - (-S[1][1]) * p / M_d + sum(S[1][2 + j] * varsig * A[j] for j in range(s.n)))
     printed_rhs = common - zeta - prm.alpha * p
     corrected_rhs = common + zeta
     res = open_row - printed_rhs
@@ -212,33 +281,40 @@ def check_eq17_row2(dynamics=plant.dynamics, s_matrix=ctl.s_matrix):
 # eq. (13): skew symmetry and damping
 
 
-def check_skew(s_matrix=ctl.s_matrix):
-    s = symbols()
-    S = s_matrix(s.x, s.P1, s.P2, s.F_hat, s.x_star, s.prm, s.be)
-    bad = [(i, j) for i in range(4) for j in range(4)
+def check_skew(s_matrix=ctl.s_matrix, model=None):
+    s = symbols(model=model)
+    S = s_matrix(s.x, s.P, s.F_hat, s.x_star, s.prm, s.be)
+    size = s.n + 2
+    bad = [(i, j) for i in range(size) for j in range(size)
            if i != j and not is_zero(S[i][j] + S[j][i])]
     detail = ("S + S^T has zero off-diagonal entries: J = (S - S^T)/2 is skew, the damping "
               "is diagonal" if not bad else f"S + S^T is not zero at entries {bad}")
+    if not bad and s.n != 2:
+        share = "" if s.n == 1 else f"{s.n} "
+        detail += (f" ({size} x {size}; the force error shared equally, S_2j = (1 + k_m d_x "
+                   f"varsigma)/({share}d_Pj varsigma))")
     return [Claim("eq13.skew", "printed",
                   "the interconnection part of the closed-loop matrix of (13) is skew-symmetric",
                   "exact", not bad, detail)]
 
 
-def check_damping(s_matrix=ctl.s_matrix):
-    s = symbols()
-    prm = s.prm
-    S = s_matrix(s.x, s.P1, s.P2, s.F_hat, s.x_star, prm, s.be)
-    R_d = [[-(S[i][j] + S[j][i]) * sp.Rational(1, 2) for j in range(4)] for i in range(4)]
+def check_damping(s_matrix=ctl.s_matrix, model=None):
+    s = symbols(model=model)
+    prm, size = s.prm, s.n + 2
+    S = s_matrix(s.x, s.P, s.F_hat, s.x_star, prm, s.be)
+    R_d = [[-(S[i][j] + S[j][i]) * sp.Rational(1, 2) for j in range(size)] for i in range(size)]
     M = mass(s.x, prm, s.be)
-    A1, A2 = areas(s.x, prm, s.be)
-    expected = [0, prm.k_m * (prm.R - prm.alpha * M), prm.k_i / A1 ** 2, prm.k_i / A2 ** 2]
-    diagonal = all(is_zero(R_d[i][j]) for i in range(4) for j in range(4) if i != j)
-    entries = all(is_zero(R_d[i][i] - expected[i]) for i in range(4))
+    A = areas(s.x, prm, s.be)
+    expected = [0, prm.k_m * (prm.R - prm.alpha * M)] + [prm.k_i / Aj ** 2 for Aj in A]
+    diagonal = all(is_zero(R_d[i][j]) for i in range(size) for j in range(size) if i != j)
+    entries = all(is_zero(R_d[i][i] - expected[i]) for i in range(size))
     ok = diagonal and entries
-    detail = ("dissipation = diag(0, k_m (R - alpha M), k_i/A_1^2, k_i/A_2^2): PSD <=> "
+    pressures = ", ".join(f"k_i/A_{j}^2" for j in range(1, s.n + 1)) if s.n <= 4 else \
+        "k_i/A_j^2 (j = 1..N)"
+    detail = (f"dissipation = diag(0, k_m (R - alpha M), {pressures}): PSD <=> "
               "alpha <= R/M (k_m > 0) and k_i >= 0, matching Remark 3's 0 < alpha < R/M "
               "(strict for positive damping); M varies with x, so it must hold for M_max"
-              if ok else "the dissipation part is not diag(0, S22, S33, S44) as (15) states")
+              if ok else "the dissipation part is not diag(0, S22, S33, ...) as (15) states")
     return [Claim("eq13.damping_psd", "printed",
                   "the dissipation part of (13) is positive semi-definite; the condition it "
                   "reduces to is Remark 3's bound on alpha", "exact", ok, detail)]
@@ -255,22 +331,24 @@ def _minors(T):
     return m1, m2, m3
 
 
-def check_theta_pd(theta_printed=ctl.theta_printed, theta_shipped=ctl.theta_shipped):
-    s = symbols()
-    prm = s.prm
+def check_theta_pd(theta_printed=ctl.theta_printed, theta_shipped=ctl.theta_shipped,
+                   model=None):
+    s = symbols(model=model)
+    prm, n = s.prm, s.n
     M = mass(s.x, prm, s.be)
     W = (prm.R - prm.alpha * M) * prm.alpha * prm.k_m
     out = []
     for subject, theta in (("printed", theta_printed), ("shipped", theta_shipped)):
         m1, m2, m3 = _minors(theta(s.x, prm, s.be))
         # Sylvester: Theta > 0 <=> m1, m2, m3 > 0.  With M, k_m, alpha > 0:
-        # m1 = (R - alpha M)/(k_m M^2), m2 = (W - 1/4)/(k_m M)^2, m3 = 2 k_i m2, and
+        # m1 = (R - alpha M)/(k_m M^2), m2 = (W - 1/4)/(k_m M)^2, m3 = N k_i m2, and
         # W > 1/4 implies R - alpha M > 0, so the condition is k_i > 0 and W > 1/4.
         ok = (is_zero(m1 - (prm.R - prm.alpha * M) / (prm.k_m * M ** 2))
               and is_zero(m2 * (prm.k_m * M) ** 2 - (W - sp.Rational(1, 4)))
-              and is_zero(m3 - 2 * prm.k_i * m2))
+              and is_zero(m3 - n * prm.k_i * m2))
+        times = "k_i" if n == 1 else f"{n} k_i"
         detail = ("leading minors: (R - alpha M)/(k_m M^2), ((R - alpha M) alpha k_m - 1/4)"
-                  "/(k_m M)^2, 2 k_i times that; with alpha, k_m, M > 0 the first follows "
+                  f"/(k_m M)^2, {times} times that; with alpha, k_m, M > 0 the first follows "
                   "from the second" if ok else "the minors do not reduce to the stated "
                                                "conditions")
         out.append(Claim("prop2.theta_pd", subject,
@@ -281,35 +359,37 @@ def check_theta_pd(theta_printed=ctl.theta_printed, theta_shipped=ctl.theta_ship
 
 def _psi_dot(s, law, observer_rate=ctl.observer_rate, dynamics=plant.dynamics,
              lyapunov_function=ctl.lyapunov_function):
-    x, p, P1, P2, F_hat, prm, be = s.x, s.p, s.P1, s.P2, s.F_hat, s.prm, s.be
-    U1, U2 = law(x, p, P1, P2, F_hat, s.x_star, prm, be)
-    rates = list(dynamics(x, p, P1, P2, U1, U2, s.F, prm, be))
-    rates.append(observer_rate(x, p, P1, P2, F_hat, prm, be))
-    Psi = lyapunov_function(x, p, P1, P2, F_hat, s.x_star, s.F, prm, be)
-    return sum(sp.diff(Psi, v) * r for v, r in zip((x, p, P1, P2, F_hat), rates))
+    x, p, P, F_hat, prm, be = s.x, s.p, s.P, s.F_hat, s.prm, s.be
+    U = law(x, p, P, F_hat, s.x_star, prm, be)
+    rates = list(dynamics(x, p, P, U, s.F, prm, be))
+    rates.append(observer_rate(x, p, P, F_hat, prm, be))
+    Psi = lyapunov_function(x, p, P, F_hat, s.x_star, s.F, prm, be)
+    return sum(sp.diff(Psi, v) * r for v, r in zip(s.rates_of, rates))
 
 
 def _quadratic(s, theta):
-    xb = ctl.lyapunov_state(s.x, s.p, s.P1, s.P2, s.F_hat, s.x_star, s.F, s.prm, s.be)
+    xb = ctl.lyapunov_state(s.x, s.p, s.P, s.F_hat, s.x_star, s.F, s.prm, s.be)
     T = theta(s.x, s.prm, s.be)
     return sum(xb[i] * T[i][j] * xb[j] for i in range(3) for j in range(3))
 
 
 def check_lyapunov(printed_law=ctl.control_law_printed, shipped_law=ctl.control_law,
                    matching_law=ctl.control_law_matching, observer_rate=ctl.observer_rate,
-                   theta_printed=ctl.theta_printed, theta_shipped=ctl.theta_shipped):
-    s = symbols()
-    prm = s.prm
+                   theta_printed=ctl.theta_printed, theta_shipped=ctl.theta_shipped,
+                   model=None):
+    s = symbols(model=model)
+    prm, n = s.prm, s.n
     zeta = ctl.estimation_error(s.F_hat, s.p, s.F, prm)
-    varsig = ctl.varsigma(s.x, s.P1, s.P2, s.F_hat, s.x_star, prm, s.be)
-    F_hat_dot = observer_rate(s.x, s.p, s.P1, s.P2, s.F_hat, prm, s.be)
+    varsig = ctl.varsigma(s.x, s.P, s.F_hat, s.x_star, prm, s.be)
+    F_hat_dot = observer_rate(s.x, s.p, s.P, s.F_hat, prm, s.be)
     M = mass(s.x, prm, s.be)
     ds_dx = sp.diff(varsig, s.x)
     cross = 2 * s.p * zeta / (prm.k_m * M)
     drop = -varsig * F_hat_dot
     law16 = -(1 - 1 / prm.k_m) * (1 + prm.k_m * ds_dx) * varsig * s.p / M
-    statement = ("Psi_dot = -x_bar^T Theta x_bar along the full closed loop (x, p, P1, P2 and "
-                 "F_hat evolving, F constant), no term dropped")
+    statement = (f"Psi_dot = -x_bar^T Theta x_bar along the full closed loop (x, p, "
+                 f"{pressures_text(n)} and F_hat evolving, F constant), no term dropped")
+    rows = {1: "row 3", 2: "rows 3-4"}.get(n, f"the pressure rows {_rows(n)}")
     out = []
     cases = (
         ("printed", "prop2.lyapunov_derivative", printed_law, theta_printed,
@@ -319,7 +399,7 @@ def check_lyapunov(printed_law=ctl.control_law_printed, shipped_law=ctl.control_
          "cross term comes from (13)'s -zeta; the proof drops -varsigma dF_hat/dt (H_d "
          "depends on F_hat through varsigma); and (16) is not the law (17) yields",
          "ship the law solved from the corrected closed loop: (13) with +zeta in row 2 and "
-         "the observer feed-forward dF_hat/dt/(2 A_j) in rows 3-4; Theta's off-diagonal "
+         f"the observer feed-forward dF_hat/dt{_over(n, 'j')} in {rows}; Theta's off-diagonal "
          "changes sign, its minors do not"),
         ("printed", "prop2.lyapunov_derivative.eq17_law", matching_law, theta_printed,
          cross + drop,
@@ -347,57 +427,118 @@ def check_lyapunov(printed_law=ctl.control_law_printed, shipped_law=ctl.control_
     return out
 
 
+def _set_name(n: int) -> str:
+    return {1: "point", 2: "line", 3: "plane"}.get(n, f"{n - 1}-dimensional set")
+
+
 def check_equilibrium(shipped_law=ctl.control_law, dynamics=plant.dynamics,
-                      observer_rate=ctl.observer_rate):
-    s = symbols()
-    x, P1, P2, F_hat, x_star, prm, be = s.x, s.P1, s.P2, s.F_hat, s.x_star, s.prm, s.be
-    A1, A2 = areas(x, prm, be)
-    # x_bar = 0: p = 0, zeta = 0 (so F = F_hat), varsigma = 0 (solved for P2).
-    P2_on = sp.solve(sp.Eq(ctl.varsigma(x, P1, P2, F_hat, x_star, prm, be), 0), P2)[0]
+                      observer_rate=ctl.observer_rate, model=None):
+    s = symbols(model=model)
+    x, P, F_hat, x_star, prm, be, n = s.x, s.P, s.F_hat, s.x_star, s.prm, s.be, s.n
+    force = force_text(n, _has_spring(s))
+    A = areas(x, prm, be)
+    last = P[-1]
+    varsig = ctl.varsigma(x, P, F_hat, x_star, prm, be)
+    # x_bar = 0: p = 0, zeta = 0 (so F = F_hat), varsigma = 0 (solved for the last pressure;
+    # varsigma is affine in it with slope A_N != 0, so the solution is unique).
+    solutions = sp.solve(sp.Eq(varsig, 0), last)
+    unique = len(solutions) == 1 and is_zero(sp.diff(varsig, last, 2))
+    last_on = solutions[0]
     at = {s.p: 0, s.F: F_hat}
-    U1, U2 = shipped_law(x, s.p, P1, P2, F_hat, x_star, prm, be)
-    rates = list(dynamics(x, s.p, P1, P2, U1, U2, s.F, prm, be))
-    rates.append(observer_rate(x, s.p, P1, P2, F_hat, prm, be))
-    on = [sp.sympify(r).subs(at).subs(P2, P2_on) for r in rates]
+    U = shipped_law(x, s.p, P, F_hat, x_star, prm, be)
+    rates = list(dynamics(x, s.p, P, U, s.F, prm, be))
+    rates.append(observer_rate(x, s.p, P, F_hat, prm, be))
+    on = [sp.sympify(r).subs(at).subs(last, last_on) for r in rates]
     pdot_ok = is_zero(on[1] + prm.k_p * prm.k_m * (x - x_star))
     at_star = [sp.sympify(r).subs(x, x_star) for r in on]
-    line_ok = all(is_zero(r) for r in at_star)
-    # Paper: "varsigma = 0 implies A1 P1 + A2 P2 = k_p (x* - x) + F_hat".
-    paper_line = A1 * P1 + A2 * P2_on - (prm.k_p * (x_star - x) + F_hat)
-    out = [
-        Claim("prop2.equilibrium", "printed",
-              "the equilibrium (x, xdot, P1, P2) = (x*, 0, P1*, P2*) is a point",
-              "exact", not line_ok,
-              "x_bar = 0 forces x = x* (pdot = -k_p k_m (x - x*)), but then every (P1, P2) on "
-              "the line A1(x*) P1 + A2(x*) P2 = F_hat = F is an equilibrium (verified "
-              "exactly): a one-dimensional set, so no single point of it is asymptotically "
-              "stable" if line_ok else "the equilibria are not the line the analysis gives",
-              correction="state the result for the set {x = x*, p = 0, F_hat = F, "
-                         "A1 P1 + A2 P2 = F}"),
-        _identity("prop2.varsigma_zero", "printed",
-                  "varsigma = 0 implies A1 P1 + A2 P2 = k_p (x* - x) + F_hat",
-                  paper_line, s, "holds", "eq. (14) gives k_p k_m (x* - x) + F_hat: the "
-                                          "printed line misses k_m",
-                  correction="A1 P1 + A2 P2 = k_p k_m (x* - x) + F_hat"),
-        Claim("prop2.equilibrium", "shipped",
-              "x_bar = 0 implies x = x*, and the equilibria form the line "
-              "{x = x*, p = 0, F_hat = F, A1 P1 + A2 P2 = F}",
-              "exact", pdot_ok and line_ok,
-              "on x_bar = 0, pdot = -k_p k_m (x - x*); at x = x* every rate vanishes on the "
-              "line (P1 free): the closed loop converges to this set"
-              if pdot_ok and line_ok else "the equilibrium set is not as stated"),
-    ]
-    return out
+    set_ok = all(is_zero(r) for r in at_star)
+    # Paper: "varsigma = 0 implies A1 P1 + A2 P2 = k_p (x* - x) + F_hat" (the actuators'
+    # force; with a [potential] the spring's -dPhi/dx is part of it, as in varsigma).
+    spring = ctl.conservative_force(x, prm, be)
+    actuated = sum(Aj * Pj for Aj, Pj in zip(A, P)) + (0 if spring is None else spring)
+    actuated = actuated.subs(last, last_on)
+    paper_line = actuated - (prm.k_p * (x_star - x) + F_hat)
+    corrected = actuated - (prm.k_p * prm.k_m * (x_star - x) + F_hat)
+    free = pressures_text(n - 1) if n > 1 else ""
+    shape = _set_name(n)
+    if n == 1:
+        printed = Claim(
+            "prop2.equilibrium", "printed",
+            "the equilibrium (x, xdot, P1) = (x*, 0, P1*) is a point",
+            "exact", set_ok and unique and pdot_ok,
+            "x_bar = 0 forces x = x* (pdot = -k_p k_m (x - x*)) and varsigma = 0 fixes P1 "
+            f"(varsigma is affine in P1 with slope A1 != 0): the one point {{x = x*, p = 0, "
+            f"F_hat = F, {force} = F}} is the equilibrium (verified exactly; N = 1, the "
+            "pressure has no null space)" if set_ok and unique and pdot_ok
+            else "the equilibrium is not the point the analysis gives")
+    else:
+        stars = (", ".join(f"P{j}*" for j in range(1, n + 1)) if n <= 4
+                 else f"P1*, ..., P{n}*")
+        printed = Claim(
+            "prop2.equilibrium", "printed",
+            f"the equilibrium (x, xdot, {pressures_text(n)}) = (x*, 0, {stars}) is a point",
+            "exact", not set_ok,
+            f"x_bar = 0 forces x = x* (pdot = -k_p k_m (x - x*)), but then every "
+            f"({pressures_text(n)}) on the {shape} {force} = F_hat = F (areas at x = x*) is an "
+            f"equilibrium (verified exactly): a {n - 1}-dimensional set, so no single point "
+            "of it is asymptotically stable"
+            if set_ok else f"the equilibria are not the {shape} the analysis gives",
+            correction=f"state the result for the set {{x = x*, p = 0, F_hat = F, "
+                       f"{force} = F}}")
+        if n == 2 and set_ok and not _has_spring(s):
+            # The pair's wording, as the report has always printed it.
+            printed.detail = (
+                "x_bar = 0 forces x = x* (pdot = -k_p k_m (x - x*)), but then every (P1, P2) "
+                "on the line A1(x*) P1 + A2(x*) P2 = F_hat = F is an equilibrium (verified "
+                "exactly): a one-dimensional set, so no single point of it is asymptotically "
+                "stable")
+    varsigma_zero = _identity(
+        "prop2.varsigma_zero", "printed",
+        "varsigma = 0 implies A1 P1 + A2 P2 = k_p (x* - x) + F_hat" if n == 2 and
+        not _has_spring(s) else f"varsigma = 0 implies {force} = k_p (x* - x) + F_hat",
+        paper_line, s, "holds", "eq. (14) gives k_p k_m (x* - x) + F_hat: the printed line "
+                                "misses k_m",
+        correction=f"{force} = k_p k_m (x* - x) + F_hat" if is_zero(corrected) else None)
+    if n == 1:
+        shipped_stmt = (f"x_bar = 0 implies x = x*, and the equilibrium is the point "
+                        f"{{x = x*, p = 0, F_hat = F, {force} = F}}")
+        shipped_ok_detail = ("on x_bar = 0, pdot = -k_p k_m (x - x*); at x = x* every rate "
+                             "vanishes at the one point varsigma = 0 leaves (N = 1): the "
+                             "closed loop converges to this point")
+    else:
+        shipped_stmt = (f"x_bar = 0 implies x = x*, and the equilibria form the {shape} "
+                        f"{{x = x*, p = 0, F_hat = F, {force} = F}}")
+        shipped_ok_detail = (f"on x_bar = 0, pdot = -k_p k_m (x - x*); at x = x* every rate "
+                             f"vanishes on the {shape} ({free} free): the closed loop "
+                             "converges to this set")
+    shipped = Claim("prop2.equilibrium", "shipped", shipped_stmt, "exact",
+                    pdot_ok and set_ok and unique,
+                    shipped_ok_detail if pdot_ok and set_ok and unique
+                    else "the equilibrium set is not as stated")
+    return [printed, varsigma_zero, shipped]
+
+
+def exact_axis(phys, model=None) -> tuple:
+    """The axis ``(x_min, x_max)`` of ``phys`` (its model's), as exact sympy numbers: the
+    model file's axis expressions with the parameters at the exact values of their doubles
+    (the paper's: ``(-x0, x_M - x0)``)."""
+    phys, model = resolve(phys, model)
+    values = {k: sp.Rational(v) for k, v in model_values(phys, model).items()}
+    be = sympy_backend()
+    env = model.environment(sp.Symbol("x", real=True), be, values)
+    ends = []
+    for expr, fixed in zip(model.axis_exprs, (model.x_min, model.x_max)):
+        ends.append(sp.Rational(fixed) if expr is None else sp.sympify(expr.emit(env, be)))
+    return tuple(ends)
 
 
 def _numeric_areas(s, phys):
-    """``A1(x) + A2(x)`` and ``(A1, A2)`` of eq. (3) for the physical parameters ``phys``,
-    as exact sympy expressions in ``s.x`` (float constants at their exact values)."""
-    A1, A2 = areas(s.x, s.prm, s.be)
-    values = {getattr(s.prm, f.name): sp.Rational(getattr(phys, f.name))
-              for f in dataclasses.fields(phys) if hasattr(s.prm, f.name)}
-    A1, A2 = (exact_rationals(a).xreplace(values) for a in (A1, A2))
-    return A1, A2
+    """``(A_1, ..., A_N)`` of the model's volumes for the parameters ``phys``, as exact sympy
+    expressions in ``s.x`` (float constants at their exact values)."""
+    A = areas(s.x, s.prm, s.be)
+    values = {getattr(s.prm, name): sp.Rational(v)
+              for name, v in model_values(phys, s.model).items()}
+    return tuple(exact_rationals(a).xreplace(values) for a in A)
 
 
 def _sampled(expr, x, points, dps: int = 40):
@@ -406,23 +547,24 @@ def _sampled(expr, x, points, dps: int = 40):
         return [f(mpmath.mpf(p)) for p in points]
 
 
-def _area_sum_zeros(s, phys, n: int = 400):
-    """Where ``A1 + A2 = 0`` on the open stroke ``(-x0, x_M - x0)`` of ``phys``.
+def _zeros(total, x, lo, hi, n: int = 400):
+    """Where ``total(x) = 0`` on the open axis ``(lo, hi)`` (exact sympy ends).
 
-    Returns ``(zeros, exact_mid, ranges)``: the zeros found (the mid-stroke point
-    ``x_M/2 - x0``, where both actuators are contracted by ``x_M/2``, tested exactly, and
-    every sign change over ``n`` interior points, refined by bisection), whether the mid-stroke
-    zero is exact, and the sampled ranges of ``A1`` and ``A2``, m^2.
+    Returns ``(zeros, exact_mid, identically, points)``: the zeros found (the middle of the
+    axis tested exactly, and every sign change over ``n`` interior points, refined by
+    bisection), whether the middle is an exact zero, whether ``total`` is identically zero,
+    and the sample points.
     """
-    A1, A2 = _numeric_areas(s, phys)
-    total = A1 + A2
-    lo, hi = sp.Rational(-phys.x0), sp.Rational(phys.x_M) - sp.Rational(phys.x0)
-    mid = sp.Rational(phys.x_M) / 2 - sp.Rational(phys.x0)
-    exact_mid = is_zero(total.xreplace({s.x: mid}))
+    mid = (lo + hi) / 2
     points = [lo + (hi - lo) * sp.Rational(k, n + 1) for k in range(1, n + 1)]
-    values = _sampled(total, s.x, points)
+    if is_zero(total):
+        return [float(mid)], True, True, points
+    exact_mid = is_zero(total.xreplace({x: mid}))
+    if x not in total.free_symbols:
+        return ([float(mid)] if exact_mid else []), exact_mid, False, points
+    values = _sampled(total, x, points)
     zeros = [float(mid)] if exact_mid else []
-    f = sp.lambdify(s.x, total, modules="mpmath")
+    f = sp.lambdify(x, total, modules="mpmath")
     with mpmath.workdps(40):
         for a, b, fa, fb in zip(points, points[1:], values, values[1:]):
             if fa == 0 and not exact_mid:
@@ -439,68 +581,138 @@ def _area_sum_zeros(s, phys, n: int = 400):
             z = float((a + b) / 2)
             if not (exact_mid and abs(z - float(mid)) <= 1e-9 * float(hi - lo)):
                 zeros.append(z)
-    a1 = [float(v) for v in _sampled(A1, s.x, points)]
-    a2 = [float(v) for v in _sampled(A2, s.x, points)]
-    return sorted(zeros), exact_mid, ((min(a1), max(a1)), (min(a2), max(a2)))
+    return sorted(zeros), exact_mid, False, points
 
 
-def check_global(varsigma=ctl.varsigma, phys=None):
-    """Proposition 2's radial unboundedness, and its proviso ``A1 != -A2`` for the physical
-    parameters at hand (``phys``, default :class:`PhysicalParams`)."""
-    phys = PhysicalParams() if phys is None else phys
-    s = symbols(generic=False)
-    x, P1, P2, prm, be = s.x, s.P1, s.P2, s.prm, s.be
-    A1, A2 = areas(x, prm, be)
+def _ranges(A, x, points) -> list:
+    out = []
+    for a in A:
+        v = [float(t) for t in _sampled(a, x, points)] if x in a.free_symbols else [float(a)]
+        out.append((min(v), max(v)))
+    return out
+
+
+def _ranges_text(ranges) -> str:
+    parts = [f"A{j} = {a:.4g} m^2" if a == b else f"A{j} in [{a:.4g}, {b:.4g}] m^2"
+             for j, (a, b) in enumerate(ranges, 1)]
+    return ", ".join(parts) + " over the stroke (sampled)"
+
+
+def check_global(varsigma=ctl.varsigma, phys=None, model=None):
+    """Proposition 2's radial unboundedness, and its proviso ``A1 != -A2`` (for N actuators:
+    ``A1 + ... + AN != 0``; not applicable for N = 1) for the parameters at hand (``phys``:
+    a :class:`PhysicalParams` or :class:`ModelParams`; default the model's own)."""
+    phys, model = resolve(phys, model)
+    s = symbols(generic=False, model=model)
+    x, P, prm, be, n = s.x, s.P, s.prm, s.be, s.n
+    A = areas(x, prm, be)
     t = sp.Symbol("t", positive=True)
-    varsig = varsigma(x, P1, P2, s.F_hat, s.x_star, prm, be)
-    along = varsig.subs({P1: P1 + t * A2, P2: P2 - t * A1}, simultaneous=True) - varsig
+    varsig = varsigma(x, P, s.F_hat, s.x_star, prm, be)
+    A_num = _numeric_areas(s, phys)
+    lo, hi = exact_axis(phys, model)
+    paper = is_paper(model)
+    if paper:
+        stroke = f"(-x0, x_M - x0) = ({-phys.x0:.6g}, {phys.x_M - phys.x0:.6g}) m"
+    else:
+        stroke = f"(x_min, x_max) = ({float(lo):.6g}, {float(hi):.6g}) m"
+    points = [lo + (hi - lo) * sp.Rational(k, 401) for k in range(1, 401)]
+    ranges = _ranges(A_num, x, points)
+    areas_text = _ranges_text(ranges)
+    if n == 1:
+        # One actuator: varsigma is affine in P1 with slope A1, which keeps one sign on the
+        # axis: P1 -> infinity does drive varsigma to infinity.
+        slope_ok = is_zero(sp.diff(varsig, P[0]) - A[0]) and is_zero(sp.diff(varsig, P[0], 2))
+        zeros, exact_mid, identically, _pts = _zeros(A_num[0], x, lo, hi)
+        constant = x not in A_num[0].free_symbols
+        holds = slope_ok and not zeros
+        method = "exact" if constant or identically or exact_mid else "numeric-sampled"
+        if holds:
+            detail = ("N = 1: varsigma = A1 P1 + (terms free of P1) (verified exactly) and "
+                      + (f"A1 = {float(A_num[0]):.4g} m^2, a non-zero constant (exact)"
+                         if constant else
+                         f"{areas_text}: A1 keeps its sign at 400 points (sampled, not proven)")
+                      + ", so |P1| -> infinity drives |varsigma| to infinity and Psi is "
+                        "radially unbounded (no proviso needed)")
+        else:
+            detail = ("varsigma is not affine in P1 with slope A1" if not slope_ok else
+                      f"A1 = 0 at x = {', '.join(f'{z:.6g}' for z in zeros)} m inside the "
+                      f"stroke {stroke}")
+        return [
+            Claim("prop2.global", "printed",
+                  "P1 -> infinity implies varsigma -> infinity (A1 != 0), so Psi is radially "
+                  "unbounded", method, holds, detail),
+            not_applicable("prop2.global.proviso", "printed",
+                           "A1 != -A2 holds on the validity envelope", "exact",
+                           "N = 1: the proviso A1 != -A2 is the pair's (there is no A2); the "
+                           "one actuator's A1 != 0 is prop2.global's"),
+        ]
+    # N >= 2: along (A2, -A1, 0, ..., 0) (a null direction of the areas) varsigma is constant.
+    shift = {P[0]: P[0] + t * A[1], P[1]: P[1] - t * A[0]}
+    along = varsig.subs(shift, simultaneous=True) - varsig
     unbounded_fails = is_zero(along)
-    zeros, exact_mid, ((a1_lo, a1_hi), (a2_lo, a2_hi)) = _area_sum_zeros(s, phys)
-    stroke = f"(-x0, x_M - x0) = ({-phys.x0:.6g}, {phys.x_M - phys.x0:.6g}) m"
-    areas_text = (f"A1 in [{a1_lo:.4g}, {a1_hi:.4g}] m^2, A2 in [{a2_lo:.4g}, {a2_hi:.4g}] "
-                  f"m^2 over the stroke (sampled)")
-    if a1_hi < 0 < a2_lo:
+    if n == 2 and ranges[0][1] < 0 < ranges[1][0]:
         growth = f"{areas_text}: both pressures grow without bound"
     else:
         growth = f"{areas_text}: the pressures leave every bounded set"
-    if zeros:
-        mid = phys.x_M / 2 - phys.x0
-        others = [z for z in zeros if not (exact_mid and z == float(sp.Rational(phys.x_M) / 2
-                                                                   - sp.Rational(phys.x0)))]
+    direction = ("(P1, P2) + t (A2, -A1)" if n == 2 else
+                 f"({pressures_text(n)}) + t (A2, -A1" + ", 0" * (n - 2) + ")")
+    total = sum(A_num)
+    zeros, exact_mid, identically, _pts = _zeros(total, x, lo, hi)
+    sum_text = "A1 + A2" if n == 2 else " + ".join(f"A{j}" for j in range(1, n + 1)) \
+        if n <= 4 else "sum_j A_j"
+    proviso_stmt = ("A1 != -A2 holds on the validity envelope" if n == 2 else
+                    f"{sum_text} != 0 holds on the validity envelope (the pair's A1 != -A2)")
+    mid = float((lo + hi) / 2)
+    if identically:
+        proviso_detail = (f"{sum_text} = 0 identically, for every x (verified exactly): the "
+                          f"proviso fails on the whole stroke {stroke}")
+        proviso_method = "exact"
+    elif zeros:
+        others = [z for z in zeros if not (exact_mid and z == mid)]
         parts = []
         if exact_mid:
-            parts.append(f"exactly at the mid-stroke x = x_M/2 - x0 = {mid:.6g} m, where both "
-                         f"actuators are contracted by x_M/2 = {phys.x_M / 2:.6g} m (x0 = "
-                         f"{phys.x0:.6g} m, x_M = {phys.x_M:.6g} m)"
-                         + (", i.e. at the start position x = 0" if mid == 0 else ""))
+            if paper:
+                parts.append(f"exactly at the mid-stroke x = x_M/2 - x0 = {mid:.6g} m, where "
+                             f"both actuators are contracted by x_M/2 = {phys.x_M / 2:.6g} m "
+                             f"(x0 = {phys.x0:.6g} m, x_M = {phys.x_M:.6g} m)"
+                             + (", i.e. at the start position x = 0" if mid == 0 else ""))
+            else:
+                parts.append(f"exactly at the middle of the axis x = (x_min + x_max)/2 = "
+                             f"{mid:.6g} m")
         if others:
             parts.append("at " + ", ".join(f"x = {z:.6g} m" for z in others)
                          + " (sign changes, refined by bisection)")
-        proviso_detail = (f"A1 + A2 = 0 {'; and '.join(parts)}: the proviso fails inside the "
-                          f"stroke {stroke}")
+        proviso_detail = (f"{sum_text} = 0 {'; and '.join(parts)}: the proviso fails inside "
+                          f"the stroke {stroke}")
         proviso_method = "exact" if exact_mid else "numeric-sampled"
+    elif x not in total.free_symbols:
+        proviso_detail = (f"{sum_text} = {float(total):.6g} m^2, a non-zero constant (verified "
+                          f"exactly) on the stroke {stroke}")
+        proviso_method = "exact"
     else:
-        proviso_detail = (f"A1 + A2 keeps its sign at 400 points of the stroke {stroke} and "
-                          f"is not 0 at the mid-stroke x = {phys.x_M / 2 - phys.x0:.6g} m "
-                          f"(sampled, not proven)")
+        where = (f"the mid-stroke x = {mid:.6g} m" if paper
+                 else f"the middle of the axis x = {mid:.6g} m")
+        proviso_detail = (f"{sum_text} keeps its sign at 400 points of the stroke {stroke} "
+                          f"and is not 0 at {where} (sampled, not proven)")
         proviso_method = "numeric-sampled"
+    pressures = pressures_text(n)
+    proviso = "A1 != -A2" if n == 2 else f"{sum_text} != 0 (the pair's A1 != -A2)"
+    statement = (f"{pressures} -> infinity implies varsigma -> infinity provided {proviso}, "
+                 "so Psi is radially unbounded")
     return [
-        Claim("prop2.global", "printed",
-              "P1, P2 -> infinity implies varsigma -> infinity provided A1 != -A2, so Psi is "
-              "radially unbounded", "exact", not unbounded_fails,
-              "false for every x: along (P1, P2) + t (A2, -A1), t -> infinity, varsigma is "
+        Claim("prop2.global", "printed", statement, "exact", not unbounded_fails,
+              f"false for every x: along {direction}, t -> infinity, varsigma is "
               f"constant (verified exactly); with {growth}, so Psi is not radially unbounded "
-              "in (P1, P2)" if unbounded_fails else "varsigma grows along every direction",
+              f"in ({pressures})" if unbounded_fails else "varsigma grows along every direction",
               correction="claim radial unboundedness in (x - x*, p, varsigma, zeta) and "
                          "convergence to the equilibrium set, not to a point"),
-        Claim("prop2.global.proviso", "printed",
-              "A1 != -A2 holds on the validity envelope", proviso_method, not zeros,
+        Claim("prop2.global.proviso", "printed", proviso_stmt, proviso_method, not zeros,
               proviso_detail),
     ]
 
 
-def check_remark3(theta_time_varying=ctl.theta_time_varying):
-    s = symbols()
+def check_remark3(theta_time_varying=ctl.theta_time_varying, model=None):
+    s = symbols(model=model)
     prm = s.prm
     eps = sp.Symbol("epsilon", positive=True)
     M = mass(s.x, prm, s.be)
@@ -508,7 +720,8 @@ def check_remark3(theta_time_varying=ctl.theta_time_varying):
     m1, m2, m3 = _minors(T)
     W = (prm.R - prm.alpha * M) * prm.alpha
     condition = W * prm.k_m - (1 + eps * prm.k_m) ** 2 / 4
-    cond_ok = is_zero(m2 * (prm.k_m * M) ** 2 - condition) and is_zero(m3 - 2 * prm.k_i * m2)
+    cond_ok = (is_zero(m2 * (prm.k_m * M) ** 2 - condition)
+               and is_zero(m3 - s.n * prm.k_i * m2))
     k = prm.k_m
     printed_quadratic = eps ** 2 * k ** 2 - 2 * k * (-eps + 2 * W) + 1
     rearranged_ok = is_zero(printed_quadratic + 4 * condition)
@@ -541,8 +754,9 @@ def check_remark3(theta_time_varying=ctl.theta_time_varying):
 
 
 def check_remark2(shape=stepper.min_jerk_shape, printed_shape=stepper.min_jerk_shape_printed,
-                  target=stepper.stepper_target):
-    be = symbols().be
+                  target=stepper.stepper_target, model=None):
+    """Remark 2 (the stepper mapping of a flow rate): independent of the model."""
+    be = sympy_backend()
     tau, t, T, U, x0, S, dt = sp.symbols("tau t T_f U x_s0 S dt", positive=True)
 
     def boundary_ok(f):
@@ -587,8 +801,8 @@ def check_remark2(shape=stepper.min_jerk_shape, printed_shape=stepper.min_jerk_s
     ]
 
 
-def check_eq12(observer_rate=ctl.observer_rate, dynamics=plant.dynamics):
-    s = symbols()
+def check_eq12(observer_rate=ctl.observer_rate, dynamics=plant.dynamics, model=None):
+    s = symbols(model=model)
     zdot, zeta = _zeta_dot(s, observer_rate, dynamics, ctl.estimation_error)
     upsilon = zeta ** 2 / 2
     res = zeta * zdot + 2 * s.prm.alpha * upsilon
@@ -599,17 +813,18 @@ def check_eq12(observer_rate=ctl.observer_rate, dynamics=plant.dynamics):
                       "Upsilon_dot differs from -2 alpha Upsilon")]
 
 
-def check_eq19_20(theta_printed=ctl.theta_printed, s_matrix=ctl.s_matrix):
-    """Eq. (19) as printed, refactored as eq. (20) with Theta of (18)."""
-    s = symbols()
+def check_eq19_20(theta_printed=ctl.theta_printed, s_matrix=ctl.s_matrix, model=None):
+    """Eq. (19) as printed (its ``2 k_i`` read as ``N k_i``), refactored as eq. (20) with
+    Theta of (18)."""
+    s = symbols(model=model)
     prm = s.prm
-    S = s_matrix(s.x, s.P1, s.P2, s.F_hat, s.x_star, prm, s.be)
+    S = s_matrix(s.x, s.P, s.F_hat, s.x_star, prm, s.be)
     zeta = ctl.estimation_error(s.F_hat, s.p, s.F, prm)
-    varsig = ctl.varsigma(s.x, s.P1, s.P2, s.F_hat, s.x_star, prm, s.be)
-    dpHd = sp.diff(ctl.desired_hamiltonian(s.x, s.p, s.P1, s.P2, s.F_hat, s.x_star, prm, s.be),
-                   s.p)
+    varsig = ctl.varsigma(s.x, s.P, s.F_hat, s.x_star, prm, s.be)
+    dpHd = sp.diff(ctl.desired_hamiltonian(s.x, s.p, s.P, s.F_hat, s.x_star, prm, s.be), s.p)
     S22 = -S[1][1]
-    eq19 = -S22 * dpHd ** 2 - dpHd * zeta - prm.alpha * zeta ** 2 - 2 * prm.k_i * varsig ** 2
+    eq19 = (-S22 * dpHd ** 2 - dpHd * zeta - prm.alpha * zeta ** 2
+            - s.n * prm.k_i * varsig ** 2)
     return [_identity("eq20.refactoring", "printed",
                       "eq. (19) equals -x_bar^T Theta x_bar with Theta of (18)",
                       eq19 + _quadratic(s, theta_printed), s,
@@ -617,32 +832,34 @@ def check_eq19_20(theta_printed=ctl.theta_printed, s_matrix=ctl.s_matrix):
                       "prop2.lyapunov_derivative)", "(19) and (20) differ")]
 
 
-def check_remark1(s_matrix=ctl.s_matrix):
+def check_remark1(s_matrix=ctl.s_matrix, model=None):
     """Remark 1: with varsigma' = varsigma + alpha p, row 1 of (13) needs S13 != 0."""
-    s = symbols()
+    s = symbols(model=model)
     x, p, prm, be = s.x, s.p, s.prm, s.be
-    varsig_alt = ctl.varsigma(x, s.P1, s.P2, s.F_hat, s.x_star, prm, be) + prm.alpha * p
+    varsig_alt = ctl.varsigma(x, s.P, s.F_hat, s.x_star, prm, be) + prm.alpha * p
     M = mass(x, prm, be)
     H_d_alt = (p ** 2 / (2 * prm.k_m * M) + prm.k_p * (s.x_star - x) ** 2 / 2
                + varsig_alt ** 2 / 2)
-    S = s_matrix(x, s.P1, s.P2, s.F_hat, s.x_star, prm, be)  # S13 = S14 = 0
-    row1 = sum(S[0][j] * sp.diff(H_d_alt, v) for j, v in enumerate((x, p, s.P1, s.P2)))
+    S = s_matrix(x, s.P, s.F_hat, s.x_star, prm, be)  # S13 = S14 = 0 (S_1j = 0, j > 2)
+    row1 = sum(S[0][j] * sp.diff(H_d_alt, v) for j, v in enumerate((x, p, *s.P)))
     residual = p / M - row1  # open-loop xdot minus closed-loop row 1
     # The printed modified first equation: M^-1 p = S12 M_d^-1 p + S12 varsigma d_p varsigma
     # + S13 ... (S13 = S14 = 0 here): its extra term is exactly the residual's negative.
     extra = S[0][1] * varsig_alt * sp.diff(varsig_alt, p)
     needs_s13 = not is_zero(residual) and is_zero(residual + extra)
+    zeros = " = ".join(f"S1{j}" for j in range(3, s.n + 3)) if s.n <= 4 else "S_1j (j > 2)"
     return [Claim("remark1.alternative", "printed",
                   "with varsigma + alpha p in (14), d_p varsigma != 0 and the first matching "
                   "equation gains S12 varsigma d_p varsigma, so S13 != 0 is required",
                   "exact", needs_s13,
-                  "row 1 then misses -k_m alpha varsigma' (verified exactly): S13 = S14 = 0 "
+                  f"row 1 then misses -k_m alpha varsigma' (verified exactly): {zeros} = 0 "
                   "no longer matches, as the remark says" if needs_s13 else
                   "the alternative varsigma does not behave as Remark 1 states")]
 
 
 #: The exact checks whose details are computed for the physical parameters at hand: they
-#: take ``phys=`` (a :class:`PhysicalParams`).
+#: take ``phys=`` (a :class:`PhysicalParams` or a :class:`ModelParams`).  Every check takes
+#: ``model=`` (a ``ModelFile``; default the paper's pair).
 PHYS_CHECKS = (check_global,)
 
 #: Every exact check, in report order.

@@ -1,7 +1,11 @@
-"""The mass ``M(x) = m + rho (V1(x) + V2(x))`` of eq. (5), enclosed rigorously over the
-closed stroke ``[-x0, x_M - x0]`` with interval arithmetic (``mpmath.iv``), for the stability
-conditions of :mod:`.tuning`; and the directed rounding that keeps an enclosure an enclosure
-when it is written to JSON.
+"""The mass ``M(x) = m + rho (V_1(x) + ... + V_N(x))`` of eq. (5), enclosed rigorously over
+the closed axis of the model (the paper's stroke ``[-x0, x_M - x0]``) with interval
+arithmetic (``mpmath.iv``), for the stability conditions of :mod:`.tuning`; and the directed
+rounding that keeps an enclosure an enclosure when it is written to JSON.
+
+The parameters are a :class:`~bellowpair.model.params.PhysicalParams` (the paper's pair) or a
+:class:`~bellowpair.model.params.ModelParams` (any model file: its volumes and its axis at
+its parameter values).
 
 The model's expression of the mass (float constants included, converted exactly) is
 lambdified onto ``mpmath.iv`` at :data:`_IV_PREC` bits, evaluated on pieces of the stroke and
@@ -18,7 +22,7 @@ from dataclasses import dataclass
 from types import SimpleNamespace
 
 from bellowpair.model.errors import ModelError
-from bellowpair.model.params import PhysicalParams
+from bellowpair.model.params import PhysicalParams, model_values
 from bellowpair.model.validate import integer, real
 
 __all__ = ["MassEnclosure", "mass_enclosure", "mass_range", "lower_bound", "upper_bound",
@@ -36,7 +40,7 @@ JSON_DIGITS = 12
 _IV_PREC = 113
 
 #: mpmath.iv functions the lambdified mass may call (anything else is refused).
-_IV_NAMES = ("mpf", "sqrt", "exp", "log", "sin", "cos")
+_IV_NAMES = ("mpf", "sqrt", "exp", "log", "sin", "cos", "tan", "tanh", "pi")
 
 
 # --------------------------------------------------------------------------------------
@@ -92,7 +96,7 @@ def _iv_sqrt_in_domain(z):
     if z.b < 0 or z.a < -1e-12 * max(1.0, abs(upper_bound(z))):
         raise ModelError("the mass M(x) of eq. (5)",
                          f"takes the square root of {z}, negative on the stroke "
-                         f"[-x0, x_M - x0]: the volumes must be real there")
+                         f"(the model's axis): the volumes must be real there")
     return iv.sqrt(iv.mpf([0, z.b]))
 
 
@@ -117,8 +121,8 @@ class MassEnclosure:
         Rigorous inner bounds: ``M`` at some stroke point is ``<= min_upper``, at another
         ``>= max_lower``, kg.
     x_lo, x_hi : float
-        The stroke ``[-x0, x_M - x0]``, m (``x_hi`` rounded up when ``x_M - x0`` is not a
-        double: the enclosure covers a superset).
+        The stroke, the model's closed axis (the paper's ``[-x0, x_M - x0]``), m (an end
+        that is not a double is rounded outward: the enclosure covers a superset).
     rtol : float
         Requested tightness: ``min_upper - lo`` and ``hi - max_lower`` are at most
         ``rtol * hi``.
@@ -175,7 +179,7 @@ class MassEnclosure:
         }
 
 
-def _mass_interval_function(phys: PhysicalParams):
+def _mass_interval_function(phys):
     """``M(x)`` of :func:`bellowpair.model.plant.mass` and ``dM/dx``, as functions of an
     mpmath interval.
 
@@ -185,8 +189,9 @@ def _mass_interval_function(phys: PhysicalParams):
     the parameters their exact rational values.  Building with symbols first keeps sympy from
     folding a float constant with the parameters in rounded float arithmetic.  The result is
     differentiated by sympy and lambdified with every name bound to ``mpmath.iv``: rational
-    constants become ``iv.mpf(p)/iv.mpf(q)`` (enclosures), ``sqrt``, ``exp``, ``log``,
-    ``sin``, ``cos`` their interval versions.
+    constants become ``iv.mpf(p)/iv.mpf(q)`` (enclosures), ``pi`` an enclosure of pi,
+    ``sqrt``, ``exp``, ``log``, ``sin``, ``cos``, ``tan`` their interval versions and
+    ``tanh`` the interval evaluation of ``1 - 2/(exp(2 z) + 1)``.
 
     Returns
     -------
@@ -204,13 +209,20 @@ def _mass_interval_function(phys: PhysicalParams):
     from bellowpair.model.plant import mass
     from .symbolic import exact_rationals
 
+    from .symbolic import resolve
+
     what = "the mass M(x) of eq. (5) (bellowpair.model.plant.mass)"
     x = sympy.Symbol("x", real=True)
-    names = [f.name for f in dataclasses.fields(phys)]
-    prm = SimpleNamespace(**{n: sympy.Symbol(f"_{n}", real=True) for n in names})
+    phys, model = resolve(phys)
+    if isinstance(phys, PhysicalParams):
+        numbers = {f.name: getattr(phys, f.name) for f in dataclasses.fields(phys)}
+    else:
+        numbers = model_values(phys, model)
+    prm = SimpleNamespace(**{n: sympy.Symbol(f"_{n}", real=True) for n in numbers},
+                          model=model)
     try:
         built = sympy.sympify(mass(x, prm, sympy_backend()))
-        values = {getattr(prm, n): sympy.Rational(getattr(phys, n)) for n in names}
+        values = {getattr(prm, n): sympy.Rational(v) for n, v in numbers.items()}
         expr = exact_rationals(built).xreplace(values)
     except ModelError:
         raise
@@ -221,8 +233,12 @@ def _mass_interval_function(phys: PhysicalParams):
                                f"besides x: expected an expression in x and the physical "
                                f"parameters alone")
     iv = _iv()
+    with interval_precision():
+        pi = iv.pi + 0  # an enclosure of pi at the working precision
     bound = {"mpf": iv.mpf, "sqrt": _iv_sqrt_in_domain, "exp": iv.exp, "log": iv.log,
-             "sin": iv.sin, "cos": iv.cos}
+             "sin": iv.sin, "cos": iv.cos, "tan": iv.tan,
+             # tanh z = 1 - 2/(exp(2 z) + 1): a correct formula, so a rigorous enclosure.
+             "tanh": lambda z: 1 - 2 / (iv.exp(2 * z) + 1), "pi": pi}
     functions = []
     for e in (expr, sympy.diff(expr, x)):
         f = sympy.lambdify(x, e, modules=[bound, "mpmath"])
@@ -247,14 +263,45 @@ def _guarded(f, what):
     return call
 
 
+def _axis_interval(phys):
+    """``(x_lo, x_hi, x_hi_inner)``: floats with ``x_lo <=`` the axis' lower end (exact when
+    it is a double), ``x_hi >=`` its upper end ``>= x_hi_inner`` (the paper's: ``-x0`` and
+    ``x_M - x0`` in interval arithmetic, as always)."""
+    iv = _iv()
+    if isinstance(phys, PhysicalParams):
+        x_end = iv.mpf(phys.x_M) - iv.mpf(phys.x0)  # the exact end x_M - x0 lies inside
+        return -float(phys.x0), upper_bound(x_end), lower_bound(x_end)  # negation is exact
+    from .exact import exact_axis
+
+    lo, hi = exact_axis(phys)
+    return (_outward(lo, "down"), _outward(hi, "up"), _outward(hi, "down"))
+
+
+def _outward(value, direction: str) -> float:
+    """A float on the ``direction`` side of the exact real sympy number ``value`` (the
+    nearest such double)."""
+    import sympy
+
+    f = float(sympy.N(value, 40))
+    exact = sympy.Rational(f)
+    if exact == value:
+        return f
+    if direction == "down" and exact > value:
+        return math.nextafter(f, -math.inf)
+    if direction == "up" and exact < value:
+        return math.nextafter(f, math.inf)
+    return f
+
+
 @functools.lru_cache(maxsize=32)
-def mass_enclosure(phys: PhysicalParams, rtol: float = 1e-12, pieces: int = 256,
+def mass_enclosure(phys, rtol: float = 1e-12, pieces: int = 256,
                    n_samples: int = 1025, max_rounds: int = 200) -> MassEnclosure:
-    """Enclose ``M(x)`` (eq. (5)) rigorously over the closed stroke ``[-x0, x_M - x0]``.
+    """Enclose ``M(x)`` (eq. (5)) rigorously over the closed axis (the paper's stroke
+    ``[-x0, x_M - x0]``).
 
     Parameters
     ----------
-    phys : PhysicalParams
+    phys : PhysicalParams or ModelParams
     rtol : float
         Tightness: stop when both inner/outer gaps are at most ``rtol * hi``.
     pieces : int
@@ -286,9 +333,7 @@ def mass_enclosure(phys: PhysicalParams, rtol: float = 1e-12, pieces: int = 256,
     integer("mass_enclosure.n_samples", n_samples, lambda v: v >= 2, ">= 2")
     f, df, _expr, _x = _mass_interval_function(phys)
     with interval_precision() as iv:
-        x_lo = -float(phys.x0)  # negation is exact
-        x_end = iv.mpf(phys.x_M) - iv.mpf(phys.x0)  # the exact end x_M - x0 lies inside
-        x_hi, x_hi_inner = upper_bound(x_end), lower_bound(x_end)
+        x_lo, x_hi, x_hi_inner = _axis_interval(phys)
 
         def clip(v: float) -> float:
             # A stroke point, for the inner bounds (must be inside the exact stroke).
@@ -366,7 +411,7 @@ def mass_enclosure(phys: PhysicalParams, rtol: float = 1e-12, pieces: int = 256,
                          x_sampled_lo=xs[k_lo], x_sampled_hi=xs[k_hi], n_samples=n_samples)
 
 
-def mass_range(phys: PhysicalParams) -> tuple:
+def mass_range(phys) -> tuple:
     """``(M_lo, M_hi)``, kg: a rigorous, tight enclosure of ``M(x)`` over the stroke.
 
     See :func:`mass_enclosure` (which also records a sampled estimate).

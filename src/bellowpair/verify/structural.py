@@ -1,12 +1,17 @@
 """Checks in CasADi (so a model changed in CasADi is checked without sympy) and the proof
 that the generated C evaluates the shipped law.
 
-- ``eq13.skew`` (structural): the off-diagonal entries of ``S + S^T`` are structural zeros
-  of the CasADi expression graph;
+- ``eq13.skew`` (structural): the off-diagonal entries of ``S + S^T`` ((N+2) x (N+2)) are
+  structural zeros of the CasADi expression graph;
 - ``prop2.theta_pd`` (numeric-sampled): the leading principal minors of Theta as CasADi
   expressions, evaluated over the envelope for the tuning under test;
 - ``shipped.generated_c`` (numeric-sampled): the compiled extension (the generated C) against
-  the shipped law's sympy expressions evaluated at 40 digits, over sampled states.
+  the shipped law's sympy expressions evaluated at 40 digits, over sampled states.  The
+  extension is built from ``generated/``, the paper's pair: for another model the claim is
+  not applicable (no compiled C of that model is loaded).
+
+Each takes ``model=`` (a ``ModelFile``; default the paper's pair); ``phys`` may be a
+:class:`~bellowpair.model.params.ModelParams` (its model) or a ``PhysicalParams``.
 """
 
 from __future__ import annotations
@@ -20,35 +25,44 @@ import sympy as sp
 from bellowpair.model import Envelope, param_vector
 from bellowpair.model import controller as ctl
 from bellowpair.model.backend import casadi_backend
-from bellowpair.model.params import PARAM_LAYOUT, symbolic_params
+from bellowpair.model.params import param_layout, symbolic_params
 from bellowpair.model.plant import mass
-from .claims import Claim
+from .claims import Claim, not_applicable
+from .symbolic import is_paper, paper_model, pressure_names, resolve
 
 __all__ = ["check_skew_structural", "check_theta_minors", "check_generated_c"]
 
 
-def check_skew_structural(s_matrix=ctl.s_matrix):
+def _model(model):
+    return paper_model() if model is None else model
+
+
+def check_skew_structural(s_matrix=ctl.s_matrix, model=None):
     import casadi as ca
 
+    model = _model(model)
     be = casadi_backend()
-    prm = symbolic_params(be, ca.SX.sym("params", len(PARAM_LAYOUT)))
-    x, P1, P2, F_hat, x_star = (be.sym(n) for n in ("x", "P1", "P2", "F_hat", "x_star"))
-    S = s_matrix(x, P1, P2, F_hat, x_star, prm, be)
-    bad = [(i, j) for i in range(4) for j in range(4)
+    prm = symbolic_params(be, ca.SX.sym("params", len(param_layout(model))), model=model)
+    x, F_hat, x_star = (be.sym(n) for n in ("x", "F_hat", "x_star"))
+    P = [be.sym(n) for n in pressure_names(model.n_actuators)]
+    S = s_matrix(x, P, F_hat, x_star, prm, be)
+    size = len(P) + 2
+    bad = [(i, j) for i in range(size) for j in range(size)
            if i != j and not ca.SX(S[i][j] + S[j][i]).is_zero()]
     return [Claim("eq13.skew", "shipped",
                   "off the diagonal, S + S^T is structurally zero (CasADi expression graph)",
                   "structural", not bad,
-                  "all 12 off-diagonal entries of S + S^T are structural zeros" if not bad
-                  else f"entries {bad} of S + S^T are not structural zeros")]
+                  f"all {size * (size - 1)} off-diagonal entries of S + S^T are structural "
+                  "zeros" if not bad else f"entries {bad} of S + S^T are not structural zeros")]
 
 
-def check_theta_minors(gains, phys, theta=ctl.theta_shipped, n: int = 2001):
+def check_theta_minors(gains, phys=None, theta=ctl.theta_shipped, n: int = 2001, model=None):
     import casadi as ca
 
+    phys, model = resolve(phys, model)
     be = casadi_backend()
-    params = ca.SX.sym("params", len(PARAM_LAYOUT))
-    prm = symbolic_params(be, params)
+    params = ca.SX.sym("params", len(param_layout(model)))
+    prm = symbolic_params(be, params, model=model)
     x = be.sym("x")
     T = ca.SX(3, 3)
     rows = theta(x, prm, be)
@@ -60,7 +74,8 @@ def check_theta_minors(gains, phys, theta=ctl.theta_shipped, n: int = 2001):
     env = Envelope.from_params(phys)
     span = env.x.high - env.x.low
     xs = np.linspace(env.x.low + 1e-9 * span, env.x.high - 1e-9 * span, n)
-    values = np.array(f.map(n)(xs.reshape(1, -1), param_vector(phys, gains))).reshape(3, n)
+    values = np.array(f.map(n)(xs.reshape(1, -1),
+                               param_vector(phys, gains, model))).reshape(3, n)
     lowest = values.min(axis=1)
     ok = bool(np.all(lowest > 0))
     return [Claim("prop2.theta_pd.sampled", "shipped",
@@ -71,48 +86,60 @@ def check_theta_minors(gains, phys, theta=ctl.theta_shipped, n: int = 2001):
 
 
 def _shipped_exprs(s):
-    U1, U2 = ctl.control_law(s.x, s.p, s.P1, s.P2, s.F_hat, s.x_star, s.prm, s.be)
-    return [U1, U2, ctl.observer_rate(s.x, s.p, s.P1, s.P2, s.F_hat, s.prm, s.be),
+    U = ctl.control_law(s.x, s.p, s.P, s.F_hat, s.x_star, s.prm, s.be)
+    return [*U, ctl.observer_rate(s.x, s.p, s.P, s.F_hat, s.prm, s.be),
             ctl.force_estimate(s.F_hat, s.p, s.prm)]
 
 
-def check_generated_c(gains, phys, n: int = 150, seed: int = 3):
-    """The compiled controller (generated C) equals the shipped law evaluated exactly."""
+_GENERATED_C = ("the generated C (compiled extension) evaluates the shipped law, observer "
+                "and force estimate")
+
+
+def check_generated_c(gains, phys=None, n: int = 150, seed: int = 3, model=None):
+    """The compiled controller (generated C) equals the shipped law evaluated exactly: the
+    installed extension (built from ``generated/``) for the paper's pair, the model's own
+    extension (generated, built and loaded on demand, :mod:`bellowpair.extensions`) for
+    another model."""
+    phys, model = resolve(phys, model)
     from bellowpair import compiled
     from .symbolic import symbols
 
-    s = symbols(generic=False)
+    s = symbols(generic=False, model=model)
     xdot = sp.Symbol("xdot", real=True)
     M = mass(s.x, s.prm, s.be)
     exprs = [sp.sympify(e).subs(s.p, M * xdot) for e in _shipped_exprs(s)]
-    args = [s.x, xdot, s.P1, s.P2, s.F_hat, s.x_star] + [getattr(s.prm, name)
-                                                         for name, _, _ in PARAM_LAYOUT]
+    args = [s.x, xdot, *s.P, s.F_hat, s.x_star] + [getattr(s.prm, name)
+                                                   for name, _, _ in param_layout(model)]
     exact = sp.lambdify(args, exprs, modules="mpmath")
-    ctl_c = compiled.Controller(phys, gains, law="shipped")
+    ctl_c = compiled.Controller(phys, gains, law="shipped",
+                                model=None if is_paper(model) else model)
     env = ctl_c.envelope
     rng = np.random.default_rng(seed)
-    states = env.sample(n, rng)
-    params = param_vector(phys, gains)
+    n_act = len(s.P)
+    states = env.sample(n, rng, n_actuators=n_act)
+    params = param_vector(phys, gains, model)
     worst = 0.0
     worst_at = None
     with mpmath.workdps(40):
-        for x, v, P1, P2 in states:
+        for x, v, *P in states:
             F_hat = rng.uniform(-0.5, 0.5)
-            x_star = rng.uniform(env.x.low * 0.99, env.x.high * 0.99)
-            got = ctl_c.eval(x, v, P1, P2, F_hat, x_star)
-            want = exact(*(mpmath.mpf(float(a)) for a in (x, v, P1, P2, F_hat, x_star,
+            if is_paper(model):  # the pair's draw, as it always was (the recorded numbers)
+                x_star = rng.uniform(env.x.low * 0.99, env.x.high * 0.99)
+            else:  # inside any axis (0.99 of each end leaves one whose ends share a sign)
+                x_star = rng.uniform(env.x.low + 0.005 * (env.x.high - env.x.low),
+                                     env.x.high - 0.005 * (env.x.high - env.x.low))
+            got = ctl_c.eval(x, v, *P, F_hat, x_star)
+            want = exact(*(mpmath.mpf(float(a)) for a in (x, v, *P, F_hat, x_star,
                                                           *params)))
             for g, w in zip(got, want):
                 w = float(w)
                 err = abs(g - w) / max(abs(w), 1e-300)
                 if err > worst:
-                    worst, worst_at = err, (x, v, P1, P2, F_hat, x_star)
+                    worst, worst_at = err, (x, v, *P, F_hat, x_star)
     # Double precision against 40 digits: the law contains V (exp(P/Gamma0) - 1) terms whose
     # cancellation costs ~6 digits at P/Gamma0 ~ 1e-6: 1e-9 relative is an honest bound
     # (measured: ~2e-11).
     ok = worst < 1e-9 and math.isfinite(worst)
-    return [Claim("shipped.generated_c", "shipped",
-                  "the generated C (compiled extension) evaluates the shipped law, observer "
-                  "and force estimate", "numeric-sampled", ok,
-                  f"{n} states x 4 outputs against sympy at 40 digits: worst relative error "
+    return [Claim("shipped.generated_c", "shipped", _GENERATED_C, "numeric-sampled", ok,
+                  f"{n} states x {len(exprs)} outputs against sympy at 40 digits: worst relative error "
                   f"{worst:.2e} (bound 1e-9)" + ("" if ok else f" at {worst_at}"))]

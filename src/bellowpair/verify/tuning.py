@@ -13,13 +13,18 @@ first).  Remark 3 adds ``alpha < R/M`` (the damping ``S22 = k_m (R - alpha M)`` 
 negative) and, for a force with ``dF/dt = c xdot``, ``0 <= c <= epsilon``, replaces ``1/4`` by
 ``(1 + epsilon k_m)^2 / 4`` (eq. (21)).
 
-The mass ``M(x) = m + rho (V1(x) + V2(x))`` of eq. (5) changes with the position, so every
-condition must hold for every ``x`` of the envelope.  :func:`~.mass.mass_enclosure`
-encloses ``M(x)`` rigorously with interval arithmetic (``mpmath.iv``) over the closed stroke
-``[-x0, x_M - x0]``; :func:`check_tuning` evaluates the conditions on that enclosure, again
+The mass ``M(x) = m + rho (V_1(x) + ... + V_N(x))`` of eq. (5) changes with the position, so
+every condition must hold for every ``x`` of the envelope.  :func:`~.mass.mass_enclosure`
+encloses ``M(x)`` rigorously with interval arithmetic (``mpmath.iv``) over the model's closed
+axis (the paper's stroke ``[-x0, x_M - x0]``); :func:`check_tuning` evaluates the conditions on that enclosure, again
 in interval arithmetic, and decides "holds" only when the whole interval clears the bound
 (an undecidable overlap counts as a failure).  Since ``(R - alpha M) alpha k_m`` and
 ``R/M`` both decrease in ``M``, the binding case is the largest mass.
+
+The conditions are the same for every number ``N`` of actuators: ``Theta``'s last entry is
+``N k_i`` (still ``k_i > 0``) and its other entries involve only ``M``, ``R`` and the gains.
+The parameters are a :class:`~bellowpair.model.params.PhysicalParams` (the paper's pair) or
+a :class:`~bellowpair.model.params.ModelParams` (any model file, at its values).
 
 SI units throughout: kg, N*s/m, 1/s; ``epsilon`` in N/m.
 """
@@ -31,7 +36,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from bellowpair.model.errors import ParameterError
-from bellowpair.model.params import GAIN_NAMES, GAIN_PRESETS, Gains, PhysicalParams, gains_table
+from bellowpair.model.params import (GAIN_NAMES, GAIN_PRESETS, Gains, ModelParams,
+                                     PhysicalParams, gains_table)
 from bellowpair.model.validate import real
 
 from .mass import (JSON_DIGITS, MassEnclosure, interval_precision, lower_bound, mass_enclosure,
@@ -244,17 +250,31 @@ def _condition(name, expression, source, quantity, unit, value, required) -> Con
                      relative_slack=rel, holds=holds)
 
 
-def check_tuning(gains: Gains, phys: PhysicalParams | None = None,
-                 epsilon: float = 0.0) -> TuningReport:
+def _params(phys, model=None):
+    """``phys`` resolved: a :class:`PhysicalParams` or :class:`ModelParams` (see
+    :func:`.symbolic.resolve`); a ``ParameterError`` for anything else."""
+    if phys is not None and not isinstance(phys, (PhysicalParams, ModelParams)):
+        raise ParameterError("phys", phys, "a bellowpair.model.PhysicalParams or ModelParams")
+    from .symbolic import resolve
+
+    return resolve(phys, model)[0]
+
+
+def check_tuning(gains: Gains, phys=None, epsilon: float = 0.0, *,
+                 model=None) -> TuningReport:
     """Check Proposition 2 (with Remark 3) for ``gains`` over the envelope of ``phys``.
 
     Parameters
     ----------
     gains : Gains
-    phys : PhysicalParams, optional
-        Default: the paper's (Section IV-A).
+    phys : PhysicalParams or ModelParams, optional
+        A :class:`PhysicalParams` (the paper's pair) or a :class:`ModelParams` (its model
+        file's volumes and axis at its values).  Default: the model's own values (the
+        paper's, Section IV-A, when ``model`` is ``None``).
     epsilon : float
         Remark 3's bound on ``c`` in ``dF/dt = c xdot``, N/m (default 0: constant force).
+    model : ModelFile, optional, keyword only
+        The model when ``phys`` is ``None`` (else ``phys``' own; they must agree).
 
     Returns
     -------
@@ -279,9 +299,7 @@ def check_tuning(gains: Gains, phys: PhysicalParams | None = None,
     """
     if not isinstance(gains, Gains):
         raise ParameterError("gains", gains, "a bellowpair.model.Gains")
-    phys = PhysicalParams() if phys is None else phys
-    if not isinstance(phys, PhysicalParams):
-        raise ParameterError("phys", phys, "a bellowpair.model.PhysicalParams")
+    phys = _params(phys, model)
     epsilon = real("epsilon", epsilon, lambda e: e >= 0, ">= 0 N/m")
     enc = mass_enclosure(phys)
     with interval_precision() as iv:
@@ -336,14 +354,15 @@ def _km_bounds(alpha, q_of_alpha, epsilon):
     return low, high
 
 
-def admissible_region_plot(phys: PhysicalParams | None, path, gains_marks=None,
-                           epsilon: float = 0.0):
+def admissible_region_plot(phys, path, gains_marks=None, epsilon: float = 0.0, *,
+                           model=None):
     """Plot the admissible region of Proposition 2 in the ``(alpha, k_m)`` plane (PNG).
 
     Parameters
     ----------
-    phys : PhysicalParams, optional
-        Gives ``R`` and, through :func:`mass_enclosure`, the mass range; default the paper's.
+    phys : PhysicalParams or ModelParams, optional
+        Gives ``R`` and, through :func:`mass_enclosure`, the mass range; default the
+        model's own values (the paper's when ``model`` is ``None``).
     path : str or Path
         The PNG to write (folders are created).
     gains_marks : dict of str to Gains, or Gains, optional
@@ -352,6 +371,8 @@ def admissible_region_plot(phys: PhysicalParams | None, path, gains_marks=None,
         :func:`check_tuning` and hollow when it fails.
     epsilon : float
         Remark 3's bound, N/m (0: the region of Proposition 2).
+    model : ModelFile, optional, keyword only
+        As for :func:`check_tuning`.
 
     Returns
     -------
@@ -371,7 +392,7 @@ def admissible_region_plot(phys: PhysicalParams | None, path, gains_marks=None,
     import matplotlib.pyplot as plt
     import numpy as np
 
-    phys = PhysicalParams() if phys is None else phys
+    phys = _params(phys, model)
     epsilon = real("epsilon", epsilon, lambda e: e >= 0, ">= 0 N/m")
     enc = mass_enclosure(phys)
     R, M_lo, M_hi = float(phys.R), enc.lo, enc.hi
