@@ -102,16 +102,16 @@ int main(int argc, char **argv) {
 """
 
 
-def _timeit(fn, n: int, repeats: int, extra=()) -> list:
-    """ns per call of ``fn(*STATE, *extra)`` over ``n`` calls, per run (after a warm-up).
+def _timeit(fn, n: int, repeats: int, extra=(), state=STATE) -> list:
+    """ns per call of ``fn(*state, *extra)`` over ``n`` calls, per run (after a warm-up).
 
     The call is compiled as a direct call with local names (``timeit``), so that what is
     measured is the call itself, not argument unpacking or a lambda around it.
     """
     import timeit
 
-    names = ["a", "b", "c", "d", "e", "g"] + [f"x{i}" for i in range(len(extra))]
-    env = dict(zip(names, (*STATE, *extra)), fn=fn)
+    names = [f"s{i}" for i in range(len(state))] + [f"x{i}" for i in range(len(extra))]
+    env = dict(zip(names, (*state, *extra)), fn=fn)
     timer = timeit.Timer(f"fn({', '.join(names)})", globals=env)
     timer.timeit(min(n, 1000))
     return [1e9 * t / n for t in timer.repeat(repeats, n)]
@@ -537,7 +537,17 @@ BENCH_MODELS = (("N=1 single_piston", "examples/single_piston.toml"),
                 ("N=3 three_on_one_axis", "examples/three_on_one_axis.toml"))
 
 
-def _bench_models(exe: str, quick: bool, workdir: Path, installed_ns: float) -> dict:
+def _controller_state(ctl) -> tuple:
+    """A controller input inside ``ctl``'s envelope: (x, xdot, P_1..P_N, F_hat, x_star)."""
+    x = ctl.envelope.x
+    mid = 0.5 * (x.low + x.high)
+    n = len(ctl.input_names) - 4
+    return (mid + 0.1 * (x.high - x.low), 4.0e-4, *(1.0e3 - 700.0 * j for j in range(n)),
+            0.02, mid)
+
+
+def _bench_models(exe: str, quick: bool, workdir: Path, installed_ns: float,
+                  extra_models=()) -> dict:
     """``generate`` and ``verify`` wall time for N = 1, 2, 3 (the CLI, as a user runs it),
     and the controller call time of a model built on demand against the installed one.
 
@@ -545,45 +555,55 @@ def _bench_models(exe: str, quick: bool, workdir: Path, installed_ns: float) -> 
     by :mod:`bellowpair.extensions` into ``workdir`` and loaded by path, so the ratio says
     whether loading by path costs anything (it should not: same code, same call path).
     """
-    from bellowpair import compiled, extensions
+    from . import compiled, extensions
     from bellowpair.model import GAIN_PRESETS
     from bellowpair.model.modelfile import PAPER_MODEL, load_model
 
-    rows = []
-    for label, rel in BENCH_MODELS:
-        path = PAPER_MODEL.parent / rel
-        gen = _wall([exe, "generate", "--model", str(path), "--out",
-                     str(workdir / "gen" / path.stem)], 1 if quick else 3)
-        ver = [] if quick else _wall([exe, "verify", "--model", str(path), "--out",
-                                      str(workdir / "verify" / path.stem)], 1)
-        rows.append({"model": label, "n_actuators": load_model(path).n_actuators,
-                     "generate_s": percentile(gen, 50),
-                     "verify_s": percentile(ver, 50) if ver else None})
-    copy = workdir / "paper_copy.toml"
-    copy.write_text(PAPER_MODEL.read_text().replace('name = "paper_bellows"',
-                                                    'name = "paper_copy"', 1))
-    model = load_model(copy)
+    gains = GAIN_PRESETS["simulation"]
+    calls, reps = 200_000 // (20 if quick else 1), 3 if quick else 7
     saved = os.environ.get(extensions.BUILD_DIR_ENV)
     os.environ[extensions.BUILD_DIR_ENV] = str(workdir / "build")
     try:
+        rows = []
+        models = [(label, PAPER_MODEL.parent / rel) for label, rel in BENCH_MODELS]
+        models += [(f"--model {Path(p).name}", Path(p)) for p in extra_models]
+        for label, path in models:
+            gen = _wall([exe, "generate", "--model", str(path), "--out",
+                         str(workdir / "gen" / path.stem)], 1 if quick else 3)
+            ver = [] if quick else _wall([exe, "verify", "--model", str(path), "--out",
+                                          str(workdir / "verify" / path.stem)], 1)
+            model = load_model(path)
+            is_paper = path.read_bytes() == PAPER_MODEL.read_bytes()
+            ctl = compiled.Controller(None, gains, model=None if is_paper else model)
+            step = _stats(_timeit(ctl.eval, calls, reps, state=_controller_state(ctl)))
+            rows.append({"model": label, "n_actuators": model.n_actuators,
+                         "generate_s": percentile(gen, 50),
+                         "verify_s": percentile(ver, 50) if ver else None,
+                         "controller_ns": step["median"],
+                         "extension": "installed" if is_paper else "built on demand"})
+        copy = workdir / "paper_copy.toml"
+        copy.write_text(PAPER_MODEL.read_text().replace('name = "paper_bellows"',
+                                                        'name = "paper_copy"', 1))
         t0 = time.perf_counter()
-        ctl = compiled.Controller(None, GAIN_PRESETS["simulation"], model=model)
+        ctl = compiled.Controller(None, gains, model=load_model(copy))
         build_s = time.perf_counter() - t0
     finally:
         if saved is None:
             os.environ.pop(extensions.BUILD_DIR_ENV, None)
         else:
             os.environ[extensions.BUILD_DIR_ENV] = saved
-    on_demand = _stats(_timeit(ctl.eval, 200_000 // (20 if quick else 1), 3 if quick else 7))
+    on_demand = _stats(_timeit(ctl.eval, calls, reps))
     return {"per_model": rows, "on_demand_build_s": build_s,
             "on_demand_controller_ns": on_demand["median"],
             "installed_controller_ns": installed_ns,
             "on_demand_over_installed": on_demand["median"] / installed_ns}
 
 
-def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quick: bool = False):
+def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quick: bool = False,
+              models=()):
     """Run every benchmark and write ``out`` (JSON); return the result dict (the command
-    prints it with :func:`format_table`)."""
+    prints it with :func:`format_table`).  ``models``: model files measured beside
+    :data:`BENCH_MODELS` (``bench --model FILE``)."""
     import casadi
 
     from . import compiled
@@ -625,7 +645,8 @@ def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quic
         simulation = _bench_simulation(phys, gains, quick)
         batch = _bench_batch(quick)
         ver_s = [] if quick else _wall([exe, "verify", "--out", str(Path(tmp) / "v")], 1)
-        models = _bench_models(exe, quick, Path(tmp) / "models", _stats(ext)["median"])
+        models = _bench_models(exe, quick, Path(tmp) / "models", _stats(ext)["median"],
+                               models)
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -701,7 +722,8 @@ def format_table(result) -> str:
     for row in md["per_model"]:
         verify = "" if row["verify_s"] is None else f"verify {row['verify_s']:.1f} s"
         rows.append((f"model {row['model']}: bellowpair generate --model",
-                     f"{row['generate_s']:.2f} s", verify, ""))
+                     f"{row['generate_s']:.2f} s", verify,
+                     f"controller step {row['controller_ns']:.0f} ns ({row['extension']})"))
     rows.append(("controller step: a model built on demand (the paper's C, loaded by path)",
                  f"{md['on_demand_controller_ns']:.0f} ns",
                  f"built in {md['on_demand_build_s']:.2f} s",
