@@ -1,5 +1,7 @@
-"""The rig: the host loop that runs the generated controller on the syringe pumps, the pumps'
-serial protocol, position sources, and (in subpackages) the emulators and the analysis.
+"""The rig: the host loop that runs the generated controller on the syringe pumps (one per
+actuator of the rig's model file, each found by its actuator's name; the paper's pair: two),
+the pumps' serial protocol, position sources, and (in subpackages) the emulators and the
+analysis.
 
 The host runtime, at the top of this package:
 
@@ -21,7 +23,7 @@ The host runtime, at the top of this package:
 
 Subpackages (not imported here):
 
-- :mod:`.emulator` -- the firmware state machine (``firmware``), two of them on
+- :mod:`.emulator` -- the firmware state machine (``firmware``), one per actuator on
   pseudo-terminals in real time (``pty_rig``) or in simulated time behind ``bpsim://`` URLs
   (``world``), the physics of eq. (7) (``physics``), the emulated plant (``plant``) and rigs
   (``rigs``); POSIX;

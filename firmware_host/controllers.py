@@ -1,9 +1,11 @@
 """What the host loop runs each cycle: a controller from measurements to pump requests.
 
 The loop builds a :class:`ControlInput` from its measurements (filtered, zero-offset
-corrected, SI) and calls :meth:`LoopController.step`; the :class:`ControlOutput` either
-requests flows ``U1, U2`` (which the loop maps to plunger targets with Remark 2), or gives
-the plunger targets themselves (an open-loop table).  Every controller derives from
+corrected, SI; one pressure per actuator, ``P_pa``) and calls :meth:`LoopController.step`;
+the :class:`ControlOutput` either requests flows ``U1 .. UN`` (which the loop maps to plunger
+targets with Remark 2), or gives the plunger targets themselves (an open-loop table).  The
+paper's pair (``N = 2``) keeps its names: ``ControlInput(..., P1_pa, P2_pa, ...)``,
+``ControlOutput(U1_m3ps, U2_m3ps, ...)``, ``inp.P1_pa``, ``out.U2_m3ps``.  Every controller derives from
 :class:`LoopController`, which declares the optional hooks the loop calls (log columns and
 values, setpoint and start checks, duration, description) with their defaults.  Controllers
 never talk to the pumps, the clock or the log: the loop does, the same way for every
@@ -20,12 +22,27 @@ from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import real
 
 __all__ = ["ControlInput", "ControlOutput", "LoopController", "EnergyShapingController",
-           "check_start_position", "implied_flow"]
+           "check_start_position", "implied_flow", "compiled_takes_models"]
 
 
-@dataclass(frozen=True)
+def _sequence(name: str, values) -> tuple:
+    if isinstance(values, (str, bytes)) or not hasattr(values, "__iter__"):
+        raise TypeError(f"{name} must be a sequence of numbers (one per actuator), got "
+                        f"{values!r}")
+    values = tuple(values)
+    if not values:
+        raise TypeError(f"{name} must have one value per actuator (at least one)")
+    return values
+
+
+@dataclass(frozen=True, init=False)
 class ControlInput:
-    """One cycle's measurements, SI.
+    """One cycle's measurements, SI, for ``N`` actuators.
+
+    Construct it as the pair always has, ``ControlInput(t_s, dt_s, x_m, xdot_mps, P1_pa,
+    P2_pa, x_star_m, plunger_m, plunger_target_m)``, or for any ``N`` with the pressures as
+    one sequence, ``ControlInput(t_s, dt_s, x_m, xdot_mps, P_pa=(P1, ..., PN),
+    x_star_m=..., plunger_m=..., plunger_target_m=...)``.
 
     Attributes
     ----------
@@ -35,10 +52,11 @@ class ControlInput:
         Time since the previous cycle [s]; 0 on the first cycle.
     x_m, xdot_mps : float
         Payload position [m] and its filtered velocity estimate [m/s].
-    P1_pa, P2_pa : float
-        Actuator pressures [Pa] (optionally filtered), relative to the configured
-        ``control.pressure_reference``: each sensor's reading at the start (``"start"``) or
-        the atmosphere, ``control.atmosphere_mbar`` (``"atmosphere"``).
+    P_pa : tuple of float
+        Actuator pressures ``(P1, ..., PN)`` [Pa] (optionally filtered), relative to the
+        configured ``control.pressure_reference``: each sensor's reading at the start
+        (``"start"``) or the atmosphere, ``control.atmosphere_mbar`` (``"atmosphere"``).
+        ``P1_pa``, ``P2_pa``, ... are its entries.
     x_star_m : float
         The setpoint [m].
     plunger_m : tuple of float
@@ -52,39 +70,102 @@ class ControlInput:
     dt_s: float
     x_m: float
     xdot_mps: float
-    P1_pa: float
-    P2_pa: float
+    P_pa: tuple
     x_star_m: float
     plunger_m: tuple
     plunger_target_m: tuple
 
+    def __init__(self, t_s, dt_s, x_m, xdot_mps, P1_pa=None, P2_pa=None, x_star_m=None,
+                 plunger_m=None, plunger_target_m=None, *, P_pa=None):
+        if P_pa is None:
+            if P1_pa is None or P2_pa is None:
+                raise TypeError("ControlInput needs P1_pa and P2_pa (the pair), or P_pa = "
+                                "(P1, ..., PN)")
+            P_pa = (P1_pa, P2_pa)
+        elif P1_pa is not None or P2_pa is not None:
+            raise TypeError("ControlInput takes P_pa or P1_pa, P2_pa, not both")
+        if x_star_m is None or plunger_m is None or plunger_target_m is None:
+            raise TypeError("ControlInput needs x_star_m, plunger_m and plunger_target_m")
+        for name, value in (("t_s", t_s), ("dt_s", dt_s), ("x_m", x_m),
+                            ("xdot_mps", xdot_mps), ("P_pa", _sequence("P_pa", P_pa)),
+                            ("x_star_m", x_star_m), ("plunger_m", tuple(plunger_m)),
+                            ("plunger_target_m", tuple(plunger_target_m))):
+            object.__setattr__(self, name, value)
 
-@dataclass(frozen=True)
+    @property
+    def n_actuators(self) -> int:
+        """``N``, the number of pressures."""
+        return len(self.P_pa)
+
+    def __getattr__(self, name: str):
+        # P1_pa, P2_pa, ...: the pressures by actuator (1-based).
+        if name.startswith("P") and name.endswith("_pa") and name[1:-3].isdigit():
+            j = int(name[1:-3])
+            pressures = self.__dict__.get("P_pa", ())
+            if 1 <= j <= len(pressures):
+                return pressures[j - 1]
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+
+@dataclass(frozen=True, init=False)
 class ControlOutput:
-    """One cycle's request.
+    """One cycle's request, for ``N`` actuators.
+
+    Construct it as the pair always has, ``ControlOutput(U1_m3ps, U2_m3ps, F_hat_n=0.0,
+    F_tilde_n=0.0, plunger_target_m=None)``, or for any ``N`` with the flows as one
+    sequence, ``ControlOutput(U_m3ps=(U1, ..., UN), F_hat_n=..., ...)``.
 
     Attributes
     ----------
-    U1_m3ps, U2_m3ps : float
-        Flow rate requested into actuator 1 and 2 [m^3/s].
+    U_m3ps : tuple of float
+        Flow rate requested into each actuator ``(U1, ..., UN)`` [m^3/s]; ``U1_m3ps``,
+        ``U2_m3ps``, ... are its entries.
     F_hat_n, F_tilde_n : float
         The force observer's estimate and its error term [N] (0 for a controller without
         an observer).
     plunger_target_m : tuple of float or None
         The plunger targets themselves [m from step zero] (an open-loop table); None: the
-        loop maps ``U1, U2`` to targets with Remark 2.
+        loop maps ``U1 .. UN`` to targets with Remark 2.
     """
 
-    U1_m3ps: float
-    U2_m3ps: float
-    F_hat_n: float = 0.0
-    F_tilde_n: float = 0.0
-    plunger_target_m: tuple | None = None
+    U_m3ps: tuple
+    F_hat_n: float
+    F_tilde_n: float
+    plunger_target_m: tuple | None
+
+    def __init__(self, U1_m3ps=None, U2_m3ps=None, F_hat_n: float = 0.0,
+                 F_tilde_n: float = 0.0, plunger_target_m=None, *, U_m3ps=None):
+        if U_m3ps is None:
+            if U1_m3ps is None or U2_m3ps is None:
+                raise TypeError("ControlOutput needs U1_m3ps and U2_m3ps (the pair), or "
+                                "U_m3ps = (U1, ..., UN)")
+            U_m3ps = (U1_m3ps, U2_m3ps)
+        elif U1_m3ps is not None or U2_m3ps is not None:
+            raise TypeError("ControlOutput takes U_m3ps or U1_m3ps, U2_m3ps, not both")
+        object.__setattr__(self, "U_m3ps", _sequence("U_m3ps", U_m3ps))
+        object.__setattr__(self, "F_hat_n", F_hat_n)
+        object.__setattr__(self, "F_tilde_n", F_tilde_n)
+        object.__setattr__(self, "plunger_target_m",
+                           None if plunger_target_m is None else tuple(plunger_target_m))
+
+    @property
+    def n_actuators(self) -> int:
+        """``N``, the number of flows."""
+        return len(self.U_m3ps)
+
+    def __getattr__(self, name: str):
+        # U1_m3ps, U2_m3ps, ...: the flows by actuator (1-based).
+        if name.startswith("U") and name.endswith("_m3ps") and name[1:-5].isdigit():
+            j = int(name[1:-5])
+            flows = self.__dict__.get("U_m3ps", ())
+            if 1 <= j <= len(flows):
+                return flows[j - 1]
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def non_finite(self) -> str | None:
         """The name of the first non-finite output, or None."""
-        values = {"U1": self.U1_m3ps, "U2": self.U2_m3ps, "F_hat": self.F_hat_n,
-                  "F_tilde": self.F_tilde_n}
+        values = {f"U{j}": u for j, u in enumerate(self.U_m3ps, 1)}
+        values.update({"F_hat": self.F_hat_n, "F_tilde": self.F_tilde_n})
         if self.plunger_target_m is not None:
             values.update({f"plunger{j + 1}_target": v
                            for j, v in enumerate(self.plunger_target_m)})
@@ -111,6 +192,7 @@ class LoopController(abc.ABC):
     :meth:`check_setpoints`    before anything moves, with the schedule          accepts all
     :meth:`check_start`        before anything moves, with the pre-fill's start  accepts all
     :attr:`duration_s`         when no duration is given: the control time       None
+    :attr:`n_actuators`        before anything moves: the pumps it drives        None (any)
     :meth:`describe`           when the run log is opened: its details           None
     =========================  ================================================  ============
 
@@ -122,10 +204,15 @@ class LoopController(abc.ABC):
     duration_s : float or None
         How long control should run [s] (e.g. a sweep's whole length); None: the loop's
         default (the schedule's last breakpoint plus 10 s).
+    n_actuators : int or None
+        How many pumps the controller drives (its flows and plunger targets); the loop
+        refuses it on a rig of another number before anything moves.  None: as many as the
+        rig has (it reads ``inp.n_actuators``).
     """
 
     log_columns: tuple = ()
     duration_s: float | None = None
+    n_actuators: int | None = None
 
     @property
     def name(self) -> str:
@@ -153,7 +240,7 @@ class LoopController(abc.ABC):
         accepted."""
 
     def check_start(self, plunger_m) -> None:
-        """Refuse, before anything moves, the plungers' start ``(p1, p2)`` [m from step
+        """Refuse, before anything moves, the plungers' start ``(p1, ..., pN)`` [m from step
         zero] that the pre-fill will leave (raise
         :class:`~bellowpair.model.errors.ParameterError`).  Default: any start is
         accepted."""
@@ -176,7 +263,7 @@ class EnergyShapingController(LoopController):
 
     Parameters
     ----------
-    phys : PhysicalParams
+    phys : PhysicalParams or ModelParams
         The controller's model of the rig.
     gains : Gains
     law : {"shipped", "matching", "printed"}
@@ -186,17 +273,40 @@ class EnergyShapingController(LoopController):
     envelope : Envelope, optional
         Where the controller's inputs are valid (default: the model's, ``P <= 1e-3
         Gamma0``); outside it :meth:`step` raises EnvelopeError.
+    model : ModelFile, optional, keyword only
+        The model of ``N`` actuators the compiled controller is built for (None: the paper's
+        pair, the installed extension; :attr:`RigConfig.compiled_model`).  Its ``eval`` takes
+        ``(x, xdot, P1..PN, F_hat, x_star)`` and gives ``(U1..UN, F_hat_dot, F_tilde)``.
+
+    Raises
+    ------
+    ParameterError
+        ``model`` is given but the compiled layer has no models yet (its ``Controller``
+        takes no ``model``), naming what is missing.
     """
 
     name = "energy_shaping"  # (a class attribute overrides the base's property)
 
     def __init__(self, phys, gains, *, law: str = "shipped", F_hat0_n: float = 0.0,
-                 envelope=None):
+                 envelope=None, model=None):
         from bellowpair.compiled import Controller
 
         if not math.isfinite(F_hat0_n):
             raise ValueError(f"F_hat0_n = {F_hat0_n!r}: expected a finite force in N")
-        self._controller = Controller(phys, gains, law=law, envelope=envelope)
+        if model is None:
+            self._controller = Controller(phys, gains, law=law, envelope=envelope)
+            self.n_actuators = 2
+        else:
+            if not compiled_takes_models():
+                raise ParameterError(
+                    "model", model.name, "the paper's pair: this installation's compiled "
+                    "layer (bellowpair.compiled.Controller) has no model parameter yet, so "
+                    f"the controller of {model.name} ({model.n_actuators} actuators) cannot "
+                    "be built")
+            self._controller = Controller(phys, gains, law=law, envelope=envelope,
+                                          model=model)
+            self.n_actuators = model.n_actuators
+        self.model = model
         self.law = law
         self.F_hat0_n = float(F_hat0_n)
         self.F_hat_n = self.F_hat0_n
@@ -211,15 +321,25 @@ class EnergyShapingController(LoopController):
 
     def step(self, inp: ControlInput) -> ControlOutput:
         self.F_hat_n += inp.dt_s * self._F_hat_dot
-        U1, U2, F_hat_dot, F_tilde = self._controller.eval(
-            inp.x_m, inp.xdot_mps, inp.P1_pa, inp.P2_pa, self.F_hat_n, inp.x_star_m)
+        *U, F_hat_dot, F_tilde = self._controller.eval(
+            inp.x_m, inp.xdot_mps, *inp.P_pa, self.F_hat_n, inp.x_star_m)
         self._F_hat_dot = F_hat_dot
-        return ControlOutput(U1, U2, self.F_hat_n, F_tilde)
+        return ControlOutput(U_m3ps=U, F_hat_n=self.F_hat_n, F_tilde_n=F_tilde)
+
+
+def compiled_takes_models() -> bool:
+    """Whether the installed compiled layer builds models of N actuators
+    (:class:`bellowpair.compiled.Controller` takes ``model=``)."""
+    import inspect
+
+    from bellowpair.compiled import Controller
+
+    return "model" in inspect.signature(Controller).parameters
 
 
 def check_start_position(plunger_m, start_m: float, tolerance_m: float, what: str, expected: str,
                  why: str) -> None:
-    """Both plungers at ``start_m`` within ``tolerance_m`` [m], else a ParameterError."""
+    """Every plunger at ``start_m`` within ``tolerance_m`` [m], else a ParameterError."""
     for j, p in enumerate(plunger_m, 1):
         if not (math.isfinite(p) and abs(p - start_m) <= tolerance_m):
             raise ParameterError(f"plunger {j} position at the start of {what}", p,
@@ -231,5 +351,5 @@ def implied_flow(area_m2: float, targets: tuple, last: tuple, dt_s) -> tuple:
     ``dt_s`` [s] through a bore of ``area_m2`` (zero for ``dt_s = 0``)."""
     dt = real("dt_s", dt_s, lambda v: v >= 0, ">= 0 s")
     if dt == 0.0:
-        return 0.0, 0.0
+        return tuple(0.0 for _ in targets)
     return tuple(area_m2 * (p - q) / dt for p, q in zip(targets, last))

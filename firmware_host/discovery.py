@@ -1,4 +1,6 @@
-"""Port discovery: which port holds which pump, found by handshake key.
+"""Port discovery: which port holds which pump, found by handshake key (on a rig, the name of
+the pump's actuator in the model file: :class:`~bellowpair.firmware_host.rig.Rig` asks for
+every actuator's).
 
 :func:`discover` opens every port, learns each board's key (stopping, confirmed, a board it
 finds live), and starts the wanted pumps only once every key has been found on a port of its
@@ -41,7 +43,8 @@ def discover(ports: Iterable[str], keys: Iterable[str],
     ports : iterable of str
         Candidate ports, in any order; ports that hold other pumps or nothing are closed.
     keys : iterable of str
-        The pumps wanted.
+        The pumps wanted: on a rig, its model's actuator names
+        (:attr:`~bellowpair.firmware_host.config.RigConfig.actuator_names`), one pump each.
     protocol : PumpProtocol or mapping of key to PumpProtocol
         One protocol for all, or one per key (same wire format, e.g. different ``max_steps``).
     activate : bool

@@ -7,18 +7,21 @@ run log -- so the same code runs in real time against the rig or the pty emulato
 (:class:`~.clock.MonotonicClock`) and faster than real time against an in-process emulator
 (a simulated clock).
 
-A run has three phases, all logged (extra column ``phase``), all under the same safety checks:
+The rig has one pump per actuator of its model (``N`` of them, in the model file's order:
+side ``j`` fills actuator ``j``; the paper's pair is ``N = 2``), and every step below is the
+same for each.  A run has three phases, all logged (extra column ``phase``), all under the
+same safety checks:
 
 ``prefill``
-    Calibration leaves both actuators emptied at step 0, and the firmware refuses targets
-    below 10 steps: both plungers are ramped to ``syringe.start_steps`` at
+    Calibration leaves every actuator emptied at step 0, and the firmware refuses targets
+    below 10 steps: every plunger is ramped to ``syringe.start_steps`` at
     ``syringe.prefill_rate_steps_per_s``, so that the controller can later move fluid both
     ways.
 ``hold``
-    Both plungers hold the start for ``control.start_hold_s``; each sensor's mean reading
+    Every plunger holds the start for ``control.start_hold_s``; each sensor's mean reading
     over the second half of the hold becomes its zero offset (the experiments' host
-    subtracted each sensor's value at the start position), so ``P1, P2`` are relative to the
-    start.
+    subtracted each sensor's value at the start position), so ``P1 .. PN`` are relative to
+    the start (or to the atmosphere: ``control.pressure_reference``).
 ``control``
     The controller runs.  Log time ``t`` is 0 at the planned start of control (negative
     before; the first control cycle is within one period of it, later only if an overrun
@@ -30,15 +33,15 @@ One cycle (period ``T = 1 / control.sample_rate_hz``, on a grid ``t0 + k T`` of 
    differentiator from the source's own timestamps;
 2. take the pressures of the latest step replies, minus their zero offsets, optionally
    low-passed;
-3. run the controller; for flows, map ``U1, U2`` to plunger targets with Remark 2
+3. run the controller; for flows, map ``U1 .. UN`` to plunger targets with Remark 2
    (``control.stepper_mapping``: the experiments' ``k_U`` form or the minimum-jerk 2 dt form,
    ``x_s0`` the last unrounded target) and round them to whole steps, keeping the remainder
    (:class:`~.steps.StepAccumulator`);
    Each target is at most the board's real move per cycle from the previous one
    (``firmware.steps_per_tick``, ~62 steps per tick); a clamp is logged (``clamped``);
-4. send both targets, then read both replies (the newer firmware services one line per
+4. send every target, then read every reply (the newer firmware services one line per
    tick and answers ~15 ms after it: 15-63 ms, and a whole tick later when it misses one:
-   sending both first keeps the two waits in parallel), each bounded by
+   sending them all first keeps the waits in parallel), each bounded by
    ``safety.watchdog_s``; a reply later than 1.3 ticks is a slip, counted (``slipped``),
    not a fault;
 5. check every reply (:mod:`~.safety`): a wrapped 16-bit pressure field (>= 3276.8 mbar),
@@ -53,7 +56,7 @@ One cycle (period ``T = 1 / control.sample_rate_hz``, on a grid ``t0 + k T`` of 
    (20.84 vs 20.83 Hz) take about a minute to drift back into the bad phase.
 
 Row ``k`` (a :class:`CycleRecord`) is the controller's view and decision: the measurements it
-used (``P1, P2``, ``steps1, steps2`` and the raw fields come from the replies of the previous
+used (``P1 .. PN``, ``steps1 .. stepsN`` and the raw fields come from the replies of the previous
 exchange) and the targets it sent. A cycle whose exchange faults still gets its row (its
 targets were sent); the faulting reply is described in the end reason. ``compute`` is the
 host's own work in the cycle (position, filters, controller, mapping; not the waits for the
@@ -80,6 +83,7 @@ each cycle is one :class:`CycleRecord`, which also says the run log's columns an
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 import statistics
@@ -99,7 +103,7 @@ from .errors import (EXIT_STOP_UNCONFIRMED, MalformedFrame, PortError, PressureF
                      PumpError, PumpFault, PumpTimeout, UnexpectedFrame)
 from .filters import FilteredDifferentiator, make_lowpass
 from .position import PositionError, PositionSource
-from .runlog import COLUMNS, RAW_COLUMNS, UNITS, RunLog
+from .runlog import RunLog, raw_columns, standard_columns, standard_units
 from .safety import PressureGuard, limit_switch_hit
 from .schedule import SetpointSchedule
 from .shutdown import Terminated, interrupts_deferred, stop_all, unconfirmed_stops
@@ -118,30 +122,49 @@ def _loop_column(unit: str):
     return field(metadata={"unit": unit})
 
 
+@functools.lru_cache(maxsize=16)
+def _per_actuator_names(n: int) -> tuple:
+    """The per-actuator column names of ``n`` pumps, by the record's tuple fields."""
+    sides = range(1, n + 1)
+    return (("P", tuple(f"P{j}" for j in sides)),
+            ("U", tuple(f"U{j}" for j in sides)),
+            ("steps_target", tuple(f"steps{j}_target" for j in sides)),
+            ("steps", tuple(f"steps{j}" for j in sides)),
+            ("p_raw_dmbar", tuple(f"p{j}_raw_dmbar" for j in sides)),
+            ("millis_ms", tuple(f"millis{j}_ms" for j in sides)))
+
+
 @dataclass(frozen=True)
 class CycleRecord:
     """One cycle of the loop, as it is logged: one record, one row of the run log.
 
-    The fields are the run log's columns, in file order: the run log's standard ones
-    (:data:`~.runlog.COLUMNS`, then :data:`~.runlog.RAW_COLUMNS`: the record is checked
-    against them), then the loop's own (each with its unit), then the controller's own
-    columns (:attr:`~.controllers.LoopController.log_columns`, values in :attr:`controller`).
+    The run log's columns, in file order: the standard ones
+    (:func:`~.runlog.standard_columns`, then :func:`~.runlog.raw_columns` for the rig's
+    ``N`` pumps; the pair's :data:`~.runlog.COLUMNS`, :data:`~.runlog.RAW_COLUMNS`: the
+    record is checked against them), then the loop's own (each with its unit), then the
+    controller's own columns (:attr:`~.controllers.LoopController.log_columns`, values in
+    :attr:`controller`).  A per-actuator quantity is one tuple field (``P``: ``P1 .. PN``).
     :meth:`extra_columns` and :meth:`standard_units` are what the run log is opened with
     (:meth:`HostLoop.open_log`), :meth:`row` what is written.
 
-    Row ``k`` is the controller's view and decision: the measurements it used (``P1, P2``,
-    ``steps1, steps2`` and the raw fields come from the replies of the previous exchange)
-    and the targets it sent.
+    Row ``k`` is the controller's view and decision: the measurements it used (``P1 ..
+    PN``, ``steps1 .. stepsN`` and the raw fields come from the replies of the previous
+    exchange) and the targets it sent.
 
     Attributes
     ----------
-    t, x, xdot, x_star, P1, P2, F_hat, F_tilde, U1, U2 : float
-        See :data:`~.runlog.UNITS`; ``P1, P2`` relative to the configured reference
-        (:meth:`standard_units`).
-    steps1_target, steps2_target, steps1, steps2 : int
+    t, x, xdot, x_star, F_hat, F_tilde : float
+        See :data:`~.runlog.UNITS`.
+    P : tuple of float
+        ``P1 .. PN`` [Pa], relative to the configured reference (:meth:`standard_units`).
+    U : tuple of float
+        ``U1 .. UN`` [m^3/s].
+    steps_target, steps : tuple of int
+        ``steps1_target ..`` and ``steps1 ..`` [steps].
     period, compute : float
-    p1_raw_dmbar, p2_raw_dmbar, millis1_ms, millis2_ms : int
-        The raw fields of the replies the measurements came from.
+    p_raw_dmbar, millis_ms : tuple of int
+        The raw fields of the replies the measurements came from (``p1_raw_dmbar ..``,
+        ``millis1_ms ..``).
     phase : str
         ``"prefill"``, ``"hold"`` or ``"control"``.
     overrun, clamped, slipped : int
@@ -156,22 +179,16 @@ class CycleRecord:
     x: float
     xdot: float
     x_star: float
-    P1: float
-    P2: float
+    P: tuple
     F_hat: float
     F_tilde: float
-    U1: float
-    U2: float
-    steps1_target: int
-    steps2_target: int
-    steps1: int
-    steps2: int
+    U: tuple
+    steps_target: tuple
+    steps: tuple
     period: float
     compute: float
-    p1_raw_dmbar: int
-    p2_raw_dmbar: int
-    millis1_ms: int
-    millis2_ms: int
+    p_raw_dmbar: tuple
+    millis_ms: tuple
     phase: str = _loop_column("prefill | hold | control")
     overrun: int = _loop_column("1 if the previous cycle ended after this one was due")
     io: float = _loop_column("s (waiting for the step replies)")
@@ -182,9 +199,12 @@ class CycleRecord:
     controller: dict = field(default_factory=dict)
 
     @classmethod
-    def columns(cls, controller: LoopController | None = None) -> tuple:
-        """Every column of the run log, in file order (with ``controller``'s own)."""
-        return COLUMNS + RAW_COLUMNS + tuple(name for name, _ in cls.extra_columns(controller))
+    def columns(cls, controller: LoopController | None = None,
+                n_actuators: int = 2) -> tuple:
+        """Every column of the run log of ``n_actuators`` pumps, in file order (with
+        ``controller``'s own)."""
+        return (standard_columns(n_actuators) + raw_columns(n_actuators)
+                + tuple(name for name, _ in cls.extra_columns(controller)))
 
     @classmethod
     def extra_columns(cls, controller: LoopController | None = None) -> tuple:
@@ -197,35 +217,54 @@ class CycleRecord:
 
     @staticmethod
     def standard_units(config: RigConfig) -> dict:
-        """The units of the standard columns that the loop makes precise: ``P1, P2``
+        """The units of the standard columns that the loop makes precise: ``P1 .. PN``
         relative to ``control.pressure_reference`` (the atmosphere, or each sensor's mean
         reading over the start hold)."""
         ctl = config.control
         reference = (f"the atmosphere, control.atmosphere_mbar = {ctl.atmosphere_mbar:g} mbar"
                      if ctl.pressure_reference == "atmosphere" else
                      "each sensor's mean reading over the start hold")
-        return {name: f"Pa (relative to {reference})" for name in ("P1", "P2")}
+        return {f"P{j}": f"Pa (relative to {reference})" for j in config.sides}
 
     @classmethod
     def units(cls, config: RigConfig, controller: LoopController | None = None) -> dict:
         """Column -> unit, for every column (:meth:`columns`)."""
-        return {**{c: UNITS[c] for c in COLUMNS + RAW_COLUMNS}, **cls.standard_units(config),
+        return {**standard_units(config.n_actuators), **cls.standard_units(config),
                 **dict(cls.extra_columns(controller))}
 
     def row(self) -> dict:
-        """The run log's row: column -> value.  (Shallow: ``dataclasses.asdict`` deep-copies,
-        20 us a cycle against 1.6 us for this, on the loop's hot path.)"""
-        values = {name: getattr(self, name) for name in _RECORD_FIELDS}
+        """The run log's row: column -> value, in file order.  (Shallow:
+        ``dataclasses.asdict`` deep-copies, 20 us a cycle against a few us for this, on the
+        loop's hot path.)"""
+        values = {"t": self.t, "x": self.x, "xdot": self.xdot, "x_star": self.x_star}
+        names = dict(_per_actuator_names(len(self.P)))
+        values.update(zip(names["P"], self.P))
+        values["F_hat"], values["F_tilde"] = self.F_hat, self.F_tilde
+        for name in ("U", "steps_target", "steps"):
+            values.update(zip(names[name], getattr(self, name)))
+        values["period"], values["compute"] = self.period, self.compute
+        values.update(zip(names["p_raw_dmbar"], self.p_raw_dmbar))
+        values.update(zip(names["millis_ms"], self.millis_ms))
+        for name in _LOOP_FIELDS:
+            values[name] = getattr(self, name)
         values.update(self.controller)
         return values
 
 
-#: The record's fields that are columns of their own (the controller's dict is spread).
-_RECORD_FIELDS = tuple(f.name for f in dataclasses.fields(CycleRecord) if f.name != "controller")
+#: The record's loop columns (those with a unit of their own), in order.
+_LOOP_FIELDS = tuple(f.name for f in dataclasses.fields(CycleRecord) if "unit" in f.metadata)
 
-# The run log's standard columns are the record's first fields, in order.
-assert tuple(f.name for f in dataclasses.fields(CycleRecord))[:len(COLUMNS + RAW_COLUMNS)] \
-    == COLUMNS + RAW_COLUMNS, "CycleRecord's fields must begin with the run log's columns"
+
+def _check_record_order() -> None:
+    # The row's standard columns are the run log's, in its order, for any N.
+    for n in (1, 2, 3):
+        probe = CycleRecord(0.0, 0.0, 0.0, 0.0, (0.0,) * n, 0.0, 0.0, (0.0,) * n, (0,) * n,
+                            (0,) * n, 0.0, 0.0, (0,) * n, (0,) * n, "control", 0, 0.0, 0, 0)
+        assert tuple(probe.row()) == CycleRecord.columns(None, n), \
+            "CycleRecord.row() must give the run log's columns in order"
+
+
+_check_record_order()
 
 
 class LoopFault(RuntimeError):
@@ -322,22 +361,23 @@ class HostLoop:
     ----------
     config : RigConfig
     pumps : mapping
-        Actuator side (1, 2) -> a started, calibrated pump transport
-        (:class:`~.transport.SerialTransport`, or one of the same interface: ``port``,
-        ``key``, ``send_step``, ``receive_step``, ``close``, ``stop_error``).
+        Actuator side (``1 .. N``, the configuration's :attr:`~.config.RigConfig.sides`) ->
+        a started, calibrated pump transport (:class:`~.transport.SerialTransport`, or one of
+        the same interface: ``port``, ``key``, ``send_step``, ``receive_step``, ``close``,
+        ``stop_error``).
     position : PositionSource
     clock : Clock
         Real or simulated; every wait and timestamp of the loop comes from it.
     log : RunLog
-        Opened with the columns of :class:`CycleRecord` (see :meth:`open_log`); closed by
-        :meth:`run`.
+        Opened with the columns of :class:`CycleRecord` for the rig's pumps (see
+        :meth:`open_log`); closed by :meth:`run`.
     initial : mapping
         Side -> the last frame each pump sent (its ``CalibrationDone``): the step count and
         pressure before the first exchange.
     controller : LoopController, optional
         Any subclass of :class:`~.controllers.LoopController`.  Default:
-        :class:`~.controllers.EnergyShapingController` with the configuration's gains and the
-        shipped law.
+        :class:`~.controllers.EnergyShapingController` with the configuration's model
+        (:attr:`~.config.RigConfig.compiled_model`), gains and the shipped law.
     schedule : SetpointSchedule, optional
         Default: the configuration's ``[setpoint]``; validated against the stroke here,
         before anything moves.
@@ -360,21 +400,26 @@ class HostLoop:
                  prefill: bool = True, on_phase=None):
         if not isinstance(config, RigConfig):
             raise TypeError(f"config must be a RigConfig, got {config!r}")
-        if sorted(pumps) != [1, 2] or sorted(initial) != [1, 2]:
-            raise ValueError("pumps and initial must map the sides 1 and 2, got "
-                             f"{sorted(pumps)} and {sorted(initial)}")
+        sides = config.sides
+        if sorted(pumps) != list(sides) or sorted(initial) != list(sides):
+            raise ValueError(f"pumps and initial must map the sides {', '.join(map(str, sides))} "
+                             f"(the model's actuators), got {sorted(pumps)} and "
+                             f"{sorted(initial)}")
         self.config = config
-        self.pumps = {j: pumps[j] for j in (1, 2)}
+        self._sides = sides
+        self.pumps = {j: pumps[j] for j in sides}
         self.position = position
         self.clock = clock
         self.log = log
         _check_controller_type(controller)
-        missing = [c for c in CycleRecord.columns(controller) if c not in log.columns]
+        missing = [c for c in CycleRecord.columns(controller, config.n_actuators)
+                   if c not in log.columns]
         if missing:
             raise ValueError(f"the run log lacks the loop's columns {missing}: open it with "
                              "HostLoop.open_log")
         self.controller = controller if controller is not None else EnergyShapingController(
-            config.phys, config.control.gains, envelope=config.envelope)
+            config.phys, config.control.gains, envelope=config.envelope,
+            model=config.compiled_model)
         if schedule is None:
             if config.setpoint is None:
                 raise ValueError("no setpoint: give a schedule, or a [setpoint] section in "
@@ -399,20 +444,20 @@ class HostLoop:
         self._acc = {j: StepAccumulator(config.steps_per_m, syr.min_steps, syr.max_steps,
                                         initial_steps=int(initial[j].steps),
                                         max_move_steps=max_move)
-                     for j in (1, 2)}
+                     for j in sides}
         # A reply later than this after its request means the firmware missed a tick.
         self._slip_after_s = 1.3 / fw.tick_hz
-        self._guard = {j: PressureGuard.for_pump(config, self.pumps[j]) for j in (1, 2)}
-        for j in (1, 2):
+        self._guard = {j: PressureGuard.for_pump(config, self.pumps[j]) for j in sides}
+        for j in sides:
             self._guard[j].check(initial[j], "the calibration's last pressure")
-        self._last = {j: initial[j] for j in (1, 2)}  # latest frame with steps and pressure
-        self._last_received_s = {j: None for j in (1, 2)}  # when each of those was read
-        self._sent = {j: int(initial[j].steps) for j in (1, 2)}  # the firmware's target
-        self._millis = {j: initial[j].millis_ms for j in (1, 2)}
+        self._last = {j: initial[j] for j in sides}  # latest frame with steps and pressure
+        self._last_received_s = {j: None for j in sides}  # when each of those was read
+        self._sent = {j: int(initial[j].steps) for j in sides}  # the firmware's target
+        self._millis = {j: initial[j].millis_ms for j in sides}
         # Until the hold has measured the start, pressures are relative to calibration's end.
-        self._zero = {j: initial[j].pressure_abs_pa for j in (1, 2)}
+        self._zero = {j: initial[j].pressure_abs_pa for j in sides}
         self._velocity = FilteredDifferentiator(config.filters.velocity_cutoff_hz)
-        self._pfilter = {j: make_lowpass(config.filters.pressure_cutoff_hz) for j in (1, 2)}
+        self._pfilter = {j: make_lowpass(config.filters.pressure_cutoff_hz) for j in sides}
         self._last_t_source: float | None = None
         self._overrun = 0
         self._stepper = None
@@ -423,7 +468,8 @@ class HostLoop:
     @staticmethod
     def check_controller(config: RigConfig, controller: LoopController,
                          schedule: SetpointSchedule, *, prefill: bool = True) -> None:
-        """What a controller can refuse before anything moves: the setpoints (an open-loop
+        """What a controller can refuse before anything moves: the number of pumps it drives
+        (:attr:`~.controllers.LoopController.n_actuators`), the setpoints (an open-loop
         table's calibrated range) and, with the pre-fill, where it will leave the plungers
         (``syringe.start_steps``, which a table or a sweep is relative to).
 
@@ -432,10 +478,16 @@ class HostLoop:
         ParameterError
             Naming the quantity, its value and what is allowed.
         """
+        n = getattr(controller, "n_actuators", None)
+        if n is not None and n != config.n_actuators:
+            raise ParameterError(
+                f"controller {controller.name} actuators", n,
+                f"{config.n_actuators}, the actuators of the rig's model {config.model.name} "
+                f"({', '.join(config.actuator_names)})")
         controller.check_setpoints(schedule)
         if prefill:
             start_m = config.syringe.start_steps / config.steps_per_m
-            controller.check_start((start_m, start_m))
+            controller.check_start(tuple(start_m for _ in config.sides))
 
     @classmethod
     def open_log(cls, path, config: RigConfig, *, controller=None,
@@ -454,7 +506,7 @@ class HostLoop:
         overwrite : bool
         """
         _check_controller_type(controller)
-        meta = {"config": config.as_dict(),
+        meta = {"config": config.as_dict(), "model": config.model_summary(),
                 "controller": (controller.name if controller is not None
                                else EnergyShapingController.name)}
         details = controller.describe() if controller is not None else None
@@ -462,7 +514,8 @@ class HostLoop:
             meta["controller_details"] = details
         meta.update(metadata or {})
         return RunLog(path, CycleRecord.extra_columns(controller), metadata=meta,
-                      overwrite=overwrite, units=CycleRecord.standard_units(config))
+                      overwrite=overwrite, units=CycleRecord.standard_units(config),
+                      n_actuators=config.n_actuators)
 
     def run(self) -> LoopResult:
         """Run to the end of the schedule (or a fault, or Ctrl-C/SIGTERM); the pumps are
@@ -507,8 +560,8 @@ class HostLoop:
 
     def stop_pumps(self) -> dict:
         """Command every pump to stop and close its port: ``SClosed`` goes to every pump
-        before any confirmation is awaited (one silent pump must not delay the other's
-        stop); bounded, never raises.  Returns "KEY on PORT" -> confirmation frame or None."""
+        before any confirmation is awaited (one silent pump must not delay the others'
+        stops); bounded, never raises.  Returns "KEY on PORT" -> confirmation frame or None."""
         return stop_all(self.pumps.values())
 
     # ------------------------------------------------------------------ phases
@@ -521,15 +574,16 @@ class HostLoop:
         now = self.clock.now()
         self._grid0 = now
         self._prev_start = None
+        sides = self._sides
         if self.prefill:
-            begin = {j: self._acc[j].steps for j in (1, 2)}
+            begin = {j: self._acc[j].steps for j in sides}
             ramp_s = max(abs(start_steps - b) for b in begin.values()) / rate
         else:
             ramp_s = hold_s = 0.0
         # Phase changes fall on grid points, so the first control cycle is at t = 0.
         t_hold = now + math.ceil(ramp_s / self.period - 1e-9) * self.period
         t_control = t_hold + math.ceil(hold_s / self.period - 1e-9) * self.period
-        readings = {1: [], 2: []}
+        readings = {j: [] for j in sides}
         self._t_control = t_control
         while True:
             due, start = self._wait_cycle(r)
@@ -538,24 +592,24 @@ class HostLoop:
             if due < t_hold - 1e-9:
                 phase = "prefill"
                 f = min(1.0, (due - now + self.period) / ramp_s) if ramp_s else 1.0
-                targets = {j: begin[j] + f * (start_steps - begin[j]) for j in (1, 2)}
+                targets = {j: begin[j] + f * (start_steps - begin[j]) for j in sides}
             else:
                 phase = "hold"
-                targets = {j: float(start_steps) for j in (1, 2)}
+                targets = {j: float(start_steps) for j in sides}
                 if due >= t_hold + hold_s / 2 - 1e-9:
-                    for j in (1, 2):
+                    for j in sides:
                         readings[j].append(self._last[j].pressure_abs_pa)
             self._cycle(r, phase, start, targets=targets)
         ctl = self.config.control
-        for j in (1, 2):
+        for j in sides:
             if ctl.pressure_reference == "atmosphere":
                 self._zero[j] = ctl.atmosphere_mbar * 100.0
             else:
                 values = readings[j] or [self._last[j].pressure_abs_pa]
                 self._zero[j] = statistics.fmean(values)
             self._pfilter[j].reset()  # the filter starts from the zeroed readings
-        log.info("pressure references (%s): P1 %.1f Pa, P2 %.1f Pa absolute",
-                 ctl.pressure_reference, self._zero[1], self._zero[2])
+        log.info("pressure references (%s): %s absolute", ctl.pressure_reference,
+                 ", ".join(f"P{j} {self._zero[j]:.1f} Pa" for j in sides))
         t_end = t_control + self.duration_s
         first = True
         while True:
@@ -613,7 +667,7 @@ class HostLoop:
 
     def _pressures(self, dt: float):
         out = {}
-        for j in (1, 2):
+        for j in self._sides:
             raw = self._last[j].pressure_abs_pa - self._zero[j]
             out[j] = self._pfilter[j].update(raw, dt) if dt > 0 else raw
         return out
@@ -631,16 +685,16 @@ class HostLoop:
         x, xdot = self._measure_position(cycle, start)
         P = self._pressures(period)
         t_log = start - self._t_control
+        sides = self._sides
         if phase == "control":
             x_star = self.schedule.at(max(0.0, t_log))
             inp = ControlInput(
                 t_s=t_log, dt_s=0.0 if first else period, x_m=x, xdot_mps=xdot,
-                P1_pa=P[1], P2_pa=P[2], x_star_m=x_star,
-                plunger_m=tuple(self._last[j].steps / self.config.steps_per_m for j in (1, 2)),
-                plunger_target_m=tuple(self._acc[j].position_m for j in (1, 2)))
-            bad = next((f"{n} = {v!r}" for n, v in (("x", x), ("xdot", xdot), ("P1", P[1]),
-                                                      ("P2", P[2])) if not math.isfinite(v)),
-                       None)
+                P_pa=tuple(P[j] for j in sides), x_star_m=x_star,
+                plunger_m=tuple(self._last[j].steps / self.config.steps_per_m for j in sides),
+                plunger_target_m=tuple(self._acc[j].position_m for j in sides))
+            measured = (("x", x), ("xdot", xdot), *((f"P{j}", P[j]) for j in sides))
+            bad = next((f"{n} = {v!r}" for n, v in measured if not math.isfinite(v)), None)
             if bad:
                 raise LoopFault("non_finite", f"non-finite measurement {bad}", cycle=cycle)
             try:
@@ -654,6 +708,12 @@ class HostLoop:
             if not isinstance(out, ControlOutput):
                 raise TypeError(f"controller {self.controller!r} returned {out!r}, not a "
                                 "ControlOutput")
+            n = len(sides)
+            if out.n_actuators != n or (out.plunger_target_m is not None
+                                        and len(out.plunger_target_m) != n):
+                raise TypeError(f"controller {self.controller!r} returned {out!r}: expected "
+                                f"{n} flows (and {n} plunger targets, if any), one per "
+                                "actuator of the rig")
             bad = out.non_finite()
             if bad:
                 raise LoopFault("non_finite", f"non-finite controller output {bad}",
@@ -661,9 +721,9 @@ class HostLoop:
             commands = self._map(out)
         else:
             x_star = self.schedule.at(0.0)
-            out = ControlOutput(0.0, 0.0)
+            out = ControlOutput(U_m3ps=tuple(0.0 for _ in sides))
             commands = {j: self._acc[j].to_target(targets[j] / self.config.steps_per_m)
-                        for j in (1, 2)}
+                        for j in sides}
         clamped = int(any(c.clamped for c in commands.values()))
         compute = time.perf_counter() - t0
 
@@ -686,12 +746,12 @@ class HostLoop:
         own = (self.controller.log_values(t_log) if phase == "control"
                else {name: -1 for name, _ in self.controller.log_columns})
         record = CycleRecord(
-            t=t_log, x=x, xdot=xdot, x_star=x_star, P1=P[1], P2=P[2], F_hat=out.F_hat_n,
-            F_tilde=out.F_tilde_n, U1=out.U1_m3ps, U2=out.U2_m3ps,
-            steps1_target=steps[1], steps2_target=steps[2], steps1=seen[1].steps,
-            steps2=seen[2].steps, period=period, compute=compute,
-            p1_raw_dmbar=seen[1].pressure_dmbar, p2_raw_dmbar=seen[2].pressure_dmbar,
-            millis1_ms=seen[1].millis_ms, millis2_ms=seen[2].millis_ms, phase=phase,
+            t=t_log, x=x, xdot=xdot, x_star=x_star, P=tuple(P[j] for j in sides),
+            F_hat=out.F_hat_n, F_tilde=out.F_tilde_n, U=out.U_m3ps,
+            steps_target=tuple(steps[j] for j in sides),
+            steps=tuple(seen[j].steps for j in sides), period=period, compute=compute,
+            p_raw_dmbar=tuple(seen[j].pressure_dmbar for j in sides),
+            millis_ms=tuple(seen[j].millis_ms for j in sides), phase=phase,
             overrun=self._overrun, io=io, clamped=clamped, slipped=slipped, controller=own)
         with interrupts_deferred(reraise=True):  # a row on disk is a row counted
             self.log.write(record.row())
@@ -706,14 +766,15 @@ class HostLoop:
     def _map(self, out: ControlOutput) -> dict:
         """Plunger targets -> whole steps (Remark 2 for flows)."""
         if out.plunger_target_m is not None:
-            return {j: self._acc[j].to_target(out.plunger_target_m[j - 1]) for j in (1, 2)}
+            return {j: self._acc[j].to_target(out.plunger_target_m[j - 1])
+                    for j in self._sides}
         if self._stepper is None:
             from bellowpair.compiled import Stepper
 
             self._stepper = Stepper()
         ctl, S, dt = self.config.control, self.config.syringe_area_m2, self.period
         commands = {}
-        for j, U in ((1, out.U1_m3ps), (2, out.U2_m3ps)):
+        for j, U in zip(self._sides, out.U_m3ps):
             x_s0 = self._acc[j].position_m
             if ctl.stepper_mapping == "gain":
                 target = self._stepper.gain(U, x_s0, ctl.k_U, dt, S)
@@ -723,7 +784,7 @@ class HostLoop:
         return commands
 
     def _exchange(self, cycle: int, steps: dict) -> tuple:
-        """Send both targets, then read both replies, each within the watchdog (the
+        """Send every target, then read every reply, each within the watchdog (the
         transport's :meth:`~.transport.SerialTransport.send_step` and
         :meth:`~.transport.SerialTransport.receive_step`).
 
@@ -804,7 +865,7 @@ class HostLoop:
                 "unconfirmed_stops": [{"key": e.key, "port": e.port} for e in r.unconfirmed],
                 "compute_p50_s": percentile(r.compute_s, 50),
                 "compute_p99_s": percentile(r.compute_s, 99),
-                "zero_offsets_pa": {str(j): self._zero[j] for j in (1, 2)},
+                "zero_offsets_pa": {str(j): self._zero[j] for j in self._sides},
                 "controller": self.controller.name,
                 "fault": None if r.fault is None else {
                     "kind": r.fault.kind, "port": r.fault.port, "key": r.fault.key,

@@ -69,6 +69,11 @@ end if asked to, counting the clamped cycles.  It never returns a NaN.
 
 Positions are in metres from the firmware's step zero, like every plunger position the host
 loop handles; the loop rounds them to steps.
+
+For the paper's pair only (and pairs with its sign convention): a rig of another number of
+actuators is refused before anything moves (:attr:`OpenLoopController.n_actuators` = 2, and
+:func:`~bellowpair.firmware_host.sweep.check_pair_model` for the sweep): the baseline is the
+paper's comparison for its pair, not yet generalised to N actuators.
 """
 
 from __future__ import annotations
@@ -382,6 +387,8 @@ class OpenLoopController(LoopController):
     """
 
     name = "open_loop"
+    #: The antagonistic pair's (the table's two plungers).
+    n_actuators = 2
 
     def __init__(self, table: OpenLoopTable, *, syringe_area_m2: float | None = None,
                  out_of_range: str = "raise", start_tolerance_m: float = 1e-5):

@@ -1,6 +1,7 @@
 """The rig as one object whose exit stops every pump: ``with Rig(config) as rig: ...``.
 
-:class:`Rig` finds which port holds which pump (by handshake key; a board found live is
+:class:`Rig` finds which port holds which pump (by handshake key, which is the name of the
+pump's actuator in the rig's model file; a board found live is
 stopped first, confirmed), starts them, follows their calibration (bounded by the longest
 travel at the firmware's ~0.10 mm/s, with a progress line), and hands the calibrated
 transports to the host loop.  Leaving the ``with`` block -- normally, on an exception, on
@@ -43,7 +44,8 @@ def candidate_ports() -> list[str]:
 
 
 class Rig:
-    """Two calibrated pumps and a position source, stopped on exit.
+    """The calibrated pumps (one per actuator of the configuration's model, each found by its
+    actuator's name) and a position source, stopped on exit.
 
     Parameters
     ----------
@@ -74,7 +76,8 @@ class Rig:
     Attributes
     ----------
     pumps : dict
-        Side -> the started transport (after :meth:`connect`).
+        Side (``1 .. N``, the actuator's index) -> the started transport (after
+        :meth:`connect`).
     initial : dict
         Side -> its calibration's ``CalibrationDone`` frame.
     unconfirmed : list of StopUnconfirmed
@@ -152,9 +155,11 @@ class Rig:
                            sender=pos.server_address)
 
     def connect(self) -> None:
-        """Find, start and calibrate both pumps; open the position source."""
+        """Find (each by its actuator's name, the firmware's key), start and calibrate every
+        pump; open the position source."""
         self.position = self._make_position()
-        keys = [p.key for p in self.config.pumps]
+        # Each pump is found by its actuator's name (the firmware's key), in actuator order.
+        keys = list(self.config.actuator_names)
         try:
             found = discover(self._candidates(), keys, self.protocol, clock=self.clock,
                              **self.discovery)
@@ -202,7 +207,7 @@ class Rig:
                       f"{cfg.firmware.calibration_rate_steps_per_s:g} steps/s into "
                       f"{low:g}-{high:g} mbar, then {cfg.firmware.calibration_stable_s:g} s "
                       f"stable at <= {hold_max:g} mbar)")
-        # Both pumps calibrate at once: follow both, in turn.
+        # The pumps calibrate at once: follow them all, in turn.
         frames = SerialTransport.wait_calibrations(
             [self.pumps[j] for j in sides], self.calibration_timeout_s, on_frame=check,
             on_progress=report, frame_timeout_s=cfg.firmware.calibration_frame_gap_s)

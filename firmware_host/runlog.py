@@ -1,6 +1,8 @@
 """The host loop's per-cycle CSV log, written so that it survives a crash or a kill.
 
-:class:`RunLog` writes one CSV row per cycle: the SI columns of :data:`COLUMNS` (times in s,
+:class:`RunLog` writes one CSV row per cycle: the SI columns of :data:`COLUMNS` (the
+paper's pair; a rig of N pumps: :func:`standard_columns` ``(N)``, with ``P1..PN, U1..UN,
+steps1..stepsN`` and so on) (times in s,
 pressures in Pa relative to a reference the writer names in their units: the host loop's is
 the atmosphere or the start, as configured), then the raw frame
 values in their own units (:data:`RAW_COLUMNS`, each named with its unit), then any extra
@@ -43,28 +45,69 @@ import numpy as np
 from bellowpair.files import fsync_dir, write_atomic
 from bellowpair.model.errors import ParameterError
 
-__all__ = ["RunLog", "COLUMNS", "RAW_COLUMNS", "UNITS", "sidecar_path",
+__all__ = ["RunLog", "COLUMNS", "RAW_COLUMNS", "UNITS", "standard_columns", "raw_columns",
+           "standard_units", "sidecar_path",
            "RunLogError", "RunLogMissing", "RunLogData", "read_log"]
 
-#: SI columns, with units.
-_SI = (
-    ("t", "s"), ("x", "m"), ("xdot", "m/s"), ("x_star", "m"),
-    # The reference is the run's (the host loop says which: RunLog(units=...)).
-    ("P1", "Pa (relative)"), ("P2", "Pa (relative)"),
-    ("F_hat", "N"), ("F_tilde", "N"), ("U1", "m^3/s"), ("U2", "m^3/s"),
-    ("steps1_target", "steps"), ("steps2_target", "steps"), ("steps1", "steps"),
-    ("steps2", "steps"), ("period", "s"), ("compute", "s"),
-)
-#: The step replies' raw fields, in the firmware's units.
-_RAW = (
-    ("p1_raw_dmbar", "0.1 mbar (absolute, as sent by pump 1)"),
-    ("p2_raw_dmbar", "0.1 mbar (absolute, as sent by pump 2)"),
-    ("millis1_ms", "ms (pump 1's millis())"), ("millis2_ms", "ms (pump 2's millis())"),
-)
+def _si(n: int) -> tuple:
+    """The SI columns of a rig of ``n`` actuators, with their units, in file order."""
+    each = lambda fmt, unit: tuple((fmt.format(j=j), unit) for j in range(1, n + 1))  # noqa: E731
+    return (
+        (("t", "s"), ("x", "m"), ("xdot", "m/s"), ("x_star", "m"))
+        # The reference is the run's (the host loop says which: RunLog(units=...)).
+        + each("P{j}", "Pa (relative)")
+        + (("F_hat", "N"), ("F_tilde", "N"))
+        + each("U{j}", "m^3/s")
+        + each("steps{j}_target", "steps")
+        + each("steps{j}", "steps")
+        + (("period", "s"), ("compute", "s"))
+    )
+
+
+def _raw(n: int) -> tuple:
+    """The step replies' raw fields of ``n`` pumps, in the firmware's units."""
+    return (tuple((f"p{j}_raw_dmbar", f"0.1 mbar (absolute, as sent by pump {j})")
+                  for j in range(1, n + 1))
+            + tuple((f"millis{j}_ms", f"ms (pump {j}'s millis())") for j in range(1, n + 1)))
+
+
+def _check_n(n) -> int:
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ParameterError("run log n_actuators", n, "an integer >= 1 (the rig's pumps)")
+    return n
+
+
+def standard_columns(n_actuators: int = 2) -> tuple:
+    """The SI columns of the run log of a rig of ``n_actuators`` pumps, in file order:
+    ``t, x, xdot, x_star, P1..PN, F_hat, F_tilde, U1..UN, steps1_target..stepsN_target,
+    steps1..stepsN, period, compute`` (the pair's: :data:`COLUMNS`)."""
+    return tuple(name for name, _ in _si(_check_n(n_actuators)))
+
+
+def raw_columns(n_actuators: int = 2) -> tuple:
+    """The raw fields' columns for ``n_actuators`` pumps: ``p1_raw_dmbar..pN_raw_dmbar,
+    millis1_ms..millisN_ms`` (the pair's: :data:`RAW_COLUMNS`)."""
+    return tuple(name for name, _ in _raw(_check_n(n_actuators)))
+
+
+def standard_units(n_actuators: int = 2) -> dict:
+    """Column -> unit of every standard column for ``n_actuators`` pumps (the pair's:
+    :data:`UNITS`)."""
+    n = _check_n(n_actuators)
+    return dict(_si(n) + _raw(n))
+
+
+#: SI columns of the paper's pair (two pumps), with units.
+_SI = _si(2)
+#: The pair's step replies' raw fields, in the firmware's units.
+_RAW = _raw(2)
 COLUMNS = tuple(name for name, _ in _SI)
 RAW_COLUMNS = tuple(name for name, _ in _RAW)
-#: Unit of every standard column.
+#: Unit of every standard column (the pair's).
 UNITS = dict(_SI + _RAW)
+
+#: A per-actuator column's name: its index is the number in it.
+_PER_ACTUATOR = re.compile(r"(?:P|U|steps|p|millis)([1-9][0-9]*)(?:_target|_raw_dmbar|_ms)?\Z")
 
 _NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
 
@@ -109,12 +152,16 @@ class RunLog:
     units : dict, optional
         Column -> unit for standard columns whose unit the writer makes precise (e.g. what
         ``P1`` and ``P2`` are relative to).
+    n_actuators : int
+        The rig's pumps, >= 1 (default 2, the paper's pair): the standard columns are those
+        of :func:`standard_columns` and :func:`raw_columns` for it.
 
     Attributes
     ----------
     path, sidecar : Path
     columns : tuple of str
         Every column, in file order.
+    n_actuators : int
     units : dict
         Column -> unit.
     rows : int
@@ -130,13 +177,15 @@ class RunLog:
     """
 
     def __init__(self, path, extra_columns=(), *, metadata: dict | None = None,
-                 overwrite: bool = False, units: dict | None = None):
+                 overwrite: bool = False, units: dict | None = None, n_actuators: int = 2):
         self.path = Path(path)
         self.sidecar = sidecar_path(self.path)
         if self.path.suffix.lower() == ".json":
             raise ParameterError("run log path", str(path), "a path not ending in .json "
                                  "(that name is the metadata sidecar's)")
-        overrides, extra, units = dict(units or {}), [], dict(UNITS)
+        self.n_actuators = _check_n(n_actuators)
+        standard = standard_units(self.n_actuators)
+        overrides, extra, units = dict(units or {}), [], dict(standard)
         if isinstance(extra_columns, str):
             raise ParameterError("extra_columns", extra_columns,
                                  "a sequence of column names, not one string")
@@ -154,11 +203,12 @@ class RunLog:
             extra.append(name)
             units[name] = unit
         for name, unit in overrides.items():  # a standard column's unit, made precise
-            if name not in UNITS or not isinstance(unit, str):
+            if name not in standard or not isinstance(unit, str):
                 raise ParameterError("units", {name: unit}, "a unit string for one of the "
-                                     f"standard columns {', '.join(UNITS)}")
+                                     f"standard columns {', '.join(standard)}")
             units[name] = unit
-        self.columns = COLUMNS + RAW_COLUMNS + tuple(extra)
+        self.columns = (standard_columns(self.n_actuators) + raw_columns(self.n_actuators)
+                        + tuple(extra))
         self._column_set = frozenset(self.columns)
         self.units = units
         self.metadata = dict(metadata or {})
@@ -240,6 +290,7 @@ class RunLog:
     def _write_sidecar(self) -> None:
         meta = {
             "csv": self.path.name,
+            "n_actuators": self.n_actuators,
             "columns": list(self.columns),
             "units": {c: self.units[c] for c in self.columns},
             "started": self.started,
@@ -353,6 +404,9 @@ class RunLogData:
     notes : tuple of str
         Remarks for the reader: the torn line, a missing sidecar, a run not closed, a row
         count differing from the sidecar's.
+    n_actuators : int
+        The pumps the log has columns for (``P1..PN``, ...): the highest actuator index its
+        header names (2 if it names none).
     """
 
     path: Path
@@ -366,6 +420,7 @@ class RunLogData:
     n_rows: int
     torn_line: str | None
     notes: tuple
+    n_actuators: int = 2
 
     def __getitem__(self, name: str) -> np.ndarray:
         try:
@@ -401,7 +456,15 @@ class RunLogData:
                                    n_rows=int(keep.sum()))
 
 
-def _parse_floats(path, column: str, values: list, first_line: int) -> np.ndarray:
+def _actuators_in(header) -> int:
+    """How many actuators a log's header has columns for (``P3``, ``U3``, ``steps3``,
+    ``p3_raw_dmbar``, ... name actuator 3); 2 (the pair) if it names none."""
+    found = [int(m.group(1)) for m in map(_PER_ACTUATOR.match, header) if m]
+    return max(found) if found else 2
+
+
+def _parse_floats(path, column: str, values: list, first_line: int,
+                  units: dict = UNITS) -> np.ndarray:
     try:
         return np.fromiter((float(v) for v in values), dtype=float, count=len(values))
     except ValueError:
@@ -411,7 +474,7 @@ def _parse_floats(path, column: str, values: list, first_line: int) -> np.ndarra
             except ValueError:
                 raise RunLogError(
                     path, f"{v!r} is not a number (expected a decimal number, nan or inf; "
-                          f"the column's unit is {UNITS.get(column, 'unknown')})",
+                          f"the column's unit is {units.get(column, 'unknown')})",
                     name=f"run log column {column}", value=v,
                     allowed="a decimal number, nan or inf", line=first_line + k,
                     column=column) from None
@@ -464,7 +527,9 @@ def read_log(path) -> RunLogData:
         No such file.
     RunLogError
         The file is empty, not UTF-8, has no complete header line, repeats a column, lacks
-        any of :data:`~bellowpair.firmware_host.runlog.COLUMNS` (all missing ones named),
+        any of the standard columns of its pumps (:func:`standard_columns` for the number of
+        actuators its header names, :attr:`RunLogData.n_actuators`; the pair's
+        :data:`~bellowpair.firmware_host.runlog.COLUMNS`) (all missing ones named),
         has no complete row, has a row with the wrong number of fields or an empty line, or
         a standard column holding something that is not a number (line, column and value
         named); the sidecar is unreadable or lists other columns.
@@ -474,8 +539,9 @@ def read_log(path) -> RunLogData:
     A last line without a line break is a row the writer did not finish (``RunLog`` puts
     every row on disk whole, so this takes a crash of the machine, a full disk, or another
     writer): it is left out, kept in :attr:`RunLogData.torn_line` and noted.  The raw
-    columns (:data:`~bellowpair.firmware_host.runlog.RAW_COLUMNS`) are read when present
-    but not required: nothing here uses them.
+    columns (:func:`raw_columns`; the pair's
+    :data:`~bellowpair.firmware_host.runlog.RAW_COLUMNS`) are read when present but not
+    required: nothing here uses them.
     """
     path = Path(path)
     try:
@@ -495,7 +561,7 @@ def read_log(path) -> RunLogData:
                                 f"{raw[exc.start:exc.start + 1]!r})",
                           name="run log encoding", value=raw[exc.start:exc.start + 1],
                           allowed="UTF-8 text") from None
-    required = ", ".join(COLUMNS)
+    required = ", ".join(COLUMNS) + " (for two pumps; N pumps: P1..PN, U1..UN, ...)"
     if not text:
         raise RunLogError(path, f"the file is empty (expected a header line with the columns "
                                 f"{required}, then rows)", name="run log size", value=0,
@@ -524,7 +590,11 @@ def read_log(path) -> RunLogData:
         raise RunLogError(path, f"the header repeats the column(s) {', '.join(repeated)} "
                                 "(expected each column once)", name="run log header",
                           value=header, allowed="distinct column names", line=1)
-    missing = [c for c in COLUMNS if c not in seen]
+    n_actuators = _actuators_in(header)
+    standard = standard_columns(n_actuators)
+    units_n = standard_units(n_actuators)
+    required = ", ".join(standard)
+    missing = [c for c in standard if c not in seen]
     if missing:
         raise RunLogError(path, f"missing required column(s) {', '.join(missing)} (the header "
                                 f"has {', '.join(header) or 'nothing'}; required: {required})",
@@ -555,8 +625,8 @@ def read_log(path) -> RunLogData:
     columns = {}
     for j, name in enumerate(header):
         values = [r[j] for r in rows]
-        if name in UNITS:
-            arr = _parse_floats(path, name, values, first_line=2)
+        if name in units_n:
+            arr = _parse_floats(path, name, values, first_line=2, units=units_n)
         else:
             try:
                 arr = np.fromiter((float(v) for v in values), dtype=float, count=n_rows)
@@ -586,7 +656,7 @@ def read_log(path) -> RunLogData:
     if meta.get("csv") not in (None, path.name):
         notes.append(f"the sidecar was written for {meta['csv']!r} (renamed since?)")
     side_units = meta.get("units") or {}
-    units = {c: str(side_units.get(c, UNITS.get(c, ""))) for c in header}
+    units = {c: str(side_units.get(c, units_n.get(c, ""))) for c in header}
     return RunLogData(
         path=path,
         columns=types.MappingProxyType(columns),
@@ -599,4 +669,5 @@ def read_log(path) -> RunLogData:
         n_rows=n_rows,
         torn_line=torn_line,
         notes=tuple(notes),
+        n_actuators=n_actuators,
     )

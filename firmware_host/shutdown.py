@@ -94,9 +94,10 @@ def sigterm_raises():
 def stop_all(pumps, timeout_s: float | None = None) -> dict:
     """Stop every pump, confirmed, then close the ports; never raises.
 
-    ``SClosed`` goes to every pump first and is re-sent until each ``D`` frame, bounded
+    ``SClosed`` goes to every pump first (however many the rig has: one per actuator) and is
+    re-sent until each ``D`` frame, bounded
     (:func:`~bellowpair.firmware_host.transport.stop_pumps`): one silent pump does not delay
-    the other's stop.
+    the others' stops.
 
     Parameters
     ----------

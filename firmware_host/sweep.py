@@ -15,18 +15,63 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from bellowpair.firmware_host.config import is_paper_model
 from bellowpair.model import Envelope, PhysicalParams
 from bellowpair.model.errors import ParameterError
+from bellowpair.model.params import ModelParams
 from bellowpair.model.validate import integer as _integer, real as _real
 
 from .controllers import (ControlInput, ControlOutput, LoopController, check_start_position,
-                          implied_flow)
+                          compiled_takes_models, implied_flow)
 
-__all__ = ["SweepController", "SweepPhase", "staircase_levels", "SPLITS"]
+__all__ = ["SweepController", "SweepPhase", "staircase_levels", "SPLITS", "check_pair_model"]
 
 #: How a differential displacement ``d`` is split between the two plungers.
 SPLITS = ("geometry", "symmetric")
 _PHASES = ("ramp", "settle", "steady")
+
+
+def check_pair_model(model, what: str = "the open-loop table") -> None:
+    """Refuse, with one line, a model the open-loop baseline is not written for.
+
+    The calibration sweep, the open-loop table and its controller are the paper's
+    antagonistic pair's: two actuators, a differential displacement ``d = p2 - p1``, and the
+    sign convention that filling actuator 2 moves the payload towards +x and filling actuator
+    1 towards -x (``A1 < 0 < A2``).  A model of another number of actuators, or a pair with
+    other signs, is not supported yet.
+
+    Parameters
+    ----------
+    model : ModelFile
+    what : str
+        What is refused, for the message.
+
+    Raises
+    ------
+    ParameterError
+        Naming the model, its actuators and what is supported.
+    """
+    names = ", ".join(model.actuator_names)
+    if model.n_actuators != 2:
+        raise ParameterError(
+            "model", model.name,
+            f"an antagonistic pair (2 actuators): {what} is not supported yet for N != 2 "
+            f"actuators (the calibration sweep, the open-loop table and its controller are "
+            f"the pair's); the model {model.name} has {model.n_actuators} ({names})")
+    import sympy
+
+    from bellowpair.model.backend import sympy_backend
+
+    be = sympy_backend()
+    x = be.sym("x")
+    middle = 0.5 * (model.x_min + model.x_max)
+    signs = [float(sympy.sign(a.subs(x, middle))) for a in model.areas(x, be)]
+    if not signs[0] < 0 < signs[1]:
+        raise ParameterError(
+            "model", model.name,
+            f"a pair whose actuator 2 fills towards +x and actuator 1 towards -x (A1 < 0 < "
+            f"A2, the open-loop table's sign convention): {what} is not supported yet for "
+            f"the signs of {model.name} ({names}: A = {signs[0]:+g}, {signs[1]:+g})")
 
 def staircase_levels(d_max_m: float, n_per_side: int) -> list:
     """The levels of an up-and-down staircase covering both signs.
@@ -60,10 +105,18 @@ class _GeometryPath:
     """The nominal model's consistent plunger path: ``d -> (x, q1, q2)`` with ``q_j =
     (V_j(x) - V_j(0)) / S`` [m] and ``q2 - q1 = d``."""
 
-    def __init__(self, phys: PhysicalParams, area_m2: float):
+    def __init__(self, phys, area_m2: float, model=None):
         from bellowpair.compiled import Geometry
 
-        self.geometry = Geometry(phys)
+        if model is None:
+            self.geometry = Geometry(phys)
+        else:
+            if not compiled_takes_models():
+                raise ParameterError(
+                    "split", "geometry", f"'symmetric' for the model {model.name}: its "
+                    "geometry path needs bellowpair.compiled.Geometry(model=...), which this "
+                    "installation's compiled layer does not have yet")
+            self.geometry = Geometry(phys, Envelope.from_params(phys), model=model)
         self.area_m2 = area_m2
         stroke = Envelope.from_params(phys).x
         # The stroke is open (eq. 3's square roots vanish at its ends).
@@ -153,9 +206,10 @@ class SweepController(LoopController):
     split : {"geometry", "symmetric"}
         ``"geometry"``: the nominal model's consistent path (module docstring);
         ``"symmetric"``: ``p1 = start_m - d/2``, ``p2 = start_m + d/2``.
-    phys : PhysicalParams, optional
+    phys : PhysicalParams or ModelParams, optional
         The nominal model for ``"geometry"`` (default: the paper's); not allowed with
-        ``"symmetric"``.
+        ``"symmetric"``.  A :class:`~bellowpair.model.params.ModelParams` must be a pair's
+        (:func:`check_pair_model`).
     plunger_range_m : (float, float), optional
         The plunger positions the pumps accept [m from step zero] (``min_steps /
         steps_per_m``, ``max_steps / steps_per_m``); every level must lie inside.
@@ -178,6 +232,8 @@ class SweepController(LoopController):
     name = "calibration_sweep"
     log_columns = (("sweep_level", "level index (-1: after the sweep)"),
                    ("sweep_steady", "1: the row is in its level's steady window"))
+    #: The antagonistic pair's (:func:`check_pair_model`).
+    n_actuators = 2
 
     def __init__(self, levels_m, dwell_s: float, *, start_m: float, syringe_area_m2: float,
                  settle_fraction: float = 0.5, ramp_s: float = 1.0, split: str = "geometry",
@@ -216,10 +272,15 @@ class SweepController(LoopController):
         else:
             if phys is None:
                 phys = PhysicalParams()
-            elif not isinstance(phys, PhysicalParams):
-                raise ParameterError("phys", phys, "a bellowpair.model.PhysicalParams")
+            elif not isinstance(phys, (PhysicalParams, ModelParams)):
+                raise ParameterError("phys", phys, "a bellowpair.model.PhysicalParams or a "
+                                     "ModelParams of a pair")
+            model = None
+            if isinstance(phys, ModelParams):
+                check_pair_model(phys.model, "the calibration sweep's geometry split")
+                model = None if is_paper_model(phys.model) else phys.model
             self.phys = phys
-            self._path = _GeometryPath(phys, self.syringe_area_m2)
+            self._path = _GeometryPath(phys, self.syringe_area_m2, model)
 
         targets, x_model = [], []
         for i, d in enumerate(levels):
@@ -263,7 +324,14 @@ class SweepController(LoopController):
     def for_rig(cls, config, levels_m, dwell_s: float, *, start_m: float,
                 **options) -> "SweepController":
         """A sweep for one rig: ``syringe_area_m2``, ``plunger_range_m`` and (for the
-        geometry split) ``phys`` from a :class:`~.config.RigConfig`."""
+        geometry split) ``phys`` from a :class:`~.config.RigConfig`.
+
+        Raises
+        ------
+        ParameterError
+            The rig's model is not a pair the sweep is written for (:func:`check_pair_model`).
+        """
+        check_pair_model(config.model, "the calibration sweep")
         syr = config.syringe
         options.setdefault("phys", None if options.get("split") == "symmetric"
                            else config.phys)
@@ -369,7 +437,9 @@ class SweepController(LoopController):
             "start_m": self.start_m,
             "syringe_area_m2": self.syringe_area_m2,
             "split": self.split,
-            "phys": None if self.phys is None else dataclasses.asdict(self.phys),
+            "phys": (None if self.phys is None else dataclasses.asdict(self.phys)
+                     if isinstance(self.phys, PhysicalParams)
+                     else dict(self.phys.values, model=self.phys.model.name)),
             "plunger_range_m": None if self.plunger_range_m is None else
             list(self.plunger_range_m),
             "targets_m": [list(t) for t in self.targets_m],

@@ -46,7 +46,7 @@ from bellowpair.files import sha256_file, write_atomic
 from bellowpair.firmware_host.config import EMULATED_CONFIG, RigConfig, load_config
 from bellowpair.firmware_host.emulator.rigs import EmulatedRig
 from bellowpair.firmware_host.openloop import OpenLoopController, OpenLoopTable
-from bellowpair.firmware_host.sweep import SweepController, staircase_levels
+from bellowpair.firmware_host.sweep import SweepController, check_pair_model, staircase_levels
 from bellowpair.firmware_host.schedule import SetpointSchedule
 from bellowpair.model import GAIN_PRESETS
 from bellowpair.model.errors import ParameterError
@@ -364,7 +364,8 @@ def _execute(job: tuple) -> dict:
             controller = OpenLoopController(OpenLoopTable.load(table_path))
         else:
             controller = EnergyShapingController(config.phys, config.control.gains,
-                                                 envelope=config.envelope)
+                                                 envelope=config.envelope,
+                                                 model=config.compiled_model)
         factory = EmulatedRig(load_g=spec.load_g, seed=spec.seed, **rig_options)
         with factory(config) as rig:
             result = rig.run(log_path, controller=controller,
@@ -463,6 +464,9 @@ def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
         config = load_config(EMULATED_CONFIG)
     elif not isinstance(config, RigConfig):
         raise ParameterError("config", config, "a RigConfig")
+    # Section IV-B compares with the open-loop table: the paper's pair's (refused, before
+    # anything runs, for a model of another number of actuators).
+    check_pair_model(config.model, "Section IV-B on the emulator (its open-loop baseline)")
     experiment = GAIN_PRESETS["experiment"]
     if config.control.gains != experiment:
         g = config.control.gains

@@ -1,7 +1,9 @@
 """The paper's Fig. 4 for one run log: the six panels (position, force estimate, the two
 pressures, the two stepper positions) as data (:func:`fig4_series`) and as a PNG
 (:func:`plot_fig4`), in mm, N, kPa and steps; optionally with the settling band and instants
-of :func:`~.segments.error_statistics`.
+of :func:`~.segments.error_statistics`.  A log of N pumps (:attr:`RunLogData.n_actuators`)
+has one pressure panel and one stepper panel per actuator, ``2 + 2 N`` in all (the pair's
+six, as in the paper).
 """
 
 from __future__ import annotations
@@ -19,7 +21,8 @@ from .segments import RunStatistics
 __all__ = ["Fig4Line", "Fig4Panel", "Fig4Series", "fig4_series", "plot_fig4", "FIG4_SIZE_IN",
            "FIG4_DPI"]
 
-#: Figure size [in] and resolution [dots/in] of :func:`plot_fig4`: a 1000 x 900 px PNG.
+#: Figure size [in] and resolution [dots/in] of :func:`plot_fig4`: a 1000 x 900 px PNG (for
+#: the pair's three rows of panels; each further row adds a third of the height).
 FIG4_SIZE_IN = (10.0, 9.0)
 FIG4_DPI = 100
 
@@ -40,8 +43,8 @@ class Fig4Line:
 
 @dataclass(frozen=True)
 class Fig4Panel:
-    """One panel: ``letter`` (``"a"``..``"f"``, the paper's), ``title``, ``ylabel`` (with
-    the unit) and its ``lines``."""
+    """One panel: ``letter`` (``"a"``..``"f"``, the paper's, for the pair; on for more
+    actuators), ``title``, ``ylabel`` (with the unit) and its ``lines``."""
 
     letter: str
     title: str
@@ -96,7 +99,8 @@ def fig4_series(data: RunLogData, stats: RunStatistics | None = None) -> Fig4Ser
         (a) ``x`` and ``x*`` [mm]; (b) the force estimate ``F_tilde`` (the paper's
         :math:`\\tilde F = \\hat F + \\beta`) and the observer state ``F_hat`` [N]; (c) ``P1``,
         (d) ``P2`` [kPa, relative to the reference the log's units name]; (e) ``steps1`` and
-        ``steps1_target``, (f) ``steps2`` and ``steps2_target`` [steps].
+        ``steps1_target``, (f) ``steps2`` and ``steps2_target`` [steps].  For N pumps: the
+        pressures ``P1 .. PN``, then the stepper positions ``steps1 .. stepsN``.
     """
     if not isinstance(data, RunLogData):
         raise ParameterError("fig4_series data", type(data).__name__,
@@ -105,26 +109,26 @@ def fig4_series(data: RunLogData, stats: RunStatistics | None = None) -> Fig4Ser
         raise ParameterError("fig4_series stats", type(stats).__name__,
                              "a RunStatistics from error_statistics, or None")
     c = data.columns
-    panels = (
+    sides = range(1, data.n_actuators + 1)
+    panels = [
         Fig4Panel("a", "position $x$", "$x$ [mm]", (
             Fig4Line("$x$ (measured)", c["x"] * _M_TO_MM, "measured"),
             Fig4Line("$x^*$ (setpoint)", c["x_star"] * _M_TO_MM, "target"))),
         Fig4Panel("b", r"force estimate $\tilde F$", "force [N]", (
             Fig4Line(r"$\tilde F = \hat F + \beta$ (estimate)", c["F_tilde"], "measured"),
-            Fig4Line(r"$\hat F$ (observer state)", c["F_hat"], "secondary"))),
-        Fig4Panel("c", "pressure $P_1$", "$P_1$ [kPa]", (
-            Fig4Line(f"$P_1$ ({_reference(data, 'P1')})", c["P1"] * _PA_TO_KPA,
-                     "measured"),)),
-        Fig4Panel("d", "pressure $P_2$", "$P_2$ [kPa]", (
-            Fig4Line(f"$P_2$ ({_reference(data, 'P2')})", c["P2"] * _PA_TO_KPA,
-                     "measured"),)),
-        Fig4Panel("e", "stepper position $x_{s1}$", "$x_{s1}$ [steps]", (
-            Fig4Line("steps1 (position)", c["steps1"], "measured"),
-            Fig4Line("steps1_target (command)", c["steps1_target"], "target"))),
-        Fig4Panel("f", "stepper position $x_{s2}$", "$x_{s2}$ [steps]", (
-            Fig4Line("steps2 (position)", c["steps2"], "measured"),
-            Fig4Line("steps2_target (command)", c["steps2_target"], "target"))),
-    )
+            Fig4Line(r"$\hat F$ (observer state)", c["F_hat"], "secondary")))]
+    for j in sides:
+        panels.append(Fig4Panel("", f"pressure $P_{j}$", f"$P_{j}$ [kPa]", (
+            Fig4Line(f"$P_{j}$ ({_reference(data, f'P{j}')})", c[f"P{j}"] * _PA_TO_KPA,
+                     "measured"),)))
+    for j in sides:
+        panels.append(Fig4Panel("", f"stepper position $x_{{s{j}}}$",
+                                f"$x_{{s{j}}}$ [steps]", (
+            Fig4Line(f"steps{j} (position)", c[f"steps{j}"], "measured"),
+            Fig4Line(f"steps{j}_target (command)", c[f"steps{j}_target"], "target"))))
+    letters = "abcdefghijklmnopqrstuvwxyz"
+    panels = tuple(Fig4Panel(letters[k] if k < len(letters) else str(k + 1), p.title,
+                             p.ylabel, p.lines) for k, p in enumerate(panels))
     band_mm, settled = None, ()
     if stats is not None:
         band_mm = stats.band_m * _M_TO_MM
@@ -154,7 +158,8 @@ def plot_fig4(data: RunLogData, out_png, *, stats: RunStatistics | None = None,
     Returns
     -------
     Path
-        ``out_png``: a :data:`FIG4_SIZE_IN` x :data:`FIG4_DPI` PNG (1000 x 900 px).
+        ``out_png``: a :data:`FIG4_SIZE_IN` x :data:`FIG4_DPI` PNG (1000 x 900 px for the
+        pair; ``1 + N`` rows of 300 px for N pumps).
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -163,10 +168,14 @@ def plot_fig4(data: RunLogData, out_png, *, stats: RunStatistics | None = None,
     if out.suffix.lower() != ".png":
         raise ParameterError("plot output path", str(out_png), "a file name ending in .png")
     series = fig4_series(data, stats)
-    fig = Figure(figsize=FIG4_SIZE_IN, dpi=FIG4_DPI)
+    rows = (len(series.panels) + 1) // 2
+    width, height = FIG4_SIZE_IN
+    fig = Figure(figsize=(width, height * rows / 3), dpi=FIG4_DPI)
     FigureCanvasAgg(fig)  # explicit Agg canvas: no pyplot, no global backend switch
-    axes = fig.subplots(3, 2, sharex=True)
+    axes = fig.subplots(rows, 2, sharex=True, squeeze=False)
     t = series.t_s
+    for ax in list(axes.flat)[len(series.panels):]:
+        ax.set_visible(False)
     for ax, panel in zip(axes.flat, series.panels):
         for line in panel.lines:
             ax.plot(t, line.y, label=line.label, **_STYLE[line.role])

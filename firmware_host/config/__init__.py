@@ -7,17 +7,22 @@ override), the key, the value and what is allowed.  A tuning that fails Proposit
 Remark 3 over the envelope is refused (:class:`TuningRefused`, naming the binding condition)
 unless ``control.allow_unstable = true``.
 
-The file has one table per section: ``[[pumps]]`` (exactly two: each pump's handshake key,
-its port or ``"auto"``, the actuator it fills), ``[syringe]`` (bore, steps per mm, the step
-range, the pre-fill), ``[control]`` (gains, stepper mapping, loop rate, the start hold,
-what the pressures are relative to), ``[position]`` (the position source: NatNet or the
-emulator's UDP stream) and, optional, ``[filters]``, ``[firmware]`` (what the pumps'
-firmware does, as measured), ``[safety]``, ``[setpoint]`` (the command line may give it
-instead) and ``[model]`` (changes to the controller's model, and the envelope's pressure
-ratio).  Every key, its unit, range and default is documented once, on the section's
-dataclass in :mod:`.sections` (``[model]``: :class:`~bellowpair.model.PhysicalParams`);
-``firmware_host/rig_example.toml`` is a complete, commented example file.  Unknown keys
-are refused.
+The file has one table per section: ``[[pumps]]`` (one per actuator of the rig's model:
+each pump's handshake key, which is its actuator's name in the model file, its port or
+``"auto"``, and optionally ``side``, the actuator's 1-based index, derived from the key and
+checked if given), ``[syringe]`` (bore, steps per mm, the step range, the pre-fill),
+``[control]`` (gains, stepper mapping, loop rate, the start hold, what the pressures are
+relative to), ``[position]`` (the position source: NatNet or the emulator's UDP stream) and,
+optional, ``[filters]``, ``[firmware]`` (what the pumps' firmware does, as measured),
+``[safety]``, ``[setpoint]`` (the command line may give it instead) and ``[model]``:
+``file`` (the model file, relative to the rig file's folder; default the paper's pair,
+``model/paper_bellows.toml``; ``load_config(model=...)`` / ``--model FILE`` overrides it),
+``pressure_ratio`` (the envelope's), and changes to the model's parameters (for the paper's
+pair the fields of :class:`~bellowpair.model.PhysicalParams`, as before; for another model
+its file's ``[parameters]``).  A model whose actuator names are not pump keys (three ASCII
+letters) is refused.  Every key, its unit, range and default is documented once, on the
+section's dataclass in :mod:`.sections`; ``firmware_host/rig_example.toml`` is a complete,
+commented example file.  Unknown keys are refused.
 
 A gains table: ``[control.gains]`` with ``k_p, k_m, k_i, alpha`` (all four), or with
 ``preset = "..."`` and any of them as changes to that preset.
@@ -32,15 +37,18 @@ The package: :mod:`.sections` (one dataclass per table, each validating itself),
 (the file, its keys derived from the dataclasses, overrides).
 """
 
-from .loader import EMULATED_CONFIG, EXAMPLE_CONFIG, load_config, parse_override
-from .rig import RigConfig, TuningRefused
+from .loader import (EMULATED_CONFIG, EMULATED_SINGLE_CONFIG, EMULATED_THREE_CONFIG,
+                     EXAMPLE_CONFIG, load_config, parse_override)
+from .rig import RigConfig, TuningRefused, check_actuator_keys, is_paper_model, paper_model
 from .sections import (AXES, CALIBRATION_STOP_BAND_MBAR, POSITION_SOURCES, PRESSURE_REFERENCES,
                        STEPPER_MAPPINGS, TRAVEL_MAX_STEPS, ControlConfig, FilterConfig,
                        FirmwareConfig, PositionConfig, PumpConfig, SafetyConfig, SetpointConfig,
                        SyringeConfig)
 
-__all__ = ["EMULATED_CONFIG", "EXAMPLE_CONFIG", "RigConfig", "PumpConfig", "SyringeConfig",
+__all__ = ["EMULATED_CONFIG", "EMULATED_THREE_CONFIG", "EMULATED_SINGLE_CONFIG",
+           "EXAMPLE_CONFIG", "RigConfig", "PumpConfig", "SyringeConfig",
            "ControlConfig", "FilterConfig", "SafetyConfig", "FirmwareConfig", "PositionConfig",
            "SetpointConfig", "TuningRefused", "load_config", "parse_override",
+           "is_paper_model", "paper_model", "check_actuator_keys",
            "STEPPER_MAPPINGS", "POSITION_SOURCES", "AXES", "PRESSURE_REFERENCES",
            "TRAVEL_MAX_STEPS", "CALIBRATION_STOP_BAND_MBAR"]

@@ -10,25 +10,32 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import os
 import tomllib
 from pathlib import Path
 
 from bellowpair.firmware_host.schedule import SetpointSchedule
 from bellowpair.model import GAIN_PRESETS, Gains, PhysicalParams
 from bellowpair.model.errors import ParameterError
-from bellowpair.model.params import GAIN_NAMES, gains_table
+from bellowpair.model.modelfile import ModelFile, load_model
+from bellowpair.model.params import GAIN_NAMES, ModelParams, gains_table
 
-from .rig import RigConfig, TuningRefused
+from .rig import RigConfig, TuningRefused, is_paper_model, paper_model
 from .sections import (ControlConfig, FilterConfig, FirmwareConfig, PositionConfig,
                        PumpConfig, SafetyConfig, SetpointConfig, SyringeConfig)
 
-__all__ = ["EMULATED_CONFIG", "EXAMPLE_CONFIG", "load_config", "parse_override"]
+__all__ = ["EMULATED_CONFIG", "EXAMPLE_CONFIG", "EMULATED_THREE_CONFIG",
+           "EMULATED_SINGLE_CONFIG", "load_config", "parse_override"]
 
 _HERE = Path(__file__).resolve().parent.parent
 #: The emulated rig's configuration (``bellowpair emulate``, ``rig-demo``, ``experiments``).
 EMULATED_CONFIG = _HERE / "rig_emulated.toml"
 #: A complete, commented configuration for the paper's rig.
 EXAMPLE_CONFIG = _HERE / "rig_example.toml"
+#: Emulated rigs of other model files: three pistons on one axis (N = 3), and one piston
+#: against a spring (N = 1).
+EMULATED_THREE_CONFIG = _HERE / "rig_emulated_three.toml"
+EMULATED_SINGLE_CONFIG = _HERE / "rig_emulated_single.toml"
 
 _REQUIRED = object()
 
@@ -54,16 +61,27 @@ _SECTIONS = {"pumps": PumpConfig, "syringe": SyringeConfig, "control": ControlCo
              "position": PositionConfig, "setpoint": SetpointConfig}
 #: Every key each table may have, with its default (``_REQUIRED``: no default).
 _SCHEMA = {name: _keys(cls) for name, cls in _SECTIONS.items()}
-# [setpoint] also has the schedule's own ramp_s; [model] is the controller's model, as changes
-# to the given PhysicalParams, and the envelope's pressure ratio.
+# [setpoint] also has the schedule's own ramp_s; [model] names the model file and changes its
+# parameters (which keys depend on the file: see _Loader.model), and has the envelope's
+# pressure ratio.
 _SCHEMA["setpoint"]["ramp_s"] = _keys(SetpointSchedule)["ramp_s"]
-_SCHEMA["model"] = dict(_keys(PhysicalParams), pressure_ratio=_keys(RigConfig)["pressure_ratio"])
+#: [model]'s own keys (besides the model's parameters).
+_MODEL_KEYS = {"file": None, "pressure_ratio": _keys(RigConfig)["pressure_ratio"]}
+_SCHEMA["model"] = dict(_MODEL_KEYS)
 _OPTIONAL_SECTIONS = ("filters", "safety", "firmware", "setpoint", "model")
 _GAINS_TABLE_KEYS = ("preset",) + GAIN_NAMES
 
 
 def _known(keys) -> str:
     return ", ".join(keys)
+
+
+_WORDS = {2: "two", 3: "three", 4: "four", 5: "five", 6: "six"}
+
+
+def _model_problem(exc: ParameterError) -> str:
+    """What a model file's own refusal says, as what a rig file's ``model.file`` needs."""
+    return f"a valid model file ({exc})"
 
 
 class _Loader:
@@ -125,7 +143,8 @@ class _Loader:
                 raise ParameterError(f"override {dotted}", value,
                                      f"'{section}.KEY' with KEY one of "
                                      f"{_known(_SCHEMA[section])}")
-            if parts[1] not in _SCHEMA[section]:
+            if section != "model" and parts[1] not in _SCHEMA[section]:
+                # ([model]'s keys depend on its file: they are checked when it is read.)
                 raise ParameterError(f"override {dotted}", value,
                                      f"a key of [{section}]: {_known(_SCHEMA[section])} "
                                      f"(unknown key {parts[1]!r})")
@@ -213,11 +232,16 @@ class _Loader:
                              f"{_known(GAIN_NAMES)}")
         return Gains(**changes), None
 
-    def pumps(self, data: dict) -> tuple:
+    def pumps(self, data: dict, model: ModelFile) -> tuple:
         """``[[pumps]]``: an array of tables; an entry is ``pumps[N]`` until its key is known."""
         raw_pumps = data.get("pumps")
         if raw_pumps is None:
-            raise self.error("pumps", None, "two [[pumps]] tables (required) with "
+            n = model.n_actuators
+            tables = ("one [[pumps]] table" if n == 1 else
+                      f"{_WORDS.get(n, n)} [[pumps]] tables")
+            raise self.error("pumps", None, f"{tables} "
+                             f"(required: one per actuator of the model {model.name}, "
+                             f"{', '.join(model.actuator_names)}) with "
                              f"{_known(_SCHEMA['pumps'])}")
         if not isinstance(raw_pumps, list) or not all(isinstance(p, dict) for p in raw_pumps):
             raise self.error("pumps", raw_pumps, "an array of tables: [[pumps]] entries")
@@ -228,13 +252,74 @@ class _Loader:
                 pumps.append(PumpConfig(**entry, name=f"pumps[{n}]"))
         return tuple(pumps)
 
-    def model(self, data: dict, phys: PhysicalParams) -> tuple:
-        """``[model]``: changes to the controller's model, and the envelope's pressure ratio."""
-        self.table(data, "model")  # a table of known keys
-        changes = dict(data.get("model") or {})
-        ratio = changes.pop("pressure_ratio", _SCHEMA["model"]["pressure_ratio"])
+    def model_file(self, data: dict, model) -> ModelFile:
+        """The rig's model file: ``model`` (the caller's, e.g. ``--model FILE``) if given, else
+        ``[model] file`` (relative to this file's folder), else the paper's pair."""
+        if model is not None:
+            if isinstance(model, ModelFile):
+                return model
+            if not Path(model).is_file():
+                raise ParameterError("model", str(model), "an existing model file (TOML)")
+            try:
+                return load_model(model)
+            except ParameterError as exc:
+                raise ParameterError("model", str(model), _model_problem(exc)) from None
+        table = data.get("model")
+        if table is None:
+            return paper_model()
+        if not isinstance(table, dict):
+            raise self.error("model", table, "a [model] table")
+        file = table.get("file")
+        if file is None:
+            return paper_model()
+        if not isinstance(file, str) or not file.strip():
+            raise self.error("model.file", file, "a model file's path (a non-empty string, "
+                             "relative to the rig file's folder)")
+        path = Path(file)
+        if not path.is_absolute():
+            path = Path(os.path.normpath(self.path.parent / path))
+        if not path.is_file():
+            raise self.error("model.file", file, f"an existing model file (TOML, relative to "
+                             f"the rig file's folder; {path.resolve()} does not exist)")
+        try:
+            return load_model(path)
+        except ParameterError as exc:
+            raise self.error("model.file", file, _model_problem(exc)) from None
+
+    def model(self, data: dict, model: ModelFile, phys) -> tuple:
+        """``[model]``: the model's parameters, changed, and the envelope's pressure ratio.
+
+        For the paper's file the keys are :class:`~bellowpair.model.PhysicalParams`' fields
+        (as before N actuators); for any other, the file's ``[parameters]``."""
+        paper = is_paper_model(model)
+        if paper:
+            names = tuple(_keys(PhysicalParams))
+        else:
+            names = tuple(model.parameters)
+        schema = dict(_MODEL_KEYS, **{name: None for name in names})
+        raw = data.get("model") or {}
+        if not isinstance(raw, dict):
+            raise self.error("model", raw, "a [model] table")
+        for key, value in raw.items():
+            if key not in schema:
+                raise self.error(f"model.{key}", value, f"a key of [model]: "
+                                 f"{_known(schema)} (unknown key {key!r}; the parameters "
+                                 f"are those of the model {model.name})")
+        changes = {k: v for k, v in raw.items() if k not in _MODEL_KEYS}
+        ratio = raw.get("pressure_ratio", _MODEL_KEYS["pressure_ratio"])
         with self.located():
-            return phys.replace(name="model", **changes), ratio
+            if paper:
+                base = phys if phys is not None else PhysicalParams()
+                if not isinstance(base, PhysicalParams):
+                    raise ParameterError("phys", base, "a bellowpair.model.PhysicalParams "
+                                         "(the model is the paper's pair)")
+                return base.replace(name="model", **changes), ratio
+            if phys is not None:
+                if not (isinstance(phys, ModelParams) and phys.model.sha256 == model.sha256):
+                    raise ParameterError("phys", phys, f"a ModelParams of the model "
+                                         f"{model.name}")
+                return phys.replace(name="model", **changes), ratio
+            return ModelParams(model, name="model", **changes), ratio
 
     def setpoint(self, data: dict):
         """``[setpoint]`` (optional: the command line may give the schedule instead)."""
@@ -247,13 +332,14 @@ class _Loader:
                                                    ramp_name="setpoint.ramp_s")
             return SetpointConfig(schedule, spt["stroke_margin_m"])
 
-    def build(self, data: dict, phys: PhysicalParams) -> RigConfig:
+    def build(self, data: dict, phys, model=None) -> RigConfig:
         for key, value in data.items():
             if key not in _SCHEMA:
                 raise self.error(key, value, f"one of the sections {_known(_SCHEMA)} "
                                  f"(unknown key {key!r})")
-        pumps = self.pumps(data)
-        phys, pressure_ratio = self.model(data, phys)
+        model = self.model_file(data, model)
+        pumps = self.pumps(data, model)
+        phys, pressure_ratio = self.model(data, model, phys)
         tables = {name: self.table(data, name)
                   for name in ("syringe", "control", "filters", "safety", "firmware",
                                "position")}
@@ -265,11 +351,12 @@ class _Loader:
         setpoint = self.setpoint(data)
         with self.located():
             return RigConfig(pumps=pumps, control=control, setpoint=setpoint, phys=phys,
-                             pressure_ratio=pressure_ratio, source=str(self.path), **sections)
+                             pressure_ratio=pressure_ratio, source=str(self.path), model=model,
+                             **sections)
 
 
-def load_config(path, overrides: dict | None = None, *,
-                phys: PhysicalParams | None = None) -> RigConfig:
+def load_config(path, overrides: dict | None = None, *, phys=None,
+                model=None) -> RigConfig:
     """Read and validate one rig's TOML file.
 
     Parameters
@@ -279,9 +366,13 @@ def load_config(path, overrides: dict | None = None, *,
     overrides : dict, optional
         ``{"section.key": value}`` (pumps: ``"pumps.KEY.field"``; gains:
         ``"control.gains.k_p"`` etc.), applied to the file's contents before validation.
-    phys : PhysicalParams, optional
-        The controller's model (default: the paper's); the stroke and the tuning check come
-        from it.
+    phys : PhysicalParams or ModelParams, optional
+        The controller's model's parameters before the file's ``[model]`` changes (default:
+        the model file's values; for the paper's pair :class:`PhysicalParams`); the stroke
+        and the tuning check come from it.  Must belong to the rig's model.
+    model : str, Path or ModelFile, optional
+        The rig's model file, instead of the file's ``[model] file`` (the command line's
+        ``--model FILE``; a path is taken as given, relative to the working directory).
 
     Returns
     -------
@@ -302,10 +393,9 @@ def load_config(path, overrides: dict | None = None, *,
         overrides = {}
     if not isinstance(overrides, dict):
         raise ParameterError("overrides", overrides, "a dict of {'section.key': value}")
-    if phys is None:
-        phys = PhysicalParams()
-    elif not isinstance(phys, PhysicalParams):
-        raise ParameterError("phys", phys, "a bellowpair.model.PhysicalParams")
+    if phys is not None and not isinstance(phys, (PhysicalParams, ModelParams)):
+        raise ParameterError("phys", phys, "a bellowpair.model.PhysicalParams or a "
+                             "bellowpair.model.params.ModelParams")
     if not path.is_file():
         raise ParameterError("rig configuration", str(path), "an existing TOML file")
     try:
@@ -317,7 +407,7 @@ def load_config(path, overrides: dict | None = None, *,
         raise ParameterError("rig configuration", str(path), f"valid TOML ({exc})") from None
     loader = _Loader(path, overrides)
     loader.apply_overrides(data)
-    return loader.build(data, phys)
+    return loader.build(data, phys, model)
 
 
 def parse_override(text: str) -> tuple:

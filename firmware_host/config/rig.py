@@ -1,20 +1,26 @@
 """The rig's configuration as a whole: :class:`RigConfig`, the sections cross-checked, the
-setpoint against the stroke, and the tuning against Proposition 2 / Remark 3."""
+pumps against the model's actuators, the setpoint against the stroke, and the tuning against
+Proposition 2 / Remark 3."""
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import hashlib
 from dataclasses import dataclass, field
 
+from bellowpair.firmware_host.protocol import check_key
 from bellowpair.model import Envelope, PhysicalParams
-from bellowpair.model.params import GAIN_NAMES
 from bellowpair.model.errors import ParameterError
+from bellowpair.model.modelfile import PAPER_MODEL, ModelFile, load_model
+from bellowpair.model.params import GAIN_NAMES, ModelParams
 from bellowpair.model.validate import real
 
 from .sections import (ControlConfig, FilterConfig, FirmwareConfig, PositionConfig,
                        PumpConfig, SafetyConfig, SetpointConfig, SyringeConfig)
 
-__all__ = ["RigConfig", "TuningRefused"]
+__all__ = ["RigConfig", "TuningRefused", "paper_model", "is_paper_model",
+           "check_actuator_keys"]
 
 
 class TuningRefused(ParameterError):
@@ -32,24 +38,73 @@ class TuningRefused(ParameterError):
         super().__init__(name, value, allowed)
 
 
+@functools.lru_cache(maxsize=1)
+def paper_model() -> ModelFile:
+    """The paper's pair, ``model/paper_bellows.toml``, read once."""
+    return load_model(PAPER_MODEL)
+
+
+@functools.lru_cache(maxsize=1)
+def _paper_sha256() -> str:
+    return hashlib.sha256(PAPER_MODEL.read_bytes()).hexdigest()
+
+
+def is_paper_model(model: ModelFile) -> bool:
+    """Whether ``model`` is the paper's file byte for byte (then the installed extension and
+    :class:`~bellowpair.model.PhysicalParams` serve it, as ``bellowpair --model`` does)."""
+    return model.sha256 == _paper_sha256()
+
+
+def check_actuator_keys(model: ModelFile, name: str = "model.file") -> tuple:
+    """The model's actuator names, each a pump key (three ASCII letters: the firmware's
+    handshake key is the actuator's name on the rig), or a ParameterError naming the
+    actuator."""
+    for j, actuator in enumerate(model.actuator_names, 1):
+        try:
+            check_key(actuator)
+        except (TypeError, ValueError):
+            raise ParameterError(
+                name, str(model.source),
+                f"a model whose actuator names are pump keys (three ASCII letters: the "
+                f"firmware's handshake key); actuator {j}, {actuator!r}, is not") from None
+    return model.actuator_names
+
 
 @dataclass(frozen=True)
 class RigConfig:
     """One rig, validated as a whole: every section, the cross-checks between them, the
-    setpoint against the stroke, and the tuning against Proposition 2 / Remark 3.
+    pumps against the model's actuators, the setpoint against the stroke, and the tuning
+    against Proposition 2 / Remark 3.
 
     Attributes
     ----------
     pumps : tuple of PumpConfig
-        Two, sides 1 and 2, in side order.
+        One per actuator of the model, in actuator order (``side`` 1 .. N, each pump's key
+        its actuator's name).
     syringe, control, filters, safety, position : the sections
     setpoint : SetpointConfig or None
-    phys : PhysicalParams
-        The model the controller uses (the stroke and the tuning check come from it).
+    model : ModelFile
+        The rig's model file (default: the paper's pair, ``model/paper_bellows.toml``).
+    phys : PhysicalParams or ModelParams
+        The model the controller uses (the stroke and the tuning check come from it): a
+        :class:`~bellowpair.model.PhysicalParams` for the paper's file (as before), a
+        :class:`~bellowpair.model.params.ModelParams` of ``model`` otherwise.  Default: the
+        model's own values.
+    pressure_ratio : float
+        The envelope's largest pressure as a fraction of ``Gamma0``, in (0, 0.5].
     source : str or None
         The file it was read from.
     tuning : TuningReport
-        :func:`~bellowpair.verify.tuning.check_tuning` for the gains (computed).
+        :func:`~bellowpair.verify.tuning.check_tuning` for the gains and the model
+        (computed).
+
+    Notes
+    -----
+    **Pumps and actuators.**  Each pump's ``key`` must be the name of one actuator of the
+    model (the firmware's handshake key is the actuator's name on the rig; discovery finds
+    each pump by it), and every actuator has exactly one pump.  ``side`` is the actuator's
+    1-based index in the model file: derived from the key when a pump leaves it out, checked
+    against it when it is given (the files written before N actuators give it).
     """
 
     pumps: tuple
@@ -60,31 +115,20 @@ class RigConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     firmware: FirmwareConfig = field(default_factory=FirmwareConfig)
     setpoint: SetpointConfig | None = None
-    phys: PhysicalParams = field(default_factory=PhysicalParams)
+    phys: object = None
     pressure_ratio: float = 1e-3
     source: str | None = None
+    model: ModelFile | None = None
     tuning: object = field(default=None, compare=False, repr=False)
 
     def __post_init__(self):
         for name, kind in (("syringe", SyringeConfig), ("control", ControlConfig),
                            ("position", PositionConfig), ("filters", FilterConfig),
-                           ("safety", SafetyConfig), ("firmware", FirmwareConfig),
-                           ("phys", PhysicalParams)):
+                           ("safety", SafetyConfig), ("firmware", FirmwareConfig)):
             if not isinstance(getattr(self, name), kind):
                 raise ParameterError(name, getattr(self, name), f"a {kind.__name__}")
-        pumps = tuple(self.pumps)
-        if len(pumps) != 2 or not all(isinstance(p, PumpConfig) for p in pumps):
-            raise ParameterError("pumps", pumps, "exactly two [[pumps]] entries, one per "
-                                 "actuator")
-        if sorted(p.side for p in pumps) != [1, 2]:
-            raise ParameterError("pumps.side", [p.side for p in pumps],
-                                 "one pump on side 1 and one on side 2")
-        if pumps[0].key == pumps[1].key:
-            raise ParameterError("pumps.key", pumps[1].key, "two different keys")
-        if not pumps[0].auto and pumps[0].port == pumps[1].port:
-            raise ParameterError(f"pumps.{pumps[1].key}.port", pumps[1].port,
-                                 f"a port other than pump {pumps[0].key}'s (or 'auto')")
-        object.__setattr__(self, "pumps", tuple(sorted(pumps, key=lambda p: p.side)))
+        self._resolve_model()
+        self._resolve_pumps()
 
         object.__setattr__(self, "pressure_ratio", real(
             "model.pressure_ratio", self.pressure_ratio, lambda v: 0 < v <= 0.5,
@@ -119,9 +163,7 @@ class RigConfig:
                                             name="setpoint.schedule",
                                             margin_name="setpoint.stroke_margin_m")
 
-        from bellowpair.verify.tuning import check_tuning
-
-        report = check_tuning(self.control.gains, self.phys)
+        report = self._check_tuning()
         object.__setattr__(self, "tuning", report)
         if not report.holds and not self.control.allow_unstable:
             g = self.control.gains
@@ -134,6 +176,85 @@ class RigConfig:
                 f"{binding.name} (relative slack {binding.relative_slack:.4g}). Refusing to "
                 "start; check it with `bellowpair tuning`, or set control.allow_unstable = "
                 "true to run anyway", report)
+
+    def _resolve_model(self) -> None:
+        """``model`` and ``phys`` agree: the paper's file with a PhysicalParams, any other
+        with a ModelParams of it."""
+        model, phys = self.model, self.phys
+        if model is None:
+            model = phys.model if isinstance(phys, ModelParams) else paper_model()
+        if not isinstance(model, ModelFile):
+            raise ParameterError("model", model, "a ModelFile (bellowpair.model.modelfile."
+                                 "load_model)")
+        if is_paper_model(model):
+            if phys is None:
+                phys = PhysicalParams()
+            if not isinstance(phys, PhysicalParams):
+                raise ParameterError("phys", phys, "a bellowpair.model.PhysicalParams (the "
+                                     "model is the paper's pair)")
+        else:
+            if phys is None:
+                phys = ModelParams(model)
+            if not (isinstance(phys, ModelParams) and phys.model.sha256 == model.sha256):
+                raise ParameterError("phys", phys, f"a ModelParams of the model {model.name} "
+                                     f"({model.source})")
+        check_actuator_keys(model)
+        object.__setattr__(self, "model", model)
+        object.__setattr__(self, "phys", phys)
+
+    def _resolve_pumps(self) -> None:
+        """One pump per actuator, keyed by its name, in actuator order, sides derived or
+        checked."""
+        model = self.model
+        names = model.actuator_names
+        n = len(names)
+        listed = ", ".join(f"{j} {a}" for j, a in enumerate(names, 1))
+        pumps = tuple(self.pumps)
+        if not all(isinstance(p, PumpConfig) for p in pumps):
+            raise ParameterError("pumps", pumps, "PumpConfig entries, one per actuator")
+        for i, p in enumerate(pumps, 1):
+            if p.key not in names:
+                raise ParameterError(
+                    f"pumps[{i}].key", p.key,
+                    f"the name of an actuator of the model {model.name}: "
+                    f"{', '.join(names)} (each pump's key is its actuator's name)")
+        keys = [p.key for p in pumps]
+        for key in keys:
+            if keys.count(key) > 1:
+                raise ParameterError("pumps.key", key,
+                                     f"each actuator's key once ({key} is given "
+                                     f"{keys.count(key)} times; the model {model.name} has "
+                                     f"{', '.join(names)})")
+        missing = [a for a in names if a not in keys]
+        if missing:
+            raise ParameterError(
+                "pumps", keys,
+                f"{'one pump' if n == 1 else f'{n} pumps'}, one per actuator of the model "
+                f"{model.name} ({', '.join(names)}): no [[pumps]] entry has the key "
+                f"{' or '.join(missing)}")
+        resolved = []
+        for p in pumps:
+            side = names.index(p.key) + 1
+            if p.side is not None and p.side != side:
+                raise ParameterError(
+                    f"pumps.{p.key}.side", p.side,
+                    f"{side}, the index of actuator {p.key} in the model {model.name} "
+                    f"({listed}); or no side: it is derived from the key")
+            resolved.append(p if p.side == side else dataclasses.replace(p, side=side))
+        ports = {}
+        for p in resolved:  # in the order given: the later of two is named
+            if not p.auto and p.port in ports:
+                raise ParameterError(f"pumps.{p.key}.port", p.port,
+                                     f"a port other than pump {ports[p.port]}'s (or 'auto')")
+            ports.setdefault(p.port, p.key)
+        object.__setattr__(self, "pumps", tuple(sorted(resolved, key=lambda p: p.side)))
+
+    def _check_tuning(self):
+        from bellowpair.verify.tuning import check_tuning
+
+        # The verifier's rigorous check over the envelope, for the paper's pair and for
+        # any model file (its mass M(x) enclosed with interval arithmetic).
+        return check_tuning(self.control.gains, self.phys)
 
     # -------------------------------------------------------------- SI views
 
@@ -168,12 +289,45 @@ class RigConfig:
         for ``syringe.max_steps``)."""
         return self.firmware.calibration_timeout_s(self.syringe.max_steps)
 
+    @property
+    def n_actuators(self) -> int:
+        """``N``, the model's actuators (and the rig's pumps)."""
+        return self.model.n_actuators
+
+    @property
+    def actuator_names(self) -> tuple:
+        """The model's actuator names, in order: the pumps' keys."""
+        return self.model.actuator_names
+
+    @property
+    def sides(self) -> tuple:
+        """``(1, ..., N)``: the actuators' indices (the pumps' sides)."""
+        return tuple(range(1, self.n_actuators + 1))
+
+    @property
+    def is_paper_model(self) -> bool:
+        """The model is the paper's pair (the installed extension serves it)."""
+        return is_paper_model(self.model)
+
+    @property
+    def compiled_model(self) -> ModelFile | None:
+        """What the compiled layer's ``model=`` is given: None for the paper's pair (the
+        installed extension), the model file otherwise."""
+        return None if self.is_paper_model else self.model
+
+    def model_summary(self) -> dict:
+        """The model file, JSON-ready (for a run log's metadata): its name, file, sha256 and
+        actuators."""
+        return {"name": self.model.name, "file": str(self.model.source),
+                "sha256": self.model.sha256, "n_actuators": self.n_actuators,
+                "actuators": list(self.actuator_names)}
+
     def pump(self, side: int) -> PumpConfig:
-        """The pump on ``side`` (1 or 2)."""
+        """The pump on ``side`` (1 .. N)."""
         for p in self.pumps:
             if p.side == side:
                 return p
-        raise ParameterError("side", side, "1 or 2")
+        raise ParameterError("side", side, f"an actuator index in 1 .. {self.n_actuators}")
 
     def as_dict(self) -> dict:
         """JSON-ready summary (for a run log's metadata): every section's fields, and what
@@ -181,9 +335,12 @@ class RigConfig:
         control = _fields(self.control)
         control.update(tuning_verified=bool(self.tuning.holds),
                        tuning_binding=self.tuning.binding)
+        params = (_fields(self.phys) if isinstance(self.phys, PhysicalParams)
+                  else dict(self.phys.values, P_atm=self.phys.P_atm))
         return {
             "source": self.source,
-            "model": dict(_fields(self.phys), pressure_ratio=self.pressure_ratio),
+            "model": dict(params, pressure_ratio=self.pressure_ratio),
+            "model_file": self.model_summary(),
             "pumps": [_fields(p) for p in self.pumps],
             "syringe": dict(_fields(self.syringe), area_m2=self.syringe.area_m2),
             "control": control,

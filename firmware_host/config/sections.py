@@ -26,7 +26,7 @@ __all__ = ["PumpConfig", "SyringeConfig", "ControlConfig", "FilterConfig", "Safe
            "CALIBRATION_STOP_BAND_MBAR", "PRESSURE_CUTOFF_OFF"]
 
 STEPPER_MAPPINGS = ("gain", "min_jerk_2dt")
-#: What the pressures P1, P2 are relative to (ControlConfig.pressure_reference).
+#: What the pressures P1 .. PN are relative to (ControlConfig.pressure_reference).
 PRESSURE_REFERENCES = ("start", "atmosphere")
 POSITION_SOURCES = ("emulator", "natnet")
 AXES = ("x", "y", "z")
@@ -41,11 +41,15 @@ class PumpConfig:
     Attributes
     ----------
     key : str
-        The firmware's three-letter key.
+        The firmware's three-letter key: the name of the actuator it fills in the rig's
+        model file (checked by :class:`~.rig.RigConfig`, which knows the model).
     port : str
         Device path (``/dev/ttyACM0``, a pyserial URL), or ``"auto"``: discovered by key.
-    side : int
-        The actuator it fills: 1 (``P1``, ``U1``) or 2.
+    side : int or None
+        The actuator it fills, as its 1-based index in the model file's ``[[actuator]]``
+        order (``P{side}``, ``U{side}``, ``steps{side}``).  Optional: it is the key's
+        actuator's index, which :class:`~.rig.RigConfig` derives when it is left out
+        (None) and checks when it is given.
     name : str, keyword only
         What errors call the entry until its key is valid (not stored): ``"pumps"``, or the
         file's ``"pumps[2]"``; then ``pumps.KEY.FIELD``.
@@ -53,7 +57,7 @@ class PumpConfig:
 
     key: str
     port: str
-    side: int
+    side: int | None = None
     _: KW_ONLY
     name: InitVar[str] = "pumps"
 
@@ -65,8 +69,10 @@ class PumpConfig:
                 from None
         string(f"pumps.{self.key}.port", self.port,
                "a serial port path (e.g. '/dev/ttyACM0') or 'auto'")
-        integer(f"pumps.{self.key}.side", self.side, lambda v: v in (1, 2),
-                "1 or 2 (the actuator)")
+        if self.side is not None:
+            integer(f"pumps.{self.key}.side", self.side, lambda v: v >= 1,
+                    ">= 1 (the index of the key's actuator in the model file; or no side: "
+                    "it is derived from the key)")
 
     @property
     def auto(self) -> bool:
@@ -76,7 +82,7 @@ class PumpConfig:
 
 @dataclass(frozen=True)
 class SyringeConfig:
-    """The syringe pumps (both alike).
+    """The syringe pumps (all alike).
 
     Attributes
     ----------
@@ -165,7 +171,7 @@ class ControlConfig:
     start_hold_s : float
         Time the pumps hold the start position before control starts [s], in [0, 600].
     pressure_reference : {"start", "atmosphere"}
-        What ``P1, P2`` are relative to.  ``"atmosphere"``: the absolute readings minus
+        What ``P1 .. PN`` are relative to.  ``"atmosphere"``: the absolute readings minus
         ``atmosphere_mbar`` -- the model's gauge pressures (its forces ``A_j P_j`` push
         against the atmosphere outside the bellows).  ``"start"``: minus each sensor's mean
         reading over the hold (the experiments' host); right only if the start is at

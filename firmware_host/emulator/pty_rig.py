@@ -1,9 +1,10 @@
-"""The rig emulator: two legacy firmware emulators on real pseudo-terminals, driven by the
-physics of eq. (7) in real time.
+"""The rig emulator: one legacy firmware emulator per actuator of the model (two for the
+paper's pair), on real pseudo-terminals, driven by the physics of eq. (7) in real time.
 
 Each pump is a :class:`~bellowpair.firmware_host.emulator.firmware.LegacyFirmwareEmulator`
-(the protocol byte for byte, the step spreading and step-rate limit).  A physics thread
-reads both plungers' positions every ``period_s`` (:meth:`plunger_steps`, so the motion
+(the protocol byte for byte, the step spreading and step-rate limit), its key the name of
+its actuator in the model file.  A physics thread reads every plunger's position every
+``period_s`` (:meth:`plunger_steps`, so the motion
 between the firmware's wake-ups is seen as the smooth flow it is), turns their velocities into
 flows ``U_j = S v_j`` and advances
 :class:`~bellowpair.firmware_host.emulator.physics.RigPhysics`; the sensors' readings (absolute
@@ -36,12 +37,31 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from bellowpair.firmware_host.protocol import check_key
 from bellowpair.model import EnvelopeError
 from bellowpair.model.validate import real
 from .firmware import LegacyFirmwareEmulator, resolve_variant
 from .physics import RigPhysics
 
-__all__ = ["PlungerCoupling", "RigEmulator", "firmware_seed"]
+__all__ = ["PlungerCoupling", "RigEmulator", "firmware_seed", "check_pump_keys"]
+
+
+_NUMBERS = {1: "one", 2: "two", 3: "three", 4: "four", 5: "five", 6: "six"}
+
+
+def check_pump_keys(keys, n: int) -> tuple:
+    """``keys`` as a tuple: one distinct pump key per actuator of a physics of ``n``
+    actuators, in actuator order, or a ValueError."""
+    keys = tuple(keys)
+    word = _NUMBERS.get(n, str(n))
+    if len(keys) != n:
+        raise ValueError(f"keys = {keys!r}: expected {word} pump key{'s' if n > 1 else ''}, "
+                         f"one per actuator (1 .. {n}) of the physics")
+    for key in keys:
+        check_key(key)
+    if len(set(keys)) != len(keys):
+        raise ValueError(f"keys = {keys!r}: the {word} pumps need distinct keys")
+    return keys
 
 
 def firmware_seed(seed: int, j: int) -> int:
@@ -51,10 +71,10 @@ def firmware_seed(seed: int, j: int) -> int:
 
 
 class PlungerCoupling:
-    """The plungers -> the fluid -> the sensors: how a rig emulator couples two firmwares
-    to :class:`~bellowpair.firmware_host.emulator.physics.RigPhysics`.
+    """The plungers -> the fluid -> the sensors: how a rig emulator couples its firmwares (one
+    per actuator) to :class:`~bellowpair.firmware_host.emulator.physics.RigPhysics`.
 
-    Each :meth:`update` reads both plungers' physical positions, turns their displacement
+    Each :meth:`update` reads every plunger's physical position, turns their displacement
     since the previous update into a constant velocity over that interval (``steps /
     steps_per_m / dt``, whatever the firmware's phase: calibration motion moves fluid too),
     advances the physics by the interval with ``U_j = S v_j``, and returns the sensors'
@@ -64,9 +84,9 @@ class PlungerCoupling:
     ----------
     physics : RigPhysics
     pumps : mapping
-        ``{1: pump, 2: pump}`` (actuators 1 and 2): objects with ``plunger_steps(now) ->
-        float``, the plunger's physical position [steps] on a fixed axis (continuous across
-        the step count's resets).
+        ``{1: pump, ..., N: pump}`` (the physics' actuators, in order): objects with
+        ``plunger_steps(now) -> float``, the plunger's physical position [steps] on a fixed
+        axis (continuous across the step count's resets).
     steps_per_m : float
         Plunger steps per metre [1/m].
     noise_std_mbar, position_noise_m : float
@@ -87,13 +107,17 @@ class PlungerCoupling:
                  rng: np.random.Generator | None = None):
         if not isinstance(physics, RigPhysics):
             raise TypeError(f"physics must be a RigPhysics, got {physics!r}")
-        if sorted(pumps) != [1, 2]:
-            raise ValueError(f"pumps must be given for actuators 1 and 2, got {sorted(pumps)}")
+        sides = list(range(1, physics.n_actuators + 1))
+        if sorted(pumps) != sides:
+            wanted = (", ".join(map(str, sides[:-1])) + " and " + str(sides[-1])
+                      if len(sides) > 1 else "1")
+            raise ValueError(f"pumps must be given for actuators {wanted}, got "
+                             f"{sorted(pumps)} (one per actuator of the physics)")
         real("steps_per_m", steps_per_m, lambda v: v > 0, "> 0 steps/m")
         real("noise_std_mbar", noise_std_mbar, lambda v: v >= 0, ">= 0 mbar")
         real("position_noise_m", position_noise_m, lambda v: v >= 0, ">= 0 m")
         self.physics = physics
-        self.pumps = {j: pumps[j] for j in (1, 2)}
+        self.pumps = {j: pumps[j] for j in sides}
         self.steps_per_m = float(steps_per_m)
         self.noise_std_mbar = float(noise_std_mbar)
         self.position_noise_m = float(position_noise_m)
@@ -101,7 +125,7 @@ class PlungerCoupling:
         self.lock = threading.Lock()
         self.fault: str | None = None
         self._last: float | None = None
-        self._origin = {1: 0.0, 2: 0.0}
+        self._origin = {j: 0.0 for j in sides}
 
     def start(self, now: float) -> None:
         """Take the plungers' positions at ``now`` [s] as the origin of the first interval."""
@@ -131,12 +155,12 @@ class PlungerCoupling:
             return None
         with self.lock:
             try:
-                self.physics.advance(dt, velocity[1], velocity[2])
+                self.physics.advance(dt, *(velocity[j] for j in self.pumps))
             except EnvelopeError as exc:
                 self.fault = f"physics stopped at t = {self.physics.t_s:.4f} s: {exc}"
                 return None
             return {j: self.physics.pressure_abs_dmbar(j, self.rng, self.noise_std_mbar)
-                    for j in (1, 2)}
+                    for j in self.pumps}
 
     def position_m(self) -> float:
         """The tracker's reading of the payload position [m] (with its noise)."""
@@ -145,15 +169,18 @@ class PlungerCoupling:
 
     def snapshot(self) -> dict:
         """The physics state (SI): ``t_s`` (physics time), ``x`` [m], ``p`` [kg m/s],
-        ``P1``, ``P2`` [Pa relative] and ``fault``."""
+        ``P1 .. PN`` [Pa relative] and ``fault``."""
         with self.lock:
-            x, p, P1, P2 = self.physics.state
-            return {"t_s": self.physics.t_s, "x": x, "p": p, "P1": P1, "P2": P2,
-                    "fault": self.fault}
+            x, p, *P = self.physics.state
+            snap = {"t_s": self.physics.t_s, "x": x, "p": p}
+            snap.update({f"P{j}": v for j, v in enumerate(P, 1)})
+            snap["fault"] = self.fault
+            return snap
 
 
 class RigEmulator:
-    """Two pumps on ptys plus the physics, in one object.
+    """The pumps (one per actuator of the physics' model) on ptys plus the physics, in one
+    object.
 
     Parameters
     ----------
@@ -163,7 +190,8 @@ class RigEmulator:
         one's calibration (2 steps a tick into its 10 mbar band) needs a plant that starts
         in the band (:func:`~.plant.make_physics`, :data:`~.plant.CALIBRATED_ABS_PA`).
     keys : tuple of str
-        Handshake keys of the pumps on actuator 1 and actuator 2.
+        Handshake keys of the pumps on actuators 1 .. N, in order (the model's actuator
+        names); one per actuator of ``physics``.
     steps_per_m : float
         Plunger steps per metre (newer firmware: 400 steps/mm).
     period_s : float
@@ -173,7 +201,7 @@ class RigEmulator:
     seed : int
         Noise seed, and (derived per pump) the firmwares' slip seed.
     **emulator_options
-        Passed to both :class:`LegacyFirmwareEmulator` (variant, max_steps, boot_s, ...; not
+        Passed to every :class:`LegacyFirmwareEmulator` (variant, max_steps, boot_s, ...; not
         ``seed``).  The initial reading defaults to each sensor's reading at the physics'
         initial state; the earlier firmware's set point too (the newer one calibrates by
         moving its plunger, which the physics sees).
@@ -186,8 +214,10 @@ class RigEmulator:
         self.physics = physics if physics is not None else RigPhysics()
         real("RigEmulator.period_s", period_s, lambda v: v > 0, "> 0 s")
         self.period_s = float(period_s)
+        keys = check_pump_keys(keys, self.physics.n_actuators)
+        self.keys = keys
         self.pumps = {}
-        for j, key in zip((1, 2), keys):
+        for j, key in enumerate(keys, 1):
             rest = self.physics.pressure_abs_dmbar(j)
             options = dict(emulator_options)
             if resolve_variant(options.get("variant", "newer")).calibration_band_dmbar is None:
@@ -221,7 +251,7 @@ class RigEmulator:
 
     @property
     def ports(self) -> dict:
-        """``{key: pty path}`` of the two pumps."""
+        """``{key: pty path}`` of the pumps, in actuator order."""
         return {emu.key: emu.port for emu in self.pumps.values()}
 
     def start(self) -> "RigEmulator":

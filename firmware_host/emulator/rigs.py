@@ -24,7 +24,7 @@ class EmulatedRig:
     rig.run(log_path, ...)``, the same calls as ``with Rig(config) as rig: rig.run(...)``.
 
     The emulator (:func:`~.plant.make_in_process_rig`, or with ``realtime``
-    :func:`~.plant.make_rig_emulator` over two pseudo-terminals) is given to a real
+    :func:`~.plant.make_rig_emulator` over one pseudo-terminal per pump) is given to a real
     :class:`~bellowpair.firmware_host.rig.Rig` (discovery, calibration, stop on exit), whose
     host loop then runs unchanged; :meth:`_Session.run` only adds a
     :class:`~.plant.LoadSwitch` that hangs

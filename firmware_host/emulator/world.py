@@ -70,8 +70,7 @@ from bellowpair.model.validate import integer, real
 from .firmware import (FIRMWARE_OPTIONS, FirmwareVariant, FirmwareView, LegacyFirmware,
                               resolve_variant)
 from .physics import RigPhysics
-from bellowpair.firmware_host.protocol import check_key
-from .pty_rig import PlungerCoupling, firmware_seed
+from .pty_rig import PlungerCoupling, check_pump_keys, firmware_seed
 
 __all__ = ["SimClock", "SimSerial", "SimPump", "InProcessRig", "SCHEME", "RX_BUFFER_BYTES"]
 
@@ -478,8 +477,8 @@ class SimPump(FirmwareView):
 
 
 class InProcessRig:
-    """Two legacy pumps, their serial links and the physics, in one process and in
-    simulated time.
+    """The legacy pumps (one per actuator of the physics' model), their serial links and the
+    physics, in one process and in simulated time.
 
     Parameters
     ----------
@@ -491,7 +490,8 @@ class InProcessRig:
         835 mbar; see :data:`~.plant.CALIBRATED_ABS_PA` for why), or near it and soft
         enough for that.
     keys : tuple of str
-        Handshake keys of the pumps on actuator 1 and actuator 2.
+        Handshake keys of the pumps on actuators 1 .. N, in order (the model's actuator
+        names); one per actuator of ``physics``.
     steps_per_m : float
         Plunger steps per metre [1/m] (newer firmware: 400 steps/mm).
     noise_std_mbar, position_noise_m : float
@@ -503,7 +503,7 @@ class InProcessRig:
         Physics update period in simulated time [s]: the plungers' positions are sampled and
         the sensors read this often.
     **firmware_options
-        Passed to both :class:`~.firmware.LegacyFirmware` (``variant``, ``max_steps``,
+        Passed to every :class:`~.firmware.LegacyFirmware` (``variant``, ``max_steps``,
         ``min_steps``, ``stable_ms``, ``boot_s``, ``discard_s``, ``reply_delay_s``,
         ``slip_probability``, ``reset_on_open``, ...; not ``seed``: see above).  The initial
         reading defaults to each sensor's reading at the physics' initial state.  The newer
@@ -531,13 +531,7 @@ class InProcessRig:
                  **firmware_options):
         if not isinstance(physics, RigPhysics):
             raise TypeError(f"physics must be a RigPhysics, got {physics!r}")
-        keys = tuple(keys)
-        if len(keys) != 2:
-            raise ValueError(f"keys = {keys!r}: expected two pump keys (actuators 1 and 2)")
-        for key in keys:
-            check_key(key)
-        if keys[0] == keys[1]:
-            raise ValueError(f"keys = {keys!r}: the two pumps need distinct keys")
+        keys = check_pump_keys(keys, physics.n_actuators)
         unknown = set(firmware_options) - set(FIRMWARE_OPTIONS)
         if unknown:
             raise TypeError(f"unknown firmware option(s) {sorted(unknown)}: expected some of "
@@ -550,7 +544,7 @@ class InProcessRig:
         self._now = 0.0
         self.clock = SimClock(self)
         self._links: dict[str, _Link] = {}
-        for j, key in zip((1, 2), keys):
+        for j, key in enumerate(keys, 1):
             rest = physics.pressure_abs_dmbar(j)
             options = dict(firmware_options)
             if resolve_variant(options.get("variant", "newer")).calibration_band_dmbar is None:
@@ -561,7 +555,7 @@ class InProcessRig:
         self._link_list = list(self._links.values())
         self.pumps = {key: SimPump(self, link) for key, link in self._links.items()}
         self._coupling = PlungerCoupling(
-            physics, {j: link.firmware for j, link in zip((1, 2), self._link_list)},
+            physics, {j: link.firmware for j, link in enumerate(self._link_list, 1)},
             steps_per_m=steps_per_m, noise_std_mbar=noise_std_mbar,
             position_noise_m=position_noise_m, rng=np.random.default_rng(seed))
         self._coupling.start(self.now_s)
@@ -583,7 +577,7 @@ class InProcessRig:
         self.close()
 
     def close(self) -> None:
-        """Unplug both pumps (their ports fail) and forget the rig's URLs; idempotent."""
+        """Unplug every pump (their ports fail) and forget the rig's URLs; idempotent."""
         for link in self._link_list:
             if not link.vanished:
                 link.vanish()
@@ -599,7 +593,7 @@ class InProcessRig:
 
     @property
     def ports(self) -> dict:
-        """``{key: URL}`` of the two pumps, for
+        """``{key: URL}`` of the pumps (in actuator order), for
         :func:`~bellowpair.firmware_host.discovery.discover`."""
         return {key: link.url for key, link in self._links.items()}
 
@@ -623,7 +617,7 @@ class InProcessRig:
         return self._state_time_s, self._coupling.position_m()
 
     def snapshot(self) -> dict:
-        """The rig's state, SI: ``t_s`` (physics time), ``x``, ``p``, ``P1``, ``P2`` (Pa
+        """The rig's state, SI: ``t_s`` (physics time), ``x``, ``p``, ``P1 .. PN`` (Pa
         relative), ``fault``, ``now_s`` (the clock) and ``pumps`` (per key: ``state``,
         ``steps``, ``target``, ``plunger_steps``, ``driver_enabled``, ``pressure_dmbar``)."""
         snap = self._coupling.snapshot()
@@ -705,7 +699,7 @@ class InProcessRig:
             readings = self._coupling.update(now)
             if readings is not None:
                 self._state_time_s = now
-                for j, link in zip((1, 2), links):
+                for j, link in enumerate(links, 1):
                     if link.override_dmbar is None:
                         link.firmware.pressure_dmbar = readings[j]
         for link in links:

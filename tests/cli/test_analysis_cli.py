@@ -71,3 +71,22 @@ def test_run_plot_bad_input_exits_2_with_a_message(step_log, capsys, argv, messa
     out = capsys.readouterr()
     assert re.search(message, out.err), out.err
     assert not default_plot_path(path).exists()
+
+
+def test_run_plot_reads_a_log_of_three_pumps(tmp_path, rng, capsys):
+    from bellowpair.firmware_host.runlog import RunLog
+    from runlog_helpers import log_rows
+
+    t, x, x_star, _ = make_run(SetpointSchedule.constant(1e-3), 20.0, rng)
+    path = tmp_path / "three.csv"
+    log = RunLog(path, n_actuators=3)
+    for row in log_rows(t, x, x_star, rng):
+        row.update(P3=row["P2"], U3=row["U2"], steps3=row["steps2"],
+                   steps3_target=row["steps2_target"], p3_raw_dmbar=row["p2_raw_dmbar"],
+                   millis3_ms=row["millis2_ms"])
+        log.write(row)
+    log.close("completed")
+    assert run_plot(_args(path)) == 0
+    out = capsys.readouterr().out
+    assert out.splitlines()[0].startswith(f"{path}: {t.size} rows")
+    assert png_size(default_plot_path(path)) == (1000, 1200)  # 8 panels: 3 P's, 3 steppers

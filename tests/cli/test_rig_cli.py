@@ -16,6 +16,7 @@ import pytest
 
 import bellowpair.firmware_host as fh
 from bellowpair.firmware_host.config import load_config
+from bellowpair.firmware_host.controllers import compiled_takes_models
 from bellowpair.firmware_host.emulator.plant import make_rig_emulator
 from bellowpair.firmware_host.runlog import read_log, sidecar_path
 from bellowpair.firmware_host.udp_position import UdpPositionPublisher
@@ -361,3 +362,84 @@ def test_a_pump_that_never_confirms_exits_3_naming_it(tmp_path, emulated_rig):
     assert _confirmed_stop(emu.pumps[2])
     meta = json.loads(sidecar_path(log).read_text())
     assert "STOP NOT CONFIRMED" in meta["end_reason"] and "watchdog fault" in meta["end_reason"]
+
+
+# ---------------------------------------------------------------------- --model FILE
+
+THREE = Path(fh.__file__).with_name("rig_emulated_three.toml")
+EXAMPLES = Path(fh.__file__).resolve().parents[1] / "model" / "examples"
+
+
+def test_model_option_overrides_the_config_and_is_checked_before_anything_moves(
+        tmp_path, capsys):
+    from bellowpair.cli import main
+
+    # The pair's rig file with another model: its pumps are not that model's actuators.
+    code = main(["rig", "--config", str(EMULATED), "--model",
+                 str(EXAMPLES / "three_on_one_axis.toml"), "--log", str(tmp_path / "r.csv"),
+                 "--port", "/dev/null"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err == (f"bellowpair rig: {EMULATED}: pumps[1].key = 'LHS' is not allowed: "
+                   "expected the name of an actuator of the model three_pistons: AAA, BBB, "
+                   "CCC (each pump's key is its actuator's name)\n")
+    code = main(["emulate", "--model", str(tmp_path / "nope.toml"), "--duration-s", "0"])
+    assert code == 2 and "model = " in capsys.readouterr().err
+    assert not (tmp_path / "r.csv").exists()
+
+
+def test_calibrate_and_experiments_refuse_three_pumps_naming_what_is_not_supported(
+        tmp_path, capsys):
+    from bellowpair.cli import main
+
+    for argv in (["calibrate", "--config", str(THREE), "--out", str(tmp_path / "t.json")],
+                 ["experiments", "--config", str(THREE), "--out", str(tmp_path / "x"),
+                  "--quick"]):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and "is not supported yet for N != 2 actuators" in err, err
+        assert "three_pistons has 3 (AAA, BBB, CCC)" in err
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.skipif(not compiled_takes_models(), reason="needs the compiled layer of N "
+                                                      "actuators")
+def test_bellowpair_emulate_serves_one_pump_per_actuator_each_by_its_name():
+    """`bellowpair emulate` of three pistons in its own process: three ptys, each pump
+    found by its actuator's name, each calibrating."""
+    import re
+
+    from bellowpair.firmware_host.discovery import discover
+    from bellowpair.firmware_host.protocol import DisabledFrame, LegacyAsciiProtocol
+    from bellowpair.firmware_host.transport import stop_pumps
+
+    proc = subprocess.Popen([BELLOWPAIR, "emulate", "--config", str(THREE), "--duration-s",
+                             "12", "--set", f"position.emulator_port={free_port()}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        ports = {}
+        for _ in range(4):
+            m = re.search(r"pump (\w+) \(actuator (\d)\) on (\S+)", proc.stdout.readline())
+            if m:
+                ports[m.group(1)] = (int(m.group(2)), m.group(3))
+        assert ports.keys() == {"AAA", "BBB", "CCC"}
+        assert [ports[k][0] for k in ("AAA", "BBB", "CCC")] == [1, 2, 3]
+        found = discover([p for _, p in ports.values()][::-1], ["AAA", "BBB", "CCC"],
+                         LegacyAsciiProtocol(2526), reset_wait_s=1.2)
+        try:
+            assert {k: t.port for k, t in found.items()} == {k: p for k, (_, p) in
+                                                             ports.items()}
+            for t in found.values():
+                t.wait_calibration(10.0)
+        finally:
+            stopped = stop_pumps(found.values())
+            assert all(isinstance(f, DisabledFrame) for f in stopped.values())
+            for t in found.values():
+                t.close(check=False)
+        out, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0, err
+        assert re.search(r"stopped; final state x = \S+ mm, P1 = .* Pa, P2 = .* Pa, P3 = .* Pa",
+                         out), out
+    finally:
+        if proc.poll() is None:
+            proc.kill()

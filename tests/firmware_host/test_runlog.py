@@ -393,3 +393,67 @@ def test_damaged_files_are_refused_by_name(tmp_path, rng, damage, message):
     damage(path)
     with pytest.raises(RunLogError, match=message):
         read_log(path)
+
+
+# ---------------------------------------------------------------------- N pumps
+
+THREE = ("t x xdot x_star P1 P2 P3 F_hat F_tilde U1 U2 U3 steps1_target steps2_target "
+         "steps3_target steps1 steps2 steps3 period compute p1_raw_dmbar p2_raw_dmbar "
+         "p3_raw_dmbar millis1_ms millis2_ms millis3_ms").split()
+
+
+def test_the_pairs_header_is_unchanged_byte_for_byte(tmp_path):
+    from bellowpair.firmware_host.runlog import raw_columns, standard_columns, standard_units
+
+    path = tmp_path / "pair.csv"
+    RunLog(path).close("completed")
+    assert path.read_bytes() == (
+        b"t,x,xdot,x_star,P1,P2,F_hat,F_tilde,U1,U2,steps1_target,steps2_target,steps1,"
+        b"steps2,period,compute,p1_raw_dmbar,p2_raw_dmbar,millis1_ms,millis2_ms\n")
+    assert standard_columns(2) == COLUMNS and raw_columns(2) == RAW_COLUMNS
+    assert standard_units(2) == UNITS
+    assert json.loads(sidecar_path(path).read_text())["n_actuators"] == 2
+
+
+def test_a_log_of_three_pumps_has_every_per_pump_column_and_reads_back(tmp_path):
+    from bellowpair.firmware_host.runlog import standard_units
+
+    path = tmp_path / "three.csv"
+    log = RunLog(path, [("phase", "")], n_actuators=3, units={"P3": "Pa (relative to x)"})
+    assert list(log.columns) == THREE + ["phase"]
+    rows = []
+    for i in range(4):
+        row = {c: 1e-3 * i + j * 1e-6 for j, c in enumerate(THREE)}
+        for c in THREE:
+            if c.startswith(("steps", "p", "millis")) and c not in ("period",):
+                row[c] = 100 * i + len(c)
+        row["phase"] = "control"
+        log.write(row)
+        rows.append(row)
+    log.close("completed")
+    data = read_log(path)
+    assert data.n_actuators == 3 and list(data.names) == THREE + ["phase"]
+    for c in THREE:
+        assert list(data[c]) == [r[c] for r in rows], c
+    assert data.units["P3"] == "Pa (relative to x)"
+    assert data.units["steps3"] == "steps" == standard_units(3)["steps3_target"]
+    assert data.units["p3_raw_dmbar"] == "0.1 mbar (absolute, as sent by pump 3)"
+    # A log of three pumps without P3 is missing it (U3 says there are three).
+    header = [c for c in THREE if c != "P3"]
+    _plain_csv(tmp_path / "no_p3.csv", header, [[0.5] * len(header)])
+    with pytest.raises(RunLogError, match=r"missing required column\(s\) P3 "):
+        read_log(tmp_path / "no_p3.csv")
+    with pytest.raises(ParameterError, match=r"run log n_actuators = 0 .*>= 1"):
+        RunLog(tmp_path / "none.csv", n_actuators=0)
+
+
+def test_a_log_of_one_pump(tmp_path):
+    path = tmp_path / "one.csv"
+    log = RunLog(path, n_actuators=1)
+    assert log.columns == ("t", "x", "xdot", "x_star", "P1", "F_hat", "F_tilde", "U1",
+                           "steps1_target", "steps1", "period", "compute", "p1_raw_dmbar",
+                           "millis1_ms")
+    log.write({c: 1 for c in log.columns})
+    log.close("completed")
+    data = read_log(path)
+    assert data.n_actuators == 1 and data.n_rows == 1 and "P2" not in data

@@ -36,20 +36,29 @@ def _overrides(items) -> dict:
 
 
 def config_from_args(args):
+    """The rig configuration of :func:`add_config_arguments`' options: ``--config``, its
+    ``--set`` overrides (and ``--schedule``), and ``--model FILE`` instead of the file's
+    ``[model] file``."""
     from bellowpair.firmware_host.config import load_config
 
     overrides = _overrides(args.set)
     if getattr(args, "schedule", None) is not None:
         overrides["setpoint.schedule"] = args.schedule
-    return load_config(args.config, overrides)
+    return load_config(args.config, overrides, model=getattr(args, "model", None))
 
 
 def add_config_arguments(p: argparse.ArgumentParser, default=None) -> None:
+    """``--config RIG.toml``, ``--set SECTION.KEY=VALUE`` (repeatable) and ``--model
+    FILE``."""
     p.add_argument("--config", default=default, required=default is None,
                    help="the rig's TOML file" + (f" (default: {default})" if default else ""))
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override a key of the file, e.g. control.sample_rate_hz=50 or "
                         "pumps.LHS.port=/dev/ttyACM1 (repeatable)")
+    p.add_argument("--model", metavar="FILE", default=None,
+                   help="the rig's model file (TOML, docs/model-file.md), instead of the "
+                        "config's [model] file (default: that, else the paper's pair); its "
+                        "actuators' names are the pumps' keys")
 
 
 def _print_statistics(path) -> None:
@@ -223,7 +232,7 @@ def add_emulate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--load-g", type=float, default=0.0,
                    help="mass hung on the pulley, g (a constant force in -x; default 0)")
     p.add_argument("--load-delay-s", type=float, default=5.0,
-                   help="hang it this long after both pumps finished calibrating, s")
+                   help="hang it this long after every pump finished calibrating, s")
     p.add_argument("--spring-n-per-m", type=float, default=0.0,
                    help="a spring on the payload, F = k x (Section IV-A's F2: 10 N/m)")
     p.add_argument("--no-mismatch", action="store_true",
@@ -245,8 +254,9 @@ def add_emulate_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_emulate(args) -> int:
-    """``bellowpair emulate``: two pumps on pseudo-terminals, the physics, and the position
-    stream, until Ctrl-C / SIGTERM (or ``--duration-s``)."""
+    """``bellowpair emulate``: one pump per actuator of the model on pseudo-terminals (each
+    answering its actuator's name), the physics, and the position stream, until Ctrl-C /
+    SIGTERM (or ``--duration-s``)."""
     from bellowpair.model.errors import ParameterError
 
     from bellowpair.firmware_host.emulator.plant import make_rig_emulator
@@ -318,8 +328,8 @@ def run_emulate(args) -> int:
             publisher.close()
             snapshot = emu.snapshot()
             emu.stop()
-    print(f"{prog}: stopped; final state x = {snapshot['x'] * 1e3:.4f} mm, P1 = "
-          f"{snapshot['P1']:.0f} Pa, P2 = {snapshot['P2']:.0f} Pa"
+    pressures = ", ".join(f"P{j} = {snapshot[f'P{j}']:.0f} Pa" for j in config.sides)
+    print(f"{prog}: stopped; final state x = {snapshot['x'] * 1e3:.4f} mm, {pressures}"
           + (f"; {snapshot['fault']}" if snapshot["fault"] else ""))
     return 1 if snapshot["fault"] else 0
 

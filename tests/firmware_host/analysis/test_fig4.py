@@ -53,3 +53,39 @@ def test_plot_fig4_writes_a_png_of_the_expected_size(step_log, tmp_path):
     with pytest.raises(ParameterError, match=r"plot output path = '.*fig4.pdf' .*ending in "
                                              r"\.png"):
         plot_fig4(data, tmp_path / "fig4.pdf")
+
+
+def _log_of(path, n, t, x, x_star, rng):
+    """The synthetic run as a log of ``n`` pumps: pump j's columns are pump 1's, scaled."""
+    from bellowpair.firmware_host.runlog import RunLog
+    from runlog_helpers import log_rows
+
+    log = RunLog(path, n_actuators=n)
+    for row in log_rows(t, x, x_star, rng):
+        for j in range(1, n + 1):
+            for name, base in ((f"P{j}", "P1"), (f"U{j}", "U1"), (f"steps{j}", "steps1"),
+                               (f"steps{j}_target", "steps1_target"),
+                               (f"p{j}_raw_dmbar", "p1_raw_dmbar"),
+                               (f"millis{j}_ms", "millis1_ms")):
+                row[name] = row[base] * j if name.startswith("P") else row[base]
+        log.write({c: row[c] for c in log.columns})
+    log.close("completed")
+    return path
+
+
+@pytest.mark.parametrize("n, size", [(3, (1000, 1200)), (1, (1000, 600))])
+def test_fig4_of_n_pumps_has_a_pressure_and_a_stepper_panel_per_pump(step_log, tmp_path, rng,
+                                                                      n, size):
+    _, t, x, x_star, _ = step_log
+    data = read_log(_log_of(tmp_path / "n.csv", n, t, x, x_star, rng))
+    assert data.n_actuators == n
+    series = fig4_series(data)
+    assert [p.letter for p in series.panels] == list("abcdefgh"[:2 + 2 * n])
+    pressures, steppers = series.panels[2:2 + n], series.panels[2 + n:]
+    assert [p.title for p in pressures] == [f"pressure $P_{j}$" for j in range(1, n + 1)]
+    for j, (p, s) in enumerate(zip(pressures, steppers), 1):
+        np.testing.assert_allclose(p.lines[0].y, data[f"P{j}"] / 1000, rtol=1e-15)
+        assert np.array_equal(s.lines[0].y, data[f"steps{j}"])
+        assert np.array_equal(s.lines[1].y, data[f"steps{j}_target"])
+    out = plot_fig4(data, tmp_path / "n.png")
+    assert png_size(out) == size

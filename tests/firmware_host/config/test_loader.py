@@ -21,12 +21,12 @@ MINIMAL = """\
 [[pumps]]
 key = "LHS"
 port = "/dev/ttyACM0"
-side = 2
+side = 1
 
 [[pumps]]
 key = "RHS"
 port = "auto"
-side = 1
+side = 2
 
 [syringe]
 inner_diameter_mm = 27
@@ -91,8 +91,10 @@ def test_defaults_of_a_minimal_file(rig):
     path = rig()
     cfg = load_config(path)
     assert cfg.source == str(path)
-    assert [(p.side, p.key, p.auto) for p in cfg.pumps] == [(1, "RHS", True),
-                                                            (2, "LHS", False)]
+    # Each pump's key is its actuator's name in the model (the paper's: LHS, RHS).
+    assert [(p.side, p.key, p.auto) for p in cfg.pumps] == [(1, "LHS", False),
+                                                            (2, "RHS", True)]
+    assert cfg.model.name == "paper_bellows" and cfg.actuator_names == ("LHS", "RHS")
     assert cfg.syringe == SyringeConfig(inner_diameter_mm=27.0, steps_per_mm=100.0,
                                         max_steps=4000, min_steps=10)
     assert cfg.syringe.stroke_m == pytest.approx(0.0399)
@@ -158,7 +160,6 @@ def test_unknown_keys_are_named_with_the_file(rig):
     ("max_steps = 4000\n", "", "syringe.max_steps", r"required key missing"),
     ('gains = "experiment"\n', "", "control.gains", r"required key missing"),
     ('source = "emulator"\n', "", "position.source", r"required key missing"),
-    ('side = 1\n', "", "pumps[2].side", r"required key missing"),
 ])
 def test_missing_required_keys(rig, old, new, key, rest):
     path = rig(replace=[(old, new)])
@@ -187,7 +188,8 @@ def test_missing_sections(rig):
      r">= 10 steps \(the firmware clamps"),
     ("max_steps = 4000", "max_steps = 4000.0", "syringe.max_steps", r"an integer"),
     ("max_steps = 4000", "max_steps = 9", "syringe.max_steps", r"\[min_steps = 10,"),
-    ("side = 2", "side = 3", "pumps.LHS.side", r"1 or 2"),
+    ("side = 2", "side = 3", "pumps.RHS.side", r"2, the index of actuator RHS in the model "
+                                               r"paper_bellows \(1 LHS, 2 RHS\)"),
     ('key = "LHS"', 'key = "L1S"', "pumps[1].key", r"three ASCII letters"),
     ('port = "/dev/ttyACM0"', 'port = ""', "pumps.LHS.port", r"'auto'"),
     ('gains = "experiment"', 'gains = "fast"', "control.gains", r"a preset"),
@@ -196,7 +198,7 @@ def test_missing_sections(rig):
     ('gains = "experiment"', 'gains = "experiment"\nstepper_mapping = "min_jerk"',
      "control.stepper_mapping", r"one of 'gain', 'min_jerk_2dt'"),
     ('gains = "experiment"', 'gains = "experiment"\nk_U = true', "control.k_U", r"a real number"),
-    ("side = 2", "side = 2.0", "pumps.LHS.side", r"an integer 1 or 2"),  # 2.0 is a float
+    ("side = 2", "side = 2.0", "pumps.RHS.side", r"an integer >= 1"),  # 2.0 is a float
     ('gains = "experiment"', 'gains = "experiment"\nsample_rate_hz = inf',
      "control.sample_rate_hz", r"a finite real number"),
     ('gains = "experiment"', 'gains = "experiment"\nallow_unstable = "yes"',
@@ -261,8 +263,9 @@ def test_section_values_and_cross_checks(rig, append, key, rest):
 
 
 @pytest.mark.parametrize("old, new, key, rest", [
-    ("side = 1", "side = 2", "pumps.side", r"one pump on side 1 and one on side 2"),
-    ('key = "RHS"', 'key = "LHS"', "pumps.key", r"two different keys"),
+    ("side = 1", "side = 2", "pumps.LHS.side", r"1, the index of actuator LHS"),
+    ('key = "RHS"', 'key = "LHS"', "pumps.key", r"each actuator's key once \(LHS is given 2 "
+                                                r"times"),
     ('port = "auto"', 'port = "/dev/ttyACM0"', "pumps.RHS.port", r"other than pump LHS's"),
 ])
 def test_the_two_pumps_must_differ(rig, old, new, key, rest):
@@ -272,8 +275,11 @@ def test_the_two_pumps_must_differ(rig, old, new, key, rest):
 
 
 def test_three_pumps_are_refused(rig):
+    # The paper's pair has two actuators: a third pump's key is no actuator's name.
     path = rig(append='\n[[pumps]]\nkey = "TOP"\nport = "auto"\nside = 1\n')
-    with pytest.raises(ParameterError, match=_raises(path, "pumps", r"exactly two")):
+    with pytest.raises(ParameterError, match=_raises(path, "pumps[3].key",
+                                                     r"an actuator of the model paper_bellows: "
+                                                     r"LHS, RHS")):
         load_config(path)
 
 
@@ -364,7 +370,7 @@ def test_overrides_apply_before_validation(rig):
                              "control.gains.k_p": 5.0, "setpoint.schedule": "0:0.002",
                              "filters.pressure_cutoff_hz": 3.0})
     assert cfg.sample_period_s == 0.025
-    assert cfg.pump(1).port == "/dev/ttyUSB1"
+    assert cfg.pump(2).port == "/dev/ttyUSB1"
     assert cfg.control.gains.k_p == 5.0 and cfg.control.gains.k_m == 4.0
     assert cfg.control.gains_preset == "experiment"
     assert cfg.setpoint.schedule.at(0) == 0.002
@@ -378,7 +384,8 @@ def test_overrides_apply_before_validation(rig):
     ({"contrl.sample_rate_hz": 40}, r"override contrl.sample_rate_hz .*unknown section "
                                     r"'contrl'"),
     ({"pumps.TOP.port": "auto"}, r"override pumps.TOP.port .*pumps: LHS, RHS"),
-    ({"pumps.LHS.side": 1}, r"one pump on side 1 and one on side 2"),
+    ({"pumps.LHS.side": 2}, r"override pumps.LHS.side = 2 .*expected 1, the index of "
+                            r"actuator LHS"),
     ({"pumps.LHS.speed": 1}, r"override pumps.LHS.speed .*'pumps.KEY.FIELD'"),
     ({"syringe": 1}, r"override syringe = 1 .*'syringe.KEY'"),
     ({"control.gains.beta": 1}, r"override control.gains.beta .*unknown key 'beta'"),

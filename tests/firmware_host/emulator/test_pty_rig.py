@@ -8,6 +8,7 @@ import time
 import pytest
 import serial
 
+from bellowpair.firmware_host.controllers import compiled_takes_models
 from bellowpair.firmware_host.emulator.firmware import SENSOR_MAX_DMBAR
 from bellowpair.firmware_host.emulator.physics import RigPhysics
 from bellowpair.firmware_host.protocol import BAUDRATE, LegacyAsciiProtocol, wrap_pressure_field
@@ -144,3 +145,42 @@ def test_the_rig_emulator_is_driven_by_the_shared_coupling(rig):
     assert rig._coupling.pumps == rig.pumps and rig.fault is None
     time.sleep(0.05)
     assert rig.snapshot()["t_s"] > 0.01  # its thread advanced the physics in real time
+
+
+@pytest.mark.skipif(not compiled_takes_models(),
+                    reason="needs the compiled layer of N actuators (the emulated plant of "
+                           "three pistons runs on its model's own extension)")
+def test_three_emulated_pumps_on_ptys_are_found_each_by_its_actuators_name():
+    """The pty emulator of a model of three actuators: one firmware per actuator, each
+    answering its actuator's name; discovery (given the ports in another order) finds all
+    three by name, and each one's pressure is its actuator's."""
+    from bellowpair.firmware_host.config import EMULATED_THREE_CONFIG, load_config
+    from bellowpair.firmware_host.emulator.plant import make_rig_emulator
+    from bellowpair.firmware_host.transport import stop_pumps
+
+    config = load_config(EMULATED_THREE_CONFIG)
+    emu = make_rig_emulator(config, boot_s=0.02, stable_ms=150).start()
+    try:
+        assert list(emu.ports) == ["AAA", "BBB", "CCC"] == list(config.actuator_names)
+        assert len(set(emu.ports.values())) == 3
+        found = discover(list(emu.ports.values())[::-1], config.actuator_names,
+                         LegacyAsciiProtocol(config.syringe.max_steps), **DISCOVERY)
+        try:
+            assert {k: t.port for k, t in found.items()} == emu.ports
+            done = {k: t.wait_calibration(5.0) for k, t in found.items()}
+            assert {d.key for d in done.values()} == {"AAA", "BBB", "CCC"}
+            # Fill actuator 3 (CCC, the -x piston) alone: its pressure rises, the payload
+            # goes to -x, and that compresses AAA and BBB (their volumes shrink with x).
+            before = {k: t.exchange(10).pressure_dmbar for k, t in found.items()}
+            for _ in range(30):
+                replies = {k: t.exchange(10 if k != "CCC" else 150) for k, t in found.items()}
+            assert replies["CCC"].pressure_dmbar > before["CCC"] + 50
+            assert emu.snapshot()["x"] < 0
+            assert replies["AAA"].pressure_dmbar > before["AAA"]
+            assert replies["BBB"].pressure_dmbar > before["BBB"]
+        finally:
+            stop_pumps(found.values())
+            for t in found.values():
+                t.close(check=False)
+    finally:
+        emu.stop()
