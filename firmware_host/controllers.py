@@ -22,7 +22,7 @@ from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import real
 
 __all__ = ["ControlInput", "ControlOutput", "LoopController", "EnergyShapingController",
-           "check_start_position", "implied_flow", "compiled_takes_models"]
+           "check_start_position", "implied_flow"]
 
 
 def _sequence(name: str, values) -> tuple:
@@ -293,19 +293,8 @@ class EnergyShapingController(LoopController):
 
         if not math.isfinite(F_hat0_n):
             raise ValueError(f"F_hat0_n = {F_hat0_n!r}: expected a finite force in N")
-        if model is None:
-            self._controller = Controller(phys, gains, law=law, envelope=envelope)
-            self.n_actuators = 2
-        else:
-            if not compiled_takes_models():
-                raise ParameterError(
-                    "model", model.name, "the paper's pair: this installation's compiled "
-                    "layer (bellowpair.compiled.Controller) has no model parameter yet, so "
-                    f"the controller of {model.name} ({model.n_actuators} actuators) cannot "
-                    "be built")
-            self._controller = Controller(phys, gains, law=law, envelope=envelope,
-                                          model=model)
-            self.n_actuators = model.n_actuators
+        self._controller = Controller(phys, gains, law=law, envelope=envelope, model=model)
+        self.n_actuators = 2 if model is None else model.n_actuators
         self.model = model
         self.law = law
         self.F_hat0_n = float(F_hat0_n)
@@ -325,16 +314,6 @@ class EnergyShapingController(LoopController):
             inp.x_m, inp.xdot_mps, *inp.P_pa, self.F_hat_n, inp.x_star_m)
         self._F_hat_dot = F_hat_dot
         return ControlOutput(U_m3ps=U, F_hat_n=self.F_hat_n, F_tilde_n=F_tilde)
-
-
-def compiled_takes_models() -> bool:
-    """Whether the installed compiled layer builds models of N actuators
-    (:class:`bellowpair.compiled.Controller` takes ``model=``)."""
-    import inspect
-
-    from bellowpair.compiled import Controller
-
-    return "model" in inspect.signature(Controller).parameters
 
 
 def check_start_position(plunger_m, start_m: float, tolerance_m: float, what: str, expected: str,

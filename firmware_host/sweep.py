@@ -22,7 +22,7 @@ from bellowpair.model.params import ModelParams
 from bellowpair.model.validate import integer as _integer, real as _real
 
 from .controllers import (ControlInput, ControlOutput, LoopController, check_start_position,
-                          compiled_takes_models, implied_flow)
+                          implied_flow)
 
 __all__ = ["SweepController", "SweepPhase", "staircase_levels", "SPLITS", "check_pair_model"]
 
@@ -111,11 +111,6 @@ class _GeometryPath:
         if model is None:
             self.geometry = Geometry(phys)
         else:
-            if not compiled_takes_models():
-                raise ParameterError(
-                    "split", "geometry", f"'symmetric' for the model {model.name}: its "
-                    "geometry path needs bellowpair.compiled.Geometry(model=...), which this "
-                    "installation's compiled layer does not have yet")
             self.geometry = Geometry(phys, Envelope.from_params(phys), model=model)
         self.area_m2 = area_m2
         stroke = Envelope.from_params(phys).x

@@ -16,7 +16,6 @@ import pytest
 
 import bellowpair.firmware_host as fh
 from bellowpair.firmware_host.config import load_config
-from bellowpair.firmware_host.controllers import compiled_takes_models
 from bellowpair.firmware_host.emulator.plant import make_rig_emulator
 from bellowpair.firmware_host.runlog import read_log, sidecar_path
 from bellowpair.firmware_host.udp_position import UdpPositionPublisher
@@ -402,8 +401,6 @@ def test_calibrate_and_experiments_refuse_three_pumps_naming_what_is_not_support
     assert not list(tmp_path.iterdir())
 
 
-@pytest.mark.skipif(not compiled_takes_models(), reason="needs the compiled layer of N "
-                                                      "actuators")
 def test_bellowpair_emulate_serves_one_pump_per_actuator_each_by_its_name():
     """`bellowpair emulate` of three pistons in its own process: three ptys, each pump
     found by its actuator's name, each calibrating."""

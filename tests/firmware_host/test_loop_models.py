@@ -1,11 +1,8 @@
 """The host loop for N pumps, one per actuator of the rig's model file: the record and the log
 for N, the in-process rig of three pistons on one axis (N = 3) and of one piston against a
 spring (N = 1) settling at their setpoints, every pump stopped when one faults, and the
-open-loop baseline (the paper's pair's) refused for N != 2 before anything moves.
-
-The runs need the compiled layer of N actuators (``bellowpair.compiled.Controller(model=)``
-and the model's own extension, built on demand under ``build/models/``): without it they are
-skipped, saying so."""
+open-loop baseline (the paper's pair's) refused for N != 2 before anything moves.  The models other than
+the paper's run on their own extensions, built on demand under ``build/models/``."""
 
 import json
 
@@ -13,8 +10,7 @@ import pytest
 
 from bellowpair.firmware_host.config import (EMULATED_SINGLE_CONFIG, EMULATED_THREE_CONFIG,
                                              load_config)
-from bellowpair.firmware_host.controllers import (ControlInput, ControlOutput,
-                                                  compiled_takes_models)
+from bellowpair.firmware_host.controllers import ControlInput, ControlOutput
 from bellowpair.firmware_host.loop import CycleRecord, HostLoop
 from bellowpair.firmware_host.position import CallablePosition
 from bellowpair.firmware_host.rig import Rig
@@ -28,11 +24,6 @@ LOOP_COLUMNS = ["phase", "overrun", "io", "clamped", "slipped"]
 THREE = ("t x xdot x_star P1 P2 P3 F_hat F_tilde U1 U2 U3 steps1_target steps2_target "
          "steps3_target steps1 steps2 steps3 period compute p1_raw_dmbar p2_raw_dmbar "
          "p3_raw_dmbar millis1_ms millis2_ms millis3_ms").split()
-
-needs_models = pytest.mark.skipif(
-    not compiled_takes_models(),
-    reason="needs the compiled layer of N actuators: bellowpair.compiled.Controller has no "
-           "model parameter in this installation yet")
 
 
 def _in_process(config, log_path, *, seed=0, mass_kg=0.0, duration_s=30.0, inject=None,
@@ -88,7 +79,6 @@ def test_control_input_and_output_for_n_actuators():
 
 # ---------------------------------------------------------------------- N = 3
 
-@needs_models
 def test_three_pumps_settle_within_0_05_mm_in_simulated_time(tmp_path):
     from bellowpair.firmware_host.analysis.segments import error_statistics
 
@@ -113,7 +103,6 @@ def test_three_pumps_settle_within_0_05_mm_in_simulated_time(tmp_path):
     assert set(meta["metadata"]["loop"]["zero_offsets_pa"]) == {"1", "2", "3"}
 
 
-@needs_models
 def test_a_fault_on_one_of_three_pumps_stops_all_three(tmp_path):
     config = load_config(EMULATED_THREE_CONFIG, {"setpoint.schedule": "0",
                                                  "control.start_hold_s": 0.3,
@@ -134,7 +123,6 @@ def test_a_fault_on_one_of_three_pumps_stops_all_three(tmp_path):
 
 # ---------------------------------------------------------------------- N = 1
 
-@needs_models
 def test_one_pump_holds_its_piston_against_the_spring(tmp_path):
     from bellowpair.firmware_host.analysis.segments import error_statistics
 

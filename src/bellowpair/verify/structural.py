@@ -27,7 +27,7 @@ from bellowpair.model import controller as ctl
 from bellowpair.model.backend import casadi_backend
 from bellowpair.model.params import param_layout, symbolic_params
 from bellowpair.model.plant import mass
-from .claims import Claim, not_applicable
+from .claims import Claim
 from .symbolic import is_paper, paper_model, pressure_names, resolve
 
 __all__ = ["check_skew_structural", "check_theta_minors", "check_generated_c"]

@@ -8,7 +8,6 @@ import time
 import pytest
 import serial
 
-from bellowpair.firmware_host.controllers import compiled_takes_models
 from bellowpair.firmware_host.emulator.firmware import SENSOR_MAX_DMBAR
 from bellowpair.firmware_host.emulator.physics import RigPhysics
 from bellowpair.firmware_host.protocol import BAUDRATE, LegacyAsciiProtocol, wrap_pressure_field
@@ -147,9 +146,6 @@ def test_the_rig_emulator_is_driven_by_the_shared_coupling(rig):
     assert rig.snapshot()["t_s"] > 0.01  # its thread advanced the physics in real time
 
 
-@pytest.mark.skipif(not compiled_takes_models(),
-                    reason="needs the compiled layer of N actuators (the emulated plant of "
-                           "three pistons runs on its model's own extension)")
 def test_three_emulated_pumps_on_ptys_are_found_each_by_its_actuators_name():
     """The pty emulator of a model of three actuators: one firmware per actuator, each
     answering its actuator's name; discovery (given the ports in another order) finds all
