@@ -147,11 +147,29 @@ def discover(ports: Iterable[str], keys: Iterable[str],
             result[key] = transport
         return dict(result)
     finally:
-        keep = set(map(id, result.values())) if len(result) == len(keys) else set()
+        succeeded = len(result) == len(keys)
+        keep = set(map(id, result.values())) if succeeded else set()
         dropped = [t for t in opened.values() if id(t) not in keep]
-        with interrupts_deferred():  # a second Ctrl-C must not cut the stop short
-            try:
-                stop_pumps(dropped)  # those already started, confirmed
-            finally:
-                for transport in dropped:
-                    transport.close(check=False, stop=False)
+        try:
+            # A second Ctrl-C must not cut the stop short.  When discovery failed, the stop is
+            # the answer to everything (an interrupt meanwhile is dropped, with a warning);
+            # when it succeeded the run goes on after it, so an interrupt that came meanwhile
+            # (e.g. SIGTERM right after the last key was sent) is raised once the stop is
+            # done -- never lost.
+            with interrupts_deferred(reraise=succeeded):
+                try:
+                    stop_pumps(dropped)  # those already started, confirmed
+                finally:
+                    for transport in dropped:
+                        transport.close(check=False, stop=False)
+        except KeyboardInterrupt:
+            # The pumps found are started, and the caller will not get them: stop them
+            # (confirmed) before the interrupt goes on.
+            started = list(result.values())
+            with interrupts_deferred():
+                try:
+                    stop_pumps(started)
+                finally:
+                    for transport in started:
+                        transport.close(check=False, stop=False)
+            raise

@@ -818,3 +818,35 @@ def test_a_transport_uses_real_time_by_default(emulators, transports):
     pump = discover([emu.port], ["LHS"], PROTO, **DISCOVERY)["LHS"]
     transports.append(pump)
     assert isinstance(pump.clock, MonotonicClock)
+
+
+def test_a_sigterm_during_discoverys_last_stop_is_raised_and_stops_the_pumps(backend,
+                                                                             monkeypatch):
+    """SIGTERM that lands while discovery stops the boards it does not keep (right after the
+    last key went out: the firmwares' discard window) used to be noted and dropped, so the
+    host went on to calibrate and run: it is raised once that stop is done, and the pumps
+    discovery had started are stopped, confirmed, first."""
+    import os
+    import signal
+
+    from bellowpair.firmware_host import discovery
+    from bellowpair.firmware_host.shutdown import Terminated, sigterm_raises
+
+    lhs, rhs = backend.pumps(("LHS", "RHS"))
+    real_stop = discovery.stop_pumps
+    calls = []
+
+    def stop_and_signal(transports):
+        calls.append(len(transports))
+        if len(calls) == 1:  # the stop of the boards not kept (none here): SIGTERM arrives
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real_stop(transports)
+
+    monkeypatch.setattr(discovery, "stop_pumps", stop_and_signal)
+    with sigterm_raises(), pytest.raises(Terminated):
+        backend.discover([lhs.port, rhs.port], ["LHS", "RHS"])
+    assert calls == [0, 2]  # then the two started pumps, stopped
+    for emu in (lhs, rhs):
+        assert emu.wait_for_state("handshake")
+        assert emu.key.encode() in emu.received and emu.received[-1] == b"SClosed"
+        assert any(b"D " + emu.key.encode() in s for s in emu.sent)
