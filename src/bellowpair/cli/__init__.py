@@ -250,8 +250,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = argparse.ArgumentParser(
         prog="bellowpair",
-        description="Soft hydraulic antagonistic pair: model -> generated C -> simulation/rig. "
-                    "All quantities SI unless an option's name says otherwise.")
+        description="Soft hydraulic actuators on one axis (the paper's antagonistic pair, or "
+                    "any model file): model -> generated C -> simulation/rig. All quantities "
+                    "SI unless an option's name says otherwise.")
     sub = parser.add_subparsers(dest="command", required=True)
 
     g = sub.add_parser("generate", help="emit the controller/plant C into generated/",
@@ -342,8 +343,10 @@ def build_parser() -> argparse.ArgumentParser:
     rig.add_rig_arguments(r)
     r.set_defaults(func=rig.run_rig)
 
-    e = sub.add_parser("emulate", help="emulate the rig: two pumps on pseudo-terminals",
-                       description="Two legacy pump firmwares on pseudo-terminals driven by "
+    e = sub.add_parser("emulate", help="emulate the rig: one pump per actuator on "
+                                       "pseudo-terminals",
+                       description="One legacy pump firmware per actuator of the rig's model "
+                                   "(two for the paper's pair) on pseudo-terminals, driven by "
                                    "the plant of eq. (7) in real time, and the payload "
                                    "position as a UDP stream; run `bellowpair rig` against "
                                    "them.")
