@@ -18,6 +18,10 @@ from bellowpair.firmware_host.runlog import read_log, sidecar_path
 from bellowpair.firmware_host.schedule import SetpointSchedule
 from bellowpair.model.errors import ParameterError
 
+#: The run builds the model's own extension on demand (the C compiler: a subprocess) the
+#: first time, so it is not part of --fast.
+ON_DEMAND = pytest.mark.subprocess
+
 DISCOVERY = dict(reset_wait_s=0.05, resend_interval_s=0.1, handshake_timeout_s=2.0)
 BAND_M = 0.05e-3
 LOOP_COLUMNS = ["phase", "overrun", "io", "clamped", "slipped"]
@@ -79,6 +83,7 @@ def test_control_input_and_output_for_n_actuators():
 
 # ---------------------------------------------------------------------- N = 3
 
+@ON_DEMAND
 def test_three_pumps_settle_within_0_05_mm_in_simulated_time(tmp_path):
     from bellowpair.firmware_host.analysis.segments import error_statistics
 
@@ -103,6 +108,7 @@ def test_three_pumps_settle_within_0_05_mm_in_simulated_time(tmp_path):
     assert set(meta["metadata"]["loop"]["zero_offsets_pa"]) == {"1", "2", "3"}
 
 
+@ON_DEMAND
 def test_a_fault_on_one_of_three_pumps_stops_all_three(tmp_path):
     config = load_config(EMULATED_THREE_CONFIG, {"setpoint.schedule": "0",
                                                  "control.start_hold_s": 0.3,
@@ -123,6 +129,7 @@ def test_a_fault_on_one_of_three_pumps_stops_all_three(tmp_path):
 
 # ---------------------------------------------------------------------- N = 1
 
+@ON_DEMAND
 def test_one_pump_holds_its_piston_against_the_spring(tmp_path):
     from bellowpair.firmware_host.analysis.segments import error_statistics
 
