@@ -22,7 +22,7 @@ from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import real
 
 __all__ = ["ControlInput", "ControlOutput", "LoopController", "EnergyShapingController",
-           "check_start_position", "implied_flow"]
+           "check_start_position", "implied_flow", "numbered_attribute"]
 
 
 def _sequence(name: str, values) -> tuple:
@@ -33,6 +33,18 @@ def _sequence(name: str, values) -> tuple:
     if not values:
         raise TypeError(f"{name} must have one value per actuator (at least one)")
     return values
+
+
+def numbered_attribute(obj, name: str, prefix: str, suffix: str, field: str):
+    """``obj.<prefix><j><suffix>`` as the ``j``-th (1-based) entry of the tuple
+    ``obj.<field>``: the by-actuator names (``P1_pa``, ``U2_m3ps``, ``p3_m``) of a value that
+    holds one entry per actuator.  For ``__getattr__``; raises AttributeError otherwise."""
+    middle = name[len(prefix):len(name) - len(suffix)]
+    if name.startswith(prefix) and name.endswith(suffix) and middle.isdigit():
+        values = obj.__dict__.get(field, ())
+        if 1 <= int(middle) <= len(values):
+            return values[int(middle) - 1]
+    raise AttributeError(f"{type(obj).__name__!r} object has no attribute {name!r}")
 
 
 @dataclass(frozen=True, init=False)
@@ -98,13 +110,7 @@ class ControlInput:
         return len(self.P_pa)
 
     def __getattr__(self, name: str):
-        # P1_pa, P2_pa, ...: the pressures by actuator (1-based).
-        if name.startswith("P") and name.endswith("_pa") and name[1:-3].isdigit():
-            j = int(name[1:-3])
-            pressures = self.__dict__.get("P_pa", ())
-            if 1 <= j <= len(pressures):
-                return pressures[j - 1]
-        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        return numbered_attribute(self, name, "P", "_pa", "P_pa")  # P1_pa, P2_pa, ...
 
 
 @dataclass(frozen=True, init=False)
@@ -154,13 +160,7 @@ class ControlOutput:
         return len(self.U_m3ps)
 
     def __getattr__(self, name: str):
-        # U1_m3ps, U2_m3ps, ...: the flows by actuator (1-based).
-        if name.startswith("U") and name.endswith("_m3ps") and name[1:-5].isdigit():
-            j = int(name[1:-5])
-            flows = self.__dict__.get("U_m3ps", ())
-            if 1 <= j <= len(flows):
-                return flows[j - 1]
-        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        return numbered_attribute(self, name, "U", "_m3ps", "U_m3ps")  # U1_m3ps, U2_m3ps, ...
 
     def non_finite(self) -> str | None:
         """The name of the first non-finite output, or None."""
@@ -189,6 +189,7 @@ class LoopController(abc.ABC):
     :meth:`step`               every control cycle                               (required)
     :attr:`log_columns`        when the run log is opened: extra columns         ``()``
     :meth:`log_values`         every control cycle: those columns' values        ``{}``
+    :meth:`check_model`        before anything moves, with the rig's model       accepts all
     :meth:`check_setpoints`    before anything moves, with the schedule          accepts all
     :meth:`check_start`        before anything moves, with the pre-fill's start  accepts all
     :attr:`duration_s`         when no duration is given: the control time       None
@@ -233,6 +234,13 @@ class LoopController(abc.ABC):
         """The values of :attr:`log_columns` at ``t_s`` [s since control started].
         Default: ``{}`` (no columns)."""
         return {}
+
+    def check_model(self, model) -> None:
+        """Refuse, before anything moves, a rig whose model (a
+        :class:`~bellowpair.model.modelfile.ModelFile`, ``RigConfig.model``) this controller
+        was not made for (raise :class:`~bellowpair.model.errors.ParameterError`; an
+        open-loop table holds only on the model it was calibrated on).  Default: any model
+        is accepted."""
 
     def check_setpoints(self, schedule) -> None:
         """Refuse, before anything moves, setpoints this controller cannot follow (raise

@@ -469,7 +469,8 @@ class HostLoop:
     def check_controller(config: RigConfig, controller: LoopController,
                          schedule: SetpointSchedule, *, prefill: bool = True) -> None:
         """What a controller can refuse before anything moves: the number of pumps it drives
-        (:attr:`~.controllers.LoopController.n_actuators`), the setpoints (an open-loop
+        (:attr:`~.controllers.LoopController.n_actuators`), the rig's model (an open-loop
+        table's, :meth:`~.controllers.LoopController.check_model`), the setpoints (an open-loop
         table's calibrated range) and, with the pre-fill, where it will leave the plungers
         (``syringe.start_steps``, which a table or a sweep is relative to).
 
@@ -484,6 +485,7 @@ class HostLoop:
                 f"controller {controller.name} actuators", n,
                 f"{config.n_actuators}, the actuators of the rig's model {config.model.name} "
                 f"({', '.join(config.actuator_names)})")
+        controller.check_model(config.model)
         controller.check_setpoints(schedule)
         if prefill:
             start_m = config.syringe.start_steps / config.steps_per_m

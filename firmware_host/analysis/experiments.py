@@ -13,6 +13,11 @@ emulator -- in simulated time
 (:class:`~bellowpair.firmware_host.emulator.rigs.EmulatedRig`), so that the whole set takes
 about a minute of wall time.
 
+Any model the rig runs: the calibration and its table are ``N``-actuator
+(:mod:`~bellowpair.firmware_host.sweep`), and on a rig of another model than the paper's
+(``--config firmware_host/rig_emulated_three.toml``, ...) the same figures run with that
+rig's gains and the paper's setpoints placed around its start (:func:`place_plan`).
+
 Pieces
 ------
 :func:`calibrate`
@@ -37,6 +42,7 @@ import concurrent.futures
 import dataclasses
 import json
 import logging
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -46,7 +52,8 @@ from bellowpair.files import sha256_file, write_atomic
 from bellowpair.firmware_host.config import EMULATED_CONFIG, RigConfig, load_config
 from bellowpair.firmware_host.emulator.rigs import EmulatedRig
 from bellowpair.firmware_host.openloop import OpenLoopController, OpenLoopTable
-from bellowpair.firmware_host.sweep import SweepController, check_pair_model, staircase_levels
+from bellowpair.firmware_host.sweep import (LEVEL_KINDS, SweepController, default_level_kind,
+                                            staircase_levels)
 from bellowpair.firmware_host.schedule import SetpointSchedule
 from bellowpair.model import GAIN_PRESETS
 from bellowpair.model.errors import ParameterError
@@ -56,11 +63,16 @@ from .openloop_table import table_from_log
 from .summary import CONTROLLERS, ExperimentError, summarize
 
 __all__ = ["CalibrationResult", "calibrate", "ExperimentPlan", "RunSpec", "plan_runs",
-           "run_experiments"]
+           "place_plan", "run_experiments", "DEFAULT_LEVEL_MAX_M"]
 
 log = logging.getLogger(__name__)
 
 _M_TO_MM = 1e3
+#: The sweep's largest level by default [m]: ``|d|`` for displacement levels (on the emulated
+#: pair's rig, 200 steps pre-filled, about the most plunger 1 can retract), ``|dx|`` for
+#: position levels (on the emulated three pistons' rig, about the most the 20 mm piston's
+#: plunger can retract from 200 steps).
+DEFAULT_LEVEL_MAX_M = 0.8e-3
 
 
 @dataclass(frozen=True)
@@ -88,18 +100,24 @@ class CalibrationResult:
 
 
 def calibrate(config: RigConfig, out_table, *, rig=None, log_path=None,
-              d_max_m: float = 0.8e-3, n_per_side: int = 4, dwell_s: float = 4.0,
+              d_max_m: float | None = None, n_per_side: int = 4, dwell_s: float = 4.0,
               ramp_s: float = 1.0, split: str = "geometry", load: str | None = None,
-              overwrite: bool = False) -> CalibrationResult:
-    """Run the open-loop calibration sweep on a rig and save the table it gives.
+              overwrite: bool = False, kind: str | None = None,
+              dx_max_m: float | None = None, x_ref_m: float | None = None
+              ) -> CalibrationResult:
+    """Run the open-loop calibration sweep on a rig of any model and save the table it gives.
 
-    A staircase of differential plunger displacements ``d`` in ``[-d_max_m, d_max_m]``
+    A staircase of levels in ``[-max, max]``
     (:func:`~bellowpair.firmware_host.sweep.staircase_levels`, both signs, every inner
-    level visited twice), each
-    reached along ``ramp_s`` and held ``dwell_s``, run by the host loop from the pre-filled
-    start; :func:`~.openloop_table.table_from_log` then turns the log into the table (steady rows'
-    median position per level, hysteresis and monotonicity checked, saturated ends dropped
-    with the reason).
+    level visited twice), each reached along ``ramp_s`` and held ``dwell_s``, run by the host
+    loop from the pre-filled start; :func:`~.openloop_table.table_from_log` then turns the
+    log into the table (steady rows' median position per level, hysteresis and monotonicity
+    checked, saturated ends dropped with the reason), which records the rig's model.  A
+    level is the pair's differential plunger displacement ``d`` (``kind =
+    "displacement"``, up to ``d_max_m``: the default for a pair with the paper's signs) or
+    the nominal payload displacement ``dx`` along the model's consistent plunger path
+    (``"position"``, up to ``dx_max_m``: the default for every other model, any ``N``; see
+    :mod:`~bellowpair.firmware_host.sweep`).
 
     Parameters
     ----------
@@ -113,21 +131,31 @@ def calibrate(config: RigConfig, out_table, *, rig=None, log_path=None,
         the hardware.
     log_path : str or Path, optional
         The sweep's run log (default: ``NAME_calibration.csv`` beside the table).
-    d_max_m : float
-        Largest ``|d|`` [m], > 0.  The start's plunger positions bound it: on the emulated
-        rig (200 steps pre-filled) 0.8 mm is about the most plunger 1 can retract.
+    d_max_m : float, optional
+        Largest ``|d|`` [m], > 0, for displacement levels (default
+        :data:`DEFAULT_LEVEL_MAX_M`).  The start's plunger positions bound it: on the
+        emulated rig (200 steps pre-filled) 0.8 mm is about the most plunger 1 can retract.
     n_per_side : int
         Levels on each side of the start, >= 1.
     dwell_s, ramp_s : float
         Hold per level (> 0) and move between levels (>= 0) [s].
     split : {"geometry", "symmetric"}
         How ``d`` is shared between the plungers
-        (:class:`~bellowpair.firmware_host.sweep.SweepController`).
+        (:class:`~bellowpair.firmware_host.sweep.SweepController`; ``"symmetric"``:
+        displacement levels only).
     load : str, optional
         What loads the payload during the sweep, for the provenance (default: the rig
         factory's ``load_description``, if it has one).
     overwrite : bool
         Replace an existing log and table.
+    kind : {"displacement", "position"}, optional
+        What a level is (default: :func:`~bellowpair.firmware_host.sweep.default_level_kind`
+        of the rig's model).
+    dx_max_m : float, optional
+        Largest ``|dx|`` [m], > 0, for position levels (default :data:`DEFAULT_LEVEL_MAX_M`).
+    x_ref_m : float, optional
+        The nominal position of the pre-filled start, for position levels (default
+        :func:`~bellowpair.firmware_host.sweep.default_x_ref`).
 
     Returns
     -------
@@ -164,19 +192,41 @@ def calibrate(config: RigConfig, out_table, *, rig=None, log_path=None,
                              "with run() (EmulatedRig(...), or Rig)")
     if load is None:
         load = getattr(rig, "load_description", None) or "not stated (pass load=...)"
+    if kind is None:
+        kind = ("displacement" if split == "symmetric"
+                else default_level_kind(config.model, config.phys))
+    if kind not in LEVEL_KINDS:
+        raise ParameterError("kind", kind, f"one of {', '.join(map(repr, LEVEL_KINDS))} "
+                             "(what a level of the sweep is)")
+    if kind == "displacement":
+        if dx_max_m is not None:
+            raise ParameterError("dx_max_m", dx_max_m, "None with displacement levels (they "
+                                 "go up to d_max_m: the pair's d = p2 - p1)")
+        level_max, level_name = (DEFAULT_LEVEL_MAX_M if d_max_m is None else d_max_m,
+                                 "d_max_m")
+    else:
+        if d_max_m is not None:
+            raise ParameterError("d_max_m", d_max_m, "None with position levels (the pair's "
+                                 "d = p2 - p1 is not a level of this sweep: pass dx_max_m, "
+                                 "the nominal payload displacement from the start)")
+        level_max, level_name = (DEFAULT_LEVEL_MAX_M if dx_max_m is None else dx_max_m,
+                                 "dx_max_m")
+    options = {} if x_ref_m is None else {"x_ref_m": x_ref_m}
     steps_per_m = config.steps_per_m
     start_m = config.syringe.start_steps / steps_per_m
-    sweep = SweepController.for_rig(config, staircase_levels(d_max_m, n_per_side), dwell_s,
-                                    start_m=start_m, ramp_s=ramp_s, split=split)
+    levels = staircase_levels(level_max, n_per_side, name=level_name)
+    sweep = SweepController.for_rig(config, levels, dwell_s, start_m=start_m, ramp_s=ramp_s,
+                                    split=split, kind=kind, **options)
     meta = {"experiment": {"figure": "calibration", "name": log_path.stem,
-                           "controller": sweep.name, "load": load,
-                           "d_max_m": max(sweep.levels_m),
+                           "controller": sweep.name, "load": load, "kind": sweep.kind,
+                           f"{sweep.symbol}_max_m": max(sweep.levels_m),
                            "n_per_side": int(n_per_side), "dwell_s": sweep.dwell_s,
-                           "ramp_s": sweep.ramp_s, "table": str(out_table)}}
+                           "ramp_s": sweep.ramp_s, "table": str(out_table),
+                           "model": config.model.name}}
     wall = time.perf_counter()
     with rig(config) as connected:
         result = connected.run(log_path, controller=sweep,
-                               schedule=SetpointSchedule.constant(0.0),
+                               schedule=SetpointSchedule.constant(_idle_setpoint(config, sweep)),
                                duration_s=sweep.duration_s, overwrite=overwrite, metadata=meta)
     wall = time.perf_counter() - wall
     if result.status != "completed":
@@ -187,6 +237,18 @@ def calibrate(config: RigConfig, out_table, *, rig=None, log_path=None,
     log.info("calibration: %d points, x in [%.4g, %.4g] mm, %.1f s wall", len(table.x_m),
              table.x_m[0] * _M_TO_MM, table.x_m[-1] * _M_TO_MM, wall)
     return CalibrationResult(table, out_table, log_path, sweep, result.status, wall)
+
+
+def _idle_setpoint(config: RigConfig, sweep: SweepController) -> float:
+    """The setpoint the sweep's run logs (the sweep ignores it; the loop checks it against
+    the stroke): the sweep's nominal start (0 for the pair), or the stroke's middle if that
+    is within the stroke margin of an end."""
+    stroke = config.envelope.x
+    margin = config.setpoint.stroke_margin_m if config.setpoint is not None else 0.0
+    x = 0.0 if sweep.x_ref_m is None else sweep.x_ref_m
+    if stroke.low + margin <= x <= stroke.high - margin:
+        return x
+    return 0.5 * (stroke.low + stroke.high)
 
 
 # ============================================================================ the plan
@@ -201,7 +263,8 @@ class ExperimentPlan:
     loads_g : tuple of float
         Masses on the pulley for Figs. 5b and 6 [g].
     fig5_setpoint_m : float
-        The constant setpoint of Figs. 5a and 5b [m]; inside the open-loop table's range.
+        The constant setpoint of Figs. 5a and 5b [m]; inside the open-loop table's range
+        (another model's: relative to its start, :func:`place_plan`).
     fig5_duration_s : float
         Control time of each Fig. 5 run [s].
     after_s : float
@@ -216,8 +279,15 @@ class ExperimentPlan:
     base_seed : int
         The noise seed of every run but the repetitions.
     sweep : dict
-        :func:`calibrate`'s sweep options (``d_max_m``, ``n_per_side``, ``dwell_s``,
-        ``ramp_s``).
+        :func:`calibrate`'s sweep options (``n_per_side``, ``dwell_s``, ``ramp_s``; also
+        ``d_max_m`` or ``dx_max_m``, ``split``, ``kind``, ``x_ref_m``; the largest level
+        defaults to :data:`DEFAULT_LEVEL_MAX_M`).
+
+    Notes
+    -----
+    The setpoints are the paper's pair's, around its start at ``x = 0``.  On a rig of
+    another model :func:`run_experiments` places them around that rig's start
+    (:func:`place_plan`).
     """
 
     loads_g: tuple = (50.0, 75.0, 100.0)
@@ -229,8 +299,8 @@ class ExperimentPlan:
     fig6_schedule: str = "0:0.001,20:-0.001,40:0"
     fig6_duration_s: float = 60.0
     base_seed: int = 0
-    sweep: dict = field(default_factory=lambda: {"d_max_m": 0.8e-3, "n_per_side": 4,
-                                                 "dwell_s": 4.0, "ramp_s": 1.0})
+    sweep: dict = field(default_factory=lambda: {"n_per_side": 4, "dwell_s": 4.0,
+                                                 "ramp_s": 1.0})
 
     @classmethod
     def quick(cls, **changes) -> "ExperimentPlan":
@@ -239,8 +309,7 @@ class ExperimentPlan:
         # starts after that, and each Fig. 6 segment leaves the 1 s hold after it.
         base = dict(fig5_duration_s=22.0, after_s=13.0, seeds=(1, 2, 3),
                     fig6_schedule="0:0.001,14:-0.001", fig6_duration_s=28.0,
-                    sweep={"d_max_m": 0.8e-3, "n_per_side": 2, "dwell_s": 2.0,
-                           "ramp_s": 1.0})
+                    sweep={"n_per_side": 2, "dwell_s": 2.0, "ramp_s": 1.0})
         base.update(changes)
         return cls(**base)
 
@@ -275,15 +344,85 @@ class ExperimentPlan:
         if schedule.end_s >= self.fig6_duration_s:
             raise ParameterError("fig6_duration_s", self.fig6_duration_s,
                                  f"> the schedule's last breakpoint ({schedule.end_s!r} s)")
-        unknown = set(self.sweep) - {"d_max_m", "n_per_side", "dwell_s", "ramp_s", "split"}
+        known = ("d_max_m", "dx_max_m", "n_per_side", "dwell_s", "ramp_s", "split", "kind",
+                 "x_ref_m")
+        unknown = set(self.sweep) - set(known)
         if unknown:
-            raise ParameterError("sweep", sorted(unknown), "options of calibrate(): d_max_m, "
-                                 "n_per_side, dwell_s, ramp_s, split")
+            raise ParameterError("sweep", sorted(unknown), f"options of calibrate(): "
+                                 f"{', '.join(known)}")
         object.__setattr__(self, "sweep", dict(self.sweep))
 
     def as_dict(self) -> dict:
         """JSON-ready."""
         return dataclasses.asdict(self)
+
+
+def place_plan(plan: ExperimentPlan, config: RigConfig, table: OpenLoopTable) -> tuple:
+    """The plan's setpoints on the rig's model's axis: ``(placed plan, placement)``.
+
+    The plan's setpoints are the paper's, for its pair, whose start is ``x = 0`` (the pair's
+    symmetry): on the paper's model they are used as they are.  On any other model they are
+    read as offsets from that rig's start -- the position the calibration measured at its
+    ``d = 0`` / ``dx = 0`` levels (the pre-filled start), rounded to 0.1 mm -- and, where
+    that leaves them too close to an end, scaled down by one factor ``s <= 1``: the Fig. 5
+    setpoint to within 80 % of the open-loop table's calibrated range on its side of the
+    start, every Fig. 6 setpoint to within 80 % of the stroke (less ``setpoint.
+    stroke_margin_m``) on its side.  Figs. 5 and 6 then compare the same things (the open
+    loop's drift under the load, the feedback on both sides of the start) on that axis.
+
+    Returns
+    -------
+    (ExperimentPlan, dict)
+        The plan with ``fig5_setpoint_m`` and ``fig6_schedule`` placed, and ``{"model",
+        "centre_m", "scale", "fig5_setpoint_m", "fig6_schedule", "rule"}``.
+    """
+    if config.is_paper_model:
+        return plan, {"model": config.model.name, "centre_m": 0.0, "scale": 1.0,
+                      "fig5_setpoint_m": plan.fig5_setpoint_m,
+                      "fig6_schedule": plan.fig6_schedule,
+                      "rule": "the paper's setpoints, around the pair's start at x = 0"}
+    key = next(k for k in ("d_m", "dx_m") if k in table.provenance["visits"][0])
+    start = [v["x_median_m"] for v in table.provenance["visits"] if v[key] == 0.0]
+    if not start:
+        raise ParameterError("calibration levels", [v[key] for v in
+                                                    table.provenance["visits"]],
+                             "a level at the start (0), to place the setpoints around it")
+    centre = round(sum(start) / len(start), 4)
+    lo, hi = table.range_m
+    stroke = config.envelope.x
+    margin = config.setpoint.stroke_margin_m if config.setpoint is not None else 0.0
+    limits = []
+
+    def room(offset, below, above):
+        if offset > 0:
+            limits.append(0.8 * (above - centre) / offset)
+        elif offset < 0:
+            limits.append(0.8 * (centre - below) / -offset)
+
+    room(plan.fig5_setpoint_m, lo, hi)
+    schedule = SetpointSchedule.parse(plan.fig6_schedule)
+    for v in schedule.values_m:
+        room(v, stroke.low + margin, stroke.high - margin)
+    scale = min([1.0] + limits)
+    if scale <= 0:
+        raise ParameterError("the rig's start", centre,
+                             f"a start inside the open-loop table's range [{lo!r}, {hi!r}] m "
+                             f"and the stroke ({stroke.low!r}, {stroke.high!r}) m less "
+                             f"{margin!r} m, to place Section IV-B's setpoints around it")
+    if scale < 1.0:
+        scale = math.floor(scale * 100) / 100  # two digits: tidy setpoints
+
+    def place(v):
+        return round(centre + scale * v, 6)
+
+    fig6 = ",".join(f"{t!r}:{place(v)!r}" for t, v in schedule.breakpoints)
+    placed = dataclasses.replace(plan, fig5_setpoint_m=place(plan.fig5_setpoint_m),
+                                 fig6_schedule=fig6)
+    return placed, {"model": config.model.name, "centre_m": centre, "scale": scale,
+                    "fig5_setpoint_m": placed.fig5_setpoint_m, "fig6_schedule": fig6,
+                    "rule": "the paper's setpoints as offsets from the rig's measured start "
+                            "(rounded to 0.1 mm), scaled by one factor to stay inside the "
+                            "table's range and the stroke"}
 
 
 @dataclass(frozen=True)
@@ -361,7 +500,8 @@ def _execute(job: tuple) -> dict:
     wall = time.perf_counter()
     try:
         if spec.controller == "open_loop":
-            controller = OpenLoopController(OpenLoopTable.load(table_path))
+            controller = OpenLoopController(OpenLoopTable.load(table_path,
+                                                               model=config.model))
         else:
             controller = EnergyShapingController(config.phys, config.control.gains,
                                                  envelope=config.envelope,
@@ -421,8 +561,9 @@ def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
     plan : ExperimentPlan, optional
         Everything at once (``quick``, ``seeds`` and ``loads_g`` then must not be given).
     config : RigConfig, optional
-        Default: :data:`~bellowpair.firmware_host.config.EMULATED_CONFIG`.  Its gains must be
-        the experiment gains.
+        Default: :data:`~bellowpair.firmware_host.config.EMULATED_CONFIG`.  Any model: for the
+        paper's pair its gains must be the experiment gains; another model runs with its
+        rig's gains and its setpoints placed around its start (:func:`place_plan`).
     workers : int, optional
         Processes running the runs in parallel (default: 2, or 1 on a one-core machine);
         1 runs them in this process.
@@ -438,8 +579,8 @@ def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
     Raises
     ------
     ParameterError
-        A bad option, gains other than the experiment gains, a Fig. 5 setpoint outside the
-        table's calibrated range.
+        A bad option, gains other than the experiment gains (the paper's model), a Fig. 5
+        setpoint outside the table's calibrated range.
     ExperimentError
         The calibration did not complete.  A run that does not complete does not raise: the
         summary marks it (``complete: false``) and the CLI exits 1.
@@ -464,11 +605,10 @@ def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
         config = load_config(EMULATED_CONFIG)
     elif not isinstance(config, RigConfig):
         raise ParameterError("config", config, "a RigConfig")
-    # Section IV-B compares with the open-loop table: the paper's pair's (refused, before
-    # anything runs, for a model of another number of actuators).
-    check_pair_model(config.model, "Section IV-B on the emulator (its open-loop baseline)")
+    # Section IV-B's gains are the paper's pair's; a rig of another model runs with its own
+    # (verified by its configuration's tuning check, and recorded in every log).
     experiment = GAIN_PRESETS["experiment"]
-    if config.control.gains != experiment:
+    if config.is_paper_model and config.control.gains != experiment:
         g = config.control.gains
         raise ParameterError("control.gains", {"k_p": g.k_p, "k_m": g.k_m, "k_i": g.k_i,
                                                "alpha": g.alpha},
@@ -485,6 +625,12 @@ def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
                     log_path=logs / "calibration.csv", overwrite=True, **plan.sweep)
     say(f"calibration: {len(cal.table.x_m)} points, x in [{cal.table.x_m[0] * 1e3:.3f}, "
         f"{cal.table.x_m[-1] * 1e3:.3f}] mm ({cal.wall_s:.1f} s)")
+    plan, placement = place_plan(plan, config, cal.table)
+    if placement["centre_m"] != 0.0 or placement["scale"] != 1.0:
+        say(f"setpoints placed around the start of {config.model.name}: x = "
+            f"{placement['centre_m'] * 1e3:.1f} mm + {placement['scale']:g} x the paper's "
+            f"offsets (Fig. 5: {plan.fig5_setpoint_m * 1e3:.3f} mm; Fig. 6: "
+            f"{plan.fig6_schedule})")
     if not cal.table.contains(plan.fig5_setpoint_m):
         raise ParameterError("fig5_setpoint_m", plan.fig5_setpoint_m,
                              f"a setpoint inside the open-loop table's calibrated range "
@@ -494,8 +640,8 @@ def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
     specs = plan_runs(plan)
     # What should be there, for summarize() to notice a run that left no log.
     write_atomic(out / "plan.json", json.dumps(
-        {"plan": plan.as_dict(), "runs": [s.name for s in specs]}, indent=2,
-        sort_keys=True) + "\n")
+        {"plan": plan.as_dict(), "runs": [s.name for s in specs], "placement": placement},
+        indent=2, sort_keys=True) + "\n")
     jobs = [(s, config, logs / f"{s.name}.csv",
              cal.table_path if s.controller == "open_loop" else None, {}) for s in specs]
     results = []

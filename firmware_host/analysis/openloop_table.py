@@ -1,14 +1,15 @@
 """The open-loop table builder: a calibration sweep's run log -> an
 :class:`~bellowpair.firmware_host.openloop.OpenLoopTable` (step 2 of the baseline described in
-:mod:`bellowpair.firmware_host.openloop`).
+:mod:`bellowpair.firmware_host.openloop`), for any number ``N`` of pumps.
 
 The log is read with the package's one reader
 (:func:`~bellowpair.firmware_host.runlog.read_log`); every level's steady rows (as the
 :class:`~bellowpair.firmware_host.sweep.SweepController` that ran declares them) give its
-median position, the logged step counts show whether both plungers got to their targets,
-repeated visits must agree (hysteresis), and ``x(d)`` must increase strictly; saturated ends
-are dropped with the reason.  The table carries the sweep, the log's sha256 and the rig as
-its provenance.
+median position, the logged step counts ``steps1 .. stepsN`` show whether every plunger got
+to its target, repeated visits must agree (hysteresis), and ``x`` must increase strictly with
+the level (``d`` for the pair's displacement levels, ``dx`` for position levels); saturated
+ends are dropped with the reason.  The table carries the sweep, the log's sha256, the rig and
+the sweep's model (name, sha256, ``N``, actuators, signs of the areas) as its provenance.
 """
 
 from __future__ import annotations
@@ -62,7 +63,7 @@ def _steps_per_m_from(meta) -> float | None:
 @dataclass
 class _Visit:
     index: int
-    d_m: float
+    d_m: float  # the level's value (d or dx)
     x_m: float
     x_std_m: float
     se_m: float
@@ -80,9 +81,12 @@ def table_from_log(log_path, sweep: SweepController, *, steps_per_m: float | Non
     For every level the steady rows (as ``sweep`` declares them for the log's ``t``; the
     log's ``sweep_level`` / ``sweep_steady`` columns, if present, must agree) give the
     median position; the plunger positions are the level's targets, and the logged step
-    counts must show that both plungers got there.  Repeated visits of one ``d`` must agree
-    within ``hysteresis_tol_m`` and are averaged.  Sorted by ``d``, the positions must
+    counts (``steps1 .. stepsN``) must show that every plunger got there.  Repeated visits
+    of one level (``d``, or ``dx`` for position levels) must agree within
+    ``hysteresis_tol_m`` and are averaged.  Sorted by the level, the positions must
     increase by more than ``min_increase_sigmas`` standard errors from level to level.
+    The table records the sweep's model (:meth:`SweepController.model_record`; none for a
+    sweep without a model file: the pair's format of before).
 
     A level at either end of the sweep whose plunger did not reach its target (a pump's
     step limit) or whose position does not rise above its neighbour's (a stop) is dropped
@@ -126,7 +130,8 @@ def table_from_log(log_path, sweep: SweepController, *, steps_per_m: float | Non
         An unreadable or incomplete log (a :class:`~bellowpair.firmware_host.runlog.RunLogError`
         naming the line and column), a log of another sweep, too few steady rows, a
         plunger that did not follow inside the range, hysteresis, ``x`` not increasing with
-        ``d`` (named by level, ``d`` and the values), fewer than two points left.
+        the level (named by level, its value and the positions), fewer than two points left,
+        a log without a step count per plunger of the sweep.
     """
     path = Path(log_path)
     if not isinstance(sweep, SweepController):
@@ -153,16 +158,25 @@ def table_from_log(log_path, sweep: SweepController, *, steps_per_m: float | Non
                                  "to check that the plungers reached their targets)")
     steps_per_m = real("steps_per_m", steps_per_m, lambda v: v > 0, "> 0 steps/m")
 
+    sym = sweep.symbol
+    n_plungers = len(sweep.targets_m[0])
+    steps_columns = [f"steps{j}" for j in range(1, n_plungers + 1)]
+    missing = [c for c in steps_columns if c not in data]
+    if missing:
+        raise ParameterError(f"calibration log {path}", f"no column {missing[0]}",
+                             f"a log with {', '.join(steps_columns)}: the sweep drives "
+                             f"{n_plungers} plunger(s) (a log of another rig?)")
     flags = ({c: data[c].tolist() for c, _ in sweep.log_columns}
              if all(c in data for c, _ in sweep.log_columns) else None)
     n_levels = len(sweep.levels_m)
-    samples = [[] for _ in range(n_levels)]  # (x, steps1, steps2) of steady rows
+    samples = [[] for _ in range(n_levels)]  # (x, steps1, ..., stepsN) of steady rows
     lost = [0] * n_levels                     # steady rows without a position
     last_t = None
     # The host loop's pre-fill and hold rows (negative t) come before the sweep.
     phases = data["phase"].tolist() if "phase" in data else None
-    t_col, x_col, s1_col, s2_col = (data[c].tolist() for c in ("t", "x", "steps1", "steps2"))
-    for i, (t, x, s1, s2) in enumerate(zip(t_col, x_col, s1_col, s2_col)):
+    t_col, x_col = (data[c].tolist() for c in ("t", "x"))
+    step_cols = [data[c].tolist() for c in steps_columns]
+    for i, (t, x, *steps) in enumerate(zip(t_col, x_col, *step_cols)):
         r = i + 2  # the file's line (the header is line 1)
         if phases is not None and phases[i] != "control":
             continue
@@ -181,7 +195,7 @@ def table_from_log(log_path, sweep: SweepController, *, steps_per_m: float | Non
         if phase is None or not phase.steady:
             continue
         if math.isfinite(x):
-            samples[phase.index].append((x, s1, s2))
+            samples[phase.index].append((x, *steps))
         else:
             lost[phase.index] += 1
 
@@ -192,7 +206,7 @@ def table_from_log(log_path, sweep: SweepController, *, steps_per_m: float | Non
         d = sweep.levels_m[k]
         if len(rows_k) < min_rows:
             raise ParameterError(
-                f"calibration level {k} (d = {d!r} m)", f"{len(rows_k)} steady rows",
+                f"calibration level {k} ({sym} = {d!r} m)", f"{len(rows_k)} steady rows",
                 f">= {min_rows} steady rows with a finite position (dwell too short for the "
                 f"loop rate, position lost, or the run stopped early{end})")
         xs = [row[0] for row in rows_k]
@@ -226,7 +240,7 @@ def table_from_log(log_path, sweep: SweepController, *, steps_per_m: float | Non
             values = [v.x_m for v in followed]
             if max(values) - min(values) > hysteresis_tol_m:
                 raise ParameterError(
-                    f"calibration {label} (d = {d!r} m)",
+                    f"calibration {label} ({sym} = {d!r} m)",
                     {v.index: v.x_m for v in followed},
                     f"positions that agree within hysteresis_tol_m = {hysteresis_tol_m!r} m "
                     f"(they differ by {max(values) - min(values):.6g} m: hysteresis, or the "
@@ -241,13 +255,20 @@ def table_from_log(log_path, sweep: SweepController, *, steps_per_m: float | Non
 
     if len(points) >= 2 and points[-1]["x"] < points[0]["x"] and all(
             p["follow"] is None for p in (points[0], points[-1])):
+        if sweep.kind == "displacement":
+            why = ("x falls as d = p2 - p1 rises, the opposite of the rig's physics (filling "
+                   "actuator 2 moves the payload towards +x); position.sign or the pumps' "
+                   "sides are swapped?")
+        else:
+            why = ("x falls as the sweep's nominal position rises, the opposite of the "
+                   "model's physics (the level fills the actuators whose areas are positive, "
+                   "which push +x); position.sign swapped, or the pumps' keys on the wrong "
+                   "actuators?")
         raise ParameterError(
-            f"calibration {points[-1]['label']} (d = {points[-1]['d']!r} m)",
+            f"calibration {points[-1]['label']} ({sym} = {points[-1]['d']!r} m)",
             points[-1]["x"],
-            f"a position above {points[0]['x']!r} m of {points[0]['label']} (d = "
-            f"{points[0]['d']!r} m): x falls as d = p2 - p1 rises, the opposite of the rig's "
-            "physics (filling actuator 2 moves the payload towards +x); position.sign or the "
-            "pumps' sides are swapped?")
+            f"a position above {points[0]['x']!r} m of {points[0]['label']} ({sym} = "
+            f"{points[0]['d']!r} m): {why}")
 
     def threshold(a, b):
         return min_increase_sigmas * math.hypot(a["se"], b["se"])
@@ -262,27 +283,28 @@ def table_from_log(log_path, sweep: SweepController, *, steps_per_m: float | Non
                 reason = f"saturated: {end_['follow']}"
             elif top and not end_["x"] - inner["x"] > threshold(end_, inner):
                 reason = (f"saturated: x = {end_['x']!r} m is not above x = {inner['x']!r} m "
-                          f"of {inner['label']} (d = {inner['d']!r} m) by more than "
+                          f"of {inner['label']} ({sym} = {inner['d']!r} m) by more than "
                           f"{threshold(end_, inner):.3g} m (a stop)")
                 plateau = True
             elif not top and not inner["x"] - end_["x"] > threshold(end_, inner):
                 reason = (f"saturated: x = {end_['x']!r} m is not below x = {inner['x']!r} m "
-                          f"of {inner['label']} (d = {inner['d']!r} m) by more than "
+                          f"of {inner['label']} ({sym} = {inner['d']!r} m) by more than "
                           f"{threshold(end_, inner):.3g} m (a stop)")
                 plateau = True
             else:
                 break
             if not drop_saturated_ends:
-                raise ParameterError(f"calibration {end_['label']} (d = {end_['d']!r} m)",
+                raise ParameterError(f"calibration {end_['label']} ({sym} = {end_['d']!r} m)",
                                      end_["x"], f"an unsaturated end of the sweep; {reason} "
                                      "(drop_saturated_ends is off)")
-            dropped.append({"d_m": end_["d"], "levels": end_["levels"], "x_m": end_["x"],
-                            "reason": reason})
+            dropped.append({f"{sym}_m": end_["d"], "levels": end_["levels"],
+                            "x_m": end_["x"], "reason": reason})
             points.pop(-1 if top else 0)
         if plateau and len(points) >= 2:
             # The stop may have been reached at the plateau's first level already.
             end_ = points[-1] if top else points[0]
-            dropped.append({"d_m": end_["d"], "levels": end_["levels"], "x_m": end_["x"],
+            dropped.append({f"{sym}_m": end_["d"], "levels": end_["levels"],
+                            "x_m": end_["x"],
                             "reason": "first level of a saturated plateau (the stop may "
                             "already have been reached there)"})
             points.pop(-1 if top else 0)
@@ -292,16 +314,16 @@ def table_from_log(log_path, sweep: SweepController, *, steps_per_m: float | Non
 
     for p in points:
         if p["follow"] is not None:
-            raise ParameterError(f"calibration {p['label']} (d = {p['d']!r} m)", p["x"],
+            raise ParameterError(f"calibration {p['label']} ({sym} = {p['d']!r} m)", p["x"],
                                  f"a level whose plungers reached their targets inside the "
                                  f"sweep ({p['follow']})")
     for a, b in zip(points, points[1:]):
         if not b["x"] - a["x"] > threshold(a, b):
             raise ParameterError(
-                f"calibration {b['label']} (d = {b['d']!r} m)", b["x"],
-                f"a position above x = {a['x']!r} m of {a['label']} (d = {a['d']!r} m) by "
+                f"calibration {b['label']} ({sym} = {b['d']!r} m)", b["x"],
+                f"a position above x = {a['x']!r} m of {a['label']} ({sym} = {a['d']!r} m) by "
                 f"more than {min_increase_sigmas:g} standard errors ({threshold(a, b):.3g} "
-                "m): x(d) must increase strictly to make a table (noise larger than the "
+                f"m): x({sym}) must increase strictly to make a table (noise larger than the "
                 "level spacing, hysteresis, or a stop inside the sweep)")
     if len(points) < 2:
         raise ParameterError(f"calibration log {path}", f"{len(points)} usable level(s)",
@@ -322,14 +344,14 @@ def table_from_log(log_path, sweep: SweepController, *, steps_per_m: float | Non
         "load": load,
         "sweep": sweep.describe(),
         "analysis": {
-            "statistic": "median of each visit's steady rows; visits of one d averaged",
+            "statistic": f"median of each visit's steady rows; visits of one {sym} averaged",
             "steps_per_m": steps_per_m,
             "hysteresis_tol_m": hysteresis_tol_m,
             "min_increase_sigmas": min_increase_sigmas,
             "min_rows": int(min_rows),
             "interpolation": "piecewise linear in x, no extrapolation",
         },
-        "visits": [{"level": v.index, "d_m": v.d_m, "x_median_m": v.x_m,
+        "visits": [{"level": v.index, f"{sym}_m": v.d_m, "x_median_m": v.x_m,
                     "x_std_m": v.x_std_m, "rows": v.rows,
                     "rows_without_position": v.rows_without_position,
                     "follow_error": v.follow_error}
@@ -337,5 +359,6 @@ def table_from_log(log_path, sweep: SweepController, *, steps_per_m: float | Non
         "dropped": dropped,
     }
     return OpenLoopTable.from_points(
-        [p["x"] for p in points], [target_of[p["d"]][0] for p in points],
-        [target_of[p["d"]][1] for p in points], start_m=sweep.start_m, provenance=provenance)
+        [p["x"] for p in points],
+        p_m=[[target_of[p["d"]][j] for p in points] for j in range(n_plungers)],
+        start_m=sweep.start_m, provenance=provenance, model=sweep.model_record())

@@ -180,6 +180,8 @@ def summarize(out_dir, *, write: bool = True) -> dict:
         ``settling_s``, ``max_error_m``, ``mean_error_m``, ``std_error_m``, ...);
         ``fig5a``: ``repetitions``, ``max_std_m``, ``max_error_m``, ``mean_error_m``,
         ``std_error_m``, ...; ``fig6``; ``table_check``; ``table``; ``logs``; ``paper``;
+        ``placement`` (where :func:`~.experiments.place_plan` put the setpoints, from
+        ``plan.json``, or None);
         ``complete`` (every run completed and has statistics); ``problems``.
 
     Raises
@@ -200,10 +202,13 @@ def summarize(out_dir, *, write: bool = True) -> dict:
                               "`make experiments`, first)")
     problems, logs, control = [], [], {}
     planned = out / "plan.json"
+    placement = None
     if planned.is_file():
         try:
-            names = json.loads(planned.read_text(encoding="utf-8"))["runs"]
-        except (OSError, ValueError, KeyError, TypeError) as exc:
+            plan_data = json.loads(planned.read_text(encoding="utf-8"))
+            names = plan_data["runs"]
+            placement = plan_data.get("placement")
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
             raise ExperimentError(f"{planned} is not the plan run_experiments writes "
                                   f"({exc})") from None
         have = {path.stem for path, _, _ in found}
@@ -297,6 +302,7 @@ def summarize(out_dir, *, write: bool = True) -> dict:
     summary["fig6"] = fig6
 
     summary["setup"] = _setup([(path, data) for path, data, _ in found], out, problems)
+    summary["placement"] = placement
     summary["table"] = _table_summary(out, by_figure["calibration"], problems)
     summary["logs"] = logs
     summary["claims"] = _claims(summary)
@@ -344,8 +350,10 @@ def _table_summary(out: Path, calibration: list, problems: list) -> dict | None:
     info = {"path": "openloop_table.json", "sha256": sha256_file(path),
             "points": len(table.x_m), "range_m": list(table.range_m),
             "dropped_levels": [d["levels"] for d in table.provenance.get("dropped", [])],
-            "dropped": [{"levels": d["levels"], "d_m": d["d_m"], "reason": d["reason"]}
+            "dropped": [{"levels": d["levels"], **{k: d[k] for k in ("d_m", "dx_m") if k in d},
+                         "reason": d["reason"]}
                         for d in table.provenance.get("dropped", [])],
+            "model": table.model,
             "source_log_sha256": table.provenance.get("source_log_sha256"),
             "calibration_log": None}
     if calibration:
@@ -441,6 +449,13 @@ def markdown(s: dict) -> str:
              f"{format_mm(sigma, 4)} mm (standard deviations); gains k_p = {g.get('k_p')}, "
              f"k_m = {g.get('k_m')}, k_i = {g.get('k_i')}, alpha = {g.get('alpha')}, "
              f"k_U = {setup.get('k_U')}, {setup.get('sample_rate_hz')} Hz.", ""]
+    placed = s.get("placement")
+    if placed and (placed.get("centre_m") != 0.0 or placed.get("scale") != 1.0):
+        lines += [f"Model {placed.get('model')} (not the paper's pair): its rig's gains, and "
+                  f"the paper's setpoints placed around its start, x* = "
+                  f"{format_mm(placed['centre_m'], 1)} mm + {placed['scale']:g} x the paper's "
+                  f"(Fig. 5: {format_mm(placed['fig5_setpoint_m'])} mm; Fig. 6: "
+                  f"`{placed['fig6_schedule']}`).", ""]
     if s["problems"]:
         lines += ["**Problems:**", ""] + [f"- {p_}" for p_ in s["problems"]] + [""]
 
@@ -582,7 +597,8 @@ def markdown(s: dict) -> str:
                      "built from "
                      f"`{t['calibration_log']}`; levels dropped at the sweep's ends: "
                      f"{'none' if not t['dropped'] else ''}")
-        lines += [f"- levels {d['levels']} (d = {format_mm(d['d_m'])} mm): {d['reason']}"
+        lines += [f"- levels {d['levels']} ({'d' if 'd_m' in d else 'dx'} = "
+                  f"{format_mm(d.get('d_m', d.get('dx_m')))} mm): {d['reason']}"
                   for d in t["dropped"]]
     lines += ["", "## Logs", "", "| log | rows | overruns | end | sha256 |",
               "|---|---|---|---|---|"]

@@ -90,3 +90,53 @@ def test_run_plot_reads_a_log_of_three_pumps(tmp_path, rng, capsys):
     out = capsys.readouterr().out
     assert out.splitlines()[0].startswith(f"{path}: {t.size} rows")
     assert png_size(default_plot_path(path)) == (1000, 1200)  # 8 panels: 3 P's, 3 steppers
+
+
+# ---------------------------------------------------------------- calibrate: any model
+
+
+def _calibrate_args(*argv):
+    from bellowpair.cli.analysis import add_calibrate_arguments
+
+    return add_calibrate_arguments(argparse.ArgumentParser(prog="bellowpair calibrate")) \
+        .parse_args([str(a) for a in argv])
+
+
+@pytest.mark.subprocess  # the three pistons' extension is built on demand (the C compiler)
+def test_calibrate_cli_on_the_three_pistons_rig(tmp_path, capsys):
+    from bellowpair.cli.analysis import run_calibrate
+    from bellowpair.firmware_host.config import EMULATED_THREE_CONFIG, load_config
+    from bellowpair.firmware_host.openloop import OpenLoopTable
+
+    out = tmp_path / "three.json"
+    assert run_calibrate(_calibrate_args(
+        "--config", EMULATED_THREE_CONFIG, "--out", out, "--dx-max-mm", 0.6,
+        "--levels-per-side", 2, "--dwell-s", 2, "--ramp-s", 0.5, "--seed", 3)) == 0
+    printed = capsys.readouterr().out
+    assert ("calibration sweep: 9 position levels (dx up to 0.6 mm) on three_pistons (3 "
+            "pumps: AAA, BBB, CCC)") in printed
+    assert f"wrote {out}" in printed
+    config = load_config(EMULATED_THREE_CONFIG)
+    table = OpenLoopTable.load(out, model=config.model)
+    assert table.n_actuators == 3 and table.model["name"] == "three_pistons"
+    assert max(abs(v["dx_m"]) for v in table.provenance["visits"]) == 0.6e-3
+
+
+def test_calibrate_cli_refuses_the_other_kinds_maximum(tmp_path, capsys):
+    from bellowpair.cli.analysis import run_calibrate
+    from bellowpair.firmware_host.config import EMULATED_THREE_CONFIG
+
+    out = tmp_path / "t.json"
+    assert run_calibrate(_calibrate_args("--config", EMULATED_THREE_CONFIG, "--out", out,
+                                         "--d-max-mm", 0.5)) == 2
+    err = capsys.readouterr().err
+    assert err == ("bellowpair calibrate: --d-max-mm = 0.5 is not allowed: expected no "
+                   "--d-max-mm with position levels (the sweep of the model three_pistons: "
+                   "pass --dx-max-mm, or --level displacement)\n")
+    assert run_calibrate(_calibrate_args("--out", out, "--dx-max-mm", 0.5)) == 2
+    assert "--dx-max-mm = 0.5 is not allowed: expected no --dx-max-mm with displacement " \
+        "levels" in capsys.readouterr().err
+    assert run_calibrate(_calibrate_args("--config", EMULATED_THREE_CONFIG, "--out", out,
+                                         "--dx-max-mm", -1)) == 2
+    assert "--dx-max-mm = -1.0 is not allowed: expected > 0 mm" in capsys.readouterr().err
+    assert not out.exists()

@@ -387,20 +387,6 @@ def test_model_option_overrides_the_config_and_is_checked_before_anything_moves(
     assert not (tmp_path / "r.csv").exists()
 
 
-def test_calibrate_and_experiments_refuse_three_pumps_naming_what_is_not_supported(
-        tmp_path, capsys):
-    from bellowpair.cli import main
-
-    for argv in (["calibrate", "--config", str(THREE), "--out", str(tmp_path / "t.json")],
-                 ["experiments", "--config", str(THREE), "--out", str(tmp_path / "x"),
-                  "--quick"]):
-        assert main(argv) == 2, argv
-        err = capsys.readouterr().err.strip()
-        assert "\n" not in err and "is not supported yet for N != 2 actuators" in err, err
-        assert "three_pistons has 3 (AAA, BBB, CCC)" in err
-    assert not list(tmp_path.iterdir())
-
-
 def test_bellowpair_emulate_serves_one_pump_per_actuator_each_by_its_name():
     """`bellowpair emulate` of three pistons in its own process: three ptys, each pump
     found by its actuator's name, each calibrating."""

@@ -149,10 +149,9 @@ def test_one_pump_holds_its_piston_against_the_spring(tmp_path):
 
 # ---------------------------------------------------------------------- the pair's baseline
 
-def test_the_open_loop_baseline_is_refused_for_three_pumps(tmp_path):
-    from bellowpair.firmware_host.analysis.experiments import calibrate, run_experiments
+def test_a_pair_table_is_refused_on_three_pumps(tmp_path):
+    """A two-plunger table on a three-pump rig: refused before anything moves."""
     from bellowpair.firmware_host.openloop import OpenLoopController, OpenLoopTable
-    from bellowpair.firmware_host.sweep import SweepController
 
     config = load_config(EMULATED_THREE_CONFIG)
     table = OpenLoopTable.from_points([-1e-3, 0.0, 1e-3], [6e-4, 5e-4, 4e-4],
@@ -163,14 +162,42 @@ def test_the_open_loop_baseline_is_refused_for_three_pumps(tmp_path):
     assert str(info.value) == ("controller open_loop actuators = 2 is not allowed: expected "
                                "3, the actuators of the rig's model three_pistons (AAA, BBB, "
                                "CCC)")
-    refused = (r"model = 'three_pistons' is not allowed: expected an antagonistic pair "
-               r"\(2 actuators\): .* is not supported yet for N != 2 actuators \(the "
-               r"calibration sweep, the open-loop table and its controller are the pair's\); "
-               r"the model three_pistons has 3 \(AAA, BBB, CCC\)$")
-    with pytest.raises(ParameterError, match=refused):
-        SweepController.for_rig(config, [-1e-4, 1e-4], 1.0, start_m=5e-4)
-    with pytest.raises(ParameterError, match=refused):
-        calibrate(config, tmp_path / "table.json")
-    with pytest.raises(ParameterError, match=refused):
-        run_experiments(tmp_path / "out", quick=True, config=config)
     assert not list(tmp_path.iterdir())  # refused before anything was written or moved
+
+
+# ---------------------------------------------------------- the open-loop baseline, N pumps
+
+@ON_DEMAND
+def test_the_open_loop_baseline_calibrates_and_runs_on_three_pumps(tmp_path):
+    """The calibration sweep (position levels) and its table for three pumps, then the host
+    loop driving all three from the table: the setpoint held within 0.01 mm without a load,
+    every pump stopped; the same table refused, before anything moves, on a rig of another
+    number of pumps."""
+    import numpy as np
+
+    from bellowpair.firmware_host.analysis.experiments import calibrate
+    from bellowpair.firmware_host.emulator.rigs import EmulatedRig
+    from bellowpair.firmware_host.openloop import OpenLoopController, OpenLoopTable
+
+    config = load_config(EMULATED_THREE_CONFIG)
+    cal = calibrate(config, tmp_path / "three.json", rig=EmulatedRig(seed=3), n_per_side=2,
+                    dwell_s=2.0, ramp_s=0.5)
+    table = OpenLoopTable.load(cal.table_path, model=config.model)
+    assert table.n_actuators == 3 and table.directions == (1, 1, -1)
+    x_star = round(0.5 * (table.x_m[2] + table.x_m[3]), 6)
+    run_config = load_config(EMULATED_THREE_CONFIG, {"setpoint.schedule": repr(x_star)})
+    sim, result = _in_process(run_config, tmp_path / "run.csv", seed=5, duration_s=10.0,
+                              controller=OpenLoopController(table))
+    assert result.status == "completed", result.message
+    assert _stopped_confirmed(sim)
+    control = read_log(tmp_path / "run.csv").control_only()
+    t, x = np.asarray(control["t"]), np.asarray(control["x"])
+    assert abs(np.mean(x[t >= 4.0]) - x_star) <= 0.01e-3
+    last = {j: np.asarray(control[f"steps{j}"])[-1] for j in (1, 2, 3)}
+    assert last[1] > 200 and last[2] > 200 and last[3] < 200   # +x pistons in, -x out
+    single = load_config(EMULATED_SINGLE_CONFIG)
+    with pytest.raises(ParameterError, match=r"^controller open_loop actuators = 3 is not "
+                                             r"allowed: expected 1, the actuators of the rig's "
+                                             r"model single_piston \(PIS\)$"):
+        HostLoop.check_controller(single, OpenLoopController(table),
+                                  SetpointSchedule.parse("0.007"))

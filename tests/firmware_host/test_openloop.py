@@ -6,6 +6,7 @@ import dataclasses
 import datetime as dt
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -400,3 +401,201 @@ def test_calibrate_then_run_open_loop_on_the_emulator_plant(tmp_path):
                                            load=Load.hanging_mass(0.1)),
                                 OpenLoopController(table), ramp, 4.0)[0]
         assert x_loaded < x - 0.2e-6                # open loop: the load's shift stays
+
+
+# ============================================================ N plungers, the model, old files
+
+from bellowpair.firmware_host.config import load_config  # noqa: E402
+from bellowpair.firmware_host.loop import HostLoop  # noqa: E402
+from bellowpair.firmware_host.openloop import (LEGACY_FORMAT_VERSION,  # noqa: E402
+                                               TABLE_FORMAT_VERSION, table_units)
+from bellowpair.firmware_host.sweep import model_record  # noqa: E402
+from bellowpair.model.modelfile import PAPER_MODEL, load_model  # noqa: E402
+
+EXAMPLES = PAPER_MODEL.parent / "examples"
+THREE = load_model(EXAMPLES / "three_on_one_axis.toml")
+PISTONS = load_model(EXAMPLES / "piston_pair.toml")
+PAPER = load_model(PAPER_MODEL)
+
+#: A pair's table as `bellowpair calibrate` wrote it before N actuators (format 1, no model
+#: record), byte for byte (provenance shortened).
+OLD_PAIR_TABLE = """{
+  "format": "bellowpair.openloop_table",
+  "format_version": 1,
+  "points": {
+    "p1_m": [
+      0.0008318392299997064,
+      0.0005,
+      3.1839229999715106e-05
+    ],
+    "p2_m": [
+      3.1839229999715106e-05,
+      0.0005,
+      0.0008318392299997064
+    ],
+    "x_m": [
+      -0.001422386113890591,
+      5.047779635023341e-07,
+      0.0014241499816847396
+    ]
+  },
+  "provenance": {
+    "load": "no load (emulated rig)",
+    "sweep": {
+      "split": "geometry",
+      "syringe_area_m2": 0.0005725552611167398
+    }
+  },
+  "start_m": 0.0005,
+  "units": {
+    "p1_m": "m (plunger 1 from the firmware's step zero)",
+    "p2_m": "m (plunger 2 from the firmware's step zero)",
+    "start_m": "m (both plungers at the pre-filled start, from the firmware's step zero)",
+    "x_m": "m (payload position, as the host loop measures it)"
+  }
+}
+"""
+
+
+def _three_table(**changes):
+    kw = dict(p_m=[[4.8e-3, 5e-3, 5.2e-3], [4.7e-3, 5e-3, 5.3e-3], [5.4e-3, 5e-3, 4.6e-3]],
+              start_m=START, provenance={"sweep": {"syringe_area_m2": S}},
+              model=model_record(THREE))
+    kw.update(changes)
+    return OpenLoopTable.from_points([-1e-3, 0.0, 1e-3], **kw)
+
+
+def test_a_table_of_three_plungers_follows_the_signs_of_its_model(tmp_path):
+    table = _three_table()
+    assert table.n_actuators == 3 and table.actuator_names == ("AAA", "BBB", "CCC")
+    assert table.directions == (1, 1, -1)
+    assert table(0.5e-3) == pytest.approx((5.1e-3, 5.15e-3, 4.8e-3), rel=1e-14)
+    assert table(1e-3) == (5.2e-3, 5.3e-3, 4.6e-3) and table.p3_m == (5.4e-3, 5e-3, 4.6e-3)
+    # Each column must move the way its actuator's area says.
+    with pytest.raises(ParameterError, match=r"^OpenLoopTable.p3_m\[1\] = 0.0055 is not "
+                                             r"allowed: expected <= p3_m\[0\] = 0.0054 m: "
+                                             r"plunger 3 must not advance as x increases "
+                                             r"\(filling actuator 3 \(CCC\) moves the payload "
+                                             r"towards -x\)$"):
+        _three_table(p_m=[[4.8e-3, 5e-3, 5.2e-3], [4.7e-3, 5e-3, 5.3e-3],
+                          [5.4e-3, 5.5e-3, 4.6e-3]])
+    with pytest.raises(ParameterError, match=r"^OpenLoopTable.p1_m\[2\] = 0.0049 is not "
+                                             r"allowed: expected >= p1_m\[1\] = 0.005 m: "
+                                             r"plunger 1 must not retract as x increases "
+                                             r"\(filling actuator 1 \(AAA\) moves the payload "
+                                             r"towards \+x\)$"):
+        _three_table(p_m=[[4.8e-3, 5e-3, 4.9e-3], [4.7e-3, 5e-3, 5.3e-3],
+                          [5.4e-3, 5e-3, 4.6e-3]])
+    with pytest.raises(ParameterError, match=r"OpenLoopTable point 2 = \(0.005, 0.005, 0.005\) "
+                                             r"is not allowed: expected plunger positions "
+                                             r"other than point 1's"):
+        _three_table(p_m=[[4.8e-3, 5e-3, 5e-3], [4.7e-3, 5e-3, 5e-3], [5.4e-3, 5e-3, 5e-3]])
+    with pytest.raises(ParameterError, match=r"OpenLoopTable points = '2 plunger column\(s\)' "
+                                             r"is not allowed: expected 3 \(one per actuator "
+                                             r"of the model three_pistons"):
+        _three_table(p_m=[[4.8e-3, 5e-3, 5.2e-3], [4.7e-3, 5e-3, 5.3e-3]])
+    with pytest.raises(ParameterError, match=r"OpenLoopTable.model = None is not allowed: "
+                                             r"expected the model the table was calibrated "
+                                             r"on \(a table of 3 plungers needs its model "
+                                             r"record"):
+        _three_table(model=None)
+    with pytest.raises(ParameterError, match=r"OpenLoopTable.model.area_signs = \[1, 0, -1\] "
+                                             r"is not allowed"):
+        _three_table(model={**model_record(THREE), "area_signs": [1, 0, -1]})
+    # Saved as format 2 with its model record, N columns and N units; loaded back exactly.
+    path = table.save(tmp_path / "three.json")
+    data = json.loads(path.read_text())
+    assert data["format_version"] == TABLE_FORMAT_VERSION == 2
+    assert data["model"] == {"name": "three_pistons", "sha256": THREE.sha256,
+                             "n_actuators": 3, "actuators": ["AAA", "BBB", "CCC"],
+                             "area_signs": [1, 1, -1]}
+    assert sorted(data["points"]) == ["p1_m", "p2_m", "p3_m", "x_m"]
+    assert data["units"] == table_units(3) and "p3_m" in data["units"]
+    back = OpenLoopTable.load(path, model=THREE)
+    assert back == table and path.read_text() == back.to_json()
+
+
+def test_a_table_is_refused_on_a_rig_of_another_model_or_another_n(tmp_path):
+    path = _three_table().save(tmp_path / "three.json")
+    where = str(path).replace(".", r"\.")
+    with pytest.raises(ParameterError) as info:
+        OpenLoopTable.load(path, model=PISTONS)
+    message = str(info.value)
+    assert "\n" not in message
+    assert re.match(rf"open-loop table {where} model = 'three_pistons \(3 actuators: AAA, "
+                    rf"BBB, CCC; sha256 {THREE.sha256[:12]}\.\.\.\)' is not allowed: expected "
+                    rf"the rig's model piston_pair \(2 actuators: PSH, PUL; sha256 "
+                    rf"{PISTONS.sha256[:12]}\.\.\.\): a table holds only on the model it was "
+                    r"calibrated on", message), message
+    # Another model of the same N (the same pair of names, even) is refused too.
+    cylinders = load_model(EXAMPLES / "cylinders.toml")
+    pair = OpenLoopTable.from_points([-1e-3, 1e-3], [5.3e-3, 4.7e-3], [4.7e-3, 5.3e-3],
+                                     start_m=START, model=model_record(PAPER))
+    pair.check_model(PAPER)
+    with pytest.raises(ParameterError, match=r"^open-loop table model = 'paper_bellows .*' is "
+                                             r"not allowed: expected the rig's model "
+                                             r"cylinder_pair \(2 actuators: LHS, RHS"):
+        pair.check_model(cylinders)
+    # The controller drives the table's N plungers and refuses another model up front.
+    ctrl = OpenLoopController(_three_table(), model=THREE)
+    assert ctrl.n_actuators == 3
+    ctrl.reset(ControlInput(0.0, 0.0, 0.0, 0.0, P_pa=(0.0,) * 3, x_star_m=0.0,
+                            plunger_m=(START,) * 3, plunger_target_m=(START,) * 3))
+    out = ctrl.step(ControlInput(0.05, 0.05, 0.0, 0.0, P_pa=(0.0,) * 3, x_star_m=1e-3,
+                                 plunger_m=(START,) * 3, plunger_target_m=(START,) * 3))
+    assert out.plunger_target_m == (5.2e-3, 5.3e-3, 4.6e-3) and out.n_actuators == 3
+    assert out.U3_m3ps == pytest.approx(S * (4.6e-3 - START) / 0.05, rel=1e-12)
+    with pytest.raises(ParameterError, match=r"open-loop table model = 'three_pistons"):
+        OpenLoopController(_three_table(), model=PISTONS)
+
+
+@pytest.mark.slow  # the first RigConfig checks the tuning
+def test_the_host_loop_refuses_a_table_of_another_n_or_model_before_anything_moves(repo):
+    pair_rig = load_config(repo / "firmware_host" / "rig_emulated.toml")
+    three = OpenLoopController(_three_table())
+    with pytest.raises(ParameterError, match=r"^controller open_loop actuators = 3 is not "
+                                             r"allowed: expected 2, the actuators of the rig's "
+                                             r"model paper_bellows \(LHS, RHS\)$"):
+        HostLoop.check_controller(pair_rig, three, SetpointSchedule.constant(0.0))
+    start = pair_rig.syringe.start_steps / pair_rig.steps_per_m
+    other = OpenLoopController(OpenLoopTable.from_points(
+        [-1e-3, 1e-3], [start + 1e-4, start - 1e-4], [start - 1e-4, start + 1e-4],
+        start_m=start, provenance={"sweep": {"syringe_area_m2": S}},
+        model=model_record(load_model(EXAMPLES / "cylinders.toml"))))
+    with pytest.raises(ParameterError, match=r"^open-loop table model = 'cylinder_pair .*' is "
+                                             r"not allowed: expected the rig's model "
+                                             r"paper_bellows"):
+        HostLoop.check_controller(pair_rig, other, SetpointSchedule.constant(0.0))
+
+
+def test_a_pair_table_written_before_n_actuators_still_loads(tmp_path):
+    path = tmp_path / "old.json"
+    path.write_text(OLD_PAIR_TABLE)
+    table = OpenLoopTable.load(path, model=PAPER)
+    assert table.model is None and table.n_actuators == 2 and table.directions == (-1, 1)
+    assert table.p1_m[0] == 0.0008318392299997064 and table.x_m[1] == 5.047779635023341e-07
+    assert table(0.0) == pytest.approx((0.0005, 0.0005), abs=2e-7)
+    assert path.read_text() == table.to_json()          # written back byte for byte, format 1
+    assert json.loads(table.to_json())["format_version"] == LEGACY_FORMAT_VERSION == 1
+    # On any pair with the paper's signs, as before; refused, in one line, elsewhere.
+    table.check_model(load_model(EXAMPLES / "cylinders.toml"))
+    OpenLoopController(table, model=PAPER)
+    for model, why in ((PISTONS, r"piston_pair \(2 actuators: PSH, PUL"),
+                       (THREE, r"three_pistons \(3 actuators: AAA, BBB, CCC")):
+        with pytest.raises(ParameterError, match=r"^open-loop table .*old.json model = 'none "
+                                                 r"recorded \(format 1, from before N "
+                                                 r"actuators: a pair of 2 plungers, A1 < 0 < "
+                                                 r"A2\)' is "
+                                                 rf"not allowed: expected the rig's model {why}"):
+            OpenLoopTable.load(path, model=model)
+    # The versions and the model record go together.
+    data = json.loads(OLD_PAIR_TABLE)
+    path.write_text(json.dumps({**data, "model": model_record(PAPER)}))
+    with pytest.raises(ParameterError, match=r"old.json: model = .* is not allowed: expected "
+                                             r"absent from a format_version 1 table"):
+        OpenLoopTable.load(path)
+    path.write_text(json.dumps({**data, "format_version": 3}))
+    with pytest.raises(ParameterError, match=r"old.json: format_version = 3 is not allowed: "
+                                             r"expected 2 \(or 1, a pair's table without a "
+                                             r"model record\)"):
+        OpenLoopTable.load(path)

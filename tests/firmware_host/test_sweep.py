@@ -1,6 +1,8 @@
 """firmware_host.sweep: the calibration sweep's staircase, timing, flows, the geometry split
 against eq. (3) written out independently, and its refusals."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -213,3 +215,174 @@ def test_sweep_reset_refuses_a_start_away_from_start_m():
                                              r"0.00498 is not allowed: expected start_m = "
                                              r"0.005 m within 1e-05 m"):
         sweep.reset(control_input(0.0, 0.0, plungers=(START, START - 2e-5)))
+
+
+# ============================================================ N actuators: position levels
+
+from bellowpair.firmware_host.controllers import ControlInput  # noqa: E402
+from bellowpair.firmware_host.sweep import (area_signs, check_pair_model,  # noqa: E402
+                                            default_level_kind)
+from bellowpair.model.modelfile import PAPER_MODEL, load_model  # noqa: E402
+from bellowpair.model.params import ModelParams  # noqa: E402
+
+EXAMPLES = PAPER_MODEL.parent / "examples"
+
+
+def _params(name, **changes):
+    return ModelParams(load_model(EXAMPLES / f"{name}.toml"), **changes)
+
+
+def _input_n(t, dt_s, n, plungers=None):
+    plungers = tuple(plungers or (START,) * n)
+    return ControlInput(t, dt_s, 0.0, 0.0, P_pa=(0.0,) * n, x_star_m=0.0, plunger_m=plungers,
+                        plunger_target_m=plungers)
+
+
+def test_each_model_gets_its_level_kind_and_its_signs():
+    expect = {"cylinders": ("displacement", (-1, 1)), "quadratic_pair": ("displacement", (-1, 1)),
+              "piston_pair": ("position", (1, -1)),
+              "three_on_one_axis": ("position", (1, 1, -1)), "single_piston": ("position", (1,))}
+    for name, (kind, signs) in expect.items():
+        model = load_model(EXAMPLES / f"{name}.toml")
+        assert (default_level_kind(model), area_signs(model)) == (kind, signs), name
+    paper = load_model(PAPER_MODEL)
+    assert default_level_kind(paper) == default_level_kind(None) == "displacement"
+    assert area_signs(paper) == area_signs(None) == (-1, 1)
+
+
+def test_position_levels_move_three_plungers_along_the_consistent_path():
+    phys = _params("three_on_one_axis")
+    levels = staircase_levels(0.8e-3, 2)
+    sweep = SweepController(levels, 1.0, start_m=START, syringe_area_m2=S, phys=phys,
+                            ramp_s=0.5)
+    assert (sweep.kind, sweep.symbol, sweep.n_actuators) == ("position", "dx", 3)
+    assert sweep.x_ref_m == 0.0 and sweep.directions == (1, 1, -1)
+    assert sweep.model is phys.model and sweep.model_record()["actuators"] == ["AAA", "BBB",
+                                                                              "CCC"]
+    # The file's volumes, written out here: S_j (L/2 +- x) + V0, so q_j = +-S_j dx / S.
+    areas = (math.pi * 0.012 ** 2 / 4, math.pi * 0.016 ** 2 / 4, -math.pi * 0.020 ** 2 / 4)
+    for dx, p, x in zip(sweep.levels_m, sweep.targets_m, sweep.x_model_m):
+        assert x == dx and len(p) == 3
+        for pj, a in zip(p, areas):
+            assert pj - START == pytest.approx(a * dx / S, rel=1e-12, abs=1e-18)
+    # Along a rising level the +x pistons' plungers advance, the -x piston's retracts.
+    order = sorted(set(zip(sweep.levels_m, sweep.targets_m)))
+    for (_, a), (_, b) in zip(order, order[1:]):
+        assert b[0] > a[0] and b[1] > a[1] and b[2] < a[2]
+    # The loop's cycle: three flows, the targets of the level during its dwell, and back to
+    # the start at the end.
+    period = 1 / RATE_HZ
+    sweep.reset(_input_n(0.0, 0.0, 3))
+    moved, k, last = [0.0] * 3, 0, (START,) * 3
+    while k * period < sweep.duration_s + 0.5:
+        out = sweep.step(_input_n(k * period, period if k else 0.0, 3))
+        assert out.n_actuators == 3 and out.plunger_target_m == sweep.targets_at(k * period)
+        phase = sweep.level_at(k * period)
+        if phase is not None and phase.steady:
+            assert phase.p_m == sweep.targets_m[phase.index] and phase.p3_m == phase.p_m[2]
+            assert phase.level_m == phase.d_m == sweep.levels_m[phase.index]
+        moved = [m + u * (period if k else 0.0) / S for m, u in zip(moved, out.U_m3ps)]
+        last = out.plunger_target_m
+        k += 1
+    assert moved == pytest.approx([p - START for p in last], abs=1e-15)
+    assert last == (START,) * 3
+    with pytest.raises(ParameterError, match=r"plunger 3 position at the start of the sweep"):
+        sweep.reset(_input_n(0.0, 0.0, 3, plungers=(START, START, START + 1e-4)))
+    describe = sweep.describe()
+    assert describe["kind"] == "position" and describe["n_actuators"] == 3
+    assert describe["model"] == "three_pistons" and describe["x_ref_m"] == 0.0
+
+
+def test_the_piston_pairs_opposite_signs_sweep_in_position():
+    phys = _params("piston_pair")
+    sweep = SweepController([0.5e-3, -0.5e-3], 1.0, start_m=START, syringe_area_m2=S,
+                            phys=phys)
+    assert sweep.kind == "position" and sweep.directions == (1, -1)
+    (up1, up2), (down1, down2) = sweep.targets_m
+    assert up1 > START > down1 and up2 < START < down2     # the paper's pair's opposite
+    assert up1 - START == pytest.approx(math.pi * 0.016 ** 2 / 4 * 0.5e-3 / S, rel=1e-12)
+    refused = (r"model = 'piston_pair' is not allowed: expected a pair whose actuator 2 "
+               r"fills towards \+x and actuator 1 towards -x \(A1 < 0 < A2\) for the "
+               r"calibration sweep's displacement levels \(d = p2 - p1\); piston_pair "
+               r"\(PSH, PUL\) has A = \+1, -1: use kind = 'position'")
+    with pytest.raises(ParameterError, match=refused):
+        SweepController([0.5e-3, -0.5e-3], 1.0, start_m=START, syringe_area_m2=S,
+                        phys=phys, kind="displacement")
+    with pytest.raises(ParameterError, match=r"the calibration sweep's symmetric split"):
+        SweepController([0.5e-3, -0.5e-3], 1.0, start_m=START, syringe_area_m2=S,
+                        split="symmetric", model=phys.model)
+    with pytest.raises(ParameterError, match=r"kind = 'position' is not allowed: expected "
+                                             r"'displacement' with split = 'symmetric'"):
+        SweepController([0.5e-3, -0.5e-3], 1.0, start_m=START, syringe_area_m2=S,
+                        split="symmetric", kind="position")
+    three = load_model(EXAMPLES / "three_on_one_axis.toml")
+    with pytest.raises(ParameterError, match=r"^model = 'three_pistons' is not allowed: "
+                                             r"expected an antagonistic pair \(2 actuators\) "
+                                             r"for displacement levels; the model "
+                                             r"three_pistons has 3 \(AAA, BBB, CCC\): use kind "
+                                             r"= 'position'"):
+        check_pair_model(three)
+
+
+def test_position_levels_drive_one_piston_against_its_spring():
+    phys = _params("single_piston")
+    sweep = SweepController([1e-3, -1e-3], 1.0, start_m=START, syringe_area_m2=S, phys=phys)
+    # The axis is (0, 10 mm): the nominal start is its middle.
+    assert sweep.n_actuators == 1 and sweep.x_ref_m == 0.005 and sweep.directions == (1,)
+    assert sweep.x_model_m == (0.006, 0.004)
+    (up,), (down,) = sweep.targets_m
+    assert up - START == pytest.approx(2e-4 * 1e-3 / S, rel=1e-12)
+    assert down - START == pytest.approx(-2e-4 * 1e-3 / S, rel=1e-12)
+    out = sweep.step(_input_n(0.0, 0.0, 1))
+    assert out.n_actuators == 1 and out.plunger_target_m == (START,)
+    with pytest.raises(ParameterError, match=r"levels_m\[0\] = 0.006 is not allowed: expected "
+                                             r"in \(-0.00499.*, 0.00499.*\) m: a displacement "
+                                             r"from x_ref_m = 0.005 m that keeps the nominal "
+                                             r"model's payload inside its stroke"):
+        SweepController([6e-3, -1e-3], 1.0, start_m=START, syringe_area_m2=S, phys=phys)
+    with pytest.raises(ParameterError, match=r"x_ref_m = 0.0 is not allowed: expected a "
+                                             r"position inside the nominal model's stroke "
+                                             r"\(0.0, 0.01\) m"):
+        SweepController([1e-3, -1e-3], 1.0, start_m=START, syringe_area_m2=S, phys=phys,
+                        x_ref_m=0.0)
+    with pytest.raises(ParameterError, match=r"levels_m = \[0.001\] is not allowed: expected "
+                                             r"levels covering both signs of dx"):
+        SweepController([1e-3], 1.0, start_m=START, syringe_area_m2=S, phys=phys)
+    with pytest.raises(ParameterError, match=r"kind = 'sideways' is not allowed: expected one "
+                                             r"of 'displacement', 'position'"):
+        SweepController([1e-3, -1e-3], 1.0, start_m=START, syringe_area_m2=S, phys=phys,
+                        kind="sideways")
+
+
+def test_position_levels_on_the_paper_pair_follow_the_same_path_as_its_displacement():
+    position = SweepController(staircase_levels(1.5e-3, 3), 1.0, start_m=START,
+                               syringe_area_m2=S, kind="position")
+    assert position.n_actuators == 2 and position.directions == (-1, 1)
+    displacement = SweepController([p2 - p1 for p1, p2 in position.targets_m], 1.0,
+                                   start_m=START, syringe_area_m2=S)
+    for x, pos, xd, disp in zip(position.x_model_m, position.targets_m,
+                                displacement.x_model_m, displacement.targets_m):
+        assert xd == pytest.approx(x, abs=1e-12)
+        assert disp == pytest.approx(pos, abs=1e-15)
+
+
+@pytest.mark.slow  # the first RigConfig checks the tuning
+def test_sweep_for_the_three_pistons_rig_takes_its_model_and_its_step_range():
+    from bellowpair.firmware_host.config import EMULATED_THREE_CONFIG
+
+    config = load_config(EMULATED_THREE_CONFIG)
+    start = config.syringe.start_steps / config.steps_per_m
+    sweep = SweepController.for_rig(config, [0.8e-3, -0.8e-3], 1.0, start_m=start)
+    assert sweep.kind == "position" and sweep.model is config.model
+    assert sweep.phys == config.phys and sweep.n_actuators == 3
+    # 1 mm towards +x asks the 20 mm piston (it pulls -x) to give back 0.55 mm of plunger:
+    # more than its 200 pre-filled steps (less min_steps) hold; 0.8 mm leaves it 24 steps.
+    assert sweep.targets_m[0][2] * config.steps_per_m == pytest.approx(24.4, abs=0.1)
+    with pytest.raises(ParameterError, match=r"levels_m\[0\] = 0.001 is not allowed: "
+                                             r"expected a level whose plunger 3 target .* "
+                                             r"lies in plunger_range_m"):
+        SweepController.for_rig(config, [1e-3, -1e-3], 1.0, start_m=start)
+    with pytest.raises(ParameterError, match=r"for the calibration sweep's displacement "
+                                             r"levels"):
+        SweepController.for_rig(config, [1e-4, -1e-4], 1.0, start_m=start,
+                                kind="displacement")

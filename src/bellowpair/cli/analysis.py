@@ -17,7 +17,7 @@ from bellowpair.firmware_host.config import EMULATED_CONFIG
 from bellowpair.firmware_host.errors import PumpError
 from bellowpair.firmware_host.position import PositionError
 from bellowpair.firmware_host.runlog import read_log
-from bellowpair.firmware_host.sweep import SPLITS
+from bellowpair.firmware_host.sweep import LEVEL_KINDS, SPLITS
 from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import real
 
@@ -111,8 +111,10 @@ def add_calibrate_arguments(parser):
     """Add the options of ``bellowpair calibrate`` to an ``argparse`` parser; return it.
 
     ``--out TABLE.json``, ``--log CSV``, ``--rig {in-process,pty,hardware}``,
-    ``--d-max-mm``, ``--levels-per-side``, ``--dwell-s``, ``--ramp-s``, ``--split``,
-    ``--load-g``, ``--seed``, ``--overwrite``, ``--config``, ``--set``.  The subcommand runs
+    ``--level {displacement,position}``, ``--d-max-mm`` (displacement levels) or
+    ``--dx-max-mm`` (position levels), ``--levels-per-side``, ``--dwell-s``, ``--ramp-s``,
+    ``--split``, ``--load-g``, ``--seed``, ``--overwrite``, ``--config``, ``--set``,
+    ``--model``.  Any model the rig runs (``N`` pumps).  The subcommand runs
     :func:`run_calibrate`.
     """
     parser.add_argument("--out", metavar="TABLE.json", default="build/openloop_table.json",
@@ -126,9 +128,19 @@ def add_calibrate_arguments(parser):
                              "real time (default); the emulator over pseudo-terminals in "
                              "real time; or the rig of --config (its ports and position "
                              "source)")
-    parser.add_argument("--d-max-mm", type=float, default=0.8,
-                        help="largest differential plunger displacement |p2 - p1|, mm "
-                             "(default %(default)g)")
+    parser.add_argument("--level", choices=LEVEL_KINDS, default=None,
+                        help="what a level of the staircase is: displacement = the pair's "
+                             "differential plunger displacement d = p2 - p1 (the default for "
+                             "a pair whose actuator 2 pushes +x, as the paper's); position = "
+                             "the nominal payload displacement dx from the start along the "
+                             "model's consistent plunger path (the default for every other "
+                             "model: any number of pumps, any signs)")
+    parser.add_argument("--d-max-mm", type=float, default=None,
+                        help="displacement levels: largest differential plunger displacement "
+                             "|p2 - p1|, mm (default 0.8)")
+    parser.add_argument("--dx-max-mm", type=float, default=None,
+                        help="position levels: largest nominal payload displacement |dx| "
+                             "from the start, mm (default 0.8)")
     parser.add_argument("--levels-per-side", type=int, default=4,
                         help="staircase levels on each side of the start (default "
                              "%(default)d)")
@@ -164,11 +176,26 @@ def run_calibrate(args) -> int:
     from bellowpair.firmware_host.analysis.experiments import calibrate
     from bellowpair.firmware_host.emulator.rigs import EmulatedRig
 
+    from bellowpair.firmware_host.sweep import default_level_kind
+
     prog = "bellowpair calibrate"
     try:
-        real("--d-max-mm", args.d_max_mm, lambda v: v > 0, "> 0 mm")
+        for option, value in (("--d-max-mm", args.d_max_mm), ("--dx-max-mm", args.dx_max_mm)):
+            if value is not None:
+                real(option, value, lambda v: v > 0, "> 0 mm")
         real("--load-g", args.load_g, lambda v: v >= 0, ">= 0 g")
         config = config_from_args(args)
+        kind = args.level
+        if kind is None:
+            kind = ("displacement" if args.split == "symmetric"
+                    else default_level_kind(config.model, config.phys))
+        for option, value, wants in (("--d-max-mm", args.d_max_mm, "displacement"),
+                                     ("--dx-max-mm", args.dx_max_mm, "position")):
+            if value is not None and kind != wants:
+                other = "--dx-max-mm" if wants == "displacement" else "--d-max-mm"
+                raise ParameterError(option, value, f"no {option} with {kind} levels (the "
+                                     f"sweep of the model {config.model.name}: pass {other}, "
+                                     f"or --level {wants})")
         if args.rig == "hardware":
             from bellowpair.firmware_host.rig import Rig
 
@@ -180,9 +207,11 @@ def run_calibrate(args) -> int:
                               realtime=args.rig == "pty")
             load = None
         result = calibrate(config, args.out, rig=rig, log_path=args.log,
-                           d_max_m=args.d_max_mm * 1e-3, n_per_side=args.levels_per_side,
-                           dwell_s=args.dwell_s, ramp_s=args.ramp_s, split=args.split,
-                           load=load, overwrite=args.overwrite)
+                           d_max_m=None if args.d_max_mm is None else args.d_max_mm * 1e-3,
+                           dx_max_m=None if args.dx_max_mm is None else args.dx_max_mm * 1e-3,
+                           n_per_side=args.levels_per_side, dwell_s=args.dwell_s,
+                           ramp_s=args.ramp_s, split=args.split, kind=kind, load=load,
+                           overwrite=args.overwrite)
     except (ParameterError, FileExistsError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
@@ -194,7 +223,11 @@ def run_calibrate(args) -> int:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 1
     t = result.table
-    print(f"calibration sweep: {len(result.sweep.levels_m)} levels, "
+    names = ", ".join(config.actuator_names)
+    print(f"calibration sweep: {len(result.sweep.levels_m)} {result.sweep.kind} levels "
+          f"({result.sweep.symbol} up to {max(result.sweep.levels_m) * 1e3:g} mm) on "
+          f"{config.model.name} ({config.n_actuators} pump"
+          f"{'s' if config.n_actuators != 1 else ''}: {names}), "
           f"{result.sweep.duration_s:g} s of control, {result.wall_s:.1f} s wall; log "
           f"{result.log_path}")
     print(f"table: {len(t.x_m)} points, x in [{t.x_m[0] * 1e3:.4f}, {t.x_m[-1] * 1e3:.4f}] mm"

@@ -449,3 +449,165 @@ def test_experiments_cli_names_bad_options(tmp_path, capsys):
                                                   "-5"])) == 2
     assert "loads_g[0] = -5.0 is not allowed" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+# ============================================================ any model: N pumps, any signs
+
+from bellowpair.firmware_host.config import (EMULATED_SINGLE_CONFIG,  # noqa: E402
+                                             EMULATED_THREE_CONFIG)
+from bellowpair.firmware_host.openloop import OpenLoopController  # noqa: E402
+from bellowpair.firmware_host.runlog import read_log  # noqa: E402
+from bellowpair.firmware_host.schedule import SetpointSchedule  # noqa: E402
+from bellowpair.model.modelfile import PAPER_MODEL  # noqa: E402
+
+#: The other models' rigs build their own extension on demand (the C compiler) the first
+#: time: not part of --fast.
+ON_DEMAND = pytest.mark.subprocess
+POSITION_SWEEP = dict(n_per_side=2, dwell_s=2.0, ramp_s=0.5)   # dx up to 0.8 mm (default)
+
+
+def piston_pair_config(tmp_path):
+    """The pair's emulated rig with the piston pair's model (A1 > 0 > A2, the paper's
+    opposite signs) and its pumps keyed PSH, PUL."""
+    text = EMULATED_CONFIG.read_text()
+    for old, new in (("LHS", "PSH"), ("RHS", "PUL")):
+        text = text.replace(f'key = "{old}"', f'key = "{new}"')
+    model = (PAPER_MODEL.parent / "examples" / "piston_pair.toml").resolve()
+    text = text.replace("\n[model]\n", f'\n[model]\nfile = "{model}"\n')
+    path = tmp_path / "rig_piston_pair.toml"
+    path.write_text(text)
+    return load_config(path)
+
+
+def _monotone_for_its_model(table: OpenLoopTable, n: int) -> None:
+    assert table.n_actuators == n and len(table.directions) == n
+    xs = np.linspace(*table.range_m, 401)
+    values = np.array([table(float(x)) for x in xs]).T
+    assert np.all(np.diff(table.x_m) > 0)
+    for column, sign in zip(values, table.directions):
+        assert np.all(sign * np.diff(column) >= 0)
+    for i, x in enumerate(table.x_m):
+        assert table(x) == tuple(col[i] for col in table.p_m)
+
+
+def _start_m(table: OpenLoopTable) -> float:
+    """Where the calibration found the payload at the pre-filled start (its dx = 0 levels)."""
+    return float(np.mean([v["x_median_m"] for v in table.provenance["visits"]
+                          if v["dx_m"] == 0.0]))
+
+
+def _open_loop(config, table_path, x_star, tmp_path, *, seed, load_g=0.0):
+    """One open-loop run on the in-process rig: the mean error from 4 s to 10 s, and where
+    the payload sat at the start (the hold before control)."""
+    log = tmp_path / f"ol_{seed}_{load_g:g}.csv"
+    controller = OpenLoopController(OpenLoopTable.load(table_path, model=config.model))
+    with EmulatedRig(seed=seed, load_g=load_g)(config) as rig:
+        result = rig.run(log, controller=controller, duration_s=10.0,
+                         schedule=SetpointSchedule.constant(x_star))
+    assert result.status == "completed", result.message
+    data = read_log(log)
+    phase, t, x = (np.asarray(data[c]) for c in ("phase", "t", "x"))
+    window = (phase == "control") & (t >= 4.0)
+    return float(np.mean(x[window] - x_star)), float(np.median(x[phase == "hold"]))
+
+
+#: How far the unloaded open loop may miss (measured over 8 noise seeds in brackets):
+#: three pistons 0.01 mm (<= 0.002 mm): the table's points carry the median's standard
+#: error (~2 um), the start repeats within ~2 um, the plungers' whole steps are ~2 um of x,
+#: the window's mean ~1 um.  The piston pair 0.1 mm (<= 0.075 mm): with unequal bores and
+#: no spring its start after each run's pump calibration wanders by ~0.08 mm (the pressure
+#: noise decides where in the 830-840 mbar band each pump stops, and a common pressure
+#: pushes it), and an open loop cannot see that: its error is that shift, to 0.01 mm.
+OPEN_LOOP_TOL_M = {"three_pistons": 0.01e-3, "piston_pair": 0.1e-3}
+
+
+@ON_DEMAND
+@pytest.mark.parametrize("case", ["three_pistons", "piston_pair"])
+def test_calibrate_another_model_and_run_its_open_loop(case, tmp_path):
+    """N = 3 and the piston pair's opposite signs: a position-level sweep on the in-process
+    rig, its table monotone in the model's directions, and the open loop at a setpoint
+    between two calibrated points (interpolated) within the tolerance above; under 50 g it
+    drifts towards the load, as the pair's does."""
+    config = (load_config(EMULATED_THREE_CONFIG) if case == "three_pistons"
+              else piston_pair_config(tmp_path))
+    result = calibrate(config, tmp_path / "table.json", rig=EmulatedRig(seed=3),
+                       **POSITION_SWEEP)
+    table = OpenLoopTable.load(result.table_path, model=config.model)
+    assert table == result.table and result.sweep.kind == "position"
+    assert table.model["name"] == case and table.model["sha256"] == config.model.sha256
+    assert table.actuator_names == config.actuator_names
+    _monotone_for_its_model(table, config.n_actuators)
+    assert table.provenance["dropped"] == [] and len(table.x_m) == 5
+    start = _start_m(table)
+    lo, hi = table.range_m
+    assert lo < start - 0.5e-3 and hi > start + 0.5e-3      # both sides of the start
+    x_star = round(0.5 * (table.x_m[1] + table.x_m[2]), 6)
+    for seed in (5, 6):                                      # not the calibration's seed
+        error, held = _open_loop(config, result.table_path, x_star, tmp_path, seed=seed)
+        assert abs(error - (held - start)) <= 0.01e-3, (seed, error, held, start)
+        assert abs(error) <= OPEN_LOOP_TOL_M[case], (seed, error)
+    loaded, held = _open_loop(config, result.table_path, x_star, tmp_path, seed=5, load_g=50.0)
+    assert loaded - (held - start) < -0.04e-3                # the load's, uncorrected
+
+
+@ON_DEMAND
+def test_calibrate_one_piston_against_its_spring(tmp_path):
+    """N = 1: the plunger's displacement sets the fluid's volume and the spring, the load and
+    the fluid's compliance where the payload stops; the table records that (about two
+    thirds of the nominal dx on this compliant rig), monotone, and the open loop holds a
+    setpoint between its points."""
+    config = load_config(EMULATED_SINGLE_CONFIG)
+    result = calibrate(config, tmp_path / "one.json", rig=EmulatedRig(seed=3),
+                       **POSITION_SWEEP)
+    table = OpenLoopTable.load(result.table_path, model=config.model)
+    _monotone_for_its_model(table, 1)
+    assert table.directions == (1,) and table.actuator_names == ("PIS",)
+    start = _start_m(table)
+    moved = {v["dx_m"]: v["x_median_m"] - start for v in table.provenance["visits"]}
+    assert 0.5 < moved[0.8e-3] / 0.8e-3 < 0.85 and 0.5 < moved[-0.8e-3] / -0.8e-3 < 0.85
+    x_star = round(0.5 * (table.x_m[2] + table.x_m[3]), 6)
+    error, held = _open_loop(config, result.table_path, x_star, tmp_path, seed=5)
+    assert abs(error) <= 0.01e-3 and abs(error - (held - start)) <= 0.01e-3
+
+
+def test_calibrate_refuses_the_other_kinds_maximum(tmp_path, config):
+    with pytest.raises(ParameterError, match=r"^dx_max_m = 0.0005 is not allowed: expected "
+                                             r"None with displacement levels"):
+        calibrate(config, tmp_path / "t.json", dx_max_m=0.5e-3)
+    three = load_config(EMULATED_THREE_CONFIG)
+    with pytest.raises(ParameterError, match=r"^d_max_m = 0.0005 is not allowed: expected "
+                                             r"None with position levels"):
+        calibrate(three, tmp_path / "t.json", d_max_m=0.5e-3)
+    with pytest.raises(ParameterError, match=r"^dx_max_m = -0.001 is not allowed: expected "
+                                             r"> 0 m$"):
+        calibrate(three, tmp_path / "t.json", dx_max_m=-1e-3)
+    with pytest.raises(ParameterError, match=r"for the calibration sweep's displacement "
+                                             r"levels \(d = p2 - p1\); the model three_pistons "
+                                             r"has 3"):
+        calibrate(three, tmp_path / "t.json", kind="displacement")
+    assert list(tmp_path.iterdir()) == []
+
+
+@ON_DEMAND
+@pytest.mark.slow
+def test_the_quick_experiments_run_on_three_pistons(tmp_path):
+    """Section IV-B's figures on the three pistons' rig: its gains (k_p = 8), the paper's
+    setpoints placed around its start; every run completes, energy shaping settles under
+    both loads at Fig. 5's setpoint, and the open loop drifts with the load."""
+    config = load_config(EMULATED_THREE_CONFIG)
+    summary = run_experiments(tmp_path, quick=True, loads_g=(50.0, 100.0), config=config,
+                              workers=1)
+    assert summary["complete"], summary["problems"]
+    placed = json.loads((tmp_path / "plan.json").read_text())["placement"]
+    assert placed["model"] == "three_pistons" and placed["scale"] == 1.0
+    table = OpenLoopTable.load(tmp_path / "openloop_table.json", model=config.model)
+    assert placed["centre_m"] == round(_start_m(table), 4)
+    assert placed["fig5_setpoint_m"] == round(placed["centre_m"] + 0.5e-3, 6)
+    for m in (50.0, 100.0):
+        es, ol = _row(summary, m, "energy_shaping"), _row(summary, m, "open_loop")
+        assert es["x_star_m"] == ol["x_star_m"] == placed["fig5_setpoint_m"]
+        assert es["settled"] and es["max_error_m"] <= BAND_M
+        assert ol["mean_error_m"] < -0.04e-3 and abs(ol["mean_error_m"]) > es["max_error_m"]
+    (check,) = summary["table_check"]
+    assert abs(check["mean_error_m"]) <= 0.01e-3
+    assert "Model three_pistons (not the paper's pair)" in (tmp_path / "summary.md").read_text()

@@ -304,3 +304,104 @@ def test_a_damaged_log_is_refused_by_the_run_log_reader(tmp_path, sweep, rng):
     assert isinstance(err.value, ParameterError)
     with pytest.raises(RunLogMissing, match=r"nowhere.csv: no such file"):
         table_from_log(tmp_path / "nowhere.csv", sweep)
+
+
+# ============================================================ N plungers: position levels
+
+from bellowpair.firmware_host.sweep import model_record  # noqa: E402
+from bellowpair.model.modelfile import PAPER_MODEL, load_model  # noqa: E402
+from bellowpair.model.params import ModelParams  # noqa: E402
+
+THREE = load_model(PAPER_MODEL.parent / "examples" / "three_on_one_axis.toml")
+#: AAA's area (12 mm bore): the synthetic plant reads its plunger's volume as ``dx``.
+A1_THREE = math.pi * 0.012 ** 2 / 4
+
+
+def _row_n(log, **values):
+    row = dict.fromkeys(log.columns, 0.0)
+    for c in log.columns:
+        if c.startswith(("steps", "millis")) or c.endswith("_raw_dmbar"):
+            row[c] = 0
+    row.update(values)
+    return row
+
+
+def write_sweep_log_n(path, sweep, *, rng, plant=None, noise_m=NOISE_M):
+    """``write_sweep_log`` for a sweep of ``N`` plungers: the synthetic plant puts the payload
+    at ``x = plant(dx)``, ``dx`` the nominal displacement that plunger 1's (lagging) travel
+    delivers (``S q1 / A1``)."""
+    plant = plant or g
+    n = sweep.n_actuators
+    period = 1 / RATE_HZ
+    log = RunLog(path, sweep.log_columns, metadata={"syringe": {"steps_per_mm": SPM / 1e3}},
+                 n_actuators=n)
+    acc = [StepAccumulator(SPM, 10, 16000, initial_steps=round(START * SPM)) for _ in range(n)]
+    position = [START * SPM] * n
+    sweep.reset(ControlInput(0.0, 0.0, 0.0, 0.0, P_pa=(0.0,) * n, x_star_m=0.0,
+                             plunger_m=(START,) * n, plunger_target_m=(START,) * n))
+    k = 0
+    while k * period < sweep.duration_s:
+        t = k * period
+        dx = (position[0] / SPM - START) * S / A1_THREE
+        x = plant(dx) + rng.normal(0.0, noise_m)
+        plungers = tuple(p / SPM for p in position)
+        out = sweep.step(ControlInput(t, period if k else 0.0, x, 0.0, P_pa=(0.0,) * n,
+                                      x_star_m=0.0, plunger_m=plungers,
+                                      plunger_target_m=plungers))
+        cmds = [a.to_target(p) for a, p in zip(acc, out.plunger_target_m)]
+        row = _row_n(log, t=t, x=x, period=period, **sweep.log_values(t))
+        for j, (c, p) in enumerate(zip(cmds, position), 1):
+            row.update({f"U{j}": out.U_m3ps[j - 1], f"steps{j}_target": c.steps,
+                        f"steps{j}": round(p)})
+        log.write(row)
+        decay = math.exp(-period / LAG_S)
+        position = [c.steps + (p - c.steps) * decay for c, p in zip(cmds, position)]
+        k += 1
+    log.close("completed")
+    return log
+
+
+@pytest.fixture
+def sweep_three():
+    return SweepController(staircase_levels(1.2e-3, 3), 2.0, start_m=START, syringe_area_m2=S,
+                           ramp_s=1.0, phys=ModelParams(THREE))
+
+
+def test_table_from_log_of_three_plungers_recovers_the_plant(tmp_path, sweep_three, rng):
+    path = tmp_path / "cal3.csv"
+    write_sweep_log_n(path, sweep_three, rng=rng)
+    table = table_from_log(path, sweep_three, load="no load")
+    distinct = sorted(set(sweep_three.levels_m))
+    assert len(table.x_m) == 7 and table.n_actuators == 3
+    assert table.model == model_record(THREE) and table.directions == (1, 1, -1)
+    n_min = min(v["rows"] for v in table.provenance["visits"])
+    tol = 6 * math.sqrt(math.pi / 2) * NOISE_M / math.sqrt(n_min)
+    for i, dx in enumerate(distinct):
+        level = sweep_three.levels_m.index(dx)
+        targets = sweep_three.targets_m[level]
+        assert tuple(col[i] for col in table.p_m) == targets
+        # The plant reads plunger 1, which settles on its whole-step target.
+        held = (round(targets[0] * SPM) / SPM - START) * S / A1_THREE
+        assert abs(held - dx) < 0.5 / SPM * S / A1_THREE
+        assert abs(table.x_m[i] - g(held)) < tol
+    # The provenance names the levels by dx; the table round-trips with its model.
+    assert {"level", "dx_m", "x_median_m"} <= set(table.provenance["visits"][0])
+    assert "d_m" not in table.provenance["visits"][0]
+    assert table.provenance["sweep"]["kind"] == "position"
+    assert OpenLoopTable.load(table.save(tmp_path / "t3.json"), model=THREE) == table
+
+
+def test_three_plunger_refusals_name_the_level_by_dx(tmp_path, sweep_three, rng):
+    path = tmp_path / "cal3.csv"
+    write_sweep_log_n(path, sweep_three, rng=rng, plant=lambda dx: -g(dx))
+    with pytest.raises(ParameterError, match=r"calibration level 3 \(dx = 0.0012 m\) = .* "
+                                             r"expected a position above .* x falls as the "
+                                             r"sweep's nominal position rises"):
+        table_from_log(path, sweep_three)
+    path = tmp_path / "pair.csv"                     # the log of a pair's sweep
+    write_sweep_log(path, SweepController(sweep_three.levels_m, 2.0, start_m=START,
+                                          syringe_area_m2=S, ramp_s=1.0), rng=rng)
+    with pytest.raises(ParameterError, match=r"calibration log .*pair.csv = 'no column steps3' "
+                                             r"is not allowed: expected a log with steps1, "
+                                             r"steps2, steps3: the sweep drives 3 plunger"):
+        table_from_log(path, sweep_three)
