@@ -144,3 +144,54 @@ def test_a_python_edit_needs_no_reinstall_a_c_or_generated_change_does(repo):
     assert not up_to_date("generated/bellowpair_gen.c")
     assert not up_to_date("src/bellowpair/_bellowpair.c")
     assert not up_to_date("pyproject.toml")
+
+
+# ------------------------------------------------------------------ --model FILE, every stage
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "model" / "examples"
+PAPER_FILE = EXAMPLES.parent / "paper_bellows.toml"
+
+
+def test_every_model_command_takes_a_model_file(tmp_path):
+    """generate (default out: build/models/NAME/generated), tuning, verify, simulate, info
+    with --model: each names the model and works on its N (here N = 3)."""
+    three = str(EXAMPLES / "three_on_one_axis.toml")
+    proc = run("generate", "--model", three, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    out = tmp_path / "build" / "models" / "three_pistons" / "generated"
+    assert "for three_pistons (3 actuators: AAA, BBB, CCC)" in proc.stdout
+    assert "(x, xdot, P1, P2, P3, F_hat, x_star, params) -> (U1, U2, U3, F_hat_dot" \
+        in proc.stdout
+    assert sorted(p.name for p in out.iterdir()) == [
+        "bellowpair_gen.c", "bellowpair_gen.h", "bellowpair_registry.h", "manifest.json"]
+    proc = run("tuning", "--model", three, "--out", str(tmp_path / "t"))
+    assert proc.returncode == 0 and "model three_pistons (3 actuators" in proc.stdout
+    proc = run("verify", "--model", three, "--out", str(tmp_path / "v"), cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "shipped 0 failing" in proc.stdout and "3 not applicable to this model" in proc.stdout
+    proc = run("simulate", "--model", three, "--engine", "c", "--forces", "F2", "--out",
+               str(tmp_path / "s"), cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "peak |P3| [Pa]" in proc.stdout and "peak |P4|" not in proc.stdout
+    proc = run("info", "--model", three, cwd=tmp_path)
+    assert proc.returncode == 0 and "_bp_three_pistons (built on demand" in proc.stdout
+    # The paper's file, byte for byte, is the installed pair.
+    proc = run("info", "--model", str(PAPER_FILE))
+    assert proc.returncode == 0 and "bellowpair._bellowpair (installed)" in proc.stdout
+
+
+@pytest.mark.parametrize("command", ["generate", "verify", "tuning", "simulate", "info"])
+def test_a_bad_model_file_is_one_line_exit_2_and_nothing_runs(tmp_path, command):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(PAPER_FILE.read_text().replace(
+        'volume = "K0*(2/3 - (x + x0)/(2*L0))*sqrt(6*(x + x0)/L0) + V0"',
+        'volume = "__import__(\'os\').system(\'touch pwned\')"'))
+    args = [command, "--model", str(bad)]
+    if command != "info":
+        args += ["--out", str(tmp_path / "out")]
+    proc = run(*args, cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "actuator[2].volume" in lines[0] and "is not allowed" in lines[0]
+    assert not (tmp_path / "pwned").exists() and not (tmp_path / "out").exists()
+    assert not (tmp_path / "build").exists()
