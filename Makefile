@@ -40,13 +40,16 @@ simulate: install
 # Everything (CI's command), on TEST_WORKERS processes: the real-time tests mostly wait on the
 # emulators' clocks, so more workers than cores (tests sharing an expensive fixture stay on one).
 # Two passes: the real-time tests (wall-clock deadlines: a 0.75 s watchdog, emulators computing
-# their physics in real time) run after the rest, so that they never share the cores with the
-# CPU-bound ones (exact proofs, compilers, simulated-time rigs); measured, sharing them starved
-# a pty host loop past its watchdog about once in three full runs.
+# their physics in real time in the test process) run after the rest, one per core, so that
+# they never share the cores with the CPU-bound ones (exact proofs, compilers, simulated-time
+# rigs) or crowd each other.  Measured on the 2-core machine: beside the CPU-bound tests, or
+# four at a time, a pty host loop missed its watchdog in about one run in three (a stall of
+# 0.6-1.7 s); two at a time, none in repeated runs.
 TEST_WORKERS ?= 4
+REALTIME_WORKERS ?= 2
 test: install
 	$(VENV)/bin/pytest -n $(TEST_WORKERS) --dist loadgroup -m "not realtime"
-	$(VENV)/bin/pytest -n $(TEST_WORKERS) --dist loadgroup -m realtime
+	$(VENV)/bin/pytest -n $(REALTIME_WORKERS) --dist loadgroup -m realtime
 
 # The edit loop (under a minute): no real-time, subprocess or slow tests (tests/conftest.py).
 test-fast: install
