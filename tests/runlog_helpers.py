@@ -100,11 +100,12 @@ def png_size(path):
 
 
 def zero_row(log, **values):
-    """A row for ``log`` (a RunLog): every column 0 (integers in the step and raw columns),
-    then ``values``."""
+    """A row for ``log`` (a RunLog of any number of pumps): every column 0 (integers in the
+    step, clock and raw columns: ``steps<j>``, ``steps<j>_target``, ``millis<j>_ms``,
+    ``p<j>_raw_dmbar``), then ``values``."""
     row = dict.fromkeys(log.columns, 0.0)
-    for c in ("steps1_target", "steps2_target", "steps1", "steps2", "p1_raw_dmbar",
-              "p2_raw_dmbar", "millis1_ms", "millis2_ms"):
-        row[c] = 0
+    for c in log.columns:
+        if c.startswith(("steps", "millis")) or c.endswith("_raw_dmbar"):
+            row[c] = 0
     row.update(values)
     return row

@@ -15,10 +15,12 @@ import bellowpair
 from bellowpair.firmware_host.analysis.openloop_table import table_from_log
 from bellowpair.firmware_host.controllers import ControlInput
 from bellowpair.firmware_host.openloop import OpenLoopTable
-from bellowpair.firmware_host.sweep import SweepController, staircase_levels
+from bellowpair.firmware_host.sweep import SweepController, model_record, staircase_levels
 from bellowpair.firmware_host.runlog import RunLog, RunLogError, RunLogMissing
 from bellowpair.firmware_host.steps import StepAccumulator
 from bellowpair.model.errors import ParameterError
+from bellowpair.model.modelfile import PAPER_MODEL, load_model
+from bellowpair.model.params import ModelParams
 from runlog_helpers import zero_row
 
 S = math.pi * (27e-3 / 2) ** 2     # the paper's syringes, ID 27 mm [m^2]
@@ -308,22 +310,10 @@ def test_a_damaged_log_is_refused_by_the_run_log_reader(tmp_path, sweep, rng):
 
 # ============================================================ N plungers: position levels
 
-from bellowpair.firmware_host.sweep import model_record  # noqa: E402
-from bellowpair.model.modelfile import PAPER_MODEL, load_model  # noqa: E402
-from bellowpair.model.params import ModelParams  # noqa: E402
 
 THREE = load_model(PAPER_MODEL.parent / "examples" / "three_on_one_axis.toml")
 #: AAA's area (12 mm bore): the synthetic plant reads its plunger's volume as ``dx``.
 A1_THREE = math.pi * 0.012 ** 2 / 4
-
-
-def _row_n(log, **values):
-    row = dict.fromkeys(log.columns, 0.0)
-    for c in log.columns:
-        if c.startswith(("steps", "millis")) or c.endswith("_raw_dmbar"):
-            row[c] = 0
-    row.update(values)
-    return row
 
 
 def write_sweep_log_n(path, sweep, *, rng, plant=None, noise_m=NOISE_M):
@@ -349,7 +339,7 @@ def write_sweep_log_n(path, sweep, *, rng, plant=None, noise_m=NOISE_M):
                                       x_star_m=0.0, plunger_m=plungers,
                                       plunger_target_m=plungers))
         cmds = [a.to_target(p) for a, p in zip(acc, out.plunger_target_m)]
-        row = _row_n(log, t=t, x=x, period=period, **sweep.log_values(t))
+        row = zero_row(log, t=t, x=x, period=period, **sweep.log_values(t))
         for j, (c, p) in enumerate(zip(cmds, position), 1):
             row.update({f"U{j}": out.U_m3ps[j - 1], f"steps{j}_target": c.steps,
                         f"steps{j}": round(p)})
