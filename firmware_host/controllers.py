@@ -22,7 +22,8 @@ from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import real
 
 __all__ = ["ControlInput", "ControlOutput", "LoopController", "EnergyShapingController",
-           "check_start_position", "implied_flow", "numbered_attribute"]
+           "check_start_position", "implied_flow", "numbered_attribute",
+           "pair_or_sequence"]
 
 
 def _sequence(name: str, values) -> tuple:
@@ -32,6 +33,21 @@ def _sequence(name: str, values) -> tuple:
     values = tuple(values)
     if not values:
         raise TypeError(f"{name} must have one value per actuator (at least one)")
+    return values
+
+
+def pair_or_sequence(owner: str, names: tuple, pair: tuple, name: str, values,
+                     element: str) -> tuple:
+    """The per-actuator values given either as the pair's two (``pair``, the arguments
+    ``names``) or as one sequence ``name`` of N (``element`` names its entries in the error:
+    ``"P1, ..., PN"``), never both: a TypeError naming what is missing or doubled."""
+    if values is None:
+        if any(v is None for v in pair):
+            raise TypeError(f"{owner} needs {' and '.join(names)} (the pair), or {name} = "
+                            f"({element})")
+        return tuple(pair)
+    if any(v is not None for v in pair):
+        raise TypeError(f"{owner} takes {name} or {', '.join(names)}, not both")
     return values
 
 
@@ -89,13 +105,8 @@ class ControlInput:
 
     def __init__(self, t_s, dt_s, x_m, xdot_mps, P1_pa=None, P2_pa=None, x_star_m=None,
                  plunger_m=None, plunger_target_m=None, *, P_pa=None):
-        if P_pa is None:
-            if P1_pa is None or P2_pa is None:
-                raise TypeError("ControlInput needs P1_pa and P2_pa (the pair), or P_pa = "
-                                "(P1, ..., PN)")
-            P_pa = (P1_pa, P2_pa)
-        elif P1_pa is not None or P2_pa is not None:
-            raise TypeError("ControlInput takes P_pa or P1_pa, P2_pa, not both")
+        P_pa = pair_or_sequence("ControlInput", ("P1_pa", "P2_pa"), (P1_pa, P2_pa), "P_pa",
+                                P_pa, "P1, ..., PN")
         if x_star_m is None or plunger_m is None or plunger_target_m is None:
             raise TypeError("ControlInput needs x_star_m, plunger_m and plunger_target_m")
         for name, value in (("t_s", t_s), ("dt_s", dt_s), ("x_m", x_m),
@@ -141,13 +152,8 @@ class ControlOutput:
 
     def __init__(self, U1_m3ps=None, U2_m3ps=None, F_hat_n: float = 0.0,
                  F_tilde_n: float = 0.0, plunger_target_m=None, *, U_m3ps=None):
-        if U_m3ps is None:
-            if U1_m3ps is None or U2_m3ps is None:
-                raise TypeError("ControlOutput needs U1_m3ps and U2_m3ps (the pair), or "
-                                "U_m3ps = (U1, ..., UN)")
-            U_m3ps = (U1_m3ps, U2_m3ps)
-        elif U1_m3ps is not None or U2_m3ps is not None:
-            raise TypeError("ControlOutput takes U_m3ps or U1_m3ps, U2_m3ps, not both")
+        U_m3ps = pair_or_sequence("ControlOutput", ("U1_m3ps", "U2_m3ps"), (U1_m3ps, U2_m3ps),
+                                  "U_m3ps", U_m3ps, "U1, ..., UN")
         object.__setattr__(self, "U_m3ps", _sequence("U_m3ps", U_m3ps))
         object.__setattr__(self, "F_hat_n", F_hat_n)
         object.__setattr__(self, "F_tilde_n", F_tilde_n)

@@ -102,7 +102,7 @@ from bellowpair.model.validate import is_real as _is_real
 from bellowpair.model.validate import real as _real
 
 from .controllers import (ControlInput, ControlOutput, LoopController, check_start_position,
-                          implied_flow, numbered_attribute)
+                          implied_flow, numbered_attribute, pair_or_sequence)
 
 __all__ = ["OpenLoopTable", "OpenLoopController", "OUT_OF_RANGE", "TABLE_FORMAT",
            "TABLE_FORMAT_VERSION", "LEGACY_FORMAT_VERSION", "TABLE_UNITS", "table_units"]
@@ -265,13 +265,8 @@ class OpenLoopTable:
 
     def __init__(self, x_m, p1_m=None, p2_m=None, start_m=None, provenance=None, *,
                  p_m=None, model=None, names=None):
-        if p_m is None:
-            if p1_m is None or p2_m is None:
-                raise TypeError("OpenLoopTable needs p1_m and p2_m (the pair), or p_m = "
-                                "(p1_m, ..., pN_m)")
-            p_m = (p1_m, p2_m)
-        elif p1_m is not None or p2_m is not None:
-            raise TypeError("OpenLoopTable takes p_m or p1_m, p2_m, not both")
+        p_m = pair_or_sequence("OpenLoopTable", ("p1_m", "p2_m"), (p1_m, p2_m), "p_m", p_m,
+                               "p1_m, ..., pN_m")
         if start_m is None:
             raise TypeError("OpenLoopTable needs start_m")
         if isinstance(p_m, (str, bytes)) or not hasattr(p_m, "__iter__"):

@@ -81,3 +81,19 @@ def test_control_output_names_its_first_non_finite_value():
         "plunger2_target = inf"
     with pytest.raises(ValueError, match=r"F_hat0_n = nan"):
         EnergyShapingController(PhysicalParams(), Gains.preset("simulation"), F_hat0_n=math.nan)
+
+
+def test_the_pairs_values_or_a_sequence_never_both_nor_half():
+    from bellowpair.firmware_host.controllers import ControlInput, ControlOutput
+    from bellowpair.firmware_host.openloop import OpenLoopTable
+
+    with pytest.raises(TypeError, match=r"ControlInput needs P1_pa and P2_pa \(the pair\), "
+                                        r"or P_pa = \(P1, ..., PN\)"):
+        ControlInput(0.0, 0.0, 0.0, 0.0, 1.0, x_star_m=0.0, plunger_m=(0, 0),
+                     plunger_target_m=(0, 0))
+    with pytest.raises(TypeError, match="ControlOutput takes U_m3ps or U1_m3ps, U2_m3ps, "
+                                        "not both"):
+        ControlOutput(1e-9, 2e-9, U_m3ps=(1e-9, 2e-9))
+    with pytest.raises(TypeError, match=r"OpenLoopTable needs p1_m and p2_m"):
+        OpenLoopTable([0.0, 1e-3], [0.0, 1e-3], start_m=0.0)
+    assert ControlOutput(U_m3ps=(1e-9,)).U_m3ps == (1e-9,)
