@@ -88,6 +88,7 @@ import logging
 import math
 import statistics
 import time
+import types
 from dataclasses import dataclass, field
 from typing import Mapping
 
@@ -123,15 +124,18 @@ def _loop_column(unit: str):
 
 
 @functools.lru_cache(maxsize=16)
-def _per_actuator_names(n: int) -> tuple:
-    """The per-actuator column names of ``n`` pumps, by the record's tuple fields."""
+def _per_actuator_names(n: int):
+    """The per-actuator column names of ``n`` pumps, by the record's tuple fields
+    (``"P"`` -> ``("P1", ..., "Pn")``): built once per ``n``, read-only, read by every
+    cycle's row."""
     sides = range(1, n + 1)
-    return (("P", tuple(f"P{j}" for j in sides)),
-            ("U", tuple(f"U{j}" for j in sides)),
-            ("steps_target", tuple(f"steps{j}_target" for j in sides)),
-            ("steps", tuple(f"steps{j}" for j in sides)),
-            ("p_raw_dmbar", tuple(f"p{j}_raw_dmbar" for j in sides)),
-            ("millis_ms", tuple(f"millis{j}_ms" for j in sides)))
+    return types.MappingProxyType({
+        "P": tuple(f"P{j}" for j in sides),
+        "U": tuple(f"U{j}" for j in sides),
+        "steps_target": tuple(f"steps{j}_target" for j in sides),
+        "steps": tuple(f"steps{j}" for j in sides),
+        "p_raw_dmbar": tuple(f"p{j}_raw_dmbar" for j in sides),
+        "millis_ms": tuple(f"millis{j}_ms" for j in sides)})
 
 
 @dataclass(frozen=True)
@@ -237,7 +241,7 @@ class CycleRecord:
         ``dataclasses.asdict`` deep-copies, 20 us a cycle against a few us for this, on the
         loop's hot path.)"""
         values = {"t": self.t, "x": self.x, "xdot": self.xdot, "x_star": self.x_star}
-        names = dict(_per_actuator_names(len(self.P)))
+        names = _per_actuator_names(len(self.P))
         values.update(zip(names["P"], self.P))
         values["F_hat"], values["F_tilde"] = self.F_hat, self.F_tilde
         for name in ("U", "steps_target", "steps"):
