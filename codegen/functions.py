@@ -55,6 +55,25 @@ def _controller(spec, s, be, model):
     return list(outs)
 
 
+def _controller_cocontraction(spec, s, be, model):
+    import casadi as ca
+
+    prm = symbolic_params(be, s["params"], model)
+    n = plant.n_actuators(prm)
+    x, P, F_hat, x_star = s["x"], _pressures(s, n), s["F_hat"], s["x_star"]
+    if spec.name == "controller_floor":
+        cc = ctl.CoContraction(s["P_floor"], s["k_c"], "floor", s["w"])
+    else:
+        cc = ctl.CoContraction(s["P_c"], s["k_c"], "mean")
+    p = be.sym("p")
+    U = ctl.control_law_cocontraction(x, p, P, F_hat, x_star, cc, prm, be)
+    F_hat_dot = ctl.observer_rate(x, p, P, F_hat, prm, be)
+    F_tilde = ctl.force_estimate(F_hat, p, prm)
+    outs = ca.substitute([ca.SX(e) for e in (*U, F_hat_dot, F_tilde)], [p],
+                         [plant.mass(x, prm, be) * s["xdot"]])
+    return list(outs)
+
+
 def _plant(spec, s, be, model):
     prm = symbolic_params(be, s["params"], model)
     n = plant.n_actuators(prm)
@@ -96,6 +115,8 @@ _BUILDERS = {
     "geometry": _geometry,
     "stepper_min_jerk": _stepper_min_jerk,
     "stepper_gain": _stepper_gain,
+    "controller_cocontraction": _controller_cocontraction,
+    "controller_floor": _controller_cocontraction,
 }
 
 

@@ -78,6 +78,14 @@ def registry_for(n: int) -> tuple:
         Port("F_tilde", "N", doc="force estimate F_hat + beta"),
     )
     rows = "rows 3-4" if n == 2 else "the pressure rows"
+    gain_c = Port("k_c", "1/s", "positive", "decay rate of the null-space coordinates")
+    cocontraction_in = controller_in[:-1] + (
+        Port("P_c", "Pa", "pressure", "setpoint of the mean pressure (the common mode)"),
+        gain_c, _PARAMS)
+    floor_in = controller_in[:-1] + (
+        Port("P_floor", "Pa", "pressure", "setpoint of the pressures' smooth minimum"),
+        gain_c,
+        Port("w", "Pa", "positive", "width of the smooth minimum"), _PARAMS)
     return (
         FunctionSpec(
             "controller",
@@ -152,6 +160,18 @@ def registry_for(n: int) -> tuple:
                 Port("S", "m^2", "positive", "syringe cross-section"),
             ),
             (Port("x_s_star", "m"),),
+        ),
+        FunctionSpec(
+            "controller_cocontraction",
+            "Observer (9) and the co-contraction law: the shipped law's force dynamics, and "
+            "the pressures' null space driven to a point (the mean pressure to P_c).",
+            cocontraction_in, controller_out,
+        ),
+        FunctionSpec(
+            "controller_floor",
+            "Observer (9) and the floor law: the shipped law's force dynamics, and the "
+            "pressures' smooth minimum driven to P_floor (every pressure above it).",
+            floor_in, controller_out,
         ),
     )
 

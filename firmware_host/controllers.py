@@ -280,8 +280,13 @@ class EnergyShapingController(LoopController):
     phys : PhysicalParams or ModelParams
         The controller's model of the rig.
     gains : Gains
-    law : {"shipped", "matching", "printed"}
+    law : {"shipped", "matching", "printed", "cocontraction", "floor"}
         See :class:`bellowpair.compiled.Controller`.
+    law_inputs : tuple of float
+        The law's inputs after ``x_star`` (:data:`bellowpair.model.controller.LAW_INPUTS`):
+        ``()`` for the paper's laws, ``(P_c, k_c)`` [Pa, 1/s] for ``"cocontraction"``,
+        ``(P_floor, k_c, w)`` [Pa, 1/s, Pa] for ``"floor"``; checked against the envelope
+        when the controller is made.
     F_hat0_n : float
         Initial force estimate [N].
     envelope : Envelope, optional
@@ -301,13 +306,22 @@ class EnergyShapingController(LoopController):
 
     name = "energy_shaping"  # (a class attribute overrides the base's property)
 
-    def __init__(self, phys, gains, *, law: str = "shipped", F_hat0_n: float = 0.0,
-                 envelope=None, model=None):
+    def __init__(self, phys, gains, *, law: str = "shipped", law_inputs: tuple = (),
+                 F_hat0_n: float = 0.0, envelope=None, model=None):
         from bellowpair.compiled import Controller
 
         if not math.isfinite(F_hat0_n):
             raise ValueError(f"F_hat0_n = {F_hat0_n!r}: expected a finite force in N")
         self._controller = Controller(phys, gains, law=law, envelope=envelope, model=model)
+        names = self._controller.law_input_names
+        law_inputs = tuple(law_inputs)
+        if len(law_inputs) != len(names):
+            raise ParameterError(f"law_inputs of law {law!r}", law_inputs,
+                                 f"{len(names)} values ({', '.join(names) or 'none'})")
+        for name, value in zip(names, law_inputs):
+            port = next(p for p in self._controller.spec.inputs if p.name == name)
+            self._controller.envelope.bound(port.bound, port.unit).check(name, value)
+        self.law_inputs = law_inputs
         self.n_actuators = 2 if model is None else model.n_actuators
         self.model = model
         self.law = law
@@ -315,8 +329,30 @@ class EnergyShapingController(LoopController):
         self.F_hat_n = self.F_hat0_n
         self._F_hat_dot = 0.0
 
+    @classmethod
+    def from_config(cls, config, **changes) -> "EnergyShapingController":
+        """The controller a :class:`~.config.RigConfig` describes: its model, gains, envelope
+        and ``control.law`` with that law's inputs (``changes`` override the keywords)."""
+        kw = dict(law=config.control.law, law_inputs=config.control.law_inputs,
+                  envelope=config.envelope, model=config.compiled_model)
+        kw.update(changes)
+        return cls(config.phys, config.control.gains, **kw)
+
     def __repr__(self) -> str:
         return f"EnergyShapingController(law={self.law!r}, F_hat={self.F_hat_n!r})"
+
+    def describe(self) -> dict:
+        """The law and its inputs (``{"law": ..., "P_c": ..., "k_c": ...}``)."""
+        return self.details(self.law, self.law_inputs)
+
+    @staticmethod
+    def details(law: str, law_inputs: tuple) -> dict:
+        """``{"law": law, <input name>: value, ...}``: what :meth:`describe` gives for a law
+        and its inputs (:data:`~bellowpair.model.controller.LAW_INPUTS`' names)."""
+        from bellowpair.model.controller import LAW_INPUTS
+
+        names = [name for name, _unit in LAW_INPUTS[law]]
+        return {"law": law, **dict(zip(names, law_inputs))}
 
     def reset(self, first: ControlInput) -> None:
         self.F_hat_n = self.F_hat0_n
@@ -325,7 +361,7 @@ class EnergyShapingController(LoopController):
     def step(self, inp: ControlInput) -> ControlOutput:
         self.F_hat_n += inp.dt_s * self._F_hat_dot
         *U, F_hat_dot, F_tilde = self._controller.eval(
-            inp.x_m, inp.xdot_mps, *inp.P_pa, self.F_hat_n, inp.x_star_m)
+            inp.x_m, inp.xdot_mps, *inp.P_pa, self.F_hat_n, inp.x_star_m, *self.law_inputs)
         self._F_hat_dot = F_hat_dot
         return ControlOutput(U_m3ps=U, F_hat_n=self.F_hat_n, F_tilde_n=F_tilde)
 

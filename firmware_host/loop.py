@@ -381,7 +381,8 @@ class HostLoop:
     controller : LoopController, optional
         Any subclass of :class:`~.controllers.LoopController`.  Default:
         :class:`~.controllers.EnergyShapingController` with the configuration's model
-        (:attr:`~.config.RigConfig.compiled_model`), gains and the shipped law.
+        (:attr:`~.config.RigConfig.compiled_model`), gains and ``control.law``
+        (:meth:`~.controllers.EnergyShapingController.from_config`).
     schedule : SetpointSchedule, optional
         Default: the configuration's ``[setpoint]``; validated against the stroke here,
         before anything moves.
@@ -421,9 +422,8 @@ class HostLoop:
         if missing:
             raise ValueError(f"the run log lacks the loop's columns {missing}: open it with "
                              "HostLoop.open_log")
-        self.controller = controller if controller is not None else EnergyShapingController(
-            config.phys, config.control.gains, envelope=config.envelope,
-            model=config.compiled_model)
+        self.controller = (controller if controller is not None
+                           else EnergyShapingController.from_config(config))
         if schedule is None:
             if config.setpoint is None:
                 raise ValueError("no setpoint: give a schedule, or a [setpoint] section in "
@@ -515,7 +515,9 @@ class HostLoop:
         meta = {"config": config.as_dict(), "model": config.model_summary(),
                 "controller": (controller.name if controller is not None
                                else EnergyShapingController.name)}
-        details = controller.describe() if controller is not None else None
+        details = (controller.describe() if controller is not None else
+                   EnergyShapingController.details(config.control.law,
+                                                   config.control.law_inputs))
         if details is not None:
             meta["controller_details"] = details
         meta.update(metadata or {})

@@ -38,6 +38,9 @@ extern "C" {
 #define casadi_f5 CASADI_PREFIX(f5)
 #define casadi_f6 CASADI_PREFIX(f6)
 #define casadi_f7 CASADI_PREFIX(f7)
+#define casadi_f8 CASADI_PREFIX(f8)
+#define casadi_f9 CASADI_PREFIX(f9)
+#define casadi_fmin CASADI_PREFIX(fmin)
 #define casadi_s0 CASADI_PREFIX(s0)
 #define casadi_s1 CASADI_PREFIX(s1)
 #define casadi_sq CASADI_PREFIX(sq)
@@ -65,6 +68,15 @@ casadi_real casadi_expm1(casadi_real x) {
   return exp(x)-1;
 #else
   return expm1(x);
+#endif
+}
+
+casadi_real casadi_fmin(casadi_real x, casadi_real y) {
+/* Pre-c99 compatibility */
+#if __STDC_VERSION__ < 199901L
+  return x<y ? x : y;
+#else
+  return fmin(x, y);
 #endif
 }
 
@@ -1819,6 +1831,681 @@ CASADI_SYMBOL_EXPORT int bp_stepper_gain_work(casadi_int *sz_arg, casadi_int* sz
 CASADI_SYMBOL_EXPORT int bp_stepper_gain_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
   if (sz_arg) *sz_arg = 5*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 1*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
+  return 0;
+}
+
+/* bp_controller_cocontraction:(x,xdot,P1,P2,F_hat,x_star,P_c,k_c,params[16])->(U1,U2,F_hat_dot,F_tilde) */
+static int casadi_f8(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
+  casadi_real a24, a25, a26, a27, a28, a29, a30, a31;
+  a00=arg[8]? arg[8][0] : 0;
+  a01=6.;
+  a02=arg[8]? arg[8][11] : 0;
+  a03=arg[0]? arg[0][0] : 0;
+  a02=(a02-a03);
+  a04=arg[8]? arg[8][10] : 0;
+  a02=(a02-a04);
+  a05=(a01*a02);
+  a06=arg[8]? arg[8][4] : 0;
+  a05=(a05/a06);
+  a05=sqrt(a05);
+  a07=arg[8]? arg[8][9] : 0;
+  a08=casadi_sq(a06);
+  a07=(a07*a08);
+  a08=arg[8]? arg[8][6] : 0;
+  a07=(a07/a08);
+  a08=arg[8]? arg[8][8] : 0;
+  a09=3.;
+  a08=(a08/a09);
+  a09=arg[8]? arg[8][7] : 0;
+  a10=2.;
+  a09=(a09/a10);
+  a08=(a08+a09);
+  a07=(a07*a08);
+  a08=(2.*a06);
+  a09=(a07/a08);
+  a11=(a05*a09);
+  a12=6.6666666666666663e-01;
+  a02=(a02/a08);
+  a02=(a12-a02);
+  a02=(a07*a02);
+  a13=-6.;
+  a13=(a13/a06);
+  a14=(2.*a05);
+  a13=(a13/a14);
+  a15=(a02*a13);
+  a11=(a11+a15);
+  a15=(a00*a11);
+  a05=(a02*a05);
+  a16=arg[8]? arg[8][5] : 0;
+  a05=(a05+a16);
+  a15=(a15/a05);
+  a17=arg[1]? arg[1][0] : 0;
+  a18=(a15*a17);
+  a19=5.0000000000000000e-01;
+  a20=(a19*a11);
+  a04=(a03+a04);
+  a08=(a04/a08);
+  a12=(a12-a08);
+  a07=(a07*a12);
+  a12=(a01/a06);
+  a01=(a01*a04);
+  a01=(a01/a06);
+  a01=sqrt(a01);
+  a06=(2.*a01);
+  a12=(a12/a06);
+  a04=(a07*a12);
+  a08=(a01*a09);
+  a04=(a04-a08);
+  a08=(a19*a04);
+  a20=(a20-a08);
+  a08=(a19/a20);
+  a21=arg[8]? arg[8][15] : 0;
+  a22=arg[2]? arg[2][0] : 0;
+  a23=(a22/a00);
+  a24=exp(a23);
+  a25=-1.;
+  a24=(a24+a25);
+  a24=(a05*a24);
+  a15=(a15*a24);
+  a23=casadi_expm1(a23);
+  a23=(a00*a23);
+  a23=(a23-a22);
+  a23=(a23*a11);
+  a24=arg[8]? arg[8][3] : 0;
+  a26=arg[8]? arg[8][1] : 0;
+  a27=(a05*a26);
+  a24=(a24+a27);
+  a01=(a07*a01);
+  a01=(a01+a16);
+  a16=(a01*a26);
+  a24=(a24+a16);
+  a16=(a24*a17);
+  a27=casadi_sq(a16);
+  a28=(2.*a24);
+  a27=(a27/a28);
+  a27=(a27/a28);
+  a28=(a26*a11);
+  a26=(a26*a04);
+  a28=(a28+a26);
+  a28=(2.*a28);
+  a27=(a27*a28);
+  a23=(a23-a27);
+  a27=arg[3]? arg[3][0] : 0;
+  a28=(a27/a00);
+  a26=casadi_expm1(a28);
+  a26=(a00*a26);
+  a26=(a26-a27);
+  a26=(a26*a04);
+  a23=(a23+a26);
+  a26=arg[8]? arg[8][2] : 0;
+  a26=(a26*a17);
+  a23=(a23+a26);
+  a15=(a15-a23);
+  a15=(a21*a15);
+  a23=(a00*a04);
+  a23=(a23/a01);
+  a28=exp(a28);
+  a28=(a28+a25);
+  a28=(a01*a28);
+  a28=(a23*a28);
+  a25=arg[4]? arg[4][0] : 0;
+  a28=(a28-a25);
+  a26=(a21*a16);
+  a28=(a28+a26);
+  a21=(a21*a28);
+  a15=(a15+a21);
+  a21=(a08*a15);
+  a28=1.;
+  a29=arg[8]? arg[8][13] : 0;
+  a30=(a09*a13);
+  a31=(a13*a09);
+  a14=(a13/a14);
+  a13=(2.*a13);
+  a14=(a14*a13);
+  a02=(a02*a14);
+  a31=(a31-a02);
+  a30=(a30+a31);
+  a30=(a22*a30);
+  a31=(a12*a09);
+  a06=(a12/a06);
+  a02=(2.*a12);
+  a06=(a06*a02);
+  a07=(a07*a06);
+  a31=(a31+a07);
+  a09=(a09*a12);
+  a31=(a31+a09);
+  a31=(a27*a31);
+  a30=(a30-a31);
+  a31=arg[8]? arg[8][12] : 0;
+  a31=(a31*a29);
+  a30=(a30+a31);
+  a30=(a29*a30);
+  a28=(a28+a30);
+  a30=(a08*a28);
+  a29=(a29*a24);
+  a16=(a16/a29);
+  a30=(a30*a16);
+  a29=arg[8]? arg[8][14] : 0;
+  a29=(2.*a29);
+  a24=(a08*a29);
+  a09=(a24*a08);
+  a12=(a04/a20);
+  a07=arg[7]? arg[7][0] : 0;
+  a06=(a12*a07);
+  a02=(a06*a12);
+  a09=(a09+a02);
+  a02=(a22*a11);
+  a14=(a27*a04);
+  a02=(a02+a14);
+  a02=(a02-a25);
+  a14=arg[5]? arg[5][0] : 0;
+  a03=(a03-a14);
+  a31=(a31*a03);
+  a02=(a02+a31);
+  a02=(2.*a02);
+  a31=(a02*a11);
+  a31=(a19*a31);
+  a22=(a22+a27);
+  a22=(a22/a10);
+  a10=arg[6]? arg[6][0] : 0;
+  a22=(a22-a10);
+  a22=(a19*a22);
+  a31=(a31+a22);
+  a09=(a09*a31);
+  a30=(a30+a09);
+  a09=-5.0000000000000000e-01;
+  a09=(a09/a20);
+  a24=(a24*a09);
+  a11=(a11/a20);
+  a06=(a06*a11);
+  a24=(a24-a06);
+  a02=(a02*a04);
+  a19=(a19*a02);
+  a19=(a19+a22);
+  a24=(a24*a19);
+  a30=(a30+a24);
+  a21=(a21-a30);
+  a18=(a18+a21);
+  a05=(a00/a05);
+  a18=(a18/a05);
+  if (res[0]!=0) res[0][0]=a18;
+  a23=(a23*a17);
+  a17=(a09*a15);
+  a28=(a09*a28);
+  a28=(a28*a16);
+  a29=(a09*a29);
+  a08=(a29*a08);
+  a07=(a11*a07);
+  a12=(a07*a12);
+  a08=(a08-a12);
+  a08=(a08*a31);
+  a28=(a28+a08);
+  a29=(a29*a09);
+  a07=(a07*a11);
+  a29=(a29+a07);
+  a29=(a29*a19);
+  a28=(a28+a29);
+  a17=(a17-a28);
+  a23=(a23+a17);
+  a00=(a00/a01);
+  a23=(a23/a00);
+  if (res[1]!=0) res[1][0]=a23;
+  if (res[2]!=0) res[2][0]=a15;
+  a25=(a25-a26);
+  if (res[3]!=0) res[3][0]=a25;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int bp_controller_cocontraction(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f8(arg, res, iw, w, mem);
+}
+
+CASADI_SYMBOL_EXPORT int bp_controller_cocontraction_checkout(void) {
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT void bp_controller_cocontraction_release(int mem) {
+}
+
+CASADI_SYMBOL_EXPORT void bp_controller_cocontraction_incref(void) {
+}
+
+CASADI_SYMBOL_EXPORT void bp_controller_cocontraction_decref(void) {
+}
+
+CASADI_SYMBOL_EXPORT casadi_int bp_controller_cocontraction_n_in(void) { return 9;}
+
+CASADI_SYMBOL_EXPORT casadi_int bp_controller_cocontraction_n_out(void) { return 4;}
+
+CASADI_SYMBOL_EXPORT casadi_real bp_controller_cocontraction_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* bp_controller_cocontraction_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "x";
+    case 1: return "xdot";
+    case 2: return "P1";
+    case 3: return "P2";
+    case 4: return "F_hat";
+    case 5: return "x_star";
+    case 6: return "P_c";
+    case 7: return "k_c";
+    case 8: return "params";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* bp_controller_cocontraction_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "U1";
+    case 1: return "U2";
+    case 2: return "F_hat_dot";
+    case 3: return "F_tilde";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* bp_controller_cocontraction_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    case 1: return casadi_s0;
+    case 2: return casadi_s0;
+    case 3: return casadi_s0;
+    case 4: return casadi_s0;
+    case 5: return casadi_s0;
+    case 6: return casadi_s0;
+    case 7: return casadi_s0;
+    case 8: return casadi_s1;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* bp_controller_cocontraction_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    case 1: return casadi_s0;
+    case 2: return casadi_s0;
+    case 3: return casadi_s0;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT int bp_controller_cocontraction_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 9;
+  if (sz_res) *sz_res = 4;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 0;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int bp_controller_cocontraction_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 9*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 4*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
+  return 0;
+}
+
+/* bp_controller_floor:(x,xdot,P1,P2,F_hat,x_star,P_floor,k_c,w,params[16])->(U1,U2,F_hat_dot,F_tilde) */
+static int casadi_f9(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
+  casadi_real a24, a25, a26, a27, a28, a29, a30, a31, a32, a33, a34, a35;
+  casadi_real a36, a37, a38, a39;
+  a00=arg[9]? arg[9][0] : 0;
+  a01=6.;
+  a02=arg[9]? arg[9][11] : 0;
+  a03=arg[0]? arg[0][0] : 0;
+  a02=(a02-a03);
+  a04=arg[9]? arg[9][10] : 0;
+  a02=(a02-a04);
+  a05=(a01*a02);
+  a06=arg[9]? arg[9][4] : 0;
+  a05=(a05/a06);
+  a05=sqrt(a05);
+  a07=arg[9]? arg[9][9] : 0;
+  a08=casadi_sq(a06);
+  a07=(a07*a08);
+  a08=arg[9]? arg[9][6] : 0;
+  a07=(a07/a08);
+  a08=arg[9]? arg[9][8] : 0;
+  a09=3.;
+  a08=(a08/a09);
+  a09=arg[9]? arg[9][7] : 0;
+  a10=2.;
+  a09=(a09/a10);
+  a08=(a08+a09);
+  a07=(a07*a08);
+  a08=(2.*a06);
+  a09=(a07/a08);
+  a10=(a05*a09);
+  a11=6.6666666666666663e-01;
+  a02=(a02/a08);
+  a02=(a11-a02);
+  a02=(a07*a02);
+  a12=-6.;
+  a12=(a12/a06);
+  a13=(2.*a05);
+  a12=(a12/a13);
+  a14=(a02*a12);
+  a10=(a10+a14);
+  a14=(a00*a10);
+  a05=(a02*a05);
+  a15=arg[9]? arg[9][5] : 0;
+  a05=(a05+a15);
+  a14=(a14/a05);
+  a16=arg[1]? arg[1][0] : 0;
+  a17=(a14*a16);
+  a18=arg[3]? arg[3][0] : 0;
+  a19=arg[2]? arg[2][0] : 0;
+  a20=(a18<=a19);
+  a21=(a19<=a18);
+  a22=(a21+a20);
+  a20=(a20/a22);
+  a23=arg[8]? arg[8][0] : 0;
+  a24=casadi_fmin(a19,a18);
+  a25=(a19-a24);
+  a25=(a25/a23);
+  a25=(-a25);
+  a25=exp(a25);
+  a26=(a20/a23);
+  a26=(a25*a26);
+  a27=(a18-a24);
+  a27=(a27/a23);
+  a27=(-a27);
+  a27=exp(a27);
+  a28=1.;
+  a29=(a28-a20);
+  a29=(a29/a23);
+  a29=(a27*a29);
+  a26=(a26-a29);
+  a29=(a25+a27);
+  a26=(a26/a29);
+  a26=(a23*a26);
+  a20=(a20-a26);
+  a26=(a10*a20);
+  a04=(a03+a04);
+  a08=(a04/a08);
+  a11=(a11-a08);
+  a07=(a07*a11);
+  a11=(a01/a06);
+  a01=(a01*a04);
+  a01=(a01/a06);
+  a01=sqrt(a01);
+  a06=(2.*a01);
+  a11=(a11/a06);
+  a04=(a07*a11);
+  a08=(a01*a09);
+  a04=(a04-a08);
+  a21=(a21/a22);
+  a22=(a21/a23);
+  a27=(a27*a22);
+  a22=(a28-a21);
+  a22=(a22/a23);
+  a25=(a25*a22);
+  a27=(a27-a25);
+  a27=(a27/a29);
+  a27=(a23*a27);
+  a21=(a21-a27);
+  a27=(a04*a21);
+  a26=(a26-a27);
+  a27=(a20/a26);
+  a25=arg[9]? arg[9][14] : 0;
+  a25=(2.*a25);
+  a22=(a27*a25);
+  a08=(a21/a26);
+  a30=(a22*a08);
+  a31=(a04/a26);
+  a32=arg[7]? arg[7][0] : 0;
+  a33=(a31*a32);
+  a26=(a10/a26);
+  a34=(a33*a26);
+  a30=(a30+a34);
+  a34=5.0000000000000000e-01;
+  a35=(a19*a10);
+  a36=(a18*a04);
+  a35=(a35+a36);
+  a36=arg[4]? arg[4][0] : 0;
+  a35=(a35-a36);
+  a37=arg[9]? arg[9][12] : 0;
+  a38=arg[9]? arg[9][13] : 0;
+  a37=(a37*a38);
+  a39=arg[5]? arg[5][0] : 0;
+  a03=(a03-a39);
+  a03=(a37*a03);
+  a35=(a35+a03);
+  a35=(2.*a35);
+  a03=(a35*a04);
+  a03=(a34*a03);
+  a29=log(a29);
+  a23=(a23*a29);
+  a24=(a24-a23);
+  a23=arg[6]? arg[6][0] : 0;
+  a24=(a24-a23);
+  a24=(2.*a24);
+  a20=(a24*a20);
+  a20=(a34*a20);
+  a03=(a03+a20);
+  a30=(a30*a03);
+  a20=(a09*a12);
+  a23=(a12*a09);
+  a13=(a12/a13);
+  a12=(2.*a12);
+  a13=(a13*a12);
+  a02=(a02*a13);
+  a23=(a23-a02);
+  a20=(a20+a23);
+  a20=(a19*a20);
+  a23=(a11*a09);
+  a06=(a11/a06);
+  a02=(2.*a11);
+  a06=(a06*a02);
+  a06=(a07*a06);
+  a23=(a23+a06);
+  a09=(a09*a11);
+  a23=(a23+a09);
+  a23=(a18*a23);
+  a20=(a20-a23);
+  a20=(a20+a37);
+  a20=(a38*a20);
+  a28=(a28+a20);
+  a20=(a27*a28);
+  a37=arg[9]? arg[9][3] : 0;
+  a23=arg[9]? arg[9][1] : 0;
+  a09=(a05*a23);
+  a37=(a37+a09);
+  a07=(a07*a01);
+  a07=(a07+a15);
+  a15=(a07*a23);
+  a37=(a37+a15);
+  a15=(a37*a16);
+  a38=(a38*a37);
+  a38=(a15/a38);
+  a20=(a20*a38);
+  a22=(a22*a27);
+  a33=(a33*a31);
+  a22=(a22+a33);
+  a35=(a35*a10);
+  a35=(a34*a35);
+  a24=(a24*a21);
+  a34=(a34*a24);
+  a35=(a35+a34);
+  a22=(a22*a35);
+  a20=(a20+a22);
+  a30=(a30-a20);
+  a20=arg[9]? arg[9][15] : 0;
+  a22=(a19/a00);
+  a34=exp(a22);
+  a24=-1.;
+  a34=(a34+a24);
+  a34=(a05*a34);
+  a14=(a14*a34);
+  a22=casadi_expm1(a22);
+  a22=(a00*a22);
+  a22=(a22-a19);
+  a22=(a22*a10);
+  a19=casadi_sq(a15);
+  a37=(2.*a37);
+  a19=(a19/a37);
+  a19=(a19/a37);
+  a10=(a23*a10);
+  a23=(a23*a04);
+  a10=(a10+a23);
+  a10=(2.*a10);
+  a19=(a19*a10);
+  a22=(a22-a19);
+  a19=(a18/a00);
+  a10=casadi_expm1(a19);
+  a10=(a00*a10);
+  a10=(a10-a18);
+  a10=(a10*a04);
+  a22=(a22+a10);
+  a10=arg[9]? arg[9][2] : 0;
+  a10=(a10*a16);
+  a22=(a22+a10);
+  a14=(a14-a22);
+  a14=(a20*a14);
+  a04=(a00*a04);
+  a04=(a04/a07);
+  a19=exp(a19);
+  a19=(a19+a24);
+  a19=(a07*a19);
+  a19=(a04*a19);
+  a19=(a19-a36);
+  a15=(a20*a15);
+  a19=(a19+a15);
+  a20=(a20*a19);
+  a14=(a14+a20);
+  a20=(a27*a14);
+  a30=(a30+a20);
+  a17=(a17+a30);
+  a05=(a00/a05);
+  a17=(a17/a05);
+  if (res[0]!=0) res[0][0]=a17;
+  a04=(a04*a16);
+  a28=(a08*a28);
+  a28=(a28*a38);
+  a25=(a08*a25);
+  a27=(a25*a27);
+  a32=(a26*a32);
+  a31=(a32*a31);
+  a27=(a27+a31);
+  a27=(a27*a35);
+  a28=(a28+a27);
+  a25=(a25*a08);
+  a32=(a32*a26);
+  a25=(a25+a32);
+  a25=(a25*a03);
+  a28=(a28-a25);
+  a08=(a08*a14);
+  a28=(a28-a08);
+  a04=(a04+a28);
+  a00=(a00/a07);
+  a04=(a04/a00);
+  if (res[1]!=0) res[1][0]=a04;
+  if (res[2]!=0) res[2][0]=a14;
+  a36=(a36-a15);
+  if (res[3]!=0) res[3][0]=a36;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int bp_controller_floor(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f9(arg, res, iw, w, mem);
+}
+
+CASADI_SYMBOL_EXPORT int bp_controller_floor_checkout(void) {
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT void bp_controller_floor_release(int mem) {
+}
+
+CASADI_SYMBOL_EXPORT void bp_controller_floor_incref(void) {
+}
+
+CASADI_SYMBOL_EXPORT void bp_controller_floor_decref(void) {
+}
+
+CASADI_SYMBOL_EXPORT casadi_int bp_controller_floor_n_in(void) { return 10;}
+
+CASADI_SYMBOL_EXPORT casadi_int bp_controller_floor_n_out(void) { return 4;}
+
+CASADI_SYMBOL_EXPORT casadi_real bp_controller_floor_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* bp_controller_floor_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "x";
+    case 1: return "xdot";
+    case 2: return "P1";
+    case 3: return "P2";
+    case 4: return "F_hat";
+    case 5: return "x_star";
+    case 6: return "P_floor";
+    case 7: return "k_c";
+    case 8: return "w";
+    case 9: return "params";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* bp_controller_floor_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "U1";
+    case 1: return "U2";
+    case 2: return "F_hat_dot";
+    case 3: return "F_tilde";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* bp_controller_floor_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    case 1: return casadi_s0;
+    case 2: return casadi_s0;
+    case 3: return casadi_s0;
+    case 4: return casadi_s0;
+    case 5: return casadi_s0;
+    case 6: return casadi_s0;
+    case 7: return casadi_s0;
+    case 8: return casadi_s0;
+    case 9: return casadi_s1;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* bp_controller_floor_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    case 1: return casadi_s0;
+    case 2: return casadi_s0;
+    case 3: return casadi_s0;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT int bp_controller_floor_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 10;
+  if (sz_res) *sz_res = 4;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 0;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int bp_controller_floor_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 10*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 4*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
   if (sz_w) *sz_w = 0*sizeof(casadi_real);
   return 0;

@@ -161,6 +161,42 @@ int bp_stepper_gain_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_in
 #define bp_stepper_gain_SZ_RES 1
 #define bp_stepper_gain_SZ_IW 0
 #define bp_stepper_gain_SZ_W 0
+int bp_controller_cocontraction(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int bp_controller_cocontraction_checkout(void);
+void bp_controller_cocontraction_release(int mem);
+void bp_controller_cocontraction_incref(void);
+void bp_controller_cocontraction_decref(void);
+casadi_int bp_controller_cocontraction_n_in(void);
+casadi_int bp_controller_cocontraction_n_out(void);
+casadi_real bp_controller_cocontraction_default_in(casadi_int i);
+const char* bp_controller_cocontraction_name_in(casadi_int i);
+const char* bp_controller_cocontraction_name_out(casadi_int i);
+const casadi_int* bp_controller_cocontraction_sparsity_in(casadi_int i);
+const casadi_int* bp_controller_cocontraction_sparsity_out(casadi_int i);
+int bp_controller_cocontraction_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int bp_controller_cocontraction_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define bp_controller_cocontraction_SZ_ARG 9
+#define bp_controller_cocontraction_SZ_RES 4
+#define bp_controller_cocontraction_SZ_IW 0
+#define bp_controller_cocontraction_SZ_W 0
+int bp_controller_floor(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int bp_controller_floor_checkout(void);
+void bp_controller_floor_release(int mem);
+void bp_controller_floor_incref(void);
+void bp_controller_floor_decref(void);
+casadi_int bp_controller_floor_n_in(void);
+casadi_int bp_controller_floor_n_out(void);
+casadi_real bp_controller_floor_default_in(casadi_int i);
+const char* bp_controller_floor_name_in(casadi_int i);
+const char* bp_controller_floor_name_out(casadi_int i);
+const casadi_int* bp_controller_floor_sparsity_in(casadi_int i);
+const casadi_int* bp_controller_floor_sparsity_out(casadi_int i);
+int bp_controller_floor_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int bp_controller_floor_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define bp_controller_floor_SZ_ARG 10
+#define bp_controller_floor_SZ_RES 4
+#define bp_controller_floor_SZ_IW 0
+#define bp_controller_floor_SZ_W 0
 void bellowpair_gen_casadi_version(int* major, int* minor, int* patch);
 int bellowpair_gen_casadi_int_size(void);
 int bellowpair_gen_casadi_real_size(void);

@@ -3,12 +3,12 @@
 #ifndef BELLOWPAIR_REGISTRY_H
 #define BELLOWPAIR_REGISTRY_H
 #include "bellowpair_gen.h"
-#define BP_MODEL_HASH "6e9af56edcd0892dbea6eb09b0851e97447839f9cddd0401d87c8e9df51a1599"
+#define BP_MODEL_HASH "244f4549083912174d79e337bf5fc23f1ff7703560510b28eee21ce2435eaac0"
 #define BP_CASADI_VERSION "3.8.2"
 #define BP_MODEL_NAME "paper_bellows"
 #define BP_N_ACT 2 /* actuators: P1..P2, U1..U2 */
 #define BP_N_PARAMS 16
-#define BP_N_FUNCTIONS 8
+#define BP_N_FUNCTIONS 10
 /* Ports of each function (BP_N_IN_<name>, BP_N_OUT_<name>) and the largest counts,
  * for arrays sized at compile time; work sizes: CasADi's <c_symbol>_SZ_* macros. */
 #define BP_N_IN_controller 7
@@ -27,6 +27,10 @@
 #define BP_N_OUT_stepper_min_jerk 1
 #define BP_N_IN_stepper_gain 5
 #define BP_N_OUT_stepper_gain 1
+#define BP_N_IN_controller_cocontraction 9
+#define BP_N_OUT_controller_cocontraction 4
+#define BP_N_IN_controller_floor 10
+#define BP_N_OUT_controller_floor 4
 #define BP_MAX_N_IN 11
 #define BP_MAX_N_OUT 5
 /* X(name, c_symbol, n_in, n_out, params_index or -1) */
@@ -39,5 +43,7 @@
   X(geometry, bp_geometry, 2, 5, 1) \
   X(stepper_min_jerk, bp_stepper_min_jerk, 5, 1, -1) \
   X(stepper_gain, bp_stepper_gain, 5, 1, -1) \
+  X(controller_cocontraction, bp_controller_cocontraction, 9, 4, 8) \
+  X(controller_floor, bp_controller_floor, 10, 4, 9) \
 
 #endif

@@ -12,7 +12,7 @@ from __future__ import annotations
 import functools
 
 __all__ = ["Backend", "casadi_backend", "sympy_backend", "sympy_generic_backend", "get_backend",
-           "solve_linear", "matvec"]
+           "solve_linear", "matvec", "determinant", "inverse"]
 
 
 class Backend:
@@ -57,6 +57,13 @@ class Backend:
         raise NotImplementedError
 
     def tan(self, z):
+        raise NotImplementedError
+
+    def softmin(self, values, width):
+        """The smooth minimum ``-w log(sum_j exp(-v_j/w))`` of ``values`` (``n`` scalars,
+        Pa) with the width ``w > 0`` (Pa): never above ``min_j v_j`` and at most ``w log n``
+        below it (``v - w log n`` when all ``n`` equal ``v``).  The numeric backend
+        evaluates it shifted by the minimum (no overflow); the value is the same function."""
         raise NotImplementedError
 
     def diff(self, expr, var):
@@ -119,6 +126,16 @@ class _CasadiBackend(Backend):
     def tan(self, z):
         return self.ca.tan(z)
 
+    def softmin(self, values, width):
+        ca = self.ca
+        low = values[0]
+        for v in values[1:]:
+            low = ca.fmin(low, v)
+        # Every exponent <= 0: no overflow whatever the pressures; the derivative through
+        # fmin is multiplied by 1 - sum(e)/sum(e) = 0, so the gradient is the softmax's.
+        total = sum((ca.exp(-(v - low) / width) for v in values), 0)
+        return low - width * ca.log(total)
+
     def diff(self, expr, var):
         return self.ca.jacobian(self.ca.SX(expr), var)
 
@@ -168,6 +185,10 @@ class _SympyBackend(Backend):
     def tan(self, z):
         return self.sp.tan(z)
 
+    def softmin(self, values, width):
+        total = sum((self.sp.exp(-v / width) for v in values), 0)
+        return -width * self.sp.log(total)
+
     def diff(self, expr, var):
         return self.sp.diff(expr, var)
 
@@ -180,6 +201,11 @@ class _SympyBackend(Backend):
 
 class _SympyGenericGeometryBackend(_SympyBackend):
     name = "sympy-generic"
+
+    def softmin(self, values, width):
+        # Unspecified: an identity proven with it holds for any smooth common-mode function
+        # (the smooth minimum in particular), with far smaller expressions.
+        return self.sp.Function("L_min")(*values)
 
     def generic_volumes(self, x, n: int = 2):
         return tuple(self.sp.Function(f"V_{j}")(x) for j in range(1, n + 1))
@@ -226,6 +252,39 @@ def solve_linear(expr, var, be: Backend):
         raise ValueError(f"expression is not affine in {var}: cannot solve it linearly")
     offset = be.substitute(expr, var, 0)
     return -offset / slope
+
+
+def determinant(matrix):
+    """The determinant of a small square matrix (nested lists of scalars of either backend)
+    by cofactor expansion: exact, no pivoting, no square roots (``N <= 5`` actuators)."""
+    n = len(matrix)
+    if n == 1:
+        return matrix[0][0]
+    total = 0
+    for j in range(n):
+        if isinstance(matrix[0][j], (int, float)) and matrix[0][j] == 0:
+            continue
+        minor = [row[:j] + row[j + 1:] for row in matrix[1:]]
+        term = matrix[0][j] * determinant(minor)
+        total = total + term if j % 2 == 0 else total - term
+    return total
+
+
+def inverse(matrix):
+    """``(inverse, det)`` of a small square matrix by its adjugate: ``inverse[i][j] =
+    cofactor(j, i) / det``.  Nested lists of either backend's scalars; the caller decides
+    where ``det != 0`` (the verifier proves it for a model)."""
+    n = len(matrix)
+    det = determinant(matrix)
+    if n == 1:
+        return [[1 / det]], det
+    out = [[0] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(n):
+            minor = [row[:j] + row[j + 1:] for k, row in enumerate(matrix) if k != i]
+            cof = determinant(minor) if (i + j) % 2 == 0 else -determinant(minor)
+            out[j][i] = cof / det
+    return out, det
 
 
 def matvec(matrix, vector):

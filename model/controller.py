@@ -33,12 +33,16 @@ Three control laws, all derived here except the printed one (see :data:`LAWS`):
 
 from __future__ import annotations
 
-from .backend import matvec, solve_linear
+from dataclasses import dataclass
+
+from .backend import inverse, matvec, solve_linear
 from .plant import (areas, dynamics, gradient, hamiltonian, mass, n_actuators, potential,
                     volumes)
 
 __all__ = [
     "LAWS",
+    "LAW_INPUTS",
+    "LAW_INPUT_DEFAULTS",
     "beta",
     "estimation_error",
     "force_estimate",
@@ -58,6 +62,18 @@ __all__ = [
     "theta_printed",
     "theta_shipped",
     "theta_time_varying",
+    "COCONTRACTION_MODES",
+    "CoContraction",
+    "common_mode",
+    "null_coordinates",
+    "coordinate_jacobian",
+    "desired_hamiltonian_cocontraction",
+    "s_matrix_cocontraction",
+    "closed_loop_cocontraction",
+    "control_law_cocontraction",
+    "lyapunov_function_cocontraction",
+    "lyapunov_state_cocontraction",
+    "theta_cocontraction",
 ]
 
 #: The selectable control laws: name -> one-line description.
@@ -66,7 +82,22 @@ LAWS = {
     "matching": "the pressure rows of the matching equations (17) as printed, solved for the "
                 "flows",
     "printed": "eq. (16) exactly as printed in the paper (for reproduction)",
+    "cocontraction": "the shipped law plus the pressures' null space driven to a point: the "
+                     "mean pressure to a common-mode level P_c (Pa)",
+    "floor": "the shipped law plus the pressures' null space driven to a point: the smooth "
+             "minimum of the pressures to a floor P_floor (Pa), every pressure above it",
 }
+
+#: Each law's inputs after ``x_star`` in the generated controller, ``(name, unit)``.
+LAW_INPUTS = {"shipped": (), "matching": (), "printed": (),
+              "cocontraction": (("P_c", "Pa"), ("k_c", "1/s")),
+              "floor": (("P_floor", "Pa"), ("k_c", "1/s"), ("w", "Pa"))}
+
+#: The default value of each law input (SI): the rig config's and the CLI's defaults.
+LAW_INPUT_DEFAULTS = {"P_c": 1000.0, "P_floor": 200.0, "k_c": 1.0, "w": 50.0}
+
+#: The co-contraction laws' common-mode functions, by law name.
+COCONTRACTION_MODES = {"cocontraction": "mean", "floor": "floor"}
 
 
 def beta(p, prm):
@@ -284,3 +315,182 @@ def theta_time_varying(x, epsilon, prm, be):
     """Eq. (21): Remark 3's ``Theta'`` for ``dF/dt = c xdot``, ``0 <= c <= epsilon``."""
     M = mass(x, prm, be)
     return _theta(x, prm, be, 1 / (2 * prm.k_m * M) + epsilon / (2 * M))
+
+
+# --------------------------------------------------------------------------------------
+# Co-contraction: the null space of the pressures regulated (beyond the paper)
+
+
+@dataclass(frozen=True)
+class CoContraction:
+    """What the co-contraction laws drive the pressures' null space to.
+
+    Attributes
+    ----------
+    level : scalar
+        ``P_c`` [Pa]: the common-mode pressure's setpoint (mode ``"mean"``), or the floor
+        ``P_floor`` [Pa] of the smooth minimum (mode ``"floor"``); a number or a symbol.
+    k_c : scalar
+        The null-space coordinates' decay rate [1/s], > 0.
+    mode : {"mean", "floor"}
+        The common-mode function :func:`common_mode`.
+    width : scalar or None
+        The smooth minimum's width ``w`` [Pa] (mode ``"floor"`` only).
+    """
+
+    level: object
+    k_c: object
+    mode: str = "mean"
+    width: object = None
+
+    def __post_init__(self):
+        if self.mode not in ("mean", "floor"):
+            raise ValueError(f"mode = {self.mode!r} is not known: expected 'mean' or 'floor'")
+        if (self.mode == "floor") != (self.width is not None):
+            raise ValueError("width: the floor mode needs the smooth minimum's width (Pa), "
+                             "the mean mode takes none")
+
+
+def common_mode(P, cc, be):
+    """The pressures' common mode [Pa]: their mean (``cc.mode == "mean"``) or their smooth
+    minimum ``-w log(sum_j exp(-P_j/w))`` (``"floor"``, :meth:`Backend.softmin`: never above
+    ``min_j P_j`` and at most ``w log N`` below it, so driving it to ``P_floor`` keeps every
+    pressure at or above the floor, the lowest within ``w log N`` of it)."""
+    if cc.mode == "mean":
+        total = P[0]
+        for Pj in P[1:]:
+            total = total + Pj
+        return total / len(P)
+    return be.softmin(list(P), cc.width)
+
+
+def null_coordinates(P, cc, be):
+    """The ``N - 1`` coordinates ``eta`` the co-contraction laws drive to zero, Pa:
+    ``eta_1 = common_mode(P) - level`` and, for ``N >= 3``, ``eta_k = P_{k-1} - P_k``
+    (``k = 2 .. N-1``: consecutive actuators at equal pressure).  With ``varsigma`` they are
+    coordinates of the pressures wherever :func:`coordinate_jacobian` is non-singular (the
+    verifier checks where); ``[]`` for one actuator (no null space)."""
+    n = len(P)
+    if n == 1:
+        return []
+    eta = [common_mode(P, cc, be) - cc.level]
+    eta += [P[k - 1] - P[k] for k in range(1, n - 1)]
+    return eta
+
+
+def coordinate_jacobian(x, P, F_hat, x_star, cc, prm, be):
+    """``J = d(varsigma, eta_1, ..., eta_{N-1}) / d(P_1, ..., P_N)``: ``N x N`` nested
+    lists (row 1 the areas, ``d varsigma/dP_j = A_j``).  The ``P_j`` must be symbols."""
+    s = varsigma(x, P, F_hat, x_star, prm, be)
+    rows = [gradient(s, list(P), be)]
+    for e in null_coordinates(P, cc, be):
+        rows.append(gradient(e, list(P), be))
+    return rows
+
+
+def desired_hamiltonian_cocontraction(x, p, P, F_hat, x_star, cc, prm, be):
+    """``H_d + |eta|^2 / 2``: the shipped law's desired energy plus the null-space
+    coordinates' (the pressures' share of ``H_d`` is then a function of all ``N``
+    coordinates ``(varsigma, eta)``, so its minimum is a point)."""
+    H = desired_hamiltonian(x, p, P, F_hat, x_star, prm, be)
+    for e in null_coordinates(P, cc, be):
+        H = H + e ** 2 / 2
+    return H
+
+
+def _cc_parts(x, P, F_hat, x_star, cc, prm, be):
+    """``(J^-1, b)``: the coordinates' inverse Jacobian and the momentum row's requirement
+    ``b = (1 + k_m d_x varsigma, k_m d_x eta_1, ...)`` that ``J S_2 = b`` expresses."""
+    J = coordinate_jacobian(x, P, F_hat, x_star, cc, prm, be)
+    J_inv, _det = inverse(J)
+    s = varsigma(x, P, F_hat, x_star, prm, be)
+    b = [1 + prm.k_m * be.diff(s, x)]
+    b += [prm.k_m * be.diff(e, x) for e in null_coordinates(P, cc, be)]
+    return J_inv, b
+
+
+def s_matrix_cocontraction(x, P, F_hat, x_star, cc, prm, be):
+    """The closed-loop matrix of the co-contraction laws, ``(N+2) x (N+2)``, order ``(x, p,
+    P_1, ..., P_N)``.
+
+    Rows ``x, p`` are eq. (15)'s but for the shares: row 2 of the matching equations now
+    asks ``sum_j S_2j dz_k/dP_j = k_m dz_k/dx`` of every coordinate ``z = (varsigma, eta)``
+    (``1 +`` for ``varsigma``), ``N`` equations for the ``N`` shares: ``S_2 = J^-1 b`` (for
+    the pair with ``A1 = -A2`` these are the paper's equal shares).  The pressure block is
+    ``-J^-1 K J^-T`` with ``K = diag(N k_i, k_c, ..., k_c)``: the same dissipation on
+    ``varsigma`` as the shipped law (``N k_i``), and ``k_c`` on each null-space coordinate.
+    ``x`` and the ``P_j`` must be symbols."""
+    n = len(P)
+    J_inv, b = _cc_parts(x, P, F_hat, x_star, cc, prm, be)
+    S2 = matvec(J_inv, b)
+    K = [n * prm.k_i] + [cc.k_c] * (n - 1)
+    M = mass(x, prm, be)
+    S22 = prm.k_m * prm.R - prm.alpha * prm.k_m * M
+    rows = [[0, prm.k_m] + [0] * n, [-prm.k_m, -S22] + S2]
+    for j in range(n):
+        row = [0, -S2[j]]
+        for ell in range(n):
+            row.append(-sum((J_inv[j][k] * K[k] * J_inv[ell][k] for k in range(n)), 0))
+        rows.append(row)
+    return rows
+
+
+def closed_loop_cocontraction(x, p, P, F_hat, x_star, zeta, F_hat_dot, cc, prm, be):
+    """The closed loop of the co-contraction laws: :func:`s_matrix_cocontraction` times
+    the gradient of :func:`desired_hamiltonian_cocontraction`, with the shipped law's two
+    corrections (``+zeta`` in row 2; the observer feed-forward, now ``J^-1 (dF_hat/dt, 0,
+    ..., 0)`` in the pressure rows: it cancels ``-varsigma dF_hat/dt`` and leaves the
+    null-space coordinates alone).  ``x, p`` and the ``P_j`` must be symbols."""
+    n = len(P)
+    H_d = desired_hamiltonian_cocontraction(x, p, P, F_hat, x_star, cc, prm, be)
+    S = s_matrix_cocontraction(x, P, F_hat, x_star, cc, prm, be)
+    flow = matvec(S, gradient(H_d, [x, p, *P], be))
+    J_inv, _b = _cc_parts(x, P, F_hat, x_star, cc, prm, be)
+    feed = [J_inv[j][0] * F_hat_dot for j in range(n)]
+    extra = [0, zeta] + feed
+    return [f + e for f, e in zip(flow, extra)]
+
+
+def control_law_cocontraction(x, p, P, F_hat, x_star, cc, prm, be):
+    """The co-contraction law: the pressure rows of open loop (7) = :func:`
+    closed_loop_cocontraction`, solved for ``U_1 ... U_N`` (m^3/s).  For one actuator (no
+    null space) it is the shipped law."""
+    n = len(P)
+    U = [be.sym(f"U{j}") for j in range(1, n + 1)]
+    F = be.sym("F")
+    open_loop = dynamics(x, p, P, U, F, prm, be)
+    zeta = estimation_error(F_hat, p, F, prm)
+    closed = closed_loop_cocontraction(x, p, P, F_hat, x_star, zeta,
+                                       observer_rate(x, p, P, F_hat, prm, be), cc, prm, be)
+    res = [o - c for o, c in zip(open_loop, closed)]
+    for j in range(n):
+        others = [u for k, u in enumerate(U) if k != j] + [F]
+        if any(be.depends_on(res[2 + j], o) for o in others):
+            raise ValueError("each pressure row of the co-contraction closed loop must "
+                             "involve only its own flow rate")
+    return tuple(solve_linear(res[2 + j], U[j], be) for j in range(n))
+
+
+def lyapunov_function_cocontraction(x, p, P, F_hat, x_star, F, cc, prm, be):
+    """``Psi_c = H_d + |eta|^2/2 + zeta^2/2``, J (Proposition 2's ``Psi`` with the
+    null-space coordinates)."""
+    zeta = estimation_error(F_hat, p, F, prm)
+    return desired_hamiltonian_cocontraction(x, p, P, F_hat, x_star, cc, prm, be) + \
+        zeta ** 2 / 2
+
+
+def lyapunov_state_cocontraction(x, p, P, F_hat, x_star, F, cc, prm, be):
+    """``x_bar_c = (p, zeta, varsigma, eta_1, ..., eta_{N-1})``."""
+    return (lyapunov_state(x, p, P, F_hat, x_star, F, prm, be)
+            + list(null_coordinates(P, cc, be)))
+
+
+def theta_cocontraction(x, cc, prm, be):
+    """``Theta_c``: the shipped ``Theta`` with ``k_c`` on the diagonal for each null-space
+    coordinate (``(N+2) x (N+2)``); positive definite iff the shipped one is and
+    ``k_c > 0``."""
+    n = n_actuators(prm)
+    T = [row + [0] * (n - 1) for row in theta_shipped(x, prm, be)]
+    for k in range(n - 1):
+        T.append([0] * (3 + k) + [cc.k_c] + [0] * (n - 2 - k))
+    return T

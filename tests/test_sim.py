@@ -2,6 +2,7 @@
 writes the CSVs, their metadata and the figure."""
 
 import csv
+import dataclasses
 import json
 import math
 import shutil
@@ -259,3 +260,41 @@ def test_c_integrator_takes_scipy_rk45s_steps(dopri5_harness, mu, rtol, t_end):
     assert c_calls == pytest.approx(calls, rel=1e-9, abs=1e-12)
     assert [float(v) for v in summary[9:11]] == pytest.approx(ref.y[:, -1], rel=1e-8,
                                                               abs=1e-10)
+
+
+# --- the co-contraction laws ------------------------------------------------------------
+
+def test_the_co_contraction_law_holds_the_mean_pressure_where_the_paper_s_does_not():
+    """Fig. 2's F2 run: with the co-contraction law the mean pressure ends at P_c (its
+    null-space coordinate decays as exp(-k_c t)), the position as with the paper's law."""
+    base = sim.SimConfig(duration=20.0)
+    shipped = sim.simulate("F2", base)
+    cc = sim.simulate("F2", dataclasses.replace(base, law="cocontraction",
+                                                law_inputs=(2000.0, 2.0)))
+    mean = (cc.columns["P1"] + cc.columns["P2"]) / 2
+    assert mean[-1] == pytest.approx(2000.0, rel=1e-6)
+    # eta = mean - P_c decays at k_c = 2 /s from the rest state's -2000 Pa.
+    t = cc.columns["t"]
+    k = np.searchsorted(t, 1.0)
+    assert mean[k] - 2000.0 == pytest.approx(-2000.0 * np.exp(-2.0 * t[k]), rel=1e-4)
+    assert cc.final("x") == pytest.approx(shipped.final("x"), abs=1e-8)
+    shipped_mean = (shipped.final("P1") + shipped.final("P2")) / 2
+    assert abs(shipped_mean - 2000.0) > 1900.0
+
+
+def test_the_floor_law_keeps_every_pressure_above_the_floor_at_the_end():
+    cfg = sim.SimConfig(duration=20.0, law="floor", law_inputs=(500.0, 2.0, 20.0))
+    res = sim.simulate("F2", cfg)
+    low = min(res.final("P1"), res.final("P2"))
+    assert 500.0 <= low <= 500.0 + 20.0 * np.log(2) + 1e-6
+
+
+@pytest.mark.parametrize("law, inputs, message", [
+    ("cocontraction", (), r"law_inputs = \(\) is not allowed: expected 2 numbers for law "
+                          r"'cocontraction' \(P_c, k_c\)"),
+    ("shipped", (1.0,), r"expected 0 numbers for law 'shipped' \(none\)"),
+    ("floor", (500.0, 2.0, float("nan")), r"law_inputs\[w\] = nan"),
+])
+def test_bad_law_inputs_are_refused(law, inputs, message):
+    with pytest.raises(ParameterError, match=message):
+        sim.SimConfig(law=law, law_inputs=inputs)

@@ -156,6 +156,7 @@ class RigConfig:
                                  self.syringe.prefill_rate_steps_per_s,
                                  f"<= {board_rate:.6g} steps/s, the board's real step rate "
                                  f"(firmware.steps_per_tick x firmware.tick_hz)")
+        self._check_law()
         if self.setpoint is not None:
             if not isinstance(self.setpoint, SetpointConfig):
                 raise ParameterError("setpoint", self.setpoint, "a SetpointConfig")
@@ -176,6 +177,34 @@ class RigConfig:
                 f"{binding.name} (relative slack {binding.relative_slack:.4g}). Refusing to "
                 "start; check it with `bellowpair tuning`, or set control.allow_unstable = "
                 "true to run anyway", report)
+
+    def _check_law(self) -> None:
+        """A co-contraction law needs a null space (N >= 2) and a level the envelope and the
+        safety limit allow (as a gauge pressure when ``pressure_reference`` is the
+        atmosphere)."""
+        ctl = self.control
+        if ctl.law not in ("cocontraction", "floor"):
+            return
+        n = self.model.n_actuators
+        if n < 2:
+            raise ParameterError("control.law", ctl.law,
+                                 f"'shipped' for the model {self.model.name}: one actuator's "
+                                 "pressure has no null space to regulate (a co-contraction "
+                                 "law needs N >= 2)")
+        name = "common_mode_pa" if ctl.law == "cocontraction" else "pressure_floor_pa"
+        level = getattr(ctl, name)
+        bound = self.envelope.pressure
+        high = bound.high
+        why = "the validity envelope's largest pressure"
+        if ctl.pressure_reference == "atmosphere":
+            safety = (self.safety.pressure_limit_abs_mbar - ctl.atmosphere_mbar) * 100.0
+            if safety < high:
+                high, why = safety, ("safety.pressure_limit_abs_mbar less control."
+                                     "atmosphere_mbar")
+        if not bound.low < level < high:
+            raise ParameterError(f"control.{name}", level,
+                                 f"in ({bound.low:.6g}, {high:.6g}) Pa ({why} above, the "
+                                 "envelope's lowest below)")
 
     def _resolve_model(self) -> None:
         """``model`` and ``phys`` agree: the paper's file with a PhysicalParams, any other

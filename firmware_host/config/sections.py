@@ -17,6 +17,7 @@ from bellowpair.firmware_host.protocol import (CLOSE_COMMAND, FIRMWARE_MIN_STEPS
                                                LegacyAsciiProtocol, check_key)
 from bellowpair.firmware_host.schedule import SetpointSchedule
 from bellowpair.model import GAIN_PRESETS, Gains
+from bellowpair.model.controller import LAW_INPUT_DEFAULTS, LAW_INPUTS, LAWS
 from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import address, choice, flag, integer, is_integer, port, real, string
 
@@ -179,6 +180,22 @@ class ControlConfig:
         ``(A_1 + A_2) P`` the controller does not see.
     atmosphere_mbar : float
         The atmospheric pressure for ``"atmosphere"`` [mbar absolute], in [800, 1100].
+    law : str
+        The control law (:data:`bellowpair.model.controller.LAWS`): ``"shipped"`` (the
+        paper's, corrected; default), ``"cocontraction"`` (also the mean pressure held at
+        ``common_mode_pa``), ``"floor"`` (also every pressure held above
+        ``pressure_floor_pa``), or ``"matching"`` / ``"printed"`` (reproduction only).
+    common_mode_pa : float
+        ``"cocontraction"``: the mean pressure's setpoint ``P_c`` [Pa, relative to
+        ``pressure_reference``].
+    pressure_floor_pa : float
+        ``"floor"``: the floor ``P_floor`` of the pressures' smooth minimum [Pa, relative to
+        ``pressure_reference``].
+    floor_width_pa : float
+        ``"floor"``: the smooth minimum's width ``w`` [Pa], > 0 (the lowest pressure settles
+        within ``w log N`` above the floor).
+    k_c : float
+        The co-contraction laws' decay rate of the null-space coordinates [1/s], > 0.
     """
 
     gains: Gains
@@ -190,6 +207,11 @@ class ControlConfig:
     start_hold_s: float = 2.0
     pressure_reference: str = "start"
     atmosphere_mbar: float = 1013.25
+    law: str = "shipped"
+    common_mode_pa: float = LAW_INPUT_DEFAULTS["P_c"]
+    pressure_floor_pa: float = LAW_INPUT_DEFAULTS["P_floor"]
+    floor_width_pa: float = LAW_INPUT_DEFAULTS["w"]
+    k_c: float = LAW_INPUT_DEFAULTS["k_c"]
 
     def __post_init__(self):
         if not isinstance(self.gains, Gains):
@@ -210,11 +232,27 @@ class ControlConfig:
         object.__setattr__(self, "atmosphere_mbar", real(
             "control.atmosphere_mbar", self.atmosphere_mbar, lambda v: 800 <= v <= 1100,
             "in [800, 1100] mbar absolute"))
+        choice("control.law", self.law, tuple(LAWS))
+        for name in ("common_mode_pa", "pressure_floor_pa"):
+            object.__setattr__(self, name, real(f"control.{name}", getattr(self, name), None,
+                                                "a finite pressure in Pa"))
+        object.__setattr__(self, "floor_width_pa", real(
+            "control.floor_width_pa", self.floor_width_pa, lambda v: v > 0, "> 0 Pa"))
+        object.__setattr__(self, "k_c", real("control.k_c", self.k_c, lambda v: v > 0,
+                                             "> 0 1/s"))
 
     @property
     def sample_period_s(self) -> float:
         """The loop's nominal period [s]."""
         return 1.0 / self.sample_rate_hz
+
+    @property
+    def law_inputs(self) -> tuple:
+        """The law's inputs after ``x_star`` (:data:`~bellowpair.model.controller.
+        LAW_INPUTS`): ``()``, ``(P_c, k_c)`` or ``(P_floor, k_c, w)``, SI."""
+        values = {"P_c": self.common_mode_pa, "P_floor": self.pressure_floor_pa,
+                  "k_c": self.k_c, "w": self.floor_width_pa}
+        return tuple(values[name] for name, _unit in LAW_INPUTS[self.law])
 
 
 @dataclass(frozen=True)

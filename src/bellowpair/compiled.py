@@ -151,11 +151,17 @@ class Controller(CompiledFunction):
 
     ``law`` is one of :data:`~bellowpair.model.controller.LAWS`: ``"shipped"`` (default,
     the corrected law that ``make verify`` proves), ``"matching"`` (rows 3-4 of eq. (17) as
-    printed) or ``"printed"`` (eq. (16) exactly as printed, for reproducing the paper).
+    printed), ``"printed"`` (eq. (16) exactly as printed, for reproducing the paper), or a
+    co-contraction law, whose ``eval`` takes the null-space target after ``x_star``:
+    ``"cocontraction"`` ``(..., x_star, P_c, k_c)`` (the mean pressure to ``P_c`` [Pa] at
+    the rate ``k_c`` [1/s]) and ``"floor"`` ``(..., x_star, P_floor, k_c, w)`` (the smooth
+    minimum of width ``w`` [Pa] to ``P_floor`` [Pa]).
     """
 
     FUNCTION_OF_LAW = {"shipped": "controller", "matching": "controller_matching",
-                       "printed": "controller_printed"}
+                       "printed": "controller_printed",
+                       "cocontraction": "controller_cocontraction",
+                       "floor": "controller_floor"}
 
     def __init__(self, phys=None, gains=None, law: str = "shipped", envelope=None, *,
                  model=None):
@@ -163,6 +169,9 @@ class Controller(CompiledFunction):
             raise ValueError(f"law = {law!r} is not known: expected one of {sorted(LAWS)}")
         self.law = law
         super().__init__(self.FUNCTION_OF_LAW[law], phys, gains, envelope, model=model)
+        #: The law's inputs after ``x_star`` (``()``; ``("P_c", "k_c")`` for
+        #: ``"cocontraction"``; ``("P_floor", "k_c", "w")`` for ``"floor"``).
+        self.law_input_names = self.input_names[self.input_names.index("x_star") + 1:]
 
 
 class Plant(CompiledFunction):

@@ -30,6 +30,7 @@ import numpy as np
 from .compiled import Controller, Geometry, Plant, extension_for, resolve_model
 from .files import write_atomic
 from bellowpair.model import GAIN_PRESETS, Envelope, Gains, PhysicalParams, param_vector
+from bellowpair.model.controller import LAW_INPUTS
 from bellowpair.model.errors import EnvelopeError, ParameterError, SimulationError
 from bellowpair.model.modelfile import REQUIRED_PARAMETERS, ModelFile
 from bellowpair.model.params import ModelParams
@@ -132,8 +133,13 @@ class SimConfig:
         :func:`default_atol`); ``method`` names the ``solve_ivp`` method (the C engine is
         always Dormand-Prince 5(4), i.e. RK45).
     law : str
-        ``"shipped"`` (default), ``"matching"`` or ``"printed"`` (eq. (16) as printed); see
+        ``"shipped"`` (default), ``"matching"``, ``"printed"`` (eq. (16) as printed), or a
+        co-contraction law ``"cocontraction"``, ``"floor"``; see
         :data:`bellowpair.model.controller.LAWS`.
+    law_inputs : tuple of float
+        The law's inputs after ``x_star`` (:attr:`bellowpair.compiled.Controller.
+        law_input_names`): ``()`` for the paper's laws, ``(P_c, k_c)`` [Pa, 1/s] for
+        ``"cocontraction"``, ``(P_floor, k_c, w)`` [Pa, 1/s, Pa] for ``"floor"``.
     initial_state : tuple, optional
         ``(x, p, P1, ..., PN, F_hat)`` at t = 0 in m, kg*m/s, Pa, N.  Default:
         :func:`rest_state` (at rest in the middle of the axis; the paper's pair: all zero).
@@ -152,6 +158,7 @@ class SimConfig:
     phys: PhysicalParams | ModelParams | None = None
     gains: Gains = field(default_factory=lambda: GAIN_PRESETS["simulation"])
     law: str = "shipped"
+    law_inputs: tuple = ()
     x_star: float = 1e-3
     duration: float = 20.0
     output_dt: float = 0.005
@@ -200,6 +207,16 @@ class SimConfig:
             raise ParameterError("SimConfig.law", self.law,
                                  "'shipped' with engine 'c' (bp_closed_loop is the shipped "
                                  "law; use engine 'scipy' for the others)")
+        names = tuple(name for name, _unit in LAW_INPUTS.get(self.law, ()))
+        expected = len(names)
+        if (not isinstance(self.law_inputs, (tuple, list))
+                or len(self.law_inputs) != expected):
+            raise ParameterError("SimConfig.law_inputs", self.law_inputs,
+                                 f"{expected} numbers for law {self.law!r} "
+                                 f"({', '.join(names) or 'none'})")
+        object.__setattr__(self, "law_inputs", tuple(
+            real(f"SimConfig.law_inputs[{name}]", v, None, "a finite number")
+            for name, v in zip(names, self.law_inputs)))
         if self.engine == "scipy" and self.method not in SCIPY_METHODS:
             raise ParameterError("SimConfig.method", self.method,
                                  f"a solve_ivp method, one of {list(SCIPY_METHODS)}")
@@ -302,14 +319,14 @@ def _integrate_scipy(law, config, ctl, t_eval):
     plant = Plant(config.phys, model=config.model)
     geom = Geometry(config.phys, model=config.model)
     ctl_eval, plant_eval, geom_eval = ctl.eval, plant.eval, geom.eval
-    x_star = config.x_star
+    x_star, law_inputs = config.x_star, config.law_inputs
     n = config.n_actuators
 
     def rhs(_t, y):
         x, p, F_hat = y[0], y[1], y[n + 2]
         P = y[2:n + 2]
         xdot = p / geom_eval(x)[0]
-        out = ctl_eval(x, xdot, *P, F_hat, x_star)  # U1..UN, F_hat_dot, F_tilde
+        out = ctl_eval(x, xdot, *P, F_hat, x_star, *law_inputs)  # U1..UN, F_hat_dot, F_tilde
         return (*plant_eval(x, p, *P, *out[:n], law(x, xdot)), out[n])
 
     sol = solve_ivp(rhs, (0.0, config.duration), list(config.initial_state),
@@ -372,7 +389,7 @@ def _result(name, law, config, ctl, t, states, stats) -> SimResult:
         x, p, F_hat = y[0], y[1], y[n + 2]
         P = tuple(y[2:n + 2])
         xdot = p / geom_eval(x)[0]
-        out = ctl_eval(x, xdot, *P, F_hat, config.x_star)  # U1..UN, F_hat_dot, F_tilde
+        out = ctl_eval(x, xdot, *P, F_hat, config.x_star, *config.law_inputs)  # U.., F_hat_dot, F_tilde
         for col, value in zip(columns[1:], (x, xdot, *P, F_hat, out[n + 1], *out[:n])):
             rows[col][k] = value
     model = config.model

@@ -129,6 +129,20 @@ def _controller_inputs(n, rng):
                 x_star=_inside(ENVELOPE.x, n, rng))
 
 
+def _cocontraction_inputs(n, rng):
+    # Common-mode levels across the envelope's pressures and a wide range of rates.
+    return dict(_controller_inputs(n, rng), P_c=_inside(ENVELOPE.pressure, n, rng),
+                k_c=rng.uniform(0.1, 20.0, n))
+
+
+def _floor_inputs(n, rng):
+    span = ENVELOPE.pressure.high - ENVELOPE.pressure.low
+    # Widths from far below to far above the pressures' spread (the shifted log-sum-exp
+    # must not overflow or lose the minimum at either end).
+    return dict(_controller_inputs(n, rng), P_floor=_inside(ENVELOPE.pressure, n, rng),
+                k_c=rng.uniform(0.1, 20.0, n), w=span * 10.0 ** rng.uniform(-9, 0, n))
+
+
 def _plant_inputs(n, rng):
     x, xdot, P1, P2 = ENVELOPE.sample(n, rng).T
     return dict(x=x, p=0.3 * xdot, P1=P1, P2=P2, U1=rng.uniform(-1e-7, 1e-7, n),
@@ -174,6 +188,8 @@ SAMPLERS = {
     "geometry": _geometry_inputs,
     "stepper_min_jerk": _stepper_min_jerk_inputs,
     "stepper_gain": _stepper_gain_inputs,
+    "controller_cocontraction": _cocontraction_inputs,
+    "controller_floor": _floor_inputs,
 }
 
 

@@ -49,16 +49,29 @@ PAIR_CLAIMS = [
     ("sec4.sim_tuning.value", "printed"), ("tuning.stability", "shipped"),
     ("eq13.damping_psd", "shipped"), ("prop2.global", "shipped"),
 ]
+#: The co-contraction laws' claims (beyond the paper), for a model with a null space.
+_CC_IDS = ("matching", "structure", "theta_pd", "lyapunov_derivative", "null_rate",
+           "coordinates", "equilibrium", "global")
+CC_CLAIMS = [(f"cocontraction.{i}", "shipped") for i in _CC_IDS] + [
+    ("cocontraction.generated_c", "shipped")] + [
+    (f"floor.{i}", "shipped") for i in _CC_IDS + ("below_min",)] + [
+    ("floor.generated_c", "shipped")]
+#: ... and for one actuator: not applicable, beside the check that the law is the shipped one.
+CC_SINGLE_NA = {k for k in CC_CLAIMS if not k[0].endswith("generated_c")}
+CC_SINGLE_EXTRA = {("cocontraction.reduces_to_shipped", "shipped"),
+                   ("floor.reduces_to_shipped", "shipped")}
 #: Not applicable to any model but the paper's: Section IV's numbers.  (The compiled C is
 #: checked for every model: its own extension, built on demand.)
 PAPER_ONLY = {("sec4.sim_tuning", "printed"), ("sec4.exp_tuning", "printed"),
               ("sec4.sim_tuning.value", "printed")}
 #: model -> (not applicable, claims beyond the pair's).
 EXPECTED = {
-    "single_piston": (PAPER_ONLY | {("lemma1.row4", "printed"), ("lemma1.row4", "shipped"),
-                                    ("prop2.global.proviso", "printed")}, set()),
-    "cylinder_pair": (PAPER_ONLY, set()),
-    "three_pistons": (PAPER_ONLY, {("lemma1.row5", "printed"), ("lemma1.row5", "shipped")}),
+    "single_piston": (PAPER_ONLY | CC_SINGLE_NA | {
+        ("lemma1.row4", "printed"), ("lemma1.row4", "shipped"),
+        ("prop2.global.proviso", "printed")}, set(CC_CLAIMS) | CC_SINGLE_EXTRA),
+    "cylinder_pair": (PAPER_ONLY, set(CC_CLAIMS)),
+    "three_pistons": (PAPER_ONLY, {("lemma1.row5", "printed"), ("lemma1.row5", "shipped")}
+                      | set(CC_CLAIMS)),
 }
 
 

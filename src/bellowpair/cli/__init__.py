@@ -167,7 +167,9 @@ def _cmd_verify(args) -> int:
 def _cmd_simulate(args) -> int:
     from bellowpair import sim
     from .gains import gains_from_args
+    from .laws import law_inputs_from_args
     from .models import model_from_args, model_label
+    from bellowpair.model.controller import LAW_INPUTS
     from bellowpair.verify.tuning import check_tuning
 
     model, phys = model_from_args(args)
@@ -182,6 +184,7 @@ def _cmd_simulate(args) -> int:
         model=model,
         gains=gains,
         law=args.law,
+        law_inputs=law_inputs_from_args(args),
         x_star=args.x_star,
         duration=args.duration,
         method=args.method if args.engine == "scipy" else "RK45",
@@ -196,7 +199,9 @@ def _cmd_simulate(args) -> int:
         results.append(res)
     sim.plot_fig2(results, out / "fig2.png")
     print(f"model {model_label(model)}")
-    print(f"closed loop, law={args.law}, gains k_p={gains.k_p:g}, k_m={gains.k_m:g}, "
+    inputs = "".join(f", {name} = {v:g} {unit}" for (name, unit), v in
+                     zip(LAW_INPUTS[args.law], config.law_inputs))
+    print(f"closed loop, law={args.law}{inputs}, gains k_p={gains.k_p:g}, k_m={gains.k_m:g}, "
           f"k_i={gains.k_i:g}, alpha={gains.alpha:g}, x* = {args.x_star!r} m, "
           f"{args.duration} s, engine {args.engine} ({config.method}) rtol={args.rtol:g}")
     n_act = 2 if model is None else model.n_actuators
@@ -246,6 +251,7 @@ def _cmd_info(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from .gains import add_gain_arguments
+    from .laws import add_law_arguments
     from .models import add_model_argument
 
     parser = argparse.ArgumentParser(
@@ -278,9 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_model_argument(s)
     s.add_argument("--forces", nargs="+", default=["F1", "F2", "F3"],
                    choices=["F1", "F2", "F3"], help="which external forces (default: all)")
-    s.add_argument("--law", default="shipped", choices=["shipped", "matching", "printed"],
-                   help="control law: shipped (default, verified), matching (rows 3-4 of "
-                        "eq. (17) as printed) or printed (eq. (16) as printed)")
+    add_law_arguments(s)
     add_gain_arguments(s)
     s.add_argument("--x-star", type=float, default=1e-3, help="setpoint, m (default 0.001)")
     s.add_argument("--duration", type=float, default=20.0, help="simulated time, s")

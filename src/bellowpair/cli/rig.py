@@ -21,6 +21,7 @@ from bellowpair.firmware_host.config import EMULATED_CONFIG, EXAMPLE_CONFIG
 from bellowpair.firmware_host.shutdown import sigterm_raises
 from bellowpair.model.validate import real
 from bellowpair.firmware_host.errors import EXIT_STOP_UNCONFIRMED, StopUnconfirmed
+from .laws import add_law_arguments, law_overrides
 
 __all__ = ["add_config_arguments", "config_from_args", "add_rig_arguments", "run_rig",
            "add_emulate_arguments", "run_emulate", "add_rig_demo_arguments", "run_rig_demo",
@@ -44,6 +45,7 @@ def config_from_args(args):
     overrides = _overrides(args.set)
     if getattr(args, "schedule", None) is not None:
         overrides["setpoint.schedule"] = args.schedule
+    overrides.update(law_overrides(args))  # --law, --k-c, ... where the command has them
     return load_config(args.config, overrides, model=getattr(args, "model", None))
 
 
@@ -88,6 +90,7 @@ def _default_log() -> Path:
 
 def add_rig_arguments(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p)
+    add_law_arguments(p, config=True)
     p.add_argument("--schedule", help="setpoint: metres, or seconds:metres breakpoints "
                                       "'0:0.001,30:-0.001' (overrides [setpoint])")
     p.add_argument("--duration-s", type=float,
@@ -338,6 +341,7 @@ def run_emulate(args) -> int:
 
 def add_rig_demo_arguments(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p, default=str(EMULATED_CONFIG))
+    add_law_arguments(p, config=True)
     p.add_argument("--out", type=Path, default=Path("build/rig"),
                    help="folder of demo.csv and demo.png (default build/rig)")
     p.add_argument("--load-g", type=float, default=50.0,
@@ -409,7 +413,7 @@ def run_rig_demo(args) -> int:
         stats = error_statistics(data)
         print(format_statistics(stats))
         plot_fig4(data.control_only(), png_path, stats=stats,
-                  title=f"Emulated rig, {args.load_g:g} g, shipped law, k_U = "
+                  title=f"Emulated rig, {args.load_g:g} g, {config.control.law} law, k_U = "
                         f"{config.control.k_U:g}")
         print(f"wrote {csv_path} and {png_path}")
     return result.exit_code

@@ -21,7 +21,7 @@ from pathlib import Path
 from bellowpair.model import GAIN_PRESETS, Gains
 from bellowpair.files import write_atomic
 from bellowpair.model.errors import EnvelopeError, ModelError, ParameterError
-from . import exact, structural, tuning
+from . import cocontraction, exact, structural, tuning
 from .claims import Claim, not_applicable
 from .symbolic import is_paper, resolve
 
@@ -144,6 +144,10 @@ def collect(gains: Gains, phys=None, *, model=None):
     claims.extend(_run(structural.check_skew_structural, model=model))
     claims.extend(_run(structural.check_theta_minors, gains, phys, model=model))
     claims.extend(_run(structural.check_generated_c, gains, phys, model=model))
+    for law in cocontraction.ALL_LAWS:  # beyond the paper: the null space regulated
+        claims.extend(_run(cocontraction.check_law, law, phys, model=model))
+        claims.extend(_run(cocontraction.check_generated_c_law, law, gains, phys,
+                           model=model))
     tuning_claims, rep = _run(_tuning_claims, gains, phys, model)
     claims.extend(tuning_claims)
     return claims, rep

@@ -150,10 +150,13 @@ def exact_rationals(expr):
 def is_zero(expr) -> bool:
     """Whether ``expr`` is identically zero (exact, rational-function arithmetic; float
     constants are taken at their exact values, see :func:`exact_rationals`)."""
-    e = sp.expand(exact_rationals(expr))
-    if e == 0:
+    exact = exact_rationals(expr)
+    if sp.expand(exact) == 0:
         return True
-    num = sp.numer(sp.together(e))
+    # Over one denominator before expanding: the terms of a rational function expanded
+    # first each keep their own denominators, which together() then multiplies out
+    # (measured: 12 s -> 1.9 s on the co-contraction law's Lyapunov identity).
+    num = sp.numer(sp.together(exact))
     return sp.expand(num) == 0
 
 
