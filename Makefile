@@ -75,3 +75,8 @@ clean:
 
 distclean: clean
 	rm -rf $(VENV)
+
+# The sampled-loop prediction (bellowpair tuning) against the emulated rig: 27 points over
+# k_U, rate, gains and load, in simulated time on 2 processes (~2 min); docs/sampled.md.
+sampled-check: install
+	$(BP) tuning --emulator-check build/sampled

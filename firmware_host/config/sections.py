@@ -248,11 +248,17 @@ class ControlConfig:
 
     @property
     def law_inputs(self) -> tuple:
-        """The law's inputs after ``x_star`` (:data:`~bellowpair.model.controller.
-        LAW_INPUTS`): ``()``, ``(P_c, k_c)`` or ``(P_floor, k_c, w)``, SI."""
+        """``control.law``'s inputs after ``x_star`` (:meth:`inputs_of`)."""
+        return self.inputs_of(self.law)
+
+    def inputs_of(self, law: str) -> tuple:
+        """The inputs of ``law`` after ``x_star`` (:data:`~bellowpair.model.controller.
+        LAW_INPUTS`) from this section: ``()``, ``(P_c, k_c)`` or ``(P_floor, k_c, w)``,
+        SI."""
+        choice("law", law, tuple(LAWS))
         values = {"P_c": self.common_mode_pa, "P_floor": self.pressure_floor_pa,
                   "k_c": self.k_c, "w": self.floor_width_pa}
-        return tuple(values[name] for name, _unit in LAW_INPUTS[self.law])
+        return tuple(values[name] for name, _unit in LAW_INPUTS[law])
 
 
 @dataclass(frozen=True)

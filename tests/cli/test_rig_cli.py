@@ -282,6 +282,35 @@ def test_open_loop_without_a_table_is_refused():
     assert main(["rig", "--config", str(EMULATED), "--controller", "open_loop"]) == 2
 
 
+@pytest.mark.parametrize("extra, message", [
+    (["--controller", "pid"], "--controller pid needs --pid FILE"),
+    (["--controller", "open_loop", "--table", "t.json", "--law", "floor"],
+     "--law is for --controller energy_shaping, not open_loop"),
+    (["--pid", "pid.json"], "--pid is for --controller pid"),
+    (["--law", "cocontraction", "--k-c", "-1"], "control.k_c = -1.0"),
+    (["--law", "cocontraction", "--common-mode-pa", "3e5"], "control.common_mode_pa = "
+                                                           "300000.0"),
+])
+def test_bad_controller_options_exit_2_naming_them(extra, message, capsys):
+    from bellowpair.cli import main
+
+    assert main(["rig", "--config", str(EMULATED), *extra]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+
+
+def test_the_law_options_become_the_config_s_control_keys():
+    from bellowpair.cli import build_parser
+    from bellowpair.cli.rig import config_from_args
+
+    args = build_parser().parse_args(["rig", "--config", str(EMULATED), "--law", "floor",
+                                      "--pressure-floor-pa", "350", "--k-c", "2"])
+    control = config_from_args(args).control
+    assert (control.law, control.law_inputs) == ("floor", (350.0, 2.0, 50.0))
+    plain = config_from_args(build_parser().parse_args(["rig", "--config", str(EMULATED)]))
+    assert plain.control.law == "shipped"  # the file's
+
+
 def test_bad_run_options_are_refused_before_the_boards_are_touched(tmp_path, emulated_rig):
     emu, udp_port = emulated_rig
     existing = tmp_path / "old.csv"

@@ -101,13 +101,141 @@ def _cmd_generate(args) -> int:
     return 0
 
 
-def _cmd_tuning(args) -> int:
+#: The options that ask for the sampled loop (besides --config).
+_SAMPLED_OPTIONS = ("rate_hz", "k_u", "stepper_mapping", "velocity_cutoff_hz", "tick_phase_ms",
+                    "choose_k_u", "suggest_gains", "load_g", "x_star", "law")
+
+
+def _tuning_inputs(args):
+    """``(model, phys, gains, config)`` of the tuning command: from ``--config`` (its model,
+    parameters and gains; ``--model`` and the gain options override) or from ``--model`` and
+    the gain options alone (``config`` None)."""
+    from bellowpair.model.params import Gains
     from .gains import gains_from_args
-    from .models import model_from_args, model_label
+    from .models import model_from_args
+
+    if args.config is None:
+        model, phys = model_from_args(args)
+        return model, phys, gains_from_args(args), None
+    from bellowpair.firmware_host.config import load_config
+    from bellowpair.verify.tuning import gains_from_file
+
+    config = load_config(args.config, model=args.model,
+                         overrides={"control.allow_unstable": True})
+    gains = config.control.gains
+    if args.gains is not None:
+        gains = Gains.preset(args.gains)
+    changes = dict(gains_from_file(args.gains_file)) if args.gains_file else {}
+    for name in ("k_p", "k_m", "k_i", "alpha"):
+        if getattr(args, name) is not None:
+            changes[name] = float(getattr(args, name))
+    if changes:
+        gains = gains.replace(**changes)
+    return config.compiled_model, config.phys, gains, config
+
+
+def _sampled_rig(args, config):
+    """The :class:`~bellowpair.verify.sampled.SampledRig` of the tuning command's options
+    (a ``--config``'s rig, or the host loop's defaults), and where it came from."""
+    from bellowpair.firmware_host.config.sections import ControlConfig, FilterConfig
+    from bellowpair.verify.sampled import SampledRig
+
+    changes = {}
+    if args.rate_hz is not None:
+        changes["sample_rate_hz"] = args.rate_hz
+    if args.k_u is not None:
+        changes["k_U"] = args.k_u
+    if args.stepper_mapping is not None:
+        changes["stepper_mapping"] = args.stepper_mapping
+    if args.velocity_cutoff_hz is not None:
+        changes["velocity_cutoff_hz"] = args.velocity_cutoff_hz
+    if args.tick_phase_ms is not None:
+        changes["tick_phase_s"] = args.tick_phase_ms * 1e-3
+    if config is not None:
+        return SampledRig.from_config(config, **changes), Path(args.config).name
+    defaults = {f: ControlConfig.__dataclass_fields__[f].default
+                for f in ("sample_rate_hz", "k_U", "stepper_mapping")}
+    defaults["velocity_cutoff_hz"] = FilterConfig.__dataclass_fields__[
+        "velocity_cutoff_hz"].default
+    defaults.update(changes)
+    return SampledRig(**defaults), "the host loop's defaults (no --config)"
+
+
+def _print_sampled(res, label, load_g) -> None:
+    r = res.rig
+    mapping = (f"k_U = {r.k_U:.4g} (gain form)" if r.stepper_mapping == "gain"
+               else "the min-jerk 2dt form")
+    print(f"sampled loop ({label}): {r.sample_rate_hz:g} Hz, {mapping}, velocity filter "
+          f"{r.velocity_cutoff_hz:g} Hz, pressure filter "
+          f"{'off' if r.pressure_cutoff_hz is None else f'{r.pressure_cutoff_hz:g} Hz'}, "
+          f"syringe {r.syringe_area_m2:.4g} m^2, firmware tick {r.tick_hz:.5g} Hz; law "
+          f"{res.law}; load {load_g:g} g ({res.load_n:.4g} N), x* = {res.x_star_m:g} m")
+    phases = [b[0] for b in res.by_phase]
+    span = (f"{phases[0] * 1e3:.1f} ms" if len(phases) == 1 else
+            f"{phases[0] * 1e3:.1f}-{phases[-1] * 1e3:.1f} ms")
+    mode = f"{res.frequency_hz:.3g} Hz" if res.frequency_hz > 0 else "a real mode"
+    tau = (f", time constant {1 / res.decay_rate_per_s:.3g} s" if res.decay_rate_per_s > 0
+           else "")
+    print(f"  {'stable' if res.stable else 'UNSTABLE'}: spectral radius "
+          f"{res.spectral_radius:.6f} per cycle (worst over the tick phases {span}, at "
+          f"{res.worst_phase_s * 1e3:.1f} ms), dominant mode decay "
+          f"{res.decay_rate_per_s:.4g} 1/s{tau}, {mode}")
+    neutral = ", ".join(f"{abs(e):.9f}" for e in res.neutral_eigenvalues) or "none"
+    print(f"  neutral modes (the equilibrium set's {len(res.neutral_eigenvalues)} "
+          f"direction(s), excluded): |eigenvalue| {neutral}")
+    print(f"  the continuous closed loop at the same equilibrium, for comparison: decay "
+          f"{res.continuous_decay_rate_per_s:.4g} 1/s, {res.continuous_frequency_hz:.3g} Hz; "
+          f"one plunger step is {res.step_pressure_pa:.3g} Pa in the smallest actuator "
+          "(whole steps are not modelled)")
+
+
+def _tuning_law(args):
+    """``(law, law_options)``: ``--law`` (else a ``--config``'s ``control.law``, else
+    shipped) and its extra values: the config's, then ``--law-option NAME=VALUE``."""
+    from bellowpair.model.errors import ParameterError
+    from bellowpair.model.validate import real
+    from bellowpair.verify.sampled import law_function, law_inputs
+
+    config = getattr(args, "_config", None)
+    ctl = getattr(config, "control", None)
+    law = args.law or getattr(ctl, "law", None) or "shipped"
+    law_function(law)
+    options = {}
+    if ctl is not None and getattr(ctl, "law", None) == law and hasattr(ctl, "law_inputs"):
+        options.update(zip(law_inputs(law), ctl.law_inputs))
+    for text in args.law_option:
+        name, sep, value = text.partition("=")
+        if not sep or name.strip() not in law_inputs(law):
+            raise ParameterError("--law-option", text,
+                                 f"NAME=VALUE with NAME one of the law {law}'s inputs: "
+                                 f"{', '.join(law_inputs(law)) or 'none'}")
+        try:
+            number = float(value)
+        except ValueError:
+            number = value
+        options[name.strip()] = real(f"--law-option {name.strip()}", number, None,
+                                     "a finite number (SI)")
+    return law, options
+
+
+def _cmd_tuning(args) -> int:
+    from bellowpair.model.errors import ParameterError
+    from .models import model_label
     from bellowpair.verify.tuning import admissible_region_plot, check_tuning
 
-    model, phys = model_from_args(args)
-    gains = gains_from_args(args)
+    if args.emulator_check is not None:
+        return _cmd_sampled_check(args)
+    model, phys, gains, config = _tuning_inputs(args)
+    args._config = config
+    sampled = config is not None or bool(args.law_option) or any(
+        getattr(args, name) is not None and getattr(args, name) is not False
+        for name in _SAMPLED_OPTIONS)
+    rig = label = None
+    if sampled:  # every option is checked before anything is computed or written
+        rig, label = _sampled_rig(args, config)
+        if args.load_g is not None and not args.load_g >= 0:
+            raise ParameterError("--load-g", args.load_g, "a mass >= 0 g")
+        _tuning_law(args)
     _output_folder(args.out)
     report = check_tuning(gains, phys, epsilon=args.epsilon)
     m = report.mass
@@ -133,12 +261,62 @@ def _cmd_tuning(args) -> int:
     png = admissible_region_plot(phys, Path(args.out) / "tuning_region.png",
                                  gains_marks={"under test": gains}, epsilon=args.epsilon)
     print(f"wrote {png}")
+    sampled_ok = True
+    if sampled:
+        sampled_ok = _tuning_sampled(args, phys, gains, rig, label)
     if not report.holds:
         print(f"the tuning FAILS: {', '.join(c.name for c in report.failures)}")
         return 1
     print("the tuning satisfies Proposition 2" + (" and Remark 3" if args.epsilon else "")
-          + " over the whole envelope")
-    return 0
+          + " over the whole envelope" + ("" if not sampled else
+                                          "; the sampled loop is " +
+                                          ("stable" if sampled_ok else "UNSTABLE")))
+    return 0 if sampled_ok else 1
+
+
+def _tuning_sampled(args, phys, gains, rig, label) -> bool:
+    """The sampled-loop part of ``tuning``: the prediction, and ``--choose-k-u`` /
+    ``--suggest-gains``; True if the loop it leaves is stable."""
+    from bellowpair.firmware_host.emulator.physics import G_M_PER_S2
+    from bellowpair.verify.sampled import choose_k_u, sampled_loop, suggest_gains
+
+    load_g = 0.0 if args.load_g is None else args.load_g
+    law, law_options = _tuning_law(args)
+    options = dict(x_star_m=args.x_star, load_n=load_g * 1e-3 * G_M_PER_S2, law=law,
+                   law_options=law_options)
+    res = sampled_loop(phys, gains, rig, **options)
+    _print_sampled(res, label, load_g)
+    stable = res.stable
+    if args.suggest_gains:
+        sug = suggest_gains(phys, gains, rig, **options)
+        print(f"  {sug.summary()}")
+        g = sug.gains
+        print(f"  (set [control.gains] k_p = {g.k_p:g}, k_m = {g.k_m:g}, k_i = {g.k_i:g}, "
+              f"alpha = {g.alpha:g} and control.k_U = {sug.choice.k_U:.3g} in the rig file)")
+        stable = sug.choice.result.stable
+    elif args.choose_k_u:
+        choice = choose_k_u(phys, gains, rig, **options)
+        print(f"  {choice.summary()}")
+        print(f"  (set control.k_U = {choice.k_U:.3g} and control.stepper_mapping = "
+              f"\"gain\" in the rig file)")
+        stable = choice.result.stable
+    return stable
+
+
+def _cmd_sampled_check(args) -> int:
+    """``tuning --emulator-check OUT``: the sampled-loop prediction against the emulated rig
+    on the validation grid (``make sampled-check``)."""
+    from bellowpair.firmware_host.analysis.sampled_check import run_validation
+    from bellowpair.firmware_host.config import EMULATED_CONFIG
+
+    base = EMULATED_CONFIG if args.config is None else Path(args.config)
+    out = _output_folder(args.emulator_check, "--emulator-check")
+    summary = run_validation(out, base=base, noise=args.emulator_noise,
+                             slips=args.emulator_noise, progress=print)
+    print((out / "validation.md").read_text().rstrip())
+    print(f"wrote {out / 'validation.json'}, {out / 'validation.md'} and the logs in "
+          f"{out / 'logs'}/ ({summary['wall_s']:.0f} s)")
+    return 0 if summary["agree"] == summary["n_points"] else 1
 
 
 def _cmd_verify(args) -> int:
@@ -297,19 +475,71 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--rtol", type=float, default=1e-10, help="solve_ivp relative tolerance")
     s.set_defaults(func=_cmd_simulate)
 
-    t = sub.add_parser("tuning", help="check a tuning against Proposition 2 / Remark 3",
+    t = sub.add_parser("tuning", help="check a tuning against Proposition 2 / Remark 3 and "
+                                      "the sampled loop the rig runs",
                        description="Check the stability conditions of Proposition 2 (and "
                                    "Remark 3 for epsilon > 0) over the validity envelope, with "
                                    "a rigorous (interval) enclosure of the mass M(x); print "
                                    "the conditions, the margin and the binding one, and plot "
-                                   "the admissible (alpha, k_m) region.  Exit 1 if the tuning "
-                                   "fails.")
+                                   "the admissible (alpha, k_m) region.  With a rig (--config, "
+                                   "or any of the sampled-loop options), also the sampled loop "
+                                   "as the rig runs it (rate, one-cycle delays, hold, filter, "
+                                   "observer Euler step, stepper mapping, the firmware's "
+                                   "spreading), linearised at the equilibrium: its spectral "
+                                   "radius and dominant mode (docs/sampled.md); --choose-k-u "
+                                   "chooses k_U.  Exit 1 if the tuning fails or the sampled "
+                                   "loop is unstable.")
     add_gain_arguments(t)
+    t.set_defaults(gains=None)  # a --config's gains unless a preset is given
     add_model_argument(t)
     t.add_argument("--epsilon", type=float, default=0.0,
                    help="Remark 3: bound on c of dF/dt = c xdot, N/m (default 0)")
     t.add_argument("--out", default="build/verify",
                    help="folder of tuning_region.png (default: build/verify)")
+    sl = t.add_argument_group("the sampled loop", "the rig the loop runs on: a rig file, "
+                                                   "then single overrides")
+    sl.add_argument("--config", metavar="RIG.toml", default=None,
+                    help="rig configuration: its model, gains, control.sample_rate_hz, "
+                         "control.k_U, control.stepper_mapping, filters, syringe and "
+                         "firmware.tick_hz")
+    sl.add_argument("--rate-hz", type=float, default=None,
+                    help="loop rate, Hz (default: the rig's, or 20.84)")
+    sl.add_argument("--k-u", type=float, default=None,
+                    help="k_U of the gain mapping (dimensionless; default: the rig's, or 6)")
+    sl.add_argument("--stepper-mapping", choices=["gain", "min_jerk_2dt"], default=None,
+                    help="gain (x_s* = x_s0 + k_U 16 U dt/(15 S)) or min_jerk_2dt (Remark 2)")
+    sl.add_argument("--velocity-cutoff-hz", type=float, default=None,
+                    help="the filtered differentiator's cut-off, Hz (default: the rig's, or "
+                         "2)")
+    sl.add_argument("--tick-phase-ms", type=float, default=None,
+                    help="the firmware tick's phase after the request, ms (default: every "
+                         "phase the loop can be in, the worst reported)")
+    sl.add_argument("--load-g", type=float, default=None,
+                    help="mass on the pulley, g (a constant force in -x; default 0)")
+    sl.add_argument("--x-star", type=float, default=None,
+                    help="setpoint, m (default: 0 for the paper's pair, the axis' middle "
+                         "otherwise)")
+    sl.add_argument("--law", default=None,
+                    help="control law of bellowpair.model.controller by name (default: the "
+                         "rig's control.law, or shipped)")
+    sl.add_argument("--law-option", metavar="NAME=VALUE", action="append", default=[],
+                    help="one of the law's extra values, SI (cocontraction: P_c, k_c; floor: "
+                         "P_floor, k_c, w); repeatable; default the rig's, or the model's "
+                         "defaults")
+    sl.add_argument("--choose-k-u", action="store_true",
+                    help="choose k_U: the fastest predicted decay that stays stable with "
+                         "k_U off by a factor 1.25 either way")
+    sl.add_argument("--suggest-gains", action="store_true",
+                    help="also suggest gains (the tuning times 0.5, 1 or 2 in each gain, "
+                         "within Proposition 2's conditions), each with its k_U")
+    sl.add_argument("--emulator-check", metavar="OUT", default=None,
+                    help="instead: validate the sampled-loop prediction on the emulated rig "
+                         "(a grid of 27 points over k_U, rate, gains, load; --config: the "
+                         "rig they change, default rig_emulated.toml); write OUT/"
+                         "validation.json, validation.md and the logs (make sampled-check)")
+    sl.add_argument("--emulator-noise", action="store_true",
+                    help="with --emulator-check: sensor noise and slipped ticks on (default "
+                         "off)")
     t.set_defaults(func=_cmd_tuning)
 
     v = sub.add_parser("verify", help="check Section III's claims; write build/verify.json",
@@ -335,6 +565,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=_cmd_bench)
 
     from . import analysis
+    from . import pid
     from . import rig
 
     r = sub.add_parser("rig", help="run the host loop on the live rig (or an emulator)",
@@ -374,6 +605,16 @@ def build_parser() -> argparse.ArgumentParser:
                                     "provenance.")
     analysis.add_calibrate_arguments(ca)
     ca.set_defaults(func=analysis.run_calibrate)
+
+    pt = sub.add_parser("pid-tune", help="relay-tune the PID baseline -> PID.json",
+                        description="Run a relay-feedback experiment (Astrom-Hagglund) through "
+                                    "the host loop on the emulator or the rig, estimate the "
+                                    "ultimate gain and period, and save the PID baseline's "
+                                    "gains from a stated rule with their provenance "
+                                    "(docs/pid.md).  Exit 1 if the relay gave no estimate, "
+                                    "2 on bad input (nothing moved).")
+    pid.add_pid_tune_arguments(pt)
+    pt.set_defaults(func=pid.run_pid_tune)
 
     ex = sub.add_parser("experiments", help="Section IV-B on the emulator (make experiments)",
                         description="Fig. 5b (loads, energy shaping vs open loop), Fig. 5a "

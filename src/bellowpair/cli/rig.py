@@ -100,11 +100,13 @@ def add_rig_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", action="append", metavar="DEVICE",
                    help="candidate serial port for pumps with port = auto (repeatable; "
                         "default: every serial port of this machine)")
-    p.add_argument("--controller", choices=("energy_shaping", "open_loop"),
+    p.add_argument("--controller", choices=("energy_shaping", "open_loop", "pid"),
                    default="energy_shaping",
-                   help="energy_shaping (the generated law) or open_loop (a calibrated "
-                        "lookup table, --table)")
+                   help="energy_shaping (the generated law, --law), open_loop (a calibrated "
+                        "lookup table, --table) or pid (the PID baseline, --pid)")
     p.add_argument("--table", type=Path, help="open-loop table JSON (bellowpair calibrate)")
+    p.add_argument("--pid", type=Path, metavar="PID.json",
+                   help="the PID baseline's tuning (bellowpair pid-tune)")
     p.add_argument("--calibration-timeout-s", type=float, default=None,
                    help="bound on the pumps' calibration, s (default: from the config's "
                         "[firmware]: the longest travel at the calibration speed, the stable "
@@ -112,6 +114,13 @@ def add_rig_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _controller(args, config):
+    if args.table is not None and args.controller != "open_loop":
+        raise ValueError("--table is for --controller open_loop")
+    if args.pid is not None and args.controller != "pid":
+        raise ValueError("--pid is for --controller pid")
+    if args.controller != "energy_shaping" and getattr(args, "law", None) is not None:
+        raise ValueError(f"--law is for --controller energy_shaping, not "
+                         f"{args.controller}")
     if args.controller == "open_loop":
         if args.table is None:
             raise ValueError("--controller open_loop needs --table FILE (from bellowpair "
@@ -120,9 +129,13 @@ def _controller(args, config):
 
         return OpenLoopController(OpenLoopTable.load(args.table),
                                   syringe_area_m2=config.syringe_area_m2)
-    if args.table is not None:
-        raise ValueError("--table is for --controller open_loop")
-    return None  # the loop's default: the energy-shaping controller
+    if args.controller == "pid":
+        if args.pid is None:
+            raise ValueError("--controller pid needs --pid FILE (from bellowpair pid-tune)")
+        from bellowpair.firmware_host.pid import PIDController
+
+        return PIDController.load(args.pid, config)
+    return None  # the loop's default: the energy-shaping controller of control.law
 
 
 def run_rig(args) -> int:
