@@ -11,6 +11,9 @@ from pathlib import Path
 
 import pytest
 
+#: Every test runs the console script (a subprocess): not part of --fast.
+pytestmark = pytest.mark.subprocess
+
 EXE = shutil.which("bellowpair", path=str(Path(sys.executable).parent))
 REPO = Path(__file__).resolve().parents[2]
 EMULATED = str(REPO / "firmware_host" / "rig_emulated.toml")
@@ -53,6 +56,19 @@ def test_choose_k_u(tmp_path):
     k = float(re.search(r"chosen k_U = ([0-9.]+)", proc.stdout).group(1))
     assert 0.6 < k < 0.97
     assert "set control.k_U" in proc.stdout
+
+
+def test_stiffen(tmp_path):
+    proc = run("--config", EMULATED, "--load-g", "100", "--x-star", "0.0005", "--stiffen",
+               "--out", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    m = re.search(r"stiffened: suggested gains k_p = ([0-9.]+), k_m = 4, k_i = 10, alpha = 10 "
+                  r"with k_U = ([0-9.]+): predicted decay ([0-9.]+) 1/s", proc.stdout)
+    assert m, proc.stdout
+    k_p, k_u, decay = map(float, m.groups())
+    assert k_p > 64 and 0 < k_u < 1 and decay > 2.0
+    assert "stable up to twice that k_p" in proc.stdout
+    assert f"set control.gains.k_p = {k_p:g}" in proc.stdout
 
 
 def test_single_options_without_a_rig_file_and_other_models(tmp_path):

@@ -22,7 +22,7 @@ from bellowpair.model import ParameterError
 from bellowpair.model.modelfile import load_model
 from bellowpair.model.params import ModelParams
 from bellowpair.verify.sampled import (SampledRig, choose_k_u, law_function, loop_map,
-                                       sampled_loop, stepper_gain)
+                                       sampled_loop, stepper_gain, stiffen)
 
 X_STAR = 0.5e-3
 LOAD = 0.05 * G_M_PER_S2  # 50 g on the pulley
@@ -197,6 +197,28 @@ def test_choose_k_u_for_the_emulated_rig(config):
     for k in (0.7, 15 / 16):
         assert c.result.decay_rate_per_s > _result(config, k_U=k).decay_rate_per_s
     assert c.result.rig.k_U == c.k_U and c.result.stable
+
+
+def test_stiffen_raises_k_p_to_what_the_sampled_loop_allows_with_a_margin(config):
+    """k_p is in none of Proposition 2's conditions; the sampled loop bounds it.  The choice
+    is stable at twice its k_p (its k_U kept), the next step up is not admissible, and it
+    decays faster than the paper's k_p = 4 with its own best k_U."""
+    gains = config.control.gains
+    rig = SampledRig.from_config(config)
+    s = stiffen(config.phys, gains, rig, x_star_m=X_STAR, load_n=LOAD)
+    g, k_u = s.gains, s.choice.k_U
+    assert (g.k_m, g.k_i, g.alpha) == (gains.k_m, gains.k_i, gains.alpha)
+    assert g.k_p > 16 * gains.k_p
+    at = rig.replace(k_U=k_u, stepper_mapping="gain")
+    assert sampled_loop(config.phys, g.replace(k_p=2 * g.k_p), at, x_star_m=X_STAR,
+                        load_n=LOAD).stable
+    # Somewhere above the choice the loop does go unstable (what bounds k_p).
+    assert not sampled_loop(config.phys, g.replace(k_p=8 * g.k_p), at, x_star_m=X_STAR,
+                            load_n=LOAD).stable
+    paper = choose_k_u(config.phys, gains, rig, x_star_m=X_STAR, load_n=LOAD)
+    assert s.choice.result.decay_rate_per_s > 5 * paper.result.decay_rate_per_s
+    with pytest.raises(ParameterError, match="margin = 1.0"):
+        stiffen(config.phys, gains, rig, margin=1.0, x_star_m=X_STAR, load_n=LOAD)
 
 
 # --------------------------------------------------------------------------------------

@@ -103,7 +103,7 @@ def _cmd_generate(args) -> int:
 
 #: The options that ask for the sampled loop (besides --config).
 _SAMPLED_OPTIONS = ("rate_hz", "k_u", "stepper_mapping", "velocity_cutoff_hz", "tick_phase_ms",
-                    "choose_k_u", "suggest_gains", "load_g", "x_star", "law")
+                    "choose_k_u", "suggest_gains", "stiffen", "load_g", "x_star", "law")
 
 
 def _tuning_inputs(args):
@@ -278,7 +278,7 @@ def _tuning_sampled(args, phys, gains, rig, label) -> bool:
     """The sampled-loop part of ``tuning``: the prediction, and ``--choose-k-u`` /
     ``--suggest-gains``; True if the loop it leaves is stable."""
     from bellowpair.firmware_host.emulator.physics import G_M_PER_S2
-    from bellowpair.verify.sampled import choose_k_u, sampled_loop, suggest_gains
+    from bellowpair.verify.sampled import choose_k_u, sampled_loop, stiffen, suggest_gains
 
     load_g = 0.0 if args.load_g is None else args.load_g
     law, law_options = _tuning_law(args)
@@ -287,7 +287,14 @@ def _tuning_sampled(args, phys, gains, rig, label) -> bool:
     res = sampled_loop(phys, gains, rig, **options)
     _print_sampled(res, label, load_g)
     stable = res.stable
-    if args.suggest_gains:
+    if args.stiffen:
+        sug = stiffen(phys, gains, rig, **options)
+        print(f"  stiffened: {sug.summary()}; stable up to twice that k_p")
+        g = sug.gains
+        print(f"  (set control.gains.k_p = {g.k_p:g} and control.k_U = {sug.choice.k_U:.3g} "
+              "in the rig file)")
+        stable = sug.choice.result.stable
+    elif args.suggest_gains:
         sug = suggest_gains(phys, gains, rig, **options)
         print(f"  {sug.summary()}")
         g = sug.gains
@@ -532,6 +539,10 @@ def build_parser() -> argparse.ArgumentParser:
     sl.add_argument("--suggest-gains", action="store_true",
                     help="also suggest gains (the tuning times 0.5, 1 or 2 in each gain, "
                          "within Proposition 2's conditions), each with its k_U")
+    sl.add_argument("--stiffen", action="store_true",
+                    help="raise k_p as far as the sampled loop allows (Proposition 2 does not "
+                         "bound it): the fastest predicted decay whose loop stays stable at "
+                         "twice that k_p, each with its k_U (docs/control.md)")
     sl.add_argument("--emulator-check", metavar="OUT", default=None,
                     help="instead: validate the sampled-loop prediction on the emulated rig "
                          "(a grid of 27 points over k_U, rate, gains, load; --config: the "

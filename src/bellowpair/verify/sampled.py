@@ -87,6 +87,7 @@ from bellowpair.model.validate import choice, real
 
 __all__ = ["SampledRig", "SampledResult", "KUChoice", "GainSuggestion", "LAW_FUNCTIONS",
            "law_function", "sampled_loop", "equilibrium", "choose_k_u", "suggest_gains",
+           "stiffen",
            "linear_cycle", "loop_map", "law_inputs", "TICK_HZ", "STEPPER_MAPPINGS", "STABLE_BELOW"]
 
 #: The newer firmware's tick [Hz] (a 125 Hz timer divided by 6).
@@ -1294,3 +1295,68 @@ def suggest_gains(phys, gains: Gains, rig: SampledRig, *, factors=(0.5, 1.0, 2.0
     g, c = best
     c = choose_k_u(phys, g, rig, min_margin=coarse["min_margin"], **options)
     return GainSuggestion(gains=g, choice=c, tried=tried)
+
+
+def stiffen(phys, gains: Gains, rig: SampledRig, *, margin: float = 2.0,
+            k_p_max: float | None = None, step: float = math.sqrt(2.0),
+            min_margin: float = 1.25, **options) -> GainSuggestion:
+    """The stiffest desired potential ``k_p`` the sampled loop allows: the law made faster by
+    accounting for the sampling, the delays and the steppers (``k_m, k_i, alpha`` kept).
+
+    ``k_p`` enters none of Proposition 2's conditions (:func:`~.tuning.check_tuning` holds
+    for every ``k_p > 0`` if it holds for one): what bounds it is the sampled loop.  From
+    ``gains.k_p`` upwards by factors ``step``, each ``k_p`` gets its ``k_U``
+    (:func:`choose_k_u`, margin ``min_margin``); it is admissible if the loop is still
+    stable at ``margin`` times that ``k_p`` with the same ``k_U`` (a gain margin on the
+    stiffness: a plant stiffer or softer than the model, a load, a late tick).  The
+    admissible ``k_p`` of the largest predicted decay is returned.
+
+    Parameters
+    ----------
+    phys, gains, rig, **options
+        As :func:`choose_k_u` (``x_star_m``, ``load_n``, ``law``, ``plants``, ...).
+    margin : float
+        The stiffness gain margin, > 1 (default 2).
+    k_p_max : float, optional
+        Where the scan stops [N/m] (default ``gains.k_p * 2**12``).
+    step : float
+        The scan's factor, > 1.
+    min_margin : float
+        ``k_U``'s margin for :func:`choose_k_u`.
+
+    Raises
+    ------
+    ParameterError
+        A bad value, or not even ``gains.k_p`` is admissible.
+    """
+    _check_gains(gains)
+    real("margin", margin, lambda v: v > 1, "> 1 (a factor on k_p)")
+    real("step", step, lambda v: v > 1, "> 1")
+    k_p_max = gains.k_p * 2.0 ** 12 if k_p_max is None else real(
+        "k_p_max", k_p_max, lambda v: v >= gains.k_p, f">= k_p = {gains.k_p:g} N/m")
+    best = None
+    tried = 0
+    k_p = gains.k_p
+    while k_p <= k_p_max * (1 + 1e-12):
+        g = gains.replace(k_p=float(k_p))
+        tried += 1
+        try:
+            c = choose_k_u(phys, g, rig, n=16, min_margin=min_margin, **options)
+        except ParameterError:
+            break  # no stable k_U at this stiffness: stiffer is worse
+        plants = options.get("plants", ())
+        rest = {k: v for k, v in options.items() if k != "plants"}
+        stiff_ok = all(sampled_loop(phys, g.replace(k_p=float(k_p * margin)),
+                                    rig.replace(k_U=c.k_U, stepper_mapping="gain"),
+                                    plant_phys=pl, **rest).stable
+                       for pl in (None, *plants))
+        if not stiff_ok:
+            break
+        if best is None or c.result.decay_rate_per_s > best.choice.result.decay_rate_per_s:
+            best = GainSuggestion(gains=g, choice=c, tried=tried)
+        k_p *= step
+    if best is None:
+        raise ParameterError("gains.k_p", gains.k_p,
+                             f"a stiffness whose sampled loop stays stable at {margin:g} times "
+                             "it (none: lower k_p, or change the rate or the other gains)")
+    return GainSuggestion(gains=best.gains, choice=best.choice, tried=tried)
