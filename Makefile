@@ -10,7 +10,7 @@ STAMP  := $(VENV)/.installed
 SOURCES := pyproject.toml setup.py MANIFEST.in $(wildcard src/bellowpair/*.c \
            src/bellowpair/*.h generated/*)
 
-.PHONY: install generate generate-check verify simulate test test-fast bench demo rig-demo experiments clean distclean
+.PHONY: install generate generate-check verify simulate test test-fast bench demo rig-demo experiments sampled-check clean distclean
 
 install: $(STAMP)
 
