@@ -136,3 +136,30 @@ def test_the_smooth_minimum_of_a_log_is_below_its_minimum(runs):
     assert (low <= data["P1"] + 1e-9).all() and (low <= data["P2"] + 1e-9).all()
     with pytest.raises(ParameterError, match="quantity = 'median'"):
         common_mode(data, "median")
+
+
+@pytest.mark.slow
+@pytest.mark.subprocess  # the three pistons' extension is built on demand the first time
+def test_three_pistons_hold_their_two_null_space_coordinates(tmp_path):
+    """N = 3: the mean pressure at P_c and the two same-side pistons at one pressure (eta_2 =
+    P1 - P2), through the Fig. 6 schedule with 50 g; the paper's law drifts by kPa."""
+    from bellowpair.firmware_host.config import EMULATED_THREE_CONFIG
+
+    runs = {}
+    for law in ("cocontraction", "shipped"):
+        config = load_config(EMULATED_THREE_CONFIG, {"control.law": law,
+                                                     "setpoint.schedule": FIG6})
+        path = tmp_path / f"{law}.csv"
+        with EmulatedRig(load_g=50.0, seed=0)(config) as rig:
+            result = rig.run(path, duration_s=60.0, overwrite=True)
+        assert result.status == "completed", result.message
+        runs[law] = read_log(path)
+    held = common_mode_drift(runs["cocontraction"], setpoint_pa=1000.0)
+    assert held["relative_drift"] <= 0.05, held
+    assert _settled_accuracy(runs["cocontraction"]) <= BAND_M
+    control = runs["cocontraction"].control_only()
+    stats = error_statistics(runs["cocontraction"])
+    last = control["t"] >= stats.segments[-1].settled_at_s
+    difference = control["P1"][last] - control["P2"][last]
+    assert abs(difference.mean()) <= STEP_PA  # eta_2: equal within a step
+    assert common_mode_drift(runs["shipped"])["drift_pa"] > 20 * held["drift_pa"]
