@@ -55,6 +55,13 @@ def test_bench_quick_writes_every_figure(quick_bench):
     for s in step["detail"].values():
         assert 0 < s["p10"] <= s["median"] <= s["p90"] and s["n_repeats"] == 3
     assert step["casadi_over_extension"] == pytest.approx(step["casadi_ns"] / step["extension_ns"])
+    laws = step["laws"]
+    assert set(laws) == {"shipped", "matching", "printed", "cocontraction", "floor"}
+    for law, row in laws.items():
+        assert row["ns"] > 0
+        assert row["over_shipped"] == pytest.approx(row["ns"] / step["extension_ns"])
+    assert laws["cocontraction"]["inputs"] == {"P_c": 1000.0, "k_c": 1.0}
+    assert "controller step, law floor: extension" in stdout
     assert doc["toolchain"]["generate_s"] > 0
     assert {"cpu", "cores", "python", "casadi", "numpy", "compiler"} <= set(doc["machine"])
     assert doc["quick"] is True

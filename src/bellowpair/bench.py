@@ -621,6 +621,7 @@ def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quic
     ctl = compiled.Controller(phys, gains)
     ext_eval = ctl.eval
     ext = _timeit(ext_eval, 200_000 // scale, reps)
+    laws = _bench_laws(phys, gains, scale, reps, _stats(ext)["median"])
 
     f = build(by_name("controller"))
     dm_params = casadi.DM(params)
@@ -666,6 +667,7 @@ def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quic
             "python_over_extension": step["python"]["median"] / step["extension"]["median"],
             "extension_over_raw_c": step["extension"]["median"] / step["raw_c"]["median"],
             "detail": step,
+            "laws": laws,
         },
         "simulation": simulation,
         "batch": batch,
@@ -690,6 +692,23 @@ def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quic
     return result
 
 
+def _bench_laws(phys, gains, scale: int, reps: int, shipped_ns: float) -> dict:
+    """Every control law of the extension, one call each at :data:`STATE` (the
+    co-contraction laws with their default inputs), against the shipped law's call timed in
+    the same run."""
+    from bellowpair import compiled
+    from bellowpair.model.controller import LAW_INPUT_DEFAULTS, LAW_INPUTS
+
+    out = {}
+    for law in compiled.Controller.FUNCTION_OF_LAW:
+        c = compiled.Controller(phys, gains, law=law)
+        extra = tuple(LAW_INPUT_DEFAULTS[name] for name, _unit in LAW_INPUTS[law])
+        stats = _stats(_timeit(c.eval, 200_000 // scale, reps, extra=extra))
+        out[law] = {"ns": stats["median"], "over_shipped": stats["median"] / shipped_ns,
+                    "inputs": dict(zip((n for n, _ in LAW_INPUTS[law]), extra))}
+    return out
+
+
 def format_table(result) -> str:
     d = result["controller_step"]["detail"]
     ext = d["extension"]["median"]
@@ -701,6 +720,9 @@ def format_table(result) -> str:
         s = d[key]
         rows.append((label, f"{s['median']:.0f} ns", f"{s['p10']:.0f}-{s['p90']:.0f} ns",
                      f"{s['median'] / ext:.2f} x extension"))
+    for law, row in result["controller_step"].get("laws", {}).items():
+        rows.append((f"controller step, law {law}: extension", f"{row['ns']:.0f} ns", "",
+                     f"{row['over_shipped']:.2f} x shipped"))
     sm, bt = result["simulation"], result["batch"]
     rows.append(("Fig. 2 F2 20 s: C Dormand-Prince (fast path)", f"{sm['fast_s'] * 1e3:.2f} ms",
                  f"{sm['fast_p10_p90_s'][0] * 1e3:.2f}-{sm['fast_p10_p90_s'][1] * 1e3:.2f} ms",
