@@ -9,25 +9,30 @@ as in the experiments), and the loop's behaviour measured from its log
 
 **The run.**  The pre-fill and the hold, then control with the setpoint ``x* = 0.5 mm``
 from ``t = 0`` and the load hung at ``t = 0`` (as the experiments hung their masses), for
-``duration_s`` (45 s).  Sensor noise **off**: the prediction is about the loop's own
-dynamics, and noise (0.5 mbar, 0.01 mm) would add a floor of ~0.02-0.2 mm that hides a
-slow decay and sustains a lightly damped mode; everything else the rig does stays on
-(mismatch, the firmware's tick and spreading, whole steps, slipped ticks, overruns).
-:func:`noise_check` repeats the verdict points with noise on.
+``duration_s`` (45 s).  By default sensor noise **off** and the firmware's slipped ticks
+**off**: the prediction is about the loop's own dynamics; noise (0.5 mbar, 0.01 mm) adds a
+floor of ~0.02-0.2 mm that hides a slow decay, and each slipped tick delays one move and
+kicks a lightly damped mode.  Everything else the rig does stays on (mismatch, the
+firmware's tick and spreading, whole steps, overruns).  ``run_validation(noise=True,
+slips=True)`` (``tuning --emulator-check OUT --emulator-noise``) runs the same grid with
+both on (docs/sampled.md: every verdict still agrees; 6 of the 27 decay rates miss).
 
 **The measurement** (:func:`measure_log`), on the error ``e = x - x*`` of the control rows
-from ``t_fit0_s`` (4 s: after the load's transient, whose first seconds move the plungers
-at the board's limit):
+from ``t_fit0_s`` (2 s; 1 s after the last clamped target if the clamps stop within the
+first half of the run: after the load's transient, whose first seconds move the plungers at
+the board's limit):
 
 - the envelope ``a(t) = max |e|`` over a window of one period of the observed oscillation
   (twice the mean spacing of the zero crossings of ``e`` after ``t_fit0_s``; 2 s when ``e``
-  crosses zero fewer than twice: a real mode), centred on ``t``;
-- the decay rate ``-slope`` of the least-squares line through ``ln a(t)``, over the samples
-  where ``a`` is above the floor (``floor_m``, 0.01 mm: a few plunger steps' worth of
-  payload motion, where the whole-step rounding takes over) and before ``a`` first reaches
-  its maximum after ``t_fit0_s`` if it grows (a growing mode saturates: the board's 62 steps
-  a tick, the stroke); at least 2 s of samples are required;
-- the frequency: half the inverse of the mean zero-crossing spacing (0 for fewer than two);
+  crosses zero fewer than three times: a real mode), centred on ``t``;
+- the fit window: from ``t_fit0_s`` until ``a`` first falls to the floor (``floor_m``,
+  0.03 mm: a few plunger steps' worth of payload motion, where the whole-step rounding takes
+  over), or, if it grows, until it first reaches its maximum (a growing mode saturates: the
+  board's 62 steps a tick, the stroke);
+- the dominant mode: an order-2 linear prediction (Prony) of ``e`` over the fit window,
+  decimated to ``decimate_s`` (0.2 s), by least squares; its largest root ``z`` gives the
+  decay rate ``-ln|z| / h`` and the frequency ``|arg z| / (2 pi h)`` (``h`` the decimated
+  step); at least 8 decimated samples are required;
 - **stable** when the run completed and the envelope over the last period is below
   ``settle_m`` (0.05 mm), or the decay rate is positive and that envelope is below half its
   value at the start of the fit (a slow decay that has not settled yet); **unstable**
