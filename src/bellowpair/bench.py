@@ -696,7 +696,7 @@ def _bench_laws(phys, gains, scale: int, reps: int, shipped_ns: float) -> dict:
     """Every control law of the extension, one call each at :data:`STATE` (the
     co-contraction laws with their default inputs), against the shipped law's call timed in
     the same run."""
-    from bellowpair import compiled
+    from . import compiled
     from bellowpair.model.controller import LAW_INPUT_DEFAULTS, LAW_INPUTS
 
     out = {}
