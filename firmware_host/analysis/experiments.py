@@ -27,9 +27,12 @@ Pieces
     hardware), and its table saved with its provenance
     (:class:`~bellowpair.firmware_host.openloop.OpenLoopTable`).
 :func:`run_experiments`
-    Calibration, then every run of :func:`plan_runs` (independent: a process pool), each
-    logged under ``OUT/logs/`` with what it is in the log's sidecar, then
-    :func:`~.summary.summarize`.
+    Calibration, the PID's relay tuning (``OUT/pid.json``), then every run of
+    :func:`plan_runs` (independent: a process pool), each logged under ``OUT/logs/`` with
+    what it is in the log's sidecar, then :func:`~.summary.summarize`.  The controllers
+    compared (:attr:`ExperimentPlan.controllers`): the paper's energy shaping, the
+    open-loop table, the relay-tuned PID (:mod:`~bellowpair.firmware_host.pid`) and the
+    two co-contraction laws (energy shaping that also holds the pressures' common mode).
 :func:`~.summary.summarize`
     In :mod:`.summary`: everything in ``summary.json`` / ``summary.md`` and the figures is
     recomputed from the logs (the definitions are there); the summary names each log with
@@ -60,7 +63,7 @@ from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import integer, real
 
 from .openloop_table import table_from_log
-from .summary import CONTROLLERS, ExperimentError, summarize
+from .summary import CONTROLLERS, FIG6_CONTROLLERS, ExperimentError, summarize
 
 __all__ = ["CalibrationResult", "calibrate", "ExperimentPlan", "RunSpec", "plan_runs",
            "place_plan", "run_experiments", "DEFAULT_LEVEL_MAX_M"]
@@ -278,6 +281,16 @@ class ExperimentPlan:
     fig6_duration_s : float
     base_seed : int
         The noise seed of every run but the repetitions.
+    controllers : tuple of str
+        The controllers of Fig. 5b, in the summary's order: any of
+        :data:`~.summary.CONTROLLERS` (default: all five -- the paper's energy shaping,
+        the open loop, the relay-tuned PID, the co-contraction laws ``cocontraction`` and
+        ``floor``).  The 0 g table check runs with ``open_loop``; Fig. 5a is energy shaping
+        only, whatever this says.
+    fig6_controllers : tuple of str
+        The controllers of Fig. 6 (default :data:`~.summary.FIG6_CONTROLLERS`: every
+        feedback law; ``open_loop`` may be added, and :func:`run_experiments` then refuses a
+        table that does not cover the Fig. 6 setpoints).
     sweep : dict
         :func:`calibrate`'s sweep options (``n_per_side``, ``dwell_s``, ``ramp_s``; also
         ``d_max_m`` or ``dx_max_m``, ``split``, ``kind``, ``x_ref_m``; the largest level
@@ -299,6 +312,8 @@ class ExperimentPlan:
     fig6_schedule: str = "0:0.001,20:-0.001,40:0"
     fig6_duration_s: float = 60.0
     base_seed: int = 0
+    controllers: tuple = CONTROLLERS
+    fig6_controllers: tuple = FIG6_CONTROLLERS
     sweep: dict = field(default_factory=lambda: {"n_per_side": 4, "dwell_s": 4.0,
                                                  "ramp_s": 1.0})
 
@@ -340,6 +355,18 @@ class ExperimentPlan:
             object.__setattr__(self, name, real(name, getattr(self, name), ok, allowed))
         object.__setattr__(self, "base_seed", integer("base_seed", self.base_seed,
                                                       lambda v: v >= 0, "an integer >= 0"))
+        for name, empty_ok in (("controllers", False), ("fig6_controllers", True)):
+            value = getattr(self, name)
+            if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
+                raise ParameterError(name, value, f"a sequence of controller names "
+                                     f"({', '.join(CONTROLLERS)})")
+            value = tuple(value)
+            bad = [c for c in value if c not in CONTROLLERS]
+            if bad or len(set(value)) != len(value) or (not value and not empty_ok):
+                raise ParameterError(name, list(value), f"{'' if empty_ok else 'at least one '}"
+                                     f"distinct controller name(s) of "
+                                     f"{', '.join(CONTROLLERS)}")
+            object.__setattr__(self, name, value)
         schedule = SetpointSchedule.parse(self.fig6_schedule)
         if schedule.end_s >= self.fig6_duration_s:
             raise ParameterError("fig6_duration_s", self.fig6_duration_s,
@@ -434,7 +461,8 @@ class RunSpec:
     name : str
         The log's stem (``fig5b_open_loop_100g``).
     figure : {"fig5a", "fig5b", "fig6", "table_check"}
-    controller : {"energy_shaping", "open_loop"}
+    controller : str
+        One of :data:`~.summary.CONTROLLERS`.
     load_g : float
     seed : int
     schedule : str
@@ -453,11 +481,14 @@ class RunSpec:
     duration_s: float
     after_s: float | None
 
-    def metadata(self, table_path: Path | None) -> dict:
+    def metadata(self, table_path: Path | None, pid_path: Path | None = None) -> dict:
         meta = dataclasses.asdict(self)
         if self.controller == "open_loop" and table_path is not None:
             meta["table"] = str(table_path)
             meta["table_sha256"] = sha256_file(table_path)
+        if self.controller == "pid" and pid_path is not None:
+            meta["pid_tuning"] = str(pid_path)
+            meta["pid_tuning_sha256"] = sha256_file(pid_path)
         return meta
 
 
@@ -471,48 +502,66 @@ def plan_runs(plan: ExperimentPlan) -> list:
     Returns
     -------
     list of RunSpec
-        Fig. 5b: each load with both controllers, the setpoint ``fig5_setpoint_m``; the
-        table's own check: the open loop without a load; Fig. 5a: one energy-shaping run
-        per seed with ``fig5a_load_g``; Fig. 6: each load on ``fig6_schedule``.
+        Fig. 5b: each load with each of ``plan.controllers``, the setpoint
+        ``fig5_setpoint_m``; the table's own check (with ``open_loop`` among them): the
+        open loop without a load; Fig. 5a: one energy-shaping run per seed with
+        ``fig5a_load_g``; Fig. 6: each load with each of ``plan.fig6_controllers`` on
+        ``fig6_schedule``.  Names: ``fig5b_CONTROLLER_LOADg``; Fig. 6's energy shaping
+        keeps its first name ``fig6_LOADg``, the others are ``fig6_CONTROLLER_LOADg``.
     """
     x = repr(plan.fig5_setpoint_m)
     runs = []
     for m in plan.loads_g:
-        for c in CONTROLLERS:
+        for c in plan.controllers:
             runs.append(RunSpec(f"fig5b_{c}_{_g(m)}", "fig5b", c, m, plan.base_seed, x,
                                 plan.fig5_duration_s, plan.after_s))
-    runs.append(RunSpec("table_check_open_loop_0g", "table_check", "open_loop", 0.0,
-                        plan.base_seed, x, plan.fig5_duration_s, plan.after_s))
+    if "open_loop" in plan.controllers:
+        runs.append(RunSpec("table_check_open_loop_0g", "table_check", "open_loop", 0.0,
+                            plan.base_seed, x, plan.fig5_duration_s, plan.after_s))
     for k, seed in enumerate(plan.seeds, 1):
         runs.append(RunSpec(f"fig5a_rep{k}_seed{seed}", "fig5a", "energy_shaping",
                             plan.fig5a_load_g, seed, x, plan.fig5_duration_s, plan.after_s))
     for m in plan.loads_g:
-        runs.append(RunSpec(f"fig6_{_g(m)}", "fig6", "energy_shaping", m, plan.base_seed,
-                            plan.fig6_schedule, plan.fig6_duration_s, None))
+        for c in plan.fig6_controllers:
+            name = f"fig6_{_g(m)}" if c == "energy_shaping" else f"fig6_{c}_{_g(m)}"
+            runs.append(RunSpec(name, "fig6", c, m, plan.base_seed, plan.fig6_schedule,
+                                plan.fig6_duration_s, None))
     return runs
+
+
+def _controller(name: str, config: RigConfig, table_path, pid_path):
+    """The loop controller of a plan's controller name."""
+    from bellowpair.firmware_host.controllers import EnergyShapingController
+
+    if name == "open_loop":
+        return OpenLoopController(OpenLoopTable.load(table_path, model=config.model))
+    if name == "pid":
+        from bellowpair.firmware_host.pid import PIDController
+
+        return PIDController.load(pid_path, config)
+    if name == "energy_shaping":   # the paper's law, whatever control.law says
+        return EnergyShapingController.from_config(config, law="shipped", law_inputs=())
+    if name in ("cocontraction", "floor"):
+        return EnergyShapingController.from_config(config, law=name,
+                                                   law_inputs=config.control.inputs_of(name))
+    raise ParameterError("controller", name, f"one of {', '.join(CONTROLLERS)}")
 
 
 def _execute(job: tuple) -> dict:
     """Run one :class:`RunSpec` on a fresh in-process emulator (a process pool's task)."""
-    spec, config, log_path, table_path, rig_options = job
-    from bellowpair.firmware_host.controllers import EnergyShapingController
-
+    spec, config, log_path, files, rig_options = job
+    table_path, pid_path = files.get("table"), files.get("pid")
     wall = time.perf_counter()
     try:
-        if spec.controller == "open_loop":
-            controller = OpenLoopController(OpenLoopTable.load(table_path,
-                                                               model=config.model))
-        else:
-            controller = EnergyShapingController(config.phys, config.control.gains,
-                                                 envelope=config.envelope,
-                                                 model=config.compiled_model)
+        controller = _controller(spec.controller, config, table_path, pid_path)
         factory = EmulatedRig(load_g=spec.load_g, seed=spec.seed, **rig_options)
         with factory(config) as rig:
             result = rig.run(log_path, controller=controller,
                              schedule=SetpointSchedule.parse(spec.schedule),
                              duration_s=spec.duration_s, overwrite=True,
                              metadata={"experiment": spec.metadata(
-                                 None if table_path is None else Path(table_path))})
+                                 None if table_path is None else Path(table_path),
+                                 None if pid_path is None else Path(pid_path))})
     except Exception as exc:  # noqa: BLE001 -- one failed run must not lose the others
         # The summary reports the run as missing (plan.json names it).
         return {"name": spec.name, "status": "error", "message": f"{type(exc).__name__}: "
@@ -539,15 +588,19 @@ def _clear_logs(logs: Path) -> None:
 
 
 def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
+                    controllers=None, fig6_controllers=None,
                     plan: ExperimentPlan | None = None, config: RigConfig | None = None,
                     workers: int | None = None, progress=None) -> dict:
-    """Reproduce Section IV-B on the emulator: calibrate, run, summarize.
+    """Reproduce Section IV-B on the emulator: calibrate, tune the PID, run, summarize.
 
-    Writes ``OUT/openloop_table.json``, ``OUT/plan.json`` (the plan and its runs' names),
-    ``OUT/logs/*.csv`` (+ sidecars), and through
+    Writes ``OUT/openloop_table.json``, with ``pid`` among the controllers ``OUT/pid.json``
+    (the relay experiment's tuning, :func:`~bellowpair.firmware_host.pid_tuning.tune`, no
+    load, the plan's base seed; its relay log ``OUT/logs/pid_relay.csv`` is not an
+    experiment log: its sidecar has no ``experiment`` entry), ``OUT/plan.json`` (the plan
+    and its runs' names), ``OUT/logs/*.csv`` (+ sidecars), and through
     :func:`~.summary.summarize` ``OUT/summary.json``, ``OUT/summary.md``, ``OUT/fig5a.png``,
-    ``OUT/fig5b.png`` and ``OUT/fig6.png``.  Logs of an earlier run in ``OUT/logs`` are
-    replaced.
+    ``OUT/fig5b.png``, ``OUT/fig6.png`` and ``OUT/common_mode.png``.  Logs of an earlier
+    run in ``OUT/logs`` are replaced.
 
     Parameters
     ----------
@@ -558,8 +611,12 @@ def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
         The Fig. 5a repetitions' seeds (default: the plan's, five).
     loads_g : sequence of float, optional
         The loads of Figs. 5b and 6 [g] (default 50, 75, 100).
+    controllers, fig6_controllers : sequence of str, optional
+        The controllers of Fig. 5b and of Fig. 6 (default: the plan's,
+        :data:`~.summary.CONTROLLERS` and :data:`~.summary.FIG6_CONTROLLERS`).
     plan : ExperimentPlan, optional
-        Everything at once (``quick``, ``seeds`` and ``loads_g`` then must not be given).
+        Everything at once (``quick``, ``seeds``, ``loads_g`` and the controllers then must
+        not be given).
     config : RigConfig, optional
         Default: :data:`~bellowpair.firmware_host.config.EMULATED_CONFIG`.  Any model: for the
         paper's pair its gains must be the experiment gains; another model runs with its
@@ -580,10 +637,12 @@ def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
     ------
     ParameterError
         A bad option, gains other than the experiment gains (the paper's model), a Fig. 5
-        setpoint outside the table's calibrated range.
+        setpoint outside the table's calibrated range (or, with ``open_loop`` in Fig. 6, a
+        Fig. 6 setpoint).
     ExperimentError
-        The calibration did not complete.  A run that does not complete does not raise: the
-        summary marks it (``complete: false``) and the CLI exits 1.
+        The calibration or the PID's relay experiment did not complete.  A run that does
+        not complete does not raise: the summary marks it (``complete: false``) and the CLI
+        exits 1.
     """
     out = Path(out_dir)
     if plan is None:
@@ -592,10 +651,17 @@ def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
             changes["seeds"] = tuple(seeds) if hasattr(seeds, "__iter__") else seeds
         if loads_g is not None:
             changes["loads_g"] = tuple(loads_g) if hasattr(loads_g, "__iter__") else loads_g
+        for name, value in (("controllers", controllers),
+                            ("fig6_controllers", fig6_controllers)):
+            if value is not None:
+                changes[name] = (tuple(value) if hasattr(value, "__iter__")
+                                 and not isinstance(value, str) else value)
         plan = ExperimentPlan.quick(**changes) if quick else ExperimentPlan(**changes)
-    elif quick or seeds is not None or loads_g is not None:
-        raise ParameterError("run_experiments options", "plan with quick/seeds/loads_g",
-                             "either a plan or quick/seeds/loads_g, not both")
+    elif (quick or seeds is not None or loads_g is not None or controllers is not None
+          or fig6_controllers is not None):
+        raise ParameterError("run_experiments options",
+                             "plan with quick/seeds/loads_g/controllers",
+                             "either a plan or quick/seeds/loads_g/controllers, not both")
     if not isinstance(plan, ExperimentPlan):
         raise ParameterError("plan", plan, "an ExperimentPlan")
     if workers is None:
@@ -636,14 +702,25 @@ def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
                              f"a setpoint inside the open-loop table's calibrated range "
                              f"{list(cal.table.range_m)} m (calibrate wider, or choose "
                              "another setpoint)")
+    if "open_loop" in plan.fig6_controllers:
+        outside = [v for v in SetpointSchedule.parse(plan.fig6_schedule).values_m
+                   if not cal.table.contains(v)]
+        if outside:
+            raise ParameterError("fig6_controllers", list(plan.fig6_controllers),
+                                 f"no open_loop: the Fig. 6 setpoint(s) {outside} m are "
+                                 f"outside the open-loop table's calibrated range "
+                                 f"{list(cal.table.range_m)} m")
+    files = {"table": cal.table_path}
+    if "pid" in plan.controllers + plan.fig6_controllers:
+        files["pid"] = _tune_pid(config, out / "pid.json", logs / "pid_relay.csv",
+                                 plan.base_seed, say)
 
     specs = plan_runs(plan)
     # What should be there, for summarize() to notice a run that left no log.
     write_atomic(out / "plan.json", json.dumps(
         {"plan": plan.as_dict(), "runs": [s.name for s in specs], "placement": placement},
         indent=2, sort_keys=True) + "\n")
-    jobs = [(s, config, logs / f"{s.name}.csv",
-             cal.table_path if s.controller == "open_loop" else None, {}) for s in specs]
+    jobs = [(s, config, logs / f"{s.name}.csv", files, {}) for s in specs]
     results = []
     if workers == 1:
         for job in jobs:
@@ -662,6 +739,26 @@ def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
     summary["runs"] = results
     summary["wall_s"] = time.perf_counter() - wall
     return summary
+
+
+def _tune_pid(config: RigConfig, out_path: Path, log_path: Path, seed: int, say) -> Path:
+    """The PID's tuning for the runs: the relay experiment on the in-process rig (no load,
+    ``seed``), Tyreus-Luyben (docs/pid.md); returns the tuning file."""
+    from bellowpair.firmware_host.pid_tuning import RelayFailed, tune
+
+    wall = time.perf_counter()
+    try:
+        result = tune(config, EmulatedRig(seed=seed), out_path, log_path=log_path,
+                      overwrite=True)
+    except RelayFailed as exc:
+        raise ExperimentError(f"the PID's relay experiment failed: {exc} (log {log_path})") \
+            from None
+    g = result.tuning.gains
+    m = result.measurement
+    say(f"pid tuning: K_u = {m.K_u_m_per_m:.3f} m/m, T_u = {m.T_u_s:.4f} s -> k_p = "
+        f"{g.k_p_m_per_m:.3f} m/m, k_i = {g.k_i_per_s:.2f} /s, k_d = {g.k_d_s:.4f} s "
+        f"({time.perf_counter() - wall:.1f} s)")
+    return result.path
 
 
 def _progress_line(done: dict) -> str:

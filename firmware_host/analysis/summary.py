@@ -15,6 +15,12 @@ Settling time (``settling_s``)
     :func:`~.segments.error_statistics`' band rule: the first instant after which ``|e| <=
     0.05 mm`` (:data:`~.segments.DEFAULT_BAND_M`) holds to the end of the segment, timed from
     the segment's start; ``None`` if that never happens (an open loop under load).
+Settling in a wider band (``settling_wide_s``, Fig. 5)
+    The same rule with ``|e| <= 0.055 mm`` (:data:`WIDE_BAND_M`).  After settling the error's
+    standard deviation is ~0.015 mm (the 0.01 mm tracker noise and the loop's response to
+    it), so over a 60 s run a single sample beyond 0.05 mm late in the run is likely, and the
+    0.05 mm rule then times the settling from there (33 s, 50 s, where the response settled
+    in 10 s); 10 % wider, the figure says when the transient ended.
 Settling to its own final value (``settling_final_s``)
     The same rule with ``x*`` replaced by the run's mean position over the statistics
     window: how fast the response stops moving, wherever it stops.  This is what "the
@@ -37,9 +43,28 @@ Repeatability (Fig. 5a, ``max_std_m``)
     "maximum error after settling 0.043 mm, mean 0.006 mm, standard deviation 0.033 mm" is
     read here as pooled over the five repetitions' windows.  ``max_run_std_m`` gives the
     other reading (the largest of the five runs' own standard deviations).
+Dip (``dip_m``, Figs. 5a and 5b)
+    The mass is hung when control starts (``t = 0`` of the control phase, the emulated
+    rig's load switch): how far the payload falls below its position at that instant
+    within the next :data:`DIP_WINDOW_S`, ``x(0) - min x(t)`` over ``0 <= t <= 5 s``
+    (>= 0; ``x(0)`` is one sample, so it carries one sample of the position noise).  The
+    load pulls towards ``-x`` and the Fig. 5 setpoint is above the start, so this is the
+    load's doing, not the step's (the earlier figure in docs/experiments.md,
+    ``min(x - x*)``, included the 0.5 mm step itself).  The one definition: :func:`dip`.
 Fig. 6
     Per setpoint segment, the band rule decides both the settling time and the window
     (:func:`~.segments.error_statistics` by default): the claim is about the transients.
+Common mode (``common_mode``, the Fig. 6 runs)
+    :func:`~.common_mode.common_mode_drift` of each Fig. 6 run: the pressures' common mode,
+    averaged over 1 s, over the settled part of each setpoint segment; ``drift_pa`` its
+    largest departure from the law's setpoint where the law has one, else from its value
+    at the first settled instant.  What the common mode is follows the log's law
+    (its sidecar's ``controller_details``): ``cocontraction`` the mean pressure against
+    ``P_c``; ``floor`` the smooth minimum (width ``w``) against ``P_floor``; every other
+    controller (the paper's law, the PID, the open loop) the mean pressure, no setpoint.
+    ``min_pressure_pa``: the lowest pressure of any actuator logged in the control phase
+    (one sample, not averaged: the transients included); ``settled_min_pressure_pa`` the
+    same over the settled parts only.
 """
 
 from __future__ import annotations
@@ -55,10 +80,13 @@ from bellowpair.firmware_host.openloop import OpenLoopTable
 from bellowpair.firmware_host.runlog import read_log
 from bellowpair.model.errors import ParameterError
 
-from .figures import plot_fig5a, plot_fig5b, plot_fig6
+from .common_mode import common_mode_drift
+from .figures import plot_common_mode, plot_fig5a, plot_fig5b, plot_fig6
 from .segments import DEFAULT_BAND_M, DEFAULT_HOLD_S, error_moments, error_statistics
 
-__all__ = ["PAPER", "CONTROLLERS", "ExperimentError", "summarize", "markdown", "format_mm",
+__all__ = ["PAPER", "CONTROLLERS", "FIG6_CONTROLLERS", "CONTROLLER_TITLES", "DIP_WINDOW_S",
+           "WIDE_BAND_M",
+           "ExperimentError", "summarize", "markdown", "dip", "common_mode_row", "format_mm",
            "format_s"]
 
 #: What Section IV-B reports, in SI units.  Only Fig. 5a has numbers; the others are claims.
@@ -72,8 +100,26 @@ PAPER = {
     "k_U": 6.0,
     "sample_rate_hz": 20.84,
 }
-#: The controllers compared (Fig. 5b), in the summary's order.
-CONTROLLERS = ("energy_shaping", "open_loop")
+#: The controllers compared (Fig. 5b), in the summary's order: the paper's energy shaping
+#: (law ``shipped``), the open-loop lookup table, the relay-tuned PID (docs/pid.md) and the
+#: co-contraction laws (energy shaping that also holds the pressures' common mode).
+CONTROLLERS = ("energy_shaping", "open_loop", "pid", "cocontraction", "floor")
+#: Fig. 6's by default: every feedback law (the open loop never enters the band under a
+#: load, so Fig. 6's statistics and the common-mode drift, both on settled parts, are empty
+#: for it; it may be added to a plan).
+FIG6_CONTROLLERS = ("energy_shaping", "pid", "cocontraction", "floor")
+#: What each controller is, for tables and figures.
+CONTROLLER_TITLES = {
+    "energy_shaping": "energy shaping (the paper's law)",
+    "open_loop": "open loop (lookup table)",
+    "pid": "PID (relay-tuned)",
+    "cocontraction": "co-contraction: mean pressure held at P_c",
+    "floor": "co-contraction: pressures' smooth minimum held at P_floor",
+}
+#: How long after control starts the dip is looked for [s] (the mass is hung at t = 0).
+DIP_WINDOW_S = 5.0
+#: The wider band of ``settling_wide_s`` [m] (module docstring).
+WIDE_BAND_M = 0.055e-3
 
 _FIGURES = ("fig5a", "fig5b", "fig6", "table_check")
 _M_TO_MM = 1e3
@@ -92,6 +138,23 @@ def _log_entry(path: Path, out: Path) -> dict:
     return {"path": str(rel), "sha256": sha256_file(path)}
 
 
+def _order(controller) -> int:
+    return CONTROLLERS.index(controller) if controller in CONTROLLERS else len(CONTROLLERS)
+
+
+def dip(data, window_s: float = DIP_WINDOW_S) -> float:
+    """How far the payload falls below its position at the start of control within
+    ``window_s`` of it [m], >= 0: ``x(0) - min x(t)``, ``0 <= t <= window_s``, ``t`` from
+    the first control sample (the module's definition).  ``data``: a RunLogData (its
+    control phase is used)."""
+    ctl = data.control_only()
+    t, x = np.asarray(ctl["t"], dtype=float), np.asarray(ctl["x"], dtype=float)
+    if t.size == 0:
+        raise ParameterError("run log control rows", 0, "at least one control sample")
+    early = t - t[0] <= window_s
+    return float(x[0] - np.min(x[early]))
+
+
 def _fig5_run(data, after_s: float) -> dict:
     """A Fig. 5 run's figures from its log (one constant setpoint)."""
     band = error_statistics(data)                       # settling: the band rule
@@ -106,6 +169,8 @@ def _fig5_run(data, after_s: float) -> dict:
         "settled": band.settled,
         "settling_s": band.settling_time_s,
         "settling_final_s": own.settling_time_s,
+        "settling_wide_s": error_statistics(data, band_m=WIDE_BAND_M).settling_time_s,
+        "wide_band_m": WIDE_BAND_M,
         "final_position_m": final_mean,
         "after_s": after_s,
         "window_start_s": seg.window_start_s,
@@ -113,6 +178,8 @@ def _fig5_run(data, after_s: float) -> dict:
         "max_error_m": fixed.max_abs_error_m,
         "mean_error_m": fixed.mean_error_m,
         "std_error_m": fixed.std_error_m,
+        "dip_m": dip(data),
+        "dip_window_s": DIP_WINDOW_S,
     }
 
 
@@ -154,6 +221,50 @@ def _fig6_run(data) -> dict:
             "segments": segments}
 
 
+def _law_quantity(details: dict) -> tuple:
+    """``(quantity, setpoint_pa, width_pa)`` of the common mode a law holds (module
+    docstring): from a log's ``controller_details``."""
+    law = details.get("law")
+    if law == "cocontraction":
+        return "mean", float(details["P_c"]), None
+    if law == "floor":
+        return "smooth_min", float(details["P_floor"]), float(details["w"])
+    return "mean", None, None
+
+
+def common_mode_row(data, spec: dict) -> dict:
+    """A ``common_mode`` row of the summary from a run's log (``spec``: its sidecar's
+    ``experiment`` entry): ``controller``, ``load_g``, ``setpoint_pa``, ``drift_pa``,
+    ``quantity``, ``law``, ``reference_pa``, ``relative_drift``, ``width_pa``, ``settled``
+    (every segment), ``min_pressure_pa``, ``settled_min_pressure_pa``, ``segments``."""
+    details = data.metadata.get("controller_details") or {}
+    if spec.get("controller") == "energy_shaping" and "law" not in details:
+        details = {"law": "shipped"}   # a log from before the laws were recorded
+    quantity, setpoint, width = _law_quantity(details)
+    drift = common_mode_drift(data, quantity=quantity, setpoint_pa=setpoint, width_pa=width)
+    ctl = data.control_only()
+    P = [np.asarray(ctl[f"P{j}"], dtype=float) for j in range(1, data.n_actuators + 1)
+         if f"P{j}" in ctl.columns]
+    lowest = np.min(np.vstack(P), axis=0) if P else None
+    settled_low = None
+    if lowest is not None:
+        t = np.asarray(ctl["t"], dtype=float)
+        parts = [lowest[seg.segment.first:seg.segment.stop][
+                     t[seg.segment.first:seg.segment.stop] >= seg.settled_at_s]
+                 for seg in error_statistics(ctl).segments if seg.settled]
+        parts = [p for p in parts if p.size]
+        settled_low = float(min(np.min(p) for p in parts)) if parts else None
+    return {"controller": spec.get("controller"), "load_g": spec.get("load_g"),
+            "setpoint_pa": setpoint, "drift_pa": drift["drift_pa"], "quantity": quantity,
+            "law": details.get("law"), "reference_pa": drift["reference_pa"],
+            "relative_drift": drift["relative_drift"], "width_pa": width,
+            "window_s": drift["window_s"],
+            "settled": all(seg["settled"] for seg in drift["segments"]),
+            "min_pressure_pa": None if lowest is None else float(np.min(lowest)),
+            "settled_min_pressure_pa": settled_low,
+            "segments": drift["segments"]}
+
+
 def summarize(out_dir, *, write: bool = True) -> dict:
     """The summary of the experiments logged under ``OUT/logs``, recomputed from the logs.
 
@@ -171,13 +282,16 @@ def summarize(out_dir, *, write: bool = True) -> dict:
     out_dir : str or Path
     write : bool
         Write ``summary.json``, ``summary.md`` and the figures ``fig5a.png``, ``fig5b.png``,
-        ``fig6.png`` into ``OUT`` (False: only return the summary).
+        ``fig6.png``, ``common_mode.png`` into ``OUT`` (False: only return the summary).
 
     Returns
     -------
     dict
         ``fig5b``: one entry per load and controller (``load_g``, ``controller``,
-        ``settling_s``, ``max_error_m``, ``mean_error_m``, ``std_error_m``, ...);
+        ``settling_s``, ``max_error_m``, ``mean_error_m``, ``std_error_m``, ``dip_m``, ...);
+        ``common_mode``: one entry per Fig. 6 run (``controller``, ``load_g``,
+        ``setpoint_pa``, ``drift_pa``, ``quantity``, ...); ``pid_tuning`` (``OUT/pid.json``'s
+        gains and relay figures, or None);
         ``fig5a``: ``repetitions``, ``max_std_m``, ``max_error_m``, ``mean_error_m``,
         ``std_error_m``, ...; ``fig6``; ``table_check``; ``table``; ``logs``; ``paper``;
         ``placement`` (where :func:`~.experiments.place_plan` put the setpoints, from
@@ -253,8 +367,7 @@ def summarize(out_dir, *, write: bool = True) -> dict:
         fig5b.append(row)
         if stats:
             control[path.stem] = data.control_only()
-    fig5b.sort(key=lambda r: (r["load_g"], CONTROLLERS.index(r["controller"])
-                              if r["controller"] in CONTROLLERS else 9))
+    fig5b.sort(key=lambda r: (r["load_g"], _order(r["controller"])))
     summary["fig5b"] = fig5b
 
     checks = []
@@ -291,15 +404,24 @@ def summarize(out_dir, *, write: bool = True) -> dict:
         fig5a.update(dict.fromkeys(keys))
     summary["fig5a"] = fig5a
 
-    fig6 = []
+    fig6, common = [], []
     for path, data, spec, entry in by_figure["fig6"]:
         stats = analysed(path, data, _fig6_run)
         fig6.append({"load_g": spec["load_g"], "controller": spec["controller"],
                      "schedule": spec["schedule"], "log": entry["path"], **(stats or {})})
         if stats:
             control[path.stem] = data.control_only()
-    fig6.sort(key=lambda r: r["load_g"])
+            row = analysed(path, data, common_mode_row, spec)
+            if row is not None:
+                common.append({**row, "log": entry["path"]})
+    fig6.sort(key=lambda r: (r["load_g"], _order(r["controller"])))
+    common.sort(key=lambda r: (_order(r["controller"]), r["load_g"]))
     summary["fig6"] = fig6
+    summary["common_mode"] = common
+    # The tuning the PID runs used (a pid.json left by an earlier plan is not reported).
+    summary["pid_tuning"] = (_pid_summary(out, problems)
+                             if any(spec.get("controller") == "pid" for _, _, spec in found)
+                             else None)
 
     summary["setup"] = _setup([(path, data) for path, data, _ in found], out, problems)
     summary["placement"] = placement
@@ -315,7 +437,26 @@ def summarize(out_dir, *, write: bool = True) -> dict:
         plot_fig5b(summary, control, out / "fig5b.png")
         plot_fig5a(summary, control, out / "fig5a.png")
         plot_fig6(summary, control, out / "fig6.png")
+        plot_common_mode(summary, control, out / "common_mode.png")
     return summary
+
+
+def _pid_summary(out: Path, problems: list) -> dict | None:
+    """``OUT/pid.json`` (the relay-tuned gains the PID runs used), or None without one."""
+    path = out / "pid.json"
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        relay = doc.get("relay") or {}
+        info = {"path": "pid.json", "sha256": sha256_file(path), "gains": doc["gains"],
+                "rule": (doc.get("method") or {}).get("rule"),
+                "K_u_m_per_m": relay.get("K_u_m_per_m"), "T_u_s": relay.get("T_u_s"),
+                "relay_log": relay.get("log"), "relay_log_sha256": relay.get("log_sha256")}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        problems.append(f"{path} is not a PID tuning file ({exc})")
+        return None
+    return info
 
 
 def _setup(found: list, out: Path, problems: list) -> dict:
@@ -386,7 +527,8 @@ def _claims(s: dict) -> dict:
     faster = ok([None if a is None or b is None or a.get("settling_final_s") is None
                  or b.get("settling_s") is None
                  else a["settling_final_s"] < b["settling_s"] for a, b in zip(ol, es)])
-    both_sides = ok([r.get("settled") for r in s["fig6"]]) if s["fig6"] else None
+    es6 = [r for r in s["fig6"] if r.get("controller") == "energy_shaping"]
+    both_sides = ok([r.get("settled") for r in es6]) if es6 else None
     settled_before_window = ok([None if r is None or r.get("settling_s") is None
                                 else r["settling_s"] <= r["after_s"] for r in es]
                                + [None if r.get("settling_s") is None
@@ -431,6 +573,65 @@ def _span(values) -> str:
         return "-"
     lo, hi = f"{min(values):.1f}", f"{max(values):.1f}"
     return f"{lo} s" if lo == hi else f"{lo}-{hi} s"
+
+
+def _pa(value, digits: int = 0) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def _comparison(s: dict) -> list:
+    """summary.md's side-by-side section: per load and controller, and the common mode."""
+    lines = ["", "## The controllers side by side", ""]
+    lines += [f"- `{c}`: {CONTROLLER_TITLES[c]}" for c in CONTROLLERS
+              if any(r["controller"] == c for r in s["fig5b"] + s["fig6"])]
+    tuning = s.get("pid_tuning")
+    if tuning:
+        g = tuning["gains"]
+        lines.append(f"- the PID's gains (`{tuning['path']}`, relay experiment, no load, rule "
+                     f"{tuning.get('rule')}): k_p = {g.get('k_p_m_per_m'):.3f} m/m, k_i = "
+                     f"{g.get('k_i_per_s'):.2f} /s, k_d = {g.get('k_d_s'):.4f} s (K_u = "
+                     f"{tuning.get('K_u_m_per_m'):.3f} m/m, T_u = {tuning.get('T_u_s'):.4f} s)")
+    fig6 = {(r["load_g"], r["controller"]): r for r in s["fig6"]}
+    lines += ["", "Fig. 5b (settling, dip, errors over the statistics window) and Fig. 6 (the "
+              "slowest segment's settling, the largest error after settling):", "",
+              f"| load [g] | controller | settling [s] (±{format_mm(WIDE_BAND_M)} mm) | dip "
+              "[mm] | max error [mm] | mean [mm] | std [mm] | Fig. 6 settling [s] | Fig. 6 "
+              "max error [mm] |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for r in s["fig5b"]:
+        f6 = fig6.get((r["load_g"], r["controller"]))
+        f6_settle, f6_max = "-", "-"
+        if f6 is not None and f6.get("segments"):
+            segs = f6["segments"]
+            f6_settle = ("never" if not f6.get("settled")
+                         else format_s(max(x["settling_s"] for x in segs)))
+            errs = [x["max_error_m"] for x in segs if x.get("max_error_m") is not None]
+            f6_max = format_mm(max(errs), 4) if errs else "-"
+        lines.append(f"| {r['load_g']:g} | {r['controller']} | "
+                     f"{format_s(r.get('settling_s'))} ({format_s(r.get('settling_wide_s'))}) | "
+                     f"{format_mm(r.get('dip_m'), 3)} | "
+                     f"{format_mm(r.get('max_error_m'), 4)} | "
+                     f"{format_mm(r.get('mean_error_m'), 4)} | "
+                     f"{format_mm(r.get('std_error_m'), 4)} | {f6_settle} | {f6_max} |")
+    if s.get("common_mode"):
+        lines += ["", "The pressures' common mode in the Fig. 6 runs (1 s average, settled "
+                  "parts): its largest departure from the law's setpoint, or, for a law "
+                  "without one, from its value at the first settled instant; the lowest "
+                  "pressure logged (one sample, any actuator) over the whole control phase "
+                  "and over the settled parts only (gauge):", "",
+                  "| controller | load [g] | quantity | setpoint [Pa] | reference [Pa] | "
+                  "drift [Pa] | drift / setpoint | lowest pressure [Pa] | lowest once "
+                  "settled [Pa] |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for r in s["common_mode"]:
+            rel = r.get("relative_drift")
+            rel = "-" if rel is None or r.get("setpoint_pa") is None else f"{100 * rel:.1f} %"
+            lines.append(f"| {r['controller']} | {r['load_g']:g} | {r['quantity']} | "
+                         f"{_pa(r.get('setpoint_pa'))} | {_pa(r.get('reference_pa'))} | "
+                         f"{_pa(r.get('drift_pa'))} | {rel} | "
+                         f"{_pa(r.get('min_pressure_pa'))} | "
+                         f"{_pa(r.get('settled_min_pressure_pa'))} |")
+    return lines
 
 
 def markdown(s: dict) -> str:
@@ -511,17 +712,20 @@ def markdown(s: dict) -> str:
     es = [r for r in s["fig5b"] if r["controller"] == "energy_shaping"]
     x_star = next((r.get("x_star_m") for r in s["fig5b"] if r.get("x_star_m") is not None),
                   None)
-    lines += ["", "## Fig. 5b: energy shaping vs open loop under load", "",
+    lines += ["", "## Fig. 5b: the controllers under load", "",
               f"Setpoint x* = {format_mm(x_star)} mm (inside the open-loop table's calibrated "
               "range), the mass hung when control starts.  Settling: |e| <= "
               f"{format_mm(s['band_m'], 2)} mm from then to the end (band rule); the errors are "
-              "over the statistics window.", "",
+              "over the statistics window; dip: how far the payload falls below its position "
+              f"at the start of control within {DIP_WINDOW_S:g} s.", "",
               "| load [g] | controller | settling [s] | settles to its own final value "
-              "[s] | window from [s] | max error [mm] | mean error [mm] | std [mm] |",
-              "|---|---|---|---|---|---|---|---|"]
+              "[s] | window from [s] | dip [mm] | max error [mm] | mean error [mm] | "
+              "std [mm] |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for r in s["fig5b"] + s["table_check"]:
         lines.append(f"| {r['load_g']:g} | {r['controller']} | {format_s(r.get('settling_s'))} | "
                      f"{format_s(r.get('settling_final_s'))} | {r.get('after_s', '-')} | "
+                     f"{format_mm(r.get('dip_m'), 3)} | "
                      f"{format_mm(r.get('max_error_m'), 4)} | "
                      f"{format_mm(r.get('mean_error_m'), 4)} | "
                      f"{format_mm(r.get('std_error_m'), 4)} |")
@@ -567,27 +771,33 @@ def markdown(s: dict) -> str:
         lines.append("- Warning: some energy-shaping run had not settled when its "
                      "statistics window began; its errors include the transient.")
 
-    lines += ["", "## Fig. 6: setpoints on both sides of the start (energy shaping)", "",
-              "| load [g] | schedule | segment x* [mm] | settling [s] | max error after "
-              "settling [mm] | mean [mm] | std [mm] |", "|---|---|---|---|---|---|---|"]
+    lines += ["", "## Fig. 6: setpoints on both sides of the start", "",
+              "| load [g] | controller | schedule | segment x* [mm] | settling [s] | max error "
+              "after settling [mm] | mean [mm] | std [mm] |",
+              "|---|---|---|---|---|---|---|---|"]
     for r in s["fig6"]:
         for seg in r.get("segments") or []:
-            lines.append(f"| {r['load_g']:g} | `{r['schedule']}` | "
+            lines.append(f"| {r['load_g']:g} | {r['controller']} | `{r['schedule']}` | "
                          f"{format_mm(seg['x_star_m'])} | {format_s(seg['settling_s'])} | "
                          f"{format_mm(seg['max_error_m'], 4)} | "
                          f"{format_mm(seg['mean_error_m'], 4)} | "
                          f"{format_mm(seg['std_error_m'], 4)} |")
-    settle = [seg.get("settling_s") for r in s["fig6"] for seg in r.get("segments") or []]
+    settle = [seg.get("settling_s") for r in s["fig6"] for seg in r.get("segments") or []
+              if r.get("controller") == "energy_shaping"]
     lines += ["", "Differences:", ""]
     lines.append(
         "- The paper shows the same tuning working on both sides of the start, with a "
         "transient similar to Fig. 4, without numbers: "
         + _verdict(c["fig6_every_segment_settles_under_every_load"],
-                   f"reproduced: every segment under every load settled, in {_span(settle)}.",
-                   f"NOT every segment settled here (the settled ones: {_span(settle)}).")
+                   "reproduced: every segment under every load settled with the paper's law, "
+                   f"in {_span(settle)}.",
+                   f"NOT every segment settled here with the paper's law (the settled ones: "
+                   f"{_span(settle)}).")
         + "  Our schedule's setpoints are our choice (the paper's can only be read off its "
           "figure); after settling the band rule bounds the maximum error by the band, so "
           "the transients, not the errors, are the comparison here.")
+
+    lines += _comparison(s)
 
     t = s["table"]
     lines += ["", "## Open-loop table", ""]

@@ -12,7 +12,8 @@ from pathlib import Path
 from bellowpair.firmware_host.analysis.fig4 import plot_fig4
 from bellowpair.firmware_host.analysis.segments import (DEFAULT_BAND_M, DEFAULT_HOLD_S,
                                                         error_statistics, format_statistics)
-from bellowpair.firmware_host.analysis.summary import ExperimentError, format_mm, format_s
+from bellowpair.firmware_host.analysis.summary import (CONTROLLERS, FIG6_CONTROLLERS,
+                                                       ExperimentError, format_mm, format_s)
 from bellowpair.firmware_host.config import EMULATED_CONFIG
 from bellowpair.firmware_host.errors import PumpError
 from bellowpair.firmware_host.position import PositionError
@@ -246,11 +247,22 @@ def _seeds(text: str) -> list:
             from None
 
 
+def _names(text):
+    """``--controllers`` / ``--fig6-controllers``: comma-separated names (``none``: an
+    empty list), or None."""
+    if text is None:
+        return None
+    if text.strip().lower() == "none":
+        return ()
+    return tuple(name.strip() for name in text.split(",") if name.strip())
+
+
 def add_experiments_arguments(parser):
     """Add the options of ``bellowpair experiments`` to an ``argparse`` parser; return it.
 
     ``--out DIR``, ``--quick``, ``--seeds 1,2,3,4,5``, ``--load-g G [G ...]``,
-    ``--workers``, ``--config``, ``--set``.  The subcommand runs :func:`run_experiments_cli`.
+    ``--controllers A,B,...``, ``--fig6-controllers A,B,...``, ``--workers``, ``--config``,
+    ``--set``.  The subcommand runs :func:`run_experiments_cli`.
     """
     parser.add_argument("--out", metavar="DIR", default="build/experiments",
                         help="output folder (default: build/experiments)")
@@ -262,6 +274,13 @@ def add_experiments_arguments(parser):
                              "(default 1,2,3,4,5; quick: 1,2,3)")
     parser.add_argument("--load-g", type=float, nargs="+", default=None, dest="loads_g",
                         help="masses on the pulley for Figs. 5b and 6, g (default 50 75 100)")
+    parser.add_argument("--controllers", default=None,
+                        help="the controllers of Fig. 5b, comma-separated, of "
+                             f"{','.join(CONTROLLERS)} (default: all)")
+    parser.add_argument("--fig6-controllers", default=None, dest="fig6_controllers",
+                        help="the controllers of Fig. 6, comma-separated (default "
+                             f"{','.join(FIG6_CONTROLLERS)}; open_loop if its table covers "
+                             "the setpoints; 'none' for no Fig. 6)")
     parser.add_argument("--workers", type=int, default=None,
                         help="parallel processes (default: 2, or 1 on a one-core machine)")
     add_config_arguments(parser, default=str(EMULATED_CONFIG))
@@ -282,10 +301,13 @@ def run_experiments_cli(args) -> int:
     prog = "bellowpair experiments"
     try:
         seeds = None if args.seeds is None else _seeds(args.seeds)
+        controllers = _names(getattr(args, "controllers", None))
+        fig6 = _names(getattr(args, "fig6_controllers", None))
         config = config_from_args(args)
         summary = run_experiments(args.out, quick=args.quick, seeds=seeds,
-                                  loads_g=args.loads_g, config=config, workers=args.workers,
-                                  progress=print)
+                                  loads_g=args.loads_g, controllers=controllers,
+                                  fig6_controllers=fig6, config=config,
+                                  workers=args.workers, progress=print)
     except ParameterError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
@@ -300,11 +322,17 @@ def run_experiments_cli(args) -> int:
           f"{format_mm(a['std_error_m'], 4)} mm (0.033)")
     for r in summary["fig5b"]:
         print(f"Fig. 5b {r['load_g']:>5g} g {r['controller']:<15} settling "
-              f"{format_s(r.get('settling_s')):>6} s, max error "
-              f"{format_mm(r['max_error_m'], 4)} mm, mean "
+              f"{format_s(r.get('settling_s')):>6} s, dip {format_mm(r.get('dip_m'), 3)} mm, "
+              f"max error {format_mm(r['max_error_m'], 4)} mm, mean "
               f"{format_mm(r['mean_error_m'], 4)} mm, std {format_mm(r['std_error_m'], 4)} mm")
+    for r in summary.get("common_mode") or []:
+        drift = "-" if r["drift_pa"] is None else f"{r['drift_pa']:.0f} Pa"
+        ref = ("its first settled value" if r["setpoint_pa"] is None
+               else f"{r['setpoint_pa']:g} Pa")
+        print(f"Fig. 6  {r['load_g']:>5g} g {r['controller']:<15} common mode "
+              f"({r['quantity']}) drift {drift} from {ref}")
     print(f"wrote {out / 'summary.json'}, {out / 'summary.md'}, fig5a.png, fig5b.png, "
-          f"fig6.png ({summary['wall_s']:.0f} s)")
+          f"fig6.png, common_mode.png ({summary['wall_s']:.0f} s)")
     if not summary["complete"]:
         for p in summary["problems"]:
             print(f"{prog}: {p}", file=sys.stderr)

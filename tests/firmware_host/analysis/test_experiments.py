@@ -1,8 +1,9 @@
 """firmware_host.analysis.experiments and .summary: Section IV-B on the emulator (run through
 the CLI glue of bellowpair.cli.analysis).  The calibration on the real
 in-process rig (and once over real pseudo-terminals in real time), the open loop's error
-under load against energy shaping's, and a summary whose every figure is recomputed here from
-the logs it names -- and changes when a log does."""
+under load against energy shaping's, the PID and a co-contraction law beside them (the dip,
+the common mode's drift), and a summary whose every figure is recomputed here from the logs
+it names -- and changes when a log does."""
 
 import argparse
 import csv
@@ -27,6 +28,10 @@ from bellowpair.model.errors import ParameterError
 BAND_M = 0.05e-3   # segments.DEFAULT_BAND_M, restated: the tests' own settling rule
 HOLD_S = 1.0       # segments.DEFAULT_HOLD_S
 QUICK_LOADS_G = (50.0, 100.0)
+#: A subset of the controllers (the floor law is left out to keep the fixture short).
+QUICK_CONTROLLERS = ("energy_shaping", "open_loop", "pid", "cocontraction")
+QUICK_FIG6 = ("energy_shaping", "pid", "cocontraction")
+DIP_WINDOW_S = 5.0  # summary.DIP_WINDOW_S, restated
 
 
 @pytest.fixture(scope="module")
@@ -36,10 +41,13 @@ def config():
 
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory, config):
-    """`bellowpair experiments --quick` (through the CLI glue), two loads: ~15 s."""
+    """`bellowpair experiments --quick` (through the CLI glue), two loads, four controllers
+    (three in Fig. 6), the PID tuned first: ~20 s."""
     out = tmp_path_factory.mktemp("experiments")
     args = add_experiments_arguments(argparse.ArgumentParser()).parse_args(
-        ["--out", str(out), "--quick", "--load-g", *map(str, QUICK_LOADS_G)])
+        ["--out", str(out), "--quick", "--load-g", *map(str, QUICK_LOADS_G),
+         "--controllers", ",".join(QUICK_CONTROLLERS),
+         "--fig6-controllers", ",".join(QUICK_FIG6)])
     code = run_experiments_cli(args)
     return code, out
 
@@ -62,10 +70,10 @@ def _window(c: dict, after_s: float) -> np.ndarray:
     return (c["x"] - c["x_star"])[keep]
 
 
-def _settling(t: np.ndarray, e: np.ndarray):
+def _settling(t: np.ndarray, e: np.ndarray, band_m: float = BAND_M):
     """The band rule, written out: the first sample after which |e| <= band to the end,
     held at least HOLD_S; its time from t[0], or None."""
-    outside = np.flatnonzero(np.abs(e) > BAND_M)
+    outside = np.flatnonzero(np.abs(e) > band_m)
     k = outside[-1] + 1 if outside.size else 0
     if k >= e.size or t[-1] - t[k] < HOLD_S:
         return None
@@ -91,25 +99,43 @@ def test_the_quick_experiments_complete_and_write_every_file(quick):
     assert code == 0
     s = _summary(out)
     assert s["complete"] and s["problems"] == []
-    for name in ("fig5a.png", "fig5b.png", "fig6.png"):
+    for name in ("fig5a.png", "fig5b.png", "fig6.png", "common_mode.png"):
         head = (out / name).read_bytes()[:8]
         assert head == b"\x89PNG\r\n\x1a\n", name
     assert (out / "summary.md").read_text().startswith("# Section IV-B on the emulator")
-    # Every load with both controllers; the required keys, errors after settling.
-    assert sorted((r["load_g"], r["controller"]) for r in s["fig5b"]) == sorted(
-        (m, c) for m in QUICK_LOADS_G for c in ("energy_shaping", "open_loop"))
+    # Every load with every controller, in the summary's order; the required keys, errors
+    # after settling.
+    assert [(r["load_g"], r["controller"]) for r in s["fig5b"]] == [
+        (m, c) for m in QUICK_LOADS_G for c in QUICK_CONTROLLERS]
     for r in s["fig5b"]:
         assert {"load_g", "controller", "settling_s", "max_error_m", "mean_error_m",
-                "std_error_m"} <= set(r)
+                "std_error_m", "dip_m"} <= set(r)
     assert {"repetitions", "max_std_m", "max_error_m", "mean_error_m",
             "std_error_m"} <= set(s["fig5a"])
     assert s["fig5a"]["repetitions"] == len(ExperimentPlan.quick().seeds)
-    assert [r["load_g"] for r in s["fig6"]] == list(QUICK_LOADS_G)
-    # The logs are the plan's runs plus the calibration, all completed.
+    assert [(r["load_g"], r["controller"]) for r in s["fig6"]] == [
+        (m, c) for m in QUICK_LOADS_G for c in QUICK_FIG6]
+    assert [(r["controller"], r["load_g"]) for r in s["common_mode"]] == [
+        (c, m) for c in QUICK_FIG6 for m in QUICK_LOADS_G]
+    # The logs are the plan's runs plus the calibration, all completed; the PID's relay log
+    # is beside them but is not an experiment log.
     names = sorted(e["name"] for e in s["logs"])
-    plan = ExperimentPlan.quick(loads_g=QUICK_LOADS_G)
+    plan = ExperimentPlan.quick(loads_g=QUICK_LOADS_G, controllers=QUICK_CONTROLLERS,
+                                fig6_controllers=QUICK_FIG6)
     assert names == sorted([r.name for r in plan_runs(plan)] + ["calibration"])
+    assert "fig6_50g" in names and "fig5b_pid_100g" in names   # the old names kept
     assert all(e["end_reason"] == "completed" for e in s["logs"])
+    assert (out / "logs" / "pid_relay.csv").is_file() and "pid_relay" not in names
+    tuning = json.loads((out / "pid.json").read_text())
+    assert s["pid_tuning"]["sha256"] == _sha256(out / "pid.json")
+    assert s["pid_tuning"]["gains"] == tuning["gains"]
+    for r in s["fig5b"] + s["fig6"]:
+        meta = json.loads((out / r["log"]).with_suffix(".json").read_text())["metadata"]
+        assert meta["controller"] == ("energy_shaping" if r["controller"] in (
+            "cocontraction", "floor") else r["controller"])
+        if r["controller"] == "pid":
+            assert meta["experiment"]["pid_tuning_sha256"] == s["pid_tuning"]["sha256"]
+            assert meta["controller_details"]["gains"] == tuning["gains"]
 
 
 @pytest.mark.slow
@@ -154,6 +180,8 @@ def test_summary_figures_equal_statistics_recomputed_from_the_logs(quick):
         assert r["std_error_m"] == pytest.approx(e.std(), rel=1e-9)
         expected = _settling(c["t"], c["x"] - c["x_star"])
         assert r["settling_s"] == (None if expected is None else pytest.approx(expected))
+        wide = _settling(c["t"], c["x"] - c["x_star"], 0.055e-3)
+        assert r["settling_wide_s"] == (None if wide is None else pytest.approx(wide))
         # Settling to its own final value: the band around the window's mean position.
         final = c["x"][c["t"] - c["t"][0] >= r["after_s"]].mean()
         assert r["final_position_m"] == pytest.approx(final, rel=1e-12)
@@ -254,8 +282,151 @@ def test_a_planned_run_without_a_log_is_a_problem(quick, tmp_path):
     assert not s["complete"]
     assert s["problems"] == ["no log for the planned run fig6_100g (it failed to start; see "
                              "run_experiments' output)"]
-    assert [r["load_g"] for r in s["fig6"]] == [50.0]
+    assert [r["load_g"] for r in s["fig6"] if r["controller"] == "energy_shaping"] == [50.0]
     assert "no log for the planned run fig6_100g" in (out / "summary.md").read_text()
+
+
+def _columns(path: Path, names) -> dict:
+    """Columns of a log's control rows, read with the csv module."""
+    with open(path, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["phase"] == "control"]
+    return {k: np.array([float(r[k]) for r in rows]) for k in names}
+
+
+def _dip(c: dict) -> float:
+    """The dip, written out: x at the first control sample less the lowest x within 5 s."""
+    early = c["t"] - c["t"][0] <= DIP_WINDOW_S
+    return c["x"][0] - c["x"][early].min()
+
+
+def _mean_pressure_drift(path: Path, setpoint_pa):
+    """The common mode's drift, written out for the mean pressure: a centred 1 s moving
+    average inside each setpoint segment, over its settled part (the band rule), against
+    the setpoint or the first settled value."""
+    c = _columns(path, ("t", "x", "x_star", "P1", "P2"))
+    mean = 0.5 * (c["P1"] + c["P2"])
+    change = np.flatnonzero(np.diff(c["x_star"]) != 0) + 1
+    bounds = [0, *change.tolist(), c["t"].size]
+    reference, worst = setpoint_pa, None
+    for lo, hi in zip(bounds, bounds[1:]):
+        t, v, e = c["t"][lo:hi], mean[lo:hi], (c["x"] - c["x_star"])[lo:hi]
+        settle = _settling(t, e)
+        if settle is None:
+            continue
+        avg = np.array([v[(t >= tk - 0.5) & (t <= tk + 0.5)].mean() for tk in t])
+        part = avg[t - t[0] >= settle - 1e-12]
+        if reference is None:
+            reference = part[0]
+        d = np.abs(part - reference).max()
+        worst = d if worst is None else max(worst, d)
+    return worst
+
+
+@pytest.mark.slow
+def test_the_controllers_side_by_side_from_the_logs(quick):
+    """The new rows: the dip and the common mode recomputed here from the logs; the
+    co-contraction law holds the mean pressure within 5 % of P_c, the paper's law lets it
+    drift further; the PID settles sooner and dips less (docs/pid.md)."""
+    _, out = quick
+    s = _summary(out)
+    config = load_config(EMULATED_CONFIG)
+    p_c = config.control.common_mode_pa
+    for r in s["fig5b"] + s["table_check"]:
+        c = _control(out / r["log"])
+        assert r["dip_m"] == pytest.approx(_dip(c), rel=1e-12, abs=1e-15)
+        assert r["dip_m"] >= 0 and r["dip_window_s"] == DIP_WINDOW_S
+    for m in QUICK_LOADS_G:
+        es, pid, co = (_row(s, m, c) for c in ("energy_shaping", "pid", "cocontraction"))
+        assert es["dip_m"] > 0.5e-3                  # the load hung, before the law reacts
+        assert pid["dip_m"] < es["dip_m"] / 4
+        assert pid["settled"] and co["settled"]
+        assert pid["settling_s"] < es["settling_s"]
+        assert co["max_error_m"] <= BAND_M and pid["max_error_m"] <= BAND_M
+
+    rows = {(r["controller"], r["load_g"]): r for r in s["common_mode"]}
+    for r in s["common_mode"]:
+        assert {"controller", "load_g", "setpoint_pa", "drift_pa", "quantity"} <= set(r)
+        assert r["log"] in {f["log"] for f in s["fig6"]}
+        assert r["quantity"] == "mean" and r["settled"]
+        expected = _mean_pressure_drift(out / r["log"], r["setpoint_pa"])
+        assert r["drift_pa"] == pytest.approx(expected, rel=1e-9)
+    for m in QUICK_LOADS_G:
+        co, es, pid = (rows[(c, m)] for c in ("cocontraction", "energy_shaping", "pid"))
+        assert co["setpoint_pa"] == p_c and co["law"] == "cocontraction"
+        assert es["setpoint_pa"] is None and es["law"] == "shipped"
+        assert pid["setpoint_pa"] is None
+        assert co["drift_pa"] <= 0.05 * p_c
+        assert es["drift_pa"] > 2 * co["drift_pa"]
+
+    md = (out / "summary.md").read_text()
+    assert "## The controllers side by side" in md
+    co = _row(s, 100.0, "cocontraction")
+    assert (f"| 100 | cocontraction | {co['settling_s']:.1f} ({co['settling_wide_s']:.1f}) | "
+            f"{co['dip_m'] * 1e3:.3f} | "
+            f"{co['max_error_m'] * 1e3:.4f} |") in md
+    r = rows[("cocontraction", 50.0)]
+    assert f"| cocontraction | 50 | mean | {p_c:.0f} | " in md
+    assert f"| {r['drift_pa']:.0f} |" in md
+
+
+@pytest.mark.slow
+def test_old_logs_without_the_new_runs_still_summarise(quick, tmp_path):
+    """A folder of the runs before the comparison (energy shaping and the open loop, no PID
+    tuning, no law in the sidecars): the summary is complete, with the rows it has."""
+    _, src = quick
+    out = tmp_path / "old"
+    shutil.copytree(src, out)
+    old = [r.name for r in plan_runs(ExperimentPlan.quick(
+        loads_g=QUICK_LOADS_G, controllers=("energy_shaping", "open_loop"),
+        fig6_controllers=("energy_shaping",)))]
+    for csv_path in (out / "logs").glob("*.csv"):
+        if csv_path.stem not in old + ["calibration"]:
+            csv_path.unlink()
+            csv_path.with_suffix(".json").unlink()
+            continue
+        side = csv_path.with_suffix(".json")
+        doc = json.loads(side.read_text())
+        doc["metadata"].pop("controller_details", None)
+        side.write_text(json.dumps(doc))
+    (out / "pid.json").unlink()
+    plan = json.loads((out / "plan.json").read_text())
+    plan["runs"] = old
+    (out / "plan.json").write_text(json.dumps(plan))
+
+    s = summarize(out)
+    assert s["complete"], s["problems"]
+    assert s["format_version"] == 1 and s["pid_tuning"] is None
+    assert {r["controller"] for r in s["fig5b"]} == {"energy_shaping", "open_loop"}
+    assert [(r["controller"], r["law"], r["setpoint_pa"]) for r in s["common_mode"]] == [
+        ("energy_shaping", "shipped", None)] * len(QUICK_LOADS_G)
+    assert all(v is True for v in s["claims"].values()), s["claims"]
+    assert _row(s, 100.0, "energy_shaping") == _row(_summary(src), 100.0, "energy_shaping")
+
+
+def test_the_dip_is_the_fall_below_the_start_within_5_s(tmp_path):
+    """On a synthetic log: the mass hung at t = 0 pulls the payload 0.8 mm below where it
+    started, then it climbs to x* = 0.5 mm; a later fall (at 8 s) is not the dip, and
+    neither is the 0.5 mm step (min(x - x*) would be -1.3 mm)."""
+    from runlog_helpers import DT_S, write_log
+
+    from bellowpair.firmware_host.analysis.summary import dip
+
+    t = np.arange(int(12.0 / DT_S)) * DT_S
+    x = np.where(t <= 1.0, 0.2e-3 - 0.8e-3 * t,                 # falls to -0.6 mm by 1 s,
+                 np.where(t <= 2.0, -0.6e-3,                     # held there,
+                          -0.6e-3 + 1.3e-3 * (1 - np.exp(-(t - 2.0)))))  # climbs to 0.7 mm
+    x[(t > 8.0) & (t < 8.5)] = -1.5e-3
+    x_star = np.full(t.size, 0.7e-3)
+    write_log(tmp_path / "dip.csv", t, x, x_star, np.random.default_rng(1))
+    data = read_log(tmp_path / "dip.csv")
+    assert "phase" not in data.columns                     # the whole log is control
+    assert dip(data) == pytest.approx(0.8e-3, rel=1e-9)
+    assert np.min((x - x_star)[t <= 5.0]) == pytest.approx(-1.3e-3)   # not the dip
+    assert dip(data, window_s=10.0) == pytest.approx(1.7e-3, rel=1e-9)
+    # Rising from the start: no dip.
+    write_log(tmp_path / "up.csv", t, 0.5e-3 * (1 - np.exp(-t)), x_star,
+              np.random.default_rng(2))
+    assert dip(read_log(tmp_path / "up.csv")) == 0.0
 
 
 def test_summarize_refuses_a_folder_without_experiment_logs(tmp_path):
@@ -389,10 +560,28 @@ def test_the_plan_refuses_bad_options():
     with pytest.raises(ParameterError, match=r"workers = 0 is not allowed: expected an "
                                              r"integer >= 1"):
         run_experiments("unused", quick=True, workers=0)
+    with pytest.raises(ParameterError, match=r"controllers = \['energy_shaping', 'lqr'\] is "
+                                             r"not allowed: expected at least one distinct"):
+        ExperimentPlan(controllers=("energy_shaping", "lqr"))
+    with pytest.raises(ParameterError, match=r"controllers = \[\] is not allowed"):
+        ExperimentPlan(controllers=())
+    with pytest.raises(ParameterError, match=r"fig6_controllers = \['pid', 'pid'\]"):
+        ExperimentPlan(fig6_controllers=("pid", "pid"))
     plan = ExperimentPlan()
     runs = plan_runs(plan)
-    assert len(runs) == 2 * 3 + 1 + 5 + 3 and len({r.name for r in runs}) == len(runs)
+    # Fig. 5b: 3 loads x 5 controllers; the table check; 5 repetitions; Fig. 6: 3 x 4.
+    assert len(runs) == 3 * 5 + 1 + 5 + 3 * 4 and len({r.name for r in runs}) == len(runs)
     assert {r.seed for r in runs if r.figure == "fig5a"} == {1, 2, 3, 4, 5}
+    names = {r.name for r in runs}
+    # The names of the runs before the comparison are kept (old logs still summarise).
+    assert {"fig5b_energy_shaping_50g", "fig5b_open_loop_100g", "table_check_open_loop_0g",
+            "fig6_50g", "fig6_100g"} <= names
+    assert {"fig5b_pid_75g", "fig5b_floor_50g", "fig6_cocontraction_50g",
+            "fig6_pid_100g", "fig6_floor_75g"} <= names
+    assert not any(r.figure == "fig6" and r.controller == "open_loop" for r in runs)
+    # A subset without the open loop has no table check.
+    sub = plan_runs(ExperimentPlan(loads_g=(50,), controllers=("pid",), fig6_controllers=()))
+    assert [r.name for r in sub if r.figure != "fig5a"] == ["fig5b_pid_50g"]
 
 
 def test_run_experiments_refuses_other_gains(config, tmp_path):
@@ -448,6 +637,11 @@ def test_experiments_cli_names_bad_options(tmp_path, capsys):
     assert run_experiments_cli(parser.parse_args(["--out", str(tmp_path), "--load-g",
                                                   "-5"])) == 2
     assert "loads_g[0] = -5.0 is not allowed" in capsys.readouterr().err
+    assert run_experiments_cli(parser.parse_args(["--out", str(tmp_path), "--controllers",
+                                                  "pid,lqr"])) == 2
+    assert "controllers = ['pid', 'lqr'] is not allowed: expected at least one distinct " \
+        "controller name(s) of energy_shaping, open_loop, pid, cocontraction, floor" in \
+        capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
 
 
@@ -595,8 +789,11 @@ def test_the_quick_experiments_run_on_three_pistons(tmp_path):
     setpoints placed around its start; every run completes, energy shaping settles under
     both loads at Fig. 5's setpoint, and the open loop drifts with the load."""
     config = load_config(EMULATED_THREE_CONFIG)
+    # The paper's two controllers only (the others' runs are the pair's fixture's; each adds
+    # ~1.5 s here, in one process).
     summary = run_experiments(tmp_path, quick=True, loads_g=(50.0, 100.0), config=config,
-                              workers=1)
+                              controllers=("energy_shaping", "open_loop"),
+                              fig6_controllers=("energy_shaping",), workers=1)
     assert summary["complete"], summary["problems"]
     placed = json.loads((tmp_path / "plan.json").read_text())["placement"]
     assert placed["model"] == "three_pistons" and placed["scale"] == 1.0
