@@ -32,7 +32,7 @@ from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import real
 from .segments import error_statistics
 
-__all__ = ["WINDOW_S", "QUANTITIES", "common_mode", "common_mode_drift"]
+__all__ = ["WINDOW_S", "QUANTITIES", "common_mode", "moving_average", "common_mode_drift"]
 
 #: The moving average's length [s].
 WINDOW_S = 1.0
@@ -70,7 +70,9 @@ def common_mode(data, quantity: str = "mean", width_pa: float | None = None) -> 
     return np.asarray(value, dtype=float).ravel()
 
 
-def _moving_average(t: np.ndarray, v: np.ndarray, window_s: float) -> np.ndarray:
+def moving_average(t: np.ndarray, v: np.ndarray, window_s: float) -> np.ndarray:
+    """``v`` averaged over the centred window ``[t - window_s/2, t + window_s/2]`` at every
+    sample (``t`` increasing, s; the window shrinks at the ends), shape of ``v``."""
     out = np.empty_like(v)
     c = np.concatenate(([0.0], np.cumsum(v)))
     lo = np.searchsorted(t, t - window_s / 2, side="left")
@@ -117,7 +119,7 @@ def common_mode_drift(data, *, quantity: str = "mean", setpoint_pa: float | None
     segments = []
     for seg in stats.segments:
         rows = slice(seg.segment.first, seg.segment.stop)
-        avg = _moving_average(t[rows], value[rows], window_s)
+        avg = moving_average(t[rows], value[rows], window_s)
         entry = {"x_star_m": seg.segment.x_star_m, "settled": seg.settled, "low_pa": None,
                  "high_pa": None}
         if seg.settled:

@@ -481,8 +481,11 @@ class RunSpec:
     duration_s: float
     after_s: float | None
 
-    def metadata(self, table_path: Path | None, pid_path: Path | None = None) -> dict:
+    def metadata(self, table_path: Path | None, pid_path: Path | None = None,
+                 stiffened: dict | None = None) -> dict:
         meta = dataclasses.asdict(self)
+        if self.controller == "stiffened" and stiffened is not None:
+            meta["stiffened"] = stiffened
         if self.controller == "open_loop" and table_path is not None:
             meta["table"] = str(table_path)
             meta["table_sha256"] = sha256_file(table_path)
@@ -544,6 +547,8 @@ def _controller(name: str, config: RigConfig, table_path, pid_path):
     if name in ("cocontraction", "floor"):
         return EnergyShapingController.from_config(config, law=name,
                                                    law_inputs=config.control.inputs_of(name))
+    if name == "stiffened":  # the paper's law on the stiffened config (_stiffen)
+        return EnergyShapingController.from_config(config, law="shipped", law_inputs=())
     raise ParameterError("controller", name, f"one of {', '.join(CONTROLLERS)}")
 
 
@@ -551,6 +556,8 @@ def _execute(job: tuple) -> dict:
     """Run one :class:`RunSpec` on a fresh in-process emulator (a process pool's task)."""
     spec, config, log_path, files, rig_options = job
     table_path, pid_path = files.get("table"), files.get("pid")
+    if spec.controller == "stiffened":
+        config, _record = files["stiffened"]
     wall = time.perf_counter()
     try:
         controller = _controller(spec.controller, config, table_path, pid_path)
@@ -561,7 +568,8 @@ def _execute(job: tuple) -> dict:
                              duration_s=spec.duration_s, overwrite=True,
                              metadata={"experiment": spec.metadata(
                                  None if table_path is None else Path(table_path),
-                                 None if pid_path is None else Path(pid_path))})
+                                 None if pid_path is None else Path(pid_path),
+                                 files.get("stiffened", (None, None))[1])})
     except Exception as exc:  # noqa: BLE001 -- one failed run must not lose the others
         # The summary reports the run as missing (plan.json names it).
         return {"name": spec.name, "status": "error", "message": f"{type(exc).__name__}: "
@@ -714,11 +722,14 @@ def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
     if "pid" in plan.controllers + plan.fig6_controllers:
         files["pid"] = _tune_pid(config, out / "pid.json", logs / "pid_relay.csv",
                                  plan.base_seed, say)
+    if "stiffened" in plan.controllers + plan.fig6_controllers:
+        files["stiffened"] = _stiffen(config, plan, say)
 
     specs = plan_runs(plan)
     # What should be there, for summarize() to notice a run that left no log.
     write_atomic(out / "plan.json", json.dumps(
-        {"plan": plan.as_dict(), "runs": [s.name for s in specs], "placement": placement},
+        {"plan": plan.as_dict(), "runs": [s.name for s in specs], "placement": placement,
+         "stiffened": files.get("stiffened", (None, None))[1]},
         indent=2, sort_keys=True) + "\n")
     jobs = [(s, config, logs / f"{s.name}.csv", files, {}) for s in specs]
     results = []
@@ -759,6 +770,32 @@ def _tune_pid(config: RigConfig, out_path: Path, log_path: Path, seed: int, say)
         f"{g.k_p_m_per_m:.3f} m/m, k_i = {g.k_i_per_s:.2f} /s, k_d = {g.k_d_s:.4f} s "
         f"({time.perf_counter() - wall:.1f} s)")
     return result.path
+
+
+def _stiffen(config: RigConfig, plan: ExperimentPlan, say) -> tuple:
+    """The stiffened tuning of the runs (:func:`bellowpair.verify.sampled.stiffen`: the
+    paper's law with the stiffest ``k_p`` whose sampled loop stays stable at twice it, and its
+    ``k_U``), for the plan's Fig. 5 setpoint and heaviest load: ``(config, record)``."""
+    from bellowpair.firmware_host.emulator.physics import G_M_PER_S2
+    from bellowpair.verify.sampled import SampledRig, stiffen
+
+    wall = time.perf_counter()
+    base = config.control
+    s = stiffen(config.phys, base.gains, SampledRig.from_config(config),
+                x_star_m=plan.fig5_setpoint_m, load_n=max(plan.loads_g) * 1e-3 * G_M_PER_S2)
+    control = dataclasses.replace(base, gains=s.gains, gains_preset=None, k_U=s.choice.k_U)
+    stiff = dataclasses.replace(config, control=control)
+    g = base.gains
+    record = {"k_p": s.gains.k_p, "k_U": s.choice.k_U,
+              "predicted_decay_per_s": s.choice.result.decay_rate_per_s,
+              "spectral_radius": s.choice.result.spectral_radius,
+              "base_gains": {"k_p": g.k_p, "k_m": g.k_m, "k_i": g.k_i, "alpha": g.alpha},
+              "base_k_U": base.k_U, "load_g": max(plan.loads_g),
+              "x_star_m": plan.fig5_setpoint_m}
+    say(f"stiffened tuning: k_p = {s.gains.k_p:g} N/m, k_U = {s.choice.k_U:.3g}, predicted "
+        f"decay {s.choice.result.decay_rate_per_s:.3g} 1/s (sampled loop, "
+        f"{time.perf_counter() - wall:.1f} s)")
+    return stiff, record
 
 
 def _progress_line(done: dict) -> str:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common_mode import WINDOW_S, _moving_average, common_mode
+from .common_mode import WINDOW_S, moving_average, common_mode
 from .segments import setpoint_segments
 
 __all__ = ["plot_fig5a", "plot_fig5b", "plot_fig6", "plot_common_mode"]
@@ -167,7 +167,7 @@ def _averaged(data, quantity: str, width_pa) -> np.ndarray:
     out = np.empty_like(value)
     for seg in setpoint_segments(t, np.asarray(data["x_star"], dtype=float)):
         rows = slice(seg.first, seg.stop)
-        out[rows] = _moving_average(t[rows], value[rows], WINDOW_S)
+        out[rows] = moving_average(t[rows], value[rows], WINDOW_S)
     return out
 
 

@@ -103,11 +103,11 @@ PAPER = {
 #: The controllers compared (Fig. 5b), in the summary's order: the paper's energy shaping
 #: (law ``shipped``), the open-loop lookup table, the relay-tuned PID (docs/pid.md) and the
 #: co-contraction laws (energy shaping that also holds the pressures' common mode).
-CONTROLLERS = ("energy_shaping", "open_loop", "pid", "cocontraction", "floor")
+CONTROLLERS = ("energy_shaping", "open_loop", "pid", "cocontraction", "floor", "stiffened")
 #: Fig. 6's by default: every feedback law (the open loop never enters the band under a
 #: load, so Fig. 6's statistics and the common-mode drift, both on settled parts, are empty
 #: for it; it may be added to a plan).
-FIG6_CONTROLLERS = ("energy_shaping", "pid", "cocontraction", "floor")
+FIG6_CONTROLLERS = ("energy_shaping", "pid", "cocontraction", "floor", "stiffened")
 #: What each controller is, for tables and figures.
 CONTROLLER_TITLES = {
     "energy_shaping": "energy shaping (the paper's law)",
@@ -115,6 +115,7 @@ CONTROLLER_TITLES = {
     "pid": "PID (relay-tuned)",
     "cocontraction": "co-contraction: mean pressure held at P_c",
     "floor": "co-contraction: pressures' smooth minimum held at P_floor",
+    "stiffened": "energy shaping, k_p and k_U chosen on the sampled loop",
 }
 #: How long after control starts the dip is looked for [s] (the mass is hung at t = 0).
 DIP_WINDOW_S = 5.0
@@ -291,7 +292,8 @@ def summarize(out_dir, *, write: bool = True) -> dict:
         ``settling_s``, ``max_error_m``, ``mean_error_m``, ``std_error_m``, ``dip_m``, ...);
         ``common_mode``: one entry per Fig. 6 run (``controller``, ``load_g``,
         ``setpoint_pa``, ``drift_pa``, ``quantity``, ...); ``pid_tuning`` (``OUT/pid.json``'s
-        gains and relay figures, or None);
+        gains and relay figures, or None); ``stiffened`` (the stiffened runs' ``k_p``,
+        ``k_U``, predicted decay and the base tuning, as their logs record it, or None);
         ``fig5a``: ``repetitions``, ``max_std_m``, ``max_error_m``, ``mean_error_m``,
         ``std_error_m``, ...; ``fig6``; ``table_check``; ``table``; ``logs``; ``paper``;
         ``placement`` (where :func:`~.experiments.place_plan` put the setpoints, from
@@ -422,6 +424,12 @@ def summarize(out_dir, *, write: bool = True) -> dict:
     summary["pid_tuning"] = (_pid_summary(out, problems)
                              if any(spec.get("controller") == "pid" for _, _, spec in found)
                              else None)
+    # The stiffened runs' tuning, as their logs record it (one tuning for all of them).
+    stiffened = {json.dumps(spec["stiffened"], sort_keys=True) for _, _, spec in found
+                 if spec.get("controller") == "stiffened" and spec.get("stiffened")}
+    if len(stiffened) > 1:
+        problems.append("the stiffened runs record different tunings")
+    summary["stiffened"] = json.loads(sorted(stiffened)[0]) if stiffened else None
 
     summary["setup"] = _setup([(path, data) for path, data, _ in found], out, problems)
     summary["placement"] = placement
@@ -464,7 +472,10 @@ def _setup(found: list, out: Path, problems: list) -> dict:
     seen = {}
     for path, data in found:
         meta = data.metadata
-        control = (meta.get("config") or {}).get("control") or {}
+        control = dict((meta.get("config") or {}).get("control") or {})
+        stiffened = (meta.get("experiment") or {}).get("stiffened")
+        if stiffened:  # the same rig: only the tuning differs, by design (its base is kept)
+            control.update(gains=stiffened["base_gains"], k_U=stiffened["base_k_U"])
         emulator = meta.get("emulator") or {}
         setup = {"gains": control.get("gains"), "k_U": control.get("k_U"),
                  "sample_rate_hz": control.get("sample_rate_hz"),
@@ -591,6 +602,13 @@ def _comparison(s: dict) -> list:
                      f"{tuning.get('rule')}): k_p = {g.get('k_p_m_per_m'):.3f} m/m, k_i = "
                      f"{g.get('k_i_per_s'):.2f} /s, k_d = {g.get('k_d_s'):.4f} s (K_u = "
                      f"{tuning.get('K_u_m_per_m'):.3f} m/m, T_u = {tuning.get('T_u_s'):.4f} s)")
+    stiff = s.get("stiffened")
+    if stiff:
+        lines.append(f"- the stiffened tuning (`bellowpair tuning --stiffen`, for "
+                     f"{stiff['load_g']:g} g at x* = {stiff['x_star_m'] * 1e3:g} mm): k_p = "
+                     f"{stiff['k_p']:g} N/m (the paper's {stiff['base_gains']['k_p']:g}), "
+                     f"k_U = {stiff['k_U']:.3g} (the rig's {stiff['base_k_U']:g}); predicted "
+                     f"decay {stiff['predicted_decay_per_s']:.3g} 1/s")
     fig6 = {(r["load_g"], r["controller"]): r for r in s["fig6"]}
     lines += ["", "Fig. 5b (settling, dip, errors over the statistics window) and Fig. 6 (the "
               "slowest segment's settling, the largest error after settling):", "",

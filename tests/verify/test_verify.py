@@ -344,9 +344,12 @@ def test_a_float_constant_in_the_volume_verifies_as_the_exact_number_would(volum
         verdicts[label] = {(c.id, c.subject): c.holds for c in claims}
     assert verdicts["float"] == verdicts["rational"]
     failing = {k for k, holds in verdicts["float"].items() if k[1] == "shipped" and not holds}
-    # The compiled C is the committed (unmodified) model: the one shipped claim that must see
-    # the difference does, so the checks really ran on the edited model.
-    assert failing == {("shipped.generated_c", "shipped")}
+    # The compiled C is the committed (unmodified) model: the shipped claims that must see
+    # the difference (each law's generated C) do, so the checks really ran on the edited
+    # model.
+    assert failing == {("shipped.generated_c", "shipped"),
+                       ("cocontraction.generated_c", "shipped"),
+                       ("floor.generated_c", "shipped")}
     assert verdicts["float"][("prop2.global.proviso", "printed")] is False
 
 

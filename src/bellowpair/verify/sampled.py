@@ -1336,9 +1336,10 @@ def stiffen(phys, gains: Gains, rig: SampledRig, *, margin: float = 2.0,
         "k_p_max", k_p_max, lambda v: v >= gains.k_p, f">= k_p = {gains.k_p:g} N/m")
     best = None
     tried = 0
+    i = 0
     k_p = gains.k_p
     while k_p <= k_p_max * (1 + 1e-12):
-        g = gains.replace(k_p=float(k_p))
+        g = gains.replace(k_p=float(f"{k_p:.12g}"))  # 4 * sqrt(2)**12 is 256, not 256.00..06
         tried += 1
         try:
             c = choose_k_u(phys, g, rig, n=16, min_margin=min_margin, **options)
@@ -1346,7 +1347,7 @@ def stiffen(phys, gains: Gains, rig: SampledRig, *, margin: float = 2.0,
             break  # no stable k_U at this stiffness: stiffer is worse
         plants = options.get("plants", ())
         rest = {k: v for k, v in options.items() if k != "plants"}
-        stiff_ok = all(sampled_loop(phys, g.replace(k_p=float(k_p * margin)),
+        stiff_ok = all(sampled_loop(phys, g.replace(k_p=float(g.k_p * margin)),
                                     rig.replace(k_U=c.k_U, stepper_mapping="gain"),
                                     plant_phys=pl, **rest).stable
                        for pl in (None, *plants))
@@ -1354,7 +1355,8 @@ def stiffen(phys, gains: Gains, rig: SampledRig, *, margin: float = 2.0,
             break
         if best is None or c.result.decay_rate_per_s > best.choice.result.decay_rate_per_s:
             best = GainSuggestion(gains=g, choice=c, tried=tried)
-        k_p *= step
+        i += 1
+        k_p = gains.k_p * step ** i
     if best is None:
         raise ParameterError("gains.k_p", gains.k_p,
                              f"a stiffness whose sampled loop stays stable at {margin:g} times "

@@ -29,7 +29,7 @@ BAND_M = 0.05e-3   # segments.DEFAULT_BAND_M, restated: the tests' own settling 
 HOLD_S = 1.0       # segments.DEFAULT_HOLD_S
 QUICK_LOADS_G = (50.0, 100.0)
 #: A subset of the controllers (the floor law is left out to keep the fixture short).
-QUICK_CONTROLLERS = ("energy_shaping", "open_loop", "pid", "cocontraction")
+QUICK_CONTROLLERS = ("energy_shaping", "open_loop", "pid", "cocontraction", "stiffened")
 QUICK_FIG6 = ("energy_shaping", "pid", "cocontraction")
 DIP_WINDOW_S = 5.0  # summary.DIP_WINDOW_S, restated
 
@@ -132,7 +132,7 @@ def test_the_quick_experiments_complete_and_write_every_file(quick):
     for r in s["fig5b"] + s["fig6"]:
         meta = json.loads((out / r["log"]).with_suffix(".json").read_text())["metadata"]
         assert meta["controller"] == ("energy_shaping" if r["controller"] in (
-            "cocontraction", "floor") else r["controller"])
+            "cocontraction", "floor", "stiffened") else r["controller"])
         if r["controller"] == "pid":
             assert meta["experiment"]["pid_tuning_sha256"] == s["pid_tuning"]["sha256"]
             assert meta["controller_details"]["gains"] == tuning["gains"]
@@ -358,8 +358,22 @@ def test_the_controllers_side_by_side_from_the_logs(quick):
         assert co["drift_pa"] <= 0.05 * p_c
         assert es["drift_pa"] > 2 * co["drift_pa"]
 
+    # The paper's law tuned on the sampled loop (issue 13 item 3): the goals at every load.
+    stiff = s["stiffened"]
+    assert stiff["k_p"] > 16 * stiff["base_gains"]["k_p"] and 0 < stiff["k_U"] < 1
+    assert stiff["base_k_U"] == config.control.k_U and stiff["load_g"] == max(QUICK_LOADS_G)
+    for m in QUICK_LOADS_G:
+        fast = _row(s, m, "stiffened")
+        assert fast["settled"] and fast["settling_s"] <= 2.0
+        assert fast["dip_m"] <= 0.5e-3 and fast["max_error_m"] <= BAND_M
+        log = json.loads((out / fast["log"]).with_suffix(".json").read_text())
+        control = log["metadata"]["config"]["control"]
+        assert control["gains"]["k_p"] == stiff["k_p"] and control["k_U"] == stiff["k_U"]
+    assert not s["problems"]  # one set-up: only the tuning differs, by design
+
     md = (out / "summary.md").read_text()
     assert "## The controllers side by side" in md
+    assert "the stiffened tuning (`bellowpair tuning --stiffen`" in md
     co = _row(s, 100.0, "cocontraction")
     assert (f"| 100 | cocontraction | {co['settling_s']:.1f} ({co['settling_wide_s']:.1f}) | "
             f"{co['dip_m'] * 1e3:.3f} | "
@@ -570,7 +584,7 @@ def test_the_plan_refuses_bad_options():
     plan = ExperimentPlan()
     runs = plan_runs(plan)
     # Fig. 5b: 3 loads x 5 controllers; the table check; 5 repetitions; Fig. 6: 3 x 4.
-    assert len(runs) == 3 * 5 + 1 + 5 + 3 * 4 and len({r.name for r in runs}) == len(runs)
+    assert len(runs) == 3 * 6 + 1 + 5 + 3 * 5 and len({r.name for r in runs}) == len(runs)
     assert {r.seed for r in runs if r.figure == "fig5a"} == {1, 2, 3, 4, 5}
     names = {r.name for r in runs}
     # The names of the runs before the comparison are kept (old logs still summarise).
