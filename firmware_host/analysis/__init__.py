@@ -5,5 +5,8 @@
 - :mod:`.openloop_table` -- the open-loop table built from a calibration sweep's log;
 - :mod:`.experiments` -- Fig. 5a, 5b and 6 on the emulated rig (the plan and the runs);
 - :mod:`.summary`, :mod:`.figures` -- the experiments' summary next to the paper's numbers,
-  and their figures.
+  and their figures;
+- :mod:`.common_mode` -- the pressures' common mode of a run and its drift;
+- :mod:`.sampled_check` -- the sampled-loop prediction against the emulated rig;
+- :mod:`.pool` -- independent runs in this process or on a process pool.
 """

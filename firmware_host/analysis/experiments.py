@@ -41,12 +41,10 @@ Pieces
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
 import json
 import logging
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -63,6 +61,7 @@ from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import integer, real
 
 from .openloop_table import table_from_log
+from .pool import default_workers, run_jobs
 from .summary import CONTROLLERS, FIG6_CONTROLLERS, ExperimentError, summarize
 
 __all__ = ["CalibrationResult", "calibrate", "ExperimentPlan", "RunSpec", "plan_runs",
@@ -673,7 +672,7 @@ def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
     if not isinstance(plan, ExperimentPlan):
         raise ParameterError("plan", plan, "an ExperimentPlan")
     if workers is None:
-        workers = min(2, os.cpu_count() or 1)
+        workers = default_workers()
     workers = integer("workers", workers, lambda v: v >= 1, "an integer >= 1")
     if config is None:
         config = load_config(EMULATED_CONFIG)
@@ -732,16 +731,8 @@ def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
          "stiffened": files.get("stiffened", (None, None))[1]},
         indent=2, sort_keys=True) + "\n")
     jobs = [(s, config, logs / f"{s.name}.csv", files, {}) for s in specs]
-    results = []
-    if workers == 1:
-        for job in jobs:
-            results.append(_execute(job))
-            say(_progress_line(results[-1]))
-    else:
-        with concurrent.futures.ProcessPoolExecutor(max_workers=workers) as pool:
-            for done in pool.map(_execute, jobs):
-                results.append(done)
-                say(_progress_line(done))
+    results = run_jobs(_execute, jobs, workers=workers,
+                       on_done=lambda done: say(_progress_line(done)))
     summary = summarize(out)
     failed = [r for r in results if r["status"] != "completed"]
     if failed:

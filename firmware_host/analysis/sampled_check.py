@@ -47,11 +47,9 @@ the agreement), ``OUT/validation.md`` (the table) and the logs ``OUT/logs/*.csv`
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
 import json
 import math
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,6 +66,8 @@ from bellowpair.firmware_host.schedule import SetpointSchedule
 from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import integer
 from bellowpair.verify.sampled import SampledRig, sampled_loop
+
+from .pool import default_workers, run_jobs
 
 __all__ = ["GridPoint", "chosen_k_u", "evaluate", "run_tick_phase", "Measurement", "default_grid", "measure_log", "predict", "run_point",
            "run_validation", "format_table", "simulate_host_loop", "DECAY_TOLERANCE",
@@ -388,7 +388,7 @@ def run_validation(out_dir, *, points=None, duration_s: float = 45.0,
     if not points:
         raise ParameterError("points", points, "at least one grid point")
     if workers is None:
-        workers = min(2, os.cpu_count() or 1)
+        workers = default_workers()
     workers = integer("workers", workers, lambda v: v >= 1, "an integer >= 1")
     for p in points:  # a bad point is refused before anything runs
         p.config(base)
@@ -397,16 +397,7 @@ def run_validation(out_dir, *, points=None, duration_s: float = 45.0,
     say = progress if progress is not None else (lambda line: None)
     jobs = [(p, logs / f"{p.name}.csv", duration_s, noise, slips, base) for p in points]
     wall = time.perf_counter()
-    runs = []
-    if workers == 1:
-        for job in jobs:
-            runs.append(run_point(job))
-            say(_line(runs[-1]))
-    else:
-        with concurrent.futures.ProcessPoolExecutor(max_workers=workers) as pool:
-            for done in pool.map(run_point, jobs):
-                runs.append(done)
-                say(_line(done))
+    runs = run_jobs(run_point, jobs, workers=workers, on_done=lambda done: say(_line(done)))
     rows = [evaluate(p, run, base) for p, run in zip(points, runs)]
     summary = {"points": rows, "n_points": len(rows),
                "agree": sum(r["agree"] for r in rows),
