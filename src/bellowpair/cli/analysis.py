@@ -22,7 +22,8 @@ from bellowpair.firmware_host.sweep import LEVEL_KINDS, SPLITS
 from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import real
 
-from .rig import add_config_arguments, config_from_args
+from .rig import (add_config_arguments, add_rig_choice_arguments, config_from_args,
+                  rig_from_args)
 
 __all__ = ["default_plot_path", "add_plot_arguments", "run_plot", "add_calibrate_arguments",
            "run_calibrate", "add_experiments_arguments", "run_experiments_cli"]
@@ -123,12 +124,7 @@ def add_calibrate_arguments(parser):
     parser.add_argument("--log", metavar="CSV", default=None,
                         help="the sweep's run log (default: TABLE_calibration.csv beside "
                              "the table)")
-    parser.add_argument("--rig", choices=("in-process", "pty", "hardware"),
-                        default="in-process",
-                        help="where to run the sweep: the emulator in process, faster than "
-                             "real time (default); the emulator over pseudo-terminals in "
-                             "real time; or the rig of --config (its ports and position "
-                             "source)")
+    add_rig_choice_arguments(parser, "the sweep")
     parser.add_argument("--level", choices=LEVEL_KINDS, default=None,
                         help="what a level of the staircase is: displacement = the pair's "
                              "differential plunger displacement d = p2 - p1 (the default for "
@@ -152,11 +148,6 @@ def add_calibrate_arguments(parser):
     parser.add_argument("--split", choices=SPLITS, default="geometry",
                         help="how a displacement is shared between the plungers (default "
                              "%(default)s)")
-    parser.add_argument("--load-g", type=float, default=0.0,
-                        help="mass on the pulley during the sweep, g: hung by the emulator, "
-                             "recorded for the hardware (default %(default)g)")
-    parser.add_argument("--seed", type=int, default=0,
-                        help="the emulator's noise seed (default %(default)d)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing table and log")
     add_config_arguments(parser, default=str(EMULATED_CONFIG))
@@ -175,7 +166,6 @@ def run_calibrate(args) -> int:
     # The emulator and the experiments load the extension: imported here, when the command
     # runs (building the parser must not need it: `bellowpair generate` comes before it).
     from bellowpair.firmware_host.analysis.experiments import calibrate
-    from bellowpair.firmware_host.emulator.rigs import EmulatedRig
 
     from bellowpair.firmware_host.sweep import default_level_kind
 
@@ -197,16 +187,7 @@ def run_calibrate(args) -> int:
                 raise ParameterError(option, value, f"no {option} with {kind} levels (the "
                                      f"sweep of the model {config.model.name}: pass {other}, "
                                      f"or --level {wants})")
-        if args.rig == "hardware":
-            from bellowpair.firmware_host.rig import Rig
-
-            rig = Rig
-            load = (f"{args.load_g:g} g on the pulley (stated on the command line)"
-                    if args.load_g else "no load (stated on the command line)")
-        else:
-            rig = EmulatedRig(load_g=args.load_g, seed=args.seed,
-                              realtime=args.rig == "pty")
-            load = None
+        rig, load = rig_from_args(args)
         result = calibrate(config, args.out, rig=rig, log_path=args.log,
                            d_max_m=None if args.d_max_mm is None else args.d_max_mm * 1e-3,
                            dx_max_m=None if args.dx_max_mm is None else args.dx_max_mm * 1e-3,

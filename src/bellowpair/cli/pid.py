@@ -15,7 +15,8 @@ from bellowpair.firmware_host.config import EMULATED_CONFIG
 from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import real
 
-from .rig import add_config_arguments, config_from_args
+from .rig import (add_config_arguments, add_rig_choice_arguments, config_from_args,
+                  rig_from_args)
 
 __all__ = ["add_pid_tune_arguments", "run_pid_tune"]
 
@@ -37,17 +38,7 @@ def add_pid_tune_arguments(parser):
     parser.add_argument("--log", metavar="CSV", default=None,
                         help="the relay experiment's run log (default: PID_relay.csv beside "
                              "the tuning)")
-    parser.add_argument("--rig", choices=("in-process", "pty", "hardware"),
-                        default="in-process",
-                        help="where to run the relay experiment: the emulator in process, "
-                             "faster than real time (default); the emulator over "
-                             "pseudo-terminals in real time; or the rig of --config")
-    parser.add_argument("--load-g", type=float, default=0.0,
-                        help="mass on the pulley during the experiment, g: hung by the "
-                             "emulator when control starts, recorded for the hardware "
-                             "(default %(default)g)")
-    parser.add_argument("--seed", type=int, default=0,
-                        help="the emulator's noise seed (default %(default)d)")
+    add_rig_choice_arguments(parser, "the relay experiment")
     parser.add_argument("--rule", choices=tuple(RULES), default=DEFAULT_RULE,
                         help="the tuning rule from K_u and T_u (default %(default)s; "
                              "docs/pid.md says why)")
@@ -80,7 +71,6 @@ def run_pid_tune(args) -> int:
         input (the message, naming the option or file, on stderr).
     """
     # The emulator loads the extension: imported when the command runs.
-    from bellowpair.firmware_host.emulator.rigs import EmulatedRig
     from bellowpair.firmware_host.errors import PumpError
     from bellowpair.firmware_host.pid_tuning import RelayController, RelayFailed, tune
     from bellowpair.firmware_host.position import PositionError
@@ -97,16 +87,7 @@ def run_pid_tune(args) -> int:
                              else args.centre_mm / _M_TO_MM,
                              centre_s=args.centre_s, relay_s=args.relay_s)
         RelayController(config, **relay_options)  # refuse bad options before anything moves
-        if args.rig == "hardware":
-            from bellowpair.firmware_host.rig import Rig
-
-            rig = Rig
-            load = (f"{args.load_g:g} g on the pulley (stated on the command line)"
-                    if args.load_g else "no load (stated on the command line)")
-        else:
-            rig = EmulatedRig(load_g=args.load_g, seed=args.seed,
-                              realtime=args.rig == "pty")
-            load = None
+        rig, load = rig_from_args(args)
     except (ParameterError, ValueError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2

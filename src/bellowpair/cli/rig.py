@@ -23,7 +23,8 @@ from bellowpair.model.validate import real
 from bellowpair.firmware_host.errors import EXIT_STOP_UNCONFIRMED, StopUnconfirmed
 from .laws import add_law_arguments, law_overrides
 
-__all__ = ["add_config_arguments", "config_from_args", "add_rig_arguments", "run_rig",
+__all__ = ["add_config_arguments", "config_from_args", "add_rig_choice_arguments",
+           "rig_from_args", "add_rig_arguments", "run_rig",
            "add_emulate_arguments", "run_emulate", "add_rig_demo_arguments", "run_rig_demo",
            "EMULATED_CONFIG", "EXAMPLE_CONFIG"]
 
@@ -87,6 +88,36 @@ def _default_log() -> Path:
 
 
 # ---------------------------------------------------------------------------- rig
+
+def add_rig_choice_arguments(p: argparse.ArgumentParser, what: str) -> None:
+    """``--rig {in-process,pty,hardware}``, ``--load-g`` and ``--seed``: where a command that
+    runs ``what`` on a rig (a sweep, a relay experiment) runs it; read back with
+    :func:`rig_from_args`."""
+    p.add_argument("--rig", choices=("in-process", "pty", "hardware"), default="in-process",
+                   help=f"where to run {what}: the emulator in process, faster than real "
+                        "time (default); the emulator over pseudo-terminals in real time; or "
+                        "the rig of --config (its ports and position source)")
+    p.add_argument("--load-g", type=float, default=0.0,
+                   help=f"mass on the pulley during {what}, g: hung by the emulator when "
+                        "control starts, recorded for the hardware (default %(default)g)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="the emulator's noise seed (default %(default)d)")
+
+
+def rig_from_args(args) -> tuple:
+    """``(factory, load)`` of :func:`add_rig_choice_arguments`' options: the hardware's
+    :class:`~bellowpair.firmware_host.rig.Rig` with the stated load (a description for the
+    provenance), or an :class:`~bellowpair.firmware_host.emulator.rigs.EmulatedRig` that hangs
+    the load itself (``load`` None: it describes itself)."""
+    if args.rig == "hardware":
+        from bellowpair.firmware_host.rig import Rig
+
+        return Rig, (f"{args.load_g:g} g on the pulley (stated on the command line)"
+                     if args.load_g else "no load (stated on the command line)")
+    from bellowpair.firmware_host.emulator.rigs import EmulatedRig
+
+    return EmulatedRig(load_g=args.load_g, seed=args.seed, realtime=args.rig == "pty"), None
+
 
 def add_rig_arguments(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p)
