@@ -43,7 +43,14 @@ from bellowpair.model.backend import determinant
 from bellowpair.model.controller import LAW_INPUT_DEFAULTS, CoContraction
 from bellowpair.model.params import param_layout, param_vector
 from .claims import Claim, not_applicable
-from .symbolic import find_counterexample, is_paper, is_zero, resolve, symbols
+from .symbolic import find_counterexample, is_paper, resolve, symbols
+from .symbolic import is_zero as _is_zero
+
+
+def is_zero(expr) -> bool:
+    """:func:`~.symbolic.is_zero` over one denominator first: these identities carry the
+    coordinates' inverse Jacobian."""
+    return _is_zero(expr, together_first=True)
 
 __all__ = ["LAWS", "check_law", "check_generated_c_law", "ALL_LAWS"]
 

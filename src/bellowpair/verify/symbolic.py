@@ -147,16 +147,21 @@ def exact_rationals(expr):
     return expr.xreplace({f: sp.Rational(f) for f in floats})
 
 
-def is_zero(expr) -> bool:
+def is_zero(expr, *, together_first: bool = False) -> bool:
     """Whether ``expr`` is identically zero (exact, rational-function arithmetic; float
-    constants are taken at their exact values, see :func:`exact_rationals`)."""
+    constants are taken at their exact values, see :func:`exact_rationals`).
+
+    The expression is expanded; if that is not already zero, it is put over one denominator
+    and the numerator expanded.  ``together_first``: put the *unexpanded* expression over one
+    denominator instead -- for a rational function with large denominators (an inverse
+    Jacobian's), whose expanded terms each keep their own denominator for together() to
+    multiply out (measured: 12 s -> 1.9 s on the co-contraction law's Lyapunov identity;
+    the paper's identities are faster the other way: 4.9 s against 8.0 s for all 44)."""
     exact = exact_rationals(expr)
-    if sp.expand(exact) == 0:
+    expanded = sp.expand(exact)
+    if expanded == 0:
         return True
-    # Over one denominator before expanding: the terms of a rational function expanded
-    # first each keep their own denominators, which together() then multiplies out
-    # (measured: 12 s -> 1.9 s on the co-contraction law's Lyapunov identity).
-    num = sp.numer(sp.together(exact))
+    num = sp.numer(sp.together(exact if together_first else expanded))
     return sp.expand(num) == 0
 
 
