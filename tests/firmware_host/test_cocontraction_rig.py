@@ -130,6 +130,7 @@ def test_the_floor_law_keeps_every_pressure_above_its_floor(runs):
     assert _settled_accuracy(data) <= BAND_M
 
 
+@pytest.mark.slow
 def test_the_smooth_minimum_of_a_log_is_below_its_minimum(runs):
     data = runs["shipped"].control_only()
     low = common_mode(data, "smooth_min", 50.0)

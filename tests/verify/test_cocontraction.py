@@ -69,6 +69,7 @@ def test_the_shipped_law_is_not_a_co_contraction_law():
     assert claims["cocontraction.structure"].holds  # the matrix itself is not the law's
 
 
+@pytest.mark.slow
 def test_a_wrong_dissipation_on_the_null_space_fails_the_lyapunov_identity():
     def theta_doubled(x, cc, prm, be):
         T = ctl.theta_cocontraction(x, cc, prm, be)
@@ -81,6 +82,7 @@ def test_a_wrong_dissipation_on_the_null_space_fails_the_lyapunov_identity():
     assert claims["cocontraction.null_rate"].holds
 
 
+@pytest.mark.slow
 def test_equal_shares_on_unequal_areas_fail_the_matching():
     """The paper's equal shares S_2j = (1 + k_m d_x varsigma)/(N A_j) in the co-contraction
     matrix: for the paper's bellows A1 != -A2 off mid-stroke, so the shares do not leave the
@@ -103,6 +105,7 @@ def test_equal_shares_on_unequal_areas_fail_the_matching():
     assert not cv.is_zero(leaks)
 
 
+@pytest.mark.slow
 def test_a_smooth_minimum_above_the_minimum_fails_below_min():
     """With the 1/N inside the log the function is the pressures' value when they are equal
     but lies *above* the minimum when they are not: no floor."""
@@ -144,6 +147,7 @@ def same_side(tmp_path_factory):
     return load_model(path)
 
 
+@pytest.mark.slow
 def test_singular_coordinates_are_found(same_side):
     """mean(P) and A1 P1 + A2 P2 are the same direction when A1 = A2: det J = 0 for every x,
     so the equilibrium is not a point and Psi_c is not radially unbounded."""

@@ -21,6 +21,7 @@ def validation(tmp_path_factory):
     return out, run_validation(out, points=POINTS, duration_s=30.0, workers=1)
 
 
+@pytest.mark.slow
 def test_the_prediction_agrees_with_the_emulator(validation):
     out, summary = validation
     rows = {r["point"]["name"]: r for r in summary["points"]}
@@ -42,6 +43,7 @@ def test_the_prediction_agrees_with_the_emulator(validation):
     assert 0.005 < rows["kU0.7"]["tick_phase_s"] < 0.04
 
 
+@pytest.mark.slow
 def test_it_writes_the_json_and_the_table(validation):
     out, summary = validation
     data = json.loads((out / "validation.json").read_text())
@@ -51,6 +53,7 @@ def test_it_writes_the_json_and_the_table(validation):
     assert all((out / "logs" / f"{p.name}.csv").is_file() for p in POINTS)
 
 
+@pytest.mark.slow
 def test_the_measurement_is_recomputed_from_the_log(validation):
     out, summary = validation
     row = summary["points"][0]
