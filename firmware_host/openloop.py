@@ -96,7 +96,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bellowpair.files import write_atomic
+from bellowpair.files import read_json, write_atomic
 from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import is_real as _is_real
 from bellowpair.model.validate import real as _real
@@ -503,15 +503,7 @@ class OpenLoopTable:
             and the key; a table of another model than ``model``'s.
         """
         path = Path(path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ParameterError("open-loop table", str(path),
-                                 f"a readable UTF-8 file ({exc})") from None
-        try:
-            data = json.loads(text, parse_constant=_refuse_constant)
-        except ValueError as exc:
-            raise ParameterError("open-loop table", str(path), f"valid JSON ({exc})") from None
+        data = read_json(path, "open-loop table", ParameterError)
 
         def err(key, value, allowed):
             return ParameterError(f"{path}: {key}", value, allowed)
@@ -562,10 +554,6 @@ class OpenLoopTable:
                     names=_names(f"{path}: ", n))
         table.check_model(model, what=f"open-loop table {path}")
         return table
-
-
-def _refuse_constant(name: str):
-    raise ValueError(f"{name} is not a number a table may hold")
 
 
 def _lerp(a: float, b: float, t: float) -> float:

@@ -78,7 +78,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from bellowpair.files import write_atomic
+from bellowpair.files import read_json, write_atomic
 from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import real
 
@@ -382,15 +382,7 @@ class PIDTuning:
             version, other units, bad gains, another rig.
         """
         path = Path(path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ParameterError("PID tuning", str(path), f"a readable UTF-8 file ({exc})") \
-                from None
-        try:
-            data = json.loads(text, parse_constant=_refuse_constant)
-        except ValueError as exc:
-            raise ParameterError("PID tuning", str(path), f"valid JSON ({exc})") from None
+        data = read_json(path, "PID tuning", ParameterError)
 
         def err(key, value, allowed):
             return ParameterError(f"{path}: {key}", value, allowed)
@@ -449,10 +441,6 @@ class PIDTuning:
                 f"this rig's {mine['sha256'][:12]}... (differs in {', '.join(changed)}): "
                 "the gains were measured with another syringe, loop rate, velocity filter or "
                 "board; tune this rig (bellowpair pid-tune)")
-
-
-def _refuse_constant(name: str):
-    raise ValueError(f"{name} is not a number a tuning may hold")
 
 
 # ============================================================================ the controller

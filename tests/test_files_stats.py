@@ -56,3 +56,23 @@ def test_percentile_of_nothing_is_none_and_bad_input_is_refused():
         percentile([1.0, float("nan")], 50)
     with pytest.raises(ValueError, match=r"\[0, 100\]"):
         percentile([1.0], 101)
+
+
+def test_read_json_is_strict_and_names_what_it_read(tmp_path):
+    from bellowpair.files import read_json
+    from bellowpair.model.errors import ParameterError
+
+    good = tmp_path / "good.json"
+    good.write_text('{"a": [1, 2.5]}')
+    assert read_json(good, "table", ParameterError) == {"a": [1, 2.5]}
+    cases = {"nan.json": ('{"a": NaN}', "NaN is not a number a table may hold"),
+             "bad.json": ("{", "valid JSON"),
+             "latin.json": (b"\xff\xfe", "a readable UTF-8 file")}
+    for name, (content, message) in cases.items():
+        path = tmp_path / name
+        (path.write_bytes if isinstance(content, bytes) else path.write_text)(content)
+        with pytest.raises(ParameterError, match=message) as info:
+            read_json(path, "table", ParameterError)
+        assert str(info.value).startswith(f"table = '{path}'")
+    with pytest.raises(ParameterError, match="a readable UTF-8 file"):
+        read_json(tmp_path / "missing.json", "table", ParameterError)

@@ -1,4 +1,5 @@
-"""Durable file writes: the one atomic write of the package, and what it builds on.
+"""Durable file writes: the one atomic write of the package, and what it builds on; and the
+one reader of the JSON files the package writes (:func:`read_json`).
 
 Every file that a reader must see whole or not at all (a run log's sidecar, an open-loop
 table, a summary, a manifest, a bench result) is written by :func:`write_atomic`: into a
@@ -13,7 +14,7 @@ import hashlib
 import os
 from pathlib import Path
 
-__all__ = ["write_atomic", "fsync_dir", "sha256_file"]
+__all__ = ["write_atomic", "fsync_dir", "sha256_file", "read_json"]
 
 
 def fsync_dir(folder) -> None:
@@ -60,3 +61,29 @@ def sha256_file(path) -> str:
         for block in iter(lambda: f.read(1 << 16), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+def read_json(path, what: str, error):
+    """The JSON document of ``path`` (a :class:`~pathlib.Path` or str), read strictly: UTF-8,
+    no ``NaN``/``Infinity`` (a number a file of this package may hold is finite).
+
+    ``error(name, value, allowed)`` makes the exception of a file that is not readable, not
+    UTF-8, not JSON, or holds a non-finite constant: the caller's
+    :class:`~bellowpair.model.errors.ParameterError` (one line naming ``what``, e.g.
+    ``"open-loop table"``, and the file; this module sits below the model and does not
+    import it).
+    """
+    import json
+
+    def refuse(name: str):
+        raise ValueError(f"{name} is not a number a {what} may hold")
+
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error(what, str(path), f"a readable UTF-8 file ({exc})") from None
+    try:
+        return json.loads(text, parse_constant=refuse)
+    except ValueError as exc:
+        raise error(what, str(path), f"valid JSON ({exc})") from None
