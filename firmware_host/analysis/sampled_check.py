@@ -29,10 +29,13 @@ the board's limit):
   0.03 mm: a few plunger steps' worth of payload motion, where the whole-step rounding takes
   over), or, if it grows, until it first reaches its maximum (a growing mode saturates: the
   board's 62 steps a tick, the stroke);
-- the dominant mode: an order-2 linear prediction (Prony) of ``e`` over the fit window,
-  decimated to ``decimate_s`` (0.2 s), by least squares; its largest root ``z`` gives the
-  decay rate ``-ln|z| / h`` and the frequency ``|arg z| / (2 pi h)`` (``h`` the decimated
-  step); at least 8 decimated samples are required;
+- the dominant mode: an order-2 linear prediction (Prony) of ``e`` over the fit window, by
+  least squares, on block means of ``e`` over ``h`` = ``decimate_s`` (0.2 s; over a long
+  window 1/30 of it, up to 0.5 s).  Block means, not every ``h``-th sample: the position's
+  measurement noise, white at the loop's rate, biases the predictor's poles towards zero
+  otherwise (measured: k_U = 15/16 with position noise read 0.40 1/s, without it 0.20).
+  The largest root ``z`` gives the decay rate ``-ln|z| / h`` and the frequency
+  ``|arg z| / (2 pi h)``; at least 8 blocks are required;
 - **stable** when the run completed and the envelope over the last period is below
   ``settle_m`` (0.05 mm), or the decay rate is positive and that envelope is below half its
   value at the start of the fit (a slow decay that has not settled yet); **unstable**
@@ -266,8 +269,16 @@ def measure_log(path, *, t_fit0_s: float = 2.0, floor_m: float = 3e-5,
     stop = i_max if grows else (int(below[0]) if below.size else len(env))
     decay, freq = None, 0.0
     window_s = (math.nan, math.nan)
-    q = max(1, int(round(decimate_s / dt)))
-    td, ed = ta[:stop:q], ea[:stop:q]
+    # Block means, not every q-th sample: the position's measurement noise (white at the
+    # loop's rate) would otherwise bias the linear prediction's poles towards zero (a
+    # lightly damped mode then reads several times faster than it decays).  The blocks are
+    # decimate_s long, longer (up to 2.5 times) over a long fit window: 1/30 of it.
+    span = float(ta[min(stop, len(ta)) - 1] - ta[0]) if stop > 0 else 0.0
+    block_s = min(max(decimate_s, span / 30.0), 2.5 * decimate_s)
+    q = max(1, int(round(block_s / dt)))
+    blocks = stop // q
+    td = ta[:blocks * q].reshape(blocks, q).mean(axis=1)
+    ed = ea[:blocks * q].reshape(blocks, q).mean(axis=1)
     if len(td) >= 8:
         roots, h = _prony(td, ed)
         z = roots[int(np.argmax(np.abs(roots)))]
