@@ -14,8 +14,9 @@ from ``t = 0`` and the load hung at ``t = 0`` (as the experiments hung their mas
 floor of ~0.02-0.2 mm that hides a slow decay, and each slipped tick delays one move and
 kicks a lightly damped mode.  Everything else the rig does stays on (mismatch, the
 firmware's tick and spreading, whole steps, overruns).  ``run_validation(noise=True,
-slips=True)`` (``tuning --emulator-check OUT --emulator-noise``) runs the same grid with
-both on (docs/sampled.md: every verdict still agrees; 6 of the 27 decay rates miss).
+slips=True, seeds=4)`` (``tuning --emulator-check OUT --emulator-noise``) runs the same
+grid with both on, each point with 4 noise seeds, measured on their mean error
+(docs/sampled.md: every verdict and decay agrees, 27 of 27).
 
 **The measurement** (:func:`measure_log`), on the error ``e = x - x*`` of the control rows
 from ``t_fit0_s`` (2 s; 1 s after the last clamped target if the clamps stop within the
@@ -225,17 +226,30 @@ def _prony(t, e, order: int = 2):
     return np.roots(np.r_[1.0, -coef[:order]]), float(np.median(np.diff(t)))
 
 
-def measure_log(path, *, t_fit0_s: float = 2.0, floor_m: float = 3e-5,
-                settle_m: float = 5e-5, decimate_s: float = 0.2) -> Measurement:
-    """Measure the loop's stability and dominant mode from a run log (see the module
-    docstring for the definitions)."""
+def _control_error(path) -> tuple:
+    """``(t, e, clamped, end)`` of a log's control rows."""
     data = read_log(path)
     c = data.columns
     control = np.asarray(c["phase"]) == "control"
     t = np.asarray(c["t"], dtype=float)[control]
     e = (np.asarray(c["x"], dtype=float) - np.asarray(c["x_star"], dtype=float))[control]
-    clamped = np.asarray(c["clamped"], dtype=float)[control] > 0
-    end = str(data.end_reason)
+    return t, e, np.asarray(c["clamped"], dtype=float)[control] > 0, str(data.end_reason)
+
+
+def measure_log(path, *, t_fit0_s: float = 2.0, floor_m: float = 3e-5,
+                settle_m: float = 5e-5, decimate_s: float = 0.2) -> Measurement:
+    """Measure the loop's stability and dominant mode from a run log, or from the mean error
+    of several runs of one point with different noise seeds (``path`` a sequence of logs: the
+    others put on the first's time grid by linear interpolation; ended "completed" only if
+    every run did; clamped where any was).  See the module docstring for the definitions."""
+    paths = [path] if isinstance(path, (str, Path)) else list(path)
+    t, e, clamped, end = _control_error(paths[0])
+    for other in paths[1:]:
+        t_o, e_o, c_o, end_o = _control_error(other)
+        e = e + np.interp(t, t_o, e_o)
+        clamped = clamped | (np.interp(t, t_o, c_o.astype(float)) > 0)
+        end = end if end_o == "completed" else end_o
+    e = e / len(paths)
     completed = end == "completed"
     # After the load's transient: t_fit0_s, or 1 s after the last clamped target if the
     # clamps stop within the first half of the run (a saturated transient), whichever later.
@@ -309,21 +323,21 @@ def measure_log(path, *, t_fit0_s: float = 2.0, floor_m: float = 3e-5,
 
 
 def run_point(job: tuple) -> dict:
-    """Run one grid point on a fresh in-process emulated rig and measure it (a process
-    pool's task): ``job = (point, log_path, duration_s, noise, slips, base)``."""
-    point, log_path, duration_s, noise, slips, base = job
+    """Run one grid point on a fresh in-process emulated rig (a process pool's task):
+    ``job = (point, log_path, duration_s, noise, slips, base, seed)``."""
+    point, log_path, duration_s, noise, slips, base, seed = job
     wall = time.perf_counter()
     config = point.config(base)
     options = {} if noise else {"noise_std_mbar": 0.0, "position_noise_m": 0.0}
     if not slips:
         options["slip_probability"] = 0.0
-    factory = EmulatedRig(load_g=point.load_g, seed=0, mismatch=True, **options)
+    factory = EmulatedRig(load_g=point.load_g, seed=seed, mismatch=True, **options)
     with factory(config) as rig:
         result = rig.run(log_path, schedule=SetpointSchedule.parse(repr(SETPOINT_M)),
                          duration_s=duration_s, overwrite=True,
                          metadata={"sampled_check": point.as_dict()})
     return {"point": point.as_dict(), "status": result.status, "message": result.message,
-            "overruns": result.overruns, "log": str(log_path),
+            "overruns": result.overruns, "log": str(log_path), "seed": seed,
             "wall_s": time.perf_counter() - wall}
 
 
@@ -361,7 +375,22 @@ def evaluate(point: GridPoint, run: dict, base=EMULATED_CONFIG) -> dict:
     emulator's mismatched plant) and the measurement of one run, and whether they agree."""
     config = point.config(base)
     phase = run_tick_phase(run["log"], config)
-    meas = measure_log(run["log"]).as_dict()
+    logs = run.get("logs", [run["log"]])
+    meas = measure_log(logs).as_dict()
+    if len(logs) > 1:
+        # Several seeds: stable only if every run is (a sustained oscillation's phase differs
+        # from seed to seed, so their mean would decay); the decay from the mean error, or,
+        # where that fit fails, the median of the runs'.
+        each = [measure_log(path) for path in logs]
+        meas["stable"] = all(m.stable for m in each)
+        decays = sorted(m.decay_rate_per_s for m in each if m.decay_rate_per_s is not None)
+        if not meas["stable"]:
+            meas["decay_rate_per_s"] = None
+            # The amplitude a run ends at (the mean of out-of-phase oscillations is smaller).
+            meas["envelope_end_m"] = max(m.envelope_end_m for m in each)
+        elif meas["decay_rate_per_s"] is None and decays:
+            meas["decay_rate_per_s"] = float(np.median(decays))
+        meas["per_seed_decay_rate_per_s"] = [m.decay_rate_per_s for m in each]
     pred = predict(point, base=base)
     at_phase = predict(point, base=base, tick_phase_s=phase)
     with_mismatch = predict(point, base=base, mismatch=True, tick_phase_s=phase)
@@ -372,7 +401,7 @@ def evaluate(point: GridPoint, run: dict, base=EMULATED_CONFIG) -> dict:
 
 def run_validation(out_dir, *, points=None, duration_s: float = 45.0,
                    workers: int | None = None, noise: bool = False, slips: bool = False,
-                   base=EMULATED_CONFIG, progress=None) -> dict:
+                   seeds: int = 1, base=EMULATED_CONFIG, progress=None) -> dict:
     """Run the grid (default :func:`default_grid`) on the emulator, predict every point,
     write ``OUT/validation.json`` and ``OUT/validation.md``; returns the JSON's content.
 
@@ -389,10 +418,15 @@ def run_validation(out_dir, *, points=None, duration_s: float = 45.0,
     slips : bool
         The firmware's slipped ticks on (its measured 13 in 2665) or off (the default;
         see the module).
+    seeds : int
+        Runs per point, with noise seeds ``0 .. seeds-1``: the point is measured on their
+        mean error (:func:`measure_log`), which averages the noise out (with noise on, a
+        single run's fit of a fast decay is noise-limited: the error reaches the noise floor
+        within a second or two).  Logs ``NAME.csv`` (seed 0), ``NAME_seedK.csv``.
     base : path
         The rig configuration the points change (default ``rig_emulated.toml``).
     progress : callable, optional
-        Called with one line per finished point.
+        Called with one line per finished run.
     """
     out = Path(out_dir)
     points = tuple(default_grid(base) if points is None else points)
@@ -401,18 +435,32 @@ def run_validation(out_dir, *, points=None, duration_s: float = 45.0,
     if workers is None:
         workers = default_workers()
     workers = integer("workers", workers, lambda v: v >= 1, "an integer >= 1")
+    seeds = integer("seeds", seeds, lambda v: v >= 1, "an integer >= 1 (runs per point)")
     for p in points:  # a bad point is refused before anything runs
         p.config(base)
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     say = progress if progress is not None else (lambda line: None)
-    jobs = [(p, logs / f"{p.name}.csv", duration_s, noise, slips, base) for p in points]
+    def log_of(p, seed):
+        return logs / (f"{p.name}.csv" if seed == 0 else f"{p.name}_seed{seed}.csv")
+
+    jobs = [(p, log_of(p, seed), duration_s, noise, slips, base, seed)
+            for p in points for seed in range(seeds)]
     wall = time.perf_counter()
     runs = run_jobs(run_point, jobs, workers=workers, on_done=lambda done: say(_line(done)))
-    rows = [evaluate(p, run, base) for p, run in zip(points, runs)]
+    per_point = [runs[k * seeds:(k + 1) * seeds] for k in range(len(points))]
+    rows = []
+    for p, group in zip(points, per_point):
+        first = dict(group[0])
+        first["logs"] = [r["log"] for r in group]
+        if any(r["status"] != "completed" for r in group):
+            bad = next(r for r in group if r["status"] != "completed")
+            first.update(status=bad["status"], message=bad["message"])
+        rows.append(evaluate(p, first, base))
     summary = {"points": rows, "n_points": len(rows),
                "agree": sum(r["agree"] for r in rows),
-               "noise": noise, "slips": slips, "mismatch": True, "duration_s": duration_s,
+               "noise": noise, "slips": slips, "seeds": seeds, "mismatch": True,
+               "duration_s": duration_s,
                "setpoint_m": SETPOINT_M, "decay_tolerance": DECAY_TOLERANCE,
                "wall_s": time.perf_counter() - wall}
     out.mkdir(parents=True, exist_ok=True)
@@ -458,7 +506,10 @@ def format_table(summary: dict) -> str:
     lines.append(f"{summary['agree']} of {summary['n_points']} points agree (noise "
                  f"{'on' if summary['noise'] else 'off'}, slipped ticks "
                  f"{'on' if summary.get('slips') else 'off'}, mismatch on, "
-                 f"{summary['duration_s']:g} s each; a stable point agrees when the measured "
+                 f"{summary['duration_s']:g} s each"
+                 + ("" if summary.get("seeds", 1) == 1 else
+                    f", measured on the mean error of {summary['seeds']} noise seeds")
+                 + "; a stable point agrees when the measured "
                  f"decay is within x{summary['decay_tolerance']:g} of the one predicted at "
                  "the run's tick phase d).")
     return "\n".join(lines)

@@ -318,8 +318,11 @@ def _cmd_sampled_check(args) -> int:
 
     base = EMULATED_CONFIG if args.config is None else Path(args.config)
     out = _output_folder(args.emulator_check, "--emulator-check")
+    # With noise on, each point is measured on the mean error of 4 noise seeds (a single
+    # run's fit of a fast decay is noise-limited, docs/sampled.md).
     summary = run_validation(out, base=base, noise=args.emulator_noise,
-                             slips=args.emulator_noise, progress=print)
+                             slips=args.emulator_noise,
+                             seeds=4 if args.emulator_noise else 1, progress=print)
     print((out / "validation.md").read_text().rstrip())
     print(f"wrote {out / 'validation.json'}, {out / 'validation.md'} and the logs in "
           f"{out / 'logs'}/ ({summary['wall_s']:.0f} s)")
@@ -550,7 +553,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "validation.json, validation.md and the logs (make sampled-check)")
     sl.add_argument("--emulator-noise", action="store_true",
                     help="with --emulator-check: sensor noise and slipped ticks on (default "
-                         "off)")
+                         "off), each point measured on the mean error of 4 noise seeds")
     t.set_defaults(func=_cmd_tuning)
 
     v = sub.add_parser("verify", help="check Section III's claims; write build/verify.json",

@@ -65,3 +65,24 @@ def test_a_bad_point_is_refused_before_anything_runs(tmp_path):
         run_validation(tmp_path, points=(GridPoint("bad", 0.7, sample_rate_hz=-1.0),),
                        workers=1)
     assert not (tmp_path / "logs").exists()
+
+
+@pytest.mark.slow
+def test_with_noise_a_point_is_measured_on_several_seeds(tmp_path):
+    """Noise and slipped ticks on, two seeds a point: two logs each, the decay of their mean
+    error (the noise averaged out), the verdict stable only if every run is, per-seed
+    decays recorded."""
+    points = (GridPoint("kU0.7", k_U=0.7), GridPoint("kU1.2", k_U=1.2))
+    summary = run_validation(tmp_path, points=points, duration_s=30.0, workers=1,
+                             noise=True, slips=True, seeds=2)
+    assert summary["seeds"] == 2 and summary["noise"] and summary["slips"]
+    assert sorted(p.name for p in (tmp_path / "logs").glob("*.csv")) == [
+        "kU0.7.csv", "kU0.7_seed1.csv", "kU1.2.csv", "kU1.2_seed1.csv"]
+    stable, unstable = summary["points"]
+    assert stable["measured"]["stable"] and not unstable["measured"]["stable"]
+    assert len(stable["measured"]["per_seed_decay_rate_per_s"]) == 2
+    mean = measure_log([stable["log"], str(tmp_path / "logs" / "kU0.7_seed1.csv")])
+    assert mean.decay_rate_per_s == stable["measured"]["decay_rate_per_s"]
+    assert stable["agree"] and unstable["agree"]
+    assert "measured on the mean error of 2 noise seeds" in (tmp_path / "validation.md"
+                                                            ).read_text()
