@@ -213,6 +213,9 @@ def test_mismatch_factors_are_validated_by_the_shared_validators():
             _factors(text)
 
 
+# Wall-clock deadlines in the child (a pty emulator, the loop's watchdog): the real-time
+# pass, not beside the CPU-bound tests (a starved child misses its 0.75 s watchdog).
+@pytest.mark.realtime
 @pytest.mark.slow
 def test_rig_demo_writes_its_log_and_figure(tmp_path):
     """`bellowpair rig-demo` end to end, shortened (the make target runs 57 s of control)."""
@@ -228,6 +231,9 @@ def test_rig_demo_writes_its_log_and_figure(tmp_path):
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+# Wall-clock deadlines in the child (a pty emulator, the loop's watchdog): the real-time
+# pass, not beside the CPU-bound tests (a starved child misses its 0.75 s watchdog).
+@pytest.mark.realtime
 @pytest.mark.slow
 def test_bellowpair_rig_runs_the_open_loop_table_on_the_same_loop(tmp_path, emulated_rig):
     """`--controller open_loop --table`: the lookup table, through the same loop, log and
@@ -416,6 +422,9 @@ def test_model_option_overrides_the_config_and_is_checked_before_anything_moves(
     assert not (tmp_path / "r.csv").exists()
 
 
+# Wall-clock deadlines in the child (a pty emulator, the loop's watchdog): the real-time
+# pass, not beside the CPU-bound tests (a starved child misses its 0.75 s watchdog).
+@pytest.mark.realtime
 def test_bellowpair_emulate_serves_one_pump_per_actuator_each_by_its_name():
     """`bellowpair emulate` of three pistons in its own process: three ptys, each pump
     found by its actuator's name, each calibrating."""
