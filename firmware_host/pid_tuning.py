@@ -70,7 +70,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bellowpair.files import sha256_file
+from bellowpair.files import output_and_log, sha256_file
 from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import real
 
@@ -517,18 +517,8 @@ def tune(config, rig, out_path, *, log_path=None, rule: str = DEFAULT_RULE,
         raise ParameterError("config", config, "a RigConfig (load_config(...))")
     if rule not in RULES:
         raise ParameterError("rule", rule, f"one of {', '.join(map(repr, RULES))}")
-    out_path = Path(out_path)
-    if out_path.suffix.lower() != ".json":
-        raise ParameterError("out", str(out_path), "a file name ending in .json")
-    log_path = (out_path.with_name(f"{out_path.stem}_relay.csv") if log_path is None
-                else Path(log_path))
-    if log_path.suffix.lower() != ".csv":
-        raise ParameterError("log", str(log_path), "a file name ending in .csv")
-    if not overwrite:
-        for path in (out_path, log_path):
-            if path.exists():
-                raise FileExistsError(f"{path} exists: pass overwrite=True (--overwrite) to "
-                                      "replace it")
+    out_path, log_path = output_and_log(out_path, log_path, "relay", ParameterError,
+                                        overwrite=overwrite)
     if isinstance(discard_periods, bool) or not isinstance(discard_periods, int) \
             or discard_periods < 0:
         raise ParameterError("discard_periods", discard_periods, "an integer >= 0")

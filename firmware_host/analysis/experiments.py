@@ -49,7 +49,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bellowpair.files import sha256_file, write_atomic
+from bellowpair.files import output_and_log, sha256_file, write_atomic
 from bellowpair.firmware_host.config import EMULATED_CONFIG, RigConfig, load_config
 from bellowpair.firmware_host.emulator.rigs import EmulatedRig
 from bellowpair.firmware_host.openloop import OpenLoopController, OpenLoopTable
@@ -175,18 +175,9 @@ def calibrate(config: RigConfig, out_table, *, rig=None, log_path=None,
     """
     if not isinstance(config, RigConfig):
         raise ParameterError("config", config, "a RigConfig (load_config(...))")
-    out_table = Path(out_table)
-    if out_table.suffix.lower() != ".json":
-        raise ParameterError("out_table", str(out_table), "a file name ending in .json")
-    log_path = (out_table.with_name(f"{out_table.stem}_calibration.csv") if log_path is None
-                else Path(log_path))
-    if log_path.suffix.lower() != ".csv":
-        raise ParameterError("log_path", str(log_path), "a file name ending in .csv")
-    if not overwrite:
-        for path in (out_table, log_path):
-            if path.exists():
-                raise FileExistsError(f"{path} exists: pass overwrite=True (--overwrite) to "
-                                      "replace it")
+    out_table, log_path = output_and_log(out_table, log_path, "calibration", ParameterError,
+                                         overwrite=overwrite, out_name="out_table",
+                                         log_name="log_path")
     if rig is None:
         rig = EmulatedRig()
     if not callable(rig):

@@ -14,7 +14,7 @@ import hashlib
 import os
 from pathlib import Path
 
-__all__ = ["write_atomic", "fsync_dir", "sha256_file", "read_json"]
+__all__ = ["write_atomic", "fsync_dir", "sha256_file", "read_json", "output_and_log"]
 
 
 def fsync_dir(folder) -> None:
@@ -87,3 +87,29 @@ def read_json(path, what: str, error):
         return json.loads(text, parse_constant=refuse)
     except ValueError as exc:
         raise error(what, str(path), f"valid JSON ({exc})") from None
+
+
+def output_and_log(out, log, log_suffix: str, error, *, overwrite: bool,
+                   out_name: str = "out", log_name: str = "log") -> tuple:
+    """``(out, log)`` of a command that writes a JSON result and the run log it came from:
+    ``out`` must end in ``.json``; ``log`` defaults to ``OUT-STEM_<log_suffix>.csv`` beside it
+    and must end in ``.csv``; neither may exist unless ``overwrite``.
+
+    Raises
+    ------
+    ``error(name, value, allowed)`` (the caller's ParameterError, named ``out_name`` /
+    ``log_name``) for a wrong suffix; FileExistsError for an existing file without
+    ``overwrite`` (nothing has moved yet).
+    """
+    out = Path(out)
+    if out.suffix.lower() != ".json":
+        raise error(out_name, str(out), "a file name ending in .json")
+    log = out.with_name(f"{out.stem}_{log_suffix}.csv") if log is None else Path(log)
+    if log.suffix.lower() != ".csv":
+        raise error(log_name, str(log), "a file name ending in .csv")
+    if not overwrite:
+        for path in (out, log):
+            if path.exists():
+                raise FileExistsError(f"{path} exists: pass overwrite=True (--overwrite) to "
+                                      "replace it")
+    return out, log
