@@ -175,6 +175,10 @@ class CycleRecord:
         0 or 1.
     io : float
         Time spent in the exchange [s].
+    received : tuple of float
+        ``received1_s ..``: when each reply the row's measurements came from was read [s,
+        log time; NaN before the first]: with the board's ``millis()``, it places the
+        pressure reading and the step count on the host's clock (identification does).
     controller : dict
         The controller's own columns -> values (-1 before control).
     """
@@ -200,6 +204,7 @@ class CycleRecord:
                                 "or to the move the board makes in one cycle")
     slipped: int = _loop_column("1 if a reply came later than one firmware tick after its "
                                 "request (the firmware missed a tick)")
+    received: tuple = ()
     controller: dict = field(default_factory=dict)
 
     @classmethod
@@ -208,16 +213,20 @@ class CycleRecord:
         """Every column of the run log of ``n_actuators`` pumps, in file order (with
         ``controller``'s own)."""
         return (standard_columns(n_actuators) + raw_columns(n_actuators)
-                + tuple(name for name, _ in cls.extra_columns(controller)))
+                + tuple(name for name, _ in cls.extra_columns(controller, n_actuators)))
 
     @classmethod
-    def extra_columns(cls, controller: LoopController | None = None) -> tuple:
-        """The ``(name, unit)`` of the columns after the run log's standard ones: the
-        loop's, then ``controller``'s own (:attr:`~.controllers.LoopController.log_columns`;
-        None: the default controller's, none)."""
+    def extra_columns(cls, controller: LoopController | None = None,
+                      n_actuators: int = 2) -> tuple:
+        """The ``(name, unit)`` of the columns after the run log's standard ones for
+        ``n_actuators`` pumps: the loop's, ``received1_s .. receivedN_s``, then
+        ``controller``'s own (:attr:`~.controllers.LoopController.log_columns`; None: the
+        default controller's, none)."""
         own = tuple((f.name, f.metadata["unit"]) for f in dataclasses.fields(cls)
                     if "unit" in f.metadata)
-        return own + (tuple(controller.log_columns) if controller is not None else ())
+        received = _received_columns(n_actuators)
+        return own + received + (tuple(controller.log_columns) if controller is not None
+                                 else ())
 
     @staticmethod
     def standard_units(config: RigConfig) -> dict:
@@ -234,7 +243,7 @@ class CycleRecord:
     def units(cls, config: RigConfig, controller: LoopController | None = None) -> dict:
         """Column -> unit, for every column (:meth:`columns`)."""
         return {**standard_units(config.n_actuators), **cls.standard_units(config),
-                **dict(cls.extra_columns(controller))}
+                **dict(cls.extra_columns(controller, config.n_actuators))}
 
     def row(self) -> dict:
         """The run log's row: column -> value, in file order.  (Shallow:
@@ -251,8 +260,22 @@ class CycleRecord:
         values.update(zip(names["millis_ms"], self.millis_ms))
         for name in _LOOP_FIELDS:
             values[name] = getattr(self, name)
+        received = self.received or (math.nan,) * len(self.P)
+        values.update(zip(_received_names(len(self.P)), received))
         values.update(self.controller)
         return values
+
+
+@functools.lru_cache(maxsize=16)
+def _received_columns(n: int) -> tuple:
+    """``(received{j}_s, unit)`` for ``n`` pumps."""
+    return tuple((f"received{j}_s", f"s (log time pump {j}'s reply was read)")
+                 for j in range(1, n + 1))
+
+
+@functools.lru_cache(maxsize=16)
+def _received_names(n: int) -> tuple:
+    return tuple(name for name, _ in _received_columns(n))
 
 
 #: The record's loop columns (those with a unit of their own), in order.
@@ -521,7 +544,8 @@ class HostLoop:
         if details is not None:
             meta["controller_details"] = details
         meta.update(metadata or {})
-        return RunLog(path, CycleRecord.extra_columns(controller), metadata=meta,
+        return RunLog(path, CycleRecord.extra_columns(controller, config.n_actuators),
+                      metadata=meta,
                       overwrite=overwrite, units=CycleRecord.standard_units(config),
                       n_actuators=config.n_actuators)
 
@@ -736,6 +760,7 @@ class HostLoop:
         compute = time.perf_counter() - t0
 
         seen = dict(self._last)
+        seen_s = dict(self._last_received_s)
         # The targets in force while the replies below were made: those sent last cycle.
         in_force = dict(self._sent)
         steps = {j: c.steps for j, c in commands.items()}
@@ -760,7 +785,9 @@ class HostLoop:
             steps=tuple(seen[j].steps for j in sides), period=period, compute=compute,
             p_raw_dmbar=tuple(seen[j].pressure_dmbar for j in sides),
             millis_ms=tuple(seen[j].millis_ms for j in sides), phase=phase,
-            overrun=self._overrun, io=io, clamped=clamped, slipped=slipped, controller=own)
+            overrun=self._overrun, io=io, clamped=clamped, slipped=slipped,
+            received=tuple(math.nan if seen_s[j] is None else seen_s[j] - self._t_control
+                           for j in sides), controller=own)
         with interrupts_deferred(reraise=True):  # a row on disk is a row counted
             self.log.write(record.row())
             r.cycles += 1

@@ -100,7 +100,8 @@ def test_a_run_goes_through_prefill_hold_and_control_and_logs_every_cycle(tmp_pa
     rows = _rows(path)
     assert len(rows) == result.cycles > 20
     assert list(rows[0]) == list(COLUMNS + RAW_COLUMNS) + [
-        "phase", "overrun", "io", "clamped", "slipped"] == list(CycleRecord.columns())
+        "phase", "overrun", "io", "clamped", "slipped", "received1_s",
+        "received2_s"] == list(CycleRecord.columns())
     phases = [r["phase"] for r in rows]
     # The phases come in order, each at least once.
     assert phases == sorted(phases, key=("prefill", "hold", "control").index)

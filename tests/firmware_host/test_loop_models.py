@@ -6,6 +6,7 @@ the paper's run on their own extensions, built on demand under ``build/models/``
 
 import json
 
+import numpy as np
 import pytest
 
 from bellowpair.firmware_host.config import (EMULATED_SINGLE_CONFIG, EMULATED_THREE_CONFIG,
@@ -56,15 +57,18 @@ def _stopped_confirmed(sim):
 # ---------------------------------------------------------------------- the record
 
 def test_the_record_gives_the_columns_of_n_pumps_in_the_logs_order():
-    assert list(CycleRecord.columns(None, 3)) == THREE + LOOP_COLUMNS
+    assert list(CycleRecord.columns(None, 3)) == (THREE + LOOP_COLUMNS
+                                                   + ["received1_s", "received2_s",
+                                                      "received3_s"])
     one = CycleRecord(t=0.5, x=1e-3, xdot=0.0, x_star=2e-3, P=(120.0,), F_hat=0.1,
                       F_tilde=0.2, U=(1e-9,), steps_target=(801,), steps=(800,), period=0.048,
                       compute=1e-4, p_raw_dmbar=(10145,), millis_ms=(5000,), phase="control",
-                      overrun=0, io=0.02, clamped=0, slipped=1)
+                      overrun=0, io=0.02, clamped=0, slipped=1, received=(0.49,))
     row = one.row()
     assert list(row) == list(CycleRecord.columns(None, 1))
     assert (row["P1"], row["U1"], row["steps1_target"], row["steps1"], row["p1_raw_dmbar"],
-            row["millis1_ms"], row["slipped"]) == (120.0, 1e-9, 801, 800, 10145, 5000, 1)
+            row["millis1_ms"], row["slipped"], row["received1_s"]) == (
+        120.0, 1e-9, 801, 800, 10145, 5000, 1, 0.49)
     assert "P2" not in row
 
 
@@ -92,7 +96,15 @@ def test_three_pumps_settle_within_0_05_mm_in_simulated_time(tmp_path):
     assert result.status == "completed", result.message
     assert list(sim.pumps) == ["AAA", "BBB", "CCC"] and _stopped_confirmed(sim)
     data = read_log(tmp_path / "run.csv")
-    assert data.n_actuators == 3 and list(data.names) == THREE + LOOP_COLUMNS
+    assert data.n_actuators == 3 and list(data.names) == (
+        THREE + LOOP_COLUMNS + ["received1_s", "received2_s", "received3_s"])
+    # The replies were read after the board made them: received - millis is the board's
+    # clock offset plus a latency, the same to within a few ms on every row.
+    control = data.control_only()
+    for j in (1, 2, 3):
+        lag = (control[f"received{j}_s"].astype(float)
+               - control[f"millis{j}_ms"].astype(float) / 1000.0)
+        assert np.all(np.isfinite(lag)) and np.ptp(lag) < 0.06
     (seg,) = error_statistics(data).segments
     assert seg.settled and seg.max_abs_error_m <= BAND_M, seg
     control = data.control_only()
