@@ -192,7 +192,7 @@ def staircase_levels(d_max_m: float, n_per_side: int, *, name: str = "d_max_m") 
     return [float(f"{i * d_max_m / n:.12g}") for i in order]
 
 
-class _GeometryPath:
+class GeometryPath:
     """The nominal model's consistent plunger path, ``q_j(x) = (V_j(x) - V_j(x_ref)) / S``
     [m] for every actuator, parametrised by ``d = q2 - q1`` (``"displacement"``, the pair)
     or by ``dx = x - x_ref`` (``"position"``): ``solve(level) -> (x, (q1, ..., qN))``."""
@@ -445,7 +445,7 @@ class SweepController(LoopController):
                                  f"a position inside the nominal model's stroke "
                                  f"({stroke.low!r}, {stroke.high!r}) m")
             self.phys = phys
-            self._path = _GeometryPath(phys, self.syringe_area_m2, kind, self.x_ref_m)
+            self._path = GeometryPath(phys, self.syringe_area_m2, kind, self.x_ref_m)
             self.n_actuators = self._path.n
             self.directions = (PAPER_SIGNS if params_model is None
                                else area_signs(params_model, phys))

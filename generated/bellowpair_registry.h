@@ -3,7 +3,7 @@
 #ifndef BELLOWPAIR_REGISTRY_H
 #define BELLOWPAIR_REGISTRY_H
 #include "bellowpair_gen.h"
-#define BP_MODEL_HASH "244f4549083912174d79e337bf5fc23f1ff7703560510b28eee21ce2435eaac0"
+#define BP_MODEL_HASH "5d9257897ba15b390c286f54ea8740a224eb87b7e6d3baf218e6e99062cb3af6"
 #define BP_CASADI_VERSION "3.8.2"
 #define BP_MODEL_NAME "paper_bellows"
 #define BP_N_ACT 2 /* actuators: P1..P2, U1..U2 */

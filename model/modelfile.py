@@ -13,6 +13,8 @@ paper's pair)::
     [potential]    energy = "expression of x"   optional: a conservative force's energy, J
                    (a spring: "k_s*(x - x_s)**2/2"); it joins the Hamiltonian
     [units]        NAME = "unit"            optional: a parameter's unit, for the manifest
+    [identification]  what a fit of the model to a rig's logs found (``bellowpair
+                   identify`` writes it): optional, data only (:data:`IDENTIFICATION_KEYS`)
 
 **Nothing in a file is run.**  An expression is parsed by :func:`ast.parse` into a syntax
 tree and nothing more: :func:`compile_expression` walks that tree and accepts only numbers,
@@ -33,6 +35,11 @@ and unique, a non-empty axis, at least one actuator, unique actuator names, and,
 over the axis (:data:`AXIS_SAMPLES` points, the ends inset by :data:`AXIS_INSET` of its
 length), every volume finite and positive and every ``A_j = dV_j/dx`` finite, non-zero and of
 one sign (the law divides by it).  The grid is a quick refusal, not a proof.
+
+``[identification]`` is informational data, never evaluated: nested tables, strings, finite
+numbers, booleans and arrays of those (arrays of tables too); a non-finite number or a date
+or time is refused, and so are the known keys' wrong values (:data:`IDENTIFICATION_KEYS`).
+It is part of the file's bytes, hence of its ``sha256``: an identified model is another model.
 """
 
 from __future__ import annotations
@@ -42,7 +49,8 @@ import hashlib
 import math
 import re
 import tomllib
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
 
@@ -50,7 +58,8 @@ from .errors import ParameterError
 from .validate import real
 
 __all__ = ["Expr", "ActuatorSpec", "ModelFile", "load_model", "compile_expression",
-           "FUNCTIONS", "REQUIRED_PARAMETERS", "PAPER_MODEL", "AXIS_SAMPLES", "AXIS_INSET"]
+           "FUNCTIONS", "REQUIRED_PARAMETERS", "PAPER_MODEL", "AXIS_SAMPLES", "AXIS_INSET",
+           "FrozenTable", "IDENTIFICATION_KEYS"]
 
 #: The functions an expression may call (one argument each), as backend methods.
 FUNCTIONS = ("sqrt", "exp", "log", "sin", "cos", "tan", "tanh")
@@ -65,13 +74,19 @@ PAPER_MODEL = Path(__file__).with_name("paper_bellows.toml")
 AXIS_SAMPLES = 2001
 AXIS_INSET = 1e-9
 
-_TABLES = ("model", "parameters", "definitions", "axis", "actuator", "potential", "units")
+_TABLES = ("model", "parameters", "definitions", "axis", "actuator", "potential", "units",
+           "identification")
 _POTENTIAL_KEYS = ("energy",)
 #: The units of the required parameters (the others' come from ``[units]``, else "SI").
 REQUIRED_UNITS = {"Gamma0": "Pa", "rho": "kg/m^3", "R": "N*s/m", "m": "kg"}
 _MODEL_KEYS = ("name", "description")
 _AXIS_KEYS = ("x_min", "x_max")
 _ACTUATOR_KEYS = ("name", "volume")
+#: The keys of ``[identification]`` that have a meaning (all optional; any other key is
+#: free-form data): the parameters the fit identified (their values are the file's
+#: ``[parameters]``), and the syringe's bore it identified [mm].
+IDENTIFICATION_KEYS = {"parameters": "an array of names of [parameters]",
+                       "syringe_inner_diameter_mm": "a finite number > 0 [mm]"}
 _IDENTIFIER = re.compile(r"[A-Za-z][A-Za-z0-9_]*\Z")
 _BINARY = {ast.Add: "+", ast.Sub: "-", ast.Mult: "*", ast.Div: "/", ast.Pow: "**"}
 _UNARY = {ast.UAdd: "+", ast.USub: "-"}
@@ -268,6 +283,56 @@ class ActuatorSpec:
     volume: Expr
 
 
+class FrozenTable(Mapping):
+    """A read-only TOML table: ``key -> value`` with values strings, floats, ints, bools,
+    :class:`FrozenTable` and tuples of those (a TOML array).
+
+    Hashable, comparable with any mapping (``==`` a ``dict`` of the same items) and
+    picklable (a :class:`ModelFile` travels to worker processes with a rig's configuration).
+
+    Parameters
+    ----------
+    items : mapping or iterable of (str, value), optional
+        The table's content, already frozen (:func:`_frozen` freezes a ``tomllib`` table).
+    """
+
+    __slots__ = ("_items",)
+
+    def __init__(self, items=()):
+        object.__setattr__(self, "_items", dict(items))
+
+    def __getitem__(self, key):
+        return self._items[key]
+
+    def __iter__(self):
+        return iter(self._items)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __hash__(self) -> int:
+        return hash(frozenset(self._items.items()))
+
+    def __setattr__(self, key, value):
+        raise AttributeError("FrozenTable is read-only")
+
+    def __reduce__(self):
+        return (FrozenTable, (tuple(self._items.items()),))
+
+    def __repr__(self) -> str:
+        return f"FrozenTable({self._items!r})"
+
+    def as_dict(self) -> dict:
+        """The table as plain ``dict`` and ``list`` values (JSON-ready)."""
+        def plain(value):
+            if isinstance(value, FrozenTable):
+                return value.as_dict()
+            if isinstance(value, tuple):
+                return [plain(v) for v in value]
+            return value
+        return {key: plain(value) for key, value in self._items.items()}
+
+
 @dataclass(frozen=True)
 class ModelFile:
     """A model file, read and checked (:func:`load_model`).
@@ -285,7 +350,11 @@ class ModelFile:
         In the state's order.
     source : Path
     sha256 : str
-        Of the file's bytes.
+        Of the file's bytes (``[identification]`` included).
+    identification : FrozenTable
+        The ``[identification]`` table, read-only (empty when the file has none): what a
+        fit found, as data; ``parameters`` (a tuple of names of :attr:`parameters`) and
+        ``syringe_inner_diameter_mm`` (float) have a meaning (:data:`IDENTIFICATION_KEYS`).
     """
 
     name: str
@@ -300,6 +369,12 @@ class ModelFile:
     axis_exprs: tuple = (None, None)
     potential_energy: Expr | None = None
     units: tuple = ()
+    identification: FrozenTable = field(default_factory=FrozenTable)
+
+    @property
+    def identified_parameters(self) -> tuple:
+        """The names in ``[identification] parameters`` (empty without one)."""
+        return tuple(self.identification.get("parameters", ()))
 
     @property
     def n_actuators(self) -> int:
@@ -483,12 +558,15 @@ def load_model(path) -> ModelFile:
                 raise ParameterError(f"{where}: units.{key}", unit,
                                      "a unit as a short string (\"m\", \"m^3\", \"N/m\")")
             units.append((key, unit))
+    identification = (_identification(where, data["identification"], parameters)
+                      if "identification" in data else FrozenTable())
 
     common = dict(name=name, description=description, parameters=parameters,
                   definitions=tuple(definitions), actuators=tuple(specs), source=path,
                   sha256=hashlib.sha256(raw).hexdigest(),
                   axis_exprs=(ends["x_min"][0], ends["x_max"][0]),
-                  potential_energy=potential, units=tuple(units))
+                  potential_energy=potential, units=tuple(units),
+                  identification=identification)
     candidate = ModelFile(x_min=math.nan, x_max=math.nan, **common)
     x_min, x_max = (_axis_end(where, key, *ends[key], candidate) for key in _AXIS_KEYS)
     if not x_min < x_max:
@@ -497,6 +575,48 @@ def load_model(path) -> ModelFile:
     model_file = ModelFile(x_min=x_min, x_max=x_max, **common)
     _check_on_the_axis(where, model_file)
     return model_file
+
+
+_DATA = ("informational data: a table, a string, a finite number, a boolean or an array of "
+         "those (nothing in [identification] is evaluated)")
+
+
+def _frozen(where, key, value):
+    """A ``tomllib`` value of ``[identification]`` at ``key`` (a dotted path), frozen:
+    tables as :class:`FrozenTable`, arrays as tuples; a non-finite number, a date or a time
+    is refused."""
+    if isinstance(value, dict):
+        return FrozenTable((k, _frozen(where, f"{key}.{k}", v)) for k, v in value.items())
+    if isinstance(value, list):
+        return tuple(_frozen(where, f"{key}[{i}]", v) for i, v in enumerate(value, 1))
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ParameterError(f"{where}: {key}", value, f"{_DATA}; a number must be finite")
+    if not isinstance(value, (str, bool, int, float)):  # datetime, date, time
+        raise ParameterError(f"{where}: {key}", value, f"{_DATA}; a date or time is not")
+    return value
+
+
+def _identification(where, table, parameters) -> FrozenTable:
+    """``[identification]``, checked (its known keys too) and frozen."""
+    if not isinstance(table, dict):
+        raise ParameterError(f"{where}: [identification]", table, "a table")
+    out = _frozen(where, "identification", table)
+    if "parameters" in out:
+        names = out["parameters"]
+        known = f"names of parameters of [parameters] ({', '.join(parameters)})"
+        if not isinstance(names, tuple) or not all(isinstance(n, str) for n in names):
+            raise ParameterError(f"{where}: identification.parameters", table["parameters"],
+                                 f"an array of strings: the {known} that were identified")
+        for i, name in enumerate(names, 1):
+            if name not in parameters:
+                raise ParameterError(f"{where}: identification.parameters[{i}]", name,
+                                     f"one of the {known} (no parameter {name!r})")
+    if "syringe_inner_diameter_mm" in out:
+        out = FrozenTable(dict(out, syringe_inner_diameter_mm=real(
+            f"{where}: identification.syringe_inner_diameter_mm",
+            out["syringe_inner_diameter_mm"], lambda v: v > 0,
+            "a finite number > 0 mm (the identified syringe bore)")))
+    return out
 
 
 def _table(where, data, key) -> dict:

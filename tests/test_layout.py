@@ -94,10 +94,14 @@ ALLOWED = {
     "firmware_host.emulator": {"model", "compiled", "verify", "sim", "firmware_host"},
     "firmware_host.analysis": {"model", "compiled", "verify", "sim", "firmware_host",
                                "firmware_host.emulator"},
+    # Identification: the logs (firmware_host), the emulator's plant (the compiled one the
+    # fit simulates) and the tuning tool's verdict on the fitted rig.
+    "identify": {"model", "compiled", "verify", "firmware_host", "firmware_host.emulator",
+                 "firmware_host.analysis"},
     "bench": {"model", "codegen", "compiled", "verify", "sim", "firmware_host",
-              "firmware_host.emulator", "firmware_host.analysis"},
+              "firmware_host.emulator", "firmware_host.analysis", "identify"},
     "cli": {"model", "codegen", "compiled", "verify", "sim", "bench", "firmware_host",
-            "firmware_host.emulator", "firmware_host.analysis"},
+            "firmware_host.emulator", "firmware_host.analysis", "identify"},
 }
 UTILITIES = {"files", "stats", "bellowpair"}
 

@@ -4,6 +4,13 @@ dataclasses), overrides, and errors that say where a value came from.
 A section's dataclass names a bad value by its dotted key (``control.sample_rate_hz``) where it
 checks it; the loader puts the file in front (``rig.toml: control.sample_rate_hz = ...``), or
 ``override`` when the value came from one.
+
+A model file with an ``[identification]`` table (``bellowpair identify`` writes one) is newer
+knowledge of the rig than the rig file's hand-chosen values: the parameters it names
+(``identification.parameters``, their values the file's ``[parameters]``) and its syringe
+bore (``identification.syringe_inner_diameter_mm``) supersede the rig file's ``[model]``
+values and ``[syringe] inner_diameter_mm``; an override (``--set``) still wins over them.
+What was superseded is recorded in :attr:`RigConfig.superseded` (and the log's metadata).
 """
 
 from __future__ import annotations
@@ -91,6 +98,11 @@ class _Loader:
         self.path = path
         self.overridden: set[str] = set()
         self.overrides = dict(overrides)
+        #: The rig file's values the model file's [identification] superseded (messages).
+        self.superseded: list[str] = []
+        #: Dotted key -> where its value came from instead of the rig file (the model file's
+        #: [identification]), for errors.
+        self.identified: dict[str, str] = {}
 
     def where(self, name: str) -> str:
         """``name`` with where its value came from: the file, or an override.  A name is a
@@ -100,6 +112,8 @@ class _Loader:
             return self.where(key) + comma + detail
         if name in self.overridden:
             return f"override {name}"
+        if name in self.identified:
+            return self.identified[name]
         within = sorted(o for o in self.overridden if o.startswith(name + "."))
         if within:  # e.g. control.gains, changed by control.gains.k_p
             return f"{self.path} with override {', '.join(within)}: {name}"
@@ -306,6 +320,9 @@ class _Loader:
                                  f"{_known(schema)} (unknown key {key!r}; the parameters "
                                  f"are those of the model {model.name})")
         changes = {k: v for k, v in raw.items() if k not in _MODEL_KEYS}
+        for key in dict.fromkeys(model.identified_parameters):
+            if key in changes and f"model.{key}" not in self.overridden:
+                self.supersede(f"model.{key}", changes.pop(key), model.parameters[key], model)
         ratio = raw.get("pressure_ratio", _MODEL_KEYS["pressure_ratio"])
         with self.located():
             if paper:
@@ -320,6 +337,25 @@ class _Loader:
                                          f"{model.name}")
                 return phys.replace(name="model", **changes), ratio
             return ModelParams(model, name="model", **changes), ratio
+
+    def supersede(self, name: str, value, identified, model: ModelFile) -> None:
+        """Record that the rig file's ``name = value`` gave way to the identified value."""
+        self.superseded.append(f"{self.path}: {name} = {value!r} (identified: "
+                               f"{identified!r} in {model.source})")
+
+    def identified_syringe(self, data: dict, model: ModelFile) -> None:
+        """``identification.syringe_inner_diameter_mm`` of the model file, in place of the
+        rig file's ``[syringe] inner_diameter_mm`` (not of an override's)."""
+        bore = model.identification.get("syringe_inner_diameter_mm")
+        name = "syringe.inner_diameter_mm"
+        syringe = data.get("syringe")
+        if bore is None or name in self.overridden or not isinstance(syringe, dict):
+            return  # (a missing or bad [syringe] is the table's own error)
+        if "inner_diameter_mm" in syringe:
+            self.supersede(name, syringe["inner_diameter_mm"], bore, model)
+        syringe["inner_diameter_mm"] = bore
+        self.identified[name] = (f"{model.source}: identification."
+                                 f"syringe_inner_diameter_mm")
 
     def setpoint(self, data: dict):
         """``[setpoint]`` (optional: the command line may give the schedule instead)."""
@@ -340,6 +376,7 @@ class _Loader:
         model = self.model_file(data, model)
         pumps = self.pumps(data, model)
         phys, pressure_ratio = self.model(data, model, phys)
+        self.identified_syringe(data, model)
         tables = {name: self.table(data, name)
                   for name in ("syringe", "control", "filters", "safety", "firmware",
                                "position")}
@@ -352,7 +389,7 @@ class _Loader:
         with self.located():
             return RigConfig(pumps=pumps, control=control, setpoint=setpoint, phys=phys,
                              pressure_ratio=pressure_ratio, source=str(self.path), model=model,
-                             **sections)
+                             superseded=tuple(self.superseded), **sections)
 
 
 def load_config(path, overrides: dict | None = None, *, phys=None,
@@ -373,6 +410,9 @@ def load_config(path, overrides: dict | None = None, *, phys=None,
     model : str, Path or ModelFile, optional
         The rig's model file, instead of the file's ``[model] file`` (the command line's
         ``--model FILE``; a path is taken as given, relative to the working directory).
+        Whichever it is, its ``[identification]`` (if any) supersedes the file's values of
+        the identified parameters and of ``syringe.inner_diameter_mm``, not an override's
+        (:attr:`RigConfig.superseded` lists what it replaced).
 
     Returns
     -------

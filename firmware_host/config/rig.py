@@ -94,6 +94,10 @@ class RigConfig:
         The envelope's largest pressure as a fraction of ``Gamma0``, in (0, 0.5].
     source : str or None
         The file it was read from.
+    superseded : tuple of str
+        The file's values that the model file's ``[identification]`` superseded, one line
+        each (``"rig.toml: model.Gamma0 = 1000000.0 (identified: 1300000.0 in fit.toml)"``);
+        empty without one (:func:`~bellowpair.firmware_host.config.load_config`).
     tuning : TuningReport
         :func:`~bellowpair.verify.tuning.check_tuning` for the gains and the model
         (computed).
@@ -119,6 +123,7 @@ class RigConfig:
     pressure_ratio: float = 1e-3
     source: str | None = None
     model: ModelFile | None = None
+    superseded: tuple = ()
     tuning: object = field(default=None, compare=False, repr=False)
 
     def __post_init__(self):
@@ -127,6 +132,11 @@ class RigConfig:
                            ("safety", SafetyConfig), ("firmware", FirmwareConfig)):
             if not isinstance(getattr(self, name), kind):
                 raise ParameterError(name, getattr(self, name), f"a {kind.__name__}")
+        superseded = self.superseded
+        if (not isinstance(superseded, (tuple, list))
+                or not all(isinstance(s, str) for s in superseded)):
+            raise ParameterError("superseded", superseded, "a tuple of strings")
+        object.__setattr__(self, "superseded", tuple(superseded))
         self._resolve_model()
         self._resolve_pumps()
 
@@ -346,10 +356,14 @@ class RigConfig:
 
     def model_summary(self) -> dict:
         """The model file, JSON-ready (for a run log's metadata): its name, file, sha256 and
-        actuators."""
-        return {"name": self.model.name, "file": str(self.model.source),
-                "sha256": self.model.sha256, "n_actuators": self.n_actuators,
-                "actuators": list(self.actuator_names)}
+        actuators, and ``superseded`` (:attr:`superseded`) when its ``[identification]``
+        replaced values of the rig file."""
+        summary = {"name": self.model.name, "file": str(self.model.source),
+                   "sha256": self.model.sha256, "n_actuators": self.n_actuators,
+                   "actuators": list(self.actuator_names)}
+        if self.superseded:
+            summary["superseded"] = list(self.superseded)
+        return summary
 
     def pump(self, side: int) -> PumpConfig:
         """The pump on ``side`` (1 .. N)."""

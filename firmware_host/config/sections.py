@@ -401,6 +401,11 @@ class FirmwareConfig:
         The longest silence between two calibration frames before the pump counts as hung
         [s], in (0, 10] (the firmware sends one every ~48 ms; the first comes after the
         quiet window, which the bound is counted from).
+    reply_delay_s : float
+        From the tick (the pressure reading, and the start of the tick's move) to the step
+        reply being written [s], in [0, 0.1]: ~15 ms on the newer firmware, 0 on the
+        earlier one (it answers as soon as it reads the line).  Identification places the
+        readings on the host's clock with it.
     """
 
     tick_hz: float = 125.0 / 6.0
@@ -414,6 +419,7 @@ class FirmwareConfig:
     calibration_travel_steps: object = TRAVEL_MAX_STEPS
     calibration_hold_max_mbar: float = 860.0
     calibration_frame_gap_s: float = 0.5
+    reply_delay_s: float = 0.015
 
     def __post_init__(self):
         for name, ok, allowed in (
@@ -425,7 +431,8 @@ class FirmwareConfig:
                 ("calibration_stable_s", lambda v: 0 <= v <= 600, "in [0, 600] s"),
                 ("calibration_hold_max_mbar", lambda v: 0 < v < MAX_PRESSURE_DMBAR / 10,
                  f"in (0, {MAX_PRESSURE_DMBAR / 10:g}) mbar absolute"),
-                ("calibration_frame_gap_s", lambda v: 0 < v <= 10, "in (0, 10] s")):
+                ("calibration_frame_gap_s", lambda v: 0 < v <= 10, "in (0, 10] s"),
+                ("reply_delay_s", lambda v: 0 <= v <= 0.1, "in [0, 0.1] s")):
             object.__setattr__(self, name, real(f"firmware.{name}", getattr(self, name), ok,
                                                 allowed))
         integer("firmware.steps_per_tick", self.steps_per_tick, lambda v: v >= 1, ">= 1 step")

@@ -165,14 +165,16 @@ def make_rig_emulator(config: RigConfig, *, mismatch: bool = True, factors: dict
 
 
 def make_in_process_rig(config: RigConfig, *, mismatch: bool = True,
-                        noise_std_mbar: float = 0.5, position_noise_m: float = 1e-5,
-                        seed: int = 0, variant: str = "newer", **options):
+                        factors: dict | None = None, noise_std_mbar: float = 0.5,
+                        position_noise_m: float = 1e-5, seed: int = 0, variant: str = "newer",
+                        **options):
     """An :class:`~.world.InProcessRig` (simulated time) for ``config``'s rig: the same
-    firmware, transport and physics as :func:`make_rig_emulator`, faster than real time."""
+    firmware, transport and physics as :func:`make_rig_emulator`, faster than real time
+    (``factors``: the mismatch, default :data:`MISMATCH`)."""
     from .world import InProcessRig
 
     keys = config.actuator_names
-    return InProcessRig(make_physics(config, mismatch=mismatch), keys,
+    return InProcessRig(make_physics(config, mismatch=mismatch, factors=factors), keys,
                         steps_per_m=config.steps_per_m, noise_std_mbar=noise_std_mbar,
                         position_noise_m=position_noise_m, seed=seed, variant=variant,
                         max_steps=config.syringe.max_steps,

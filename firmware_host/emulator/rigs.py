@@ -43,6 +43,10 @@ class EmulatedRig:
         pty emulator in real time (what ``make rig-demo`` runs).
     mismatch : bool
         Plant parameters off the controller's model (:data:`~.plant.MISMATCH`).
+    factors : dict, optional
+        With ``mismatch``: the plant's parameters are the model's times these factors
+        (``{"Gamma0": 2.0, "R": 0.5}``; the others are the model's) instead of
+        :data:`~.plant.MISMATCH` -- a truth of one's choosing.
     noise_std_mbar : float
         Pressure sensor noise (Gaussian standard deviation) [mbar], >= 0.
     position_noise_m : float
@@ -53,9 +57,11 @@ class EmulatedRig:
     """
 
     def __init__(self, *, load_g: float = 0.0, seed: int = 0, realtime: bool = False,
-                 mismatch: bool = True, noise_std_mbar: float = 0.5,
-                 position_noise_m: float = 1e-5, **firmware_options):
+                 mismatch: bool = True, factors: dict | None = None,
+                 noise_std_mbar: float = 0.5, position_noise_m: float = 1e-5,
+                 **firmware_options):
         self.load_g = real("load_g", load_g, lambda v: v >= 0, "a mass >= 0 g")
+        self.factors = None if factors is None else dict(factors)
         self.seed = integer("seed", seed, lambda v: v >= 0, "an integer >= 0")
         self.realtime = bool(realtime)
         self.mismatch = bool(mismatch)
@@ -80,7 +86,8 @@ class EmulatedRig:
         """The emulator's settings, JSON-ready (written into each log's metadata)."""
         return {"kind": "pty, real time" if self.realtime else "in process, simulated time",
                 "load_g": self.load_g, "seed": self.seed, "mismatch": self.mismatch,
-                "mismatch_factors": dict(MISMATCH) if self.mismatch else {},
+                "mismatch_factors": ({} if not self.mismatch else dict(MISMATCH)
+                                     if self.factors is None else dict(self.factors)),
                 "noise_std_mbar": self.noise_std_mbar,
                 "position_noise_m": self.position_noise_m,
                 "firmware_options": dict(self.firmware_options)}
@@ -93,7 +100,8 @@ class EmulatedRig:
 
         if not isinstance(config, RigConfig):
             raise ParameterError("config", config, "a RigConfig (load_config(...))")
-        noise = dict(mismatch=self.mismatch, noise_std_mbar=self.noise_std_mbar,
+        noise = dict(mismatch=self.mismatch, factors=self.factors,
+                     noise_std_mbar=self.noise_std_mbar,
                      position_noise_m=self.position_noise_m, seed=self.seed)
         if self.realtime:
             plant = make_rig_emulator(config, **noise, **self.firmware_options).start()

@@ -341,3 +341,96 @@ def test_the_axis_follows_replaced_parameters():
     m = load_model(PAPER_MODEL)
     assert m.axis() == (m.x_min, m.x_max) == (-0.00375, 0.00375)
     assert m.axis({"x0": 0.002, "x_M": 0.006}) == pytest.approx((-0.002, 0.004), rel=1e-15)
+
+
+# ------------------------------------------------------------------ [identification]
+
+IDENTIFICATION = """
+[identification]
+parameters = ["Gamma0", "V0", "R", "m"]
+syringe_inner_diameter_mm = 27.1
+method = "__import__('os').system('touch pwned')"
+converged = true
+iterations = 12
+logs = ["run1.csv", "run2.csv"]
+
+[identification.Gamma0]
+ci_low = 1.1e6
+ci_high = 1.5e6
+
+[[identification.runs]]
+log = "run1.csv"
+rmse_m = 1.5e-5
+"""
+
+
+def test_an_identification_table_is_read_as_read_only_data(tmp_path, monkeypatch):
+    import pickle
+
+    monkeypatch.chdir(tmp_path)
+    m = load_model(_write(tmp_path, PAPER_TEXT + IDENTIFICATION))
+    ident = m.identification
+    assert m.identified_parameters == ("Gamma0", "V0", "R", "m")
+    assert ident["syringe_inner_diameter_mm"] == 27.1
+    assert ident["Gamma0"]["ci_low"] == 1.1e6 and ident["converged"] is True
+    assert ident["logs"] == ("run1.csv", "run2.csv")
+    assert ident["runs"][0]["rmse_m"] == 1.5e-5
+    # Data, never evaluated: the string stays a string and nothing ran.
+    assert ident["method"] == "__import__('os').system('touch pwned')"
+    assert not (tmp_path / "pwned").exists()
+    # Read-only at every level, and the model file stays frozen, comparable and picklable.
+    with pytest.raises(TypeError):
+        ident["converged"] = False
+    with pytest.raises(TypeError):
+        ident["Gamma0"]["ci_low"] = 0.0
+    with pytest.raises(AttributeError):
+        ident._items = {}
+    assert ident.as_dict()["runs"] == [{"log": "run1.csv", "rmse_m": 1.5e-5}]
+    assert hash(ident) == hash(pickle.loads(pickle.dumps(ident)))
+    assert pickle.loads(pickle.dumps(m)) == m
+    # The rest of the file reads as without the table.
+    assert load_model(PAPER_MODEL).identification == {}
+    assert load_model(PAPER_MODEL).identified_parameters == ()
+    assert m.parameters == load_model(PAPER_MODEL).parameters
+
+
+def test_the_identification_table_is_part_of_the_models_identity(tmp_path):
+    plain = load_model(PAPER_MODEL)
+    identified = load_model(_write(tmp_path, PAPER_TEXT + "\n[identification]\n"))
+    assert identified.identification == {}
+    assert identified.sha256 != plain.sha256
+    assert identified != plain
+
+
+@pytest.mark.parametrize("table, key, match", [
+    ("[identification.Gamma0]\nci_low = nan", "identification.Gamma0.ci_low",
+     r" = nan .*a number must be finite"),
+    ("[identification]\nrmse = -inf", "identification.rmse", r" = -inf .*must be finite"),
+    ("[identification]\nlogs = [1.0, inf]", "identification.logs[2]", r" = inf "),
+    ("[identification]\nwhen = 2024-05-01T10:00:00Z", "identification.when",
+     r" = datetime\.datetime\(2024, 5, 1.* a date or time is not"),
+    ("[[identification.runs]]\nday = 2024-05-01", "identification.runs[1].day",
+     r" = datetime\.date\(2024, 5, 1\) .*a date or time is not"),
+    ('[identification]\nparameters = ["Gamma0", "G0"]', "identification.parameters[2]",
+     r" = 'G0' .*names of parameters of \[parameters\] .*no parameter 'G0'"),
+    ('[identification]\nparameters = "Gamma0"', "identification.parameters",
+     r" = 'Gamma0' .*an array of strings"),
+    ("[identification]\nparameters = [1, 2]", "identification.parameters",
+     r" = \[1, 2\] .*an array of strings"),
+    ("[identification]\nsyringe_inner_diameter_mm = 0", "identification.syringe_inner_"
+     "diameter_mm", r" = 0 .*> 0 mm"),
+    ("[identification]\nsyringe_inner_diameter_mm = -27.0", "identification.syringe_inner_"
+     "diameter_mm", r" = -27\.0 .*> 0 mm"),
+    ('[identification]\nsyringe_inner_diameter_mm = "27"', "identification.syringe_inner_"
+     "diameter_mm", r" = '27' .*a real number"),
+    ("identification = 3", "[identification]", r" = 3 .*a table"),
+])
+def test_a_bad_identification_is_refused_in_one_line_naming_the_key(tmp_path, table, key,
+                                                                     match):
+    text = (f"{table}\n{PAPER_TEXT}" if table.startswith("identification =")
+            else f"{PAPER_TEXT}\n{table}\n")
+    path = _write(tmp_path, text)
+    with pytest.raises(ParameterError, match=match) as err:
+        load_model(path)
+    assert str(err.value).startswith(f"{path}: {key} = ")
+    assert "\n" not in str(err.value)

@@ -630,6 +630,30 @@ def build_parser() -> argparse.ArgumentParser:
     pid.add_pid_tune_arguments(pt)
     pt.set_defaults(func=pid.run_pid_tune)
 
+    from . import identify
+
+    xc = sub.add_parser("excite", help="the identification experiment on the rig -> LOG.csv",
+                        description="Run a designed excitation (plunger steps at three "
+                                    "positions, pressure steps scaled by a pilot, a "
+                                    "pseudo-random sequence) through the host loop, with its "
+                                    "logging and safety, on the emulator or the rig, for "
+                                    "`bellowpair identify`.  Exit 1 if the run faulted (the "
+                                    "pumps stopped first), 2 on bad input (nothing moved).")
+    identify.add_excite_arguments(xc)
+    xc.set_defaults(func=identify.run_excite)
+
+    idf = sub.add_parser("identify", help="fit the model to the rig's logs -> FIT.toml",
+                         description="Estimate the effective bulk modulus, dead volume, "
+                                     "damping, moving mass, the sensors' offsets and the "
+                                     "syringe area from excitation (or calibration) logs with "
+                                     "the model's own compiled plant, with 95 %% intervals; "
+                                     "write a model file for --model, a figure, and what the "
+                                     "tuning tool says of the fitted rig.  --rig in-process "
+                                     "--mismatch runs the excitation on an emulated truth.  "
+                                     "Exit 2 on bad input or a refused log.")
+    identify.add_identify_arguments(idf)
+    idf.set_defaults(func=identify.run_identify)
+
     ex = sub.add_parser("experiments", help="Section IV-B on the emulator (make experiments)",
                         description="Fig. 5b (loads, energy shaping vs open loop), Fig. 5a "
                                     "(five repetitions), Fig. 6 (setpoints on both sides), and "

@@ -9,11 +9,14 @@ from pathlib import Path
 
 import pytest
 
-from bellowpair.firmware_host.config import (FirmwareConfig, SyringeConfig, TuningRefused,
-                                             load_config, parse_override)
+from bellowpair.firmware_host.config import (EMULATED_CONFIG, FirmwareConfig, RigConfig,
+                                             SyringeConfig, TuningRefused, load_config,
+                                             parse_override)
 from bellowpair.firmware_host.schedule import SetpointSchedule
 from bellowpair.model import GAIN_PRESETS
 from bellowpair.model.errors import ParameterError
+from bellowpair.model.modelfile import load_model
+from bellowpair.model.params import ModelParams
 
 EXAMPLE = Path(__file__).resolve().parents[3] / "firmware_host" / "rig_example.toml"
 
@@ -456,3 +459,104 @@ def test_the_tables_keys_and_defaults_are_the_dataclasses_fields(rig):
                 assert getattr(obj, f.name) == f.default, (section, f.name)
     with pytest.raises(ParameterError, match=r"unknown key 'gains_preset'"):
         load_config(rig(), {"control.gains_preset": "experiment"})  # not a key of the file
+
+
+# ---------------------------------------------------------------------- an identified model
+
+IDENTIFIED = """
+[identification]
+parameters = ["Gamma0", "V0", "R", "m"]
+syringe_inner_diameter_mm = 27.1
+"""
+
+
+def _identified_copy(folder: Path, identification: str = IDENTIFIED) -> Path:
+    """The paper's model file as `bellowpair identify` writes it: fitted values in
+    [parameters], and an [identification] table."""
+    from bellowpair.model.modelfile import PAPER_MODEL
+
+    text = PAPER_MODEL.read_text()
+    for old, new in (("Gamma0 = 2e9 ", "Gamma0 = 1.3e6"), ("V0 = 1e-7", "V0 = 1.7e-5")):
+        assert old in text, old
+        text = text.replace(old, new, 1)
+    path = folder / "FIT.toml"
+    path.write_text(text + identification)
+    return path
+
+
+@pytest.fixture(scope="module")
+def identified(tmp_path_factory):
+    """``(path, config)``: the emulated rig loaded with an identified copy of its model (the
+    tuning check, seconds for a new model, runs once)."""
+    path = _identified_copy(tmp_path_factory.mktemp("identified"))
+    return path, load_config(EMULATED_CONFIG, model=path)
+
+
+@pytest.fixture
+def quick_tuning(identified, monkeypatch):
+    """The tuning check replaced by the identified config's report: the tests using it are
+    about which values the loader takes, decided before the check."""
+    monkeypatch.setattr(RigConfig, "_check_tuning", lambda self: identified[1].tuning)
+
+
+def test_identified_values_supersede_the_rig_files(identified):
+    path, cfg = identified
+    assert tomllib.loads(EMULATED_CONFIG.read_text())["model"]["Gamma0"] == 1e6
+    assert not cfg.is_paper_model and isinstance(cfg.phys, ModelParams)
+    assert cfg.phys.Gamma0 == 1.3e6 and cfg.phys.V0 == 1.7e-5
+    assert cfg.syringe.inner_diameter_mm == 27.1
+    assert cfg.pressure_ratio == 0.2  # not a parameter: the rig file's still
+    assert cfg.superseded == (
+        f"{EMULATED_CONFIG}: model.Gamma0 = 1000000.0 (identified: 1300000.0 in {path})",
+        f"{EMULATED_CONFIG}: model.V0 = 2e-05 (identified: 1.7e-05 in {path})",
+        f"{EMULATED_CONFIG}: syringe.inner_diameter_mm = 27.0 (identified: 27.1 in {path})")
+    # In the log's metadata: the config's and the model's summaries.
+    summary = cfg.model_summary()
+    assert summary["superseded"] == list(cfg.superseded)
+    assert summary["sha256"] == load_model(path).sha256
+    meta = cfg.as_dict()
+    assert meta["model_file"]["superseded"] == list(cfg.superseded)
+    assert (meta["model"]["Gamma0"], meta["syringe"]["inner_diameter_mm"]) == (1.3e6, 27.1)
+    assert cfg.tuning is not None
+
+
+def test_a_rig_file_naming_the_identified_file_is_superseded_the_same(identified, tmp_path):
+    path, cfg = identified
+    text = EMULATED_CONFIG.read_text().replace("[model]\n", f'[model]\nfile = "{path}"\n', 1)
+    rig = tmp_path / "rig.toml"
+    rig.write_text(text)
+    loaded = load_config(rig)  # the same model and values: its tuning check is cached
+    assert (loaded.phys, loaded.syringe) == (cfg.phys, cfg.syringe)
+    assert loaded.superseded == tuple(s.replace(str(EMULATED_CONFIG), str(rig))
+                                      for s in cfg.superseded)
+
+
+def test_an_override_wins_over_the_identified_value(identified, quick_tuning):
+    path, _ = identified
+    cfg = load_config(EMULATED_CONFIG, {"model.Gamma0": 9e5}, model=path)
+    assert cfg.phys.Gamma0 == 9e5 and cfg.phys.V0 == 1.7e-5
+    assert [s.split(" = ")[0] for s in cfg.superseded] == [
+        f"{EMULATED_CONFIG}: model.V0", f"{EMULATED_CONFIG}: syringe.inner_diameter_mm"]
+    cfg = load_config(EMULATED_CONFIG, {"syringe.inner_diameter_mm": 26.5}, model=path)
+    assert cfg.syringe.inner_diameter_mm == 26.5 and cfg.phys.Gamma0 == 1.3e6
+    assert not any("syringe" in s for s in cfg.superseded)
+
+
+def test_without_identified_names_the_rig_files_values_stay(tmp_path, quick_tuning):
+    path = _identified_copy(tmp_path, '\n[identification]\nnote = "no fit yet"\n')
+    cfg = load_config(EMULATED_CONFIG, model=path)
+    assert (cfg.phys.Gamma0, cfg.phys.V0) == (1e6, 2e-5)
+    assert cfg.syringe.inner_diameter_mm == 27.0
+    assert cfg.superseded == () and "superseded" not in cfg.model_summary()
+
+
+def test_without_identification_nothing_is_superseded(rig, quick_tuning):
+    cfg = load_config(rig())
+    assert cfg.superseded == () and "superseded" not in cfg.as_dict()["model_file"]
+
+
+def test_a_bad_identified_bore_is_named_in_the_model_file(tmp_path):
+    path = _identified_copy(tmp_path, IDENTIFIED.replace("27.1", "150.0"))
+    with pytest.raises(ParameterError, match=_raises(
+            path, "identification.syringe_inner_diameter_mm", r"in \(0, 100\] mm")):
+        load_config(EMULATED_CONFIG, model=path)

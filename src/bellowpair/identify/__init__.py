@@ -1,0 +1,1 @@
+"""Identification: fit the rig's model to its own runs (``bellowpair excite``, ``identify``)."""

@@ -1,0 +1,355 @@
+"""The fit: the model's own plant, compiled, driven by the logged plunger motion, its
+parameters chosen so that it predicts the logged position and pressures (output error,
+weighted least squares), with the Gauss-Newton covariance of the estimates.
+
+The plant is :class:`~bellowpair.firmware_host.emulator.physics.RigPhysics`: eq. (7) of the
+rig's model file, the generated ``bp_plant`` integrated by fixed-step RK4 in C (the
+extension's ``integrate_plant``), the same code the emulator runs; no second model.  Each
+log is simulated from rest at its first control row, with each plunger's flow
+``U_j = f_S S dq_j/dt`` from the firmware's motion (:func:`~.data.plunger_path`), and
+compared with the measurements at their own times.
+
+Parameters (:data:`PARAMETERS`), each estimated on a log scale where it is positive:
+
+==============  =====================================================================
+``Gamma0``      the effective bulk modulus [Pa]
+``V0``          the dead volume of every actuator [m^3] (the model has one)
+``R``           the damping [N s/m]
+``m``           the moving mass [kg] (the fluid's ``rho V`` comes on top, eq. (5))
+``area_factor`` the plunger-to-volume factor: the syringe's true area over the
+                configured ``syringe.inner_diameter_mm``'s
+``offset_j``    sensor ``j``'s offset [Pa]: it reads ``P_j + offset_j``
+``delay_p_j``   how long before its tick sensor ``j``'s reading is taken [s] (its conversion)
+``delay_x``     how old a position sample is when the host reads it [s] (tracker latency)
+``x0_shift``    the payload's start, less its mean reading at rest [m] (that mean is noisy,
+                and the payload's position is the fluid's: an error in it would stay)
+``p0_shift_j``  actuator ``j``'s start, less its mean reading at rest minus its offset
+                [Pa] (likewise: an error in the fluid's start stays)
+``volume_scale`` optional: a factor on every volume's bellows part (``V_j - V0``)
+==============  =====================================================================
+
+Intervals: ``estimate +- z sigma`` with ``sigma`` from ``s^2 (J^T J)^-1`` at the optimum,
+``s^2`` the weighted residuals' variance, inflated by the residuals' autocorrelation
+(:func:`correlation_inflation`: model error and filtered noise make neighbouring residuals
+alike, and independent-residual intervals would be too narrow).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bellowpair.model.errors import EnvelopeError, ParameterError
+
+from .data import Experiment, plunger_path
+
+__all__ = ["FitResult", "Estimate", "fit", "simulate", "MODEL_PARAMETERS", "Z_95",
+           "correlation_inflation"]
+
+#: The model parameters the fit estimates (those the model has).
+MODEL_PARAMETERS = ("Gamma0", "V0", "R", "m")
+UNITS = {"Gamma0": "Pa", "V0": "m^3", "R": "N*s/m", "m": "kg", "area_factor": "1", "delay_x": "s", "volume_scale": "1", "x0_shift": "m"}
+#: The two-sided 95 % normal quantile.
+Z_95 = 1.959963984540054
+#: How far each log-scaled parameter may go from its start (a factor).
+_LOG_RANGE = 30.0
+_DT_MAX_S = 5e-4
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One parameter's estimate and its 95 % interval (SI)."""
+
+    name: str
+    value: float
+    ci_low: float
+    ci_high: float
+    std: float
+    unit: str
+    start: float
+
+    def as_dict(self) -> dict:
+        return {"name": self.name, "value": self.value, "ci_low": self.ci_low,
+                "ci_high": self.ci_high, "std": self.std, "unit": self.unit,
+                "start": self.start}
+
+
+@dataclass
+class FitResult:
+    """What :func:`fit` found.
+
+    Attributes
+    ----------
+    estimates : dict
+        Name -> :class:`Estimate`.
+    phys : PhysicalParams or ModelParams
+        The model with the estimated parameters.
+    syringe_area_m2 : float
+        The estimated syringe area.
+    rms : dict
+        ``{"x_m": ..., "P1_pa": ..., ...}``: the residuals' root mean square.
+    noise : dict
+        The noise the residuals were weighted by (the logs' rest).
+    inflation : float
+        The intervals' correlation inflation.
+    cost : float
+    n_samples : int
+    seconds : float
+        Wall time of the fit.
+    evaluations : int
+    """
+
+    estimates: dict
+    phys: object
+    syringe_area_m2: float
+    rms: dict
+    noise: dict
+    inflation: float
+    cost: float
+    n_samples: int
+    seconds: float
+    evaluations: int
+    status: str
+    correlation: list = field(default_factory=list)
+    names: tuple = ()
+
+    def value(self, name: str) -> float:
+        return self.estimates[name].value
+
+
+class _Layout:
+    """The parameter vector: names, transforms, starts and bounds."""
+
+    def __init__(self, config, n_actuators: int, *, volume_scale: bool):
+        phys = config.phys
+        self.names, self.log, self.start = [], [], []
+        for name in MODEL_PARAMETERS:
+            if hasattr(phys, name) or (hasattr(phys, "values") and name in phys.values):
+                value = float(getattr(phys, name))
+                if name == "R" and value <= 0:
+                    value = 1.0
+                self._add(name, value, True)
+        self._add("area_factor", 1.0, True)
+        if volume_scale:
+            self._add("volume_scale", 1.0, True)
+        for j in range(1, n_actuators + 1):
+            self._add(f"offset_{j}", 0.0, False)
+        for j in range(1, n_actuators + 1):
+            self._add(f"delay_p_{j}", 1e-3, False)
+        for j in range(1, n_actuators + 1):
+            self._add(f"p0_shift_{j}", 0.0, False)
+        self._add("delay_x", 1e-3, False)
+        self._add("x0_shift", 0.0, False)
+        self.log = np.array(self.log)
+        self.start = np.array(self.start)
+
+    def _add(self, name, value, log):
+        self.names.append(name)
+        self.log.append(log)
+        self.start.append(value)
+
+    def theta0(self) -> np.ndarray:
+        return np.where(self.log, np.log(np.maximum(self.start, 1e-300)), self.start)
+
+    def bounds(self) -> tuple:
+        lo, hi = [], []
+        for name, log, s in zip(self.names, self.log, self.start):
+            if log:
+                lo.append(math.log(s / _LOG_RANGE))
+                hi.append(math.log(s * _LOG_RANGE))
+            elif name.startswith(("offset", "p0_shift")):
+                lo.append(-20e3)
+                hi.append(20e3)
+            elif name == "x0_shift":
+                lo.append(-1e-3)
+                hi.append(1e-3)
+            else:  # delays
+                lo.append(0.0)
+                hi.append(0.05)
+        return np.array(lo), np.array(hi)
+
+    def values(self, theta) -> dict:
+        v = np.where(self.log, np.exp(theta), theta)
+        return dict(zip(self.names, (float(a) for a in v)))
+
+    def scales(self) -> np.ndarray:
+        """The least-squares variable scales (log parameters: 1; offsets: 100 Pa; delays:
+        1 ms)."""
+        return np.array([1.0 if log else 100.0 if n.startswith(("offset", "p0_shift")) else
+                         1e-5 if n == "x0_shift" else 1e-3
+                         for n, log in zip(self.names, self.log)])
+
+
+def _plant(config, values: dict):
+    """The model with ``values``' model parameters (and the volume scale, if any)."""
+    changes = {k: values[k] for k in MODEL_PARAMETERS if k in values}
+    phys = config.phys
+    return phys.replace(name="identified", **changes) if not hasattr(phys, "values") \
+        else phys.replace(name="identified", **changes)
+
+
+def simulate(exp: Experiment, config, values: dict, *, dt_max_s: float = _DT_MAX_S):
+    """The plant with ``values`` driven by ``exp``'s plunger motion: ``(x at the position
+    samples [m], (P_j at pump j's readings [Pa, true, relative], ...), ok)``; ``ok`` is False
+    if the plant left its envelope (the rest of the prediction is then held)."""
+    from bellowpair.firmware_host.emulator.physics import RigPhysics, hydraulic_frequency
+
+    phys = _plant(config, values)
+    S = config.syringe_area_m2 * values["area_factor"]
+    spm = exp.steps_per_m
+    n = exp.n_actuators
+    paths = [plunger_path(p, exp.max_rate_steps_per_s, exp.tick_period_nominal_s)
+             for p in exp.pumps]
+    t0 = exp.t0_s
+    t_x = exp.t_s - values["delay_x"]
+    t_p = [p.tick_s - values[f"delay_p_{j}"] for j, p in enumerate(exp.pumps, 1)]
+    P0 = [P - values[f"offset_{j}"] + values[f"p0_shift_{j}"]
+          for j, P in enumerate(exp.rest_pressure_pa, 1)]
+    omega = hydraulic_frequency(phys, exp.x0_m)
+    dt = min(dt_max_s, 0.1 / omega)
+    physics = RigPhysics(phys=phys, syringe_area_m2=S, dt_s=dt,
+                         pressure_max_pa=0.5 * phys.Gamma0,
+                         state=[exp.x0_m + values["x0_shift"], 0.0] + P0)
+    grid = [t_x] + t_p + [bt for bt, _ in paths]
+    times = np.unique(np.concatenate([g[g >= t0] for g in grid] + [np.array([t0])]))
+    plunger = np.vstack([np.interp(times, bt, bq) for bt, bq in paths]) / spm
+    states = np.empty((len(times), 2 + n))
+    states[0] = physics.state
+    ok = True
+    dts = np.diff(times)
+    vel = np.diff(plunger, axis=1) / np.where(dts > 0, dts, 1.0)
+    for i in range(len(dts)):
+        if ok:
+            try:
+                physics.advance(float(dts[i]), *vel[:, i])
+            except EnvelopeError:
+                ok = False
+        states[i + 1] = physics.state
+    x = np.interp(t_x, times, states[:, 0])
+    P = tuple(np.interp(t_p[j], times, states[:, 2 + j]) for j in range(n))
+    return x, P, ok
+
+
+def _residuals(theta, layout, experiments, config):
+    values = layout.values(theta)
+    out = []
+    for exp in experiments:
+        x, P, ok = simulate(exp, config, values)
+        scale = 1.0 if ok else 10.0
+        out.append(scale * (x - exp.x_m) / exp.noise_x_m)
+        for j, pump in enumerate(exp.pumps):
+            keep = pump.tick_s - values[f"delay_p_{j + 1}"] >= exp.t0_s
+            pred = P[j][keep] + values[f"offset_{j + 1}"]
+            out.append(scale * (pred - pump.pressure_pa[keep]) / exp.noise_p_pa)
+    return np.concatenate(out)
+
+
+def correlation_inflation(r: np.ndarray, max_lag: int = 50) -> float:
+    """``1 + 2 sum_k rho_k`` over the lags until the autocorrelation first drops below 0.05
+    (the variance factor of a mean of correlated residuals), >= 1."""
+    r = np.asarray(r, dtype=float) - np.mean(r)
+    var = float(np.dot(r, r)) / len(r)
+    if var == 0:
+        return 1.0
+    total = 0.0
+    for k in range(1, min(max_lag, len(r) // 4)):
+        rho = float(np.dot(r[:-k], r[k:])) / (len(r) * var)
+        if rho < 0.05:
+            break
+        total += rho
+    return max(1.0, 1.0 + 2.0 * total)
+
+
+def _channels(theta, layout, experiments, config) -> dict:
+    """The unweighted residuals per channel (``x_m``, ``P1_pa`` ...)."""
+    values = layout.values(theta)
+    out = {"x_m": []}
+    for exp in experiments:
+        x, P, _ok = simulate(exp, config, values)
+        out["x_m"].append(x - exp.x_m)
+        for j, pump in enumerate(exp.pumps):
+            keep = pump.tick_s - values[f"delay_p_{j + 1}"] >= exp.t0_s
+            out.setdefault(f"P{j + 1}_pa", []).append(
+                P[j][keep] + values[f"offset_{j + 1}"] - pump.pressure_pa[keep])
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def fit(experiments, config, *, volume_scale: bool = False, verbose: int = 0) -> FitResult:
+    """Fit ``config``'s model to ``experiments`` (:func:`~.data.read_experiment`).
+
+    Two stages from the configured (nominal) model: the stiffness, area and offsets with
+    the mass and damping held (a slow fit: the hydraulic mode is above the loop's Nyquist
+    frequency, and starting the mass far off could lock onto an alias), then everything.
+    """
+    from scipy.optimize import least_squares
+
+    if not experiments:
+        raise ParameterError("identify logs", "none", "at least one log")
+    n = experiments[0].n_actuators
+    layout = _Layout(config, n, volume_scale=volume_scale)
+    lo, hi = layout.bounds()
+    theta = layout.theta0()
+    scales = layout.scales()
+    began = time.perf_counter()
+    evaluations = 0
+    held = [i for i, name in enumerate(layout.names) if name in ("R", "m")]
+    free = [i for i in range(len(theta)) if i not in held]
+
+    def sub(idx, theta_full):
+        def f(part):
+            full = theta_full.copy()
+            full[idx] = part
+            return _residuals(full, layout, experiments, config)
+        return f
+
+    res = least_squares(sub(free, theta), theta[free], bounds=(lo[free], hi[free]),
+                        x_scale=scales[free], method="trf", diff_step=1e-4,
+                        xtol=1e-8, ftol=1e-8, verbose=verbose)
+    evaluations += res.nfev
+    theta[free] = res.x
+    res = least_squares(lambda th: _residuals(th, layout, experiments, config), theta,
+                        bounds=(lo, hi), x_scale=scales, method="trf", diff_step=1e-4,
+                        xtol=1e-10, ftol=1e-10, verbose=verbose)
+    evaluations += res.nfev
+    theta = res.x
+    J = res.jac
+    r = res.fun
+    dof = max(1, len(r) - len(theta))
+    s2 = float(np.dot(r, r)) / dof
+    # The inflation of the channels: the residuals in time order, per channel.
+    channels = _channels(theta, layout, experiments, config)
+    noise = {"x_m": float(np.mean([e.noise_x_m for e in experiments])),
+             **{f"P{j}_pa": float(np.mean([e.noise_p_pa for e in experiments]))
+                for j in range(1, n + 1)}}
+    inflation = max(correlation_inflation(v / noise[k]) for k, v in channels.items())
+    try:
+        cov = np.linalg.inv(J.T @ J) * s2 * inflation
+    except np.linalg.LinAlgError:
+        cov = np.linalg.pinv(J.T @ J) * s2 * inflation
+    std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    d = np.where(std > 0, std, 1.0)
+    corr = (cov / np.outer(d, d)).tolist()
+    values = layout.values(theta)
+    estimates = {}
+    for i, name in enumerate(layout.names):
+        if layout.log[i]:
+            low, high = math.exp(theta[i] - Z_95 * std[i]), math.exp(theta[i] + Z_95 * std[i])
+            sd = values[name] * std[i]
+        else:
+            low, high = theta[i] - Z_95 * std[i], theta[i] + Z_95 * std[i]
+            sd = std[i]
+        unit = UNITS.get(name, "Pa" if name.startswith(("offset", "p0_shift")) else
+                         "s" if name.startswith("delay") else "1")
+        estimates[name] = Estimate(name, values[name], low, high, float(sd), unit,
+                                   float(layout.start[i]))
+    rms = {k: float(np.sqrt(np.mean(v ** 2))) for k, v in channels.items()}
+    return FitResult(
+        estimates=estimates, phys=_plant(config, values),
+        syringe_area_m2=config.syringe_area_m2 * values["area_factor"], rms=rms,
+        noise=noise, inflation=float(inflation), cost=float(res.cost),
+        n_samples=int(len(r)), seconds=time.perf_counter() - began,
+        evaluations=int(evaluations), status=str(res.message), correlation=corr,
+        names=tuple(layout.names))

@@ -1,0 +1,150 @@
+"""Identification end to end: the excitation run, the fit of its logs, the truth an emulated
+rig was given, and what the tuning tool says of the fitted rig.
+
+The steps are separate (``excite`` runs on the rig and writes a log; ``identify`` reads
+logs), as the commands are: a log from the rig can be fitted anywhere, later, again.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from bellowpair.model.errors import ParameterError
+from bellowpair.model.validate import real
+
+__all__ = ["run_excitation", "identify_logs", "parse_mismatch", "true_parameters",
+           "compare_with_truth", "tuning_verdict", "ExcitationRun", "TRUTH_PARAMETERS"]
+
+#: The parameters an emulated truth may scale (``--mismatch NAME=FACTOR``).
+TRUTH_PARAMETERS = ("Gamma0", "V0", "R", "m")
+_FACTOR = re.compile(r"\s*([A-Za-z_][A-Za-z0-9_]*)\s*=\s*([^,]+?)\s*(?:,|$)")
+
+
+@dataclass
+class ExcitationRun:
+    """What :func:`run_excitation` did: the loop's result, the controller (its choices),
+    the log and the wall time [s]."""
+
+    result: object
+    controller: object
+    log_path: Path
+    seconds: float
+
+
+def run_excitation(config, rig, log_path, *, load: str | None = None, overwrite: bool = False,
+                   **design) -> ExcitationRun:
+    """Run the identification experiment (:class:`~bellowpair.firmware_host.excitation.
+    ExcitationController` with ``design``) on ``rig`` (a rig factory: the hardware's
+    :class:`~bellowpair.firmware_host.rig.Rig` or an
+    :class:`~bellowpair.firmware_host.emulator.rigs.EmulatedRig`) into ``log_path``, with the
+    host loop's logging and safety.  The controller refuses bad options before anything
+    moves."""
+    from bellowpair.firmware_host.excitation import ExcitationController
+
+    controller = ExcitationController(config, **design)
+    log_path = Path(log_path)
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    began = time.perf_counter()
+    metadata = {"excitation": controller.describe()}
+    if load is not None:
+        metadata["load"] = load
+    with rig(config) as session:
+        result = session.run(log_path, controller=controller, metadata=metadata,
+                             overwrite=overwrite)
+    return ExcitationRun(result, controller, log_path, time.perf_counter() - began)
+
+
+def identify_logs(paths, config, *, volume_scale: bool = False):
+    """Read ``paths`` (each refused with a :class:`~.data.LogRefused` naming what is
+    missing) and fit ``config``'s model to them: ``(experiments, FitResult)``."""
+    from .data import read_experiment
+    from .fit import fit
+
+    if not paths:
+        raise ParameterError("identify LOG.csv", "none", "at least one log (bellowpair "
+                             "excite writes one; calibration and rig logs of this version "
+                             "also serve)")
+    experiments = [read_experiment(p, config) for p in paths]
+    return experiments, fit(experiments, config, volume_scale=volume_scale)
+
+
+def parse_mismatch(text: str | None) -> dict:
+    """``"Gamma0=2,V0=0.7"`` -> ``{"Gamma0": 2.0, "V0": 0.7}``: each a parameter of
+    :data:`TRUTH_PARAMETERS` and a factor > 0."""
+    if text is None or not text.strip():
+        return {}
+    out, pos = {}, 0
+    for m in _FACTOR.finditer(text):
+        if m.start() != pos:
+            break
+        pos = m.end()
+        name, value = m.group(1), m.group(2)
+        if name not in TRUTH_PARAMETERS:
+            raise ParameterError("--mismatch", name, f"one of {', '.join(TRUTH_PARAMETERS)} "
+                                 "(NAME=FACTOR,...)")
+        try:
+            factor = float(value)
+        except ValueError:
+            raise ParameterError(f"--mismatch {name}", value, "a factor > 0") from None
+        out[name] = real(f"--mismatch {name}", factor, lambda v: v > 0, "a factor > 0")
+    if pos != len(text):
+        raise ParameterError("--mismatch", text, "NAME=FACTOR pairs separated by commas, "
+                             "e.g. Gamma0=2,V0=0.7")
+    return out
+
+
+def true_parameters(config, factors: dict) -> dict:
+    """The emulated plant's parameters for ``factors``: the configuration's model times the
+    factors (:func:`~bellowpair.firmware_host.emulator.plant.plant_params`)."""
+    from bellowpair.firmware_host.emulator.plant import plant_params
+
+    plant = plant_params(config, mismatch=True, factors=factors)
+    return {name: float(getattr(plant, name)) for name in TRUTH_PARAMETERS
+            if name in factors or hasattr(plant, name)}
+
+
+def compare_with_truth(result, truth: dict) -> list:
+    """One row per parameter of ``truth``: ``{parameter, true, estimate, rel_error, ci_low,
+    ci_high, inside}``."""
+    rows = []
+    for name, true in truth.items():
+        if name not in result.estimates:
+            continue
+        e = result.estimates[name]
+        rows.append({"parameter": name, "true": true, "estimate": e.value,
+                     "rel_error": (e.value - true) / true, "ci_low": e.ci_low,
+                     "ci_high": e.ci_high, "inside": bool(e.ci_low <= true <= e.ci_high)})
+    return rows
+
+
+def tuning_verdict(config, phys) -> dict:
+    """What the tuning tool says of the rig with the model ``phys`` and the configured gains,
+    rate and stepper mapping: Proposition 2 / Remark 3 over the envelope (``continuous``),
+    and the sampled loop as the rig runs it (``sampled``, the decay rate [1/s])."""
+    from bellowpair.verify.sampled import SampledRig, law_inputs, sampled_loop
+    from bellowpair.verify.tuning import check_tuning
+
+    gains = config.control.gains
+    report = check_tuning(gains, phys)
+    out = {"gains": {n: float(getattr(gains, n)) for n in ("k_p", "k_m", "k_i", "alpha")},
+           "continuous": bool(report.holds),
+           "continuous_failures": [c.name for c in report.failures]}
+    try:
+        rig = SampledRig.from_config(config)
+        law = config.control.law
+        res = sampled_loop(phys, gains, rig, law=law,
+                           law_options=dict(zip(law_inputs(law), config.control.law_inputs)))
+        out.update(sampled=bool(res.stable), sampled_decay_per_s=float(res.decay_rate_per_s),
+                   sampled_rate_hz=float(rig.sample_rate_hz), k_U=float(rig.k_U),
+                   stepper_mapping=rig.stepper_mapping)
+    except (ParameterError, ValueError) as exc:
+        out.update(sampled=None, sampled_error=str(exc))
+    return out
+
+
+def finite(value) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value)
