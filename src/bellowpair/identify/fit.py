@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bellowpair.model.errors import EnvelopeError, ParameterError
+from bellowpair.model.errors import ParameterError
 
 from .data import Experiment, plunger_path
 
@@ -56,7 +56,7 @@ UNITS = {"Gamma0": "Pa", "V0": "m^3", "R": "N*s/m", "m": "kg", "area_factor": "1
 Z_95 = 1.959963984540054
 #: How far each log-scaled parameter may go from its start (a factor).
 _LOG_RANGE = 30.0
-_DT_MAX_S = 5e-4
+_DT_MAX_S = 1e-3
 
 
 @dataclass(frozen=True)
@@ -172,7 +172,8 @@ class _Layout:
         return np.array(lo), np.array(hi)
 
     def values(self, theta) -> dict:
-        v = np.where(self.log, np.exp(theta), theta)
+        v = np.array(theta, dtype=float)
+        v[self.log] = np.exp(v[self.log])
         return dict(zip(self.names, (float(a) for a in v)))
 
     def scales(self) -> np.ndarray:
@@ -209,7 +210,7 @@ def simulate(exp: Experiment, config, values: dict, *, dt_max_s: float = _DT_MAX
     P0 = [P - values[f"offset_{j}"] + values[f"p0_shift_{j}"]
           for j, P in enumerate(exp.rest_pressure_pa, 1)]
     omega = hydraulic_frequency(phys, exp.x0_m)
-    dt = min(dt_max_s, 0.1 / omega)
+    dt = min(dt_max_s, 0.15 / omega)  # RK4: ~1e-5 of the mode's amplitude a period
     physics = RigPhysics(phys=phys, syringe_area_m2=S, dt_s=dt,
                          pressure_max_pa=0.5 * phys.Gamma0,
                          state=[exp.x0_m + values["x0_shift"], 0.0] + P0)
@@ -220,14 +221,21 @@ def simulate(exp: Experiment, config, values: dict, *, dt_max_s: float = _DT_MAX
     states[0] = physics.state
     ok = True
     dts = np.diff(times)
-    vel = np.diff(plunger, axis=1) / np.where(dts > 0, dts, 1.0)
-    for i in range(len(dts)):
-        if ok:
-            try:
-                physics.advance(float(dts[i]), *vel[:, i])
-            except EnvelopeError:
+    flow = (np.diff(plunger, axis=1) / np.where(dts > 0, dts, 1.0) * S).T.tolist()
+    steps = np.maximum(1, np.ceil(dts / dt - 1e-9)).astype(int).tolist()
+    # RigPhysics.advance, without its per-call checks (the same compiled integrator, the
+    # same envelope): a simulation is thousands of short intervals.
+    integrate, params, load = physics._ext.integrate_plant, physics._params, (0.0,) * 4
+    bounds, y = physics._bounds, tuple(physics.state)
+    for i, h in enumerate(dts.tolist()):
+        if ok and h > 0:
+            status, y_new, _done, _bad, _value = integrate(params, y, tuple(flow[i]), load,
+                                                           h / steps[i], steps[i], bounds)
+            if status == 0:
+                y = y_new
+            else:
                 ok = False
-        states[i + 1] = physics.state
+        states[i + 1] = y
     x = np.interp(t_x, times, states[:, 0])
     P = tuple(np.interp(t_p[j], times, states[:, 2 + j]) for j in range(n))
     return x, P, ok
