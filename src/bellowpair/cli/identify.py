@@ -117,7 +117,7 @@ def _print_run(run) -> None:
 
 def add_identify_arguments(parser):
     """``bellowpair identify``: ``LOG.csv...`` or ``--rig in-process`` with ``--mismatch``,
-    ``--out FIT.toml``, ``--figure``, ``--volume-scale``, the design options and the rig's
+    ``--out FIT.toml``, ``--figure``, ``--fit-parameter``, the design options and the rig's
     ``--config``/``--set``/``--model``."""
     parser.add_argument("logs", nargs="*", metavar="LOG.csv",
                         help="calibration, excitation or rig logs of this rig (bellowpair "
@@ -128,8 +128,15 @@ def add_identify_arguments(parser):
     parser.add_argument("--figure", metavar="PNG", default=None,
                         help="measured vs predicted over the excitation and the estimates "
                              "(default: FIT.png beside --out)")
-    parser.add_argument("--volume-scale", action="store_true",
-                        help="also fit a factor on every volume's bellows part")
+    parser.add_argument("--fit-parameter", action="append", default=[], metavar="NAME",
+                        help="also estimate this parameter of the model file (repeatable; "
+                             "> 0): for the paper's pair k0 scales every bellows volume "
+                             "(the optional scale on the volume function; with it, --hold "
+                             "area_factor: a common scale on the volumes and the syringe "
+                             "cannot be told apart)")
+    parser.add_argument("--hold", action="append", default=[], metavar="NAME",
+                        help="hold this estimate at its configured value (repeatable), e.g. "
+                             "area_factor when the syringe's bore is known")
     parser.add_argument("--rig", choices=("in-process",), default=None,
                         help="run the excitation first, on the in-process emulated rig whose "
                              "true parameters are the model's times --mismatch's factors")
@@ -200,7 +207,8 @@ def run_identify(args) -> int:
             return 1
         logs = [log]
     try:
-        experiments, result = identify_logs(logs, config, volume_scale=args.volume_scale)
+        experiments, result = identify_logs(logs, config, extra=tuple(args.fit_parameter),
+                                            hold=tuple(args.hold))
     except ParameterError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2

@@ -25,7 +25,9 @@ Parameters (:data:`PARAMETERS`), each estimated on a log scale where it is posit
                 and the payload's position is the fluid's: an error in it would stay)
 ``p0_shift_j``  actuator ``j``'s start, less its mean reading at rest minus its offset
                 [Pa] (likewise: an error in the fluid's start stays)
-``volume_scale`` optional: a factor on every volume's bellows part (``V_j - V0``)
+any other      optional (``extra``): any positive parameter of the model file, e.g. the
+                paper's ``k0``, which scales every bellows volume (``V_j - V0``): the scale
+                on the volume function
 ==============  =====================================================================
 
 Intervals: ``estimate +- z sigma`` with ``sigma`` from ``s^2 (J^T J)^-1`` at the optimum,
@@ -51,7 +53,7 @@ __all__ = ["FitResult", "Estimate", "fit", "simulate", "MODEL_PARAMETERS", "Z_95
 
 #: The model parameters the fit estimates (those the model has).
 MODEL_PARAMETERS = ("Gamma0", "V0", "R", "m")
-UNITS = {"Gamma0": "Pa", "V0": "m^3", "R": "N*s/m", "m": "kg", "area_factor": "1", "delay_x": "s", "volume_scale": "1", "x0_shift": "m"}
+UNITS = {"Gamma0": "Pa", "V0": "m^3", "R": "N*s/m", "m": "kg", "area_factor": "1", "delay_x": "s", "x0_shift": "m"}
 #: The two-sided 95 % normal quantile.
 Z_95 = 1.959963984540054
 #: How far each log-scaled parameter may go from its start (a factor).
@@ -100,6 +102,14 @@ class FitResult:
     seconds : float
         Wall time of the fit.
     evaluations : int
+    status : str
+        The optimiser's message.
+    correlation : list of list
+        The estimates' correlation matrix, in :attr:`names`' order.
+    names : tuple of str
+        Every estimated parameter, in the vector's order.
+    model_names : tuple of str
+        Those that are the model file's parameters (written into the identified file).
     """
 
     estimates: dict
@@ -115,6 +125,7 @@ class FitResult:
     status: str
     correlation: list = field(default_factory=list)
     names: tuple = ()
+    model_names: tuple = ()
 
     def value(self, name: str) -> float:
         return self.estimates[name].value
@@ -123,7 +134,7 @@ class FitResult:
 class _Layout:
     """The parameter vector: names, transforms, starts and bounds."""
 
-    def __init__(self, config, n_actuators: int, *, volume_scale: bool):
+    def __init__(self, config, n_actuators: int, *, extra: tuple = ()):
         phys = config.phys
         self.names, self.log, self.start = [], [], []
         for name in MODEL_PARAMETERS:
@@ -133,8 +144,18 @@ class _Layout:
                     value = 1.0
                 self._add(name, value, True)
         self._add("area_factor", 1.0, True)
-        if volume_scale:
-            self._add("volume_scale", 1.0, True)
+        self.model_names = [n for n in self.names if n in MODEL_PARAMETERS]
+        known = _model_parameter_names(config)
+        for name in extra:
+            value = float(getattr(phys, name)) if name in known else math.nan
+            if name not in known or name in self.names or not value > 0:
+                allowed = ", ".join(n for n in known if n not in self.names
+                                    and float(getattr(phys, n)) > 0)
+                raise ParameterError("identify --fit-parameter", name,
+                                     f"a positive parameter of the model {config.model.name} "
+                                     f"not fitted already: {allowed}")
+            self._add(name, value, True)
+            self.model_names.append(name)
         for j in range(1, n_actuators + 1):
             self._add(f"offset_{j}", 0.0, False)
         for j in range(1, n_actuators + 1):
@@ -184,12 +205,17 @@ class _Layout:
                          for n, log in zip(self.names, self.log)])
 
 
-def _plant(config, values: dict):
-    """The model with ``values``' model parameters (and the volume scale, if any)."""
-    changes = {k: values[k] for k in MODEL_PARAMETERS if k in values}
+def _model_parameter_names(config) -> list:
+    """The model file's parameters that the configuration's model has values for."""
     phys = config.phys
-    return phys.replace(name="identified", **changes) if not hasattr(phys, "values") \
-        else phys.replace(name="identified", **changes)
+    return [n for n in config.model.parameters if hasattr(phys, n)]
+
+
+def _plant(config, values: dict):
+    """The model with ``values``' model parameters (those of the model file)."""
+    known = set(_model_parameter_names(config))
+    changes = {k: v for k, v in values.items() if k in known}
+    return config.phys.replace(name="identified", **changes)
 
 
 def simulate(exp: Experiment, config, values: dict, *, dt_max_s: float = _DT_MAX_S):
@@ -285,8 +311,15 @@ def _channels(theta, layout, experiments, config) -> dict:
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
-def fit(experiments, config, *, volume_scale: bool = False, verbose: int = 0) -> FitResult:
+def fit(experiments, config, *, extra: tuple = (), hold: tuple = (),
+        verbose: int = 0) -> FitResult:
     """Fit ``config``'s model to ``experiments`` (:func:`~.data.read_experiment`).
+
+    ``extra``: further parameters of the model file to estimate (each > 0, on a log scale).
+    ``hold``: parameters held at their configured values (e.g. ``area_factor`` when the
+    syringe's bore is known and ``k0`` is estimated: a common scale on every volume and on
+    the syringe's area leaves the data unchanged).  A held parameter's interval is its
+    value.
 
     Two stages from the configured (nominal) model: the stiffness, area and offsets with
     the mass and damping held (a slow fit: the hydraulic mode is above the loop's Nyquist
@@ -297,14 +330,19 @@ def fit(experiments, config, *, volume_scale: bool = False, verbose: int = 0) ->
     if not experiments:
         raise ParameterError("identify logs", "none", "at least one log")
     n = experiments[0].n_actuators
-    layout = _Layout(config, n, volume_scale=volume_scale)
+    layout = _Layout(config, n, extra=tuple(extra))
     lo, hi = layout.bounds()
     theta = layout.theta0()
     scales = layout.scales()
     began = time.perf_counter()
     evaluations = 0
-    held = [i for i, name in enumerate(layout.names) if name in ("R", "m")]
+    for name in hold:
+        if name not in layout.names:
+            raise ParameterError("identify --hold", name, f"one of {', '.join(layout.names)}")
+    kept = [i for i, name in enumerate(layout.names) if name in hold]
+    held = [i for i, name in enumerate(layout.names) if name in ("R", "m")] + kept
     free = [i for i in range(len(theta)) if i not in held]
+    free2 = [i for i in range(len(theta)) if i not in kept]
 
     def sub(idx, theta_full):
         def f(part):
@@ -318,14 +356,15 @@ def fit(experiments, config, *, volume_scale: bool = False, verbose: int = 0) ->
                         xtol=1e-8, ftol=1e-8, verbose=verbose)
     evaluations += res.nfev
     theta[free] = res.x
-    res = least_squares(lambda th: _residuals(th, layout, experiments, config), theta,
-                        bounds=(lo, hi), x_scale=scales, method="trf", diff_step=1e-4,
+    res = least_squares(sub(free2, theta), theta[free2], bounds=(lo[free2], hi[free2]),
+                        x_scale=scales[free2], method="trf", diff_step=1e-4,
                         xtol=1e-10, ftol=1e-10, verbose=verbose)
     evaluations += res.nfev
-    theta = res.x
-    J = res.jac
+    theta[free2] = res.x
+    J = np.zeros((len(res.fun), len(theta)))
+    J[:, free2] = res.jac
     r = res.fun
-    dof = max(1, len(r) - len(theta))
+    dof = max(1, len(r) - len(free2))
     s2 = float(np.dot(r, r)) / dof
     # The inflation of the channels: the residuals in time order, per channel.
     channels = _channels(theta, layout, experiments, config)
@@ -333,10 +372,13 @@ def fit(experiments, config, *, volume_scale: bool = False, verbose: int = 0) ->
              **{f"P{j}_pa": float(np.mean([e.noise_p_pa for e in experiments]))
                 for j in range(1, n + 1)}}
     inflation = max(correlation_inflation(v / noise[k]) for k, v in channels.items())
+    cov = np.zeros((len(theta), len(theta)))
+    Jf = J[:, free2]
     try:
-        cov = np.linalg.inv(J.T @ J) * s2 * inflation
+        cov_f = np.linalg.inv(Jf.T @ Jf) * s2 * inflation
     except np.linalg.LinAlgError:
-        cov = np.linalg.pinv(J.T @ J) * s2 * inflation
+        cov_f = np.linalg.pinv(Jf.T @ Jf) * s2 * inflation
+    cov[np.ix_(free2, free2)] = cov_f
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     d = np.where(std > 0, std, 1.0)
     corr = (cov / np.outer(d, d)).tolist()
@@ -360,4 +402,4 @@ def fit(experiments, config, *, volume_scale: bool = False, verbose: int = 0) ->
         noise=noise, inflation=float(inflation), cost=float(res.cost),
         n_samples=int(len(r)), seconds=time.perf_counter() - began,
         evaluations=int(evaluations), status=str(res.message), correlation=corr,
-        names=tuple(layout.names))
+        names=tuple(layout.names), model_names=tuple(layout.model_names))

@@ -108,7 +108,7 @@ def write_identified_model(path, config, result, logs, *, config_path=None) -> P
     model = config.model
     source_text = Path(model.source).read_text(encoding="utf-8")
     est = result.estimates
-    fitted = {name: est[name].value for name in ("Gamma0", "V0", "R", "m") if name in est}
+    fitted = {name: est[name].value for name in result.model_names}
     diameter_mm = 2.0 * math.sqrt(result.syringe_area_m2 / math.pi) * 1e3
     offsets = {key: est[f"offset_{j}"].value
                for j, key in enumerate(model.actuator_names, 1)}

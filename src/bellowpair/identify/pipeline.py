@@ -58,9 +58,11 @@ def run_excitation(config, rig, log_path, *, load: str | None = None, overwrite:
     return ExcitationRun(result, controller, log_path, time.perf_counter() - began)
 
 
-def identify_logs(paths, config, *, volume_scale: bool = False):
+def identify_logs(paths, config, *, extra: tuple = (), hold: tuple = ()):
     """Read ``paths`` (each refused with a :class:`~.data.LogRefused` naming what is
-    missing) and fit ``config``'s model to them: ``(experiments, FitResult)``."""
+    missing) and fit ``config``'s model to them (``extra``: further parameters of the model
+    file; ``hold``: parameters held at their configured values): ``(experiments,
+    FitResult)``."""
     from .data import read_experiment
     from .fit import fit
 
@@ -69,7 +71,7 @@ def identify_logs(paths, config, *, volume_scale: bool = False):
                              "excite writes one; calibration and rig logs of this version "
                              "also serve)")
     experiments = [read_experiment(p, config) for p in paths]
-    return experiments, fit(experiments, config, volume_scale=volume_scale)
+    return experiments, fit(experiments, config, extra=extra, hold=hold)
 
 
 def parse_mismatch(text: str | None) -> dict:
