@@ -168,6 +168,43 @@ def test_generated_c_of_both_laws_matches_the_model():
         assert c.id == f"{law}.generated_c"
 
 
+def test_generated_c_of_both_laws_matches_the_model_of_a_compliant_fluid():
+    """An identified rig's fluid (Gamma0 ~ 1.5e6 Pa): the flows pass through zero where the
+    law's terms cancel, and the check is normwise (a pointwise relative error there was
+    3e-8 of a tiny flow; the C is right to 6e-12 of each output's range)."""
+    from bellowpair.model import PhysicalParams
+
+    soft = PhysicalParams().replace(Gamma0=1.49e6, V0=1.59e-5, R=6.97, m=0.2757)
+    for law in cv.LAWS:
+        (c,) = cv.check_generated_c_law(law, SIM, soft, n=30)
+        assert c.holds, c.detail
+        assert "normwise" in c.detail
+        worst = float(c.detail.split("normwise relative error ")[1].split()[0])
+        assert worst < 1e-10
+
+
+def test_a_wrong_compiled_law_fails_the_generated_c_check(monkeypatch):
+    """The normwise check still catches a C law that is off by a part in 1e6."""
+    from bellowpair import compiled
+
+    real_init = compiled.Controller.__init__
+
+    def init(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        right = self.eval
+
+        def off(*inputs):
+            out = list(right(*inputs))
+            out[0] *= 1.0 + 1e-6
+            return tuple(out)
+
+        self.eval = off
+
+    monkeypatch.setattr(compiled.Controller, "__init__", init)
+    (c,) = cv.check_generated_c_law("cocontraction", SIM, n=10)
+    assert not c.holds and "output 0" in c.detail
+
+
 def test_an_unknown_law_is_refused():
     with pytest.raises(ValueError, match="law = 'pid' is not known"):
         cv.check_law("pid")

@@ -408,7 +408,7 @@ def check_generated_c_law(law: str, gains, phys=None, n: int = 60, seed: int = 5
     states = env.sample(n, rng, n_actuators=s.n)
     params = param_vector(phys, gains, model)
     low, span = env.pressure.low, env.pressure.high - env.pressure.low
-    worst, worst_at = 0.0, None
+    errors, sizes, where = [], [], []
     with mpmath.workdps(40):
         for x, v, *P in states:
             F_hat = rng.uniform(-0.5, 0.5)
@@ -421,16 +421,24 @@ def check_generated_c_law(law: str, gains, phys=None, n: int = 60, seed: int = 5
             got = ctl_c.eval(x, v, *P, F_hat, x_star, *law_in)
             want = exact(*(mpmath.mpf(float(a)) for a in (x, v, *P, F_hat, x_star, *law_in,
                                                           *params)))
-            for g, w_ in zip(got, want):
-                w_ = float(w_)
-                err = abs(g - w_) / max(abs(w_), 1e-300)
-                if err > worst:
-                    worst, worst_at = err, (x, v, *P, F_hat, x_star, *law_in)
+            errors.append([abs(g - float(w_)) for g, w_ in zip(got, want)])
+            sizes.append([abs(float(w_)) for w_ in want])
+            where.append((x, v, *P, F_hat, x_star, *law_in))
+    # Normwise: each output's error against its largest magnitude over the samples.  A
+    # flow passes through zero inside the envelope (where the law's terms cancel), and
+    # there a pointwise relative error measures the cancellation, not the C: with a
+    # compliant fluid (Gamma0 ~ 1e6 Pa) it reached 3e-8 where the normwise error is 6e-12.
+    errors, sizes = np.asarray(errors), np.asarray(sizes)
+    scale = np.maximum(sizes.max(axis=0), 1e-300)
+    normwise = errors / scale
+    k_worst = np.unravel_index(int(np.argmax(normwise)), normwise.shape)
+    worst = float(normwise[k_worst])
     ok = worst < 1e-9 and math.isfinite(worst)
     return [Claim(cid, "shipped", stmt, "numeric-sampled", ok,
                   f"{n} states x {len(exprs)} outputs against sympy at 40 digits: worst "
-                  f"relative error {worst:.2e} (bound 1e-9)"
-                  + ("" if ok else f" at {worst_at}"))]
+                  f"normwise relative error {worst:.2e} (bound 1e-9; each output's error "
+                  f"over its largest magnitude in the samples)"
+                  + ("" if ok else f" at {where[k_worst[0]]}, output {k_worst[1]}"))]
 
 
 #: The co-contraction laws whose claims ``make verify`` checks, in report order.
