@@ -10,7 +10,7 @@ STAMP  := $(VENV)/.installed
 SOURCES := pyproject.toml setup.py MANIFEST.in $(wildcard src/bellowpair/*.c \
            src/bellowpair/*.h generated/*)
 
-.PHONY: install generate generate-check verify simulate test test-fast bench demo rig-demo experiments sampled-check clean distclean
+.PHONY: install generate generate-check verify simulate test test-fast bench demo rig-demo experiments identify-demo sampled-check clean distclean
 
 install: $(STAMP)
 
@@ -78,5 +78,11 @@ distclean: clean
 
 # The sampled-loop prediction (bellowpair tuning) against the emulated rig: 27 points over
 # k_U, rate, gains and load, in simulated time on 2 processes (~2 min); docs/sampled.md.
+# Identification on 5 emulated truths: excitation, fit, estimates against the truth, and the
+# rig-demo closed loop (50 g) with the identified vs the nominal model, in simulated time on
+# 2 processes (~4 min); exit 1 if a goal failed (build/identify/summary.md says which).
+identify-demo: install
+	$(BP) identify-demo --out build/identify
+
 sampled-check: install
 	$(BP) tuning --emulator-check build/sampled

@@ -196,7 +196,9 @@ class ExcitationController(LoopController):
             pilot_steps=8, position_m=float(position_m),
             pressure_bound_pa=float(pressure_bound_pa),
             max_push_steps=ramp * per_cycle, max_dynamic_steps=per_cycle, seed=seed)
-        self.duration_s = self.plan.n_cycles * self.period_s
+        # One period more than the plan: the schedule follows the loop's time (an overrun
+        # skips a grid point, not a step of the plan), and its last row must run.
+        self.duration_s = (self.plan.n_cycles + 1) * self.period_s
         self.position_used_m = None  # the offset a, chosen after the pilot
         self._schedule = None  # built once the pilot has measured the stiffness
         self._pilot_readings: dict = {"rest": [], "pushed": []}
@@ -342,11 +344,17 @@ class ExcitationController(LoopController):
 
     def reset(self, first: ControlInput) -> None:
         self._last = tuple(first.plunger_target_m)
+        self._t_first = first.t_s
         self._cycle = 0
+
+    def _index(self, t_s: float) -> int:
+        """The plan's cycle at ``t_s``: its grid point (a re-anchored grid, half a period
+        later after an overrun, still counts whole periods from the first cycle)."""
+        return max(0, int(math.floor((t_s - self._t_first) / self.period_s + 0.25)))
 
     def _offsets(self, inp: ControlInput) -> tuple:
         """This cycle's ``(segment, offsets)`` (the pilot's readings collected)."""
-        c = self._cycle
+        c = self._cycle = self._index(inp.t_s)
         pilot = self._pilot_part() if self._schedule is None else self._schedule
         p = self.plan
         if self._schedule is None:
@@ -357,7 +365,7 @@ class ExcitationController(LoopController):
                 self._pilot_readings["rest"].append(inp.P_pa)
             if push_end - half <= c < push_end:
                 self._pilot_readings["pushed"].append(inp.P_pa)
-            if c == rest_end:
+            if c >= rest_end and self._rest_pressure is None:
                 self._rest_pressure = np.mean(self._pilot_readings["rest"], axis=0)
             if c >= len(pilot):
                 self._choose()
@@ -376,7 +384,6 @@ class ExcitationController(LoopController):
                     raise ParameterError(
                         f"excitation P{j}", f"{P - P0:.4g} Pa from its level at rest",
                         f"within +-{bound:g} Pa (excite's pressure bound): stopped")
-        self._cycle += 1
         targets = tuple((self.start_steps + o) / self.steps_per_m for o in offsets)
         U = implied_flow(self.S, targets, self._last, inp.dt_s)
         self._last = targets

@@ -646,13 +646,32 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Estimate the effective bulk modulus, dead volume, "
                                      "damping, moving mass, the sensors' offsets and the "
                                      "syringe area from excitation (or calibration) logs with "
-                                     "the model's own compiled plant, with 95 %% intervals; "
+                                     "the model's own compiled plant, with 95 % intervals; "
                                      "write a model file for --model, a figure, and what the "
                                      "tuning tool says of the fitted rig.  --rig in-process "
                                      "--mismatch runs the excitation on an emulated truth.  "
                                      "Exit 2 on bad input or a refused log.")
     identify.add_identify_arguments(idf)
     idf.set_defaults(func=identify.run_identify)
+
+    from . import identify_demo
+
+    idd = sub.add_parser("identify-demo", help="identification on emulated truths and the "
+                                               "closed loop it gives (make identify-demo)",
+                         description="Draw N emulated truths (the rig's model with Gamma0, V0, "
+                                     "R and m times seeded factors), run the excitation on "
+                                     "each, fit the model to its log, write the model file and "
+                                     "compare the estimates with the truth; then run the "
+                                     "rig-demo schedule with 50 g on the true plant, in "
+                                     "simulated time, with the identified model (tuned for "
+                                     "it by the tuning tool: gains, k_U and pre-fill) and with "
+                                     "the nominal one.  Write summary.json, summary.md and "
+                                     "estimates.png.  Exit 0 if every goal held (Gamma0, V0 "
+                                     "and m within 10 %, R within 20 %, each true value inside "
+                                     "its 95 % interval, the identified model settled within "
+                                     "0.05 mm), 1 if one failed (printed), 2 on bad input.")
+    identify_demo.add_identify_demo_arguments(idd)
+    idd.set_defaults(func=identify_demo.run_identify_demo)
 
     ex = sub.add_parser("experiments", help="Section IV-B on the emulator (make experiments)",
                         description="Fig. 5b (loads, energy shaping vs open loop), Fig. 5a "

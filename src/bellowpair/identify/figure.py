@@ -19,7 +19,7 @@ def plot_fit(experiments, config, result, path, *, truth: dict | None = None) ->
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .fit import simulate
+    from .fit import fitted_readings, simulate
 
     values = {k: e.value for k, e in result.estimates.items()}
     exp = experiments[0]
@@ -48,7 +48,7 @@ def plot_fit(experiments, config, result, path, *, truth: dict | None = None) ->
     ax_r = fig.add_subplot(grid[n + 1, :2], sharex=ax_x)
     ax_r.plot(exp.t_s, (exp.x_m - x) / result.noise["x_m"], ".", ms=1.5, label="x")
     for j, pump in enumerate(exp.pumps):
-        keep = pump.tick_s - values[f"delay_p_{j + 1}"] >= exp.t0_s
+        keep = fitted_readings(exp, pump)
         r = (pump.pressure_pa[keep] - P[j][keep] - values[f"offset_{j + 1}"])
         ax_r.plot(pump.tick_s[keep], r / result.noise[f"P{j + 1}_pa"], ".", ms=1.5,
                   label=f"P{j + 1}")

@@ -49,7 +49,7 @@ from bellowpair.model.errors import ParameterError
 from .data import Experiment, plunger_path
 
 __all__ = ["FitResult", "Estimate", "fit", "simulate", "MODEL_PARAMETERS", "Z_95",
-           "correlation_inflation"]
+           "correlation_inflation", "fitted_readings", "MAX_DELAY_S"]
 
 #: The model parameters the fit estimates (those the model has).
 MODEL_PARAMETERS = ("Gamma0", "V0", "R", "m")
@@ -59,6 +59,8 @@ Z_95 = 1.959963984540054
 #: How far each log-scaled parameter may go from its start (a factor).
 _LOG_RANGE = 30.0
 _DT_MAX_S = 1e-3
+#: The bound on the readings' delays (``delay_p_j``, ``delay_x``) [s].
+MAX_DELAY_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -189,7 +191,7 @@ class _Layout:
                 hi.append(1e-3)
             else:  # delays
                 lo.append(0.0)
-                hi.append(0.05)
+                hi.append(MAX_DELAY_S)
         return np.array(lo), np.array(hi)
 
     def values(self, theta) -> dict:
@@ -267,6 +269,13 @@ def simulate(exp: Experiment, config, values: dict, *, dt_max_s: float = _DT_MAX
     return x, P, ok
 
 
+def fitted_readings(exp: Experiment, pump) -> np.ndarray:
+    """Which of ``pump``'s readings the fit compares: those a delay within its bound
+    (:data:`MAX_DELAY_S`) still places after the simulation's start -- the same set for
+    every parameter vector (a residual vector that changed length would break the fit)."""
+    return pump.tick_s - MAX_DELAY_S >= exp.t0_s
+
+
 def _residuals(theta, layout, experiments, config):
     values = layout.values(theta)
     out = []
@@ -275,7 +284,7 @@ def _residuals(theta, layout, experiments, config):
         scale = 1.0 if ok else 10.0
         out.append(scale * (x - exp.x_m) / exp.noise_x_m)
         for j, pump in enumerate(exp.pumps):
-            keep = pump.tick_s - values[f"delay_p_{j + 1}"] >= exp.t0_s
+            keep = fitted_readings(exp, pump)
             pred = P[j][keep] + values[f"offset_{j + 1}"]
             out.append(scale * (pred - pump.pressure_pa[keep]) / exp.noise_p_pa)
     return np.concatenate(out)
@@ -305,7 +314,7 @@ def _channels(theta, layout, experiments, config) -> dict:
         x, P, _ok = simulate(exp, config, values)
         out["x_m"].append(x - exp.x_m)
         for j, pump in enumerate(exp.pumps):
-            keep = pump.tick_s - values[f"delay_p_{j + 1}"] >= exp.t0_s
+            keep = fitted_readings(exp, pump)
             out.setdefault(f"P{j + 1}_pa", []).append(
                 P[j][keep] + values[f"offset_{j + 1}"] - pump.pressure_pa[keep])
     return {k: np.concatenate(v) for k, v in out.items()}

@@ -16,8 +16,11 @@ from __future__ import annotations
 
 import datetime as _dt
 import math
+import numbers
 import re
 from pathlib import Path
+
+import numpy as np
 
 from bellowpair.model.errors import ParameterError
 
@@ -28,12 +31,13 @@ _ASSIGN = re.compile(r"^(\s*)([A-Za-z_][A-Za-z0-9_]*)(\s*=\s*)([^#\n]*?)(\s*(#.*
 
 
 def toml_value(value) -> str:
-    """A TOML literal of a str, bool, int, finite float or list of those."""
-    if isinstance(value, bool):
+    """A TOML literal of a str, bool, integer, finite real (numpy's scalars too) or list of
+    those."""
+    if isinstance(value, (bool, np.bool_)):
         return "true" if value else "false"
-    if isinstance(value, int):
+    if isinstance(value, numbers.Integral):
         return str(int(value))
-    if isinstance(value, float):
+    if isinstance(value, numbers.Real):
         if not math.isfinite(value):
             raise ParameterError("identification value", value, "a finite number")
         return repr(float(value))  # (a numpy float's repr names its type)
@@ -44,8 +48,10 @@ def toml_value(value) -> str:
     raise ParameterError("identification value", value, "a string, number, boolean or list")
 
 
-def _table(lines: list, name: str, values: dict) -> None:
+def _table(lines: list, name: str, values: dict, comment: str | None = None) -> None:
     lines.append(f"[{name}]")
+    if comment:  # inside the table: it goes when the table is replaced
+        lines.append(comment)
     for key, value in values.items():
         lines.append(f"{key} = {toml_value(value)}")
     lines.append("")
@@ -88,9 +94,10 @@ def identified_model_text(source_text: str, parameters: dict, identification: di
                              "line")
     while out and not out[-1].strip():
         out.pop()
-    lines = out + ["", "# What bellowpair identify found (the values above are its "
-                   "estimates): data, never evaluated."]
-    _table(lines, "identification", identification)
+    lines = out + [""]
+    _table(lines, "identification", identification,
+           "# What bellowpair identify found (the values above are its estimates): data, "
+           "never evaluated.")
     for name, values in tables.items():
         _table(lines, f"identification.{name}", values)
     return "\n".join(lines).rstrip("\n") + "\n"

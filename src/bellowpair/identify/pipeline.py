@@ -17,7 +17,8 @@ from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import real
 
 __all__ = ["run_excitation", "identify_logs", "parse_mismatch", "true_parameters",
-           "compare_with_truth", "tuning_verdict", "ExcitationRun", "TRUTH_PARAMETERS"]
+           "compare_with_truth", "tuning_verdict", "ExcitationRun", "TRUTH_PARAMETERS",
+           "prefill_for", "tune_for", "Tuned"]
 
 #: The parameters an emulated truth may scale (``--mismatch NAME=FACTOR``).
 TRUTH_PARAMETERS = ("Gamma0", "V0", "R", "m")
@@ -148,5 +149,71 @@ def tuning_verdict(config, phys) -> dict:
     return out
 
 
-def finite(value) -> bool:
-    return isinstance(value, (int, float)) and math.isfinite(value)
+@dataclass
+class Tuned:
+    """What the tuning tool chooses for a rig's (identified) model: the gains (the
+    configured ones if they satisfy Proposition 2 on it, else :func:`~bellowpair.verify.
+    sampled.suggest_gains`'), ``k_p`` raised and ``k_U`` chosen on the sampled loop
+    (:func:`~bellowpair.verify.sampled.stiffen`), the predicted decay [1/s], and how each was
+    found."""
+
+    gains: object
+    k_U: float
+    decay_per_s: float
+    how: str
+
+    def overrides(self) -> dict:
+        """``--set`` overrides of a rig configuration that apply it."""
+        out = {f"control.gains.{n}": float(getattr(self.gains, n))
+               for n in ("k_p", "k_m", "k_i", "alpha")}
+        out["control.k_U"] = float(self.k_U)
+        out["control.stepper_mapping"] = "gain"
+        return out
+
+
+def tune_for(config, phys, *, load_n: float = 0.0) -> Tuned:
+    """The tuning tool's choice for the rig of ``config`` with the model ``phys`` (an
+    identified one): Proposition 2 first (the configured gains, else the admissible
+    suggestion of the sampled loop), then ``k_p`` raised while the sampled loop stays stable
+    at twice it, with its ``k_U``.
+
+    Raises
+    ------
+    ParameterError
+        No admissible tuning gives a stable sampled loop.
+    """
+    from bellowpair.verify.sampled import (SampledRig, law_inputs, stiffen, suggest_gains)
+    from bellowpair.verify.tuning import check_tuning
+
+    law = config.control.law
+    options = dict(law=law, law_options=dict(zip(law_inputs(law), config.control.law_inputs)),
+                   load_n=load_n)
+    rig = SampledRig.from_config(config)
+    gains, how = config.control.gains, "the configured gains"
+    if not check_tuning(gains, phys).holds:
+        gains = suggest_gains(phys, gains, rig, **options).gains
+        how = "the sampled loop's suggestion (the configured gains fail Proposition 2)"
+    s = stiffen(phys, gains, rig, **options)
+    return Tuned(s.gains, float(s.choice.k_U), float(s.choice.result.decay_rate_per_s),
+                 f"{how}, k_p raised on the sampled loop (stable at twice it)")
+
+
+def prefill_for(config, result, experiment) -> int:
+    """The pre-fill (``syringe.start_steps``) that brings the actuators from where
+    calibration leaves them to the atmosphere, by the identified stiffness: the configured
+    pre-fill left them at ``experiment``'s rest pressure (its mean over the actuators, Pa
+    gauge); each step adds ``Gamma0 S / (V_j steps_per_m)`` there."""
+    from bellowpair.compiled import Geometry
+    from bellowpair.firmware_host.emulator.physics import plant_model
+
+    phys = result.phys
+    _M, *VA = Geometry(phys, model=plant_model(phys)).eval(experiment.x0_m)
+    n = len(VA) // 2
+    per_step = [phys.Gamma0 * result.syringe_area_m2 / (V * config.steps_per_m)
+                for V in VA[:n]]
+    rest = [P - result.value(f"offset_{j}")
+            for j, P in enumerate(experiment.rest_pressure_pa, 1)]
+    more = -sum(rest) / n / (sum(per_step) / n)
+    steps = int(round(config.syringe.start_steps + more))
+    return max(config.syringe.min_steps + 20, min(steps, config.syringe.max_steps // 2))
+
