@@ -343,6 +343,8 @@ def test_parse_mismatch_accepts_name_factor_pairs(text, factors):
     ("garbage", ("--mismatch", "NAME=FACTOR pairs")),
     ("Gamma0=2,,V0=1", ("--mismatch", "NAME=FACTOR pairs")),
     ("=2", ("--mismatch", "NAME=FACTOR pairs")),
+    ("Gamma0=2,Gamma0=3", ("--mismatch Gamma0", "one factor per parameter")),
+    ("Gamma0=2,", ("--mismatch", "NAME=FACTOR pairs")),
 ])
 def test_parse_mismatch_refuses_naming_the_key(text, names):
     with pytest.raises(ParameterError) as info:

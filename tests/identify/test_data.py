@@ -303,3 +303,10 @@ def test_identify_refuses_a_bad_log_with_one_line_and_writes_nothing(excited, tm
     assert match in lines[0] and str(bad) in lines[0]
     assert not out.exists() and not out.with_suffix(".json").exists()
     assert not out.with_suffix(".png").exists()
+    assert not out.parent.exists()  # not even its folder
+
+
+def test_a_log_without_its_sidecar_is_refused(excited, config, tmp_path):
+    bad = _derive(excited.log_path, tmp_path, "lonely.csv")
+    sidecar_path(bad).unlink()
+    _refused(bad, config, "no sidecar", "lonely.json")

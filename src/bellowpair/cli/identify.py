@@ -158,7 +158,7 @@ def run_identify(args) -> int:
     from bellowpair.firmware_host.emulator.rigs import EmulatedRig
     from bellowpair.identify.output import write_identified_model
     from bellowpair.identify.pipeline import (compare_with_truth, identify_logs,
-                                              parse_mismatch, run_excitation,
+                                              parse_mismatch, prefill_for, run_excitation,
                                               true_parameters, tuning_verdict)
 
     prog = "bellowpair identify"
@@ -191,8 +191,8 @@ def run_identify(args) -> int:
     except (ParameterError, ValueError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
-    out.parent.mkdir(parents=True, exist_ok=True)
     if args.rig is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
         log = out.with_name(out.stem + "_excite.csv")
         rig = EmulatedRig(seed=args.seed, factors=factors)
         try:
@@ -213,6 +213,7 @@ def run_identify(args) -> int:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
     _print_fit(result, experiments)
+    out.parent.mkdir(parents=True, exist_ok=True)
     written = write_identified_model(out, config, result, logs, config_path=args.config)
     rows = compare_with_truth(result, truth) if truth is not None else []
     if rows:
@@ -223,6 +224,14 @@ def run_identify(args) -> int:
                   f"{'inside' if r['inside'] else 'OUTSIDE'} its interval")
     verdict = tuning_verdict(config, result.phys)
     _print_verdict(verdict)
+    prefill = prefill_for(config, result, experiments[0])
+    verdict["start_steps"] = prefill
+    print(f"  pre-fill: syringe.start_steps = {prefill} brings the actuators from where "
+          f"calibration leaves them to the atmosphere by the fitted stiffness (configured "
+          f"{config.syringe.start_steps}, which left them at "
+          f"{sum(experiments[0].rest_pressure_pa) / experiments[0].n_actuators:.4g} Pa); "
+          f"`bellowpair tuning --config {args.config} --model {out} --stiffen` tunes the "
+          "loop for the fitted rig")
     from bellowpair.identify.figure import plot_fit
 
     plot_fit(experiments, config, result, figure, truth=truth)

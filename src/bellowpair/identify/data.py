@@ -307,8 +307,15 @@ def _check_sensor(path, j: int, raw: np.ndarray) -> None:
 
 
 def _check_rig(path, data, config) -> None:
-    """Refuse a log of another rig: its model, its pumps, its syringe."""
-    meta = data.metadata or {}
+    """Refuse a log of another rig: its model, its pumps, its syringe (from the sidecar:
+    a log without one cannot say which rig it is of)."""
+    if not data.metadata:
+        from bellowpair.firmware_host.runlog import sidecar_path
+
+        raise LogRefused(f"identification log {path}", "no sidecar",
+                         f"its metadata {sidecar_path(path).name} beside it (the rig, model "
+                         "and syringe it was run with)")
+    meta = data.metadata
     model = meta.get("model") or {}
     if data.n_actuators != config.n_actuators:
         raise LogRefused(f"identification log {path}", f"{data.n_actuators} pumps",

@@ -86,6 +86,9 @@ def parse_mismatch(text: str | None) -> dict:
             break
         pos = m.end()
         name, value = m.group(1), m.group(2)
+        if name in out:
+            raise ParameterError(f"--mismatch {name}", value, f"one factor per parameter "
+                                 f"({name} = {out[name]:g} already)")
         if name not in TRUTH_PARAMETERS:
             raise ParameterError("--mismatch", name, f"one of {', '.join(TRUTH_PARAMETERS)} "
                                  "(NAME=FACTOR,...)")
@@ -94,7 +97,7 @@ def parse_mismatch(text: str | None) -> dict:
         except ValueError:
             raise ParameterError(f"--mismatch {name}", value, "a factor > 0") from None
         out[name] = real(f"--mismatch {name}", factor, lambda v: v > 0, "a factor > 0")
-    if pos != len(text):
+    if pos != len(text) or text.rstrip().endswith(","):
         raise ParameterError("--mismatch", text, "NAME=FACTOR pairs separated by commas, "
                              "e.g. Gamma0=2,V0=0.7")
     return out
