@@ -11,7 +11,7 @@ import pytest
 
 from bellowpair.cli import main
 from bellowpair.identify.data import PumpSamples, _tick_grid, plunger_path
-from bellowpair.identify.fit import correlation_inflation
+from bellowpair.identify.fit import block_inflation, correlation_inflation, interval_z
 from bellowpair.model.modelfile import load_model
 
 #: The goals of the issue: the largest relative error of each parameter.
@@ -121,3 +121,21 @@ def test_the_correlation_inflation_of_white_and_correlated_residuals():
         ar[k] = rho * ar[k - 1] + e[k]
     # (1 + rho) / (1 - rho) = 9 for an AR(1) (summed while rho^k >= 0.05: ~8.4).
     assert 7.0 < correlation_inflation(ar, max_lag=200) < 9.5
+
+
+def test_block_inflation_finds_a_weak_correlated_part_under_white_noise():
+    rng = np.random.default_rng(3)
+    white = rng.normal(size=4000)
+    assert 1.0 <= block_inflation(white) < 1.5  # ~1, its own scatter on the safe side
+    # A slow error at 30 % of the noise's amplitude: no single lag reaches 0.05 (the
+    # correlation inflation misses it), the block means see it.
+    slow = 0.3 * np.sin(np.arange(4000) / 40.0)
+    weak = white + slow
+    assert correlation_inflation(weak) < 1.2
+    assert block_inflation(weak) > 2.0
+
+
+def test_joint_intervals_widen_with_the_parameters_they_cover():
+    assert interval_z(1) == pytest.approx(1.959964, abs=1e-6)
+    assert interval_z(4) == pytest.approx(2.497705, abs=1e-6)  # 1 - 0.05/8
+    assert interval_z(4) < interval_z(5)

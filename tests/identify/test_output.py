@@ -175,7 +175,8 @@ def _result():
     return SimpleNamespace(estimates=est, model_names=tuple(IDENTIFIED),
                            syringe_area_m2=math.pi * (BORE_MM * 1e-3 / 2) ** 2,
                            n_samples=np.int64(4321), seconds=12.5, inflation=1.7,
-                           rms={"x": 1e-5, "P1": 45.0}, noise={"x": 1.1e-5, "P1": 44.0})
+                           rms={"x": 1e-5, "P1": 45.0}, noise={"x": 1.1e-5, "P1": 44.0},
+                           interval="95 % jointly (a test's)")
 
 
 @pytest.fixture(scope="module")

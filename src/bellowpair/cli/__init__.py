@@ -646,7 +646,8 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Estimate the effective bulk modulus, dead volume, "
                                      "damping, moving mass, the sensors' offsets and the "
                                      "syringe area from excitation (or calibration) logs with "
-                                     "the model's own compiled plant, with 95 % intervals; "
+                                     "the model's own compiled plant, with intervals (jointly "
+                                     "95 % for the model's parameters); "
                                      "write a model file for --model, a figure, and what the "
                                      "tuning tool says of the fitted rig.  --rig in-process "
                                      "--mismatch runs the excitation on an emulated truth.  "
@@ -668,7 +669,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      "the nominal one.  Write summary.json, summary.md and "
                                      "estimates.png.  Exit 0 if every goal held (Gamma0, V0 "
                                      "and m within 10 %, R within 20 %, each true value inside "
-                                     "its 95 % interval, the identified model settled within "
+                                     "its interval (jointly 95 %), the identified model settled within "
                                      "0.05 mm), 1 if one failed (printed), 2 on bad input.")
     identify_demo.add_identify_demo_arguments(idd)
     idd.set_defaults(func=identify_demo.run_identify_demo)

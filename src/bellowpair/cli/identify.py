@@ -250,7 +250,8 @@ def _print_fit(result, experiments) -> None:
     span = sum(e.duration_s for e in experiments)
     print(f"fit: {len(experiments)} log(s), {span:.1f} s, {n} samples; {result.evaluations} "
           f"simulations in {result.seconds:.1f} s ({result.status})")
-    print(f"  {'parameter':12s} {'estimate':>12s}   {'95 % interval':>27s}  {'unit':7s} "
+    print(f"  intervals: {result.interval}")
+    print(f"  {'parameter':12s} {'estimate':>12s}   {'interval':>27s}  {'unit':7s} "
           f"{'configured':>11s}")
     for e in result.estimates.values():
         print(f"  {e.name:12s} {e.value:12.5g}   [{e.ci_low:12.5g}, {e.ci_high:12.5g}]  "

@@ -20,7 +20,8 @@ pulley) on the *true* plant, in simulated time, twice:
 
 The goals (:data:`GOALS`, :func:`evaluate_goals`), per truth and overall: ``Gamma0`` and
 ``V0`` within 10 % of the truth, ``R`` within 20 %, ``m`` within 10 %, every true value
-inside its 95 % interval, and the identified model settles (every segment, within
+inside its interval (jointly 95 % for the model's parameters), and the identified model
+settles (every segment, within
 :data:`~bellowpair.firmware_host.analysis.segments.DEFAULT_BAND_M` = 0.05 mm).  Beside
 them, not goals: on how many truths the nominal model does not settle, or settles slower
 than the identified one.
@@ -338,8 +339,9 @@ def _markdown(summary: dict) -> str:
              f"{summary['duration_s']:g} s) on the true plant with the identified model "
              "(tuned for it by the tuning tool: gains, k_U, pre-fill) and with the "
              "nominal one.", "",
-             f"Goals: |relative error| within {tol}; every true value inside its 95 % "
-             f"interval; the identified model settles within {goals['band_m'] * 1e3:g} mm.",
+             f"Goals: |relative error| within {tol}; every true value inside its interval "
+             f"(jointly 95 %); the identified model settles within "
+             f"{goals['band_m'] * 1e3:g} mm.",
              "", "## Estimates (relative error, * = true value outside the interval)", "",
              "| seed | " + " | ".join(f"{n} factor" for n in TRUTH_PARAMETERS) + " | "
              + " | ".join(f"{n} error" for n in TRUTH_PARAMETERS) + " | goals |",
@@ -421,7 +423,7 @@ def _figure(summary: dict, path: Path) -> Path:
         ax.set_xlabel("truth (seed)")
         ax.set_title(f"{name} [{UNITS.get(name, '')}]", fontsize=10)
         ax.grid(alpha=0.3)
-    axes[0][0].set_ylabel("(estimate - true) / true [%]\n(bars: 95 % interval)")
+    axes[0][0].set_ylabel("(estimate - true) / true [%]\n(bars: the intervals, jointly 95 %)")
     axes[0][0].legend(loc="best", fontsize=8)
     fig.suptitle("Identified parameters against the emulated truths", fontsize=11)
     fig.tight_layout()

@@ -1,6 +1,6 @@
 """The fit's figure: measured against predicted position and pressures over the excitation,
-the residuals, and a table of the estimates with their 95 % intervals (and the truth, for
-an emulated rig)."""
+the residuals, and a table of the estimates with their intervals (jointly 95 % for the
+model's parameters; and the truth, for an emulated rig)."""
 
 from __future__ import annotations
 
@@ -59,10 +59,10 @@ def plot_fit(experiments, config, result, path, *, truth: dict | None = None) ->
         ax.tick_params(labelbottom=False)
     ax_t = fig.add_subplot(grid[:, 2])
     ax_t.axis("off")
-    header = ["parameter", "estimate", "95 % interval"] + (["true"] if truth else [])
+    header = ["parameter", "estimate", "low", "high"] + (["true"] if truth else [])
     rows = []
     for e in result.estimates.values():
-        row = [f"{e.name} [{e.unit}]", f"{e.value:.4g}", f"{e.ci_low:.4g} .. {e.ci_high:.4g}"]
+        row = [f"{e.name} [{e.unit}]", f"{e.value:.4g}", f"{e.ci_low:.4g}", f"{e.ci_high:.4g}"]
         if truth:
             t = truth.get(e.name)
             row.append("" if t is None else f"{t:.4g}")
@@ -73,7 +73,8 @@ def plot_fit(experiments, config, result, path, *, truth: dict | None = None) ->
     table.scale(1.0, 1.3)
     rms = "\n".join(f"rms {k}: {v:.3g} (noise {result.noise.get(k, float('nan')):.3g})"
                     for k, v in result.rms.items())
-    ax_t.text(0.0, 0.02, f"{result.n_samples} samples, fit {result.seconds:.1f} s\n{rms}",
+    ax_t.text(0.0, 0.02, f"intervals: {result.interval}\n{result.n_samples} samples, fit "
+              f"{result.seconds:.1f} s\n{rms}", wrap=True,
               fontsize=7, va="bottom", transform=ax_t.transAxes)
     fig.tight_layout()
     path = Path(path)

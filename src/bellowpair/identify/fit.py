@@ -31,9 +31,11 @@ any other      optional (``extra``): any positive parameter of the model file, e
 ==============  =====================================================================
 
 Intervals: ``estimate +- z sigma`` with ``sigma`` from ``s^2 (J^T J)^-1`` at the optimum,
-``s^2`` the weighted residuals' variance, inflated by the residuals' autocorrelation
-(:func:`correlation_inflation`: model error and filtered noise make neighbouring residuals
-alike, and independent-residual intervals would be too narrow).
+``s^2`` the weighted residuals' variance, inflated by the residuals' correlation
+(:func:`correlation_inflation`, :func:`block_inflation`: a model error makes neighbouring
+residuals alike, and independent-residual intervals would be too narrow); ``z`` makes them
+hold jointly at 95 % for the model's parameters (:func:`interval_z`: every one of
+``Gamma0, V0, R, m`` inside its interval at once, not each on its own).
 """
 
 from __future__ import annotations
@@ -48,14 +50,16 @@ from bellowpair.model.errors import ParameterError
 
 from .data import Experiment, plunger_path
 
-__all__ = ["FitResult", "Estimate", "fit", "simulate", "MODEL_PARAMETERS", "Z_95",
-           "correlation_inflation", "fitted_readings", "MAX_DELAY_S"]
+__all__ = ["FitResult", "Estimate", "fit", "simulate", "MODEL_PARAMETERS", "LEVEL",
+           "correlation_inflation", "block_inflation", "interval_z", "fitted_readings",
+           "MAX_DELAY_S"]
 
 #: The model parameters the fit estimates (those the model has).
 MODEL_PARAMETERS = ("Gamma0", "V0", "R", "m")
 UNITS = {"Gamma0": "Pa", "V0": "m^3", "R": "N*s/m", "m": "kg", "area_factor": "1", "delay_x": "s", "x0_shift": "m"}
-#: The two-sided 95 % normal quantile.
-Z_95 = 1.959963984540054
+#: The intervals' joint level: all the model's estimated parameters inside their intervals
+#: together with at least this probability (Bonferroni over them).
+LEVEL = 0.95
 #: How far each log-scaled parameter may go from its start (a factor).
 _LOG_RANGE = 30.0
 _DT_MAX_S = 1e-3
@@ -65,7 +69,8 @@ MAX_DELAY_S = 0.05
 
 @dataclass(frozen=True)
 class Estimate:
-    """One parameter's estimate and its 95 % interval (SI)."""
+    """One parameter's estimate and its interval (SI; :attr:`FitResult.interval` says
+    which)."""
 
     name: str
     value: float
@@ -112,6 +117,10 @@ class FitResult:
         Every estimated parameter, in the vector's order.
     model_names : tuple of str
         Those that are the model file's parameters (written into the identified file).
+    z : float
+        The intervals' normal quantile (:func:`interval_z`).
+    interval : str
+        What the intervals are, in words.
     """
 
     estimates: dict
@@ -128,6 +137,8 @@ class FitResult:
     correlation: list = field(default_factory=list)
     names: tuple = ()
     model_names: tuple = ()
+    z: float = 1.959963984540054
+    interval: str = ""
 
     def value(self, name: str) -> float:
         return self.estimates[name].value
@@ -306,6 +317,33 @@ def correlation_inflation(r: np.ndarray, max_lag: int = 50) -> float:
     return max(1.0, 1.0 + 2.0 * total)
 
 
+def block_inflation(r: np.ndarray, sizes=(4, 8, 16, 32), min_blocks: int = 30) -> float:
+    """The largest ``L var(means of blocks of L) / var`` over the block sizes ``L`` with at
+    least ``min_blocks`` blocks, >= 1: a correlated part too weak to show at any one lag
+    (a small model error under white noise) still adds up in block means.  About 1 (to
+    within ~25 %: the estimate's own scatter, so on the safe side) for white residuals."""
+    r = np.asarray(r, dtype=float) - np.mean(r)
+    var = float(np.mean(r * r))
+    if var == 0:
+        return 1.0
+    worst = 1.0
+    for L in sizes:
+        n = len(r) // L
+        if n < min_blocks:
+            break
+        means = r[:n * L].reshape(n, L).mean(axis=1)
+        worst = max(worst, L * float(np.mean(means * means)) / var)
+    return worst
+
+
+def interval_z(n_joint: int, level: float = LEVEL) -> float:
+    """The normal quantile of intervals that hold jointly for ``n_joint`` parameters at
+    ``level`` (Bonferroni): ``Phi^-1(1 - (1 - level) / (2 n_joint))``."""
+    from statistics import NormalDist
+
+    return NormalDist().inv_cdf(1.0 - (1.0 - level) / (2.0 * max(1, n_joint)))
+
+
 def _channels(theta, layout, experiments, config) -> dict:
     """The unweighted residuals per channel (``x_m``, ``P1_pa`` ...)."""
     values = layout.values(theta)
@@ -380,7 +418,9 @@ def fit(experiments, config, *, extra: tuple = (), hold: tuple = (),
     noise = {"x_m": float(np.mean([e.noise_x_m for e in experiments])),
              **{f"P{j}_pa": float(np.mean([e.noise_p_pa for e in experiments]))
                 for j in range(1, n + 1)}}
-    inflation = max(correlation_inflation(v / noise[k]) for k, v in channels.items())
+    inflation = max(max(correlation_inflation(v / noise[k]), block_inflation(v))
+                    for k, v in channels.items())
+    z = interval_z(len(layout.model_names))
     cov = np.zeros((len(theta), len(theta)))
     Jf = J[:, free2]
     try:
@@ -395,10 +435,10 @@ def fit(experiments, config, *, extra: tuple = (), hold: tuple = (),
     estimates = {}
     for i, name in enumerate(layout.names):
         if layout.log[i]:
-            low, high = math.exp(theta[i] - Z_95 * std[i]), math.exp(theta[i] + Z_95 * std[i])
+            low, high = math.exp(theta[i] - z * std[i]), math.exp(theta[i] + z * std[i])
             sd = values[name] * std[i]
         else:
-            low, high = theta[i] - Z_95 * std[i], theta[i] + Z_95 * std[i]
+            low, high = theta[i] - z * std[i], theta[i] + z * std[i]
             sd = std[i]
         unit = UNITS.get(name, "Pa" if name.startswith(("offset", "p0_shift")) else
                          "s" if name.startswith("delay") else "1")
@@ -411,4 +451,7 @@ def fit(experiments, config, *, extra: tuple = (), hold: tuple = (),
         noise=noise, inflation=float(inflation), cost=float(res.cost),
         n_samples=int(len(r)), seconds=time.perf_counter() - began,
         evaluations=int(evaluations), status=str(res.message), correlation=corr,
-        names=tuple(layout.names), model_names=tuple(layout.model_names))
+        names=tuple(layout.names), model_names=tuple(layout.model_names), z=float(z),
+        interval=f"{LEVEL * 100:g} % jointly for the {len(layout.model_names)} model "
+                 f"parameters (Bonferroni: z = {z:.3f}), from the Gauss-Newton covariance "
+                 f"inflated x{inflation:.3g} by the residuals' correlation")

@@ -129,8 +129,7 @@ def write_identified_model(path, config, result, logs, *, config_path=None) -> P
         "logs": [str(p) for p in logs],
         "samples": int(result.n_samples),
         "fit_seconds": float(result.seconds),
-        "interval": "95 % (Gauss-Newton covariance, inflated by the residuals' "
-                    "autocorrelation)",
+        "interval": result.interval,
         "residual_inflation": float(result.inflation),
     }
     tables = {}
