@@ -18,8 +18,9 @@ from bellowpair.firmware_host.excitation import SEGMENTS
 from bellowpair.firmware_host.protocol import MAX_PRESSURE_DMBAR
 from bellowpair.firmware_host.runlog import read_log, sidecar_path
 from bellowpair.identify.data import (MIN_CONTROL_S, MIN_PRESSURE_SPAN_PA, MIN_TRAVEL_STEPS,
-                                      LogRefused, plunger_path, read_experiment)
-from bellowpair.identify.pipeline import run_excitation
+                                      LogRefused, plunger_path, pressure_spans,
+                                      read_experiment)
+from bellowpair.identify.pipeline import identify_logs, run_excitation
 from bellowpair.model.errors import ParameterError
 
 
@@ -310,3 +311,22 @@ def test_a_log_without_its_sidecar_is_refused(excited, config, tmp_path):
     bad = _derive(excited.log_path, tmp_path, "lonely.csv")
     sidecar_path(bad).unlink()
     _refused(bad, config, "no sidecar", "lonely.json")
+
+
+@pytest.mark.slow
+def test_a_log_without_pressure_excitation_serves_only_beside_one_with_it(excited, config,
+                                                                          tmp_path):
+    """A calibration sweep moves along the consistent path: its pressures hardly change.
+    Alone it is refused; beside a log that excites the pressures it is read (the fit then
+    uses both; two such logs are refused together, naming their spans)."""
+    def flat(body):
+        for i, r in enumerate(body):
+            for j in (1, 2):
+                r[f"p{j}_raw_dmbar"] = str(10130 + i % 30)
+    quiet = [_derive(excited.log_path, tmp_path, f"quiet{k}.csv", rows=flat) for k in (1, 2)]
+    _refused(quiet[0], config, "pressure 1 changed", f"{MIN_PRESSURE_SPAN_PA:g} Pa")
+    experiment = read_experiment(quiet[0], config, pressure_span=False)
+    assert max(pressure_spans(experiment)) < MIN_PRESSURE_SPAN_PA
+    with pytest.raises(LogRefused) as info:
+        identify_logs(quiet, config)
+    assert "at least one log in which every pressure spans" in str(info.value)

@@ -36,7 +36,7 @@ import numpy as np
 from bellowpair.model.errors import ParameterError
 
 __all__ = ["Experiment", "PumpSamples", "LogRefused", "read_experiment", "MIN_CONTROL_S",
-           "plunger_path"]
+           "plunger_path", "pressure_spans", "MIN_PRESSURE_SPAN_PA"]
 
 #: The shortest control phase a log may have to be fitted [s].
 MIN_CONTROL_S = 10.0
@@ -182,8 +182,11 @@ def _float(data, name) -> np.ndarray:
     return np.asarray(data[name], dtype=float)
 
 
-def read_experiment(path, config) -> Experiment:
-    """Read a host-loop log of ``config``'s rig for the fit, refusing what it cannot use.
+def read_experiment(path, config, *, pressure_span: bool = True) -> Experiment:
+    """Read a host-loop log of ``config``'s rig for the fit, refusing what it cannot use
+    (``pressure_span=False``: a log whose pressures hardly change, e.g. a calibration
+    sweep along the consistent path, is accepted -- the caller checks that another log
+    excites them).
 
     Raises
     ------
@@ -261,7 +264,7 @@ def read_experiment(path, config) -> Experiment:
                              f"an excitation: at least {MIN_TRAVEL_STEPS} steps of every "
                              "plunger's travel (bellowpair excite)")
         span = np.ptp(pump.pressure_pa[ctl])
-        if span < MIN_PRESSURE_SPAN_PA:
+        if pressure_span and span < MIN_PRESSURE_SPAN_PA:
             raise LogRefused(f"identification log {path}",
                              f"pressure {j} changed {span:.0f} Pa",
                              f"an excitation: at least {MIN_PRESSURE_SPAN_PA:g} Pa of every "
@@ -285,6 +288,11 @@ def read_experiment(path, config) -> Experiment:
         noise_x_m=max(noise_x, 1e-7), noise_p_pa=max(float(np.mean(noise_p)), 10.0 / 12 ** 0.5),
         steps_per_m=config.steps_per_m, max_rate_steps_per_s=fw.max_step_rate_steps_per_s,
         tick_period_nominal_s=tick_nominal, metadata=dict(data.metadata))
+
+
+def pressure_spans(exp: Experiment) -> tuple:
+    """Each pressure's span over ``exp``'s control phase [Pa]."""
+    return tuple(float(np.ptp(p.pressure_pa[p.tick_s >= exp.t0_s])) for p in exp.pumps)
 
 
 def _check_sensor(path, j: int, raw: np.ndarray) -> None:

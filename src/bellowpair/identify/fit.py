@@ -24,7 +24,8 @@ Parameters (:data:`PARAMETERS`), each estimated on a log scale where it is posit
 ``x0_shift``    the payload's start, less its mean reading at rest [m] (that mean is noisy,
                 and the payload's position is the fluid's: an error in it would stay)
 ``p0_shift_j``  actuator ``j``'s start, less its mean reading at rest minus its offset
-                [Pa] (likewise: an error in the fluid's start stays)
+                [Pa] (likewise: an error in the fluid's start stays); with several logs
+                each has its own start (``x0_shift_log2``, ``p0_shift_1_log2``, ...)
 any other      optional (``extra``): any positive parameter of the model file, e.g. the
                 paper's ``k0``, which scales every bellows volume (``V_j - V0``): the scale
                 on the volume function
@@ -147,7 +148,7 @@ class FitResult:
 class _Layout:
     """The parameter vector: names, transforms, starts and bounds."""
 
-    def __init__(self, config, n_actuators: int, *, extra: tuple = ()):
+    def __init__(self, config, n_actuators: int, *, extra: tuple = (), n_logs: int = 1):
         phys = config.phys
         self.names, self.log, self.start = [], [], []
         for name in MODEL_PARAMETERS:
@@ -173,10 +174,13 @@ class _Layout:
             self._add(f"offset_{j}", 0.0, False)
         for j in range(1, n_actuators + 1):
             self._add(f"delay_p_{j}", 1e-3, False)
-        for j in range(1, n_actuators + 1):
-            self._add(f"p0_shift_{j}", 0.0, False)
         self._add("delay_x", 1e-3, False)
-        self._add("x0_shift", 0.0, False)
+        # Each log's own start (its fluid and its payload where they were).
+        for k in range(n_logs):
+            sfx = start_suffix(k, n_logs)
+            for j in range(1, n_actuators + 1):
+                self._add(f"p0_shift_{j}{sfx}", 0.0, False)
+            self._add(f"x0_shift{sfx}", 0.0, False)
         self.log = np.array(self.log)
         self.start = np.array(self.start)
 
@@ -197,7 +201,7 @@ class _Layout:
             elif name.startswith(("offset", "p0_shift")):
                 lo.append(-20e3)
                 hi.append(20e3)
-            elif name == "x0_shift":
+            elif name.startswith("x0_shift"):
                 lo.append(-1e-3)
                 hi.append(1e-3)
             else:  # delays
@@ -214,7 +218,7 @@ class _Layout:
         """The least-squares variable scales (log parameters: 1; offsets: 100 Pa; delays:
         1 ms)."""
         return np.array([1.0 if log else 100.0 if n.startswith(("offset", "p0_shift")) else
-                         1e-5 if n == "x0_shift" else 1e-3
+                         1e-5 if n.startswith("x0_shift") else 1e-3
                          for n, log in zip(self.names, self.log)])
 
 
@@ -231,7 +235,14 @@ def _plant(config, values: dict):
     return config.phys.replace(name="identified", **changes)
 
 
-def simulate(exp: Experiment, config, values: dict, *, dt_max_s: float = _DT_MAX_S):
+def start_suffix(k: int, n_logs: int) -> str:
+    """The suffix of log ``k``'s (0-based) start parameters: none for a single log, else
+    ``_log1``, ``_log2``, ..."""
+    return "" if n_logs == 1 else f"_log{k + 1}"
+
+
+def simulate(exp: Experiment, config, values: dict, *, log: int = 0,
+             dt_max_s: float = _DT_MAX_S):
     """The plant with ``values`` driven by ``exp``'s plunger motion: ``(x at the position
     samples [m], (P_j at pump j's readings [Pa, true, relative], ...), ok)``; ``ok`` is False
     if the plant left its envelope (the rest of the prediction is then held)."""
@@ -246,13 +257,14 @@ def simulate(exp: Experiment, config, values: dict, *, dt_max_s: float = _DT_MAX
     t0 = exp.t0_s
     t_x = exp.t_s - values["delay_x"]
     t_p = [p.tick_s - values[f"delay_p_{j}"] for j, p in enumerate(exp.pumps, 1)]
-    P0 = [P - values[f"offset_{j}"] + values[f"p0_shift_{j}"]
+    sfx = "" if f"x0_shift{start_suffix(log, 2)}" not in values else start_suffix(log, 2)
+    P0 = [P - values[f"offset_{j}"] + values[f"p0_shift_{j}{sfx}"]
           for j, P in enumerate(exp.rest_pressure_pa, 1)]
     omega = hydraulic_frequency(phys, exp.x0_m)
     dt = min(dt_max_s, 0.15 / omega)  # RK4: ~1e-5 of the mode's amplitude a period
     physics = RigPhysics(phys=phys, syringe_area_m2=S, dt_s=dt,
                          pressure_max_pa=0.5 * phys.Gamma0,
-                         state=[exp.x0_m + values["x0_shift"], 0.0] + P0)
+                         state=[exp.x0_m + values[f"x0_shift{sfx}"], 0.0] + P0)
     grid = [t_x] + t_p + [bt for bt, _ in paths]
     times = np.unique(np.concatenate([g[g >= t0] for g in grid] + [np.array([t0])]))
     plunger = np.vstack([np.interp(times, bt, bq) for bt, bq in paths]) / spm
@@ -290,8 +302,8 @@ def fitted_readings(exp: Experiment, pump) -> np.ndarray:
 def _residuals(theta, layout, experiments, config):
     values = layout.values(theta)
     out = []
-    for exp in experiments:
-        x, P, ok = simulate(exp, config, values)
+    for k, exp in enumerate(experiments):
+        x, P, ok = simulate(exp, config, values, log=k)
         scale = 1.0 if ok else 10.0
         out.append(scale * (x - exp.x_m) / exp.noise_x_m)
         for j, pump in enumerate(exp.pumps):
@@ -348,8 +360,8 @@ def _channels(theta, layout, experiments, config) -> dict:
     """The unweighted residuals per channel (``x_m``, ``P1_pa`` ...)."""
     values = layout.values(theta)
     out = {"x_m": []}
-    for exp in experiments:
-        x, P, _ok = simulate(exp, config, values)
+    for k, exp in enumerate(experiments):
+        x, P, _ok = simulate(exp, config, values, log=k)
         out["x_m"].append(x - exp.x_m)
         for j, pump in enumerate(exp.pumps):
             keep = fitted_readings(exp, pump)
@@ -377,7 +389,7 @@ def fit(experiments, config, *, extra: tuple = (), hold: tuple = (),
     if not experiments:
         raise ParameterError("identify logs", "none", "at least one log")
     n = experiments[0].n_actuators
-    layout = _Layout(config, n, extra=tuple(extra))
+    layout = _Layout(config, n, extra=tuple(extra), n_logs=len(experiments))
     lo, hi = layout.bounds()
     theta = layout.theta0()
     scales = layout.scales()
@@ -441,6 +453,7 @@ def fit(experiments, config, *, extra: tuple = (), hold: tuple = (),
             low, high = theta[i] - z * std[i], theta[i] + z * std[i]
             sd = std[i]
         unit = UNITS.get(name, "Pa" if name.startswith(("offset", "p0_shift")) else
+                         "m" if name.startswith("x0_shift") else
                          "s" if name.startswith("delay") else "1")
         estimates[name] = Estimate(name, values[name], low, high, float(sd), unit,
                                    float(layout.start[i]))

@@ -64,14 +64,26 @@ def identify_logs(paths, config, *, extra: tuple = (), hold: tuple = ()):
     missing) and fit ``config``'s model to them (``extra``: further parameters of the model
     file; ``hold``: parameters held at their configured values): ``(experiments,
     FitResult)``."""
-    from .data import read_experiment
+    from .data import MIN_PRESSURE_SPAN_PA, LogRefused, pressure_spans, read_experiment
     from .fit import fit
 
     if not paths:
         raise ParameterError("identify LOG.csv", "none", "at least one log (bellowpair "
                              "excite writes one; calibration and rig logs of this version "
                              "also serve)")
-    experiments = [read_experiment(p, config) for p in paths]
+    if len(paths) == 1:
+        experiments = [read_experiment(paths[0], config)]
+    else:
+        # A log whose pressures hardly change (a calibration sweep along the consistent
+        # path: the syringe area, the mass) serves beside one that excites them.
+        experiments = [read_experiment(p, config, pressure_span=False) for p in paths]
+        spans = [max(pressure_spans(e)) for e in experiments]
+        n = experiments[0].n_actuators
+        if not any(min(pressure_spans(e)) >= MIN_PRESSURE_SPAN_PA for e in experiments):
+            raise LogRefused("identify logs", ", ".join(f"{s:.0f} Pa" for s in spans),
+                             f"at least one log in which every pressure spans "
+                             f"{MIN_PRESSURE_SPAN_PA:g} Pa or more ({n} pressures; "
+                             "bellowpair excite)")
     return experiments, fit(experiments, config, extra=extra, hold=hold)
 
 
