@@ -56,7 +56,7 @@ from bellowpair.model.validate import integer, real
 from .controllers import ControlInput, ControlOutput, LoopController, implied_flow
 
 __all__ = ["ExcitationController", "ExcitationPlan", "check_excitation", "SEGMENTS",
-           "DEFAULT_PRESSURE_BOUND_PA", "DEFAULT_DYNAMIC_S"]
+           "DEFAULT_PRESSURE_BOUND_PA", "DEFAULT_DYNAMIC_S", "DEFAULT_POSITION_FRACTION"]
 
 #: The schedule's parts, in order (``segment`` column of the log: the index).
 SEGMENTS = ("rest", "pilot", "position", "dynamic", "rest_end")
@@ -64,6 +64,9 @@ SEGMENTS = ("rest", "pilot", "position", "dynamic", "rest_end")
 DEFAULT_PRESSURE_BOUND_PA = 60e3
 #: Default length of the dynamic part [s].
 DEFAULT_DYNAMIC_S = 16.0
+#: Default largest offset of the position levels, a fraction of the half stroke (measured:
+#: at 0.75 the pressure steps carried a soft rig's payload to 96 % of the stroke).
+DEFAULT_POSITION_FRACTION = 0.5
 
 
 @dataclass(frozen=True)
@@ -158,8 +161,8 @@ class ExcitationController(LoopController):
     hold_s : float
         Hold after each move [s].
     position_m : float or None
-        The largest offset ``a`` of the position levels [m]; default 75 % of the half
-        stroke.  The pilot's push decides how much of it the plungers' range allows.
+        The largest offset ``a`` of the position levels [m]; default
+        :data:`DEFAULT_POSITION_FRACTION` of the half stroke.  The pilot's push decides how much of it the plungers' range allows.
     seed : int
         The dynamic sequence's seed.
     """
@@ -185,7 +188,11 @@ class ExcitationController(LoopController):
         self.x_ref = default_x_ref(config.phys)
         self.path = GeometryPath(config.phys, self.S, "position", self.x_ref)
         if position_m is None:
-            position_m = 0.75 * 0.5 * (self.path.x_high - self.path.x_low)
+            position_m = DEFAULT_POSITION_FRACTION * 0.5 * (self.path.x_high - self.path.x_low)
+        # The payload's excursion that stops the run: 90 % of the way to the nearer stroke
+        # end (the pressure steps at a level move it further than the path says, the more
+        # so the softer the rig).
+        self.x_limit_m = 0.9 * min(self.x_ref - self.path.x_low, self.path.x_high - self.x_ref)
         check_excitation(config, pressure_bound_pa=pressure_bound_pa, dynamic_s=dynamic_s,
                          hold_s=hold_s, position_m=position_m)
         ramp = 12
@@ -208,6 +215,8 @@ class ExcitationController(LoopController):
         self._segment = 0
         self.push_steps = None
         self.dynamic_steps = None
+        self.level_steps = None
+        self._center = None
         self.stiffness_pa_per_step = None
 
     def __repr__(self) -> str:
@@ -237,18 +246,24 @@ class ExcitationController(LoopController):
         path."""
         return tuple(round(q * self.steps_per_m) for q in self.path.solve(dx)[1])
 
-    def _rest_part(self, push: int, dyn: int, a: float) -> list:
+    def _rest_part(self, push: int, dyn: int, a: float, level: int = 0) -> list:
         """The position part, the dynamic part and the last rest, once the pilot has
-        chosen the pressure step ``push``, the dynamic amplitude ``dyn`` [steps] and the
-        levels' offset ``a`` [m]."""
+        chosen the pressure step ``push``, the dynamic amplitude ``dyn`` [steps], the
+        levels' offset ``a`` [m] and the level ``level`` [steps on every plunger]."""
         p, n = self.plan, self.n_actuators
         h = p.hold_cycles
-        zero = (0,) * n
-        pushed = (push,) * n
+        base = (level,) * n
+        rows = self._rest_part_from(push, dyn, a, n, h, base)
+        return rows
+
+    def _rest_part_from(self, push, dyn, a, n, h, base) -> list:
+        p = self.plan
+        zero = base
+        pushed = tuple(b + push for b in base)
         rows = self._ramp(2, zero, pushed) + [(2, pushed)] * h
         here = pushed
         for level in (a, -a):
-            at = tuple(q + push for q in self._level(level))
+            at = tuple(q + b + push for q, b in zip(self._level(level), base))
             half = tuple(v - push // 2 for v in at)
             rows += self._ramp(2, here, at) + [(2, at)] * h
             rows += self._ramp(2, at, half) + [(2, half)] * h
@@ -271,10 +286,10 @@ class ExcitationController(LoopController):
                         int(rng.integers(3, 11))
                 own_left[j] -= 1
             left -= 1
-            rows.append((3, tuple(sign * u + o for u, o in zip(unit, own))))
+            rows.append((3, tuple(sign * u + o + b for u, o, b in zip(unit, own, base))))
         # Back to the start over a ramp; the rest.
         last = rows[-1][1]
-        rows += self._ramp(4, last, zero)
+        rows += self._ramp(4, last, (0,) * n)
         rows += [(4, zero)] * max(0, p.rest_cycles - p.ramp_cycles)
         return rows
 
@@ -325,9 +340,22 @@ class ExcitationController(LoopController):
         # the per-plunger pushes (a quarter) compress by k each.
         dyn = int(min(self.plan.max_dynamic_steps, 4 * budget / (worst * 1.5)))
         dyn = max(4, min(dyn, int((self.start_steps - self.min_steps - 10) / 1.25)))
-        a = self._offset_for(push)
+        # Level: after the pilot, every plunger forward until the mean pressure is back at
+        # the atmosphere (a rig softer than its pre-fill assumes is left below it, and a
+        # common suction is a spring that pushes the payload off; the controller's
+        # pre-fill does the same, `identify` says which).
+        mean_k = float(np.mean(k))
+        level = 0
+        if mean_k > 0 and float(np.mean(rest)) < 0:
+            level = int(round(-float(np.mean(rest)) / mean_k))
+            level = min(level, int(0.9 * self.plan.pressure_bound_pa / worst))
+        room = self.max_steps - self.start_steps - 20 - push
+        level = max(0, min(level, room // 2))
+        self.level_steps = level
+        self._center = rest + k * level
+        a = self._offset_for(push + level)
         self.push_steps, self.dynamic_steps, self.position_used_m = push, dyn, a
-        self._schedule = self._pilot_part() + self._rest_part(push, dyn, a)
+        self._schedule = self._pilot_part() + self._rest_part(push, dyn, a, level)
 
     # ------------------------------------------------------------------ the hooks
 
@@ -377,9 +405,15 @@ class ExcitationController(LoopController):
     def step(self, inp: ControlInput) -> ControlOutput:
         segment, offsets = self._offsets(inp)
         self._segment = segment
+        if abs(inp.x_m - self.x_ref) > self.x_limit_m:
+            raise ParameterError(
+                "excitation x", f"{inp.x_m * 1e3:.4g} mm",
+                f"within +-{self.x_limit_m * 1e3:.3g} mm of {self.x_ref * 1e3:.3g} mm (90 % of "
+                "the way to the stroke's end): stopped; lower --position-mm")
         if self._rest_pressure is not None:
             bound = self.plan.pressure_bound_pa
-            for j, (P, P0) in enumerate(zip(inp.P_pa, self._rest_pressure), 1):
+            center = self._rest_pressure if self._center is None else self._center
+            for j, (P, P0) in enumerate(zip(inp.P_pa, center), 1):
                 if abs(P - P0) > bound:
                     raise ParameterError(
                         f"excitation P{j}", f"{P - P0:.4g} Pa from its level at rest",

@@ -45,8 +45,9 @@ def _design_arguments(p) -> None:
     p.add_argument("--hold-s", type=float, default=1.5,
                    help="hold after each move, s (default %(default)g)")
     p.add_argument("--position-mm", type=float, default=None,
-                   help="the position levels' offset from the start, mm (default: 40 %% "
-                        "of the half stroke, less if the plungers' range does not allow it)")
+                   help="the position levels' largest offset from the start, mm (default: "
+                        "50 %% of the half stroke, less if the plungers' range does not allow "
+                        "it); the payload beyond 90 %% of the way to a stroke end stops the run")
 
 
 def _design(args) -> dict:

@@ -303,13 +303,14 @@ def _residuals(theta, layout, experiments, config):
     values = layout.values(theta)
     out = []
     for k, exp in enumerate(experiments):
-        x, P, ok = simulate(exp, config, values, log=k)
-        scale = 1.0 if ok else 10.0
-        out.append(scale * (x - exp.x_m) / exp.noise_x_m)
+        # (A prediction that left the envelope is held where it left: its residuals grow
+        # with the time it would have taken, continuously in the parameters.)
+        x, P, _ok = simulate(exp, config, values, log=k)
+        out.append((x - exp.x_m) / exp.noise_x_m)
         for j, pump in enumerate(exp.pumps):
             keep = fitted_readings(exp, pump)
             pred = P[j][keep] + values[f"offset_{j + 1}"]
-            out.append(scale * (pred - pump.pressure_pa[keep]) / exp.noise_p_pa)
+            out.append((pred - pump.pressure_pa[keep]) / exp.noise_p_pa)
     return np.concatenate(out)
 
 
@@ -380,9 +381,10 @@ def fit(experiments, config, *, extra: tuple = (), hold: tuple = (),
     the syringe's area leaves the data unchanged).  A held parameter's interval is its
     value.
 
-    Two stages from the configured (nominal) model: the stiffness, area and offsets with
-    the mass and damping held (a slow fit: the hydraulic mode is above the loop's Nyquist
-    frequency, and starting the mass far off could lock onto an alias), then everything.
+    From the configured (nominal) model: the bulk modulus's order of magnitude on a coarse
+    grid; the stiffness, area and offsets with the mass and damping held (a slow fit: the
+    hydraulic mode is above the loop's Nyquist frequency, and starting the mass far off
+    could lock onto an alias); then everything.
     """
     from scipy.optimize import least_squares
 
@@ -410,6 +412,19 @@ def fit(experiments, config, *, extra: tuple = (), hold: tuple = (),
             return _residuals(full, layout, experiments, config)
         return f
 
+    # Stage 0: the stiffness's order of magnitude (Gamma0 on a coarse grid, one simulation
+    # each), so that the local fits start near the rig however far the configured model is.
+    if "Gamma0" in layout.names and "Gamma0" not in hold:
+        ig = layout.names.index("Gamma0")
+        best = None
+        for f in np.geomspace(0.1, 10.0, 11):
+            trial = theta.copy()
+            trial[ig] = theta[ig] + math.log(f)
+            cost = float(np.sum(_residuals(trial, layout, experiments, config) ** 2))
+            evaluations += 1
+            if best is None or cost < best[0]:
+                best = (cost, trial[ig])
+        theta[ig] = best[1]
     res = least_squares(sub(free, theta), theta[free], bounds=(lo[free], hi[free]),
                         x_scale=scales[free], method="trf", diff_step=1e-4,
                         xtol=1e-8, ftol=1e-8, verbose=verbose)
