@@ -290,7 +290,7 @@ class ExcitationController(LoopController):
         # Back to the start over a ramp; the rest.
         last = rows[-1][1]
         rows += self._ramp(4, last, (0,) * n)
-        rows += [(4, zero)] * max(0, p.rest_cycles - p.ramp_cycles)
+        rows += [(4, (0,) * n)] * max(0, p.rest_cycles - p.ramp_cycles)
         return rows
 
     def _unit_direction(self, dyn: int) -> tuple:
