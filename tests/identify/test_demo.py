@@ -206,7 +206,10 @@ def test_an_out_that_is_a_file_is_refused(tmp_path, capsys):
 def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("identify_demo")
     lines = []
-    summary = run_demo(out, truths=1, workers=1, progress=lines.append)
+    # A shorter excitation and closed loop than the demo's (the structure is what is
+    # tested here; the goals on the full demo are test_fit's and make identify-demo's).
+    summary = run_demo(out, truths=1, workers=1, progress=lines.append, duration_s=45.0,
+                       excitation={"dynamic_s": 6.0, "hold_s": 1.0})
     return out, summary, lines
 
 

@@ -44,7 +44,7 @@ import numpy as np
 from bellowpair.files import write_atomic
 from bellowpair.firmware_host.config import EMULATED_CONFIG
 from bellowpair.model.errors import ParameterError
-from bellowpair.model.validate import integer
+from bellowpair.model.validate import integer, real
 
 from .pipeline import TRUTH_PARAMETERS
 
@@ -88,7 +88,8 @@ def draw_factors(seed: int) -> dict:
 # ---------------------------------------------------------------------------- one truth
 
 
-def _closed_loop(config, controller, factory, log_path, schedule) -> tuple:
+def _closed_loop(config, controller, factory, log_path, schedule,
+                 duration_s: float = CLOSED_LOOP_DURATION_S) -> tuple:
     """Run one closed loop; ``(status, message, stats or None)``.  A fault (the loop stops
     the pumps and reports it) or an error before or during the run is a status, never
     raised."""
@@ -98,7 +99,7 @@ def _closed_loop(config, controller, factory, log_path, schedule) -> tuple:
     try:
         with factory(config) as session:
             result = session.run(log_path, controller=controller, schedule=schedule,
-                                 duration_s=CLOSED_LOOP_DURATION_S, overwrite=True)
+                                 duration_s=duration_s, overwrite=True)
         status, message = result.status, result.message
     except Exception as exc:  # noqa: BLE001 -- a failed run is a result (not settled)
         return "error", f"{type(exc).__name__}: {exc}", None
@@ -154,6 +155,7 @@ def run_truth(job: dict) -> dict:
     try:
         excite = folder / "excite.csv"
         run = run_excitation(config, EmulatedRig(seed=seed, factors=factors), excite,
+                             **job.get("excitation", {}),
                              overwrite=True)
         timing["excite_s"] = run.seconds
         if run.result.status != "completed":
@@ -216,7 +218,8 @@ def run_truth(job: dict) -> dict:
             status, message, stats = "error", f"{type(exc).__name__}: {exc}", None
         else:
             status, message, stats = _closed_loop(identified, controller, factory, log_path,
-                                                  schedule)
+                                                  schedule, job.get("duration_s",
+                                                                    CLOSED_LOOP_DURATION_S))
     out["closed_loop"].append(_loop_row(seed, "identified", k_u, status, message, stats,
                                         log_path, time.perf_counter() - wall))
 
@@ -227,7 +230,8 @@ def run_truth(job: dict) -> dict:
     except Exception as exc:  # noqa: BLE001
         status, message, stats = "error", f"{type(exc).__name__}: {exc}", None
     else:
-        status, message, stats = _closed_loop(config, controller, factory, log_path, schedule)
+        status, message, stats = _closed_loop(config, controller, factory, log_path, schedule,
+                                              job.get("duration_s", CLOSED_LOOP_DURATION_S))
     out["closed_loop"].append(_loop_row(seed, "nominal", config.control.k_U, status, message,
                                         stats, log_path, time.perf_counter() - wall))
     timing["closed_loop_s"] = time.perf_counter() - wall_loops
@@ -453,7 +457,8 @@ def _progress_line(done: dict) -> str:
 
 def run_demo(out_dir="build/identify", *, truths: int = 5, first_seed: int = 1,
              workers: int | None = None, config_path=EMULATED_CONFIG,
-             progress=print) -> dict:
+             progress=print, duration_s: float = CLOSED_LOOP_DURATION_S,
+             excitation: dict | None = None) -> dict:
     """Run the identification demo (module docstring) on ``truths`` truths, seeds
     ``first_seed``, ``first_seed + 1``, ...; write ``OUT/summary.json``, ``summary.md``,
     ``estimates.png`` and every truth's folder; return the summary (``summary.json``'s).
@@ -472,6 +477,11 @@ def run_demo(out_dir="build/identify", *, truths: int = 5, first_seed: int = 1,
         The emulated rig (default ``rig_emulated.toml``); it needs a ``[setpoint]``.
     progress : callable or None
         Called with one line per finished truth (None: quiet).
+    duration_s : float
+        Each closed loop's control time [s] (default the rig demo's).
+    excitation : dict, optional
+        The excitation's design options (:func:`~.pipeline.run_excitation`; default its
+        defaults).
 
     Raises
     ------
@@ -496,8 +506,10 @@ def run_demo(out_dir="build/identify", *, truths: int = 5, first_seed: int = 1,
         raise ParameterError("out_dir", str(out), "a folder (or a path that does not exist)")
     out.mkdir(parents=True, exist_ok=True)
     seeds = [first_seed + i for i in range(truths)]
+    real("duration_s", duration_s, lambda v: v > 0, "> 0 s")
     jobs = [{"seed": s, "factors": draw_factors(s), "out_dir": str(out),
-             "config_path": str(config_path)} for s in seeds]
+             "config_path": str(config_path), "duration_s": float(duration_s),
+             "excitation": dict(excitation or {})} for s in seeds]
     say = progress if progress is not None else (lambda line: None)
     wall = time.perf_counter()
     done = run_jobs(run_truth, jobs, workers=workers or default_workers(),
@@ -507,7 +519,7 @@ def run_demo(out_dir="build/identify", *, truths: int = 5, first_seed: int = 1,
     errors = {d["seed"]: d["error"] for d in done if d["error"] is not None}
     summary = {
         "config": str(config_path), "schedule": str(config.setpoint.schedule),
-        "load_g": LOAD_G, "duration_s": CLOSED_LOOP_DURATION_S, "seeds": seeds,
+        "load_g": LOAD_G, "duration_s": float(duration_s), "seeds": seeds,
         "nominal_k_U": float(config.control.k_U),
         "parameters": parameters, "closed_loop": closed_loop,
         "factors": {str(d["seed"]): d["factors"] for d in done},
