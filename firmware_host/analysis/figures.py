@@ -29,19 +29,30 @@ _QUANTITY = {"mean": "mean pressure", "smooth_min": "smooth minimum of the press
              "min": "lowest pressure"}
 
 
-def _figure(rows: int, cols: int, size):
+def agg_figure(size):
+    """A matplotlib Figure of ``size`` [in] on an explicit Agg canvas: no pyplot, no global
+    backend switch (a library must not change its caller's backend)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=size, dpi=100)
-    FigureCanvasAgg(fig)  # explicit Agg canvas: no pyplot, no global backend switch
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _figure(rows: int, cols: int, size):
+    fig = agg_figure(size)
     return fig, fig.subplots(rows, cols, squeeze=False)
 
 
-def _save(fig, path: Path) -> None:
+def save_png(fig, path, dpi: int = 100) -> Path:
+    """Lay ``fig`` out and write it to ``path`` (PNG; its folder made); returns the path."""
+    path = Path(path)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, format="png", dpi=100)
+    fig.savefig(path, format="png", dpi=dpi)
+    return path
+
 
 
 def _stem(log_rel: str) -> str:
@@ -99,7 +110,7 @@ def plot_fig5b(s: dict, control: dict, path: Path) -> None:
     _position_panels(rows, control, fig, axes)
     _share_y(axes)
     fig.suptitle("Fig. 5b on the emulator: loads on the pulley from t = 0")
-    _save(fig, path)
+    save_png(fig, path)
 
 
 def _share_y(axes) -> None:
@@ -145,7 +156,7 @@ def plot_fig5a(s: dict, control: dict, path: Path) -> None:
     top.set_title(f"(a) {a['repetitions']} repetitions, energy shaping, "
                   f"{a['load_g'] if a['load_g'] is not None else '-'} g", fontsize=10)
     fig.suptitle("Fig. 5a on the emulator: repeatability")
-    _save(fig, path)
+    save_png(fig, path)
 
 
 def plot_fig6(s: dict, control: dict, path: Path) -> None:
@@ -156,7 +167,7 @@ def plot_fig6(s: dict, control: dict, path: Path) -> None:
     _position_panels(rows, control, fig, axes)
     _share_y(axes)
     fig.suptitle("Fig. 6 on the emulator: setpoints on both sides of the start")
-    _save(fig, path)
+    save_png(fig, path)
 
 
 def _averaged(data, quantity: str, width_pa) -> np.ndarray:
@@ -204,4 +215,4 @@ def plot_common_mode(s: dict, control: dict, path: Path) -> None:
         ax.legend(fontsize=8, loc="best")
     fig.suptitle(f"The pressures' common mode in the Fig. 6 runs ({WINDOW_S:g} s average, "
                  "gauge)")
-    _save(fig, path)
+    save_png(fig, path)

@@ -397,16 +397,13 @@ def _markdown(summary: dict) -> str:
 
 
 def _figure(summary: dict, path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from bellowpair.firmware_host.analysis.figures import agg_figure, save_png
 
     from .fit import UNITS
 
     seeds = summary["seeds"]
-    fig, axes = plt.subplots(1, len(TRUTH_PARAMETERS), figsize=(3.2 * len(TRUTH_PARAMETERS),
-                                                                 3.6), squeeze=False)
+    fig = agg_figure((3.2 * len(TRUTH_PARAMETERS), 3.6))
+    axes = fig.subplots(1, len(TRUTH_PARAMETERS), squeeze=False)
     for ax, name in zip(axes[0], TRUTH_PARAMETERS):
         tol = GOALS[name] * 100
         ax.axhspan(-tol, tol, color="C2", alpha=0.15, lw=0, label=f"goal +-{tol:g} %")
@@ -430,11 +427,7 @@ def _figure(summary: dict, path: Path) -> Path:
     axes[0][0].set_ylabel("(estimate - true) / true [%]\n(bars: the intervals, jointly 95 %)")
     axes[0][0].legend(loc="best", fontsize=8)
     fig.suptitle("Identified parameters against the emulated truths", fontsize=11)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_png(fig, path, dpi=120)
 
 
 def _progress_line(done: dict) -> str:

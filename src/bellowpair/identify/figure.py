@@ -14,10 +14,7 @@ __all__ = ["plot_fit"]
 def plot_fit(experiments, config, result, path, *, truth: dict | None = None) -> Path:
     """Draw :func:`~.fit.simulate` of ``result`` against the first log of ``experiments``
     (every log's residuals), and the estimates' table, into ``path`` (PNG)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from bellowpair.firmware_host.analysis.figures import agg_figure, save_png
 
     from .fit import fitted_readings, simulate
 
@@ -25,7 +22,7 @@ def plot_fit(experiments, config, result, path, *, truth: dict | None = None) ->
     exp = experiments[0]
     x, P, _ok = simulate(exp, config, values)
     n = exp.n_actuators
-    fig = plt.figure(figsize=(12, 3.0 * (n + 2)))
+    fig = agg_figure((12, 3.0 * (n + 2)))
     grid = fig.add_gridspec(n + 2, 3)
     ax_x = fig.add_subplot(grid[0, :2])
     ax_x.plot(exp.t_s, exp.x_m * 1e3, ".", ms=2, color="0.5", label="measured")
@@ -76,9 +73,4 @@ def plot_fit(experiments, config, result, path, *, truth: dict | None = None) ->
     ax_t.text(0.0, 0.02, f"intervals: {result.interval}\n{result.n_samples} samples, fit "
               f"{result.seconds:.1f} s\n{rms}", wrap=True,
               fontsize=7, va="bottom", transform=ax_t.transAxes)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_png(fig, path, dpi=90)
