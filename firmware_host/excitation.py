@@ -252,15 +252,9 @@ class ExcitationController(LoopController):
         levels' offset ``a`` [m] and the level ``level`` [steps on every plunger]."""
         p, n = self.plan, self.n_actuators
         h = p.hold_cycles
-        base = (level,) * n
-        rows = self._rest_part_from(push, dyn, a, n, h, base)
-        return rows
-
-    def _rest_part_from(self, push, dyn, a, n, h, base) -> list:
-        p = self.plan
-        zero = base
+        start, base = (0,) * n, (level,) * n
         pushed = tuple(b + push for b in base)
-        rows = self._ramp(2, zero, pushed) + [(2, pushed)] * h
+        rows = self._ramp(2, start, pushed) + [(2, pushed)] * h
         here = pushed
         for level in (a, -a):
             at = tuple(q + b + push for q, b in zip(self._level(level), base))
@@ -270,7 +264,7 @@ class ExcitationController(LoopController):
             rows += self._ramp(2, half, at) + [(2, at)] * h
             here = at
         rows += self._ramp(2, here, pushed) + [(2, pushed)] * h
-        rows += self._ramp(2, pushed, zero) + [(2, zero)] * h
+        rows += self._ramp(2, pushed, base) + [(2, base)] * h
         rng = np.random.default_rng(p.seed)
         unit = self._unit_direction(dyn)
         sign, left = 1, 0
@@ -289,8 +283,8 @@ class ExcitationController(LoopController):
             rows.append((3, tuple(sign * u + o + b for u, o, b in zip(unit, own, base))))
         # Back to the start over a ramp; the rest.
         last = rows[-1][1]
-        rows += self._ramp(4, last, (0,) * n)
-        rows += [(4, (0,) * n)] * max(0, p.rest_cycles - p.ramp_cycles)
+        rows += self._ramp(4, last, start)
+        rows += [(4, start)] * max(0, p.rest_cycles - p.ramp_cycles)
         return rows
 
     def _unit_direction(self, dyn: int) -> tuple:

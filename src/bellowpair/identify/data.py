@@ -133,11 +133,13 @@ class Experiment:
         return len(self.t_s) + sum(len(p.tick_s) for p in self.pumps)
 
 
-def _frame_bytes(steps, pressure_dmbar, millis, width: int) -> np.ndarray:
-    """The step reply's length on the wire [bytes]: ``%0Wd,P,TE``."""
-    digits = lambda v: np.array([len(str(int(a))) for a in v])  # noqa: E731
-    count = np.maximum(width, digits(steps))
-    return count + 1 + digits(pressure_dmbar) + 1 + digits(millis) + 1
+def _wire_s(steps, pressure_dmbar, millis) -> np.ndarray:
+    """Each step reply's time on the wire [s]: its frame as the protocol encodes it (the
+    newer firmware's ``%06d`` count), 10 bits a byte at the protocol's baud rate."""
+    from bellowpair.firmware_host.protocol import BAUDRATE, StepReply, encode_frame
+
+    return np.array([len(encode_frame(StepReply(int(n), int(p), int(t)), step_width=6))
+                     for n, p, t in zip(steps, pressure_dmbar, millis)]) * 10.0 / BAUDRATE
 
 
 def _tick_grid(millis_ms: np.ndarray, period_s: float) -> tuple:
@@ -247,8 +249,7 @@ def read_experiment(path, config, *, pressure_span: bool = True) -> Experiment:
         raw_k, millis_k, rec_k = raw[keep], millis[keep], received[keep]
         _check_sensor(path, j, raw_k)
         tick_board, period = _tick_grid(millis_k, tick_nominal)
-        width = 6 if np.max(np.abs(steps)) < 1e6 else 7
-        wire = _frame_bytes(steps[keep], raw_k, millis_k, width) * 10.0 / 115200.0
+        wire = _wire_s(steps[keep], raw_k, millis_k)
         offset = float(np.min(rec_k - wire - fw.reply_delay_s - tick_board))
         tick_host = tick_board + offset
         pumps.append(PumpSamples(
