@@ -11,7 +11,11 @@ setup(
             # The headers carry the function table and the model hash: a change must rebuild.
             depends=["generated/bellowpair_gen.h", "generated/bellowpair_registry.h",
                      "src/bellowpair/_dopri5.h"],
-            extra_compile_args=["-O2", "-Wall", "-Wextra", "-Wno-unused-parameter"],
+            # -ffp-contract=off: no fused multiply-adds, so the generated cycle rounds every
+            # operation as Python does (bit-for-bit the host's Python path; gcc fuses by
+            # default where the target has FMA, e.g. aarch64).
+            extra_compile_args=["-O2", "-Wall", "-Wextra", "-Wno-unused-parameter",
+                                "-ffp-contract=off"],
         )
     ],
     # Keep setuptools' intermediate files apart from the project's outputs in build/.

@@ -173,7 +173,77 @@ def registry_for(n: int) -> tuple:
             "pressures' smooth minimum driven to P_floor (every pressure above it).",
             floor_in, controller_out,
         ),
+    ) + tuple(_cycle_spec(n, law, law_in) for law, law_in in (
+        ("shipped", ()), ("matching", ()), ("printed", ()),
+        ("cocontraction", cocontraction_in[-3:-1]), ("floor", floor_in[-4:-1])))
+
+
+def _cycle_spec(n: int, law: str, law_inputs: tuple) -> FunctionSpec:
+    """The host loop's whole control cycle for ``law`` (``model/cycle.py``): every input
+    only finite (the envelope is checked inside, on what the law reads: output ``ok``)."""
+    f = lambda name, unit, doc: Port(name, unit, "finite", doc)  # noqa: E731
+    each = lambda fmt, unit, doc: tuple(  # noqa: E731
+        f(fmt.format(j=j), unit, doc.format(j=j)) for j in range(1, n + 1))
+    inputs = (
+        f("x", "m", "the position source's newest sample"),
+        f("t_src", "s", "its timestamp (the source's clock)"),
+        f("new_sample", "1", "1 if that sample is newer than the last one differentiated"),
+        f("d_started", "1", "1 if the differentiator has a previous sample"),
+        f("d_t_prev", "s", "the differentiator's previous sample time"),
+        f("d_x_prev", "m", "the differentiator's previous sample"),
+        f("d_v_prev", "m/s", "the differentiator's last velocity estimate"),
+        f("tau_v", "s", "the velocity filter's time constant"),
+        *each("P{j}_abs", "Pa", "pump {j}'s latest absolute pressure"),
+        *each("P{j}_zero", "Pa", "its zero offset"),
+        *each("P{j}_y_prev", "Pa", "pressure filter {j}'s last output"),
+        *each("P{j}_u_prev", "Pa", "pressure filter {j}'s last input"),
+        f("pf_started", "1", "1 if the pressure filters have a previous sample"),
+        f("pf_on", "1", "1 for the low-pass, 0 for no pressure filter"),
+        f("tau_p", "s", "the pressure filter's time constant (any value when off)"),
+        f("dt", "s", "the measured period since the previous cycle (0: the run's first)"),
+        f("F_hat_prev", "N", "the observer's state after the previous cycle"),
+        f("F_hat_dot_prev", "N/s", "its derivative computed in the previous cycle"),
+        f("x_star", "m", "the setpoint"),
+        *(Port(p.name, p.unit, "finite", p.doc) for p in law_inputs),
+        *each("steps{j}_prev", "steps", "pump {j}'s last whole-step target"),
+        *each("rem{j}_prev", "steps", "its carried remainder"),
+        f("gain_form", "1", "1: the experiments' k_U form of Remark 2; 0: minimum jerk, 2 dt"),
+        f("k_U", "1", "the k_U form's gain"),
+        f("T", "s", "the loop's nominal period (Remark 2's dt)"),
+        f("S", "m^2", "syringe cross-section"),
+        f("steps_per_m", "steps/m", "plunger steps per metre"),
+        f("min_steps", "steps", "the firmware's lowest target"),
+        f("max_steps", "steps", "the firmware's highest target"),
+        f("max_move", "steps", "the board's largest move per cycle"),
+        f("x_lo", "m", "the envelope's position bound (open)"),
+        f("x_hi", "m", "the envelope's position bound (open)"),
+        f("P_lo", "Pa", "the envelope's pressure bound (closed)"),
+        f("P_hi", "Pa", "the envelope's pressure bound (closed)"),
+        _PARAMS,
     )
+    out = lambda name, unit, doc="": Port(name, unit, "finite", doc)  # noqa: E731
+    outputs = (
+        out("ok", "1", "1 if every quantity the law read was inside the envelope and every "
+                       "output is finite; 0: the caller's reference path decides"),
+        out("xdot", "m/s", "the velocity estimate"),
+        out("d_t", "s"), out("d_x", "m"),
+        *(out(f"P{j}", "Pa", "the pressure the law read") for j in range(1, n + 1)),
+        *(out(f"P{j}_y", "Pa") for j in range(1, n + 1)),
+        *(out(f"P{j}_u", "Pa") for j in range(1, n + 1)),
+        out("F_hat", "N"), out("F_hat_dot", "N/s"), out("F_tilde", "N"),
+        *(out(f"U{j}", "m^3/s") for j in range(1, n + 1)),
+        *(out(f"target{j}", "m", "Remark 2's unrounded plunger target") for j in range(1, n + 1)),
+        *(out(f"steps{j}", "steps") for j in range(1, n + 1)),
+        *(out(f"rem{j}", "steps") for j in range(1, n + 1)),
+        *(out(f"limit{j}", "1", "0 none, 1 max_move, 2 min_steps, 3 max_steps")
+          for j in range(1, n + 1)),
+    )
+    name = "cycle" if law == "shipped" else f"cycle_{law}"
+    return FunctionSpec(
+        name, f"The host loop's control cycle with the {law} law: the filtered "
+        "differentiator, the pressure filters, the observer over the measured period, the "
+        "law, Remark 2 in both forms, whole steps with the remainder carried, the clamps "
+        "and the envelope checks (model/cycle.py).", inputs, outputs)
 
 
 #: The paper's pair's registry (what ``generated/`` holds).

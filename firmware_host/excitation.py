@@ -51,6 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bellowpair.model.errors import ParameterError
+from bellowpair.model.plant import bulk_moduli
 from bellowpair.model.validate import integer, real
 
 from .controllers import ControlInput, ControlOutput, LoopController, implied_flow
@@ -130,11 +131,11 @@ def check_excitation(config, *, pressure_bound_pa: float, dynamic_s: float,
                              f"safety.pressure_limit_abs_mbar = "
                              f"{config.safety.pressure_limit_abs_pa / 100:g} mbar is "
                              f"{limit_pa:.4g} Pa above the atmosphere, with a 20 % margin")
-    if pressure_bound_pa > config.pressure_ratio * config.phys.Gamma0:
+    envelope_pa = config.pressure_ratio * min(bulk_moduli(config.phys))
+    if pressure_bound_pa > envelope_pa:
         raise ParameterError("excite pressure_bound_pa", pressure_bound_pa,
-                             f"at most model.pressure_ratio * Gamma0 = "
-                             f"{config.pressure_ratio * config.phys.Gamma0:.4g} Pa (the "
-                             "model's validity envelope)")
+                             f"at most model.pressure_ratio * Gamma0 = {envelope_pa:.4g} Pa "
+                             "(the model's validity envelope)")
     real("excite dynamic_s", dynamic_s, lambda v: 2.0 <= v <= 600.0, "in [2, 600] s")
     real("excite hold_s", hold_s, lambda v: 0.5 <= v <= 60.0, "in [0.5, 60] s")
     from bellowpair.model import Envelope

@@ -33,7 +33,8 @@ One cycle (period ``T = 1 / control.sample_rate_hz``, on a grid ``t0 + k T`` of 
    differentiator from the source's own timestamps;
 2. take the pressures of the latest step replies, minus their zero offsets, optionally
    low-passed;
-3. run the controller; for flows, map ``U1 .. UN`` to plunger targets with Remark 2
+3. run the controller (the energy-shaping controller: steps 1-3 in one generated C
+   function, :mod:`.cycle`, unless ``control.cycle = "python"``); for flows, map ``U1 .. UN`` to plunger targets with Remark 2
    (``control.stepper_mapping``: the experiments' ``k_U`` form or the minimum-jerk 2 dt form,
    ``x_s0`` the last unrounded target) and round them to whole steps, keeping the remainder
    (:class:`~.steps.StepAccumulator`);
@@ -47,7 +48,9 @@ One cycle (period ``T = 1 / control.sample_rate_hz``, on a grid ``t0 + k T`` of 
 5. check every reply (:mod:`~.safety`): a wrapped 16-bit pressure field (>= 3276.8 mbar),
    the pressure limit, an implausible pressure jump (an aliased reading), a board clock
    that goes back, the newer firmware's limit-switch jump of the step count, a step count
-   that stops following its target; write the cycle's row (flushed and fsync'ed);
+   that stops following its target; write the cycle's row (to the run log's writer
+   thread, which writes it at once and fsyncs every ``safety.log_fsync_interval_s``; a
+   full queue or a failed write is a fault);
 6. sleep until the next grid point.  A cycle that ends after it is an overrun: it is logged
    (column ``overrun`` of the next row), warned about, and the grid is re-anchored half a
    period after the late cycle ended -- the loop never races to catch up.  Why half a
@@ -104,7 +107,7 @@ from .errors import (EXIT_STOP_UNCONFIRMED, MalformedFrame, PortError, PressureF
                      PumpError, PumpFault, PumpTimeout, UnexpectedFrame)
 from .filters import FilteredDifferentiator, make_lowpass
 from .position import PositionError, PositionSource
-from .runlog import RunLog, raw_columns, standard_columns, standard_units
+from .runlog import RunLog, RunLogWriteError, raw_columns, standard_columns, standard_units
 from .safety import PressureGuard, limit_switch_hit
 from .schedule import SetpointSchedule
 from .shutdown import Terminated, interrupts_deferred, stop_all, unconfirmed_stops
@@ -302,8 +305,9 @@ class LoopFault(RuntimeError):
     kind : str
         ``"watchdog"``, ``"malformed"``, ``"limit_frame"``, ``"limit_switch"``,
         ``"over_pressure"``, ``"pressure_jump"``, ``"step_follow"``, ``"implausible"``,
-        ``"unexpected"``, ``"port"``, ``"position"``, ``"non_finite"``, ``"envelope"`` or
-        ``"refused"`` (the controller refused the state it was given).
+        ``"unexpected"``, ``"port"``, ``"position"``, ``"non_finite"``, ``"envelope"``,
+        ``"refused"`` (the controller refused the state it was given) or ``"log"`` (the
+        run log could not take a row: a disk error, or its writer's queue full).
     port, key : str or None
         Where it happened (None for host-side faults).
     detail : str
@@ -419,13 +423,16 @@ class HostLoop:
     on_phase : callable, optional
         Called with the phase's name when a phase starts (e.g. to hang the mass on an
         emulated rig when control starts, as the experiments did).
+    on_cycle : callable, optional
+        Called after each cycle's row is in the log, with the log time ``t`` [s] and the
+        control duration [s] (a progress bar: it must be quick; it runs in the cycle).
     """
 
     def __init__(self, config: RigConfig, pumps: Mapping[int, object],
                  position: PositionSource, *, clock: Clock, log: RunLog,
                  initial: Mapping[int, object], controller: LoopController | None = None,
                  schedule: SetpointSchedule | None = None, duration_s: float | None = None,
-                 prefill: bool = True, on_phase=None):
+                 prefill: bool = True, on_phase=None, on_cycle=None):
         if not isinstance(config, RigConfig):
             raise TypeError(f"config must be a RigConfig, got {config!r}")
         sides = config.sides
@@ -463,6 +470,7 @@ class HostLoop:
         self.duration_s = real("duration_s", duration_s, lambda v: v > 0, "> 0 s")
         self.prefill = bool(prefill)
         self.on_phase = on_phase
+        self.on_cycle = on_cycle
         self._phase = None
         self.period = config.sample_period_s
 
@@ -486,9 +494,19 @@ class HostLoop:
         self._velocity = FilteredDifferentiator(config.filters.velocity_cutoff_hz)
         self._pfilter = {j: make_lowpass(config.filters.pressure_cutoff_hz) for j in sides}
         self._last_t_source: float | None = None
+        # A position sample older than this is a fault (read every cycle: computed once).
+        self._stale_limit_s = max(config.position.stale_after_s, config.safety.watchdog_s)
         self._overrun = 0
         self._stepper = None
         self.result: LoopResult | None = None
+        from .cycle import CompiledCycle
+
+        #: The generated control cycle (:mod:`.cycle`), or None: the Python path, for
+        #: :attr:`cycle_reason`.  :attr:`compiled_cycles` counts the cycles it computed.
+        self._compiled, self.cycle_reason = CompiledCycle.for_loop(
+            config, self.controller, self._velocity, [self._pfilter[j] for j in sides],
+            [self._acc[j] for j in sides])
+        self.compiled_cycles = 0
 
     # ------------------------------------------------------------------ public
 
@@ -547,7 +565,8 @@ class HostLoop:
         return RunLog(path, CycleRecord.extra_columns(controller, config.n_actuators),
                       metadata=meta,
                       overwrite=overwrite, units=CycleRecord.standard_units(config),
-                      n_actuators=config.n_actuators)
+                      n_actuators=config.n_actuators,
+                      fsync_interval_s=config.safety.log_fsync_interval_s)
 
     def run(self) -> LoopResult:
         """Run to the end of the schedule (or a fault, or Ctrl-C/SIGTERM); the pumps are
@@ -574,6 +593,11 @@ class HostLoop:
             # second Ctrl-C meanwhile must not leave a pump running or the log open.
             with interrupts_deferred():
                 r.stopped = self.stop_pumps()
+                if self._compiled is not None:  # the state back to its Python owners
+                    try:
+                        self._compiled.sync()
+                    except Exception as exc:  # noqa: BLE001 -- the log must still close
+                        log.error("handing the compiled cycle's state back failed: %s", exc)
                 r.unconfirmed = unconfirmed_stops(self.pumps.values())
                 try:
                     self.position.close()
@@ -642,6 +666,7 @@ class HostLoop:
             self._pfilter[j].reset()  # the filter starts from the zeroed readings
         log.info("pressure references (%s): %s absolute", ctl.pressure_reference,
                  ", ".join(f"P{j} {self._zero[j]:.1f} Pa" for j in sides))
+        self._zero_list = [self._zero[j] for j in sides]
         t_end = t_control + self.duration_s
         first = True
         while True:
@@ -679,18 +704,22 @@ class HostLoop:
 
     # ------------------------------------------------------------------ one cycle
 
-    def _measure_position(self, cycle: int, now: float):
+    def _read_position(self, cycle: int, now: float):
+        """The position source's latest sample, checked fresh; and whether it is newer
+        than the last one differentiated."""
         try:
             sample = self.position.read()
         except PositionError as exc:
             raise LoopFault("position", str(exc), cycle=cycle) from exc
         age = now - sample.received_s
-        stale = self.config.position.stale_after_s
-        if age > max(stale, self.config.safety.watchdog_s):
+        if age > self._stale_limit_s:
             raise LoopFault("position", f"the latest position sample from "
                             f"{self.position.name} is {age:.3f} s old (limit "
-                            f"{max(stale, self.config.safety.watchdog_s):g} s)", cycle=cycle)
-        if self._last_t_source is None or sample.t_s > self._last_t_source:
+                            f"{self._stale_limit_s:g} s)", cycle=cycle)
+        return sample, self._last_t_source is None or sample.t_s > self._last_t_source
+
+    def _differentiate(self, sample, new: bool):
+        if new:
             xdot = self._velocity.update(sample.t_s, sample.x_m)
             self._last_t_source = sample.t_s
         else:  # the same frame again (a source slower than the loop): keep the estimate
@@ -714,9 +743,80 @@ class HostLoop:
         period = 0.0 if self._prev_start is None else start - self._prev_start
         self._prev_start = start
         t0 = time.perf_counter()
-        x, xdot = self._measure_position(cycle, start)
-        P = self._pressures(period)
+        sample, new = self._read_position(cycle, start)
         t_log = start - self._t_control
+        sides = self._sides
+        fast = None
+        if phase == "control" and not first and self._compiled is not None:
+            x_star = self.schedule.at(max(0.0, t_log))
+            fast = self._compiled.step(
+                sample.x_m, sample.t_s, new, [self._last[j].pressure_abs_pa for j in sides],
+                self._zero_list, period, x_star)
+        if fast is not None:  # the generated cycle (firmware_host.cycle)
+            if new:
+                self._last_t_source = sample.t_s
+            x = sample.x_m
+            xdot, P_seq, F_hat, F_tilde, U, steps_seq, clamped = fast
+            self.compiled_cycles += 1
+        else:
+            x, xdot = self._differentiate(sample, new)
+            P = self._pressures(period)
+            x_star, out, commands = self._control_python(cycle, phase, first, t_log, period,
+                                                         x, xdot, P, targets)
+            F_hat, F_tilde, U = out.F_hat_n, out.F_tilde_n, out.U_m3ps
+            P_seq = tuple(P[j] for j in sides)
+            steps_seq = tuple(commands[j].steps for j in sides)
+            clamped = int(any(c.clamped for c in commands.values()))
+        compute = time.perf_counter() - t0
+        steps = dict(zip(sides, steps_seq))
+
+        seen = dict(self._last)
+        seen_s = dict(self._last_received_s)
+        # The targets in force while the replies below were made: those sent last cycle.
+        in_force = dict(self._sent)
+        t_io = self.clock.now()
+        fault = None
+        slipped = 0
+        try:
+            replies, received_s, latency = self._exchange(cycle, steps)
+            self._sent = steps
+            slipped = int(latency > self._slip_after_s)
+            self._check_replies(cycle, replies, received_s, in_force)
+        except LoopFault as exc:
+            fault = exc  # the targets were sent: the cycle's row is written, then it stops
+        io = self.clock.now() - t_io
+        # The controller's own columns (e.g. a sweep's level); -1 before control.
+        own = (self.controller.log_values(t_log) if phase == "control"
+               else {name: -1 for name, _ in self.controller.log_columns})
+        record = CycleRecord(
+            t=t_log, x=x, xdot=xdot, x_star=x_star, P=P_seq,
+            F_hat=F_hat, F_tilde=F_tilde, U=tuple(U),
+            steps_target=steps_seq,
+            steps=tuple(seen[j].steps for j in sides), period=period, compute=compute,
+            p_raw_dmbar=tuple(seen[j].pressure_dmbar for j in sides),
+            millis_ms=tuple(seen[j].millis_ms for j in sides), phase=phase,
+            overrun=self._overrun, io=io, clamped=clamped, slipped=slipped,
+            received=tuple(math.nan if seen_s[j] is None else seen_s[j] - self._t_control
+                           for j in sides), controller=own)
+        with interrupts_deferred(reraise=True):  # a row in the log is a row counted
+            try:
+                self.log.write(record.row())
+            except RunLogWriteError as exc:  # the disk: stop the pumps, say why
+                raise LoopFault("log", f"{exc} (the row of cycle {cycle} is not in the "
+                                f"log)", cycle=cycle) from (fault or exc)
+            r.cycles += 1
+            r.slipped += slipped
+            r.period_s.append(period)
+            r.compute_s.append(compute)
+        self._overrun = 0
+        if fault is not None:
+            raise fault
+        if self.on_cycle is not None:
+            self.on_cycle(t_log, self.duration_s)
+
+    def _control_python(self, cycle: int, phase: str, first: bool, t_log: float,
+                        period: float, x: float, xdot: float, P: dict, targets):
+        """The cycle's control step on the Python path: ``(x_star, out, commands)``."""
         sides = self._sides
         if phase == "control":
             x_star = self.schedule.at(max(0.0, t_log))
@@ -756,47 +856,7 @@ class HostLoop:
             out = ControlOutput(U_m3ps=tuple(0.0 for _ in sides))
             commands = {j: self._acc[j].to_target(targets[j] / self.config.steps_per_m)
                         for j in sides}
-        clamped = int(any(c.clamped for c in commands.values()))
-        compute = time.perf_counter() - t0
-
-        seen = dict(self._last)
-        seen_s = dict(self._last_received_s)
-        # The targets in force while the replies below were made: those sent last cycle.
-        in_force = dict(self._sent)
-        steps = {j: c.steps for j, c in commands.items()}
-        t_io = self.clock.now()
-        fault = None
-        slipped = 0
-        try:
-            replies, received_s, latency = self._exchange(cycle, steps)
-            self._sent = steps
-            slipped = int(latency > self._slip_after_s)
-            self._check_replies(cycle, replies, received_s, in_force)
-        except LoopFault as exc:
-            fault = exc  # the targets were sent: the cycle's row is written, then it stops
-        io = self.clock.now() - t_io
-        # The controller's own columns (e.g. a sweep's level); -1 before control.
-        own = (self.controller.log_values(t_log) if phase == "control"
-               else {name: -1 for name, _ in self.controller.log_columns})
-        record = CycleRecord(
-            t=t_log, x=x, xdot=xdot, x_star=x_star, P=tuple(P[j] for j in sides),
-            F_hat=out.F_hat_n, F_tilde=out.F_tilde_n, U=out.U_m3ps,
-            steps_target=tuple(steps[j] for j in sides),
-            steps=tuple(seen[j].steps for j in sides), period=period, compute=compute,
-            p_raw_dmbar=tuple(seen[j].pressure_dmbar for j in sides),
-            millis_ms=tuple(seen[j].millis_ms for j in sides), phase=phase,
-            overrun=self._overrun, io=io, clamped=clamped, slipped=slipped,
-            received=tuple(math.nan if seen_s[j] is None else seen_s[j] - self._t_control
-                           for j in sides), controller=own)
-        with interrupts_deferred(reraise=True):  # a row on disk is a row counted
-            self.log.write(record.row())
-            r.cycles += 1
-            r.slipped += slipped
-            r.period_s.append(period)
-            r.compute_s.append(compute)
-        self._overrun = 0
-        if fault is not None:
-            raise fault
+        return x_star, out, commands
 
     def _map(self, out: ControlOutput) -> dict:
         """Plunger targets -> whole steps (Remark 2 for flows)."""

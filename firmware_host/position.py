@@ -66,7 +66,9 @@ class PositionSample:
 
     def __post_init__(self):
         for name in ("t_s", "x_m", "received_s"):
-            object.__setattr__(self, name, real(f"PositionSample.{name}", getattr(self, name)))
+            value = getattr(self, name)
+            if type(value) is not float or not math.isfinite(value):  # (the common case:
+                object.__setattr__(self, name, real(f"PositionSample.{name}", value))  # fast)
 
 
 @runtime_checkable

@@ -6,10 +6,26 @@ steps1..stepsN`` and so on) (times in s,
 pressures in Pa relative to a reference the writer names in their units: the host loop's is
 the atmosphere or the start, as configured), then the raw frame
 values in their own units (:data:`RAW_COLUMNS`, each named with its unit), then any extra
-columns the caller declares.  Every row is flushed and ``os.fsync``-ed before
-:meth:`RunLog.write` returns, so a row that ``write`` returned for is on disk whatever
-happens to the process next; a kill can at worst lose the row being written (one
-``write(2)`` of one whole line, which on a local file system is not torn by a signal).
+columns the caller declares.  Each row is one ``write(2)`` of one whole line to an
+unbuffered file (on a local file system a signal does not tear it), so a row in the file
+is the kernel's: a SIGKILL of the process loses none.  When it reaches the disk is the
+log's ``fsync_interval_s``:
+
+``0`` (the default)
+    Every row is written and ``os.fsync``-ed before :meth:`RunLog.write` returns, on the
+    caller's thread: a row that ``write`` returned for is on disk whatever happens next.
+``> 0`` (the host loop's, ``safety.log_fsync_interval_s``)
+    :meth:`RunLog.write` checks the row's columns and hands its values to the log's
+    writer thread through a bounded queue (:data:`WRITER_QUEUE_ROWS`); the thread formats
+    and writes each row as it takes it and fsyncs at most ``fsync_interval_s`` after the
+    first line not yet on disk.  The caller's cycle no longer waits for the disk.  A
+    SIGKILL loses the rows still in the queue: usually none, a few on a loaded machine
+    (4 in one run beside three other test workers), at most :data:`WRITER_QUEUE_ROWS`; a
+    power loss, also at most ``fsync_interval_s`` of rows.
+    A full queue, a failed write or a value that is not a number is
+    :class:`RunLogWriteError` from the next :meth:`RunLog.write` (the host loop stops the
+    pumps on it).  :meth:`RunLog.close`
+    drains the queue, fsyncs and only then writes the end reason.
 
 Beside the CSV, ``NAME.json`` (same stem) holds the run's metadata: the columns and their
 units, the caller's metadata (configuration, versions), the start time, and -- once
@@ -28,6 +44,7 @@ what it cannot read is a :class:`RunLogError` naming the file, the line and the 
 
 from __future__ import annotations
 
+import collections
 import csv
 import dataclasses
 import datetime as _dt
@@ -36,6 +53,8 @@ import json
 import numbers
 import os
 import re
+import threading
+import time
 import types
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,7 +64,7 @@ import numpy as np
 from bellowpair.files import fsync_dir, write_atomic
 from bellowpair.model.errors import ParameterError
 
-__all__ = ["RunLog", "COLUMNS", "RAW_COLUMNS", "UNITS", "standard_columns", "raw_columns",
+__all__ = ["RunLog", "LogTail", "RunLogWriteError", "WRITER_QUEUE_ROWS", "COLUMNS", "RAW_COLUMNS", "UNITS", "standard_columns", "raw_columns",
            "standard_units", "sidecar_path",
            "RunLogError", "RunLogMissing", "RunLogData", "read_log"]
 
@@ -122,6 +141,11 @@ def _now() -> str:
 
 
 def _format(name: str, value) -> str:
+    kind = type(value)  # the loop's values: floats, ints and str, checked first (cheap)
+    if kind is float:
+        return repr(value)
+    if kind is int or kind is str and "\n" not in value and "\r" not in value:
+        return str(value)
     if isinstance(value, bool):
         return str(int(value))
     if isinstance(value, numbers.Integral):
@@ -132,6 +156,87 @@ def _format(name: str, value) -> str:
         return value
     raise ParameterError(f"run log column {name}", value,
                          "a number (or a string without line breaks)")
+
+
+#: The rows the writer thread's queue holds before :meth:`RunLog.write` refuses one: at the
+#: host loop's fastest (1 kHz), a quarter of a second of a disk that does not answer.
+WRITER_QUEUE_ROWS = 256
+
+
+class RunLogWriteError(OSError):
+    """The log cannot take a row: its writer thread failed to write or fsync (a disk error,
+    a full disk), or its queue is full (the disk stopped answering).  Nothing was queued."""
+
+
+class _Writer(threading.Thread):
+    """The log's writer thread: formats each row it is handed and writes its line at once,
+    fsyncs at most ``interval_s`` after the first line not yet on disk, and at the end."""
+
+    def __init__(self, fd: int, interval_s: float, capacity: int, name: str, format_row):
+        super().__init__(name=f"runlog-writer {name}", daemon=True)
+        self.fd, self.interval_s, self.capacity = fd, interval_s, capacity
+        self.format_row = format_row  # values -> the line (bytes)
+        self.lines: collections.deque = collections.deque()
+        self.cv = threading.Condition()
+        self.closing = False
+        self.error: OSError | None = None
+        self.written = 0  # lines in the file
+
+    def put(self, line) -> None:
+        with self.cv:
+            if self.error is not None:
+                raise RunLogWriteError(f"the run log's writer failed: {self.error}")
+            if len(self.lines) >= self.capacity:
+                raise RunLogWriteError(f"the run log's queue is full ({self.capacity} rows "
+                                       "not yet written: the disk does not keep up)")
+            self.lines.append(line)
+            self.cv.notify()
+
+    def finish(self, timeout_s: float) -> None:
+        with self.cv:
+            self.closing = True
+            self.cv.notify()
+        self.join(timeout_s)
+
+    def run(self) -> None:
+        dirty_since = None  # monotonic time of the first line not yet fsync'ed
+        try:
+            while True:
+                with self.cv:
+                    while not self.lines and not self.closing:
+                        if dirty_since is None:
+                            self.cv.wait()
+                        else:
+                            left = dirty_since + self.interval_s - time.monotonic()
+                            if left <= 0:
+                                break
+                            self.cv.wait(left)
+                    batch = list(self.lines)
+                    self.lines.clear()
+                    closing = self.closing
+                for values in batch:
+                    _write_all(self.fd, self.format_row(values))
+                    self.written += 1
+                if batch and dirty_since is None:
+                    dirty_since = time.monotonic()
+                if dirty_since is not None and (
+                        closing or time.monotonic() - dirty_since >= self.interval_s):
+                    os.fsync(self.fd)
+                    dirty_since = None
+                if closing:
+                    with self.cv:
+                        if not self.lines:
+                            return
+        except (OSError, ParameterError) as exc:  # a disk error; a value not a number
+            with self.cv:
+                self.error = exc
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    """``data`` into the file, whole (one ``write(2)`` unless the kernel takes less)."""
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view):]
 
 
 class RunLog:
@@ -155,6 +260,10 @@ class RunLog:
     n_actuators : int
         The rig's pumps, >= 1 (default 2, the paper's pair): the standard columns are those
         of :func:`standard_columns` and :func:`raw_columns` for it.
+    fsync_interval_s : float
+        0 (default): every row fsync'ed before :meth:`write` returns.  ``> 0`` [s]: rows
+        go to the writer thread, which fsyncs at most this long after a row (module
+        docstring), at most 10 s.
 
     Attributes
     ----------
@@ -165,7 +274,9 @@ class RunLog:
     units : dict
         Column -> unit.
     rows : int
-        Rows written (each one on disk).
+        Rows accepted by :meth:`write` (``fsync_interval_s = 0``: each on disk).
+    rows_written : int
+        Rows in the file (the writer thread's count; :attr:`rows` without one).
     closed : bool
     end_reason : str or None
 
@@ -177,7 +288,12 @@ class RunLog:
     """
 
     def __init__(self, path, extra_columns=(), *, metadata: dict | None = None,
-                 overwrite: bool = False, units: dict | None = None, n_actuators: int = 2):
+                 overwrite: bool = False, units: dict | None = None, n_actuators: int = 2,
+                 fsync_interval_s: float = 0.0):
+        from bellowpair.model.validate import real
+
+        self.fsync_interval_s = real("run log fsync_interval_s", fsync_interval_s,
+                                     lambda v: 0 <= v <= 10, "in [0, 10] s (0: every row)")
         self.path = Path(path)
         self.sidecar = sidecar_path(self.path)
         if self.path.suffix.lower() == ".json":
@@ -219,17 +335,39 @@ class RunLog:
         self.ended: str | None = None
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        # newline="" hands line endings to the csv module ("\n", below): one line per row.
-        self._file = open(self.path, "w" if overwrite else "x", encoding="utf-8", newline="")
+        # Unbuffered: each row is one write(2) of one whole line (the kernel's at once).
+        self._file = open(self.path, "wb" if overwrite else "xb", buffering=0)
+        self._line = io.StringIO()
+        # One line per row: the csv module quotes what needs it, ends lines with "\n".
+        self._writer = csv.writer(self._line, lineterminator="\n")
+        self._thread: _Writer | None = None
         try:
-            self._writer = csv.writer(self._file, lineterminator="\n")
-            self._writer.writerow(self.columns)
+            _write_all(self._file.fileno(), self._format_line(self.columns))
             self._sync()
             fsync_dir(self.path.parent)
             self._write_sidecar()
+            if self.fsync_interval_s > 0:
+                self._thread = _Writer(self._file.fileno(), self.fsync_interval_s,
+                                       WRITER_QUEUE_ROWS, self.path.name, self._format_row)
+                self._thread.start()
         except BaseException:
             self._file.close()
             raise
+
+    def _format_row(self, values: list) -> bytes:
+        """One row's values (in column order) as its line: the writer thread's work."""
+        return self._format_line([_format(c, v) for c, v in zip(self.columns, values)])
+
+    def _format_line(self, values) -> bytes:
+        buf = self._line
+        buf.seek(0)
+        buf.truncate()
+        self._writer.writerow(values)
+        return buf.getvalue().encode("utf-8")
+
+    @property
+    def rows_written(self) -> int:
+        return self.rows if self._thread is None else self._thread.written
 
     def __repr__(self) -> str:
         state = f"closed: {self.end_reason!r}" if self.closed else "open"
@@ -247,11 +385,11 @@ class RunLog:
         return False
 
     def _sync(self) -> None:
-        self._file.flush()
         os.fsync(self._file.fileno())
 
     def write(self, row: dict) -> None:
-        """Append one row and put it on disk (flush + fsync) before returning.
+        """Append one row: on disk (write + fsync) before returning, or with the writer
+        thread in the file at once and on disk within ``fsync_interval_s``.
 
         Parameters
         ----------
@@ -264,6 +402,11 @@ class RunLog:
         ParameterError
             Missing or unknown columns (all named), or a value that is not a number; nothing
             is written then.
+        RunLogWriteError
+            The writer thread failed (a disk error, or an earlier row's value that is not a
+            number) or its queue is full (``fsync_interval_s > 0``); nothing is queued.
+        OSError
+            The write or fsync failed (``fsync_interval_s = 0``).
         ValueError
             The log is closed.
         """
@@ -282,9 +425,13 @@ class RunLog:
                 problems.append(f"unknown {', '.join(unknown)}")
             raise ParameterError("run log row columns", sorted(map(str, keys)),
                                  f"exactly the log's columns ({'; '.join(problems)})")
-        values = [_format(c, row[c]) for c in self.columns]
-        self._writer.writerow(values)
-        self.rows += 1  # in the file's buffer now: close() flushes it if _sync is cut short
+        if self._thread is not None:  # the values now, their formatting in the writer
+            self._thread.put([row[c] for c in self.columns])
+            self.rows += 1
+            return
+        line = self._format_line([_format(c, row[c]) for c in self.columns])
+        _write_all(self._file.fileno(), line)
+        self.rows += 1  # in the file now (the kernel's): a kill does not lose it
         self._sync()
 
     def _write_sidecar(self) -> None:
@@ -295,7 +442,7 @@ class RunLog:
             "units": {c: self.units[c] for c in self.columns},
             "started": self.started,
             "ended": self.ended,
-            "rows": self.rows if self.closed else None,
+            "rows": self.rows_written if self.closed else None,
             "end_reason": self.end_reason,
             "metadata": self.metadata,
         }
@@ -321,9 +468,20 @@ class RunLog:
         if not isinstance(reason, str) or not reason:
             raise ParameterError("run log end reason", reason, "a non-empty string")
         try:
+            if self._thread is not None:  # every queued row into the file, then fsync
+                self._thread.finish(timeout_s=10.0)
+                lost = self.rows - self._thread.written
+                if self._thread.error is not None or self._thread.is_alive() or lost:
+                    why = (f"{self._thread.error}" if self._thread.error is not None
+                           else "it did not finish within 10 s")
+                    reason += (f"; the run log's writer failed ({why}): {lost} of "
+                               f"{self.rows} rows are not in the file")
             self._sync()
         finally:
-            self._file.close()
+            # A writer still stuck in a write keeps its descriptor: closed under it, the
+            # number could be reused by another file, which its write would then reach.
+            if self._thread is None or not self._thread.is_alive():
+                self._file.close()
             self.closed = True
             self.end_reason = reason
             self.ended = _now()
@@ -671,3 +829,117 @@ def read_log(path) -> RunLogData:
         notes=tuple(notes),
         n_actuators=n_actuators,
     )
+
+
+class LogTail:
+    """A run log followed while it is written: the rows appended since the last call.
+
+    The same file format as :func:`read_log` (whose checks it shares: the header, the
+    standard columns of its pumps, numbers where numbers belong), read incrementally from
+    the file's end: only complete lines (a row the writer has not finished waits for the
+    next call).  For a live view of a run (``bellowpair watch``): it only reads, never
+    locks, and a log that does not exist yet is waited for.
+
+    Parameters
+    ----------
+    path : str or Path
+        The CSV; its sidecar gives :meth:`end_reason`.
+
+    Attributes
+    ----------
+    header : list of str or None
+        The columns, once the header line is there.
+    text_columns : frozenset
+        Columns holding text (``phase``, and extra columns whose first value is not a
+        number); every other column reads as floats.
+    rows : int
+        Rows read so far.
+    restarts : int
+        How often the file was replaced or truncated under it (a new run into the same
+        path, ``--overwrite``): each time it starts again from the new file's header.
+    """
+
+    def __init__(self, path):
+        self.path = Path(path)
+        self.restarts = 0
+        self._inode = None
+        self._reset()
+
+    def _reset(self) -> None:
+        self.header: list | None = None
+        self.text_columns: frozenset = frozenset()
+        self.rows = 0
+        self._offset = 0
+        self._rest = b""
+
+    def read_new(self) -> dict:
+        """``{column: list}`` of the complete rows appended since the last call (empty
+        lists, or ``{}`` before the header is written).
+
+        Raises
+        ------
+        RunLogError
+            A header or a row :func:`read_log` would refuse (line and column named).
+        """
+        try:
+            with open(self.path, "rb") as f:
+                st = os.fstat(f.fileno())
+                if self._inode is not None and (st.st_ino != self._inode
+                                                or st.st_size < self._offset):
+                    self._reset()  # another run's log now: from its header
+                    self.restarts += 1
+                self._inode = st.st_ino
+                f.seek(self._offset)
+                data = f.read()
+        except FileNotFoundError:
+            return {}
+        self._offset += len(data)
+        data = self._rest + data
+        cut = data.rfind(b"\n")
+        if cut < 0:
+            self._rest = data
+            return {} if self.header is None else {c: [] for c in self.header}
+        lines, self._rest = data[:cut + 1].decode("utf-8"), data[cut + 1:]
+        records = list(csv.reader(io.StringIO(lines, newline="")))
+        if self.header is None:
+            self.header = records.pop(0)
+            missing = [c for c in standard_columns(_actuators_in(self.header))
+                       if c not in self.header]
+            if missing:
+                raise RunLogError(self.path, f"missing required column(s) "
+                                             f"{', '.join(missing)}", name="run log columns",
+                                  value=missing, allowed="a RunLog's header", line=1)
+        out = {c: [] for c in self.header}
+        first = self.rows + 2  # the file's line number of the first new row
+        for k, record in enumerate(records):
+            if len(record) != len(self.header):
+                raise RunLogError(self.path, f"{len(record)} fields, the header has "
+                                             f"{len(self.header)}", name="run log row",
+                                  value=len(record), allowed=f"{len(self.header)} fields",
+                                  line=first + k)
+            for c, v in zip(self.header, record):
+                out[c].append(v)
+        if records and self.rows == 0:
+            standard = set(standard_columns(_actuators_in(self.header)))
+            texts = set()
+            for c in self.header:
+                if c in standard:
+                    continue
+                try:
+                    float(out[c][0])
+                except ValueError:
+                    texts.add(c)
+            self.text_columns = frozenset(texts)
+        for c in self.header:
+            if c not in self.text_columns:
+                out[c] = _parse_floats(self.path, c, out[c], first).tolist()
+        self.rows += len(records)
+        return out
+
+    def end_reason(self) -> str | None:
+        """Why the run ended (its sidecar's), or None while it runs (or without one)."""
+        try:
+            meta = json.loads(sidecar_path(self.path).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return None
+        return meta.get("end_reason") if isinstance(meta, dict) else None

@@ -206,7 +206,8 @@ class SetpointSchedule:
         ParameterError
             ``t_s`` negative or not finite.
         """
-        t_s = real("setpoint time t_s", t_s, lambda t: t >= 0, ">= 0 s since the start")
+        if not (type(t_s) is float and 0.0 <= t_s < math.inf):  # (the loop's: a float)
+            t_s = real("setpoint time t_s", t_s, lambda t: t >= 0, ">= 0 s since the start")
         i = bisect.bisect_right(self._times, t_s) - 1
         t_i, x_i = self.breakpoints[i]
         if i > 0 and t_s < t_i + self.ramp_s:

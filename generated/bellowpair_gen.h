@@ -197,6 +197,96 @@ int bp_controller_floor_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casad
 #define bp_controller_floor_SZ_RES 4
 #define bp_controller_floor_SZ_IW 0
 #define bp_controller_floor_SZ_W 0
+int bp_cycle(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int bp_cycle_checkout(void);
+void bp_cycle_release(int mem);
+void bp_cycle_incref(void);
+void bp_cycle_decref(void);
+casadi_int bp_cycle_n_in(void);
+casadi_int bp_cycle_n_out(void);
+casadi_real bp_cycle_default_in(casadi_int i);
+const char* bp_cycle_name_in(casadi_int i);
+const char* bp_cycle_name_out(casadi_int i);
+const casadi_int* bp_cycle_sparsity_in(casadi_int i);
+const casadi_int* bp_cycle_sparsity_out(casadi_int i);
+int bp_cycle_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int bp_cycle_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define bp_cycle_SZ_ARG 40
+#define bp_cycle_SZ_RES 23
+#define bp_cycle_SZ_IW 0
+#define bp_cycle_SZ_W 0
+int bp_cycle_matching(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int bp_cycle_matching_checkout(void);
+void bp_cycle_matching_release(int mem);
+void bp_cycle_matching_incref(void);
+void bp_cycle_matching_decref(void);
+casadi_int bp_cycle_matching_n_in(void);
+casadi_int bp_cycle_matching_n_out(void);
+casadi_real bp_cycle_matching_default_in(casadi_int i);
+const char* bp_cycle_matching_name_in(casadi_int i);
+const char* bp_cycle_matching_name_out(casadi_int i);
+const casadi_int* bp_cycle_matching_sparsity_in(casadi_int i);
+const casadi_int* bp_cycle_matching_sparsity_out(casadi_int i);
+int bp_cycle_matching_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int bp_cycle_matching_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define bp_cycle_matching_SZ_ARG 40
+#define bp_cycle_matching_SZ_RES 23
+#define bp_cycle_matching_SZ_IW 0
+#define bp_cycle_matching_SZ_W 0
+int bp_cycle_printed(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int bp_cycle_printed_checkout(void);
+void bp_cycle_printed_release(int mem);
+void bp_cycle_printed_incref(void);
+void bp_cycle_printed_decref(void);
+casadi_int bp_cycle_printed_n_in(void);
+casadi_int bp_cycle_printed_n_out(void);
+casadi_real bp_cycle_printed_default_in(casadi_int i);
+const char* bp_cycle_printed_name_in(casadi_int i);
+const char* bp_cycle_printed_name_out(casadi_int i);
+const casadi_int* bp_cycle_printed_sparsity_in(casadi_int i);
+const casadi_int* bp_cycle_printed_sparsity_out(casadi_int i);
+int bp_cycle_printed_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int bp_cycle_printed_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define bp_cycle_printed_SZ_ARG 40
+#define bp_cycle_printed_SZ_RES 23
+#define bp_cycle_printed_SZ_IW 0
+#define bp_cycle_printed_SZ_W 0
+int bp_cycle_cocontraction(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int bp_cycle_cocontraction_checkout(void);
+void bp_cycle_cocontraction_release(int mem);
+void bp_cycle_cocontraction_incref(void);
+void bp_cycle_cocontraction_decref(void);
+casadi_int bp_cycle_cocontraction_n_in(void);
+casadi_int bp_cycle_cocontraction_n_out(void);
+casadi_real bp_cycle_cocontraction_default_in(casadi_int i);
+const char* bp_cycle_cocontraction_name_in(casadi_int i);
+const char* bp_cycle_cocontraction_name_out(casadi_int i);
+const casadi_int* bp_cycle_cocontraction_sparsity_in(casadi_int i);
+const casadi_int* bp_cycle_cocontraction_sparsity_out(casadi_int i);
+int bp_cycle_cocontraction_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int bp_cycle_cocontraction_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define bp_cycle_cocontraction_SZ_ARG 42
+#define bp_cycle_cocontraction_SZ_RES 23
+#define bp_cycle_cocontraction_SZ_IW 0
+#define bp_cycle_cocontraction_SZ_W 0
+int bp_cycle_floor(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int bp_cycle_floor_checkout(void);
+void bp_cycle_floor_release(int mem);
+void bp_cycle_floor_incref(void);
+void bp_cycle_floor_decref(void);
+casadi_int bp_cycle_floor_n_in(void);
+casadi_int bp_cycle_floor_n_out(void);
+casadi_real bp_cycle_floor_default_in(casadi_int i);
+const char* bp_cycle_floor_name_in(casadi_int i);
+const char* bp_cycle_floor_name_out(casadi_int i);
+const casadi_int* bp_cycle_floor_sparsity_in(casadi_int i);
+const casadi_int* bp_cycle_floor_sparsity_out(casadi_int i);
+int bp_cycle_floor_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int bp_cycle_floor_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define bp_cycle_floor_SZ_ARG 43
+#define bp_cycle_floor_SZ_RES 23
+#define bp_cycle_floor_SZ_IW 0
+#define bp_cycle_floor_SZ_W 0
 void bellowpair_gen_casadi_version(int* major, int* minor, int* patch);
 int bellowpair_gen_casadi_int_size(void);
 int bellowpair_gen_casadi_real_size(void);

@@ -59,6 +59,18 @@ class Backend:
     def tan(self, z):
         raise NotImplementedError
 
+    def floor(self, z):
+        """The largest integer not above ``z``."""
+        raise NotImplementedError
+
+    def fabs(self, z):
+        raise NotImplementedError
+
+    def if_else(self, condition, then, otherwise):
+        """``then`` where ``condition`` holds, else ``otherwise`` (CasADi evaluates both and
+        selects; a NaN in the branch not taken does not reach the result)."""
+        raise NotImplementedError
+
     def softmin(self, values, width):
         """The smooth minimum ``-w log(sum_j exp(-v_j/w))`` of ``values`` (``n`` scalars,
         Pa) with the width ``w > 0`` (Pa): never above ``min_j v_j`` and at most ``w log n``
@@ -126,6 +138,15 @@ class _CasadiBackend(Backend):
     def tan(self, z):
         return self.ca.tan(z)
 
+    def floor(self, z):
+        return self.ca.floor(z)
+
+    def fabs(self, z):
+        return self.ca.fabs(z)
+
+    def if_else(self, condition, then, otherwise):
+        return self.ca.if_else(condition, then, otherwise)
+
     def softmin(self, values, width):
         ca = self.ca
         low = values[0]
@@ -184,6 +205,15 @@ class _SympyBackend(Backend):
 
     def tan(self, z):
         return self.sp.tan(z)
+
+    def floor(self, z):
+        return self.sp.floor(z)
+
+    def fabs(self, z):
+        return self.sp.Abs(z)
+
+    def if_else(self, condition, then, otherwise):
+        return self.sp.Piecewise((then, condition), (otherwise, True))
 
     def softmin(self, values, width):
         total = sum((self.sp.exp(-v / width) for v in values), 0)

@@ -36,8 +36,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from .backend import inverse, matvec, solve_linear
-from .plant import (areas, dynamics, gradient, hamiltonian, mass, n_actuators, potential,
-                    volumes)
+from .plant import (areas, bulk_moduli, dynamics, gradient, hamiltonian, mass, n_actuators,
+                    potential, volumes)
 
 __all__ = [
     "LAWS",
@@ -119,7 +119,8 @@ def observer_rate(x, p, P, F_hat, prm, be):
     """Eq. (9): ``dF_hat/dt``, N/s.  ``x, p`` and the ``P_j`` must be symbols."""
     grad = gradient(hamiltonian(x, p, P, prm, be), [x, p, *P], be)
     dxH, dpH, dPH = grad[0], grad[1], grad[2:]
-    G0 = [prm.Gamma0 * A / V for A, V in zip(areas(x, prm, be), volumes(x, prm, be))]
+    G0 = [G * A / V for G, A, V in zip(bulk_moduli(prm), areas(x, prm, be),
+                                        volumes(x, prm, be))]
     b = beta(p, prm)
     if len(P) == 2:
         # The pair, grouped as it always was (so the generated C stays byte-identical).
@@ -250,7 +251,7 @@ def control_law(x, p, P, F_hat, x_star, prm, be):
     """The shipped law: the pressure rows of open loop (7) = :func:`closed_loop`, solved for
     ``U_1 ... U_N``.
 
-    It is the law of :func:`control_law_matching` plus ``V_j/Gamma0 * dF_hat/dt / (N A_j)``:
+    It is the law of :func:`control_law_matching` plus ``V_j/Gamma0_j * dF_hat/dt / (N A_j)``:
     feed-forward of the observer, so the pressures follow the force estimate.  m^3/s.
     """
     return _solve_pressure_rows(x, p, P, F_hat, x_star, prm, be, "shipped")
@@ -273,9 +274,9 @@ def control_law_printed(x, p, P, F_hat, x_star, prm, be):
     M = mass(x, prm, be)
     s = varsigma(x, P, F_hat, x_star, prm, be)
     ds_dx = be.diff(s, x)
-    return tuple(A * p / M - V / prm.Gamma0 * ((1 + prm.k_m * ds_dx) / (n * A) * p / M
-                                               + prm.k_i / A * s)
-                 for V, A in zip(volumes(x, prm, be), areas(x, prm, be)))
+    return tuple(A * p / M - V / G * ((1 + prm.k_m * ds_dx) / (n * A) * p / M
+                                      + prm.k_i / A * s)
+                 for V, A, G in zip(volumes(x, prm, be), areas(x, prm, be), bulk_moduli(prm)))
 
 
 def lyapunov_function(x, p, P, F_hat, x_star, F, prm, be):

@@ -3,7 +3,8 @@
 - position: the model file's axis, open (the paper's ``-x0 < x < x_M - x0``: the square
   roots of eq. (3));
 - pressures: ``-P_atm <= P <= P_max`` with ``P_max = pressure_ratio * Gamma0`` (Assumption 3,
-  ``|P| << Gamma0``; default ratio 1e-3, i.e. 2 MPa for water);
+  ``|P| << Gamma0``; default ratio 1e-3, i.e. 2 MPa for water; where each actuator has its
+  own bulk modulus, the smallest);
 - every other input: finite.
 
 Everything downstream (the compiled extension, simulation, the rig) checks against this.
@@ -17,6 +18,7 @@ from dataclasses import dataclass
 from .errors import EnvelopeError
 from .validate import real
 from .params import ModelParams
+from .plant import bulk_moduli
 
 __all__ = ["Bound", "Envelope"]
 
@@ -68,7 +70,9 @@ class Envelope:
     def from_params(cls, phys, pressure_ratio: float = 1e-3) -> "Envelope":
         """The envelope of ``phys`` (a :class:`PhysicalParams`: the paper's pair, or a
         :class:`~.params.ModelParams`: its model file's axis at its values);
-        ``pressure_ratio`` sets ``P_max = ratio * Gamma0``."""
+        ``pressure_ratio`` sets ``P_max = ratio * Gamma0`` (the smallest actuator's bulk
+        modulus where each has its own: :func:`~.plant.bulk_moduli`)."""
+
         real("Envelope.pressure_ratio", pressure_ratio, lambda v: 0 < v < 1, "in (0, 1)")
         if isinstance(phys, ModelParams):
             x_lo, x_hi = phys.model.axis(phys.values)
@@ -76,7 +80,8 @@ class Envelope:
             x_lo, x_hi = -phys.x0, phys.x_M - phys.x0
         return cls(
             x=Bound(x_lo, x_hi, "m"),
-            pressure=Bound(-phys.P_atm, pressure_ratio * phys.Gamma0, "Pa", True, True),
+            pressure=Bound(-phys.P_atm, pressure_ratio * min(bulk_moduli(phys)), "Pa",
+                           True, True),
         )
 
     def bound(self, kind: str, unit: str = "") -> Bound:

@@ -6,10 +6,15 @@ function ``V_j(x)`` per actuator, SI units throughout (``model/paper_bellows.tom
 paper's pair)::
 
     [model]        name, description
-    [parameters]   NAME = number           Gamma0, rho, R, m required
+    [parameters]   NAME = number           rho, R, m required, and Gamma0 unless every
+                                           actuator names its own bulk_modulus
     [definitions]  NAME = "expression"     evaluated in order
     [axis]         x_min, x_max = "expression"   the model holds on the open (x_min, x_max)
-    [[actuator]]   name, volume = "expression of x"   one table per actuator, in state order
+    [[actuator]]   name, volume = "expression of x"   one table per actuator, in state order;
+                   optionally bulk_modulus = "NAME" (the parameter that is this actuator's
+                   effective bulk modulus, Pa; default "Gamma0") and dead_volume = "NAME"
+                   (the parameter that is its dead volume, m^3, for identification;
+                   default "V0" where the volume uses a parameter V0)
     [potential]    energy = "expression of x"   optional: a conservative force's energy, J
                    (a spring: "k_s*(x - x_s)**2/2"); it joins the Hamiltonian
     [units]        NAME = "unit"            optional: a parameter's unit, for the manifest
@@ -59,12 +64,18 @@ from .validate import real
 
 __all__ = ["Expr", "ActuatorSpec", "ModelFile", "load_model", "compile_expression",
            "FUNCTIONS", "REQUIRED_PARAMETERS", "PAPER_MODEL", "AXIS_SAMPLES", "AXIS_INSET",
-           "FrozenTable", "IDENTIFICATION_KEYS"]
+           "FrozenTable", "IDENTIFICATION_KEYS", "DEFAULT_BULK_MODULUS",
+           "DEFAULT_DEAD_VOLUME"]
 
 #: The functions an expression may call (one argument each), as backend methods.
 FUNCTIONS = ("sqrt", "exp", "log", "sin", "cos", "tan", "tanh")
-#: The parameters every model needs (bulk modulus, density, damping, moving mass; SI).
+#: The parameters every model needs (bulk modulus, density, damping, moving mass; SI); the
+#: bulk modulus ``Gamma0`` only where an actuator has no ``bulk_modulus`` of its own.
 REQUIRED_PARAMETERS = ("Gamma0", "rho", "R", "m")
+#: The bulk modulus of an actuator that names none (eq. (4)'s ``Gamma0``).
+DEFAULT_BULK_MODULUS = "Gamma0"
+#: The dead volume of an actuator that names none, where its volume uses this parameter.
+DEFAULT_DEAD_VOLUME = "V0"
 #: Names an expression may use besides the parameters and definitions.
 AXIS_VARIABLE = "x"
 CONSTANTS = ("pi",)
@@ -81,7 +92,7 @@ _POTENTIAL_KEYS = ("energy",)
 REQUIRED_UNITS = {"Gamma0": "Pa", "rho": "kg/m^3", "R": "N*s/m", "m": "kg"}
 _MODEL_KEYS = ("name", "description")
 _AXIS_KEYS = ("x_min", "x_max")
-_ACTUATOR_KEYS = ("name", "volume")
+_ACTUATOR_KEYS = ("name", "volume", "bulk_modulus", "dead_volume")
 #: The keys of ``[identification]`` that have a meaning (all optional; any other key is
 #: free-form data): the parameters the fit identified (their values are the file's
 #: ``[parameters]``), and the syringe's bore it identified [mm].
@@ -276,11 +287,15 @@ _GRAMMAR = ("an expression of numbers, names, pi, + - * / **, parentheses and "
 
 @dataclass(frozen=True)
 class ActuatorSpec:
-    """One actuator of a model file: its name (the pump's handshake key on the rig) and its
-    volume ``V(x)`` [m^3]."""
+    """One actuator of a model file: its name (the pump's handshake key on the rig), its
+    volume ``V(x)`` [m^3], the parameter that is its effective bulk modulus ``Gamma0_j`` [Pa]
+    (eqs. (4), (6), (7)) and the parameter that is its dead volume [m^3] (``None``: none
+    named; identification estimates it when there is one)."""
 
     name: str
     volume: Expr
+    bulk_modulus: str = DEFAULT_BULK_MODULUS
+    dead_volume: str | None = None
 
 
 class FrozenTable(Mapping):
@@ -381,12 +396,39 @@ class ModelFile:
         return len(self.actuators)
 
     @property
+    def bulk_moduli(self) -> tuple:
+        """The parameter that is each actuator's bulk modulus, in the state's order."""
+        return tuple(a.bulk_modulus for a in self.actuators)
+
+    @property
+    def dead_volumes(self) -> tuple:
+        """The parameter that is each actuator's dead volume (``None`` where none is)."""
+        return tuple(a.dead_volume for a in self.actuators)
+
+    def role(self, parameter: str) -> str:
+        """What ``parameter`` is: ``"Gamma0"`` (an actuator's bulk modulus), ``"V0"`` (an
+        actuator's dead volume), else its own name (how a mismatch, an identification goal
+        or a truth's range treats it: the paper's ``Gamma0`` and ``V0`` stand for each
+        actuator's own)."""
+        if parameter in self.bulk_moduli:
+            return DEFAULT_BULK_MODULUS
+        if parameter in self.dead_volumes:
+            return DEFAULT_DEAD_VOLUME
+        return parameter
+
+    @property
     def actuator_names(self) -> tuple:
         return tuple(a.name for a in self.actuators)
 
     def unit(self, parameter: str) -> str:
-        """A parameter's unit: the required ones' are known, the others' from ``[units]``."""
-        return REQUIRED_UNITS.get(parameter) or dict(self.units).get(parameter, "SI")
+        """A parameter's unit: the required ones' and the bulk moduli's are known, the
+        others' from ``[units]`` (a dead volume's: m^3 unless ``[units]`` says)."""
+        if parameter in self.bulk_moduli:
+            return "Pa"
+        known = REQUIRED_UNITS.get(parameter) or dict(self.units).get(parameter)
+        if known is None and parameter in self.dead_volumes:
+            return "m^3"
+        return known or "SI"
 
     def axis(self, parameters: dict | None = None) -> tuple:
         """``(x_min, x_max)`` [m] with the parameters' values replaced by ``parameters``
@@ -444,6 +486,19 @@ class ModelFile:
         return tuple(be.diff(v, x) for v in self.volumes(x, be, parameters))
 
 
+def _depends_on(expr: Expr, definitions) -> frozenset:
+    """The names ``expr`` uses, through the definitions it uses too."""
+    defined = dict(definitions)
+    out, todo = set(), list(expr.names())
+    while todo:
+        name = todo.pop()
+        if name not in out:
+            out.add(name)
+            if name in defined:
+                todo.extend(defined[name].names())
+    return frozenset(out)
+
+
 def _exact(be, value: float):
     # The decimal the file wrote (a float's shortest round trip: 0.02 is 1/50), as the
     # numbers inside expressions are read.
@@ -488,11 +543,17 @@ def load_model(path) -> ModelFile:
         _name(where, "parameters", key)
         parameters[key] = real(f"{where}: parameters.{key}", value, None,
                                "a finite number (SI)")
-    missing = [k for k in REQUIRED_PARAMETERS if k not in parameters]
+    actuators = data.get("actuator")
+    own_moduli = (isinstance(actuators, list) and actuators
+                  and all(isinstance(t, dict) and "bulk_modulus" in t for t in actuators))
+    required = [k for k in REQUIRED_PARAMETERS if not (own_moduli and k == DEFAULT_BULK_MODULUS)]
+    missing = [k for k in required if k not in parameters]
     if missing:
         raise ParameterError(f"{where}: parameters", sorted(parameters),
-                             f"the required {', '.join(REQUIRED_PARAMETERS)} (missing "
-                             f"{', '.join(missing)})")
+                             f"the required {', '.join(required)} (missing "
+                             f"{', '.join(missing)}"
+                             + ("; Gamma0 is the bulk modulus of every actuator that names no "
+                                "bulk_modulus of its own)" if "Gamma0" in missing else ")"))
 
     known = set(parameters)
     definitions = []
@@ -519,7 +580,6 @@ def load_model(path) -> ModelFile:
                 if isinstance(value, str) else None)
         ends[key] = (expr, value)
 
-    actuators = data.get("actuator")
     if not isinstance(actuators, list) or not actuators:
         raise ParameterError(f"{where}: actuator", actuators,
                              "at least one [[actuator]] table with a name and a volume")
@@ -536,8 +596,25 @@ def load_model(path) -> ModelFile:
         if act_name in seen:
             raise ParameterError(f"{at}.name", act_name, "a name no other actuator has")
         seen.add(act_name)
-        specs.append(ActuatorSpec(act_name, compile_expression(
-            f"{at}.volume", table.get("volume"), known | {AXIS_VARIABLE})))
+        volume = compile_expression(f"{at}.volume", table.get("volume"), known | {AXIS_VARIABLE})
+        uses = _depends_on(volume, definitions)
+        modulus = table.get("bulk_modulus", DEFAULT_BULK_MODULUS)
+        if not isinstance(modulus, str) or modulus not in parameters:
+            raise ParameterError(f"{at}.bulk_modulus", modulus,
+                                 f"the name of a parameter of [parameters] (its effective "
+                                 f"bulk modulus, Pa): one of {', '.join(parameters)}")
+        real(f"{where}: parameters.{modulus} (actuator {act_name!r}'s bulk modulus)",
+             parameters[modulus], lambda v: v > 0, "> 0 Pa")
+        dead = table.get("dead_volume")
+        if dead is not None and (not isinstance(dead, str) or dead not in parameters
+                                 or dead not in uses):
+            raise ParameterError(f"{at}.dead_volume", dead,
+                                 "the name of a parameter of [parameters] that its volume "
+                                 f"uses (its dead volume, m^3): one of "
+                                 f"{', '.join(n for n in parameters if n in uses) or 'none'}")
+        if dead is None and DEFAULT_DEAD_VOLUME in parameters and DEFAULT_DEAD_VOLUME in uses:
+            dead = DEFAULT_DEAD_VOLUME
+        specs.append(ActuatorSpec(act_name, volume, modulus, dead))
 
     potential = None
     if "potential" in data:

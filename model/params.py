@@ -293,8 +293,8 @@ class ModelParams:
     Raises
     ------
     ParameterError
-        An unknown parameter, a value that is not a finite number, ``Gamma0, rho, m`` not
-        > 0, ``R`` < 0, or values at which the model file's checks fail (an empty axis, a
+        An unknown parameter, a value that is not a finite number, ``Gamma0, rho, m`` or an
+        actuator's bulk modulus not > 0, ``R`` < 0, or values at which the model file's checks fail (an empty axis, a
         volume not > 0 or an area that vanishes on it: :meth:`ModelFile.check_values`).
     """
 
@@ -307,7 +307,8 @@ class ModelParams:
                 raise ParameterError(f"{name}.{key}", value, f"a parameter of "
                                      f"{model.name}: one of {', '.join(values)}")
             values[key] = real(f"{name}.{key}", value, None, "a finite number (SI)")
-        for key, unit in self._POSITIVE.items():
+        positive = dict(self._POSITIVE, **{k: "Pa" for k in model.bulk_moduli})
+        for key, unit in positive.items():
             if key in values:
                 real(f"{name}.{key}", values[key], lambda v: v > 0, f"> 0 {unit}")
         real(f"{name}.R", values["R"], lambda v: v >= 0, ">= 0 N*s/m")

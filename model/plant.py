@@ -11,7 +11,9 @@ uses; a :class:`~bellowpair.model.params.PhysicalParams` (no ``model``) means th
 file, :data:`MODEL_FILE`.
 
 State of eq. (7): position ``x`` (m), momentum ``p = M xdot`` (kg*m/s), relative pressures
-``P_1 ... P_N`` (Pa).  Inputs: flow rates ``U_1 ... U_N`` (m^3/s), external force ``F`` (N,
+``P_1 ... P_N`` (Pa); actuator ``j``'s fluid has the bulk modulus ``Gamma0_j``
+(:func:`bulk_moduli`: the paper's one ``Gamma0`` unless the model file names one per
+actuator).  Inputs: flow rates ``U_1 ... U_N`` (m^3/s), external force ``F`` (N,
 acting in ``-x``).  A model file's ``[potential]`` energy ``Phi(x)`` (a spring) joins ``H``.
 """
 
@@ -32,6 +34,7 @@ __all__ = [
     "volume_of_angle",
     "volumes",
     "areas",
+    "bulk_moduli",
     "mass",
     "internal_energy",
     "hamiltonian",
@@ -109,6 +112,17 @@ def areas(x, prm, be):
     return tuple(be.diff(V, x) for V in volumes(x, prm, be))
 
 
+def bulk_moduli(prm) -> tuple:
+    """Each actuator's effective bulk modulus ``Gamma0_j`` [Pa] (eqs. (4), (6), (7)), in the
+    state's order: the parameter its model file names (``bulk_modulus``; by default the
+    paper's one ``Gamma0`` for all)."""
+    if getattr(prm, "model", None) is None and MODEL_FILE == PAPER_MODEL:
+        # The paper's pair: its one Gamma0 for both, without reading its file (the compiled
+        # path's envelope needs this and imports no sympy).
+        return (prm.Gamma0, prm.Gamma0)
+    return tuple(getattr(prm, name) for name in model_of(prm).bulk_moduli)
+
+
 def mass(x, prm, be):
     """Eq. (5): total moving mass ``M = m + rho (V_1 + ... + V_N)``, kg."""
     M = prm.m
@@ -117,9 +131,10 @@ def mass(x, prm, be):
     return M
 
 
-def internal_energy(P, V, prm, be):
-    """Eq. (4): internal energy of fluid at relative pressure ``P`` in volume ``V``, J."""
-    return (-P + prm.Gamma0 * be.expm1(P / prm.Gamma0)) * V
+def internal_energy(P, V, Gamma0, be):
+    """Eq. (4): internal energy of fluid at relative pressure ``P`` in volume ``V`` of bulk
+    modulus ``Gamma0`` (the actuator's, :func:`bulk_moduli`), J."""
+    return (-P + Gamma0 * be.expm1(P / Gamma0)) * V
 
 
 def hamiltonian(x, p, P, prm, be):
@@ -128,8 +143,8 @@ def hamiltonian(x, p, P, prm, be):
     Vs = volumes(x, prm, be)
     _check_count("P", P, Vs)
     H = p ** 2 / (2 * mass(x, prm, be))
-    for Pj, Vj in zip(P, Vs):
-        H = H + internal_energy(Pj, Vj, prm, be)
+    for Pj, Vj, Gj in zip(P, Vs, bulk_moduli(prm)):
+        H = H + internal_energy(Pj, Vj, Gj, be)
     Phi = potential(x, prm, be)
     return H if Phi is None else H + Phi
 
@@ -148,7 +163,7 @@ def structure_matrix(x, prm, be):
     """Eq. (7): the interconnection-minus-damping matrix ``J - R``, ``(N+2) x (N+2)`` nested
     lists, rows and columns ordered ``(x, p, P_1, ..., P_N)``.  ``x`` must be a symbol."""
     Vs = volumes(x, prm, be)
-    G0 = [prm.Gamma0 * A / V for A, V in zip(areas(x, prm, be), Vs)]
+    G0 = [G * A / V for G, A, V in zip(bulk_moduli(prm), areas(x, prm, be), Vs)]
     n = len(Vs)
     rows = [[0, 1] + [0] * n, [-1, -prm.R] + G0]
     for j in range(n):
@@ -157,10 +172,10 @@ def structure_matrix(x, prm, be):
 
 
 def input_vector(x, U, F, prm, be):
-    """Eq. (7): the input term ``(0, -F, Gamma0 U_1/V_1, ..., Gamma0 U_N/V_N)``."""
+    """Eq. (7): the input term ``(0, -F, Gamma0_1 U_1/V_1, ..., Gamma0_N U_N/V_N)``."""
     Vs = volumes(x, prm, be)
     _check_count("U", U, Vs)
-    return [0, -F] + [prm.Gamma0 * Uj / Vj for Uj, Vj in zip(U, Vs)]
+    return [0, -F] + [G * Uj / Vj for G, Uj, Vj in zip(bulk_moduli(prm), U, Vs)]
 
 
 def dynamics(x, p, P, U, F, prm, be):
@@ -180,9 +195,9 @@ def dynamics(x, p, P, U, F, prm, be):
 
 
 def pressure_dynamics(x, xdot, U, prm, be):
-    """Eq. (6): ``P_j dot = Gamma0 (U_j - A_j xdot)/V_j``, Pa/s, ``j = 1..N``.  ``x`` must be
-    a symbol."""
+    """Eq. (6): ``P_j dot = Gamma0_j (U_j - A_j xdot)/V_j``, Pa/s, ``j = 1..N``.  ``x`` must
+    be a symbol."""
     Vs = volumes(x, prm, be)
     _check_count("U", U, Vs)
-    return tuple(prm.Gamma0 * (Uj - Aj * xdot) / Vj
-                 for Uj, Aj, Vj in zip(U, areas(x, prm, be), Vs))
+    return tuple(G * (Uj - Aj * xdot) / Vj
+                 for G, Uj, Aj, Vj in zip(bulk_moduli(prm), U, areas(x, prm, be), Vs))

@@ -59,6 +59,8 @@ def real(name: str, value, ok=None, allowed: str = "") -> float:
     allowed : str
         What ``ok`` allows, in words with the unit, e.g. ``"> 0 Hz"``.
     """
+    if type(value) is float and ok is None and math.isfinite(value):
+        return value  # the host loop's hot path: a float, nothing more to check
     if not is_real(value):
         raise ParameterError(name, value, _typed("a real number", allowed))
     number = float(value)

@@ -22,6 +22,8 @@ from bellowpair.model.errors import ParameterError
 #: Seconds of control per host-loop run in the smoke run (the command's --quick: 3 s and 1.5 s).
 CONTROL_S = 0.5
 SWEEP_RATES_HZ = (400.0,)
+#: The sweep benchmark's points in the smoke run: the scaling runs', the large run's.
+SWEEP_POINTS = (1200, 2400)
 
 
 @pytest.fixture(scope="module")
@@ -33,9 +35,11 @@ def quick_bench(tmp_path_factory, repo):
     real_run = bench._host_loop_run
     out = tmp_path_factory.mktemp("bench") / "bench.json"
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(bench, "_host_loop_run", lambda rate_hz, control_s, workdir, variant:
-                   real_run(rate_hz, min(control_s, CONTROL_S), workdir, variant))
+        mp.setattr(bench, "_host_loop_run",
+                   lambda rate_hz, control_s, workdir, variant, **kw:
+                   real_run(rate_hz, min(control_s, CONTROL_S), workdir, variant, **kw))
         mp.setattr(bench, "QUICK_SWEEP_RATES_HZ", SWEEP_RATES_HZ)
+        mp.setattr(bench, "SWEEP_BENCH_POINTS", {True: SWEEP_POINTS})
         printed = io.StringIO()
         with contextlib.redirect_stdout(printed):
             status = main(["bench", "--quick", "--repo", str(repo), "--out", str(out),
@@ -73,6 +77,17 @@ def test_bench_quick_writes_every_figure(quick_bench):
     assert batch["n"] == 100 and batch["mismatch"] is False
     assert batch["settled_fraction"] == 1.0 and batch["worst_final_error_m"] < 1e-6
     assert batch["mismatch_study"]["mismatch"] is True
+    sw = doc["sweep"]
+    assert (sw["points"], sw["large_points"]) == SWEEP_POINTS
+    assert sw["scaling_2_over_1"] == pytest.approx(sw["one_worker_s"] / sw["two_workers_s"])
+    assert sw["one_worker_s"] == min(sw["runs_s"]["1a"], sw["runs_s"]["1b"])
+    assert sw["overhead_over_threads"] == pytest.approx(
+        sw["one_worker_s"] / sw["threads_one_thread_s"] - 1)
+    assert sw["large_points_per_s"] == pytest.approx(2400 / sw["large_s"], rel=1e-6)
+    assert 1 <= len(sw["large_workers"]) <= 2
+    assert sum(w["chunks"] for w in sw["large_workers"]) == 12  # 2400 points, 200 a chunk
+    assert all(0 < w["first_rss_mb"] <= w["max_rss_mb"] for w in sw["large_workers"])
+    assert "sweep: 2400 points, 2 embedded workers" in stdout
     assert "not_measured" not in doc
     assert "controller step: raw generated C" in stdout
     _check_host_loop(doc["host_loop"], doc["controller_step"]["extension_ns"])
@@ -144,6 +159,31 @@ def _check_host_loop(hl, extension_ns):
     assert 0 < hl["typical_exchange_bytes"] <= (hl["link"]["request_bytes"]
                                                 + hl["link"]["reply_bytes"])
     assert hl["link_limit_typical_hz"] >= hl["link_limit_hz"]
+    # The Python cycle beside the C one at the paper's rate, in the same run.
+    py = hl["paper_rate_python"]
+    assert py["rate_hz"] == PAPER_RATE_HZ and py["status"] == "completed"
+    assert hl["compute_python_p99_s"] == py["compute_p99_s"]
+    assert hl["compute_p99_python_over_c"] == pytest.approx(
+        py["compute_p99_s"] / paper["compute_p99_s"])
+    assert hl["log_write_thread"] == paper["parts"]["log_write"]
+    assert hl["log_write_inline"] == py["parts"]["log_write"]
+    assert set(hl["compare"]) == set(bench.QUICK_PATHS)
+    for run in hl["compare"].values():
+        assert run["overrun_fraction"] == run["control_overruns"] / run["control_cycles"]
+    for q in hl["cold_cycle"].values():
+        assert 0 < q["p50_s"] <= q["p99_s"] <= q["max_s"]
+    # The live page open at the paper's rate (and the highest sustained one), or why not.
+    page = hl["page"]
+    if page["measured"]:
+        assert page["rates"][0]["rate_hz"] == PAPER_RATE_HZ
+        for r in page["rates"]:
+            assert r["open"]["status"] == "completed"
+            assert r["closed"]["overrun_fraction"] == next(
+                s["overrun_fraction"] for s in hl["sweep"] if s["rate_hz"] == r["rate_hz"])
+            # The page followed the run: every row reached it.
+            assert r["open"]["page_rows"] == r["open"]["cycles"]
+    else:
+        assert "chromium" in page["why"] or "selenium" in page["why"]
 
 
 def test_link_limit_is_the_worst_case_exchange_on_the_wire():

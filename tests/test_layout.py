@@ -98,10 +98,18 @@ ALLOWED = {
     # fit simulates) and the tuning tool's verdict on the fitted rig.
     "identify": {"model", "compiled", "verify", "firmware_host", "firmware_host.emulator",
                  "firmware_host.analysis"},
+    # Sweeps: the simulation's and the rig's runs of each point, their verdicts, the
+    # figures' one style.
+    "sweep": {"model", "compiled", "verify", "sim", "firmware_host", "firmware_host.emulator",
+              "firmware_host.analysis", "identify"},
+    # The live page: the run log (firmware_host's reader) and the validators.
+    "watch": {"model", "firmware_host"},
     "bench": {"model", "codegen", "compiled", "verify", "sim", "firmware_host",
-              "firmware_host.emulator", "firmware_host.analysis", "identify"},
+              "firmware_host.emulator", "firmware_host.analysis", "identify", "sweep",
+              "watch"},
     "cli": {"model", "codegen", "compiled", "verify", "sim", "bench", "firmware_host",
-            "firmware_host.emulator", "firmware_host.analysis", "identify"},
+            "firmware_host.emulator", "firmware_host.analysis", "identify", "sweep",
+            "watch"},
 }
 UTILITIES = {"files", "stats", "bellowpair"}
 

@@ -34,6 +34,8 @@ from bellowpair.model import GAIN_PRESETS
 from bellowpair.model.modelfile import PAPER_MODEL, load_model
 from bellowpair.verify.report import collect
 
+import verify_helpers
+
 pytestmark = pytest.mark.subprocess  # models other than the paper's are compiled on demand
 
 EXAMPLES = PAPER_MODEL.parent / "examples"
@@ -48,7 +50,7 @@ CASES = {
     "piston_pair": (EXAMPLES / "piston_pair.toml", None, 1e-3, {"control.gains.k_p": 8.0},
                     50.0),
     "three_actuators": (EXAMPLES / "three_on_one_axis.toml", EMULATED_THREE_CONFIG, 1e-3, {},
-                        40.0),
+                        40.0),  # its claims: computed once (tests/verify_helpers.py)
     "one_against_a_spring": (EXAMPLES / "single_piston.toml", EMULATED_SINGLE_CONFIG, 7e-3, {},
                              40.0),
 }
@@ -71,7 +73,8 @@ def _rig_config(tmp_path, model_path, config_path):
     return path
 
 
-@pytest.mark.parametrize("case", CASES)
+@pytest.mark.parametrize("case", [pytest.param(c, marks=verify_helpers.mark)
+                                  if c == "three_actuators" else c for c in CASES])
 def test_a_model_file_goes_through_every_stage(case, tmp_path, monkeypatch):
     model_path, config_path, x_star, overrides, run_s = CASES[case]
     monkeypatch.chdir(tmp_path)  # build/models/NAME/ of the on-demand extension goes here
@@ -88,7 +91,8 @@ def test_a_model_file_goes_through_every_stage(case, tmp_path, monkeypatch):
     assert paper or manifest["model"]["actuators"] == list(model.actuator_names)
 
     # 2. verify: every shipped claim holds for this model (n/a ones are reported, not run).
-    claims, _report = collect(GAIN_PRESETS["simulation"], model=None if paper else model)
+    claims, _report = (collect(GAIN_PRESETS["simulation"]) if paper else
+                       verify_helpers.collected(GAIN_PRESETS["simulation"], model))
     failing = [c.id for c in claims if c.subject == "shipped" and not c.holds]
     assert not failing, failing
     assert any(c.id == "shipped.generated_c" and c.applicable and c.holds for c in claims)

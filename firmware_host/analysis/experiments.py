@@ -105,8 +105,8 @@ def calibrate(config: RigConfig, out_table, *, rig=None, log_path=None,
               d_max_m: float | None = None, n_per_side: int = 4, dwell_s: float = 4.0,
               ramp_s: float = 1.0, split: str = "geometry", load: str | None = None,
               overwrite: bool = False, kind: str | None = None,
-              dx_max_m: float | None = None, x_ref_m: float | None = None
-              ) -> CalibrationResult:
+              dx_max_m: float | None = None, x_ref_m: float | None = None,
+              on_cycle=None) -> CalibrationResult:
     """Run the open-loop calibration sweep on a rig of any model and save the table it gives.
 
     A staircase of levels in ``[-max, max]``
@@ -150,6 +150,9 @@ def calibrate(config: RigConfig, out_table, *, rig=None, log_path=None,
         factory's ``load_description``, if it has one).
     overwrite : bool
         Replace an existing log and table.
+    on_cycle : callable, optional
+        The host loop's ``on_cycle`` (``(t_s, duration_s)`` after every cycle): a progress
+        bar.
     kind : {"displacement", "position"}, optional
         What a level is (default: :func:`~bellowpair.firmware_host.sweep.default_level_kind`
         of the rig's model).
@@ -220,7 +223,8 @@ def calibrate(config: RigConfig, out_table, *, rig=None, log_path=None,
     with rig(config) as connected:
         result = connected.run(log_path, controller=sweep,
                                schedule=SetpointSchedule.constant(_idle_setpoint(config, sweep)),
-                               duration_s=sweep.duration_s, overwrite=overwrite, metadata=meta)
+                               duration_s=sweep.duration_s, overwrite=overwrite, metadata=meta,
+                               on_cycle=on_cycle)
     wall = time.perf_counter() - wall
     if result.status != "completed":
         raise ExperimentError(f"the calibration sweep did not complete: {result.message} "
@@ -588,7 +592,7 @@ def _clear_logs(logs: Path) -> None:
 def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
                     controllers=None, fig6_controllers=None,
                     plan: ExperimentPlan | None = None, config: RigConfig | None = None,
-                    workers: int | None = None, progress=None) -> dict:
+                    workers: int | None = None, progress=None, bar=None) -> dict:
     """Reproduce Section IV-B on the emulator: calibrate, tune the PID, run, summarize.
 
     Writes ``OUT/openloop_table.json``, with ``pid`` among the controllers ``OUT/pid.json``
@@ -624,6 +628,9 @@ def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
         1 runs them in this process.
     progress : callable, optional
         Called with one line of text per finished run.
+    bar : callable, optional
+        Called as ``bar(done, total)`` with the runs finished of all (0 before the first):
+        a progress bar.
 
     Returns
     -------
@@ -722,8 +729,16 @@ def run_experiments(out_dir, *, quick: bool = False, seeds=None, loads_g=None,
          "stiffened": files.get("stiffened", (None, None))[1]},
         indent=2, sort_keys=True) + "\n")
     jobs = [(s, config, logs / f"{s.name}.csv", files, {}) for s in specs]
-    results = run_jobs(_execute, jobs, workers=workers,
-                       on_done=lambda done: say(_progress_line(done)))
+    finished = [0]
+    tick = bar if bar is not None else (lambda done, total: None)
+    tick(0, len(jobs))
+
+    def on_done(done):
+        finished[0] += 1
+        say(_progress_line(done))
+        tick(finished[0], len(jobs))
+
+    results = run_jobs(_execute, jobs, workers=workers, on_done=on_done)
     summary = summarize(out)
     failed = [r for r in results if r["status"] != "completed"]
     if failed:

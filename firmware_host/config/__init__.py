@@ -37,8 +37,8 @@ The package: :mod:`.sections` (one dataclass per table, each validating itself),
 (the file, its keys derived from the dataclasses, overrides).
 """
 
-from .loader import (EMULATED_CONFIG, EMULATED_SINGLE_CONFIG, EMULATED_THREE_CONFIG,
-                     EXAMPLE_CONFIG, load_config, parse_override)
+from .loader import (EMULATED_CONFIG, EMULATED_PER_ACTUATOR_CONFIG, EMULATED_SINGLE_CONFIG,
+                     EMULATED_THREE_CONFIG, EXAMPLE_CONFIG, load_config, parse_override)
 from .rig import RigConfig, TuningRefused, check_actuator_keys, is_paper_model, paper_model
 from .sections import (AXES, CALIBRATION_STOP_BAND_MBAR, POSITION_SOURCES, PRESSURE_REFERENCES,
                        STEPPER_MAPPINGS, TRAVEL_MAX_STEPS, ControlConfig, FilterConfig,
@@ -46,6 +46,7 @@ from .sections import (AXES, CALIBRATION_STOP_BAND_MBAR, POSITION_SOURCES, PRESS
                        SyringeConfig)
 
 __all__ = ["EMULATED_CONFIG", "EMULATED_THREE_CONFIG", "EMULATED_SINGLE_CONFIG",
+           "EMULATED_PER_ACTUATOR_CONFIG",
            "EXAMPLE_CONFIG", "RigConfig", "PumpConfig", "SyringeConfig",
            "ControlConfig", "FilterConfig", "SafetyConfig", "FirmwareConfig", "PositionConfig",
            "SetpointConfig", "TuningRefused", "load_config", "parse_override",

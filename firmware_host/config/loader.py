@@ -32,7 +32,8 @@ from .sections import (ControlConfig, FilterConfig, FirmwareConfig, PositionConf
                        PumpConfig, SafetyConfig, SetpointConfig, SyringeConfig)
 
 __all__ = ["EMULATED_CONFIG", "EXAMPLE_CONFIG", "EMULATED_THREE_CONFIG",
-           "EMULATED_SINGLE_CONFIG", "load_config", "parse_override"]
+           "EMULATED_SINGLE_CONFIG", "EMULATED_PER_ACTUATOR_CONFIG", "load_config",
+           "parse_override"]
 
 _HERE = Path(__file__).resolve().parent.parent
 #: The emulated rig's configuration (``bellowpair emulate``, ``rig-demo``, ``experiments``).
@@ -40,9 +41,11 @@ EMULATED_CONFIG = _HERE / "rig_emulated.toml"
 #: A complete, commented configuration for the paper's rig.
 EXAMPLE_CONFIG = _HERE / "rig_example.toml"
 #: Emulated rigs of other model files: three pistons on one axis (N = 3), and one piston
-#: against a spring (N = 1).
+#: against a spring (N = 1); the paper's pair with each bellows' own bulk modulus and dead
+#: volume.
 EMULATED_THREE_CONFIG = _HERE / "rig_emulated_three.toml"
 EMULATED_SINGLE_CONFIG = _HERE / "rig_emulated_single.toml"
+EMULATED_PER_ACTUATOR_CONFIG = _HERE / "rig_emulated_per_actuator.toml"
 
 _REQUIRED = object()
 

@@ -26,6 +26,8 @@ __all__ = ["PumpConfig", "SyringeConfig", "ControlConfig", "FilterConfig", "Safe
            "PRESSURE_REFERENCES", "POSITION_SOURCES", "AXES", "TRAVEL_MAX_STEPS",
            "CALIBRATION_STOP_BAND_MBAR", "PRESSURE_CUTOFF_OFF"]
 
+#: How the control cycle is computed (``control.cycle``).
+CYCLES = ("compiled", "python")
 STEPPER_MAPPINGS = ("gain", "min_jerk_2dt")
 #: What the pressures P1 .. PN are relative to (ControlConfig.pressure_reference).
 PRESSURE_REFERENCES = ("start", "atmosphere")
@@ -196,6 +198,13 @@ class ControlConfig:
         within ``w log N`` above the floor).
     k_c : float
         The co-contraction laws' decay rate of the null-space coordinates [1/s], > 0.
+    cycle : {"compiled", "python"}
+        How the energy-shaping controller's control cycle is computed: ``"compiled"`` (the
+        default) in one generated C function (``bp_cycle*``: the velocity and pressure
+        filters, the observer, the law, Remark 2, whole steps, the clamps and the envelope
+        checks; anything out of the ordinary is handed to the Python path, which decides),
+        ``"python"`` the reference path, function by function.  The two give the same
+        doubles.  Other controllers always run in Python.
     """
 
     gains: Gains
@@ -212,6 +221,7 @@ class ControlConfig:
     pressure_floor_pa: float = LAW_INPUT_DEFAULTS["P_floor"]
     floor_width_pa: float = LAW_INPUT_DEFAULTS["w"]
     k_c: float = LAW_INPUT_DEFAULTS["k_c"]
+    cycle: str = "compiled"
 
     def __post_init__(self):
         if not isinstance(self.gains, Gains):
@@ -233,6 +243,7 @@ class ControlConfig:
             "control.atmosphere_mbar", self.atmosphere_mbar, lambda v: 800 <= v <= 1100,
             "in [800, 1100] mbar absolute"))
         choice("control.law", self.law, tuple(LAWS))
+        choice("control.cycle", self.cycle, CYCLES)
         for name in ("common_mode_pa", "pressure_floor_pa"):
             object.__setattr__(self, name, real(f"control.{name}", getattr(self, name), None,
                                                 "a finite pressure in Pa"))
@@ -320,15 +331,26 @@ class SafetyConfig:
         over the board's ``millis()``, at least one tick apart], > 0.  A larger jump is a
         fault: readings of 6553.6-9830.3 mbar alias into plausible 0-3276.7 mbar fields.
         Default 10000 mbar/s (480 mbar in one 48 ms tick).
+    log_fsync_interval_s : float
+        How long a row of the run log may stay off the disk [s], in [0, 10]: the most of a
+        run a power loss can lose (a crash or a kill of the host loses no row).  ``> 0``:
+        the log's writer thread writes each row at once and fsyncs at this interval, off
+        the cycle's critical path (:mod:`~bellowpair.firmware_host.runlog`); a full queue
+        or a failed write stops the pumps.  0: every row written and fsync'ed inside its
+        cycle.  Default 0.1 s.
     """
 
     pressure_limit_abs_mbar: float = 3000.0
     watchdog_s: float = 0.75
     step_follow_tolerance_steps: int = 200
     max_pressure_rate_mbar_per_s: float = 10000.0
+    log_fsync_interval_s: float = 0.1
 
     def __post_init__(self):
         max_mbar = MAX_PRESSURE_DMBAR / 10
+        object.__setattr__(self, "log_fsync_interval_s", real(
+            "safety.log_fsync_interval_s", self.log_fsync_interval_s,
+            lambda v: 0 <= v <= 10, "in [0, 10] s (0: every row fsync'ed in the cycle)"))
         object.__setattr__(self, "pressure_limit_abs_mbar", real(
             "safety.pressure_limit_abs_mbar", self.pressure_limit_abs_mbar,
             lambda v: 1000 < v < max_mbar,

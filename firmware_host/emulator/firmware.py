@@ -93,6 +93,7 @@ The pty driver is POSIX only (``os.openpty``); the core is not.
 
 from __future__ import annotations
 
+import collections
 import errno
 import heapq
 import itertools
@@ -1066,7 +1067,10 @@ class LegacyFirmwareEmulator(FirmwareView):
 
     A thread runs a :class:`LegacyFirmware` against the pty's master side on the monotonic
     clock.  A pty has no baud rate: the thread holds each write until the time the firmware
-    says it is on the wire (``baud_timing``).
+    says it is on the wire, and hands the host's bytes to the firmware only once they
+    would have crossed the wire (``baud_timing``: 10 bits a byte, one byte after another,
+    from when the host wrote them), as the in-process world does: the earlier firmware
+    answers as soon as it has read a command, which is after its last byte arrived.
 
     Parameters
     ----------
@@ -1113,6 +1117,9 @@ class LegacyFirmwareEmulator(FirmwareView):
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_w, False)
         self.dropped_bytes = 0
+        # The host's bytes on their way over the wire: (when the last arrives, bytes).
+        self._inbound: collections.deque = collections.deque()
+        self._rx_free_s = -math.inf  # when the wire to the board is free again
         self._actions: list = []
         self._stopping = False
         self._thread = threading.Thread(target=self._run, name=f"legacy-emulator-{self.key}",
@@ -1263,6 +1270,8 @@ class LegacyFirmwareEmulator(FirmwareView):
                 now = time.monotonic()
                 timeout = None
                 next_event = fw.next_event_s()
+                if self._inbound:
+                    next_event = min(next_event, self._inbound[0][0])
                 if next_event < math.inf:
                     timeout = max(0.0, next_event - now)
                 if fw.host_open:
@@ -1280,6 +1289,9 @@ class LegacyFirmwareEmulator(FirmwareView):
                     break
                 now = time.monotonic()
                 self._read_master(now)
+                while self._inbound and self._inbound[0][0] <= now:
+                    arrived_s, data = self._inbound.popleft()
+                    fw.on_bytes(data, arrived_s)
                 fw.advance(now)
         finally:
             self._close_master()  # the wake pipe stays until stop(): hooks may still poke it
@@ -1327,7 +1339,10 @@ class LegacyFirmwareEmulator(FirmwareView):
             return
         if not fw.host_open:
             fw.on_open(now)
-        fw.on_bytes(data, now)
+        # On the wire one byte after another from now (or from the last byte before them).
+        arrives_s = max(now, self._rx_free_s) + len(data) * fw.byte_time_s
+        self._rx_free_s = arrives_s
+        self._inbound.append((arrives_s, data))
 
     def _deliver(self, data: bytes, done_s: float) -> None:
         """The firmware's sink: a pty delivers at once, so hold the bytes until the UART

@@ -5,7 +5,7 @@ The plant is the compiled ``bp_plant`` integrated by fixed-step RK4 in C (the ex
 ``integrate_plant``: ``bellowpair._bellowpair`` for the paper's pair, the model's own
 extension otherwise, see :func:`plant_extension`) with the flows held constant over each
 interval.  With water's bulk modulus the plant has a lightly damped hydraulic mode near
-``omega_h = sqrt(sum_j Gamma0 A_j^2/V_j / M)`` (about 1.6e4 rad/s for the paper's
+``omega_h = sqrt(sum_j Gamma0_j A_j^2/V_j / M)`` (about 1.6e4 rad/s for the paper's
 parameters), which a controller cancels only where its model is exact; the step ``dt_s``
 (default 5 us, ``omega_h dt ~ 0.08``) resolves it, and :func:`hydraulic_frequency` gives it
 for any parameters.
@@ -29,6 +29,7 @@ from bellowpair.firmware_host.config import is_paper_model
 from bellowpair.model import GAIN_PRESETS, Envelope, EnvelopeError, PhysicalParams, param_vector
 from bellowpair.model.errors import ParameterError
 from bellowpair.model.params import ModelParams
+from bellowpair.model.plant import bulk_moduli
 from bellowpair.model.validate import real
 
 __all__ = ["Load", "RigPhysics", "hydraulic_frequency", "plant_extension", "plant_model",
@@ -106,11 +107,11 @@ def _geometry(phys, x: float) -> tuple:
 
 def hydraulic_frequency(phys, x: float = 0.0) -> float:
     """``omega_h`` in rad/s at position ``x``: the fluid columns' stiffness over the mass,
-    ``sqrt(sum_j Gamma0 A_j^2/V_j / M)``, for ``phys`` of any model."""
+    ``sqrt(sum_j Gamma0_j A_j^2/V_j / M)``, for ``phys`` of any model."""
     M, *VA = _geometry(phys, x)
     n = len(VA) // 2
     V, A = VA[:n], VA[n:]
-    return math.sqrt(sum(phys.Gamma0 * a ** 2 / v for a, v in zip(A, V)) / M)
+    return math.sqrt(sum(g * a ** 2 / v for g, a, v in zip(bulk_moduli(phys), A, V)) / M)
 
 
 @dataclass
@@ -181,10 +182,11 @@ class RigPhysics:
         real("RigPhysics.dt_s", self.dt_s, lambda v: 0 < v <= 0.2 / omega,
              f"in (0, {0.2 / omega:.3g}] s (omega_h dt <= 0.2 with omega_h = {omega:.4g} rad/s)")
         self._params = param_vector(self.phys, GAIN_PRESETS["simulation"], self.model)
+        gamma = min(bulk_moduli(self.phys))
         real("RigPhysics.pressure_max_pa", self.pressure_max_pa,
-             lambda v: 0 < v < self.phys.Gamma0, f"in (0, Gamma0 = {self.phys.Gamma0!r}) Pa")
-        env = Envelope.from_params(self.phys, pressure_ratio=self.pressure_max_pa /
-                                   self.phys.Gamma0)
+             lambda v: 0 < v < gamma, f"in (0, Gamma0 = {gamma!r}) Pa (the smallest bulk "
+             "modulus)")
+        env = Envelope.from_params(self.phys, pressure_ratio=self.pressure_max_pa / gamma)
         self._env = env
         self._bounds = (env.x.low, env.x.high, env.pressure.low, env.pressure.high)
         self._ext = plant_extension(self.model)

@@ -17,6 +17,7 @@ import math
 
 from bellowpair.model import Envelope, PhysicalParams
 from bellowpair.model.errors import ParameterError
+from bellowpair.model.plant import bulk_moduli
 from bellowpair.model.validate import real
 
 from bellowpair.firmware_host.config import RigConfig
@@ -27,6 +28,16 @@ __all__ = ["MISMATCH", "CALIBRATED_ABS_PA", "plant_params", "make_physics", "mak
 
 #: Plant parameter = model parameter * factor, with ``mismatch=True``.
 MISMATCH = {"Gamma0": 1.2, "V0": 0.9, "R": 1.5}
+
+
+def default_factors(config: RigConfig) -> dict:
+    """:data:`MISMATCH` on the parameters ``config``'s model has: ``Gamma0``'s factor on
+    every actuator's bulk modulus, ``V0``'s on every dead volume
+    (:meth:`~bellowpair.model.modelfile.ModelFile.role`)."""
+    model = config.model
+    names = model.parameters if not isinstance(config.phys, PhysicalParams) else \
+        [f.name for f in dataclasses.fields(PhysicalParams)]
+    return {k: MISMATCH[model.role(k)] for k in names if model.role(k) in MISMATCH}
 
 
 def plant_params(config: RigConfig, *, mismatch: bool = True, factors: dict | None = None):
@@ -40,9 +51,7 @@ def plant_params(config: RigConfig, *, mismatch: bool = True, factors: dict | No
         names = [f.name for f in dataclasses.fields(PhysicalParams)]
     else:
         names = list(phys.values)
-    if factors is None:  # the default mismatch, on the parameters the model has
-        factors = {k: f for k, f in MISMATCH.items() if k in names}
-    factors = dict(factors)
+    factors = default_factors(config) if factors is None else dict(factors)
     for name, factor in factors.items():
         if name not in names:
             raise ParameterError("mismatch factor", name, f"one of {', '.join(names)}")
@@ -124,7 +133,7 @@ def make_physics(config: RigConfig, *, mismatch: bool = True, factors: dict | No
     if dt_s is None:
         dt_s = min(2e-5, 0.1 / omega)
     physics = RigPhysics(phys=plant, syringe_area_m2=config.syringe_area_m2, dt_s=dt_s,
-                         pressure_max_pa=min(13e5, 0.5 * plant.Gamma0),
+                         pressure_max_pa=min(13e5, 0.5 * min(bulk_moduli(plant))),
                          state=[x0, 0.0] + [start] * config.n_actuators)
     return physics
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 
 from bellowpair.firmware_host.config import RigConfig
+from bellowpair.firmware_host.errors import PumpError
 from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import integer, real
 
@@ -119,6 +120,14 @@ class EmulatedRig:
             with Rig(config, clock=clock, position=position, ports=list(plant.ports.values()),
                      discovery=discovery) as rig:
                 yield _Session(rig, plant, self)
+        except PumpError as exc:
+            # A pump that stops answering because the emulated plant stopped (it left its
+            # model's envelope): say so, not only that the pump went quiet.
+            fault = getattr(plant, "fault", None)
+            if fault is None:
+                raise
+            raise PumpError(f"{exc.detail}; the emulated plant had stopped: {fault}",
+                            port=exc.port, key=exc.key) from exc
         finally:
             close()
 

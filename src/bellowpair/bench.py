@@ -17,14 +17,20 @@ Measured (median over repeats after a warm-up, p10-p90 alongside):
   (controller nominal), reported beside it;
 - ``toolchain``: wall time of ``bellowpair generate`` and ``bellowpair verify``;
 - ``host_loop``: the rig host loop (:class:`~bellowpair.firmware_host.loop.HostLoop`) in
-  real time against the rig emulator on real pseudo-terminals (the earlier firmware, which
-  answers at once; the newer one answers only on its 20.83 Hz tick).  Per control cycle:
-  ``compute`` (the loop's own column: position, filters, controller, step mapping), ``io``
-  (the exchange with both pumps), the log write (row formatting, flush and fsync, timed
-  around :meth:`~bellowpair.firmware_host.runlog.RunLog.write`) and ``busy`` (the cycle from
-  its position read to the end of its log write), as p50 and p99.  At the paper's rate
-  (20.84 Hz), then a sweep of higher rates and a bisection between the highest rate with
-  fewer than 1 % overruns and the lowest with more; the overrun fraction of every rate tried.
+  real time against the rig emulator on real pseudo-terminals, in a process of its own as
+  a rig's pumps are (the earlier firmware, which answers as soon as it has read a request;
+  the newer one answers only on its 20.83 Hz tick).  Per control cycle: ``compute`` (the
+  loop's own column: position, filters, controller, step mapping), ``io`` (the exchange
+  with both pumps), the log write (what :meth:`~bellowpair.firmware_host.runlog.RunLog.write`
+  costs the cycle: with the writer thread the row's check and queueing, without it the
+  formatting, write and fsync) and ``busy`` (the cycle from its position read to the end of
+  its log write), as p50 and p99.  At the paper's rate (20.84 Hz) on the generated C cycle
+  and, in the same run, on the Python cycle with every row fsync'ed (the loop before issue
+  16); at :data:`COMPARE_RATE_HZ` every combination of the two (:data:`PATHS`), and the
+  emulator in this process; then a sweep of higher rates and a bisection between the
+  highest rate with fewer than 1 % overruns and the lowest with more; the overrun fraction
+  of every rate tried.  And the generated cycle's call alone, back to back and after a
+  48 ms sleep (cold caches).
   Beside them the serial link's own limit (:func:`serial_link_limit`): exchanges per second
   at 115200 baud for the worst-case request and reply.
 """
@@ -225,6 +231,101 @@ def _bench_batch(quick: bool) -> dict:
     return dict(matched, mismatch_study=mismatched)
 
 
+# ------------------------------------------------------------------------ sweeps on Dask
+
+#: The sweep benchmark's spec: Fig. 2's 20 s closed loop (F2, x* = 1 mm) over a Latin
+#: hypercube of gains and a damping factor.
+SWEEP_BENCH_SPEC = """[sweep]
+sampling = "random"
+points = {points}
+seed = 1
+duration_s = 20.0
+chunk_size = 200
+[axes]
+k_p = [0.5, 8.0]
+alpha = [1.0, 25.0]
+R_factor = [0.8, 1.2]
+"""
+
+
+#: The sweep benchmark's sizes: ``quick -> (points of the scaling runs, of the large run)``.
+SWEEP_BENCH_POINTS = {False: (10_000, 100_000), True: (2000, 10_000)}
+
+
+def _steady_points_per_s(out_dir: Path, workers: int):
+    """Points per second once every worker has started (its first chunk written): the
+    chunks' write times, the ``workers``-th to the last (None with too few chunks)."""
+    import pyarrow.parquet as pq
+
+    from bellowpair.sweep.engine import POINTS_DIR
+
+    files = list((out_dir / POINTS_DIR).glob("chunk-*.parquet"))
+    stamped = sorted((f.stat().st_mtime_ns, f) for f in files)
+    if len(stamped) <= workers + 1:
+        return None
+    later = stamped[workers:]
+    points = sum(pq.read_metadata(f).num_rows for _t, f in later)
+    span = (stamped[-1][0] - stamped[workers - 1][0]) / 1e9
+    return points / span if span > 0 else None
+
+
+def _bench_sweep(quick: bool, workdir: Path) -> dict:
+    """``bellowpair sweep``'s engine on this machine: points per second on 1 and 2 embedded
+    workers (the same points; the 1-worker run twice, its faster kept), the engine's
+    overhead against today's threads path (the same per-point function mapped by a
+    ThreadPoolExecutor of 1 thread over the same points, in this process), and a large sweep
+    of Fig. 2-length simulations on 2 workers with each worker's resident memory over it."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from bellowpair.sweep.engine import read_worker_memory, run_sweep
+    from bellowpair.sweep.points import point_runner
+    from bellowpair.sweep.sampling import point_values
+    from bellowpair.sweep.spec import load_spec
+
+    def spec_of(points, name):
+        path = workdir / f"{name}.toml"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(SWEEP_BENCH_SPEC.format(points=points))
+        return load_spec(path)
+
+    n, big_n = SWEEP_BENCH_POINTS[quick]
+    spec = spec_of(n, "scaling")
+    runs, steady = {}, {}
+    for workers, tag in ((1, "1a"), (2, "2"), (1, "1b")):
+        runs[tag] = run_sweep(spec, workdir / f"scaling-{tag}", workers=workers).seconds
+        steady[tag] = _steady_points_per_s(workdir / f"scaling-{tag}", workers)
+    one, two = min(runs["1a"], runs["1b"]), runs["2"]
+    steady_one = max((v for k, v in steady.items() if k != "2" and v), default=None)
+    # Today's threads path on the same points: the same per-point function, one thread.
+    began = time.perf_counter()
+    run = point_runner(spec)
+    values = point_values(spec, range(n))
+    names = spec.axis_names
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        list(pool.map(lambda i: run({k: values[k][i] for k in names}), range(n)))
+    threads = time.perf_counter() - began
+    big = run_sweep(spec_of(big_n, "large"), workdir / "large", workers=2)
+    memory = read_worker_memory(workdir / "large")
+    per_worker = [{"chunks": len(rows), "first_rss_mb": rows[0][1] / 1e6,
+                   "max_rss_mb": max(r for _c, r in rows) / 1e6,
+                   "last_rss_mb": rows[-1][1] / 1e6} for rows in memory.values()]
+    return {"points": n, "one_worker_s": one, "two_workers_s": two,
+            "one_worker_points_per_s": n / one, "two_workers_points_per_s": n / two,
+            "scaling_2_over_1": one / two, "threads_one_thread_s": threads,
+            "overhead_over_threads": one / threads - 1.0,
+            # Once the workers run (their start -- a process, its imports, the model --
+            # left out): the engine's own cost per point, and the scaling of the work.
+            "steady_one_worker_points_per_s": steady_one,
+            "steady_two_workers_points_per_s": steady["2"],
+            "steady_scaling_2_over_1": (steady["2"] / steady_one
+                                        if steady["2"] and steady_one else None),
+            "steady_overhead_over_threads": (n / threads / steady_one - 1.0
+                                             if steady_one else None),
+            "large_points": big_n, "large_s": big.seconds,
+            "large_points_per_s": big.points_per_s, "large_workers": per_worker,
+            "runs_s": runs}
+
+
 # ------------------------------------------------------------------------ the host loop
 
 #: The paper's sample rate [Hz] (Section IV-B): the newer firmware's 20.83 Hz tick.
@@ -233,8 +334,21 @@ PAPER_RATE_HZ = 20.84
 MAX_OVERRUN_FRACTION = 0.01
 #: Rates tried in order after the paper's [Hz]; the sweep stops at the first one not
 #: sustained, then bisects (geometrically) between it and the highest one sustained.
-SWEEP_RATES_HZ = (50.0, 100.0, 200.0, 400.0)
+SWEEP_RATES_HZ = (50.0, 100.0, 200.0, 300.0, 400.0)
 QUICK_SWEEP_RATES_HZ = (100.0, 400.0)
+#: The rate at which the cycle's paths and the log's modes are compared side by side [Hz]:
+#: the issue's goal (0.8 x the link limit).
+COMPARE_RATE_HZ = 300.0
+#: The paths compared at :data:`COMPARE_RATE_HZ`: name -> ``_host_loop_run`` keywords.  The
+#: first is the default; "python, fsync each row" is the loop before issue 16.
+PATHS = {
+    "C cycle, log thread": {},
+    "Python cycle, log thread": {"cycle": "python"},
+    "C cycle, fsync each row": {"log_fsync_s": 0.0},
+    "Python cycle, fsync each row": {"cycle": "python", "log_fsync_s": 0.0},
+    "C cycle, log thread, emulator in this process": {"apart": False},
+}
+QUICK_PATHS = ("C cycle, log thread", "Python cycle, fsync each row")
 #: 8N1: a start bit, eight data bits, a stop bit.
 BITS_PER_BYTE = 10
 #: Handshake timing for the emulator's ptys (it boots in 0.02 s, not the board's ~1 s).
@@ -298,18 +412,80 @@ def serial_link_limit(max_steps: int, *, step_width: int = 4, baudrate: int | No
             "link_limit_hz": baudrate / bits}
 
 
+def _host_loop_overrides(base, rate_hz: float) -> dict:
+    return {
+        "control.sample_rate_hz": rate_hz,
+        "control.start_hold_s": 0.3,  # only the zero offsets need it; keeps runs short
+        "safety.watchdog_s": max(base.safety.watchdog_s, 2.0 / rate_hz),
+        "filters.velocity_cutoff_hz": min(base.filters.velocity_cutoff_hz, 0.2 * rate_hz),
+    }
+
+
 def _host_loop_config(rate_hz: float):
     """The emulated rig at ``rate_hz``: the watchdog above two periods, the velocity
     filter's cut-off below a fifth of the rate (both as configured where that holds)."""
     from bellowpair.firmware_host.config import EMULATED_CONFIG, load_config
 
     base = load_config(EMULATED_CONFIG)
-    return load_config(base.source, {
-        "control.sample_rate_hz": rate_hz,
-        "control.start_hold_s": 0.3,  # only the zero offsets need it; keeps runs short
-        "safety.watchdog_s": max(base.safety.watchdog_s, 2.0 / rate_hz),
-        "filters.velocity_cutoff_hz": min(base.filters.velocity_cutoff_hz, 0.2 * rate_hz),
-    })
+    return load_config(base.source, _host_loop_overrides(base, rate_hz))
+
+
+def _apart_emulator(rate_hz: float, variant: str, conn, shared) -> None:
+    """The child process of :class:`_ApartEmulator`: the pty rig emulator, its ports sent
+    back over ``conn``, its position published into ``shared`` (a seqlock: ``[seq, t_s,
+    x_m]``) every 0.5 ms until ``conn`` says stop."""
+    from bellowpair.firmware_host.emulator.plant import make_rig_emulator
+
+    config = _host_loop_config(rate_hz)
+    emu = make_rig_emulator(config, boot_s=0.02, stable_ms=150, variant=variant).start()
+    try:
+        conn.send(dict(emu.ports))
+        while not conn.poll(0.0005):
+            t_s, x_m = emu.position_m()
+            shared[0] += 1.0  # odd: being written
+            shared[1], shared[2] = t_s, x_m
+            shared[0] += 1.0
+    finally:
+        emu.stop()
+
+
+class _ApartEmulator:
+    """The pty rig emulator in a process of its own, as a rig's pumps are: its firmware
+    threads and physics do not share the host loop's interpreter (and its GIL).  The ports
+    are the child's ptys; the position is the child's, read from shared memory (a tracker's
+    latest frame), timestamped on the system-wide monotonic clock."""
+
+    def __init__(self, rate_hz: float, variant: str):
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self._shared = ctx.RawArray("d", 3)
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_apart_emulator, daemon=True,
+                                 args=(rate_hz, variant, child, self._shared))
+        self._proc.start()
+        if not self._conn.poll(60.0):
+            self.stop()
+            raise RuntimeError("bench: the emulator process did not start within 60 s")
+        self.ports = self._conn.recv()
+
+    def position_m(self) -> tuple:
+        shared = self._shared
+        while True:
+            seq = shared[0]
+            t_s, x_m = shared[1], shared[2]
+            if seq == shared[0] and not int(seq) % 2 and seq > 0:
+                return t_s, x_m
+
+    def stop(self) -> None:
+        try:
+            self._conn.send("stop")
+        except (OSError, ValueError):
+            pass
+        self._proc.join(10.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join()
 
 
 def _pcts(values) -> dict:
@@ -318,12 +494,18 @@ def _pcts(values) -> dict:
 
 
 def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
-                   variant: str = "earlier") -> dict:
+                   variant: str = "earlier", *, cycle: str = "compiled",
+                   log_fsync_s: float = 0.1, apart: bool = True, page: bool = False) -> dict:
     """One real-time run of the host loop on the pty rig emulator; per-cycle figures of its
-    control phase (see the module docstring)."""
+    control phase (see the module docstring).  ``cycle``: ``control.cycle``;
+    ``log_fsync_s``: ``safety.log_fsync_interval_s`` (0: every row fsync'ed in its cycle);
+    ``apart``: the emulator in a process of its own (else in this one, its threads beside
+    the loop's); ``page``: the run's live page open in a headless Chromium while it runs
+    (``bellowpair watch`` in its own process, the browser in its own)."""
     import csv
 
     from bellowpair.firmware_host.clock import MonotonicClock
+    from bellowpair.firmware_host.config import load_config
     from bellowpair.firmware_host.emulator.plant import make_rig_emulator
     from bellowpair.firmware_host.emulator.firmware import VARIANTS
     from bellowpair.firmware_host.loop import CycleRecord, HostLoop
@@ -333,7 +515,8 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
     from bellowpair.firmware_host.runlog import RunLog
 
     class TimedRunLog(RunLog):
-        """The real run log; each write (format, flush, fsync) timed on perf_counter."""
+        """The real run log; each write (format, then the writer's queue, or write and
+        fsync) timed on perf_counter."""
 
         spans: list
 
@@ -342,31 +525,55 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
             super().write(row)
             self.spans.append((t0, time.perf_counter()))
 
-    config = _host_loop_config(rate_hz)
+    base = _host_loop_config(rate_hz)
+    config = load_config(base.source, {**_host_loop_overrides(base, rate_hz),
+                                       "control.cycle": cycle,
+                                       "safety.log_fsync_interval_s": log_fsync_s})
     reads = []  # perf_counter at each position read: the first thing a cycle does
 
-    emu = make_rig_emulator(config, boot_s=0.02, stable_ms=150, variant=variant).start()
+    emu = (_ApartEmulator(rate_hz, variant) if apart else
+           make_rig_emulator(config, boot_s=0.02, stable_ms=150, variant=variant).start())
     clock = MonotonicClock()
 
     def read_position():
         reads.append(time.perf_counter())
         return emu.position_m()
 
-    log_path = workdir / f"host_loop_{rate_hz:g}Hz.csv"
+    log_path = workdir / (f"host_loop_{rate_hz:g}Hz_{cycle}_fsync{log_fsync_s:g}s"
+                          f"{'_apart' if apart else ''}{'_page' if page else ''}.csv")
+    watcher = browser = None
+    page_rows = None
     wall0 = time.perf_counter()
     try:
+        if page:
+            from bellowpair.watch import browser as pages
+            from bellowpair.watch.server import WatchProcess
+
+            watcher = WatchProcess(log_path)
+            url = watcher.start()
+            browser = pages.open_browser()
+            browser.get(url)
         with Rig(config, position=CallablePosition(read_position, clock.now),
                  ports=list(emu.ports.values()), discovery=_DISCOVERY,
                  calibration_timeout_s=5.0) as rig:
             log = TimedRunLog(log_path, CycleRecord.extra_columns(), overwrite=True,
                               units=CycleRecord.standard_units(config), metadata={
                 "config": config.as_dict(), "controller": "energy_shaping",
-                "bench": {"rate_hz": rate_hz, "variant": variant}})
+                "bench": {"rate_hz": rate_hz, "variant": variant, "cycle": cycle,
+                          "log_fsync_s": log_fsync_s, "apart": apart}},
+                fsync_interval_s=log_fsync_s)
             log.spans = []
             result = HostLoop(config, rig.pumps, rig.position, clock=rig.clock, log=log,
                               initial=rig.initial, duration_s=control_s).run()
+        if browser is not None:  # the page followed the run: its rows reach the log's
+            page_rows = pages.poll(lambda: pages.page_rows(browser),
+                                   lambda n: n is not None and n >= result.cycles, 10.0)
     finally:
         emu.stop()
+        if browser is not None:
+            browser.quit()
+        if watcher is not None:
+            watcher.stop()
     wall_s = time.perf_counter() - wall0
 
     with open(log_path, newline="") as f:
@@ -411,7 +618,66 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
         "dominant": max(parts, key=lambda p: parts[p]["p50_s"] or 0.0),
         "exchange_bytes_median": percentile(exchange_bytes, 50),
         "reply_bytes_median": percentile(reply_bytes, 50),
+        "page_rows": page_rows,
     }
+
+
+def _page_runs(runs, paper, control_s, workdir, variant, quick) -> dict:
+    """The paper's rate and the highest sustained one again, with the run's live page open
+    in a headless browser: the overrun fractions beside the same rates' without it (those
+    of ``runs``), or why not measured (no Chromium)."""
+    from bellowpair.watch.browser import available
+
+    missing = available()
+    if missing:
+        return {"measured": False, "why": f"no {missing}"}
+    sustained = [r for r in runs if r["sustained"] and r["rate_hz"] != PAPER_RATE_HZ]
+    top = max(sustained, key=lambda r: r["rate_hz"]) if sustained else None
+    out = {"measured": True, "rates": []}
+    for closed in filter(None, (paper, top)):
+        rate = closed["rate_hz"]
+        seconds = closed["control_s"]
+        opened = _host_loop_run(rate, seconds, workdir, variant, page=True)
+        out["rates"].append({
+            "rate_hz": rate, "control_s": seconds,
+            "closed": {k: closed[k] for k in ("overrun_fraction", "control_cycles",
+                                              "sustained")},
+            "open": {k: opened[k] for k in ("overrun_fraction", "control_cycles",
+                                            "sustained", "status", "page_rows", "cycles")},
+            "open_compute_p99_s": opened["compute_p99_s"],
+            "closed_compute_p99_s": closed["compute_p99_s"]})
+    return out
+
+
+def _cold_cycle(n: int) -> dict:
+    """The generated cycle's call (the extension's ``eval`` of ``bp_cycle`` at a loop's
+    state) back to back and after a 48 ms sleep, as the paper's loop calls it: on a machine
+    whose caches another process or a hypervisor reuses while the loop sleeps, the second
+    is what a slow loop pays."""
+    from .compiled import Cycle
+
+    f = Cycle()
+    state = dict.fromkeys(f.input_names, 0.0)
+    state.update(x=1e-3, t_src=1.0, new_sample=1.0, d_started=1.0, d_t_prev=0.952,
+                 d_x_prev=1e-3, tau_v=0.8, P1_abs=1.0e5 + 200.0, P2_abs=1.0e5 - 150.0,
+                 P1_zero=1.0e5, P2_zero=1.0e5, pf_started=1.0, pf_on=1.0, tau_p=0.3,
+                 dt=0.048, x_star=1e-3, steps1_prev=400.0, steps2_prev=400.0,
+                 gain_form=1.0, k_U=6.0, T=0.048, S=1.5e-4, steps_per_m=4e5, min_steps=10.0,
+                 max_steps=2526.0, max_move=62.0, x_lo=-3.75e-3, x_hi=3.75e-3, P_lo=-1e5,
+                 P_hi=2e5)
+    args = [state[name] for name in f.input_names]
+    f.eval(*args)
+    out = {}
+    for label, gap_s in (("back_to_back", 0.0), ("after_48ms", 0.048)):
+        spans = []
+        for _ in range(n):
+            if gap_s:
+                time.sleep(gap_s)
+            t0 = time.perf_counter()
+            f.eval(*args)
+            spans.append(time.perf_counter() - t0)
+        out[label] = _pcts(spans)
+    return out
 
 
 def _request(config, steps: int) -> bytes:
@@ -446,6 +712,12 @@ def _bench_host_loop(quick: bool, workdir: Path, extension_ns: float) -> dict:
         if paper["status"] != "completed" or not paper["control_cycles"]:
             raise RuntimeError(f"bench: the host loop at the paper's {PAPER_RATE_HZ} Hz did "
                                f"not complete on the emulator: {paper['message']}")
+        # The loop before issue 16 at the same rate: the Python cycle, every row fsync'ed.
+        paper_python = _host_loop_run(PAPER_RATE_HZ, 3.0 if quick else 20.0, workdir, variant,
+                                      cycle="python", log_fsync_s=0.0)
+        compare = {name: _host_loop_run(COMPARE_RATE_HZ, control_s(COMPARE_RATE_HZ), workdir,
+                                        variant, **PATHS[name])
+                   for name in (QUICK_PATHS if quick else PATHS)}
         runs = [paper]
         for rate in (QUICK_SWEEP_RATES_HZ if quick else SWEEP_RATES_HZ):
             runs.append(_host_loop_run(rate, control_s(rate), workdir, variant))
@@ -462,8 +734,10 @@ def _bench_host_loop(quick: bool, workdir: Path, extension_ns: float) -> dict:
             if not lo < mid < hi:
                 break
             runs.append(_host_loop_run(mid, control_s(mid), workdir, variant))
+        page = _page_runs(runs, paper, control_s, workdir, variant, quick)
     finally:
         quiet.setLevel(level)
+    cold = _cold_cycle(20 if quick else 200)
 
     runs.sort(key=lambda r: r["rate_hz"])
     ok = [r["rate_hz"] for r in runs if r["sustained"]]
@@ -494,6 +768,19 @@ def _bench_host_loop(quick: bool, workdir: Path, extension_ns: float) -> dict:
         "io_p50_over_reply_wire": paper["parts"]["io"]["p50_s"] / (
             BITS_PER_BYTE * paper["reply_bytes_median"] / link["baudrate"]),
         "paper_rate": paper,
+        "paper_rate_python": paper_python,
+        "compute_python_p50_s": paper_python["compute_p50_s"],
+        "compute_python_p99_s": paper_python["compute_p99_s"],
+        "compute_p99_python_over_c": paper_python["compute_p99_s"] / paper["compute_p99_s"],
+        "log_write_thread": paper["parts"]["log_write"],
+        "log_write_inline": paper_python["parts"]["log_write"],
+        "compare_rate_hz": COMPARE_RATE_HZ,
+        "compare": {name: {k: r[k] for k in ("status", "control_cycles", "control_overruns",
+                                             "overrun_fraction", "sustained", "busy",
+                                             "parts")}
+                    for name, r in compare.items()},
+        "cold_cycle": cold,
+        "page": page,
         "sweep": [{k: r[k] for k in ("rate_hz", "status", "control_cycles", "control_overruns",
                                      "overrun_fraction", "sustained", "compute_p50_s",
                                      "compute_p99_s", "busy", "dominant", "message")}
@@ -599,11 +886,24 @@ def _bench_models(exe: str, quick: bool, workdir: Path, installed_ns: float,
             "on_demand_over_installed": on_demand["median"] / installed_ns}
 
 
+#: The benchmark's parts, in the order :func:`run_bench` runs them (its progress).
+BENCH_PARTS = ("controller step", "raw C", "generate", "simulation", "batch", "sweep",
+               "verify", "models", "host loop")
+
+
 def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quick: bool = False,
-              models=()):
+              models=(), progress=None):
     """Run every benchmark and write ``out`` (JSON); return the result dict (the command
     prints it with :func:`format_table`).  ``models``: model files measured beside
-    :data:`BENCH_MODELS` (``bench --model FILE``)."""
+    :data:`BENCH_MODELS` (``bench --model FILE``).  ``progress``: called as
+    ``progress(done, total)`` with the parts of :data:`BENCH_PARTS` done."""
+    done = [0]
+
+    def part_done():
+        done[0] += 1
+        if progress is not None:
+            progress(done[0], len(BENCH_PARTS))
+
     import casadi
 
     from . import compiled
@@ -637,23 +937,32 @@ def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quic
                 raise RuntimeError(f"bench: {name} path disagrees with the extension: {got} "
                                    f"vs {ref}")
     py = _timeit(py_law, 20_000 // scale, reps)
+    part_done()
 
     with tempfile.TemporaryDirectory() as tmp:
         raw = _raw_c(repo, params, STATE, 2_000_000 // scale, reps, Path(tmp))
-
+        part_done()
         exe = str(Path(sys.executable).parent / "bellowpair")
         gen_s = _wall([exe, "generate", "--out", str(Path(tmp) / "gen")], 1 if quick else 3)
+        part_done()
         simulation = _bench_simulation(phys, gains, quick)
+        part_done()
         batch = _bench_batch(quick)
+        part_done()
+        sweep = _bench_sweep(quick, Path(tmp) / "sweep")
+        part_done()
         ver_s = [] if quick else _wall([exe, "verify", "--out", str(Path(tmp) / "v")], 1)
+        part_done()
         models = _bench_models(exe, quick, Path(tmp) / "models", _stats(ext)["median"],
                                models)
+        part_done()
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     # The host loop's logs go to the output's disk, as a rig's would: fsync is part of a cycle.
     with tempfile.TemporaryDirectory(dir=out.parent, prefix="bench-host-loop-") as tmp:
         host_loop = _bench_host_loop(quick, Path(tmp), _stats(ext)["median"])
+    part_done()
 
     step = {"extension": _stats(ext), "casadi": _stats(cas), "python": _stats(py),
             "raw_c": _stats(raw)}
@@ -671,6 +980,7 @@ def run_bench(repo: Path = Path("."), out: Path = Path("build/bench.json"), quic
         },
         "simulation": simulation,
         "batch": batch,
+        "sweep": sweep,
         "toolchain": {
             "generate_s": percentile(gen_s, 50),
             "verify_s": percentile(ver_s, 50),
@@ -736,6 +1046,27 @@ def format_table(result) -> str:
     rows.append((f"mismatch study: {ms['n']} plants, nominal controller",
                  f"{ms['seconds']:.2f} s", "",
                  f"settled {ms['settled_fraction']:.1%}, failed {ms['failed']}"))
+    sw = result.get("sweep")
+    if sw:
+        rows.append((f"sweep: {sw['points']} points (Fig. 2 length), 1 embedded worker",
+                     f"{sw['one_worker_s']:.1f} s", f"{sw['one_worker_points_per_s']:.0f} "
+                     "points/s", f"{sw['overhead_over_threads']:+.1%} over 1 thread"))
+        rows.append((f"sweep: {sw['points']} points, 2 embedded workers",
+                     f"{sw['two_workers_s']:.1f} s", f"{sw['two_workers_points_per_s']:.0f} "
+                     "points/s", f"{sw['scaling_2_over_1']:.2f} x 1 worker"))
+        rows.append((f"sweep: {sw['points']} points, today's threads path (1 thread)",
+                     f"{sw['threads_one_thread_s']:.1f} s", "", "1"))
+        if sw.get("steady_scaling_2_over_1"):
+            rows.append(("sweep, workers started: 1 / 2 workers",
+                         f"{sw['steady_one_worker_points_per_s']:.0f} / "
+                         f"{sw['steady_two_workers_points_per_s']:.0f} points/s", "",
+                         f"{sw['steady_scaling_2_over_1']:.2f} x; "
+                         f"{sw['steady_overhead_over_threads']:+.1%} over 1 thread"))
+        mem = ", ".join(f"{w['first_rss_mb']:.0f}->{w['last_rss_mb']:.0f} MB "
+                        f"(max {w['max_rss_mb']:.0f})" for w in sw["large_workers"])
+        rows.append((f"sweep: {sw['large_points']} points, 2 embedded workers",
+                     f"{sw['large_s']:.1f} s", f"{sw['large_points_per_s']:.0f} points/s",
+                     f"worker memory {mem}"))
     tc = result["toolchain"]
     rows.append(("toolchain: bellowpair generate", f"{tc['generate_s']:.2f} s", "", ""))
     if tc["verify_s"] is not None:
@@ -765,18 +1096,58 @@ def _ms(seconds) -> str:
     return "n/a" if seconds is None else f"{seconds * 1e3:.2f} ms"
 
 
+def _us(seconds) -> str:
+    return "n/a" if seconds is None else f"{seconds * 1e6:.0f} us"
+
+
 def _host_loop_rows(hl) -> list:
     """The host loop's rows of the table (see :func:`_bench_host_loop`)."""
     pr = hl["paper_rate"]
     at = f"host loop at {hl['paper_rate_hz']:g} Hz"
     period_ms = f"{hl['paper_period_s'] * 1e3:.0f} ms"
-    rows = [(f"{at}: compute per control cycle", _ms(pr["compute_p50_s"]),
-             f"p99 {_ms(pr['compute_p99_s'])}",
+    pp = hl["paper_rate_python"]
+    rows = [(f"{at}: compute per control cycle (C cycle)", _us(pr["compute_p50_s"]),
+             f"p99 {_us(pr['compute_p99_s'])}",
              f"p50 {hl['compute_p50_over_paper_period']:.2%}, p99 "
              f"{hl['compute_p99_over_paper_period']:.2%} of the {period_ms} period; "
-             f"{hl['compute_p50_over_controller_step']:.0f} x controller step")]
+             f"{hl['compute_p50_over_controller_step']:.0f} x controller step"),
+            (f"{at}: compute per control cycle (Python cycle, same run)",
+             _us(pp["compute_p50_s"]), f"p99 {_us(pp['compute_p99_s'])}",
+             f"p99 {hl['compute_p99_python_over_c']:.1f} x the C cycle's"),
+            (f"{at}: log write on the cycle's path (writer thread)",
+             _us(hl["log_write_thread"]["p50_s"]), f"p99 {_us(hl['log_write_thread']['p99_s'])}",
+             "row checked, values queued; formatted, written, fsync'ed every 0.1 s by the "
+             "thread"),
+            (f"{at}: log write on the cycle's path (fsync every row)",
+             _us(hl["log_write_inline"]["p50_s"]), f"p99 {_us(hl['log_write_inline']['p99_s'])}",
+             "formatted, written and fsync'ed in the cycle (the loop before issue 16)")]
+    page = hl.get("page") or {}
+    if page.get("measured"):
+        for r in page["rates"]:
+            op, cl = r["open"], r["closed"]
+            rows.append((f"host loop at {r['rate_hz']:g} Hz: overruns with the live page open "
+                         f"/ closed", f"{op['overrun_fraction']:.2%} / "
+                         f"{cl['overrun_fraction']:.2%}",
+                         f"compute p99 {_us(r['open_compute_p99_s'])} / "
+                         f"{_us(r['closed_compute_p99_s'])}",
+                         f"the page showed {op['page_rows']} of {op['cycles']} rows"))
+    elif page:
+        rows.append(("host loop with the live page open", "not measured", "", page["why"]))
+    cold = hl["cold_cycle"]
+    rows.append(("bp_cycle through the extension: back to back / after a 48 ms sleep",
+                 f"{_us(cold['back_to_back']['p50_s'])} / {_us(cold['after_48ms']['p50_s'])}",
+                 f"p99 {_us(cold['back_to_back']['p99_s'])} / {_us(cold['after_48ms']['p99_s'])}",
+                 "the same call, cold caches after the sleep (this machine)"))
+    for name, run in hl["compare"].items():
+        parts = run["parts"]
+        frac = run["overrun_fraction"]
+        rows.append((f"host loop at {hl['compare_rate_hz']:g} Hz, {name}",
+                     "n/a" if frac is None else f"{frac:.2%} overruns",
+                     f"compute p99 {_us(parts['compute']['p99_s'])}, log p99 "
+                     f"{_us(parts['log_write']['p99_s'])}, io p50 {_ms(parts['io']['p50_s'])}",
+                     "sustained" if run["sustained"] else "not sustained"))
     for key, label in (("io", "exchange with both pumps (io)"),
-                       ("log_write", "log write (flush + fsync)"),
+                       ("log_write", "log write (to the writer thread)"),
                        ("other", "rest (reply checks, log row)")):
         part = pr["parts"][key]
         note = "dominant" if key == hl["dominant"] else ""

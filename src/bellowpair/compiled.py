@@ -33,7 +33,7 @@ from bellowpair.model.controller import LAWS
 from bellowpair.model.errors import ParameterError
 from bellowpair.model.params import ModelParams
 
-__all__ = ["CompiledFunction", "Controller", "Plant", "Geometry", "Stepper",
+__all__ = ["CompiledFunction", "Controller", "Cycle", "Plant", "Geometry", "Stepper",
            "StaleExtensionWarning", "MODEL_HASH", "CASADI_VERSION", "resolve_model",
            "extension_for"]
 
@@ -165,13 +165,38 @@ class Controller(CompiledFunction):
 
     def __init__(self, phys=None, gains=None, law: str = "shipped", envelope=None, *,
                  model=None):
-        if law not in LAWS:
-            raise ValueError(f"law = {law!r} is not known: expected one of {sorted(LAWS)}")
-        self.law = law
-        super().__init__(self.FUNCTION_OF_LAW[law], phys, gains, envelope, model=model)
+        _of_law(self, law, phys, gains, envelope, model)
         #: The law's inputs after ``x_star`` (``()``; ``("P_c", "k_c")`` for
         #: ``"cocontraction"``; ``("P_floor", "k_c", "w")`` for ``"floor"``).
         self.law_input_names = self.input_names[self.input_names.index("x_star") + 1:]
+
+
+class Cycle(CompiledFunction):
+    """The host loop's whole control cycle with the law ``law`` (``bp_cycle*``: the
+    velocity and pressure filters, the observer over the measured period, the law, Remark
+    2 in both forms, whole steps with the remainder carried, the clamps and the envelope
+    checks; ``bellowpair.model.cycle``).  Its ports are the registry's
+    (``codegen/registry.py``); :class:`bellowpair.firmware_host.cycle.CompiledCycle` drives
+    it."""
+
+    FUNCTION_OF_LAW = {"shipped": "cycle", "matching": "cycle_matching",
+                       "printed": "cycle_printed", "cocontraction": "cycle_cocontraction",
+                       "floor": "cycle_floor"}
+
+    def __init__(self, phys=None, gains=None, law: str = "shipped", envelope=None, *,
+                 model=None):
+        _of_law(self, law, phys, gains, envelope, model)
+
+
+def _of_law(function, law: str, phys, gains, envelope, model) -> None:
+    """Initialise ``function`` (a :class:`Controller` or a :class:`Cycle`) as its class's
+    function of ``law`` (``FUNCTION_OF_LAW``); an unknown law is a ValueError naming the
+    laws."""
+    if law not in LAWS:
+        raise ValueError(f"law = {law!r} is not known: expected one of {sorted(LAWS)}")
+    function.law = law
+    CompiledFunction.__init__(function, type(function).FUNCTION_OF_LAW[law], phys, gains,
+                              envelope, model=model)
 
 
 class Plant(CompiledFunction):

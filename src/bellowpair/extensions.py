@@ -65,7 +65,7 @@ __all__ = ["BUILD_DIR_ENV", "COMPILE_FLAGS", "ON_DEMAND_TUNING", "build_root", "
 BUILD_DIR_ENV = "BELLOWPAIR_BUILD_DIR"
 #: The compiler flags of ``setup.py``'s extension (``extra_compile_args``); an on-demand
 #: build adds ``-fPIC -shared``, the include folders and ``-DBP_MODULE=_bp_NAME``.
-COMPILE_FLAGS = ("-O2", "-Wall", "-Wextra", "-Wno-unused-parameter")
+COMPILE_FLAGS = ("-O2", "-Wall", "-Wextra", "-Wno-unused-parameter", "-ffp-contract=off")
 #: The tuning record an on-demand generation writes into its manifest (not checked).
 ON_DEMAND_TUNING = {
     "gains": {name: float(getattr(GAIN_PRESETS["simulation"], name)) for name in GAIN_NAMES},

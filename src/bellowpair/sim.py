@@ -32,7 +32,7 @@ from .files import write_atomic
 from bellowpair.model import GAIN_PRESETS, Envelope, Gains, PhysicalParams, param_vector
 from bellowpair.model.controller import LAW_INPUTS
 from bellowpair.model.errors import EnvelopeError, ParameterError, SimulationError
-from bellowpair.model.modelfile import REQUIRED_PARAMETERS, ModelFile
+from bellowpair.model.modelfile import ModelFile
 from bellowpair.model.params import ModelParams
 from bellowpair.model.validate import real
 
@@ -507,11 +507,12 @@ def perturbed_plant(phys, rng, spread: float = 0.1):
 
     ``phys`` a :class:`PhysicalParams` (the paper's pair), or a
     :class:`~bellowpair.model.params.ModelParams`: then only the parameters every model has
-    (``Gamma0, rho, R, m``) are perturbed; a model file's geometry has no known scaling
-    rule."""
+    (each actuator's bulk modulus, ``rho, R, m``) are perturbed; a model file's geometry
+    has no known scaling rule."""
     if isinstance(phys, ModelParams):
+        names = dict.fromkeys(phys.model.bulk_moduli + ("rho", "R", "m"))
         return phys.replace(**{name: phys.values[name] * rng.uniform(1 - spread, 1 + spread)
-                               for name in REQUIRED_PARAMETERS})
+                               for name in names})
     changes = {name: getattr(phys, name) * rng.uniform(1 - spread, 1 + spread)
                for name in PERTURBED}
     changes["x0"] = phys.x0 / phys.L0 * changes["L0"]

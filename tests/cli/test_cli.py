@@ -1,5 +1,6 @@
 """The console script: help, generate --check, and clear errors for bad input."""
 
+import json
 import shutil
 import subprocess
 import textwrap
@@ -154,7 +155,8 @@ PAPER_FILE = EXAMPLES.parent / "paper_bellows.toml"
 
 def test_every_model_command_takes_a_model_file(tmp_path):
     """generate (default out: build/models/NAME/generated), tuning, verify, simulate, info
-    with --model: each names the model and works on its N (here N = 3)."""
+    with --model: each names the model and works on its N (here N = 3; verify on the
+    cylinder pair)."""
     three = str(EXAMPLES / "three_on_one_axis.toml")
     proc = run("generate", "--model", three, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
@@ -166,9 +168,14 @@ def test_every_model_command_takes_a_model_file(tmp_path):
         "bellowpair_gen.c", "bellowpair_gen.h", "bellowpair_registry.h", "manifest.json"]
     proc = run("tuning", "--model", three, "--out", str(tmp_path / "t"))
     assert proc.returncode == 0 and "model three_pistons (3 actuators" in proc.stdout
-    proc = run("verify", "--model", three, "--out", str(tmp_path / "v"), cwd=tmp_path)
+    # verify's plumbing on another model file: the three actuators' own claims take ~1.5 min
+    # and are checked in process (tests/verify/test_models.py).
+    cylinders = str(EXAMPLES / "cylinders.toml")
+    proc = run("verify", "--model", cylinders, "--out", str(tmp_path / "v"), cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert "shipped 0 failing" in proc.stdout and "3 not applicable to this model" in proc.stdout
+    assert json.loads((tmp_path / "v" / "verify.json").read_text())["model"]["name"] == \
+        "cylinder_pair"
     proc = run("simulate", "--model", three, "--engine", "c", "--forces", "F2", "--out",
                str(tmp_path / "s"), cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr

@@ -178,8 +178,56 @@ def _stepper_gain_inputs(n, rng):
                 dt=rng.uniform(0.01, 0.1, n))
 
 
+def _cycle_inputs(n, rng, law_inputs=None):
+    """A loop's state mid-run: the last sample a few ms back, pressures near their zero
+    offsets, whole step targets with their remainders, either form of Remark 2, the
+    pressure filter on or off, the board's move per cycle sometimes binding."""
+    ctl = _controller_inputs(n, rng)
+    x, t = ctl["x"], 10.0 + rng.uniform(0.0, 1.0, n)
+    b = ENVELOPE.pressure
+    zero = [1e5 + rng.uniform(-100.0, 100.0, n) for _ in range(2)]
+    out = dict(x=x, t_src=t, new_sample=rng.integers(0, 2, n).astype(float),
+               d_started=(rng.uniform(size=n) < 0.9).astype(float),
+               d_t_prev=t - rng.uniform(0.002, 0.05, n),
+               d_x_prev=x + rng.uniform(-1e-4, 1e-4, n), d_v_prev=rng.uniform(-0.01, 0.01, n),
+               tau_v=rng.uniform(0.05, 1.0, n),
+               P1_zero=zero[0], P2_zero=zero[1],
+               P1_abs=zero[0] + 0.5 * ctl["P1"], P2_abs=zero[1] + 0.5 * ctl["P2"],
+               P1_y_prev=0.5 * ctl["P1"], P2_y_prev=0.5 * ctl["P2"],
+               P1_u_prev=0.5 * ctl["P1"] + rng.uniform(-1e3, 1e3, n),
+               P2_u_prev=0.5 * ctl["P2"] + rng.uniform(-1e3, 1e3, n),
+               pf_started=(rng.uniform(size=n) < 0.9).astype(float),
+               pf_on=rng.integers(0, 2, n).astype(float), tau_p=rng.uniform(0.05, 1.0, n),
+               dt=rng.uniform(0.002, 0.05, n), F_hat_prev=ctl["F_hat"],
+               F_hat_dot_prev=rng.uniform(-10.0, 10.0, n), x_star=ctl["x_star"],
+               steps1_prev=rng.integers(10, 40000, n).astype(float),
+               steps2_prev=rng.integers(10, 40000, n).astype(float),
+               rem1_prev=rng.uniform(-0.5, 0.5, n), rem2_prev=rng.uniform(-0.5, 0.5, n),
+               gain_form=rng.integers(0, 2, n).astype(float), k_U=rng.uniform(1.0, 10.0, n),
+               T=rng.uniform(0.002, 0.05, n), S=rng.uniform(1e-4, 6e-4, n),
+               steps_per_m=np.full(n, 4e5), min_steps=np.full(n, 10.0),
+               max_steps=np.full(n, 40000.0), max_move=rng.uniform(5.0, 100.0, n).round(),
+               x_lo=np.full(n, ENVELOPE.x.low), x_hi=np.full(n, ENVELOPE.x.high),
+               P_lo=np.full(n, b.low), P_hi=np.full(n, b.high))
+    out.update({k: v for k, v in (law_inputs or {}).items()})
+    return out
+
+
+def _cycle_law_inputs(sampler):
+    def sample(n, rng):
+        law = {k: v for k, v in sampler(n, rng).items()
+               if k in ("P_c", "P_floor", "k_c", "w")}
+        return _cycle_inputs(n, rng, law)
+    return sample
+
+
 #: Per registered function: ``(n, rng) -> {input name: array}`` inside the envelope.
 SAMPLERS = {
+    "cycle": _cycle_inputs,
+    "cycle_matching": _cycle_inputs,
+    "cycle_printed": _cycle_inputs,
+    "cycle_cocontraction": _cycle_law_inputs(_cocontraction_inputs),
+    "cycle_floor": _cycle_law_inputs(_floor_inputs),
     "controller": _controller_inputs,
     "controller_matching": _controller_inputs,
     "closed_loop": _closed_loop_inputs,
@@ -208,6 +256,8 @@ def corner_rows(spec) -> list:
     ends of their closed interval (and zero).  Functions with ``positive`` inputs (whose
     useful range is function specific) have no corners; their samples include ``U = 0``.
     """
+    if spec.name.startswith("cycle"):
+        return []  # a loop's state, not a point of the envelope: its samples only
     choices = []
     for port in scalar_ports(spec):
         if port.bound == "x":

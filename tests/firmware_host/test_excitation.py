@@ -12,13 +12,14 @@ import numpy as np
 import pytest
 
 from bellowpair.cli import main
-from bellowpair.firmware_host.config import EMULATED_CONFIG, load_config
+from bellowpair.firmware_host.config import (EMULATED_CONFIG, EMULATED_PER_ACTUATOR_CONFIG,
+                                            load_config)
 from bellowpair.firmware_host.controllers import ControlInput, ControlOutput
 from bellowpair.firmware_host.emulator.rigs import EmulatedRig
 from bellowpair.firmware_host.excitation import (DEFAULT_PRESSURE_BOUND_PA, SEGMENTS,
                                                  ExcitationController, check_excitation)
 from bellowpair.firmware_host.runlog import read_log
-from bellowpair.identify.pipeline import TRUTH_PARAMETERS, parse_mismatch, run_excitation
+from bellowpair.identify.pipeline import parse_mismatch, run_excitation, truth_parameters
 from bellowpair.model.errors import ParameterError
 
 DESIGN = dict(pressure_bound_pa=DEFAULT_PRESSURE_BOUND_PA, dynamic_s=16.0, hold_s=1.5,
@@ -330,7 +331,30 @@ def test_a_pressure_beyond_the_bound_on_the_rig_stops_the_pumps(config, tmp_path
 ])
 def test_parse_mismatch_accepts_name_factor_pairs(text, factors):
     assert parse_mismatch(text) == factors
-    assert set(factors) <= set(TRUTH_PARAMETERS)
+    assert set(factors) <= set(truth_parameters(load_config(EMULATED_CONFIG).model))
+
+
+def test_each_actuators_modulus_and_dead_volume_are_a_truths_parameters():
+    config = load_config(EMULATED_PER_ACTUATOR_CONFIG)
+    assert truth_parameters(config.model) == ("Gamma0_LHS", "Gamma0_RHS", "V0_LHS", "V0_RHS",
+                                              "R", "m")
+    assert parse_mismatch("Gamma0_LHS=2,V0_RHS=0.7", config.model) == {"Gamma0_LHS": 2.0,
+                                                                       "V0_RHS": 0.7}
+    with pytest.raises(ParameterError) as info:
+        parse_mismatch("Gamma0=2", config.model)
+    _one_line(info, "--mismatch", "'Gamma0'",
+              "one of Gamma0_LHS, Gamma0_RHS, V0_LHS, V0_RHS, R, m",
+              "paper_pair_per_actuator")
+    # The emulator's default mismatch puts Gamma0's and V0's factors on every actuator's own.
+    from bellowpair.firmware_host.emulator.plant import MISMATCH, default_factors, plant_params
+
+    factors = default_factors(config)
+    assert factors == {"Gamma0_LHS": MISMATCH["Gamma0"], "Gamma0_RHS": MISMATCH["Gamma0"],
+                       "V0_LHS": MISMATCH["V0"], "V0_RHS": MISMATCH["V0"],
+                       "R": MISMATCH["R"]}
+    assert default_factors(load_config(EMULATED_CONFIG)) == MISMATCH
+    plant = plant_params(config)
+    assert plant.Gamma0_RHS == pytest.approx(1e6 * MISMATCH["Gamma0"])
 
 
 @pytest.mark.parametrize("text, names", [

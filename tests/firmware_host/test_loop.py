@@ -865,3 +865,30 @@ def test_the_summary_percentiles_are_the_packages(tmp_path):
     lo = int(h)
     expected = ordered[lo] + (h - lo) * (ordered[min(lo + 1, len(ordered) - 1)] - ordered[lo])
     assert loop_meta["compute_p99_s"] == pytest.approx(expected, rel=1e-12)
+
+
+def test_a_full_disk_stops_every_pump_and_says_so(tmp_path, monkeypatch):
+    """The run log's writer hits a full disk (/dev/full: ENOSPC) mid-run: the next row is
+    refused, the pumps are stopped (each stop confirmed) and the end reason says why."""
+    import os
+
+    loops = []
+    run = HostLoop.run
+    monkeypatch.setattr(HostLoop, "run", lambda self: (loops.append(self), run(self))[1])
+    full = os.open("/dev/full", os.O_WRONLY)
+    config = _config(tmp_path)
+
+    def inject(sim):
+        def fill():
+            loops[0].log._thread.fd = full
+        sim.at(6.0, fill)
+
+    try:
+        sim, result = _in_process(config, inject=inject, log_path=tmp_path / "run.csv")
+    finally:
+        os.close(full)
+    assert result.status == "fault" and result.fault.kind == "log", result.message
+    assert "No space left on device" in result.message and result.exit_code == 1
+    assert _stopped_confirmed(sim)
+    reason = _end_reason(tmp_path / "run.csv")
+    assert reason.startswith("log fault") and "not in the file" in reason

@@ -457,3 +457,132 @@ def test_a_log_of_one_pump(tmp_path):
     log.close("completed")
     data = read_log(path)
     assert data.n_actuators == 1 and data.n_rows == 1 and "P2" not in data
+
+
+# ------------------------------------------------------------------ the writer thread
+
+_THREAD_CHILD = textwrap.dedent("""
+    import sys, time
+    from bellowpair.firmware_host.runlog import RunLog
+    log = RunLog(sys.argv[1], extra_columns=["note"], fsync_interval_s=0.05)
+    i = 0
+    while True:
+        row = {c: i * 1e-3 + 1 / 3 for c in log.columns}
+        row["note"] = f"row {i}"
+        log.write(row)
+        i += 1
+        print(f"accepted {i} written {log.rows_written}", flush=True)
+        time.sleep(0.001)
+""")
+
+
+@pytest.mark.subprocess
+def test_the_writer_threads_log_survives_sigkill_mid_run(tmp_path):
+    from bellowpair.firmware_host.runlog import WRITER_QUEUE_ROWS
+
+    path = tmp_path / "killed.csv"
+    child = subprocess.Popen([sys.executable, "-c", _THREAD_CHILD, str(path)],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             cwd=tmp_path)
+    accepted = written = 0
+    try:
+        deadline = time.monotonic() + 60
+        while accepted < 300:
+            line = child.stdout.readline()
+            assert line, f"the child stopped early: {child.stderr.read()}"
+            _, a, _, w = line.split()
+            accepted, written = int(a), max(written, int(w))
+            assert time.monotonic() < deadline
+        os.kill(child.pid, signal.SIGKILL)
+        for line in child.stdout:
+            _, a, _, w = line.split()
+            accepted, written = int(a), max(written, int(w))
+        assert child.wait(10) == -signal.SIGKILL
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+        child.stdout.close()
+        child.stderr.close()
+    text = path.read_text()
+    assert text.endswith("\n")  # whole lines only
+    rows = list(csv.reader(text.split("\n")[1:-1]))
+    assert [r[-1] for r in rows] == [f"row {i}" for i in range(len(rows))]
+    # every row the writer had written is there; what was lost was still in the queue
+    # (usually nothing; a few rows when the machine is loaded), never more than it holds
+    assert written <= len(rows) <= accepted + 1, (written, len(rows), accepted)
+    assert accepted - len(rows) <= WRITER_QUEUE_ROWS
+
+
+def test_the_writer_thread_drains_its_queue_on_close(tmp_path):
+    # A burst (the loop writes one row a cycle; this is faster than the writer takes them,
+    # which needs the GIL), then close at once: the rows still queued reach the file.
+    path = tmp_path / "drained.csv"
+    log = RunLog(path, fsync_interval_s=0.2)
+    n = 200  # below the queue's capacity
+    for i in range(n):
+        log.write(_row(i, log.columns))
+    assert log.rows == n
+    log.close("completed")
+    assert log.rows_written == n
+    back = read_log(path)
+    assert len(back["t"]) == n and back.end_reason == "completed"
+    assert np.array_equal(back["x"], np.arange(n) * 0.1 + 1e-17)
+    assert json.loads(sidecar_path(path).read_text())["rows"] == n
+
+
+def _write_until_refused(log, limit=100_000):
+    from bellowpair.firmware_host.runlog import RunLogWriteError
+
+    deadline = time.monotonic() + 30
+    for k in range(limit):
+        try:
+            log.write(_row(k, log.columns))
+        except RunLogWriteError as exc:
+            return k, exc
+        time.sleep(0.0005)
+        assert time.monotonic() < deadline, "the writer's failure never reached write()"
+    raise AssertionError("never refused")
+
+
+def test_a_full_disk_refuses_the_next_row_and_close_says_what_was_lost(tmp_path):
+    log = RunLog(tmp_path / "full.csv", fsync_interval_s=0.05)
+    full = os.open("/dev/full", os.O_WRONLY)  # every write: ENOSPC, a full disk
+    try:
+        log._thread.fd = full
+        accepted, exc = _write_until_refused(log)
+        assert "writer failed" in str(exc) and "No space left on device" in str(exc)
+        assert log.rows == accepted  # the refused row was not counted
+        log.close("completed")
+    finally:
+        os.close(full)
+    reason = json.loads(sidecar_path(tmp_path / "full.csv").read_text())["end_reason"]
+    assert reason.startswith("completed; the run log's writer failed")
+    assert f"of {accepted} rows are not in the file" in reason
+
+
+def test_a_disk_that_stops_answering_fills_the_queue(tmp_path):
+    from bellowpair.firmware_host.runlog import WRITER_QUEUE_ROWS
+
+    log = RunLog(tmp_path / "stuck.csv", fsync_interval_s=5.0)
+    read_end, write_end = os.pipe()  # nobody reads: the writer blocks once it is full
+    try:
+        log._thread.fd = write_end
+        accepted, exc = _write_until_refused(log)
+        assert "queue is full" in str(exc) and str(WRITER_QUEUE_ROWS) in str(exc)
+        assert accepted >= WRITER_QUEUE_ROWS
+        os.read(read_end, 1 << 20)  # the disk answers again: the writer carries on
+    finally:
+        os.close(read_end)
+        os.close(write_end)
+
+
+def test_the_writer_threads_log_refuses_the_row_after_a_value_that_is_not_a_number(tmp_path):
+    log = RunLog(tmp_path / "bad.csv", fsync_interval_s=0.05)
+    row = _row(0, log.columns)
+    row["x"] = "a\nb"  # formatted by the writer: its error reaches the next write
+    log.write(row)
+    accepted, exc = _write_until_refused(log)
+    assert "writer failed" in str(exc) and "run log column x" in str(exc)
+    log.close("completed")
+    assert log.rows_written == 0

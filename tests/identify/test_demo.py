@@ -49,6 +49,33 @@ def test_factors_come_from_numpy_default_rng_of_the_seed():
     assert list(draw_factors(3).values()) == pytest.approx(expected, rel=1e-15)
 
 
+def test_each_actuators_modulus_and_dead_volume_are_drawn_in_their_roles_range():
+    from bellowpair.firmware_host.config import EMULATED_PER_ACTUATOR_CONFIG, load_config
+    from bellowpair.identify.demo import goals_of
+
+    model = load_config(EMULATED_PER_ACTUATOR_CONFIG).model
+    draws = [draw_factors(seed, model) for seed in range(100)]
+    for f in draws:
+        assert list(f) == ["Gamma0_LHS", "Gamma0_RHS", "V0_LHS", "V0_RHS", "R", "m"]
+        for name, value in f.items():
+            low, high, _scale = FACTOR_RANGES[model.role(name)]
+            assert low <= value <= high
+    # The sides are drawn independently, not one factor for both.
+    assert all(f["Gamma0_LHS"] != f["Gamma0_RHS"] for f in draws)
+    assert goals_of(model) == {"Gamma0_LHS": 0.1, "Gamma0_RHS": 0.1, "V0_LHS": 0.1,
+                               "V0_RHS": 0.1, "R": 0.2, "m": 0.1}
+    assert goals_of() == GOALS
+    # The goals follow the model: the paper's names are not asked of it.
+    rows = [{"seed": 1, "parameter": n, "true": 1.0, "estimate": 1.01, "rel_error": 0.01,
+             "ci_low": 0.9, "ci_high": 1.1} for n in draws[0]]
+    loops = [{"seed": 1, "model": "identified", "settled": True, "settling_s": 1.0,
+              "status": "completed"}]
+    g = evaluate_goals(rows, loops, [1], model=model)
+    assert g["overall"]["held"], g["overall"]["failed"]
+    g = evaluate_goals(rows[1:], loops, [1], model=model)
+    assert g["overall"]["failed"] == ["truth 1: no estimate of Gamma0_LHS"]
+
+
 def test_a_bad_seed_is_refused():
     with pytest.raises(ValueError, match="seed"):
         draw_factors(-1)

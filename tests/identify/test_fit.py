@@ -73,6 +73,60 @@ def test_the_identified_model_file_is_what_the_other_commands_read(identified, c
     assert ("the sampled loop is stable" in text) == summary["tuning"]["sampled"]
 
 
+@pytest.mark.slow
+def test_each_actuators_bulk_modulus_and_dead_volume_are_identified(tmp_path):
+    """A model file that gives each bellows its own Gamma0_j and V0_j
+    (``paper_pair_per_actuator.toml``), on a truth whose two sides differ (one side 4x the
+    other's stiffness): every one of them within the goals and inside its interval."""
+    from bellowpair.firmware_host.config import EMULATED_PER_ACTUATOR_CONFIG, load_config
+
+    out = tmp_path / "fit.toml"
+    code = main(["identify", "--config", str(EMULATED_PER_ACTUATOR_CONFIG), "--rig",
+                 "in-process", "--mismatch",
+                 "Gamma0_LHS=2,Gamma0_RHS=0.5,V0_LHS=1.5,V0_RHS=0.7,R=1.3", "--seed", "3",
+                 "--dynamic-s", "10", "--out", str(out)])
+    assert code == 0
+    summary = json.loads(out.with_suffix(".json").read_text())
+    rows = {r["parameter"]: r for r in summary["truth"]}
+    goals = {"Gamma0_LHS": 0.10, "Gamma0_RHS": 0.10, "V0_LHS": 0.10, "V0_RHS": 0.10,
+             "R": 0.20, "m": 0.10}
+    assert set(rows) == set(goals)
+    for name, goal in goals.items():
+        assert abs(rows[name]["rel_error"]) <= goal, rows[name]
+        assert rows[name]["ci_low"] <= rows[name]["true"] <= rows[name]["ci_high"], rows[name]
+    assert math.isclose(rows["Gamma0_LHS"]["true"], 2e6)
+    assert math.isclose(rows["V0_RHS"]["true"], 1.4e-5)
+    # The estimates tell the sides apart: the intervals of the two moduli do not overlap.
+    lhs, rhs = rows["Gamma0_LHS"], rows["Gamma0_RHS"]
+    assert rhs["ci_high"] < lhs["ci_low"]
+    model = load_model(out)
+    assert set(model.identified_parameters) == set(goals)
+    assert model.bulk_moduli == ("Gamma0_LHS", "Gamma0_RHS")
+    config = load_config(EMULATED_PER_ACTUATOR_CONFIG, model=out)
+    for name in ("Gamma0_LHS", "Gamma0_RHS", "V0_LHS", "V0_RHS"):
+        assert getattr(config.phys, name) == summary["estimates"][name]["value"]
+        assert any(f"model.{name}" in s for s in config.superseded)
+
+
+def test_an_emulated_truth_that_cannot_rest_is_one_line_not_a_traceback(tmp_path, capsys):
+    """A truth this soft (both sides' stiffness a quarter of the configured, in the
+    calibration's suction) has no stable rest: the payload runs to the end of the axis
+    before calibration ends, the emulated plant stops there, and the pumps' calibration never
+    ends.  identify says so in one line, exit 1, and writes no model."""
+    from bellowpair.firmware_host.config import EMULATED_PER_ACTUATOR_CONFIG
+
+    out = tmp_path / "fit.toml"
+    code = main(["identify", "--config", str(EMULATED_PER_ACTUATOR_CONFIG), "--rig",
+                 "in-process", "--mismatch", "Gamma0_LHS=0.365,Gamma0_RHS=0.518,V0_LHS=1.52,"
+                 "V0_RHS=1.12,R=0.57", "--seed", "3", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1
+    assert len(err) == 1 and "Traceback" not in err[0]
+    assert "no end of calibration" in err[0]
+    assert "the emulated plant had stopped" in err[0] and "outside" in err[0]
+    assert not out.exists()
+
+
 def _pump(ticks, steps, targets):
     n = len(ticks)
     return PumpSamples(tick_s=np.asarray(ticks, float), steps=np.asarray(steps, float),

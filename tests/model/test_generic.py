@@ -89,7 +89,7 @@ def test_the_law_solves_every_pressure_row_and_row_1_and_2_hold(model):
     assert len(U) == n
     res = ctl.matching_residuals(x, p, P, Fh, xs, list(U), F, prm, be, form="shipped")
     Vs = plant.volumes(x, prm, be)
-    scale = [prm.Gamma0 / V * (ca.fabs(u) + 1e-300) for V, u in zip(Vs, U)]
+    scale = [G / V * (ca.fabs(u) + 1e-300) for G, V, u in zip(plant.bulk_moduli(prm), Vs, U)]
     # Row 2 scaled by the size of its terms (the pressures' force).
     force = sum((ca.fabs(Pj * Aj) for Pj, Aj in zip(P, plant.areas(x, prm, be))), 0) + 1
     f = ca.Function("r", [x, p, *P, Fh, xs, F, params],

@@ -232,3 +232,94 @@ def test_solve_linear_refuses_nonaffine():
     assert solve_linear(3 * u - 6, u, be) == 2
     with pytest.raises(ValueError, match="not affine"):
         solve_linear(u ** 2 - 1, u, be)
+
+
+# --- each actuator's own bulk modulus (a model file's bulk_modulus) ------------------------
+
+def _per_actuator():
+    from bellowpair.model.modelfile import PAPER_MODEL, load_model
+
+    return load_model(PAPER_MODEL.parent / "examples" / "paper_pair_per_actuator.toml")
+
+
+def test_each_actuators_fluid_has_its_own_bulk_modulus():
+    """Eqs. (4), (6), (7) with ``Gamma0_j``: actuator j's pressure rate and internal energy
+    use its own bulk modulus and no other's."""
+    be = sympy_backend()
+    model = _per_actuator()
+    prm = symbolic_params(be, model=model)
+    x, xdot, p, P1, P2, U1, U2 = (be.sym(n) for n in ("x", "xdot", "p", "P1", "P2", "U1",
+                                                       "U2"))
+    G1, G2 = plant.bulk_moduli(prm)
+    assert (G1, G2) == (prm.Gamma0_LHS, prm.Gamma0_RHS)
+    V1, V2 = plant.volumes(x, prm, be)
+    A1, A2 = plant.areas(x, prm, be)
+    d1, d2 = plant.pressure_dynamics(x, xdot, (U1, U2), prm, be)
+    assert sp.simplify(d1 - G1 * (U1 - A1 * xdot) / V1) == 0
+    assert sp.simplify(d2 - G2 * (U2 - A2 * xdot) / V2) == 0
+    assert sp.diff(d1, G2) == 0 and sp.diff(d2, G1) == 0
+    H = plant.hamiltonian(x, p, (P1, P2), prm, be)
+    assert sp.diff(H, G1, P2) == 0 and sp.diff(H, G2, P1) == 0
+    assert sp.diff(H, G1, P1) != 0
+    J = plant.structure_matrix(x, prm, be)
+    assert sp.simplify(J[1][2] - G1 * A1 / V1) == 0 and sp.simplify(J[3][1] + G2 * A2 / V2) == 0
+
+
+def _casadi_model(model):
+    """The plant's rates, the observer and the three laws of ``model`` as one CasADi
+    Function of (x, p, P1, P2, F_hat, x_star, U1, U2, F, params)."""
+    from bellowpair.model.params import param_layout
+
+    be = casadi_backend()
+    params = ca.SX.sym("params", len(param_layout(model)))
+    prm = symbolic_params(be, params, model=model)
+    x, p, P1, P2, Fh, xs, U1, U2, F = (be.sym(n) for n in STATE)
+    out = plant.dynamics(x, p, (P1, P2), (U1, U2), F, prm, be)
+    out += [ctl.observer_rate(x, p, (P1, P2), Fh, prm, be)]
+    for law in (ctl.control_law, ctl.control_law_matching, ctl.control_law_printed):
+        out += list(law(x, p, (P1, P2), Fh, xs, prm, be))
+    return ca.Function("m", [x, p, P1, P2, Fh, xs, U1, U2, F, params], [ca.vertcat(*out)])
+
+
+def test_equal_moduli_and_dead_volumes_are_the_papers_model(envelope, rng, sim_gains):
+    """The per-actuator pair with both sides' Gamma0_j and V0_j equal is the paper's pair:
+    the plant, the observer and the three laws agree to rounding."""
+    from bellowpair.model.params import ModelParams, PhysicalParams
+
+    model = _per_actuator()
+    G, V = 1e6, 2e-5
+    paper = param_vector(PhysicalParams(Gamma0=G, V0=V), sim_gains)
+    each = param_vector(ModelParams(model, Gamma0_LHS=G, Gamma0_RHS=G, V0_LHS=V, V0_RHS=V),
+                        sim_gains, model)
+    f_paper, f_each = _casadi_model(None), _casadi_model(model)
+    for row in _points(envelope, rng, 50):
+        row[2:4] *= 1e-3  # the compliant fluid's pressures (|P| << Gamma0)
+        a = np.array(f_paper(*row, paper)).ravel()
+        b = np.array(f_each(*row, each)).ravel()
+        assert np.allclose(a, b, rtol=1e-10, atol=1e-12 * np.abs(a).max())
+
+
+def test_the_laws_match_with_unequal_bulk_moduli(envelope, rng, sim_gains):
+    """With Gamma0_LHS = 4 Gamma0_RHS and unequal dead volumes, the shipped law still
+    solves its matching rows (the pressure rows of the closed loop, eq. (17))."""
+    from bellowpair.model.params import ModelParams, param_layout
+
+    model = _per_actuator()
+    be = casadi_backend()
+    params = ca.SX.sym("params", len(param_layout(model)))
+    prm = symbolic_params(be, params, model=model)
+    x, p, P1, P2, Fh, xs, F = (be.sym(n) for n in ("x", "p", "P1", "P2", "F_hat", "x_star",
+                                                   "F"))
+    U = ctl.control_law(x, p, (P1, P2), Fh, xs, prm, be)
+    res = ctl.matching_residuals(x, p, (P1, P2), Fh, xs, U, F, prm, be, form="shipped")
+    V1, V2 = plant.volumes(x, prm, be)
+    G1, G2 = plant.bulk_moduli(prm)
+    scale = [G1 / V1 * (ca.fabs(U[0]) + 1e-300), G2 / V2 * (ca.fabs(U[1]) + 1e-300)]
+    f = ca.Function("r", [x, p, P1, P2, Fh, xs, F, params],
+                    [res[2] / scale[0], res[3] / scale[1]])
+    vec = param_vector(ModelParams(model, Gamma0_LHS=4e6, Gamma0_RHS=1e6, V0_LHS=3e-5,
+                                   V0_RHS=1e-5), sim_gains, model)
+    for row in _points(envelope, rng, 100):
+        row[2:4] *= 1e-3
+        r3, r4 = (float(v) for v in f(*row[:6], row[8], vec))
+        assert abs(r3) < 1e-9 and abs(r4) < 1e-9

@@ -314,7 +314,8 @@ def test_a_potential_and_units_are_read(tmp_path):
     x = sp.sym("x")
     assert sympy.simplify(m.potential(x, sp) - sympy.Rational(105, 100) * (x + sympy.Rational(
         375, 100000)) ** 2 / 2) == 0
-    assert m.unit("L0") == "m" and m.unit("Gamma0") == "Pa" and m.unit("V0") == "SI"
+    assert m.unit("L0") == "m" and m.unit("Gamma0") == "Pa" and m.unit("n_L") == "SI"
+    assert m.unit("V0") == "m^3"  # the volumes' dead volume (without [units] too)
     assert load_model(PAPER_MODEL).potential(x, sp) is None
 
 
@@ -434,3 +435,81 @@ def test_a_bad_identification_is_refused_in_one_line_naming_the_key(tmp_path, ta
         load_model(path)
     assert str(err.value).startswith(f"{path}: {key} = ")
     assert "\n" not in str(err.value)
+
+
+# ---------------------------------------------------------------------------- each actuator's fluid
+
+PER_ACTUATOR = PAPER_MODEL.parent / "examples" / "paper_pair_per_actuator.toml"
+PER_ACTUATOR_TEXT = PER_ACTUATOR.read_text()
+
+
+def _edit_per_actuator(tmp_path, old, new):
+    assert old in PER_ACTUATOR_TEXT, old
+    return _write(tmp_path, PER_ACTUATOR_TEXT.replace(old, new, 1))
+
+
+def test_each_actuator_may_name_its_own_bulk_modulus_and_dead_volume():
+    m = load_model(PER_ACTUATOR)
+    assert m.bulk_moduli == ("Gamma0_LHS", "Gamma0_RHS")
+    assert m.dead_volumes == ("V0_LHS", "V0_RHS")
+    assert "Gamma0" not in m.parameters  # not required when every actuator names its own
+    assert [m.unit(n) for n in ("Gamma0_LHS", "V0_RHS", "R", "L0")] == ["Pa", "m^3",
+                                                                         "N*s/m", "m"]
+    assert [m.role(n) for n in ("Gamma0_RHS", "V0_LHS", "R", "k0")] == ["Gamma0", "V0", "R",
+                                                                         "k0"]
+    # Without the keys: the paper's one Gamma0 for all, and V0 (which the volumes use).
+    paper = load_model(PAPER_MODEL)
+    assert paper.bulk_moduli == ("Gamma0", "Gamma0") and paper.dead_volumes == ("V0", "V0")
+    assert paper.role("Gamma0") == "Gamma0" and paper.role("V0") == "V0"
+
+
+def test_a_volume_without_v0_has_no_dead_volume(tmp_path):
+    # The RHS's volume without its V0: the LHS keeps V0 as its dead volume, the RHS has none.
+    path = _edit(tmp_path, 'volume = "K0*(2/3 - (x + x0)/(2*L0))*sqrt(6*(x + x0)/L0) + V0"',
+                 'volume = "K0*(2/3 - (x + x0)/(2*L0))*sqrt(6*(x + x0)/L0) + 1e-7"')
+    assert load_model(path).dead_volumes == ("V0", None)
+
+
+def test_the_per_actuator_file_is_the_papers_with_its_own_names():
+    """The example is the paper's pair, parameter for parameter: with equal values on both
+    sides it is the paper's model (tests/model/test_model.py checks the equations)."""
+    m, paper = load_model(PER_ACTUATOR), load_model(PAPER_MODEL)
+    renamed = {"Gamma0_LHS": "Gamma0", "Gamma0_RHS": "Gamma0", "V0_LHS": "V0",
+               "V0_RHS": "V0"}
+    assert {renamed.get(k, k): v for k, v in m.parameters.items()} == paper.parameters
+    assert (m.x_min, m.x_max) == (paper.x_min, paper.x_max)
+    for a, b, side in zip(m.actuators, paper.actuators, ("LHS", "RHS")):
+        assert a.name == b.name == side
+        assert a.volume.text == b.volume.text.replace("V0", f"V0_{side}")
+
+
+@pytest.mark.parametrize("old, new, match", [
+    ('bulk_modulus = "Gamma0_RHS"', 'bulk_modulus = "Gamma0_XYZ"',
+     r"actuator\[2\].bulk_modulus = 'Gamma0_XYZ' .*the name of a parameter .*Gamma0_LHS"),
+    ('bulk_modulus = "Gamma0_RHS"', "bulk_modulus = 2e9",
+     r"actuator\[2\].bulk_modulus = 2000000000.0 .*the name of a parameter"),
+    ("Gamma0_RHS = 2e9", "Gamma0_RHS = -2e9",
+     r"parameters.Gamma0_RHS \(actuator 'RHS''s bulk modulus\) = -2000000000.0 .*> 0 Pa"),
+    ('dead_volume = "V0_RHS"', 'dead_volume = "V0_LHS"',
+     r"actuator\[2\].dead_volume = 'V0_LHS' .*that its volume uses .*V0_RHS"),
+    ('dead_volume = "V0_RHS"', 'dead_volume = "nope"',
+     r"actuator\[2\].dead_volume = 'nope' .*that its volume uses"),
+    ('bulk_modulus = "Gamma0_RHS"\n', "",
+     r"parameters = .*missing Gamma0; Gamma0 is the bulk modulus of every actuator that "
+     r"names no bulk_modulus"),
+    ('bulk_modulus = "Gamma0_RHS"', 'bulk_modulus = "Gamma0_RHS"\nfluid = "water"',
+     r"actuator\[2\] = 'fluid' .*unknown key"),
+])
+def test_a_bad_bulk_modulus_or_dead_volume_is_refused_in_one_line(tmp_path, old, new, match):
+    with pytest.raises(ParameterError, match=match) as err:
+        load_model(_edit_per_actuator(tmp_path, old, new))
+    assert "\n" not in str(err.value) and str(err.value).startswith(str(tmp_path))
+
+
+def test_a_bulk_modulus_replaced_at_run_time_must_stay_positive():
+    from bellowpair.model.params import ModelParams
+
+    m = load_model(PER_ACTUATOR)
+    assert ModelParams(m, Gamma0_RHS=1e6).Gamma0_RHS == 1e6
+    with pytest.raises(ParameterError, match=r"model.Gamma0_RHS = 0.0 .*> 0 Pa"):
+        ModelParams(m, Gamma0_RHS=0.0)

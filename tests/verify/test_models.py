@@ -19,6 +19,8 @@ from bellowpair.verify.report import collect, format_table, run_verify
 from bellowpair.verify.symbolic import DEFAULT_STATE, default_state, is_paper, resolve
 from bellowpair.verify.tuning import check_tuning
 
+import verify_helpers
+
 EXAMPLES = PAPER_MODEL.parent / "examples"
 SINGLE = load_model(EXAMPLES / "single_piston.toml")      # N = 1, with a spring
 CYLINDERS = load_model(EXAMPLES / "cylinders.toml")       # N = 2, linear volumes
@@ -84,10 +86,11 @@ def by_key(claims):
 # helpers below are its parts.
 
 @pytest.mark.slow
-@pytest.mark.parametrize("model", [SINGLE, CYLINDERS, THREE],
+@pytest.mark.parametrize("model", [SINGLE, CYLINDERS,
+                                   pytest.param(THREE, marks=verify_helpers.mark)],
                          ids=["N=1 single_piston", "N=2 cylinders", "N=3 three_on_one_axis"])
 def test_the_whole_collection(model):
-    claims, rep = collect(SIM, model=model)
+    claims, rep = verify_helpers.collected(SIM, model)
     assert rep.holds
     every_shipped_claim_holds(model, claims)
     no_claim_is_missing_and_the_not_applicable_ones_are_expected(model, claims)

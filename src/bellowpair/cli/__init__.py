@@ -417,8 +417,12 @@ def _cmd_bench(args) -> int:
 
     for path in args.model:
         load_model(path)  # a bad file is refused before anything runs
-    print(format_table(run_bench(repo=Path(args.repo), out=out, quick=args.quick,
-                                 models=args.model)))
+    from .progress import Progress
+
+    with Progress("bench", "part") as bar:
+        result = run_bench(repo=Path(args.repo), out=out, quick=args.quick,
+                           models=args.model, progress=bar)
+    print(format_table(result))
     print(f"wrote {out}")
     return 0
 
@@ -660,7 +664,9 @@ def build_parser() -> argparse.ArgumentParser:
     idd = sub.add_parser("identify-demo", help="identification on emulated truths and the "
                                                "closed loop it gives (make identify-demo)",
                          description="Draw N emulated truths (the rig's model with Gamma0, V0, "
-                                     "R and m times seeded factors), run the excitation on "
+                                     "R and m -- each actuator's own Gamma0 and V0 where its "
+                                     "model file names them -- times seeded factors), run "
+                                     "the excitation on "
                                      "each, fit the model to its log, write the model file and "
                                      "compare the estimates with the truth; then run the "
                                      "rig-demo schedule with 50 g on the true plant, in "
@@ -674,6 +680,28 @@ def build_parser() -> argparse.ArgumentParser:
     identify_demo.add_identify_demo_arguments(idd)
     idd.set_defaults(func=identify_demo.run_identify_demo)
 
+    from . import sweep
+
+    sw = sub.add_parser("sweep", help="a robustness or tuning study over many points, on "
+                                      "Dask -> DIR/points/*.parquet",
+                        description="Run every point of a sweep spec (grid or Latin "
+                                    "hypercube over gains, parameter factors, setpoints, "
+                                    "force laws): the compiled closed loop and the tuning "
+                                    "tool's verdict, in chunks on Dask (embedded, or "
+                                    "--scheduler for a distributed cluster), into a Parquet "
+                                    "dataset; the same spec into the same folder resumes.  "
+                                    "Exit 2 on a bad spec (naming the key), 130 on Ctrl-C "
+                                    "(finished chunks kept).")
+    sweep.add_sweep_arguments(sw)
+    sw.set_defaults(func=sweep.run_sweep_cli)
+
+    sr = sub.add_parser("sweep-report", help="figures and a summary of a sweep's results",
+                        description="A settling map over two axes, the verified region "
+                                    "drawn over the simulated one, the distributions of the "
+                                    "errors, and summary.md, from a sweep's folder.")
+    sweep.add_report_arguments(sr)
+    sr.set_defaults(func=sweep.run_report_cli)
+
     ex = sub.add_parser("experiments", help="Section IV-B on the emulator (make experiments)",
                         description="Fig. 5b (loads, energy shaping vs open loop), Fig. 5a "
                                     "(five repetitions), Fig. 6 (setpoints on both sides), and "
@@ -681,6 +709,19 @@ def build_parser() -> argparse.ArgumentParser:
                                     "run logs; faster than real time.")
     analysis.add_experiments_arguments(ex)
     ex.set_defaults(func=analysis.run_experiments_cli)
+
+    from . import watch
+
+    wa = sub.add_parser("watch", help="a run's live page in the browser (Fig. 4's panels)",
+                        description="Serve a local web page that shows a run log as it is "
+                                    "written: x with x* and the band, the force estimate, "
+                                    "every pressure, step targets against counts, the loop's "
+                                    "period and overruns, the phase and the end reason; "
+                                    "updated 5 times a second.  A finished log is shown "
+                                    "whole, or replayed (--replay-speed).  Read-only; binds "
+                                    "to loopback.")
+    watch.add_watch_arguments(wa)
+    wa.set_defaults(func=watch.run_watch)
 
     pl = sub.add_parser("plot", help="Fig. 4 panels and error statistics of a run log")
     analysis.add_plot_arguments(pl)

@@ -24,6 +24,7 @@ from bellowpair.model.validate import real
 
 from .rig import (add_config_arguments, add_rig_choice_arguments, config_from_args,
                   rig_from_args)
+from .progress import Progress
 
 __all__ = ["default_plot_path", "add_plot_arguments", "run_plot", "add_calibrate_arguments",
            "run_calibrate", "add_experiments_arguments", "run_experiments_cli"]
@@ -188,12 +189,14 @@ def run_calibrate(args) -> int:
                                      f"sweep of the model {config.model.name}: pass {other}, "
                                      f"or --level {wants})")
         rig, load = rig_from_args(args)
-        result = calibrate(config, args.out, rig=rig, log_path=args.log,
-                           d_max_m=None if args.d_max_mm is None else args.d_max_mm * 1e-3,
-                           dx_max_m=None if args.dx_max_mm is None else args.dx_max_mm * 1e-3,
-                           n_per_side=args.levels_per_side, dwell_s=args.dwell_s,
-                           ramp_s=args.ramp_s, split=args.split, kind=kind, load=load,
-                           overwrite=args.overwrite)
+        with Progress("calibrate", "s") as bar:
+            result = calibrate(
+                config, args.out, rig=rig, log_path=args.log,
+                d_max_m=None if args.d_max_mm is None else args.d_max_mm * 1e-3,
+                dx_max_m=None if args.dx_max_mm is None else args.dx_max_mm * 1e-3,
+                n_per_side=args.levels_per_side, dwell_s=args.dwell_s, ramp_s=args.ramp_s,
+                split=args.split, kind=kind, load=load, overwrite=args.overwrite,
+                on_cycle=lambda t_s, total_s: bar(round(max(0.0, t_s), 1), total_s))
     except (ParameterError, FileExistsError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
@@ -285,10 +288,11 @@ def run_experiments_cli(args) -> int:
         controllers = _names(getattr(args, "controllers", None))
         fig6 = _names(getattr(args, "fig6_controllers", None))
         config = config_from_args(args)
-        summary = run_experiments(args.out, quick=args.quick, seeds=seeds,
-                                  loads_g=args.loads_g, controllers=controllers,
-                                  fig6_controllers=fig6, config=config,
-                                  workers=args.workers, progress=print)
+        with Progress("experiments", "run") as bar:
+            summary = run_experiments(args.out, quick=args.quick, seeds=seeds,
+                                      loads_g=args.loads_g, controllers=controllers,
+                                      fig6_controllers=fig6, config=config,
+                                      workers=args.workers, progress=bar.write, bar=bar)
     except ParameterError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2

@@ -21,6 +21,7 @@ from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import real
 
 from .rig import add_config_arguments, add_rig_choice_arguments, config_from_args, rig_from_args
+from .progress import Progress
 
 __all__ = ["add_excite_arguments", "run_excite", "add_identify_arguments", "run_identify"]
 
@@ -95,7 +96,10 @@ def run_excite(args) -> int:
         return 2
     out = Path(args.out) if args.out else Path("build/identify") / f"excite-{_stamp()}.csv"
     try:
-        run = run_excitation(config, rig, out, load=load, overwrite=args.overwrite, **design)
+        with Progress("excite", "s") as bar:
+            run = run_excitation(config, rig, out, load=load, overwrite=args.overwrite,
+                                 on_cycle=lambda t_s, total_s: bar(round(max(0.0, t_s), 1),
+                                                                   total_s), **design)
     except (ParameterError, FileExistsError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
@@ -142,9 +146,10 @@ def add_identify_arguments(parser):
                         help="run the excitation first, on the in-process emulated rig whose "
                              "true parameters are the model's times --mismatch's factors")
     parser.add_argument("--mismatch", metavar="NAME=FACTOR,...", default=None,
-                        help="the emulated truth: Gamma0, V0, R, m, each times its factor "
-                             "(with --rig in-process; default: the emulator's default "
-                             "mismatch)")
+                        help="the emulated truth: Gamma0, V0, R, m (or each actuator's "
+                             "own bulk modulus and dead volume, where the model file names "
+                             "them: Gamma0_LHS, ...), each times its factor (with --rig "
+                             "in-process; default: the emulator's default mismatch)")
     parser.add_argument("--seed", type=int, default=0,
                         help="the emulator's noise seed and the excitation's (default "
                              "%(default)d)")
@@ -155,7 +160,10 @@ def add_identify_arguments(parser):
 
 def run_identify(args) -> int:
     """Run ``bellowpair identify``."""
-    from bellowpair.firmware_host.emulator.plant import MISMATCH
+    from bellowpair.firmware_host.errors import PumpError
+    from bellowpair.firmware_host.position import PositionError
+
+    from bellowpair.firmware_host.emulator.plant import default_factors
     from bellowpair.firmware_host.emulator.rigs import EmulatedRig
     from bellowpair.identify.output import write_identified_model
     from bellowpair.identify.pipeline import (compare_with_truth, identify_logs,
@@ -182,12 +190,13 @@ def run_identify(args) -> int:
                                  "no logs with --rig in-process (it writes its own)")
         logs = [Path(p) for p in args.logs]
         if args.rig is not None:
-            factors = parse_mismatch(args.mismatch) if args.mismatch is not None else None
+            factors = (parse_mismatch(args.mismatch, config.model)
+                       if args.mismatch is not None else None)
             design = _design(args)
             from bellowpair.firmware_host.excitation import ExcitationController
 
             ExcitationController(config, **design)
-            use = dict(MISMATCH) if factors is None else factors
+            use = default_factors(config) if factors is None else factors
             truth = true_parameters(config, use)
     except (ParameterError, ValueError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
@@ -197,10 +206,15 @@ def run_identify(args) -> int:
         log = out.with_name(out.stem + "_excite.csv")
         rig = EmulatedRig(seed=args.seed, factors=factors)
         try:
-            run = run_excitation(config, rig, log, **design)
+            with Progress("identify: excitation", "s") as bar:
+                run = run_excitation(config, rig, log, on_cycle=lambda t_s, total_s: bar(
+                    round(max(0.0, t_s), 1), total_s), **design)
         except (ParameterError, FileExistsError) as exc:
             print(f"{prog}: {exc}", file=sys.stderr)
             return 2
+        except (PumpError, PositionError) as exc:  # the pumps are stopped (Rig's exit) first
+            print(f"{prog}: {exc}", file=sys.stderr)
+            return 1
         _print_run(run)
         if run.result.status != "completed":
             print(f"{prog}: the excitation did not complete: {run.result.message}",
@@ -208,8 +222,9 @@ def run_identify(args) -> int:
             return 1
         logs = [log]
     try:
-        experiments, result = identify_logs(logs, config, extra=tuple(args.fit_parameter),
-                                            hold=tuple(args.hold))
+        with Progress("identify: fit", "simulation") as bar:
+            experiments, result = identify_logs(logs, config, extra=tuple(args.fit_parameter),
+                                                hold=tuple(args.hold), progress=bar)
     except ParameterError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2

@@ -22,6 +22,7 @@ from bellowpair.firmware_host.shutdown import sigterm_raises
 from bellowpair.model.validate import real
 from bellowpair.firmware_host.errors import EXIT_STOP_UNCONFIRMED, StopUnconfirmed
 from .laws import add_law_arguments, law_overrides
+from .watch import check_watch_options
 
 __all__ = ["add_config_arguments", "config_from_args", "add_rig_choice_arguments",
            "rig_from_args", "add_rig_arguments", "run_rig",
@@ -127,6 +128,9 @@ def add_rig_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration-s", type=float,
                    help="control time, s (default: the schedule's last breakpoint + 10 s)")
     p.add_argument("--log", type=Path, help="run log CSV (default: build/rig/run-<UTC>.csv)")
+    from .watch import add_watch_option
+
+    add_watch_option(p)
     p.add_argument("--overwrite", action="store_true", help="replace an existing log")
     p.add_argument("--port", action="append", metavar="DEVICE",
                    help="candidate serial port for pumps with port = auto (repeatable; "
@@ -185,6 +189,7 @@ def run_rig(args) -> int:
         # calibrated (which moves the plungers).
         _positive("--duration-s", args.duration_s, optional=True)
         _positive("--calibration-timeout-s", args.calibration_timeout_s, optional=True)
+        check_watch_options(args)
         if log_path.exists() and not args.overwrite:
             raise ParameterError("--log", str(log_path), "a file that does not exist yet "
                                  "(or --overwrite)")
@@ -198,7 +203,7 @@ def run_rig(args) -> int:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
     try:
-        with sigterm_raises(), rig:
+        with sigterm_raises(), _watcher(args, log_path, prog), rig:
             try:
                 loop = rig.loop(log_path, overwrite=args.overwrite, controller=controller,
                                 duration_s=args.duration_s)
@@ -396,6 +401,21 @@ def add_rig_demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-mismatch", action="store_true",
                    help="the plant is the controller's model exactly")
     p.add_argument("--seed", type=int, default=0, help="noise seed")
+    from .watch import add_watch_option
+
+    add_watch_option(p)
+
+
+def _watcher(args, log_path, prog):
+    """The live page's child process for ``--watch`` (a context that does nothing
+    without it)."""
+    import contextlib
+
+    from .watch import Watcher
+
+    if not args.watch:
+        return contextlib.nullcontext()
+    return Watcher(log_path, port=args.watch_port, linger_s=args.watch_linger_s, prog=prog)
 
 
 def run_rig_demo(args) -> int:
@@ -417,16 +437,19 @@ def run_rig_demo(args) -> int:
         if not (0 <= args.load_g < float("inf")):
             raise ParameterError("--load-g", args.load_g, "a finite mass >= 0 g")
         _positive("--duration-s", args.duration_s)
+        check_watch_options(args)
     except (ParameterError, ValueError, OSError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     csv_path, png_path = out / "demo.csv", out / "demo.png"
+    if args.watch:  # the page follows this run's log, not the last one's
+        csv_path.unlink(missing_ok=True)
     emu = make_rig_emulator(config, mismatch=not args.no_mismatch, seed=args.seed)
     clock = MonotonicClock()
     t0 = time.monotonic()
-    with sigterm_raises():
+    with sigterm_raises(), _watcher(args, csv_path, prog):
         try:
             emu.start()
             print(f"{prog}: emulator pumps on {', '.join(emu.ports.values())}; "

@@ -46,16 +46,19 @@ from bellowpair.firmware_host.config import EMULATED_CONFIG
 from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import integer, real
 
-from .pipeline import TRUTH_PARAMETERS
+from .pipeline import truth_parameters
 
-__all__ = ["run_demo", "run_truth", "draw_factors", "evaluate_goals", "GOALS",
+__all__ = ["run_demo", "run_truth", "draw_factors", "evaluate_goals", "GOALS", "goals_of",
            "FACTOR_RANGES", "LOAD_G", "CLOSED_LOOP_DURATION_S", "MODELS"]
 
 #: How each truth's factor is drawn: ``(low, high, "log" | "linear")`` (uniform in the
-#: logarithm, or uniform), in :data:`~.pipeline.TRUTH_PARAMETERS`' order.
+#: logarithm, or uniform), by role (:meth:`~bellowpair.model.modelfile.ModelFile.role`:
+#: ``Gamma0``'s range for every actuator's bulk modulus, ``V0``'s for every dead volume), in
+#: :func:`~.pipeline.truth_parameters`' order.
 FACTOR_RANGES = {"Gamma0": (0.3, 3.0, "log"), "V0": (0.5, 2.0, "log"),
                  "R": (0.5, 2.0, "log"), "m": (0.8, 1.2, "linear")}
-#: The goal on each estimate: ``|estimate - true| / true`` at most this.
+#: The goal on each estimate: ``|estimate - true| / true`` at most this (by role, as
+#: :data:`FACTOR_RANGES`).
 GOALS = {"Gamma0": 0.10, "V0": 0.10, "R": 0.20, "m": 0.10}
 #: The closed loop's load [g] and control time [s] (``make rig-demo``'s: under 60 s of loop
 #: with the pre-fill and the hold).
@@ -68,16 +71,32 @@ MODELS = ("identified", "nominal")
 # ---------------------------------------------------------------------------- truths
 
 
-def draw_factors(seed: int) -> dict:
-    """The truth of seed ``seed``: ``{name: factor}`` on the configured model, drawn with
-    ``numpy.random.default_rng(seed)`` in :data:`FACTOR_RANGES`' order (``Gamma0``
-    log-uniform in [0.3, 3], ``V0`` and ``R`` log-uniform in [0.5, 2], ``m`` uniform in
-    [0.8, 1.2])."""
+def _model(model):
+    if model is None:
+        from bellowpair.model.plant import model_of
+
+        return model_of(None)
+    return model
+
+
+def goals_of(model=None) -> dict:
+    """``{parameter: tolerance}`` for ``model``'s :func:`~.pipeline.truth_parameters`
+    (default: the paper's), from :data:`GOALS` by role."""
+    model = _model(model)
+    return {n: GOALS[model.role(n)] for n in truth_parameters(model)}
+
+
+def draw_factors(seed: int, model=None) -> dict:
+    """The truth of seed ``seed``: ``{name: factor}`` on ``model`` (default: the paper's),
+    drawn with ``numpy.random.default_rng(seed)`` in :func:`~.pipeline.truth_parameters`'
+    order (a bulk modulus log-uniform in [0.3, 3], a dead volume and ``R`` log-uniform in
+    [0.5, 2], ``m`` uniform in [0.8, 1.2])."""
     seed = integer("seed", seed, lambda v: v >= 0, "an integer >= 0")
+    model = _model(model)
     rng = np.random.default_rng(seed)
     out = {}
-    for name in TRUTH_PARAMETERS:
-        low, high, scale = FACTOR_RANGES[name]
+    for name in truth_parameters(model):
+        low, high, scale = FACTOR_RANGES[model.role(name)]
         if scale == "log":
             out[name] = float(math.exp(rng.uniform(math.log(low), math.log(high))))
         else:
@@ -246,12 +265,13 @@ def _pct(v: float) -> str:
     return f"{v * 100:+.2f} %"
 
 
-def evaluate_goals(parameters, closed_loop, seeds, *, errors: dict | None = None) -> dict:
+def evaluate_goals(parameters, closed_loop, seeds, *, errors: dict | None = None,
+                   model=None) -> dict:
     """The goals on the rows (``summary.json``'s ``parameters`` and ``closed_loop``), per
     truth of ``seeds`` and overall.
 
     Per truth (``per_truth[str(seed)]``): ``within[name]`` (``|rel_error| <=``
-    :data:`GOALS`), ``inside[name]`` (``ci_low <= true <= ci_high``), ``identified_settled``,
+    :func:`goals_of` ``model``, default the paper's), ``inside[name]`` (``ci_low <= true <= ci_high``), ``identified_settled``,
     ``held`` (all of them) and ``failed`` (one line per failed goal; a missing estimate or
     run fails its goals).  Overall: ``held`` (on every truth), ``failed`` (every truth's
     lines), ``truths_held``, and -- not goals -- ``nominal_failed`` / ``nominal_slower``
@@ -259,6 +279,7 @@ def evaluate_goals(parameters, closed_loop, seeds, *, errors: dict | None = None
     one) with their seeds.
     """
     errors = errors or {}
+    goals = goals_of(model)
     per_truth, failed_all = {}, []
     nominal_failed, nominal_slower = [], []
     for seed in seeds:
@@ -268,7 +289,7 @@ def evaluate_goals(parameters, closed_loop, seeds, *, errors: dict | None = None
         if not rows:
             why = f": {errors[seed]}" if errors.get(seed) else ""
             failed.append(f"truth {seed}: no estimates{why}")
-        for name, tol in GOALS.items():
+        for name, tol in goals.items():
             r = rows.get(name)
             if r is None:
                 within[name] = inside[name] = False
@@ -302,7 +323,7 @@ def evaluate_goals(parameters, closed_loop, seeds, *, errors: dict | None = None
                                 "identified_settled": settled, "held": bool(held),
                                 "failed": failed}
         failed_all += failed
-    return {"tolerances": dict(GOALS), "band_m": _band_m(),
+    return {"tolerances": goals, "band_m": _band_m(),
             "per_truth": per_truth,
             "overall": {"held": bool(seeds) and not failed_all, "failed": failed_all,
                         "truths": len(seeds),
@@ -335,7 +356,9 @@ def _markdown(summary: dict) -> str:
     goals = summary["goals"]
     rows = {(r["seed"], r["parameter"]): r for r in summary["parameters"]}
     loops = {(r["seed"], r["model"]): r for r in summary["closed_loop"]}
-    tol = ", ".join(f"{n} {t * 100:g} %" for n, t in GOALS.items())
+    tolerances = goals["tolerances"]
+    names = list(tolerances)
+    tol = ", ".join(f"{n} {t * 100:g} %" for n, t in tolerances.items())
     lines = ["# Identification demo", "",
              f"{len(seeds)} emulated truths (the configured model times the factors; "
              f"{summary['config']}); the excitation, the fit, then the closed loop of "
@@ -347,13 +370,13 @@ def _markdown(summary: dict) -> str:
              f"(jointly 95 %); the identified model settles within "
              f"{goals['band_m'] * 1e3:g} mm.",
              "", "## Estimates (relative error, * = true value outside the interval)", "",
-             "| seed | " + " | ".join(f"{n} factor" for n in TRUTH_PARAMETERS) + " | "
-             + " | ".join(f"{n} error" for n in TRUTH_PARAMETERS) + " | goals |",
-             "|---" * (2 * len(TRUTH_PARAMETERS) + 2) + "|"]
+             "| seed | " + " | ".join(f"{n} factor" for n in names) + " | "
+             + " | ".join(f"{n} error" for n in names) + " | goals |",
+             "|---" * (2 * len(names) + 2) + "|"]
     for seed in seeds:
         f = summary["factors"][str(seed)]
-        cells = [f"{f[n]:.3f}" for n in TRUTH_PARAMETERS]
-        for n in TRUTH_PARAMETERS:
+        cells = [f"{f[n]:.3f}" for n in names]
+        for n in names:
             r = rows.get((seed, n))
             cells.append("-" if r is None else
                          _pct(r["rel_error"]) + ("" if r["inside"] else " *"))
@@ -399,13 +422,13 @@ def _markdown(summary: dict) -> str:
 def _figure(summary: dict, path: Path) -> Path:
     from bellowpair.firmware_host.analysis.figures import agg_figure, save_png
 
-    from .fit import UNITS
-
     seeds = summary["seeds"]
-    fig = agg_figure((3.2 * len(TRUTH_PARAMETERS), 3.6))
-    axes = fig.subplots(1, len(TRUTH_PARAMETERS), squeeze=False)
-    for ax, name in zip(axes[0], TRUTH_PARAMETERS):
-        tol = GOALS[name] * 100
+    tolerances = summary["goals"]["tolerances"]
+    units = summary.get("units", {})
+    fig = agg_figure((3.2 * len(tolerances), 3.6))
+    axes = fig.subplots(1, len(tolerances), squeeze=False)
+    for ax, (name, goal) in zip(axes[0], tolerances.items()):
+        tol = goal * 100
         ax.axhspan(-tol, tol, color="C2", alpha=0.15, lw=0, label=f"goal +-{tol:g} %")
         ax.axhline(0.0, color="0.4", lw=0.8)
         for i, seed in enumerate(seeds):
@@ -416,13 +439,13 @@ def _figure(summary: dict, path: Path) -> Path:
             y = r["rel_error"] * 100
             lo = (r["ci_low"] - r["true"]) / r["true"] * 100
             hi = (r["ci_high"] - r["true"]) / r["true"] * 100
-            ok = r["inside"] and abs(r["rel_error"]) <= GOALS[name]
+            ok = r["inside"] and abs(r["rel_error"]) <= goal
             ax.errorbar([i], [y], yerr=[[max(y - lo, 0.0)], [max(hi - y, 0.0)]], fmt="o",
                         ms=4, capsize=3, color="C0" if ok else "C3")
         ax.set_xticks(range(len(seeds)), [str(s) for s in seeds])
         ax.set_xlim(-0.6, len(seeds) - 0.4)
         ax.set_xlabel("truth (seed)")
-        ax.set_title(f"{name} [{UNITS.get(name, '')}]", fontsize=10)
+        ax.set_title(f"{name} [{units.get(name, '')}]", fontsize=10)
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("(estimate - true) / true [%]\n(bars: the intervals, jointly 95 %)")
     axes[0][0].legend(loc="best", fontsize=8)
@@ -500,7 +523,7 @@ def run_demo(out_dir="build/identify", *, truths: int = 5, first_seed: int = 1,
     out.mkdir(parents=True, exist_ok=True)
     seeds = [first_seed + i for i in range(truths)]
     real("duration_s", duration_s, lambda v: v > 0, "> 0 s")
-    jobs = [{"seed": s, "factors": draw_factors(s), "out_dir": str(out),
+    jobs = [{"seed": s, "factors": draw_factors(s, config.model), "out_dir": str(out),
              "config_path": str(config_path), "duration_s": float(duration_s),
              "excitation": dict(excitation or {})} for s in seeds]
     say = progress if progress is not None else (lambda line: None)
@@ -521,7 +544,9 @@ def run_demo(out_dir="build/identify", *, truths: int = 5, first_seed: int = 1,
         "fit": {str(d["seed"]): d["fit"] for d in done},
         "tuning": {str(d["seed"]): d.get("tuning") for d in done},
         "errors": {str(s): e for s, e in errors.items()},
-        "goals": evaluate_goals(parameters, closed_loop, seeds, errors=errors),
+        "goals": evaluate_goals(parameters, closed_loop, seeds, errors=errors,
+                                model=config.model),
+        "units": {n: config.model.unit(n) for n in truth_parameters(config.model)},
         "wall_s": time.perf_counter() - wall,
     }
     write_atomic(out / "summary.json", json.dumps(summary, indent=2, sort_keys=True) + "\n")

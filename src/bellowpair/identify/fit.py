@@ -12,8 +12,10 @@ compared with the measurements at their own times.
 Parameters (:data:`PARAMETERS`), each estimated on a log scale where it is positive:
 
 ==============  =====================================================================
-``Gamma0``      the effective bulk modulus [Pa]
-``V0``          the dead volume of every actuator [m^3] (the model has one)
+``Gamma0``      the effective bulk modulus [Pa]; where the model file names one per
+                actuator (``bulk_modulus = "Gamma0_1"``), each of those
+``V0``          the dead volume [m^3]; where the model file names one per actuator
+                (``dead_volume = "V0_1"``), each of those
 ``R``           the damping [N s/m]
 ``m``           the moving mass [kg] (the fluid's ``rho V`` comes on top, eq. (5))
 ``area_factor`` the plunger-to-volume factor: the syringe's true area over the
@@ -36,7 +38,8 @@ Intervals: ``estimate +- z sigma`` with ``sigma`` from ``s^2 (J^T J)^-1`` at the
 (:func:`correlation_inflation`, :func:`block_inflation`: a model error makes neighbouring
 residuals alike, and independent-residual intervals would be too narrow); ``z`` makes them
 hold jointly at 95 % for the model's parameters (:func:`interval_z`: every one of
-``Gamma0, V0, R, m`` inside its interval at once, not each on its own).
+:func:`model_parameters` -- the paper's ``Gamma0, V0, R, m`` -- and of the ``extra`` ones
+inside its interval at once, not each on its own).
 """
 
 from __future__ import annotations
@@ -48,16 +51,37 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from bellowpair.model.errors import ParameterError
+from bellowpair.model.plant import bulk_moduli
 
 from .data import Experiment, plunger_path
 
-__all__ = ["FitResult", "Estimate", "fit", "simulate", "MODEL_PARAMETERS", "LEVEL",
+__all__ = ["FitResult", "Estimate", "fit", "simulate", "model_parameters", "LEVEL",
            "correlation_inflation", "block_inflation", "interval_z", "fitted_readings",
            "MAX_DELAY_S"]
 
-#: The model parameters the fit estimates (those the model has).
-MODEL_PARAMETERS = ("Gamma0", "V0", "R", "m")
-UNITS = {"Gamma0": "Pa", "V0": "m^3", "R": "N*s/m", "m": "kg", "area_factor": "1", "delay_x": "s", "x0_shift": "m"}
+#: The units of the fit's own parameters (a model parameter's is its model file's).
+UNITS = {"area_factor": "1", "delay_x": "s", "x0_shift": "m"}
+
+
+def model_parameters(model) -> tuple:
+    """The model parameters the fit estimates for ``model`` (a
+    :class:`~bellowpair.model.modelfile.ModelFile`), in this order: the bulk modulus of
+    each actuator (its ``bulk_modulus``: the paper's one ``Gamma0``, or one per actuator),
+    the dead volume of each actuator (its ``dead_volume``, where it has one: ``V0``, or one
+    per actuator), ``R`` and ``m``; each named once."""
+    names = list(model.bulk_moduli) + [n for n in model.dead_volumes if n is not None]
+    return tuple(dict.fromkeys(names + ["R", "m"]))
+
+
+def unit(model, name: str) -> str:
+    """The unit of a fitted parameter [the model file's for its parameters]."""
+    if name in model.parameters:
+        return model.unit(name)
+    if name.startswith(("offset", "p0_shift")):
+        return "Pa"
+    if name.startswith("delay"):
+        return "s"
+    return UNITS.get(name.split("_log")[0], "1")
 #: The intervals' joint level: all the model's estimated parameters inside their intervals
 #: together with at least this probability (Bonferroni over them).
 LEVEL = 0.95
@@ -151,14 +175,13 @@ class _Layout:
     def __init__(self, config, n_actuators: int, *, extra: tuple = (), n_logs: int = 1):
         phys = config.phys
         self.names, self.log, self.start = [], [], []
-        for name in MODEL_PARAMETERS:
-            if hasattr(phys, name) or (hasattr(phys, "values") and name in phys.values):
-                value = float(getattr(phys, name))
-                if name == "R" and value <= 0:
-                    value = 1.0
-                self._add(name, value, True)
+        for name in model_parameters(config.model):
+            value = float(getattr(phys, name))
+            if name == "R" and value <= 0:
+                value = 1.0
+            self._add(name, value, True)
+        self.model_names = list(self.names)
         self._add("area_factor", 1.0, True)
-        self.model_names = [n for n in self.names if n in MODEL_PARAMETERS]
         known = _model_parameter_names(config)
         for name in extra:
             value = float(getattr(phys, name)) if name in known else math.nan
@@ -263,7 +286,7 @@ def simulate(exp: Experiment, config, values: dict, *, log: int = 0,
     omega = hydraulic_frequency(phys, exp.x0_m)
     dt = min(dt_max_s, 0.15 / omega)  # RK4: ~1e-5 of the mode's amplitude a period
     physics = RigPhysics(phys=phys, syringe_area_m2=S, dt_s=dt,
-                         pressure_max_pa=0.5 * phys.Gamma0,
+                         pressure_max_pa=0.5 * min(bulk_moduli(phys)),
                          state=[exp.x0_m + values[f"x0_shift{sfx}"], 0.0] + P0)
     grid = [t_x] + t_p + [bt for bt, _ in paths]
     times = np.unique(np.concatenate([g[g >= t0] for g in grid] + [np.array([t0])]))
@@ -372,7 +395,7 @@ def _channels(theta, layout, experiments, config) -> dict:
 
 
 def fit(experiments, config, *, extra: tuple = (), hold: tuple = (),
-        verbose: int = 0) -> FitResult:
+        verbose: int = 0, progress=None) -> FitResult:
     """Fit ``config``'s model to ``experiments`` (:func:`~.data.read_experiment`).
 
     ``extra``: further parameters of the model file to estimate (each > 0, on a log scale).
@@ -384,9 +407,19 @@ def fit(experiments, config, *, extra: tuple = (), hold: tuple = (),
     From the configured (nominal) model: the bulk modulus's order of magnitude on a coarse
     grid; the stiffness, area and offsets with the mass and damping held (a slow fit: the
     hydraulic mode is above the loop's Nyquist frequency, and starting the mass far off
-    could lock onto an alias); then everything.
+    could lock onto an alias); then everything.  ``progress``: called with the number of
+    simulations so far after each (a progress bar; the total is not known in advance).
     """
     from scipy.optimize import least_squares
+
+    simulated = [0]
+
+    def residuals(full):
+        out = _residuals(full, layout, experiments, config)
+        simulated[0] += 1
+        if progress is not None:
+            progress(simulated[0])
+        return out
 
     if not experiments:
         raise ParameterError("identify logs", "none", "at least one log")
@@ -409,18 +442,20 @@ def fit(experiments, config, *, extra: tuple = (), hold: tuple = (),
         def f(part):
             full = theta_full.copy()
             full[idx] = part
-            return _residuals(full, layout, experiments, config)
+            return residuals(full)
         return f
 
-    # Stage 0: the stiffness's order of magnitude (Gamma0 on a coarse grid, one simulation
-    # each), so that the local fits start near the rig however far the configured model is.
-    if "Gamma0" in layout.names and "Gamma0" not in hold:
-        ig = layout.names.index("Gamma0")
+    # Stage 0: the stiffness's order of magnitude (the bulk moduli, together, on a coarse
+    # grid, one simulation each), so that the local fits start near the rig however far the
+    # configured model is.
+    ig = [layout.names.index(g) for g in dict.fromkeys(config.model.bulk_moduli)
+          if g not in hold]
+    if ig:
         best = None
         for f in np.geomspace(0.1, 10.0, 11):
             trial = theta.copy()
             trial[ig] = theta[ig] + math.log(f)
-            cost = float(np.sum(_residuals(trial, layout, experiments, config) ** 2))
+            cost = float(np.sum(residuals(trial) ** 2))
             evaluations += 1
             if best is None or cost < best[0]:
                 best = (cost, trial[ig])
@@ -467,11 +502,8 @@ def fit(experiments, config, *, extra: tuple = (), hold: tuple = (),
         else:
             low, high = theta[i] - z * std[i], theta[i] + z * std[i]
             sd = std[i]
-        unit = UNITS.get(name, "Pa" if name.startswith(("offset", "p0_shift")) else
-                         "m" if name.startswith("x0_shift") else
-                         "s" if name.startswith("delay") else "1")
-        estimates[name] = Estimate(name, values[name], low, high, float(sd), unit,
-                                   float(layout.start[i]))
+        estimates[name] = Estimate(name, values[name], low, high, float(sd),
+                                   unit(config.model, name), float(layout.start[i]))
     rms = {k: float(np.sqrt(np.mean(v ** 2))) for k, v in channels.items()}
     return FitResult(
         estimates=estimates, phys=_plant(config, values),

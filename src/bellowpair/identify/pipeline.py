@@ -14,14 +14,22 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from bellowpair.model.errors import ParameterError
+from bellowpair.model.plant import bulk_moduli
 from bellowpair.model.validate import real
 
 __all__ = ["run_excitation", "identify_logs", "parse_mismatch", "true_parameters",
-           "compare_with_truth", "tuning_verdict", "ExcitationRun", "TRUTH_PARAMETERS",
+           "compare_with_truth", "tuning_verdict", "ExcitationRun", "truth_parameters",
            "prefill_for", "tune_for", "Tuned"]
 
 #: The parameters an emulated truth may scale (``--mismatch NAME=FACTOR``).
-TRUTH_PARAMETERS = ("Gamma0", "V0", "R", "m")
+def truth_parameters(model) -> tuple:
+    """The parameters an emulated truth may scale (``--mismatch``) and that are compared
+    with it: the fit's model parameters (:func:`~.fit.model_parameters`: the paper's
+    ``Gamma0, V0, R, m``; each actuator's own bulk modulus and dead volume where the model
+    file names them)."""
+    from .fit import model_parameters
+
+    return model_parameters(model)
 _FACTOR = re.compile(r"\s*([A-Za-z_][A-Za-z0-9_]*)\s*=\s*([^,]+?)\s*(?:,|$)")
 
 
@@ -37,13 +45,13 @@ class ExcitationRun:
 
 
 def run_excitation(config, rig, log_path, *, load: str | None = None, overwrite: bool = False,
-                   **design) -> ExcitationRun:
+                   on_cycle=None, **design) -> ExcitationRun:
     """Run the identification experiment (:class:`~bellowpair.firmware_host.excitation.
     ExcitationController` with ``design``) on ``rig`` (a rig factory: the hardware's
     :class:`~bellowpair.firmware_host.rig.Rig` or an
     :class:`~bellowpair.firmware_host.emulator.rigs.EmulatedRig`) into ``log_path``, with the
     host loop's logging and safety.  The controller refuses bad options before anything
-    moves."""
+    moves.  ``on_cycle``: the host loop's (a progress bar)."""
     from bellowpair.firmware_host.excitation import ExcitationController
 
     controller = ExcitationController(config, **design)
@@ -55,15 +63,15 @@ def run_excitation(config, rig, log_path, *, load: str | None = None, overwrite:
         metadata["load"] = load
     with rig(config) as session:
         result = session.run(log_path, controller=controller, metadata=metadata,
-                             overwrite=overwrite)
+                             overwrite=overwrite, on_cycle=on_cycle)
     return ExcitationRun(result, controller, log_path, time.perf_counter() - began)
 
 
-def identify_logs(paths, config, *, extra: tuple = (), hold: tuple = ()):
+def identify_logs(paths, config, *, extra: tuple = (), hold: tuple = (), progress=None):
     """Read ``paths`` (each refused with a :class:`~.data.LogRefused` naming what is
     missing) and fit ``config``'s model to them (``extra``: further parameters of the model
-    file; ``hold``: parameters held at their configured values): ``(experiments,
-    FitResult)``."""
+    file; ``hold``: parameters held at their configured values; ``progress``: the fit's,
+    :func:`~.fit.fit`): ``(experiments, FitResult)``."""
     from .data import MIN_PRESSURE_SPAN_PA, LogRefused, pressure_spans, read_experiment
     from .fit import fit
 
@@ -84,14 +92,19 @@ def identify_logs(paths, config, *, extra: tuple = (), hold: tuple = ()):
                              f"at least one log in which every pressure spans "
                              f"{MIN_PRESSURE_SPAN_PA:g} Pa or more ({n} pressures; "
                              "bellowpair excite)")
-    return experiments, fit(experiments, config, extra=extra, hold=hold)
+    return experiments, fit(experiments, config, extra=extra, hold=hold, progress=progress)
 
 
-def parse_mismatch(text: str | None) -> dict:
+def parse_mismatch(text: str | None, model=None) -> dict:
     """``"Gamma0=2,V0=0.7"`` -> ``{"Gamma0": 2.0, "V0": 0.7}``: each a parameter of
-    :data:`TRUTH_PARAMETERS` and a factor > 0."""
+    :func:`truth_parameters` of ``model`` (default: the paper's) and a factor > 0."""
     if text is None or not text.strip():
         return {}
+    if model is None:
+        from bellowpair.model.plant import model_of
+
+        model = model_of(None)
+    names = truth_parameters(model)
     out, pos = {}, 0
     for m in _FACTOR.finditer(text):
         if m.start() != pos:
@@ -101,9 +114,10 @@ def parse_mismatch(text: str | None) -> dict:
         if name in out:
             raise ParameterError(f"--mismatch {name}", value, f"one factor per parameter "
                                  f"({name} = {out[name]:g} already)")
-        if name not in TRUTH_PARAMETERS:
-            raise ParameterError("--mismatch", name, f"one of {', '.join(TRUTH_PARAMETERS)} "
-                                 "(NAME=FACTOR,...)")
+        if name not in names:
+            raise ParameterError("--mismatch", name, f"one of {', '.join(names)} "
+                                 f"(NAME=FACTOR,...: the parameters of {model.name} that "
+                                 "the fit estimates)")
         try:
             factor = float(value)
         except ValueError:
@@ -121,8 +135,7 @@ def true_parameters(config, factors: dict) -> dict:
     from bellowpair.firmware_host.emulator.plant import plant_params
 
     plant = plant_params(config, mismatch=True, factors=factors)
-    return {name: float(getattr(plant, name)) for name in TRUTH_PARAMETERS
-            if name in factors or hasattr(plant, name)}
+    return {name: float(getattr(plant, name)) for name in truth_parameters(config.model)}
 
 
 def compare_with_truth(result, truth: dict) -> list:
@@ -217,15 +230,15 @@ def prefill_for(config, result, experiment) -> int:
     """The pre-fill (``syringe.start_steps``) that brings the actuators from where
     calibration leaves them to the atmosphere, by the identified stiffness: the configured
     pre-fill left them at ``experiment``'s rest pressure (its mean over the actuators, Pa
-    gauge); each step adds ``Gamma0 S / (V_j steps_per_m)`` there."""
+    gauge); each step adds ``Gamma0_j S / (V_j steps_per_m)`` there."""
     from bellowpair.compiled import Geometry
     from bellowpair.firmware_host.emulator.physics import plant_model
 
     phys = result.phys
     _M, *VA = Geometry(phys, model=plant_model(phys)).eval(experiment.x0_m)
     n = len(VA) // 2
-    per_step = [phys.Gamma0 * result.syringe_area_m2 / (V * config.steps_per_m)
-                for V in VA[:n]]
+    per_step = [g * result.syringe_area_m2 / (V * config.steps_per_m)
+                for g, V in zip(bulk_moduli(phys), VA[:n])]
     rest = [P - result.value(f"offset_{j}")
             for j, P in enumerate(experiment.rest_pressure_pa, 1)]
     more = -sum(rest) / n / (sum(per_step) / n)

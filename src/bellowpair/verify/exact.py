@@ -166,7 +166,8 @@ def check_eq10(observer_rate=ctl.observer_rate, dynamics=plant.dynamics, model=N
     A = areas(x, prm, be)
     beta = ctl.beta(p, prm)
     # Eq. (10) as printed (the pair's two pressure terms: one per actuator).
-    pressure_terms = sum(prm.Gamma0 * Aj / Vj * sp.diff(H, Pj) for Aj, Vj, Pj in zip(A, V, P))
+    pressure_terms = sum(Gj * Aj / Vj * sp.diff(H, Pj)
+                         for Gj, Aj, Vj, Pj in zip(plant.bulk_moduli(prm), A, V, P))
     printed = (observer_rate(x, p, P, F_hat, prm, be)
                + sp.diff(beta, x) * p / mass(x, prm, be)
                + sp.diff(beta, p) * (-dxH - F_hat - beta + zeta)

@@ -81,6 +81,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from bellowpair.model.errors import ParameterError
+from bellowpair.model.plant import bulk_moduli
 from bellowpair.model.params import (GAIN_NAMES, Gains, ModelParams, PhysicalParams,
                                      param_layout, param_vector)
 from bellowpair.model.validate import choice, real
@@ -1037,10 +1038,11 @@ def sampled_loop(phys, gains: Gains, rig: SampledRig, *, x_star_m: float | None 
     order = np.argsort(-np.abs(eigs))
     decay = -math.log(rho) / T if rho > 0 else math.inf
     c_decay, c_freq = _continuous_mode(lin, M, eq)
-    # One step into the smallest actuator, the payload held: Gamma0 S / (V steps_per_m).
+    # One step into the stiffest actuator, the payload held: Gamma0_j S / (V_j steps_per_m).
     pp = _params_vec(plant_phys, gains, model)
     Vs = _volumes(model, eq.x, pp)
-    step_pa = plant_phys.Gamma0 * rig.syringe_area_m2 / (min(Vs) * rig.steps_per_m)
+    step_pa = max(g / v for g, v in zip(bulk_moduli(plant_phys), Vs)) \
+        * rig.syringe_area_m2 / rig.steps_per_m
     return SampledResult(
         rig=rig, gains=gains, law=law, x_star_m=float(x_star_m), load_n=float(load_n),
         equilibrium=eq, spectral_radius=float(rho), decay_rate_per_s=float(decay),

@@ -261,7 +261,7 @@ def _params(phys, model=None):
 
 
 def check_tuning(gains: Gains, phys=None, epsilon: float = 0.0, *,
-                 model=None) -> TuningReport:
+                 model=None, mass: MassEnclosure | None = None) -> TuningReport:
     """Check Proposition 2 (with Remark 3) for ``gains`` over the envelope of ``phys``.
 
     Parameters
@@ -275,6 +275,9 @@ def check_tuning(gains: Gains, phys=None, epsilon: float = 0.0, *,
         Remark 3's bound on ``c`` in ``dF/dt = c xdot``, N/m (default 0: constant force).
     model : ModelFile, optional, keyword only
         The model when ``phys`` is ``None`` (else ``phys``' own; they must agree).
+    mass : MassEnclosure, optional, keyword only
+        ``mass_enclosure(phys)``, computed once by the caller for many gains on one model
+        (a sweep); default: computed here (it is most of the check's time).
 
     Returns
     -------
@@ -301,7 +304,9 @@ def check_tuning(gains: Gains, phys=None, epsilon: float = 0.0, *,
         raise ParameterError("gains", gains, "a bellowpair.model.Gains")
     phys = _params(phys, model)
     epsilon = real("epsilon", epsilon, lambda e: e >= 0, ">= 0 N/m")
-    enc = mass_enclosure(phys)
+    enc = mass_enclosure(phys) if mass is None else mass
+    if not isinstance(enc, MassEnclosure):
+        raise ParameterError("mass", enc, "a MassEnclosure (mass_enclosure(phys))")
     with interval_precision() as iv:
         M = iv.mpf([enc.lo, enc.hi])
         R, alpha, k_m, k_i = (iv.mpf(v) for v in (phys.R, gains.alpha, gains.k_m, gains.k_i))

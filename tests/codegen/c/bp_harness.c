@@ -27,7 +27,7 @@
 
 #include "bellowpair_registry.h"
 
-#define MAX_PORTS 16
+#define MAX_PORTS 48
 #define MAX_NNZ 64
 #define CAP_ARG 64
 #define CAP_RES 64
@@ -67,15 +67,19 @@ static const entry_t table[] = {BP_FUNCTION_TABLE(ENTRY)};
 #define N_TABLE ((int)(sizeof(table) / sizeof(table[0])))
 
 /* One static array per port, so that the sanitizer puts a redzone after each of them. */
-#define PORTS_16(X) \
-  X(00) X(01) X(02) X(03) X(04) X(05) X(06) X(07) X(08) X(09) X(10) X(11) X(12) X(13) X(14) X(15)
+/* (The host loop's cycle has the most: 6 N + 28 inputs, 40 for the pair.) */
+#define PORTS_48(X) \
+  X(00) X(01) X(02) X(03) X(04) X(05) X(06) X(07) X(08) X(09) X(10) X(11) X(12) X(13) X(14) \
+  X(15) X(16) X(17) X(18) X(19) X(20) X(21) X(22) X(23) X(24) X(25) X(26) X(27) X(28) X(29) \
+  X(30) X(31) X(32) X(33) X(34) X(35) X(36) X(37) X(38) X(39) X(40) X(41) X(42) X(43) X(44) \
+  X(45) X(46) X(47)
 #define DECLARE(k) static casadi_real in_##k[MAX_NNZ], out_##k[MAX_NNZ];
-PORTS_16(DECLARE)
+PORTS_48(DECLARE)
 #undef DECLARE
 #define IN_PTR(k) in_##k,
 #define OUT_PTR(k) out_##k,
-static casadi_real *const in_bufs[MAX_PORTS] = {PORTS_16(IN_PTR)};
-static casadi_real *const out_bufs[MAX_PORTS] = {PORTS_16(OUT_PTR)};
+static casadi_real *const in_bufs[MAX_PORTS] = {PORTS_48(IN_PTR)};
+static casadi_real *const out_bufs[MAX_PORTS] = {PORTS_48(OUT_PTR)};
 
 static const casadi_real *arg_buf[CAP_ARG];
 static casadi_real *res_buf[CAP_RES];

@@ -1,0 +1,89 @@
+"""A headless browser on the live page: Debian's Chromium through Debian's ChromeDriver,
+driven by Selenium (nothing downloaded).  For the page's tests and ``make bench`` (the
+loop's overruns with the page open)."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+
+__all__ = ["CHROMIUM", "CHROMEDRIVER", "available", "open_browser", "page_rows",
+           "page_end_reason", "poll"]
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+
+_ROWS_JS = ("const doc = window.Bokeh && Bokeh.documents.length && Bokeh.documents[0];"
+            "if (!doc) return null; const s = doc.get_model_by_name('rows');"
+            "return s ? s.data.t.length : null;")
+_REASON_JS = ("const doc = window.Bokeh && Bokeh.documents.length && Bokeh.documents[0];"
+              "if (!doc) return null; const d = doc.get_model_by_name('end_reason');"
+              "return d && d.visible ? d.text : null;")
+
+
+def available() -> str | None:
+    """None if Chromium, ChromeDriver and Selenium are there; else what is missing."""
+    missing = [name for name, path in (("chromium", CHROMIUM), ("chromedriver", CHROMEDRIVER))
+               if not Path(path).exists()]
+    try:
+        import selenium  # noqa: F401
+    except ImportError:
+        missing.append("selenium (pip)")
+    return None if not missing else ", ".join(missing)
+
+
+def open_browser(width: int = 1100, height: int = 1500, *, nice: bool = True):
+    """A headless Chromium (Selenium ``WebDriver``); the caller quits it.  ``nice``: the
+    driver and the browser's processes at a lower priority (``nice`` +10), as a browser
+    on the rig's own machine should be: the loop comes first."""
+    from selenium import webdriver
+    from selenium.webdriver.chrome.options import Options
+    from selenium.webdriver.chrome.service import Service
+
+    options = Options()
+    options.binary_location = str(Path(CHROMIUM).resolve())
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
+                f"--window-size={width},{height}"):
+        options.add_argument(arg)
+    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
+    if nice:
+        from .server import _lower_priority
+
+        for pid in _descendants(driver.service.process.pid):
+            _lower_priority(pid)
+    return driver
+
+
+def _descendants(pid: int) -> list:
+    """``pid`` and every process below it (Linux's ``/proc/PID/task/*/children``)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        for task in Path(f"/proc/{p}/task").glob("*"):
+            try:
+                todo.extend(int(c) for c in (task / "children").read_text().split())
+            except (OSError, ValueError):
+                pass
+    return out
+
+
+def page_rows(driver) -> int | None:
+    """The rows the page's own data source holds (None before the page has its data)."""
+    return driver.execute_script(_ROWS_JS)
+
+
+def page_end_reason(driver) -> str | None:
+    """The end reason the page shows (None while the run goes on)."""
+    return driver.execute_script(_REASON_JS)
+
+
+def poll(fn, until, timeout_s: float, every_s: float = 0.2):
+    """``fn()`` until ``until(value)`` or the timeout; the last value."""
+    deadline = time.monotonic() + timeout_s
+    value = fn()
+    while not until(value) and time.monotonic() < deadline:
+        time.sleep(every_s)
+        value = fn()
+    return value

@@ -1,0 +1,75 @@
+"""The live page in a real headless browser: Debian's Chromium driven by Selenium through
+Debian's ChromeDriver (no browser is downloaded).  ``bellowpair rig-demo --watch`` runs the
+loop against the pty emulator; the page's own data (the ``"rows"`` source of its Bokeh
+document) must grow while rows are written, and the end reason appear when the run stops.
+The screenshot goes to ``build/watch/page.png`` (the README shows it).
+
+Without Chromium or ChromeDriver the test is skipped, saying so (``.ci/run`` installs both
+from Debian when they are missing)."""
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from bellowpair.watch.browser import page_end_reason, page_rows, poll
+
+# The loop runs in real time against the pty emulator, with a browser beside it: the
+# second pass, two at a time, apart from the CPU-bound tests.
+pytestmark = pytest.mark.realtime
+
+SCREENSHOT = Path(__file__).resolve().parents[2] / "build" / "watch" / "page.png"
+
+
+@pytest.fixture
+def browser():
+    from bellowpair.watch import browser as b
+
+    missing = b.available()
+    if missing:
+        pytest.skip(f"no {missing}: install Debian's chromium and chromium-driver "
+                    "(.ci/run does) and the test extras")
+    driver = b.open_browser()
+    yield driver
+    driver.quit()
+
+
+def test_the_live_page_follows_a_run_and_shows_its_end(browser, tmp_path):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bellowpair.cli", "rig-demo", "--watch", "--duration-s", "8",
+         "--watch-linger-s", "10", "--out", str(tmp_path)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        url = None
+        for line in proc.stdout:
+            found = re.search(r"live page (http://127\.0\.0\.1:\d+/)", line)
+            if found:
+                url = found.group(1)
+                break
+        assert url, "rig-demo --watch printed no live page"
+        browser.get(url)
+        first = poll(lambda: page_rows(browser), lambda n: n is not None and n > 0, 60)
+        assert first and first > 0, "the page never showed a row"
+        later = poll(lambda: page_rows(browser), lambda n: n is not None and n >= first + 20,
+                     30)
+        assert later >= first + 20, f"the page's rows did not grow ({first} -> {later})"
+        reason = poll(lambda: page_end_reason(browser), lambda r: bool(r), 60)
+        assert reason and "completed" in reason, reason
+        status = browser.execute_script(
+            "return Bokeh.documents[0].get_model_by_name('status').text")
+        assert "ended: completed" in status and "phase: control" in status
+        final = page_rows(browser)
+        SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
+        assert browser.save_screenshot(str(SCREENSHOT))
+        out, _ = proc.communicate(timeout=60)
+        assert proc.returncode == 0, out
+        # Every row of the finished log is on the page.
+        from bellowpair.firmware_host.runlog import read_log
+
+        assert final == len(read_log(tmp_path / "demo.csv").columns["t"])
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

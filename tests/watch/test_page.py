@@ -1,0 +1,109 @@
+"""watch.page: what the live page streams, from a log being written (no browser: the
+feed's bookkeeping); the server on loopback serves it with BokehJS from the wheel."""
+
+import urllib.request
+
+import pytest
+
+from bellowpair.firmware_host.runlog import RunLog
+from bellowpair.watch.page import PageFeed
+from bellowpair.watch.server import start_server
+
+
+def _row(log, i, phase="control"):
+    row = {c: 0.0 for c in log.columns}
+    row.update(t=0.05 * i, x=1e-3 * i, x_star=2e-3, P1=1500.0, P2=-500.0, F_tilde=0.4,
+               F_hat=0.3, period=0.048, steps1=100 + i, steps1_target=101 + i, steps2=50,
+               steps2_target=50, phase=phase, overrun=int(i == 3))
+    return row
+
+
+def _log(path):
+    from bellowpair.firmware_host.loop import CycleRecord
+
+    return RunLog(path, CycleRecord.extra_columns(), overwrite=True)
+
+
+def test_the_feed_streams_each_new_row_once_in_the_pages_units(tmp_path):
+    path = tmp_path / "run.csv"
+    feed = PageFeed(path, band_mm=0.05)
+    assert feed.update() is None and "waiting for" in feed.status(None)  # no log yet
+    log = _log(path)
+    for i in range(5):
+        log.write(_row(log, i, "hold" if i < 2 else "control"))
+    first = feed.update()
+    assert first["t"] == [0.0, 0.05, 0.1, 0.15000000000000002, 0.2]
+    assert first["x_mm"][4] == pytest.approx(4.0) and first["x_star_mm"][0] == pytest.approx(2.0)
+    assert first["band_lo_mm"][0] == pytest.approx(1.95)
+    assert first["P1_kpa"][0] == pytest.approx(1.5) and first["period_ms"][0] == pytest.approx(48)
+    assert first["steps1_target"][4] == 105.0
+    assert feed.rows == 5 and feed.overruns == 1 and feed.phase == "control"
+    assert feed.update()["t"] == []  # nothing new: nothing streamed again
+    log.write(_row(log, 5))
+    assert feed.update()["t"] == [0.25]
+    assert feed.end_reason is None and "running" in feed.status(20.0)
+    log.close("pump LHS on /dev/ttyACM0: over_pressure fault")
+    feed.update()
+    assert feed.end_reason == "pump LHS on /dev/ttyACM0: over_pressure fault"
+    assert "ended: pump LHS" in feed.status(20.0)
+
+
+def test_a_new_run_into_the_same_file_starts_the_page_again(tmp_path):
+    path = tmp_path / "run.csv"
+    feed = PageFeed(path)
+    log = _log(path)
+    for i in range(4):
+        log.write(_row(log, i))
+    log.close("completed")
+    assert len(feed.update()["t"]) == 4 and feed.end_reason == "completed"
+    log = _log(path)  # --overwrite: truncated, a new header
+    log.write(_row(log, 0))
+    new = feed.update()
+    assert feed.restarted and new["t"] == [0.0] and feed.rows == 1
+    assert feed.end_reason is None
+
+
+def test_a_finished_log_is_replayed_at_its_own_pace(tmp_path):
+    path = tmp_path / "run.csv"
+    log = _log(path)
+    for i in range(10):  # t = 0 .. 0.45 s
+        log.write(_row(log, i))
+    log.close("completed")
+    now = [100.0]
+    feed = PageFeed(path, replay_speed=2.0, clock=lambda: now[0])
+    assert feed.update()["t"] == [0.0]
+    now[0] += 0.11  # 0.22 s of the log at twice its pace
+    assert feed.update()["t"] == [0.05, 0.1, 0.15000000000000002, 0.2]
+    assert feed.end_reason is None  # not before the replay has shown every row
+    now[0] += 1.0
+    assert len(feed.update()["t"]) == 5 and feed.end_reason == "completed"
+
+
+def test_a_log_that_cannot_be_read_is_said_on_the_page(tmp_path):
+    path = tmp_path / "bad.csv"
+    path.write_text("t,x\n0,1\n")  # not a RunLog's header
+    feed = PageFeed(path)
+    assert feed.update() is None
+    assert "cannot be read" in feed.status(None) and "missing required column" in feed.error
+
+
+def test_the_server_binds_loopback_and_serves_bokehjs_itself(tmp_path):
+    log = _log(tmp_path / "run.csv")
+    log.write(_row(log, 0))
+    server = start_server(tmp_path / "run.csv", port=0)
+    try:
+        assert server.address == "127.0.0.1"
+        import threading
+
+        thread = threading.Thread(target=server.io_loop.start, daemon=True)
+        thread.start()
+        page = urllib.request.urlopen(f"http://127.0.0.1:{server.port}/", timeout=20).read()
+        text = page.decode()
+        assert "bellowpair watch: run.csv" in text
+        assert 'src="/static/js/bokeh.min.js' in text and "cdn.bokeh.org" not in text
+        js = urllib.request.urlopen(f"http://127.0.0.1:{server.port}/static/js/bokeh.min.js",
+                                    timeout=20).read()
+        assert len(js) > 100_000
+    finally:
+        server.io_loop.add_callback(server.io_loop.stop)
+        server.stop()
