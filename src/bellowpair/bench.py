@@ -495,13 +495,15 @@ def _pcts(values) -> dict:
 
 def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
                    variant: str = "earlier", *, cycle: str = "compiled",
-                   log_fsync_s: float = 0.1, apart: bool = True, page: bool = False) -> dict:
+                   log_fsync_s: float = 0.1, apart: bool = True, page: bool = False,
+                   page_rate_hz: float | None = None) -> dict:
     """One real-time run of the host loop on the pty rig emulator; per-cycle figures of its
     control phase (see the module docstring).  ``cycle``: ``control.cycle``;
     ``log_fsync_s``: ``safety.log_fsync_interval_s`` (0: every row fsync'ed in its cycle);
     ``apart``: the emulator in a process of its own (else in this one, its threads beside
     the loop's); ``page``: the run's live page open in a headless Chromium while it runs
-    (``bellowpair watch`` in its own process, the browser in its own)."""
+    (``bellowpair watch`` in its own process, the browser in its own), showing at most
+    ``page_rate_hz`` rows per second (None: the page's default; 0: every row)."""
     import csv
 
     from bellowpair.firmware_host.clock import MonotonicClock
@@ -540,7 +542,8 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
         return emu.position_m()
 
     log_path = workdir / (f"host_loop_{rate_hz:g}Hz_{cycle}_fsync{log_fsync_s:g}s"
-                          f"{'_apart' if apart else ''}{'_page' if page else ''}.csv")
+                          f"{'_apart' if apart else ''}{'_page' if page else ''}"
+                          f"{'_every_row' if page and page_rate_hz == 0 else ''}.csv")
     watcher = browser = None
     page_rows = None
     wall0 = time.perf_counter()
@@ -549,7 +552,10 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
             from bellowpair.watch import browser as pages
             from bellowpair.watch.server import WatchProcess
 
-            watcher = WatchProcess(log_path)
+            from bellowpair.watch.page import PAGE_RATE_HZ
+
+            rate = PAGE_RATE_HZ if page_rate_hz is None else (page_rate_hz or None)
+            watcher = WatchProcess(log_path, page_rate_hz=rate)
             url = watcher.start()
             browser = pages.open_browser()
             browser.get(url)
@@ -625,8 +631,10 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
 def _page_runs(runs, paper, control_s, workdir, variant, quick) -> dict:
     """The paper's rate and the highest sustained one again, with the run's live page open
     in a headless browser: the overrun fractions beside the same rates' without it (those
-    of ``runs``), or why not measured (no Chromium)."""
+    of ``runs``), or why not measured (no Chromium).  At the highest rate also with the
+    page showing every row (``--page-rate-hz 0``; at the paper's rate it does anyway)."""
     from bellowpair.watch.browser import available
+    from bellowpair.watch.page import PAGE_RATE_HZ
 
     missing = available()
     if missing:
@@ -638,7 +646,13 @@ def _page_runs(runs, paper, control_s, workdir, variant, quick) -> dict:
         rate = closed["rate_hz"]
         seconds = closed["control_s"]
         opened = _host_loop_run(rate, seconds, workdir, variant, page=True)
+        every = None
+        if rate > PAGE_RATE_HZ:
+            every = _host_loop_run(rate, seconds, workdir, variant, page=True, page_rate_hz=0)
+            every = {k: every[k] for k in ("overrun_fraction", "control_cycles", "sustained",
+                                            "status", "page_rows", "cycles")}
         out["rates"].append({
+            "open_every_row": every,
             "rate_hz": rate, "control_s": seconds,
             "closed": {k: closed[k] for k in ("overrun_fraction", "control_cycles",
                                               "sustained")},
@@ -1102,6 +1116,8 @@ def _us(seconds) -> str:
 
 def _host_loop_rows(hl) -> list:
     """The host loop's rows of the table (see :func:`_bench_host_loop`)."""
+    from bellowpair.watch.page import PAGE_RATE_HZ
+
     pr = hl["paper_rate"]
     at = f"host loop at {hl['paper_rate_hz']:g} Hz"
     period_ms = f"{hl['paper_period_s'] * 1e3:.0f} ms"
@@ -1130,7 +1146,12 @@ def _host_loop_rows(hl) -> list:
                          f"{cl['overrun_fraction']:.2%}",
                          f"compute p99 {_us(r['open_compute_p99_s'])} / "
                          f"{_us(r['closed_compute_p99_s'])}",
-                         f"the page showed {op['page_rows']} of {op['cycles']} rows"))
+                         f"the page reached row {op['page_rows']} of {op['cycles']}"))
+            every = r.get("open_every_row")
+            if every:
+                rows.append((f"host loop at {r['rate_hz']:g} Hz: overruns with the page "
+                             f"showing every row", f"{every['overrun_fraction']:.2%}", "",
+                             f"--page-rate-hz 0 (default {PAGE_RATE_HZ:g} rows/s)"))
     elif page:
         rows.append(("host loop with the live page open", "not measured", "", page["why"]))
     cold = hl["cold_cycle"]

@@ -50,6 +50,7 @@ def test_the_live_page_follows_a_run_and_shows_its_end(browser, tmp_path):
                 break
         assert url, "rig-demo --watch printed no live page"
         browser.get(url)
+        _all_below_the_loop(browser)
         first = poll(lambda: page_rows(browser), lambda n: n is not None and n > 0, 60)
         assert first and first > 0, "the page never showed a row"
         later = poll(lambda: page_rows(browser), lambda n: n is not None and n >= first + 20,
@@ -73,3 +74,24 @@ def test_the_live_page_follows_a_run_and_shows_its_end(browser, tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def _all_below_the_loop(driver):
+    """Every thread of the driver's and the browser's processes, the page's renderer's
+    too, in SCHED_IDLE (the loop preempts them at once)."""
+    import os
+
+    from bellowpair.watch.browser import _descendants
+
+    if not hasattr(os, "SCHED_IDLE"):
+        return
+    tids = [int(t.name) for pid in _descendants(driver.service.process.pid)
+            for t in Path(f"/proc/{pid}/task").glob("*")]
+    assert len(tids) > 10
+    policies = {}
+    for tid in tids:
+        try:
+            policies[tid] = os.sched_getscheduler(tid)
+        except OSError:  # a thread that ended meanwhile
+            pass
+    assert set(policies.values()) == {os.SCHED_IDLE}, policies

@@ -107,3 +107,49 @@ def test_the_server_binds_loopback_and_serves_bokehjs_itself(tmp_path):
     finally:
         server.io_loop.add_callback(server.io_loop.stop)
         server.stop()
+
+
+def test_a_fast_loops_rows_are_thinned_to_the_page_rate_keeping_overruns_and_the_end(
+        tmp_path):
+    path = tmp_path / "fast.csv"
+    log = _log(path)
+    rate = 322.0
+    feed = PageFeed(path, page_rate_hz=30.0)
+    every = PageFeed(path, page_rate_hz=None)
+    shown = {"row": [], "t": [], "period_ms": [], "overrun": []}
+    for i in range(644):  # 2 s of a 322 Hz loop, read in batches as the page would
+        row = _row(log, 0)
+        row.update(t=i / rate, period=(0.020 if i == 100 else 1 / rate), overrun=int(i == 101))
+        log.write(row)
+        if i % 64 == 63:
+            new = feed.update()
+            for c in shown:
+                shown[c].extend(new[c])
+    log.close("completed")
+    new = feed.update()
+    for c in shown:
+        shown[c].extend(new[c])
+    # At most 30 rows per second of the run, 1/30 s apart or more; the log's own numbers.
+    gaps = [b - a for a, b in zip(shown["t"], shown["t"][1:])]
+    assert 55 <= len(shown["t"]) <= 62 and min(gaps[:-1]) >= 1 / 30.0
+    assert shown["row"] == sorted(set(shown["row"])) and shown["row"][0] == 1
+    # The long period and the overrun of rows not shown are carried by the next one shown.
+    k = next(i for i, r in enumerate(shown["row"]) if r >= 101)
+    assert shown["period_ms"][k] == pytest.approx(20.0) and shown["overrun"][k] == 1.0
+    assert sum(shown["overrun"]) == 1.0 and feed.overruns == 1
+    # The run's last row is on the page, and every row counted and timed.
+    assert shown["row"][-1] == 644 and shown["t"][-1] == pytest.approx(643 / rate)
+    assert feed.rows == 644 and feed.end_reason == "completed"
+    assert feed.rate_hz() == pytest.approx(rate, rel=0.05)  # every row's period, not the shown
+    # None: every row, unchanged.
+    assert every.update()["row"] == list(range(1, 645))
+
+
+def test_the_paper_rate_passes_the_page_row_for_row(tmp_path):
+    path = tmp_path / "paper.csv"
+    log = _log(path)
+    for i in range(50):
+        row = _row(log, i)
+        row["t"] = i / 20.84 + (0.004 if i % 2 else 0.0)  # a jittering 48 ms period
+        log.write(row)
+    assert PageFeed(path).update()["row"] == list(range(1, 51))

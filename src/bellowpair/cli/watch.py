@@ -14,7 +14,7 @@ __all__ = ["add_watch_arguments", "run_watch", "add_watch_option", "check_watch_
 
 
 def add_watch_arguments(p: argparse.ArgumentParser) -> None:
-    from bellowpair.watch.page import BAND_MM
+    from bellowpair.watch.page import BAND_MM, PAGE_RATE_HZ
     from bellowpair.watch.server import DEFAULT_PORT, LOOPBACK
 
     p.add_argument("log", metavar="LOG.csv",
@@ -29,6 +29,10 @@ def add_watch_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--replay-speed", type=float, default=None,
                    help="replay the log at this many times its own pace (default: follow "
                         "it as it is written; a finished log appears whole)")
+    p.add_argument("--page-rate-hz", type=float, default=PAGE_RATE_HZ,
+                   help="the most rows per second of the run the page shows: a faster "
+                        "loop's are thinned, each shown row with the longest period and any "
+                        "overrun of those it stands for (default %(default)g; 0: every row)")
 
 
 def run_watch(args) -> int:
@@ -42,11 +46,15 @@ def run_watch(args) -> int:
         if args.replay_speed is not None and not (math.isfinite(args.replay_speed)
                                                   and args.replay_speed > 0):
             raise ParameterError("--replay-speed", args.replay_speed, "a finite factor > 0")
+        if not (math.isfinite(args.page_rate_hz) and 0 <= args.page_rate_hz <= 1000):
+            raise ParameterError("--page-rate-hz", args.page_rate_hz,
+                                 "in [0, 1000] Hz (0: every row)")
         if args.host not in (LOOPBACK, "localhost", "::1"):
             print(f"{prog}: serving on {args.host}, not only this machine: anyone who "
                   "reaches it sees the run (read-only)", file=sys.stderr)
         serve(Path(args.log), host=args.host, port=args.port, band_mm=args.band_mm,
-              replay_speed=args.replay_speed)
+              replay_speed=args.replay_speed,
+              page_rate_hz=args.page_rate_hz if args.page_rate_hz > 0 else None)
     except ParameterError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2

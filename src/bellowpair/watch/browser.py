@@ -16,7 +16,8 @@ CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
 
 _ROWS_JS = ("const doc = window.Bokeh && Bokeh.documents.length && Bokeh.documents[0];"
             "if (!doc) return null; const s = doc.get_model_by_name('rows');"
-            "return s ? s.data.t.length : null;")
+            "if (!s) return null; const r = s.data.row;"
+            "return r.length ? r[r.length - 1] : 0;")
 _REASON_JS = ("const doc = window.Bokeh && Bokeh.documents.length && Bokeh.documents[0];"
               "if (!doc) return null; const d = doc.get_model_by_name('end_reason');"
               "return d && d.visible ? d.text : null;")
@@ -34,9 +35,11 @@ def available() -> str | None:
 
 
 def open_browser(width: int = 1100, height: int = 1500, *, nice: bool = True):
-    """A headless Chromium (Selenium ``WebDriver``); the caller quits it.  ``nice``: the
-    driver and the browser's processes at a lower priority (``nice`` +10), as a browser
-    on the rig's own machine should be: the loop comes first."""
+    """A headless Chromium (Selenium ``WebDriver``) on a blank page; the caller quits it.
+    ``nice``: the driver's and the browser's processes, every thread, below the loop
+    (:func:`bellowpair.watch.server.lower_priority`: ``SCHED_IDLE``), as a browser on the
+    rig's own machine should be: the loop comes first.  The renderer the page will get
+    is forked from a lowered process, and inherits it."""
     from selenium import webdriver
     from selenium.webdriver.chrome.options import Options
     from selenium.webdriver.chrome.service import Service
@@ -48,10 +51,11 @@ def open_browser(width: int = 1100, height: int = 1500, *, nice: bool = True):
         options.add_argument(arg)
     driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
     if nice:
-        from .server import _lower_priority
+        from .server import lower_priority
 
+        driver.get("about:blank")  # a renderer too, before the page's is forked
         for pid in _descendants(driver.service.process.pid):
-            _lower_priority(pid)
+            lower_priority(pid)
     return driver
 
 
@@ -70,7 +74,9 @@ def _descendants(pid: int) -> list:
 
 
 def page_rows(driver) -> int | None:
-    """The rows the page's own data source holds (None before the page has its data)."""
+    """The log's rows the page's own data source has reached: the row number (1-based) of
+    the newest row it holds, 0 before any (the page thins a fast loop's rows, so it holds
+    fewer); None before the page has its data."""
     return driver.execute_script(_ROWS_JS)
 
 

@@ -17,6 +17,12 @@ alone).
 
 A finished log is drawn whole at once, or replayed at ``replay_speed`` times its own pace
 (the rows revealed as their ``t`` comes due).
+
+The page shows at most :data:`PAGE_RATE_HZ` rows per second of the run: a faster loop's
+rows are thinned before they are sent (each row shown carries the longest period and any
+overrun of the rows it stands for, and the run's last row is always shown).  The browser's
+work then does not grow with the loop's rate: on the rig's own machine it is CPU the loop
+may want.  The paper's 20.84 Hz loop is shown row for row.
 """
 
 from __future__ import annotations
@@ -27,15 +33,22 @@ from pathlib import Path
 
 from bellowpair.firmware_host.runlog import LogTail, RunLogError
 
-__all__ = ["UPDATE_PERIOD_MS", "WINDOW_ROWS", "BAND_MM", "make_document", "PageFeed"]
+__all__ = ["UPDATE_PERIOD_MS", "WINDOW_ROWS", "PAGE_RATE_HZ", "BAND_MM", "make_document",
+           "PageFeed"]
 
 #: How often the page reads the log and streams what is new [ms] (5 Hz: every redraw of
 #: the panels costs a browser on the rig's machine CPU the loop may want).
 UPDATE_PERIOD_MS = 200
 #: How often the status line is redrawn [s].
 STATUS_PERIOD_S = 1.0
-#: The rows a page keeps (older ones scroll out): 30 min at the paper's 20.84 Hz.
+#: The rows a page keeps (older ones scroll out): 30 min at the paper's 20.84 Hz, 20 min
+#: at :data:`PAGE_RATE_HZ`.
 WINDOW_ROWS = 36_000
+#: The most rows per second of the run the page shows (a faster loop's are thinned; the
+#: paper's 20.84 Hz passes whole, its periods' jitter included).
+PAGE_RATE_HZ = 30.0
+#: The cycles over which the status line's loop rate is measured.
+RATE_ROWS = 200
 #: The settling band drawn around x* in panel (a) [mm] (the experiments' +-0.05 mm).
 BAND_MM = 0.05
 
@@ -60,14 +73,24 @@ class PageFeed:
         first call.
     clock : callable
         Wall time [s] for the replay (``time.monotonic``).
+    page_rate_hz : float or None
+        The most rows per second of the run's own time streamed (``t`` at least
+        ``1 / page_rate_hz`` after the previous row shown); None: every row.
     """
 
     def __init__(self, log_path, *, band_mm: float = BAND_MM,
-                 replay_speed: float | None = None, clock=time.monotonic):
+                 replay_speed: float | None = None, clock=time.monotonic,
+                 page_rate_hz: float | None = PAGE_RATE_HZ):
         self.tail = LogTail(log_path)
         self.band_mm = float(band_mm)
         self.replay_speed = replay_speed
         self.clock = clock
+        self.min_gap_s = 0.0 if page_rate_hz is None else 1.0 / page_rate_hz
+        self._shown_t: float | None = None  # t of the last row streamed
+        self._held: dict | None = None      # the newest row not streamed, if any
+        self._held_period_ms = 0.0          # the longest period since the last row shown
+        self._held_overrun = 0.0
+        self._periods_ms: list = []         # the last RATE_ROWS periods, every row's
         self.n_actuators: int | None = None
         self.rows = 0
         self.phase = ""
@@ -85,7 +108,7 @@ class PageFeed:
     def columns(self) -> tuple:
         """The streamed columns (every list :meth:`update` returns has one per row)."""
         n = self.n_actuators or 0
-        return (("t", "x_mm", "x_star_mm", "band_lo_mm", "band_hi_mm", "F_tilde", "F_hat",
+        return (("row", "t", "x_mm", "x_star_mm", "band_lo_mm", "band_hi_mm", "F_tilde", "F_hat",
                  "period_ms", "overrun")
                 + tuple(f"P{j}_kpa" for j in range(1, n + 1))
                 + tuple(f"steps{j}" for j in range(1, n + 1))
@@ -106,6 +129,9 @@ class PageFeed:
             self._restarts = self.tail.restarts
             self.rows, self.phase, self.overruns, self.end_reason = 0, "", 0, None
             self._pending = self._started = self._t0 = None
+            self._shown_t = self._held = None
+            self._held_period_ms = self._held_overrun = 0.0
+            self._periods_ms.clear()
             self.restarted = True
         if self.tail.header is None:
             return None
@@ -114,15 +140,41 @@ class PageFeed:
                                    if c.startswith("P") and c[1:].isdigit())
         if self.replay_speed is not None:
             raw = self._replayed(raw)
-        out = self._convert(raw)
+        out = self._convert(raw, self.rows + 1)
         n = len(out["t"])
         if n:
             self.rows += n
             self.phase = raw["phase"][-1] if "phase" in raw else self.phase
             self.overruns += int(sum(out["overrun"]))
+            self._periods_ms.extend(p for p in out["period_ms"] if p > 0)
+            del self._periods_ms[:-RATE_ROWS]
         if self.end_reason is None and (self._pending is None or not self._pending["t"]):
             self.end_reason = self.tail.end_reason()
-        return out
+        return self._thinned(out, last=self.end_reason is not None)
+
+    def _thinned(self, out: dict, *, last: bool) -> dict:
+        """The rows of ``out`` at least :attr:`min_gap_s` apart in ``t``; each one shown
+        carries the longest period and any overrun since the previous one shown.  ``last``
+        (the log is closed): the newest row is shown whatever its gap."""
+        t = out["t"]
+        shown = {c: [] for c in out}
+        for k, tk in enumerate(t):
+            self._held_period_ms = max(self._held_period_ms, out["period_ms"][k])
+            self._held_overrun = max(self._held_overrun, out["overrun"][k])
+            self._held = {c: v[k] for c, v in out.items()}
+            if self._shown_t is None or tk - self._shown_t >= self.min_gap_s:
+                self._show(shown)
+        if last and self._held is not None:  # the run's end: its last row on the page
+            self._show(shown)
+        return shown
+
+    def _show(self, shown: dict) -> None:
+        row = self._held
+        row["period_ms"], row["overrun"] = self._held_period_ms, self._held_overrun
+        for c, v in row.items():
+            shown[c].append(v)
+        self._shown_t = row["t"]
+        self._held, self._held_period_ms, self._held_overrun = None, 0.0, 0.0
 
     def _replayed(self, raw: dict) -> dict:
         now = self.clock()
@@ -145,13 +197,14 @@ class PageFeed:
             del pending[c][:k]
         return out
 
-    def _convert(self, raw: dict) -> dict:
+    def _convert(self, raw: dict, first_row: int) -> dict:
         n = self.n_actuators
         t = raw.get("t", [])
         if not t:
             return {c: [] for c in self.columns}
         x_star = [v * _M_TO_MM for v in raw["x_star"]]
         out = {
+            "row": list(range(first_row, first_row + len(t))),  # the log's row number
             "t": list(t),
             "x_mm": [v * _M_TO_MM for v in raw["x"]],
             "x_star_mm": x_star,
@@ -167,6 +220,13 @@ class PageFeed:
             out[f"steps{j}"] = list(raw[f"steps{j}"])
             out[f"steps{j}_target"] = list(raw[f"steps{j}_target"])
         return out
+
+    def rate_hz(self) -> float | None:
+        """The loop's rate over its last :data:`RATE_ROWS` cycles (every row's period, the
+        thinned ones too) [Hz]; None before two rows."""
+        if not self._periods_ms:
+            return None
+        return 1e3 * len(self._periods_ms) / sum(self._periods_ms)
 
     def status(self, rate_hz: float | None) -> str:
         """The status line's text."""
@@ -184,13 +244,15 @@ class PageFeed:
 
 def make_document(doc, log_path, *, band_mm: float = BAND_MM,
                   replay_speed: float | None = None, window_rows: int = WINDOW_ROWS,
-                  update_ms: int = UPDATE_PERIOD_MS) -> None:
+                  update_ms: int = UPDATE_PERIOD_MS,
+                  page_rate_hz: float | None = PAGE_RATE_HZ) -> None:
     """Build the page for ``log_path`` into the Bokeh document ``doc`` (the server calls
-    this once per browser session)."""
+    this once per browser session); ``page_rate_hz``: :class:`PageFeed`'s."""
     from bokeh.layouts import column, gridplot
     from bokeh.models import ColumnDataSource, Div
 
-    feed = PageFeed(log_path, band_mm=band_mm, replay_speed=replay_speed)
+    feed = PageFeed(log_path, band_mm=band_mm, replay_speed=replay_speed,
+                    page_rate_hz=page_rate_hz)
     status = Div(text=_html(feed.status(None)), name="status", width=1000)
     reason = Div(text="", name="end_reason", visible=False)
     title = Div(text=f"<b>bellowpair watch</b> &mdash; {_escape(str(Path(log_path)))}",
@@ -198,7 +260,7 @@ def make_document(doc, log_path, *, band_mm: float = BAND_MM,
     doc.title = f"bellowpair watch: {Path(log_path).name}"
     holder = column(title, status, reason, name="page")
     doc.add_root(holder)
-    state = {"source": None, "periods": [], "status_at": -math.inf}
+    state = {"source": None, "status_at": -math.inf}
 
     def build():
         source = ColumnDataSource({c: [] for c in feed.columns}, name="rows")
@@ -216,20 +278,14 @@ def make_document(doc, log_path, *, band_mm: float = BAND_MM,
         if feed.restarted:
             feed.restarted = False
             state["source"].data = {c: [] for c in feed.columns}
-            state["periods"].clear()
             reason.visible = False
         if new["t"]:
             state["source"].stream(new, rollover=window_rows)
-            periods = state["periods"]
-            periods.extend(p for p in new["period_ms"] if p > 0)
-            del periods[:-200]
-        periods = state["periods"]
-        mean_ms = sum(periods) / len(periods) if periods else math.nan
         now = time.monotonic()
         # The status line once a second (a Div's new text lays the page out again: at the
         # data's rate it costs the browser a third of its work), and at the end at once.
         if now - state["status_at"] >= STATUS_PERIOD_S or feed.end_reason:
-            text = _html(feed.status(1e3 / mean_ms if mean_ms > 0 else None))
+            text = _html(feed.status(feed.rate_hz()))
             if text != status.text:
                 status.text = text
             state["status_at"] = now

@@ -16,7 +16,7 @@ from pathlib import Path
 from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import integer
 
-from .page import BAND_MM, UPDATE_PERIOD_MS, WINDOW_ROWS, make_document
+from .page import BAND_MM, PAGE_RATE_HZ, UPDATE_PERIOD_MS, WINDOW_ROWS, make_document
 
 __all__ = ["DEFAULT_PORT", "LOOPBACK", "serve", "start_server", "WatchProcess"]
 
@@ -27,7 +27,8 @@ LOOPBACK = "127.0.0.1"
 
 def start_server(log_path, *, host: str = LOOPBACK, port: int = DEFAULT_PORT,
                  band_mm: float = BAND_MM, replay_speed: float | None = None,
-                 window_rows: int = WINDOW_ROWS, update_ms: int = UPDATE_PERIOD_MS):
+                 window_rows: int = WINDOW_ROWS, update_ms: int = UPDATE_PERIOD_MS,
+                 page_rate_hz: float | None = PAGE_RATE_HZ):
     """A started :class:`bokeh.server.server.Server` for ``log_path`` (``port`` 0: a free
     one; the server's ``port`` says which).  The caller runs its ``io_loop``.
 
@@ -45,7 +46,7 @@ def start_server(log_path, *, host: str = LOOPBACK, port: int = DEFAULT_PORT,
         port = _free_port(host)
     app = Application(FunctionHandler(functools.partial(
         make_document, log_path=Path(log_path), band_mm=band_mm, replay_speed=replay_speed,
-        window_rows=window_rows, update_ms=update_ms)))
+        window_rows=window_rows, update_ms=update_ms, page_rate_hz=page_rate_hz)))
     try:
         server = Server({"/": app}, address=host, port=port,
                         allow_websocket_origin=[f"{host}:{port}", f"localhost:{port}",
@@ -57,17 +58,36 @@ def start_server(log_path, *, host: str = LOOPBACK, port: int = DEFAULT_PORT,
     return server
 
 
-#: How much the page's processes lower their scheduling priority (``nice``): the loop, at
-#: the default 0, gets the CPU first when both want it.
+#: How much the page's processes lower their scheduling priority (``nice``) where they
+#: cannot be put in ``SCHED_IDLE`` (see :func:`lower_priority`).
 NICENESS = 10
 
 
-def _lower_priority(pid: int = 0) -> None:
+def lower_priority(pid: int = 0) -> str:
+    """Put every thread of process ``pid`` (0: this one) below the loop: Linux's
+    ``SCHED_IDLE`` (the thread runs only when no thread of normal priority wants the CPU,
+    and a waking loop preempts it at once; needs no privilege), else ``nice`` +
+    :data:`NICENESS`.  Threads and processes started later inherit it.  Returns what it
+    did: ``"idle"``, ``"nice"`` or ``"none"`` (not permitted, or not POSIX: the page still
+    works)."""
     try:
-        os.setpriority(os.PRIO_PROCESS, pid, min(19, os.getpriority(os.PRIO_PROCESS, pid)
-                                                 + NICENESS))
-    except (OSError, AttributeError):  # not permitted, or not POSIX: the page still works
-        pass
+        tids = [int(t.name) for t in Path(f"/proc/{pid or os.getpid()}/task").iterdir()]
+    except (OSError, ValueError):
+        tids = [pid]
+    done = "none"
+    for tid in tids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid)
+                                                     + NICENESS))
+            done = "nice" if done == "none" else done
+        except (OSError, AttributeError):
+            pass
+        try:
+            os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
+            done = "idle"
+        except (OSError, AttributeError):
+            pass
+    return done
 
 
 def _free_port(host: str) -> int:
@@ -81,9 +101,9 @@ def _free_port(host: str) -> int:
 def serve(log_path, *, host: str = LOOPBACK, port: int = DEFAULT_PORT, out=sys.stdout,
           **options) -> None:
     """Serve the page until Ctrl-C; print its address first (one line, ``watch: URL``).
-    The process lowers its own priority first (``nice`` +:data:`NICENESS`): on the rig's
+    The process lowers its own priority first (:func:`lower_priority`): on the rig's
     machine the loop comes first."""
-    _lower_priority()
+    lower_priority()
     logging.getLogger("bokeh").setLevel(logging.WARNING)
     logging.getLogger("tornado").setLevel(logging.WARNING)
     server = start_server(log_path, host=host, port=port, **options)
@@ -100,10 +120,12 @@ def serve(log_path, *, host: str = LOOPBACK, port: int = DEFAULT_PORT, out=sys.s
 class WatchProcess:
     """``bellowpair watch LOG`` in a child process (another interpreter: the page's work
     never runs in the loop's).  :meth:`start` returns the page's address; :meth:`stop`
-    ends it (bounded)."""
+    ends it (bounded).  ``page_rate_hz``: the page's (None: every row)."""
 
-    def __init__(self, log_path, *, port: int = 0, host: str = LOOPBACK):
+    def __init__(self, log_path, *, port: int = 0, host: str = LOOPBACK,
+                 page_rate_hz: float | None = PAGE_RATE_HZ):
         self.log_path, self.port, self.host = Path(log_path), int(port), host
+        self.page_rate_hz = page_rate_hz
         self.proc = None
         self.url: str | None = None
 
@@ -112,7 +134,8 @@ class WatchProcess:
 
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "bellowpair.cli", "watch", str(self.log_path), "--port",
-             str(self.port), "--host", self.host], stdout=subprocess.PIPE, text=True)
+             str(self.port), "--host", self.host, "--page-rate-hz",
+             repr(float(self.page_rate_hz or 0.0))], stdout=subprocess.PIPE, text=True)
         line = self.proc.stdout.readline()
         if not line.startswith("watch: "):
             self.stop()
