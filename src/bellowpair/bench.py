@@ -545,7 +545,7 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
                           f"{'_apart' if apart else ''}{'_page' if page else ''}"
                           f"{'_every_row' if page and page_rate_hz == 0 else ''}.csv")
     watcher = browser = None
-    page_rows = None
+    page_rows = page_cpu = None
     wall0 = time.perf_counter()
     try:
         if page:
@@ -559,6 +559,8 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
             url = watcher.start()
             browser = pages.open_browser()
             browser.get(url)
+            page_pids = [watcher.proc.pid] + pages.descendants(browser.service.process.pid)
+            page_cpu = (pages.cpu_s(page_pids), time.perf_counter())
         with Rig(config, position=CallablePosition(read_position, clock.now),
                  ports=list(emu.ports.values()), discovery=_DISCOVERY,
                  calibration_timeout_s=5.0) as rig:
@@ -572,6 +574,10 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
             result = HostLoop(config, rig.pumps, rig.position, clock=rig.clock, log=log,
                               initial=rig.initial, duration_s=control_s).run()
         if browser is not None:  # the page followed the run: its rows reach the log's
+            # The page's CPU over the run (server and browser, every process), in cores.
+            page_pids = [watcher.proc.pid] + pages.descendants(browser.service.process.pid)
+            page_cpu = ((pages.cpu_s(page_pids) - page_cpu[0])
+                        / (time.perf_counter() - page_cpu[1]))
             page_rows = pages.poll(lambda: pages.page_rows(browser),
                                    lambda n: n is not None and n >= result.cycles, 10.0)
     finally:
@@ -624,7 +630,7 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
         "dominant": max(parts, key=lambda p: parts[p]["p50_s"] or 0.0),
         "exchange_bytes_median": percentile(exchange_bytes, 50),
         "reply_bytes_median": percentile(reply_bytes, 50),
-        "page_rows": page_rows,
+        "page_rows": page_rows, "page_cpu_cores": page_cpu,
     }
 
 
@@ -650,14 +656,16 @@ def _page_runs(runs, paper, control_s, workdir, variant, quick) -> dict:
         if rate > PAGE_RATE_HZ:
             every = _host_loop_run(rate, seconds, workdir, variant, page=True, page_rate_hz=0)
             every = {k: every[k] for k in ("overrun_fraction", "control_cycles", "sustained",
-                                            "status", "page_rows", "cycles")}
+                                            "status", "page_rows", "cycles",
+                                            "page_cpu_cores")}
         out["rates"].append({
             "open_every_row": every,
             "rate_hz": rate, "control_s": seconds,
             "closed": {k: closed[k] for k in ("overrun_fraction", "control_cycles",
                                               "sustained")},
             "open": {k: opened[k] for k in ("overrun_fraction", "control_cycles",
-                                            "sustained", "status", "page_rows", "cycles")},
+                                            "sustained", "status", "page_rows", "cycles",
+                                            "page_cpu_cores")},
             "open_compute_p99_s": opened["compute_p99_s"],
             "closed_compute_p99_s": closed["compute_p99_s"]})
     return out
@@ -1146,12 +1154,14 @@ def _host_loop_rows(hl) -> list:
                          f"{cl['overrun_fraction']:.2%}",
                          f"compute p99 {_us(r['open_compute_p99_s'])} / "
                          f"{_us(r['closed_compute_p99_s'])}",
-                         f"the page reached row {op['page_rows']} of {op['cycles']}"))
+                         f"the page reached row {op['page_rows']} of {op['cycles']}; "
+                         f"the page used {op['page_cpu_cores']:.2f} cores"))
             every = r.get("open_every_row")
             if every:
                 rows.append((f"host loop at {r['rate_hz']:g} Hz: overruns with the page "
                              f"showing every row", f"{every['overrun_fraction']:.2%}", "",
-                             f"--page-rate-hz 0 (default {PAGE_RATE_HZ:g} rows/s)"))
+                             f"--page-rate-hz 0 (default {PAGE_RATE_HZ:g} rows/s); "
+                             f"{every['page_cpu_cores']:.2f} cores"))
     elif page:
         rows.append(("host loop with the live page open", "not measured", "", page["why"]))
     cold = hl["cold_cycle"]

@@ -1,7 +1,7 @@
 """The live page in a real headless browser: Debian's Chromium driven by Selenium through
 Debian's ChromeDriver (no browser is downloaded).  ``bellowpair rig-demo --watch`` runs the
-loop against the pty emulator; the page's own data (the ``"rows"`` source of its Bokeh
-document) must grow while rows are written, and the end reason appear when the run stops.
+loop against the pty emulator; the page's own data (``window.bellowpair``: the columns its
+panels draw) must grow while rows are written, and the end reason appear when the run stops.
 The screenshot goes to ``build/watch/page.png`` (the README shows it).
 
 Without Chromium or ChromeDriver the test is skipped, saying so (``.ci/run`` installs both
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from bellowpair.watch.browser import page_end_reason, page_rows, poll
+from bellowpair.watch.browser import page_end_reason, page_rows, page_status, poll
 
 # The loop runs in real time against the pty emulator, with a browser beside it: the
 # second pass, two at a time, apart from the CPU-bound tests.
@@ -58,10 +58,17 @@ def test_the_live_page_follows_a_run_and_shows_its_end(browser, tmp_path):
         assert later >= first + 20, f"the page's rows did not grow ({first} -> {later})"
         reason = poll(lambda: page_end_reason(browser), lambda r: bool(r), 60)
         assert reason and "completed" in reason, reason
-        status = browser.execute_script(
-            "return Bokeh.documents[0].get_model_by_name('status').text")
+        status = page_status(browser)
         assert "ended: completed" in status and "phase: control" in status
         final = page_rows(browser)
+        # Every panel draws the rows the page holds: (a), (b), two pressures, two
+        # steppers and the loop's, each with its series.
+        drawn = browser.execute_script(
+            "const s = window.bellowpair; return [s.columns.t.length,"
+            " s.charts.map(c => [c.series.length - 1, c.data[0].length, c.data[1].length])];")
+        held, charts = drawn
+        assert held > 20 and [c[0] for c in charts] == [4, 2, 1, 1, 2, 2, 2]
+        assert all(c[1] == c[2] == held for c in charts), drawn
         SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
         assert browser.save_screenshot(str(SCREENSHOT))
         out, _ = proc.communicate(timeout=60)
@@ -81,11 +88,11 @@ def _all_below_the_loop(driver):
     too, in SCHED_IDLE (the loop preempts them at once)."""
     import os
 
-    from bellowpair.watch.browser import _descendants
+    from bellowpair.watch.browser import descendants
 
     if not hasattr(os, "SCHED_IDLE"):
         return
-    tids = [int(t.name) for pid in _descendants(driver.service.process.pid)
+    tids = [int(t.name) for pid in descendants(driver.service.process.pid)
             for t in Path(f"/proc/{pid}/task").glob("*")]
     assert len(tids) > 10
     policies = {}

@@ -1,12 +1,17 @@
 """watch.page: what the live page streams, from a log being written (no browser: the
-feed's bookkeeping); the server on loopback serves it with BokehJS from the wheel."""
+feed's and the session's bookkeeping); the server on loopback serves the page, its script
+and uPlot from the package, and each page's news as JSON."""
 
+import json
+import re
+import threading
+import urllib.error
 import urllib.request
 
 import pytest
 
 from bellowpair.firmware_host.runlog import RunLog
-from bellowpair.watch.page import PageFeed
+from bellowpair.watch.page import PageFeed, PageSession
 from bellowpair.watch.server import start_server
 
 
@@ -87,25 +92,108 @@ def test_a_log_that_cannot_be_read_is_said_on_the_page(tmp_path):
     assert "cannot be read" in feed.status(None) and "missing required column" in feed.error
 
 
-def test_the_server_binds_loopback_and_serves_bokehjs_itself(tmp_path):
+def _get(url):
+    try:
+        with urllib.request.urlopen(url, timeout=20) as r:
+            return r.status, r.headers.get("Content-Type"), r.read()
+    except urllib.error.HTTPError as exc:
+        return exc.code, exc.headers.get("Content-Type"), exc.read()
+
+
+def test_the_server_binds_loopback_and_serves_the_page_and_its_news(tmp_path):
     log = _log(tmp_path / "run.csv")
+    for i in range(3):
+        log.write(_row(log, i))
+    server = start_server(tmp_path / "run.csv", port=0)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    base = f"http://127.0.0.1:{server.port}"
+    try:
+        assert server.address == "127.0.0.1" and server.server_address[0] == "127.0.0.1"
+        code, ctype, body = _get(base + "/")
+        text = body.decode()
+        assert code == 200 and ctype.startswith("text/html")
+        assert "<title>bellowpair watch: run.csv</title>" in text
+        # Everything the page loads is the server's own: no address elsewhere.
+        loads = re.findall(r'(?:src|href)="([^"]+)"', text)
+        assert sorted(loads) == ["static/page.css", "static/page.js", "static/uPlot.iife.min.js",
+                                 "static/uPlot.min.css"]
+        for name in loads:
+            code, ctype, content = _get(f"{base}/{name}")
+            assert code == 200 and len(content) > 200
+            if name.startswith("static/page."):  # ours: asks only its own server
+                assert not re.search(r"\b(?:https?|wss?):", content.decode())
+        assert len(_get(base + "/static/uPlot.iife.min.js")[2]) > 40_000
+        # Each page its own session: its news, JSON, non-finite values as null.
+        sid = json.loads(re.search(r'<script id="config" type="application/json">(.*?)</script>',
+                                   text).group(1))["session"]
+        row = _row(log, 3)
+        row["F_tilde"] = float("nan")
+        log.write(row)
+        code, ctype, body = _get(f"{base}/update?session={sid}")
+        news = json.loads(body)
+        assert code == 200 and ctype == "application/json"
+        assert news["columns"][:2] == ["row", "t"] and news["rows"]["row"] == [1, 2, 3, 4]
+        assert news["rows"]["F_tilde"][3] is None and news["rows"]["x_mm"][3] == pytest.approx(3)
+        assert "rows: 4" in news["status"] and news["end_reason"] is None
+        log.close("completed")
+        news = json.loads(_get(f"{base}/update?session={sid}")[2])
+        assert news["rows"]["row"] == [] and news["end_reason"] == "completed"
+        assert "ended: completed" in news["status"]
+        # Another page starts from the first row; an unknown session, a file outside
+        # static/ and any other path are refused.
+        other = re.search(r'"session": "(\w+)"', _get(base + "/")[2].decode()).group(1)
+        assert other != sid
+        assert json.loads(_get(f"{base}/update?session={other}")[2])["rows"]["row"][0] == 1
+        assert _get(f"{base}/update?session=nobody")[0] == 410
+        assert _get(f"{base}/static/../page.py")[0] == 404
+        assert _get(f"{base}/static/missing.js")[0] == 404
+        assert _get(f"{base}/run.csv")[0] == 404
+    finally:
+        server.stop()
+        thread.join(5)
+    assert not thread.is_alive()
+
+
+def test_a_session_says_its_status_at_most_once_a_second_and_a_restart_once(tmp_path):
+    path = tmp_path / "run.csv"
+    now = [0.0]
+    session = PageSession(path, clock=lambda: now[0])
+    first = session.poll()
+    assert first["columns"] is None and first["rows"] is None
+    assert "waiting for" in first["status"]
+    log = _log(path)
     log.write(_row(log, 0))
+    news = session.poll()
+    assert news["rows"]["row"] == [1] and "rows: 1" in news["status"]
+    log.write(_row(log, 1))
+    now[0] += 0.2
+    news = session.poll()
+    assert news["rows"]["row"] == [2] and news["status"] is None  # not yet: 0.2 s
+    now[0] += 1.0
+    assert "rows: 2" in session.poll()["status"]
+    log.close("completed")
+    log = _log(path)  # a new run into the same file
+    log.write(_row(log, 0))
+    now[0] += 0.2
+    news = session.poll()
+    assert news["restarted"] and news["rows"]["row"] == [1]
+    assert not session.poll()["restarted"]
+
+
+def test_the_server_forgets_idle_pages_and_keeps_at_most_its_limit(tmp_path, monkeypatch):
+    from bellowpair.watch import server as srv
+
     server = start_server(tmp_path / "run.csv", port=0)
     try:
-        assert server.address == "127.0.0.1"
-        import threading
-
-        thread = threading.Thread(target=server.io_loop.start, daemon=True)
-        thread.start()
-        page = urllib.request.urlopen(f"http://127.0.0.1:{server.port}/", timeout=20).read()
-        text = page.decode()
-        assert "bellowpair watch: run.csv" in text
-        assert 'src="/static/js/bokeh.min.js' in text and "cdn.bokeh.org" not in text
-        js = urllib.request.urlopen(f"http://127.0.0.1:{server.port}/static/js/bokeh.min.js",
-                                    timeout=20).read()
-        assert len(js) > 100_000
+        monkeypatch.setattr(srv, "MAX_SESSIONS", 3)
+        ids = [server.new_session() for _ in range(5)]
+        assert set(server.sessions) == set(ids[2:])
+        assert server.poll(ids[0]) is None and server.poll(ids[4]) is not None
+        session, _ = server.sessions[ids[3]]
+        session.last_seen -= srv.SESSION_IDLE_S + 1
+        assert server.poll(ids[3]) is None and ids[3] not in server.sessions
     finally:
-        server.io_loop.add_callback(server.io_loop.stop)
         server.stop()
 
 

@@ -4,23 +4,21 @@ loop's overruns with the page open)."""
 
 from __future__ import annotations
 
+import os
 import shutil
 import time
 from pathlib import Path
 
 __all__ = ["CHROMIUM", "CHROMEDRIVER", "available", "open_browser", "page_rows",
-           "page_end_reason", "poll"]
+           "page_end_reason", "page_status", "poll", "descendants", "cpu_s"]
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
 
-_ROWS_JS = ("const doc = window.Bokeh && Bokeh.documents.length && Bokeh.documents[0];"
-            "if (!doc) return null; const s = doc.get_model_by_name('rows');"
-            "if (!s) return null; const r = s.data.row;"
-            "return r.length ? r[r.length - 1] : 0;")
-_REASON_JS = ("const doc = window.Bokeh && Bokeh.documents.length && Bokeh.documents[0];"
-              "if (!doc) return null; const d = doc.get_model_by_name('end_reason');"
-              "return d && d.visible ? d.text : null;")
+_ROWS_JS = ("const s = window.bellowpair;"
+            "return s && s.columns ? s.lastRow : null;")
+_REASON_JS = "const s = window.bellowpair; return s ? s.endReason : null;"
+_STATUS_JS = "return document.getElementById('status').textContent;"
 
 
 def available() -> str | None:
@@ -54,12 +52,12 @@ def open_browser(width: int = 1100, height: int = 1500, *, nice: bool = True):
         from .server import lower_priority
 
         driver.get("about:blank")  # a renderer too, before the page's is forked
-        for pid in _descendants(driver.service.process.pid):
+        for pid in descendants(driver.service.process.pid):
             lower_priority(pid)
     return driver
 
 
-def _descendants(pid: int) -> list:
+def descendants(pid: int) -> list:
     """``pid`` and every process below it (Linux's ``/proc/PID/task/*/children``)."""
     out, todo = [], [pid]
     while todo:
@@ -73,6 +71,20 @@ def _descendants(pid: int) -> list:
     return out
 
 
+def cpu_s(pids) -> float:
+    """The CPU time the processes ``pids`` have used so far, user and system [s] (Linux's
+    ``/proc/PID/stat``; a process that has ended counts 0)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for pid in pids:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14, 15)
+    return total / tick
+
+
 def page_rows(driver) -> int | None:
     """The log's rows the page's own data source has reached: the row number (1-based) of
     the newest row it holds, 0 before any (the page thins a fast loop's rows, so it holds
@@ -83,6 +95,11 @@ def page_rows(driver) -> int | None:
 def page_end_reason(driver) -> str | None:
     """The end reason the page shows (None while the run goes on)."""
     return driver.execute_script(_REASON_JS)
+
+
+def page_status(driver) -> str:
+    """The page's status line, as shown."""
+    return driver.execute_script(_STATUS_JS)
 
 
 def poll(fn, until, timeout_s: float, every_s: float = 0.2):

@@ -1,10 +1,10 @@
 """The live page of one run log: the paper's Fig. 4 panels, updated as rows are written.
 
-One Bokeh document per browser session (:func:`make_document`).  A periodic callback
-(every :data:`UPDATE_PERIOD_MS`, 5 Hz) reads the rows the loop appended to its log since
-the last call (:class:`~bellowpair.firmware_host.runlog.LogTail`: the file, read only,
-never locked; the loop never waits for the page) and streams them into one
-``ColumnDataSource`` named ``"rows"``, which every panel draws:
+One :class:`PageSession` per browser page.  The page asks its session every
+:data:`UPDATE_PERIOD_MS` (5 Hz) for the rows the loop appended to its log since the last
+ask (:class:`~bellowpair.firmware_host.runlog.LogTail`: the file, read only, never locked;
+the loop never waits for the page) and appends them to the columns every panel draws
+(``static/page.js``, with uPlot, served from the package):
 
 (a) the position ``x`` with the setpoint ``x*`` and the settling band ``x* +- band`` [mm];
 (b) the force estimate ``F~`` and the observer state ``F^`` [N];
@@ -12,8 +12,8 @@ never locked; the loop never waits for the page) and streams them into one
 (... ) each pump's step count against its target [steps];
 and the loop's own panel: every cycle's period [ms] against the nominal one, overruns
 marked.  A line above them says the phase, the rows, the loop's rate and, once the log is
-closed, its end reason (the ``Div`` named ``"status"``; ``"end_reason"`` holds the reason
-alone).
+closed, its end reason (the element ``#status``; ``#end_reason`` holds the reason alone).
+The page's own data is ``window.bellowpair`` (``columns``, ``lastRow``, ``endReason``).
 
 A finished log is drawn whole at once, or replayed at ``replay_speed`` times its own pace
 (the rows revealed as their ``t`` comes due).
@@ -27,17 +27,19 @@ may want.  The paper's 20.84 Hz loop is shown row for row.
 
 from __future__ import annotations
 
+import html
+import json
 import math
 import time
 from pathlib import Path
 
 from bellowpair.firmware_host.runlog import LogTail, RunLogError
 
-__all__ = ["UPDATE_PERIOD_MS", "WINDOW_ROWS", "PAGE_RATE_HZ", "BAND_MM", "make_document",
-           "PageFeed"]
+__all__ = ["UPDATE_PERIOD_MS", "WINDOW_ROWS", "PAGE_RATE_HZ", "BAND_MM", "PageFeed",
+           "PageSession", "page_html"]
 
-#: How often the page reads the log and streams what is new [ms] (5 Hz: every redraw of
-#: the panels costs a browser on the rig's machine CPU the loop may want).
+#: How often the page asks for what is new in the log [ms] (5 Hz: every redraw of the
+#: panels costs a browser on the rig's machine CPU the loop may want).
 UPDATE_PERIOD_MS = 200
 #: How often the status line is redrawn [s].
 STATUS_PERIOD_S = 1.0
@@ -59,7 +61,7 @@ _S_TO_MS = 1e3
 
 class PageFeed:
     """What the page streams, from the log: the rows new since the last call, in the
-    page's units, and the run's state.  Pure bookkeeping (no Bokeh), so it is tested
+    page's units, and the run's state.  Pure bookkeeping (no server, no browser), so it is tested
     without a browser.
 
     Parameters
@@ -242,111 +244,82 @@ class PageFeed:
         return " | ".join(parts)
 
 
-def make_document(doc, log_path, *, band_mm: float = BAND_MM,
-                  replay_speed: float | None = None, window_rows: int = WINDOW_ROWS,
-                  update_ms: int = UPDATE_PERIOD_MS,
-                  page_rate_hz: float | None = PAGE_RATE_HZ) -> None:
-    """Build the page for ``log_path`` into the Bokeh document ``doc`` (the server calls
-    this once per browser session); ``page_rate_hz``: :class:`PageFeed`'s."""
-    from bokeh.layouts import column, gridplot
-    from bokeh.models import ColumnDataSource, Div
+class PageSession:
+    """One browser page's view of the log: its own :class:`PageFeed` (its thinning, its
+    replay), asked by the page every :data:`UPDATE_PERIOD_MS`.
 
-    feed = PageFeed(log_path, band_mm=band_mm, replay_speed=replay_speed,
-                    page_rate_hz=page_rate_hz)
-    status = Div(text=_html(feed.status(None)), name="status", width=1000)
-    reason = Div(text="", name="end_reason", visible=False)
-    title = Div(text=f"<b>bellowpair watch</b> &mdash; {_escape(str(Path(log_path)))}",
-                width=1000)
-    doc.title = f"bellowpair watch: {Path(log_path).name}"
-    holder = column(title, status, reason, name="page")
-    doc.add_root(holder)
-    state = {"source": None, "status_at": -math.inf}
+    Parameters
+    ----------
+    log_path, band_mm, replay_speed, page_rate_hz
+        :class:`PageFeed`'s.
+    clock : callable
+        Monotonic time [s], for the status line's pace and the session's idleness.
+    """
 
-    def build():
-        source = ColumnDataSource({c: [] for c in feed.columns}, name="rows")
-        state["source"] = source
-        holder.children.append(gridplot(_panels(source, feed), ncols=2, width=490,
-                                         height=230, merge_tools=True))
+    def __init__(self, log_path, *, band_mm: float = BAND_MM,
+                 replay_speed: float | None = None, page_rate_hz: float | None = PAGE_RATE_HZ,
+                 clock=time.monotonic):
+        self.feed = PageFeed(log_path, band_mm=band_mm, replay_speed=replay_speed,
+                             clock=clock, page_rate_hz=page_rate_hz)
+        self.clock = clock
+        self.last_seen = clock()
+        self._status_at = -math.inf
+        self._status: str | None = None
+        self._reading = False  # the log has a header: its rows are being read
 
-    def update():
+    def poll(self) -> dict:
+        """What is new, for the page, JSON-ready: ``columns`` (None before the log has a
+        header), ``rows`` (``{column: list}``, non-finite values as None, drawn as gaps),
+        ``restarted`` (a new run in the file: the page clears what it drew), ``status``
+        (the status line's text when it changed, at most once per
+        :data:`STATUS_PERIOD_S` but at once while waiting for the log, with its first rows
+        and at the end; else None) and ``end_reason``."""
+        feed = self.feed
+        now = self.clock()
+        self.last_seen = now
         new = feed.update()
-        if new is None:
-            status.text = _html(feed.status(None))
-            return
-        if state["source"] is None:
-            build()
-        if feed.restarted:
-            feed.restarted = False
-            state["source"].data = {c: [] for c in feed.columns}
-            reason.visible = False
-        if new["t"]:
-            state["source"].stream(new, rollover=window_rows)
-        now = time.monotonic()
-        # The status line once a second (a Div's new text lays the page out again: at the
-        # data's rate it costs the browser a third of its work), and at the end at once.
-        if now - state["status_at"] >= STATUS_PERIOD_S or feed.end_reason:
-            text = _html(feed.status(feed.rate_hz()))
-            if text != status.text:
-                status.text = text
-            state["status_at"] = now
-        if feed.end_reason and not reason.visible:
-            reason.text = _html(f"end reason: {feed.end_reason}")
-            reason.visible = True
-
-    update()
-    doc.add_periodic_callback(update, update_ms)
+        restarted, feed.restarted = feed.restarted, False
+        status = None
+        # The status line once a second (its new text lays the page out again); at once
+        # while waiting for the log, when its first rows come and at the end.
+        first, self._reading = new is not None and not self._reading, new is not None
+        if (new is None or first or now - self._status_at >= STATUS_PERIOD_S
+                or feed.end_reason):
+            text = feed.status(None if new is None else feed.rate_hz())
+            if text != self._status:
+                status = self._status = text
+            self._status_at = now
+        rows = None if new is None else {
+            c: [v if (type(v) is int or math.isfinite(v)) else None for v in values]
+            for c, values in new.items()}
+        return {"columns": None if new is None else list(feed.columns), "rows": rows,
+                "restarted": restarted, "status": status, "end_reason": feed.end_reason}
 
 
-def _panels(source, feed) -> list:
-    from bokeh.plotting import figure
-
-    n = feed.n_actuators
-    figs = []
-
-    def fig(title, ylabel, x_range=None):
-        shared = {} if x_range is None else {"x_range": x_range}  # every panel's t, linked
-        f = figure(title=title, x_axis_label="t [s]", y_axis_label=ylabel,
-                   tools="pan,wheel_zoom,box_zoom,reset,save", **shared)
-        figs.append(f)
-        return f
-
-    a = fig("(a) position x, setpoint x* and the band", "x [mm]")
-    shared = a.x_range
-    a.varea(x="t", y1="band_lo_mm", y2="band_hi_mm", source=source, fill_alpha=0.15,
-            color="green", legend_label=f"x* +- {feed.band_mm:g} mm")
-    a.line(x="t", y="x_star_mm", source=source, color="black", line_dash="dashed",
-           legend_label="x* (setpoint)")
-    a.line(x="t", y="x_mm", source=source, legend_label="x (measured)")
-    b = fig("(b) force estimate F~ = F^ + beta", "force [N]", shared)
-    b.line(x="t", y="F_tilde", source=source, legend_label="F~ (estimate)")
-    b.line(x="t", y="F_hat", source=source, color="gray", alpha=0.6,
-           legend_label="F^ (observer state)")
-    letters = "cdefghijklmnopqrstuvwxyz"
-    k = 0
-    for j in range(1, n + 1):
-        p = fig(f"({letters[k]}) pressure P{j}", f"P{j} [kPa]", shared)
-        p.line(x="t", y=f"P{j}_kpa", source=source, legend_label=f"P{j}")
-        k += 1
-    for j in range(1, n + 1):
-        s = fig(f"({letters[k]}) stepper {j}: count and target", "[steps]", shared)
-        s.line(x="t", y=f"steps{j}", source=source, legend_label=f"steps{j} (position)")
-        s.line(x="t", y=f"steps{j}_target", source=source, color="black",
-               line_dash="dashed", legend_label=f"steps{j}_target (command)")
-        k += 1
-    loop = fig(f"({letters[k]}) the loop: period of each cycle", "period [ms]", shared)
-    loop.line(x="t", y="period_ms", source=source, legend_label="period")
-    loop.scatter(x="t", y="period_ms", source=source, color="red", size=4,
-                 alpha="overrun", legend_label="after an overrun")
-    for f in figs:
-        f.legend.location = "top_left"
-        f.legend.label_text_font_size = "8pt"
-        f.legend.click_policy = "hide"
-    return figs
+def page_html(log_path, *, session: str, band_mm: float = BAND_MM,
+              window_rows: int = WINDOW_ROWS, update_ms: int = UPDATE_PERIOD_MS) -> str:
+    """The page itself (its script and uPlot come from ``/static/``): for the browser
+    session ``session`` (the id it asks :class:`PageSession` with)."""
+    name = Path(log_path).name
+    config = json.dumps({"session": session, "band_mm": band_mm, "window_rows": window_rows,
+                         "update_ms": update_ms}).replace("<", "\\u003c")
+    return _PAGE.format(title=html.escape(f"bellowpair watch: {name}"),
+                        path=html.escape(str(Path(log_path))), config=config)
 
 
-def _escape(text: str) -> str:
-    return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
-
-
-def _html(text: str) -> str:
-    return f"<span style='font-family: monospace'>{_escape(text)}</span>"
+_PAGE = """<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>{title}</title>
+<link rel="stylesheet" href="static/uPlot.min.css">
+<link rel="stylesheet" href="static/page.css">
+</head><body>
+<div id="title"><b>bellowpair watch</b> &mdash; {path}
+  <button id="follow" title="after a zoom (drag across a panel): follow the run again"
+          hidden>follow the run</button></div>
+<div id="status">connecting ...</div>
+<div id="end_reason" hidden></div>
+<div id="panels"></div>
+<script id="config" type="application/json">{config}</script>
+<script src="static/uPlot.iife.min.js"></script>
+<script src="static/page.js"></script>
+</body></html>
+"""

@@ -1,61 +1,173 @@
-"""Serve the live page of a run log (:mod:`.page`) with Bokeh's server.
+"""Serve the live page of a run log (:mod:`.page`) over HTTP, with the standard library.
 
 :func:`serve` binds to loopback by default (``127.0.0.1``): the page is read-only, but a
 run's log is nobody else's business; another address is the caller's explicit choice.
-BokehJS comes from the installed ``bokeh`` wheel (nothing is fetched from the internet).
+What the browser loads comes from the package (``static/``: the page's script and uPlot):
+nothing is fetched from the internet.  Three kinds of request: ``/`` (the page, with a
+new session), ``/static/NAME`` (the files), ``/update?session=ID`` (what is new for that
+page, JSON: :meth:`.page.PageSession.poll`).  A session not asked for
+:data:`SESSION_IDLE_S` is forgotten (its page, if it comes back, starts again).
 """
 
 from __future__ import annotations
 
-import functools
+import json
 import logging
 import os
+import secrets
+import socket
 import sys
+import threading
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
+from urllib.parse import parse_qs, urlsplit
 
 from bellowpair.model.errors import ParameterError
 from bellowpair.model.validate import integer
 
-from .page import BAND_MM, PAGE_RATE_HZ, UPDATE_PERIOD_MS, WINDOW_ROWS, make_document
+from .page import (BAND_MM, PAGE_RATE_HZ, UPDATE_PERIOD_MS, WINDOW_ROWS, PageSession,
+                   page_html)
 
-__all__ = ["DEFAULT_PORT", "LOOPBACK", "serve", "start_server", "WatchProcess"]
+__all__ = ["DEFAULT_PORT", "LOOPBACK", "PageServer", "serve", "start_server", "WatchProcess"]
 
-#: Bokeh's own default port.
+#: The page's port unless told (the one the page has always had).
 DEFAULT_PORT = 5006
 LOOPBACK = "127.0.0.1"
+#: A page not heard from for this long is forgotten [s].
+SESSION_IDLE_S = 60.0
+#: The most pages served at once (the oldest is forgotten first).
+MAX_SESSIONS = 32
+
+_STATIC = Path(__file__).resolve().parent / "static"
+_TYPES = {".js": "text/javascript; charset=utf-8", ".css": "text/css; charset=utf-8"}
+
+
+class PageServer(ThreadingHTTPServer):
+    """The page's HTTP server (one thread per request); :attr:`port` is the bound port.
+    The caller runs :meth:`serve_forever` and ends it with :meth:`stop`."""
+
+    daemon_threads = True
+    allow_reuse_address = False  # a port in use is an error, not shared
+
+    def __init__(self, log_path, host: str, port: int, *, band_mm: float, replay_speed,
+                 window_rows: int, update_ms: int, page_rate_hz):
+        self.log_path = Path(log_path)
+        self.options = {"band_mm": band_mm, "replay_speed": replay_speed,
+                        "page_rate_hz": page_rate_hz}
+        self.page_options = {"band_mm": band_mm, "window_rows": window_rows,
+                             "update_ms": update_ms}
+        self.sessions: dict = {}
+        self._lock = threading.Lock()
+        if ":" in host:  # an IPv6 address (``::1``)
+            self.address_family = socket.AF_INET6
+        super().__init__((host, port), _Handler)
+        self.address, self.port = host, self.server_address[1]
+
+    def new_session(self) -> str:
+        sid = secrets.token_hex(8)
+        with self._lock:
+            self._forget_idle()
+            while len(self.sessions) >= MAX_SESSIONS:
+                oldest = min(self.sessions, key=lambda k: self.sessions[k][0].last_seen)
+                del self.sessions[oldest]
+            self.sessions[sid] = (PageSession(self.log_path, **self.options),
+                                  threading.Lock())
+        return sid
+
+    def poll(self, sid: str) -> dict | None:
+        """The session's news, or None for a session this server does not know."""
+        with self._lock:
+            self._forget_idle()
+            entry = self.sessions.get(sid)
+        if entry is None:
+            return None
+        session, lock = entry
+        with lock:  # one page, one ask at a time
+            return session.poll()
+
+    def _forget_idle(self) -> None:
+        import time
+
+        now = time.monotonic()
+        for sid in [k for k, (s, _) in self.sessions.items()
+                    if now - s.last_seen > SESSION_IDLE_S]:
+            del self.sessions[sid]
+
+    def stop(self) -> None:
+        """End :meth:`serve_forever` (if running) and close the socket."""
+        if getattr(self, "_serving", False):
+            self.shutdown()
+        self.server_close()
+
+    def serve_forever(self, poll_interval: float = 0.5) -> None:
+        self._serving = True
+        try:
+            super().serve_forever(poll_interval)
+        finally:
+            self._serving = False
+
+
+class _Handler(BaseHTTPRequestHandler):
+    server: PageServer
+    protocol_version = "HTTP/1.1"
+
+    def do_GET(self) -> None:  # noqa: N802 (the standard library's name)
+        url = urlsplit(self.path)
+        if url.path == "/":
+            body = page_html(self.server.log_path, session=self.server.new_session(),
+                             **self.server.page_options).encode()
+            self._send(200, "text/html; charset=utf-8", body)
+        elif url.path == "/update":
+            sid = parse_qs(url.query).get("session", [""])[0]
+            news = self.server.poll(sid)
+            if news is None:
+                self._send(410, "text/plain; charset=utf-8", b"unknown session")
+            else:
+                body = json.dumps(news, allow_nan=False, separators=(",", ":")).encode()
+                self._send(200, "application/json", body)
+        elif url.path == "/favicon.ico":  # none: said, so the browser does not complain
+            self._send(204, "text/plain; charset=utf-8", b"")
+        elif url.path.startswith("/static/"):
+            name = url.path[len("/static/"):]
+            path = _STATIC / name
+            if "/" in name or path.suffix not in _TYPES or not path.is_file():
+                self._send(404, "text/plain; charset=utf-8", b"not found")
+            else:
+                self._send(200, _TYPES[path.suffix], path.read_bytes(), cache=True)
+        else:
+            self._send(404, "text/plain; charset=utf-8", b"not found")
+
+    def _send(self, code: int, ctype: str, body: bytes, *, cache: bool = False) -> None:
+        self.send_response(code)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Cache-Control", "max-age=3600" if cache else "no-store")
+        self.end_headers()
+        self.wfile.write(body)
+
+    def log_message(self, format, *args) -> None:  # noqa: A002 (the standard library's)
+        logging.getLogger("bellowpair.watch").debug(format, *args)
 
 
 def start_server(log_path, *, host: str = LOOPBACK, port: int = DEFAULT_PORT,
                  band_mm: float = BAND_MM, replay_speed: float | None = None,
                  window_rows: int = WINDOW_ROWS, update_ms: int = UPDATE_PERIOD_MS,
-                 page_rate_hz: float | None = PAGE_RATE_HZ):
-    """A started :class:`bokeh.server.server.Server` for ``log_path`` (``port`` 0: a free
-    one; the server's ``port`` says which).  The caller runs its ``io_loop``.
+                 page_rate_hz: float | None = PAGE_RATE_HZ) -> PageServer:
+    """A bound :class:`PageServer` for ``log_path`` (``port`` 0: a free one; its ``port``
+    says which).  The caller runs its ``serve_forever``.
 
     Raises
     ------
     ParameterError
         A port outside 0-65535, or one that cannot be bound (in use), naming it.
     """
-    from bokeh.application import Application
-    from bokeh.application.handlers.function import FunctionHandler
-    from bokeh.server.server import Server
-
     port = integer("watch --port", port, lambda p: 0 <= p <= 65535, "in [0, 65535]")
-    if port == 0:  # a free one, known before the server is made: its origins name it
-        port = _free_port(host)
-    app = Application(FunctionHandler(functools.partial(
-        make_document, log_path=Path(log_path), band_mm=band_mm, replay_speed=replay_speed,
-        window_rows=window_rows, update_ms=update_ms, page_rate_hz=page_rate_hz)))
     try:
-        server = Server({"/": app}, address=host, port=port,
-                        allow_websocket_origin=[f"{host}:{port}", f"localhost:{port}",
-                                                f"{LOOPBACK}:{port}"],
-                        num_procs=1)
+        return PageServer(log_path, host, port, band_mm=band_mm, replay_speed=replay_speed,
+                          window_rows=window_rows, update_ms=update_ms,
+                          page_rate_hz=page_rate_hz)
     except OSError as exc:
         raise ParameterError("watch --port", port, f"a free port on {host} ({exc.strerror})")
-    server.start()
-    return server
 
 
 #: How much the page's processes lower their scheduling priority (``nice``) where they
@@ -90,27 +202,17 @@ def lower_priority(pid: int = 0) -> str:
     return done
 
 
-def _free_port(host: str) -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
-
-
 def serve(log_path, *, host: str = LOOPBACK, port: int = DEFAULT_PORT, out=sys.stdout,
           **options) -> None:
     """Serve the page until Ctrl-C; print its address first (one line, ``watch: URL``).
     The process lowers its own priority first (:func:`lower_priority`): on the rig's
     machine the loop comes first."""
     lower_priority()
-    logging.getLogger("bokeh").setLevel(logging.WARNING)
-    logging.getLogger("tornado").setLevel(logging.WARNING)
     server = start_server(log_path, host=host, port=port, **options)
     print(f"watch: http://{host}:{server.port}/ ({log_path}; read-only; Ctrl-C to stop)",
           file=out, flush=True)
     try:
-        server.io_loop.start()
+        server.serve_forever()
     except KeyboardInterrupt:
         pass
     finally:
