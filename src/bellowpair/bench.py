@@ -690,16 +690,88 @@ def _cold_cycle(n: int) -> dict:
     args = [state[name] for name in f.input_names]
     f.eval(*args)
     out = {}
-    for label, gap_s in (("back_to_back", 0.0), ("after_48ms", 0.048)):
+    clock = time.perf_counter
+    for label, gap_s, busy in (("back_to_back", 0.0, False), ("after_48ms", 0.048, False),
+                               ("after_48ms_busy", 0.048, True)):
         spans = []
         for _ in range(n):
-            if gap_s:
+            if busy:  # awake all along: the caches are not lost to the sleep
+                end = clock() + gap_s
+                while clock() < end:
+                    pass
+            elif gap_s:
                 time.sleep(gap_s)
             t0 = time.perf_counter()
             f.eval(*args)
             spans.append(time.perf_counter() - t0)
         out[label] = _pcts(spans)
     return out
+
+
+GAPS_C = r"""
+/* Reads the monotonic clock in a loop for argv[1] seconds; prints every gap between two
+   readings longer than argv[2] seconds: "start_s length_s", start from the first reading. */
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+
+static double now_s(void) {
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+int main(int argc, char **argv) {
+    double seconds = argc > 1 ? atof(argv[1]) : 2.0, floor_s = argc > 2 ? atof(argv[2]) : 5e-6;
+    static double start[200000], length[200000];
+    long n = 0;
+    double t0 = now_s(), prev = t0, end = t0 + seconds;
+    for (;;) {
+        double t = now_s();
+        if (t - prev > floor_s && n < 200000) { start[n] = prev - t0; length[n] = t - prev; n++; }
+        prev = t;
+        if (t > end) break;
+    }
+    for (long k = 0; k < n; k++) printf("%.9f %.9f\n", start[k], length[k]);
+    return 0;
+}
+"""
+
+#: The window whose chance of meeting one of the machine's own interruptions the bench
+#: reports: the compute goal's 50 us.
+GAP_WINDOW_S = 50e-6
+
+
+def _machine_gaps(workdir: Path, seconds: float = 2.0) -> dict:
+    """This machine's own interruptions: a C loop that only reads the clock, on one core,
+    for ``seconds``; how often it loses the CPU for more than 5, 20 and 50 us (the timer
+    tick, other tenants, the hypervisor), and the chance that a :data:`GAP_WINDOW_S` window
+    of work meets a gap over 20 us.  No code of ours can take less than that at its p99."""
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        return {"measured": False, "why": "no C compiler"}
+    src, exe = workdir / "bench_gaps.c", workdir / "bench_gaps"
+    src.write_text(GAPS_C)
+    subprocess.run([cc, "-std=c99", "-O2", str(src), "-o", str(exe)], check=True,
+                   capture_output=True, text=True)
+    proc = subprocess.run([str(exe), repr(seconds), "5e-6"], capture_output=True, text=True,
+                          check=True)
+    gaps = [tuple(map(float, line.split())) for line in proc.stdout.splitlines()]
+    big = [(a, n) for a, n in gaps if n > 20e-6]
+    # A window [w, w + W] meets a gap (a, n) when a - W < w < a + n: the union of those.
+    hit, reach = 0.0, -math.inf
+    for a, n in big:
+        lo, hi = max(a - GAP_WINDOW_S, reach), a + n
+        hit += max(0.0, hi - lo)
+        reach = max(reach, hi)
+    return {"measured": True, "seconds": seconds,
+            "gaps_over_5us_per_s": len(gaps) / seconds,
+            "gaps_over_20us_per_s": len(big) / seconds,
+            "gaps_over_50us_per_s": sum(1 for _, n in gaps if n > 50e-6) / seconds,
+            "lost_fraction": sum(n for _, n in gaps) / seconds,
+            "longest_s": max((n for _, n in gaps), default=0.0),
+            "window_s": GAP_WINDOW_S, "window_hit_fraction": hit / seconds}
 
 
 def _request(config, steps: int) -> bytes:
@@ -760,6 +832,7 @@ def _bench_host_loop(quick: bool, workdir: Path, extension_ns: float) -> dict:
     finally:
         quiet.setLevel(level)
     cold = _cold_cycle(20 if quick else 200)
+    gaps = _machine_gaps(workdir, 0.5 if quick else 2.0)
 
     runs.sort(key=lambda r: r["rate_hz"])
     ok = [r["rate_hz"] for r in runs if r["sustained"]]
@@ -802,6 +875,7 @@ def _bench_host_loop(quick: bool, workdir: Path, extension_ns: float) -> dict:
                                              "parts")}
                     for name, r in compare.items()},
         "cold_cycle": cold,
+        "machine_gaps": gaps,
         "page": page,
         "sweep": [{k: r[k] for k in ("rate_hz", "status", "control_cycles", "control_overruns",
                                      "overrun_fraction", "sustained", "compute_p50_s",
@@ -1169,6 +1243,19 @@ def _host_loop_rows(hl) -> list:
                  f"{_us(cold['back_to_back']['p50_s'])} / {_us(cold['after_48ms']['p50_s'])}",
                  f"p99 {_us(cold['back_to_back']['p99_s'])} / {_us(cold['after_48ms']['p99_s'])}",
                  "the same call, cold caches after the sleep (this machine)"))
+    rows.append(("bp_cycle through the extension: after a 48 ms busy wait",
+                 _us(cold["after_48ms_busy"]["p50_s"]),
+                 f"p99 {_us(cold['after_48ms_busy']['p99_s'])}",
+                 "awake all along (no sleep): what the caches lose to the machine alone"))
+    gaps = hl.get("machine_gaps") or {}
+    if gaps.get("measured"):
+        rows.append(("this machine's own interruptions: a C loop reading the clock",
+                     f"{gaps['gaps_over_20us_per_s']:.0f} gaps/s over 20 us",
+                     f"{gaps['gaps_over_50us_per_s']:.0f}/s over 50 us; longest "
+                     f"{_us(gaps['longest_s'])}",
+                     f"{gaps['lost_fraction']:.2%} of the time lost; a "
+                     f"{_us(gaps['window_s'])} window meets one over 20 us "
+                     f"{gaps['window_hit_fraction']:.1%} of the time"))
     for name, run in hl["compare"].items():
         parts = run["parts"]
         frac = run["overrun_fraction"]

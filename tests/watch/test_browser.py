@@ -71,6 +71,7 @@ def test_the_live_page_follows_a_run_and_shows_its_end(browser, tmp_path):
         assert all(c[1] == c[2] == held for c in charts), drawn
         SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
         assert browser.save_screenshot(str(SCREENSHOT))
+        _zoom_and_follow(browser)
         out, _ = proc.communicate(timeout=60)
         assert proc.returncode == 0, out
         # Every row of the finished log is on the page.
@@ -102,3 +103,31 @@ def _all_below_the_loop(driver):
         except OSError:  # a thread that ended meanwhile
             pass
     assert set(policies.values()) == {os.SCHED_IDLE}, policies
+
+
+_SCALES_JS = ("const s = window.bellowpair; return [s.columns.t[0], s.columns.t[s.columns.t.length"
+              " - 1], s.charts.map(c => [c.scales.x.min, c.scales.x.max]),"
+              " document.getElementById('follow').hidden];")
+
+
+def _zoom_and_follow(driver):
+    """A drag across panel (a) zooms every panel to that time; "follow the run" undoes it."""
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.by import By
+
+    t0, t1, scales, hidden = driver.execute_script(_SCALES_JS)
+    assert hidden and all(lo == pytest.approx(t0) and hi == pytest.approx(t1)
+                          for lo, hi in scales), scales
+    over = driver.find_elements(By.CSS_SELECTOR, ".u-over")[0]
+    width = over.size["width"]
+    (ActionChains(driver).move_to_element_with_offset(over, -width // 4, 0).click_and_hold()
+     .move_by_offset(width // 4, 0).release().perform())
+    _, _, zoomed, hidden = driver.execute_script(_SCALES_JS)
+    lo, hi = zoomed[0]
+    assert not hidden and t0 < lo < hi < t1, (t0, t1, zoomed)
+    assert hi - lo == pytest.approx((t1 - t0) / 4, rel=0.2)
+    assert all(z == pytest.approx(zoomed[0]) for z in zoomed), zoomed  # every panel
+    driver.find_element(By.ID, "follow").click()
+    t0, t1, scales, hidden = driver.execute_script(_SCALES_JS)
+    assert hidden and all(lo == pytest.approx(t0) and hi == pytest.approx(t1)
+                          for lo, hi in scales), scales

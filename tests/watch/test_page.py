@@ -5,6 +5,7 @@ and uPlot from the package, and each page's news as JSON."""
 import json
 import re
 import threading
+import time
 import urllib.error
 import urllib.request
 
@@ -100,59 +101,99 @@ def _get(url):
         return exc.code, exc.headers.get("Content-Type"), exc.read()
 
 
-def test_the_server_binds_loopback_and_serves_the_page_and_its_news(tmp_path):
+def _session(text):
+    return json.loads(re.search(r'<script id="config" type="application/json">(.*?)</script>',
+                                text).group(1))["session"]
+
+
+def _next_event(stream):
+    """The next event's data (JSON) on a server-sent-events stream; comments skipped."""
+    for line in stream:
+        if line.startswith(b"data: "):
+            return json.loads(line[len(b"data: "):])
+    raise AssertionError("the stream ended")
+
+
+@pytest.fixture
+def served(tmp_path):
     log = _log(tmp_path / "run.csv")
-    for i in range(3):
-        log.write(_row(log, i))
     server = start_server(tmp_path / "run.csv", port=0)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
-    base = f"http://127.0.0.1:{server.port}"
-    try:
-        assert server.address == "127.0.0.1" and server.server_address[0] == "127.0.0.1"
-        code, ctype, body = _get(base + "/")
-        text = body.decode()
-        assert code == 200 and ctype.startswith("text/html")
-        assert "<title>bellowpair watch: run.csv</title>" in text
-        # Everything the page loads is the server's own: no address elsewhere.
-        loads = re.findall(r'(?:src|href)="([^"]+)"', text)
-        assert sorted(loads) == ["static/page.css", "static/page.js", "static/uPlot.iife.min.js",
-                                 "static/uPlot.min.css"]
-        for name in loads:
-            code, ctype, content = _get(f"{base}/{name}")
-            assert code == 200 and len(content) > 200
-            if name.startswith("static/page."):  # ours: asks only its own server
-                assert not re.search(r"\b(?:https?|wss?):", content.decode())
-        assert len(_get(base + "/static/uPlot.iife.min.js")[2]) > 40_000
-        # Each page its own session: its news, JSON, non-finite values as null.
-        sid = json.loads(re.search(r'<script id="config" type="application/json">(.*?)</script>',
-                                   text).group(1))["session"]
-        row = _row(log, 3)
-        row["F_tilde"] = float("nan")
-        log.write(row)
-        code, ctype, body = _get(f"{base}/update?session={sid}")
-        news = json.loads(body)
-        assert code == 200 and ctype == "application/json"
+    yield log, server, f"http://127.0.0.1:{server.port}"
+    server.stop()
+    thread.join(5)
+    assert not thread.is_alive()
+
+
+def test_the_server_binds_loopback_and_serves_the_page_and_its_news(served):
+    log, server, base = served
+    for i in range(3):
+        log.write(_row(log, i))
+    assert server.address == "127.0.0.1" and server.server_address[0] == "127.0.0.1"
+    code, ctype, body = _get(base + "/")
+    text = body.decode()
+    assert code == 200 and ctype.startswith("text/html")
+    assert "<title>bellowpair watch: run.csv</title>" in text
+    # Everything the page loads is the server's own: no address elsewhere.
+    loads = re.findall(r'(?:src|href)="([^"]+)"', text)
+    assert sorted(loads) == ["static/page.css", "static/page.js", "static/uPlot.iife.min.js",
+                             "static/uPlot.min.css"]
+    for name in loads:
+        code, ctype, content = _get(f"{base}/{name}")
+        assert code == 200 and len(content) > 200
+        if name.startswith("static/page."):  # ours: asks only its own server
+            assert not re.search(r"\b(?:https?|wss?):", content.decode())
+    assert len(_get(base + "/static/uPlot.iife.min.js")[2]) > 40_000
+    # Each page its own session and stream: its news, JSON, non-finite values as null.
+    sid = _session(text)
+    row = _row(log, 3)
+    row["F_tilde"] = float("nan")
+    log.write(row)
+    with urllib.request.urlopen(f"{base}/events?session={sid}", timeout=20) as stream:
+        assert stream.headers.get("Content-Type") == "text/event-stream"
+        news = _next_event(stream)
         assert news["columns"][:2] == ["row", "t"] and news["rows"]["row"] == [1, 2, 3, 4]
-        assert news["rows"]["F_tilde"][3] is None and news["rows"]["x_mm"][3] == pytest.approx(3)
+        assert news["rows"]["F_tilde"][3] is None
+        assert news["rows"]["x_mm"][3] == pytest.approx(3)
         assert "rows: 4" in news["status"] and news["end_reason"] is None
+        # One stream per session.
+        assert _get(f"{base}/events?session={sid}")[0] == 410
         log.close("completed")
-        news = json.loads(_get(f"{base}/update?session={sid}")[2])
+        news = _next_event(stream)  # nothing is sent until there is news: the end
         assert news["rows"]["row"] == [] and news["end_reason"] == "completed"
         assert "ended: completed" in news["status"]
-        # Another page starts from the first row; an unknown session, a file outside
-        # static/ and any other path are refused.
-        other = re.search(r'"session": "(\w+)"', _get(base + "/")[2].decode()).group(1)
-        assert other != sid
-        assert json.loads(_get(f"{base}/update?session={other}")[2])["rows"]["row"][0] == 1
-        assert _get(f"{base}/update?session=nobody")[0] == 410
-        assert _get(f"{base}/static/../page.py")[0] == 404
-        assert _get(f"{base}/static/missing.js")[0] == 404
-        assert _get(f"{base}/run.csv")[0] == 404
-    finally:
-        server.stop()
-        thread.join(5)
-    assert not thread.is_alive()
+    # A page whose stream broke takes a new session: the log from its first row.
+    other = json.loads(_get(base + "/session")[2])["session"]
+    assert other != sid
+    with urllib.request.urlopen(f"{base}/events?session={other}", timeout=20) as stream:
+        news = _next_event(stream)
+        assert news["rows"]["row"] == [1, 2, 3, 4] and news["end_reason"] == "completed"
+    # An unknown session, a file outside static/ and any other path are refused.
+    assert _get(f"{base}/events?session=nobody")[0] == 410
+    assert _get(f"{base}/static/../page.py")[0] == 404
+    assert _get(f"{base}/static/missing.js")[0] == 404
+    assert _get(f"{base}/run.csv")[0] == 404
+
+
+def test_a_quiet_stream_says_it_is_there_and_a_page_that_went_is_forgotten(served,
+                                                                            monkeypatch):
+    from bellowpair.watch import server as srv
+
+    log, server, base = served
+    monkeypatch.setattr(srv, "HEARTBEAT_S", 0.3)
+    log.write(_row(log, 0))
+    log.close("completed")
+    sid = _session(_get(base + "/")[2].decode())
+    stream = urllib.request.urlopen(f"{base}/events?session={sid}", timeout=20)
+    assert _next_event(stream)["end_reason"] == "completed"
+    assert next(line for line in stream if line.strip()) == b": still here\n"
+    assert sid in server.sessions
+    stream.close()  # the page goes: the next heartbeat's write fails, the session goes
+    deadline = time.monotonic() + 10
+    while sid in server.sessions and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert sid not in server.sessions
 
 
 def test_a_session_says_its_status_at_most_once_a_second_and_a_restart_once(tmp_path):
@@ -189,10 +230,15 @@ def test_the_server_forgets_idle_pages_and_keeps_at_most_its_limit(tmp_path, mon
         monkeypatch.setattr(srv, "MAX_SESSIONS", 3)
         ids = [server.new_session() for _ in range(5)]
         assert set(server.sessions) == set(ids[2:])
-        assert server.poll(ids[0]) is None and server.poll(ids[4]) is not None
-        session, _ = server.sessions[ids[3]]
-        session.last_seen -= srv.SESSION_IDLE_S + 1
-        assert server.poll(ids[3]) is None and ids[3] not in server.sessions
+        assert server.claim(ids[0]) is None and server.claim(ids[4]) is not None
+        assert server.claim(ids[4]) is None  # its stream has it
+        # A session whose stream never opened is forgotten; a streaming one is not.
+        for sid in (ids[3], ids[4]):
+            server.sessions[sid].last_seen -= srv.SESSION_IDLE_S + 1
+        assert server.claim(ids[3]) is None and ids[3] not in server.sessions
+        assert ids[4] in server.sessions
+        server.release(ids[4])
+        assert ids[4] not in server.sessions
     finally:
         server.stop()
 

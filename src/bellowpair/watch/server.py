@@ -3,10 +3,12 @@
 :func:`serve` binds to loopback by default (``127.0.0.1``): the page is read-only, but a
 run's log is nobody else's business; another address is the caller's explicit choice.
 What the browser loads comes from the package (``static/``: the page's script and uPlot):
-nothing is fetched from the internet.  Three kinds of request: ``/`` (the page, with a
-new session), ``/static/NAME`` (the files), ``/update?session=ID`` (what is new for that
-page, JSON: :meth:`.page.PageSession.poll`).  A session not asked for
-:data:`SESSION_IDLE_S` is forgotten (its page, if it comes back, starts again).
+nothing is fetched from the internet.  The requests: ``/`` (the page, with a new
+session), ``/static/NAME`` (the files), ``/events?session=ID`` (that page's news as
+server-sent events, JSON: :meth:`.page.PageSession.poll`, sent only when there is
+something new) and ``/session`` (a new session, for a page whose stream broke: it draws
+the log again from its start).  A session whose stream has not opened within
+:data:`SESSION_IDLE_S` is forgotten, and one whose stream has ended.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import secrets
 import socket
 import sys
 import threading
+import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from urllib.parse import parse_qs, urlsplit
@@ -33,8 +36,11 @@ __all__ = ["DEFAULT_PORT", "LOOPBACK", "PageServer", "serve", "start_server", "W
 #: The page's port unless told (the one the page has always had).
 DEFAULT_PORT = 5006
 LOOPBACK = "127.0.0.1"
-#: A page not heard from for this long is forgotten [s].
+#: A session whose page has not opened its stream for this long is forgotten [s].
 SESSION_IDLE_S = 60.0
+#: With nothing new, a stream says it is still there this often [s] (a page that has gone
+#: is noticed when the write fails).
+HEARTBEAT_S = 10.0
 #: The most pages served at once (the oldest is forgotten first).
 MAX_SESSIONS = 32
 
@@ -57,44 +63,54 @@ class PageServer(ThreadingHTTPServer):
         self.page_options = {"band_mm": band_mm, "window_rows": window_rows,
                              "update_ms": update_ms}
         self.sessions: dict = {}
+        self._streaming: set = set()
         self._lock = threading.Lock()
+        #: Set by :meth:`stop`: every stream ends.
+        self.stopping = threading.Event()
         if ":" in host:  # an IPv6 address (``::1``)
             self.address_family = socket.AF_INET6
         super().__init__((host, port), _Handler)
         self.address, self.port = host, self.server_address[1]
 
     def new_session(self) -> str:
+        """A new page's session id (the page's stream claims it)."""
         sid = secrets.token_hex(8)
         with self._lock:
             self._forget_idle()
             while len(self.sessions) >= MAX_SESSIONS:
-                oldest = min(self.sessions, key=lambda k: self.sessions[k][0].last_seen)
+                oldest = min(self.sessions, key=lambda k: self.sessions[k].last_seen)
                 del self.sessions[oldest]
-            self.sessions[sid] = (PageSession(self.log_path, **self.options),
-                                  threading.Lock())
+            self.sessions[sid] = PageSession(self.log_path, **self.options)
         return sid
 
-    def poll(self, sid: str) -> dict | None:
-        """The session's news, or None for a session this server does not know."""
+    def claim(self, sid: str) -> PageSession | None:
+        """The session ``sid`` for its page's stream; None if this server does not know it
+        or another stream has it (one stream per session)."""
         with self._lock:
             self._forget_idle()
-            entry = self.sessions.get(sid)
-        if entry is None:
-            return None
-        session, lock = entry
-        with lock:  # one page, one ask at a time
-            return session.poll()
+            session = self.sessions.get(sid)
+            if session is None or sid in self._streaming:
+                return None
+            self._streaming.add(sid)
+            return session
+
+    def release(self, sid: str) -> None:
+        """The stream of ``sid`` has ended: forget the session (a page that comes back
+        takes a new one and draws the log again from its start)."""
+        with self._lock:
+            self._streaming.discard(sid)
+            self.sessions.pop(sid, None)
 
     def _forget_idle(self) -> None:
-        import time
-
         now = time.monotonic()
-        for sid in [k for k, (s, _) in self.sessions.items()
-                    if now - s.last_seen > SESSION_IDLE_S]:
+        for sid in [k for k, s in self.sessions.items()
+                    if k not in self._streaming and now - s.last_seen > SESSION_IDLE_S]:
             del self.sessions[sid]
 
     def stop(self) -> None:
-        """End :meth:`serve_forever` (if running) and close the socket."""
+        """End the pages' streams and :meth:`serve_forever` (if running); close the
+        socket."""
+        self.stopping.set()
         if getattr(self, "_serving", False):
             self.shutdown()
         self.server_close()
@@ -117,14 +133,11 @@ class _Handler(BaseHTTPRequestHandler):
             body = page_html(self.server.log_path, session=self.server.new_session(),
                              **self.server.page_options).encode()
             self._send(200, "text/html; charset=utf-8", body)
-        elif url.path == "/update":
-            sid = parse_qs(url.query).get("session", [""])[0]
-            news = self.server.poll(sid)
-            if news is None:
-                self._send(410, "text/plain; charset=utf-8", b"unknown session")
-            else:
-                body = json.dumps(news, allow_nan=False, separators=(",", ":")).encode()
-                self._send(200, "application/json", body)
+        elif url.path == "/session":  # a page whose stream broke: a new session
+            body = json.dumps({"session": self.server.new_session()}).encode()
+            self._send(200, "application/json", body)
+        elif url.path == "/events":
+            self._stream(parse_qs(url.query).get("session", [""])[0])
         elif url.path == "/favicon.ico":  # none: said, so the browser does not complain
             self._send(204, "text/plain; charset=utf-8", b"")
         elif url.path.startswith("/static/"):
@@ -136,6 +149,51 @@ class _Handler(BaseHTTPRequestHandler):
                 self._send(200, _TYPES[path.suffix], path.read_bytes(), cache=True)
         else:
             self._send(404, "text/plain; charset=utf-8", b"not found")
+
+    def _stream(self, sid: str) -> None:
+        """The page's news as server-sent events: every :data:`UPDATE_PERIOD_MS` (the
+        page's ``update_ms``) the session is asked, and an event goes out only when there
+        is something new; a comment line every :data:`HEARTBEAT_S` otherwise, so a page
+        that has gone is noticed.  The stream ends when the page goes or the server
+        stops."""
+        server = self.server
+        session = server.claim(sid)
+        if session is None:
+            self._send(410, "text/plain; charset=utf-8", b"unknown or busy session")
+            return
+        self.close_connection = True  # the stream has no length: it ends the connection
+        try:
+            self.send_response(200)
+            self.send_header("Content-Type", "text/event-stream")
+            self.send_header("Cache-Control", "no-store")
+            self.end_headers()
+            self.wfile.flush()
+            period_s = server.page_options["update_ms"] / 1e3
+            said_columns = said_end = False
+            last_write = time.monotonic()
+            while not server.stopping.is_set():
+                news = session.poll()
+                worth = (news["status"] is not None or news["restarted"]
+                         or bool(news["rows"] and news["rows"]["t"])
+                         or (news["columns"] is not None and not said_columns)
+                         or (news["end_reason"] is not None and not said_end))
+                if worth:
+                    data = json.dumps(news, allow_nan=False, separators=(",", ":"))
+                    self.wfile.write(b"data: " + data.encode() + b"\n\n")
+                    said_columns = said_columns or news["columns"] is not None
+                    said_end = news["end_reason"] is not None
+                elif time.monotonic() - last_write >= HEARTBEAT_S:
+                    self.wfile.write(b": still here\n\n")
+                else:
+                    server.stopping.wait(period_s)
+                    continue
+                self.wfile.flush()
+                last_write = time.monotonic()
+                server.stopping.wait(period_s)
+        except (BrokenPipeError, ConnectionResetError):
+            pass  # the page has gone
+        finally:
+            server.release(sid)
 
     def _send(self, code: int, ctype: str, body: bytes, *, cache: bool = False) -> None:
         self.send_response(code)

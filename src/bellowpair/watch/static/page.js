@@ -1,12 +1,13 @@
 // bellowpair watch: the live page of one run log (see bellowpair/watch/page.py).
-// Asks its session for the rows new in the log every update_ms, appends them to the
-// columns and redraws the panels (uPlot, served with this file).  Read-only: the page
+// Its session's stream (server-sent events) brings the rows new in the log, at most every
+// update_ms; the page appends them to the columns and redraws the panels (uPlot, served
+// with this file).  Read-only: the page
 // has no way to act on the loop.  Its own data, for tests: window.bellowpair.
 (function () {
   "use strict";
   const cfg = JSON.parse(document.getElementById("config").textContent);
-  const state = { columns: null, lastRow: 0, endReason: null, status: "", charts: [],
-                  zoom: null, failures: 0 };
+  const state = { columns: null, columnNames: null, lastRow: 0, endReason: null, status: "", charts: [],
+                  zoom: null };
   window.bellowpair = state;
   const el = (id) => document.getElementById(id);
 
@@ -125,12 +126,12 @@
   }
 
   function apply(msg) {
-    if (msg.columns && state.columns === null) build(msg.columns);
-    if (msg.restarted && state.columns !== null) {  // a new run into the same file
-      for (const c in state.columns) state.columns[c].length = 0;
-      state.lastRow = 0;
-      state.endReason = null;
-      el("end_reason").hidden = true;
+    if (msg.restarted) clear();  // a new run into the same file
+    // The first columns, or another run's (another number of actuators): the panels anew.
+    if (msg.columns && JSON.stringify(msg.columns) !== state.columnNames) {
+      state.columnNames = JSON.stringify(msg.columns);
+      build(msg.columns);
+      clear();
     }
     if (msg.rows && append(msg.rows)) redraw();
     if (msg.status !== null) el("status").textContent = state.status = msg.status;
@@ -141,25 +142,36 @@
     }
   }
 
-  async function poll() {
+  function clear() {  // a new session (after a broken stream) draws the log from its start
+    if (state.columns !== null) for (const c in state.columns) state.columns[c].length = 0;
+    state.lastRow = 0;
+    state.endReason = null;
+    el("end_reason").hidden = true;
+    if (state.charts.length) redraw();
+  }
+
+  function connect(session) {
+    const events = new EventSource("events?session=" + encodeURIComponent(session));
+    events.onmessage = (e) => apply(JSON.parse(e.data));
+    events.onerror = () => {  // the server went, or forgot this page: ask for a new one
+      events.close();
+      el("status").textContent = "the page's server does not answer; " + state.status;
+      setTimeout(renew, 1000);
+    };
+  }
+
+  async function renew() {
     try {
-      const r = await fetch("update?session=" + encodeURIComponent(cfg.session),
-                            { cache: "no-store" });
-      if (r.status === 410) {  // the server forgot this page (it was away): start again
-        location.reload();
-        return;
-      }
+      const r = await fetch("session", { cache: "no-store" });
       if (!r.ok) throw new Error("HTTP " + r.status);
-      apply(await r.json());
-      state.failures = 0;
+      const next = (await r.json()).session;
+      clear();
+      connect(next);
     } catch (e) {
-      state.failures += 1;
-      el("status").textContent = "the page's server does not answer (" + e.message +
-        "); " + state.status;
+      setTimeout(renew, 2000);
     }
-    setTimeout(poll, cfg.update_ms);
   }
 
   el("follow").addEventListener("click", follow);
-  poll();
+  connect(cfg.session);
 })();
