@@ -1,10 +1,11 @@
 """The live page of one run log: the paper's Fig. 4 panels, updated as rows are written.
 
-One :class:`PageSession` per browser page.  The page asks its session every
-:data:`UPDATE_PERIOD_MS` (5 Hz) for the rows the loop appended to its log since the last
-ask (:class:`~bellowpair.firmware_host.runlog.LogTail`: the file, read only, never locked;
-the loop never waits for the page) and appends them to the columns every panel draws
-(``static/page.js``, with uPlot, served from the package):
+One :class:`PageSession` per browser page.  The page's stream (:mod:`.server`) asks its
+session every :data:`UPDATE_PERIOD_MS` (5 Hz) for the rows the loop appended to its log
+since the last ask (:class:`~bellowpair.firmware_host.runlog.LogTail`: the file, read
+only, never locked; the loop never waits for the page) and sends them on when there are
+any; the page appends them to the columns every panel draws (``static/page.js``, with
+uPlot, served from the package):
 
 (a) the position ``x`` with the setpoint ``x*`` and the settling band ``x* +- band`` [mm];
 (b) the force estimate ``F~`` and the observer state ``F^`` [N];
@@ -38,8 +39,8 @@ from bellowpair.firmware_host.runlog import LogTail, RunLogError
 __all__ = ["UPDATE_PERIOD_MS", "WINDOW_ROWS", "PAGE_RATE_HZ", "BAND_MM", "PageFeed",
            "PageSession", "page_html"]
 
-#: How often the page asks for what is new in the log [ms] (5 Hz: every redraw of the
-#: panels costs a browser on the rig's machine CPU the loop may want).
+#: How often a page's session is asked for what is new in the log [ms] (5 Hz: every
+#: redraw of the panels costs a browser on the rig's machine CPU the loop may want).
 UPDATE_PERIOD_MS = 200
 #: How often the status line is redrawn [s].
 STATUS_PERIOD_S = 1.0
@@ -246,7 +247,7 @@ class PageFeed:
 
 class PageSession:
     """One browser page's view of the log: its own :class:`PageFeed` (its thinning, its
-    replay), asked by the page every :data:`UPDATE_PERIOD_MS`.
+    replay), asked by the page's stream every :data:`UPDATE_PERIOD_MS`.
 
     Parameters
     ----------
@@ -299,7 +300,7 @@ class PageSession:
 def page_html(log_path, *, session: str, band_mm: float = BAND_MM,
               window_rows: int = WINDOW_ROWS, update_ms: int = UPDATE_PERIOD_MS) -> str:
     """The page itself (its script and uPlot come from ``/static/``): for the browser
-    session ``session`` (the id it asks :class:`PageSession` with)."""
+    session ``session`` (the id its stream claims)."""
     name = Path(log_path).name
     config = json.dumps({"session": session, "band_mm": band_mm, "window_rows": window_rows,
                          "update_ms": update_ms}).replace("<", "\\u003c")
