@@ -21,6 +21,7 @@ the marks above are then wrong, not the test.
 
 import inspect
 import os
+import signal
 import subprocess
 import sys
 import types
@@ -28,6 +29,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+# A suite started in the background of a shell without job control (``make test &``)
+# inherits SIGINT ignored, and so would every process it starts: the tests of Ctrl-C need
+# it delivered.  A handler (unlike an ignored signal) is reset to the default at exec, so
+# the processes the tests start get Python's own Ctrl-C again.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 from bellowpair.model import GAIN_PRESETS, Envelope, PhysicalParams
 
