@@ -131,3 +131,48 @@ def _zoom_and_follow(driver):
     t0, t1, scales, hidden = driver.execute_script(_SCALES_JS)
     assert hidden and all(lo == pytest.approx(t0) and hi == pytest.approx(t1)
                           for lo, hi in scales), scales
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_the_page_draws_a_panel_per_actuator_and_pump_of_any_log(browser, tmp_path, n):
+    """A finished log of N actuators: (a), (b), N pressures, N steppers and the loop's
+    panel, each drawing every row; the end reason shown."""
+    import threading
+
+    from bellowpair.firmware_host.loop import CycleRecord
+    from bellowpair.firmware_host.runlog import RunLog
+    from bellowpair.watch.server import start_server
+
+    path = tmp_path / f"n{n}.csv"
+    log = RunLog(path, CycleRecord.extra_columns(n_actuators=n), overwrite=True,
+                 n_actuators=n)
+    for i in range(50):
+        row = {c: 0.0 for c in log.columns}
+        row.update(t=0.048 * i, x=1e-5 * i, x_star=1e-3, period=0.048, phase="control",
+                   overrun=int(i == 7))
+        for j in range(1, n + 1):
+            row.update({f"P{j}": 100.0 * j, f"steps{j}": i + j, f"steps{j}_target": i + j})
+        log.write(row)
+    log.close("completed")
+    server = start_server(path, port=0)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        browser.get(f"http://127.0.0.1:{server.port}/")
+        reason = poll(lambda: page_end_reason(browser), lambda r: bool(r), 30)
+        assert reason == "completed"
+        assert page_rows(browser) == 50
+        titles, charts = browser.execute_script(
+            "const s = window.bellowpair; return [s.charts.map(c => c.panel.title),"
+            " s.charts.map(c => [c.series.length - 1, c.data[0].length])];")
+        assert len(charts) == 2 * n + 3
+        assert [c[0] for c in charts] == [4, 2] + [1] * n + [2] * n + [2]
+        assert all(c[1] == 50 for c in charts)
+        assert [t.split(")")[1].strip() for t in titles[2:2 + n]] == [
+            f"pressure P{j}" for j in range(1, n + 1)]
+        # The overrun of row 8 is a red point at its period; the others none.
+        marks = browser.execute_script("return window.bellowpair.columns.overrun_period_ms;")
+        assert [k for k, v in enumerate(marks) if v is not None] == [7]
+    finally:
+        server.stop()
+        thread.join(5)
