@@ -493,6 +493,10 @@ def _pcts(values) -> dict:
     return {"p50_s": q[0], "p99_s": q[1], "max_s": q[2]}
 
 
+#: How long the bench lets an opened page settle before its run starts [s].
+PAGE_SETTLE_S = 2.0
+
+
 def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
                    variant: str = "earlier", *, cycle: str = "compiled",
                    log_fsync_s: float = 0.1, apart: bool = True, page: bool = False,
@@ -559,6 +563,11 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
             url = watcher.start()
             browser = pages.open_browser()
             browser.get(url)
+            # The page as a user keeps it open: loaded, its stream on, its first news
+            # shown, not the browser's start-up.
+            pages.poll(lambda: pages.page_status(browser),
+                       lambda t: bool(t) and not t.startswith("connecting"), 30.0)
+            time.sleep(PAGE_SETTLE_S)
             page_pids = [watcher.proc.pid] + pages.descendants(browser.service.process.pid)
             page_cpu = (pages.cpu_s(page_pids), time.perf_counter())
         with Rig(config, position=CallablePosition(read_position, clock.now),
