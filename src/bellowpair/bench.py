@@ -151,8 +151,13 @@ def _plain_python_law(phys, gains):
     return sp.lambdify((x, xdot, P1, P2, F_hat, x_star), exprs, modules="math", cse=True)
 
 
+def _cc() -> str | None:
+    """The C compiler the bench builds its harnesses with (``cc``, else ``gcc``), or None."""
+    return shutil.which("cc") or shutil.which("gcc")
+
+
 def _raw_c(repo: Path, params, state, n: int, repeats: int, workdir: Path) -> list:
-    cc = shutil.which("cc") or shutil.which("gcc")
+    cc = _cc()
     if cc is None:
         raise RuntimeError("no C compiler (cc/gcc) on PATH for the raw-C floor")
     src = workdir / "bench_controller.c"
@@ -710,9 +715,9 @@ def _cold_cycle(n: int) -> dict:
                     pass
             elif gap_s:
                 time.sleep(gap_s)
-            t0 = time.perf_counter()
+            t0 = clock()
             f.eval(*args)
-            spans.append(time.perf_counter() - t0)
+            spans.append(clock() - t0)
         out[label] = _pcts(spans)
     return out
 
@@ -753,11 +758,11 @@ GAP_WINDOW_S = 50e-6
 
 
 def _machine_gaps(workdir: Path, seconds: float = 2.0) -> dict:
-    """This machine's own interruptions: a C loop that only reads the clock, on one core,
-    for ``seconds``; how often it loses the CPU for more than 5, 20 and 50 us (the timer
+    """This machine's own interruptions: a C loop that only reads the clock, for
+    ``seconds``; how often it loses the CPU for more than 5, 20 and 50 us (the timer
     tick, other tenants, the hypervisor), and the chance that a :data:`GAP_WINDOW_S` window
-    of work meets a gap over 20 us.  No code of ours can take less than that at its p99."""
-    cc = shutil.which("cc") or shutil.which("gcc")
+    of work meets a gap over 20 us: the floor under the p99 of any work that long here."""
+    cc = _cc()
     if cc is None:
         return {"measured": False, "why": "no C compiler"}
     src, exe = workdir / "bench_gaps.c", workdir / "bench_gaps"
@@ -898,7 +903,7 @@ def _bench_host_loop(quick: bool, workdir: Path, extension_ns: float) -> dict:
 
 
 def _compiler_version() -> str:
-    cc = shutil.which("cc") or shutil.which("gcc")
+    cc = _cc()
     if cc is None:
         return "none"
     return subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.splitlines()[0]
