@@ -219,7 +219,7 @@ def test_a_session_says_its_status_at_most_once_a_second_and_a_restart_once(tmp_
     now[0] += 0.2
     news = session.poll()
     assert news["restarted"] and news["rows"]["row"] == [1]
-    assert not session.poll()["restarted"]
+    assert session.poll() is None  # nothing new: no restart said again, nothing at all
 
 
 def test_the_server_forgets_idle_pages_and_keeps_at_most_its_limit(tmp_path, monkeypatch):

@@ -62,8 +62,8 @@ _S_TO_MS = 1e3
 
 class PageFeed:
     """What the page streams, from the log: the rows new since the last call, in the
-    page's units, and the run's state.  Pure bookkeeping (no server, no browser), so it is tested
-    without a browser.
+    page's units, and the run's state.  Pure bookkeeping (no server, no browser), so it is
+    tested without a browser.
 
     Parameters
     ----------
@@ -267,14 +267,16 @@ class PageSession:
         self._status_at = -math.inf
         self._status: str | None = None
         self._reading = False  # the log has a header: its rows are being read
+        self._said_columns = False  # the page has been given the columns
+        self._said_end: str | None = None  # the end reason the page has been given
 
-    def poll(self) -> dict:
-        """What is new, for the page, JSON-ready: ``columns`` (None before the log has a
-        header), ``rows`` (``{column: list}``, non-finite values as None, drawn as gaps),
-        ``restarted`` (a new run in the file: the page clears what it drew), ``status``
-        (the status line's text when it changed, at most once per
-        :data:`STATUS_PERIOD_S` but at once while waiting for the log, with its first rows
-        and at the end; else None) and ``end_reason``."""
+    def poll(self) -> dict | None:
+        """What is new for the page, JSON-ready, or None when nothing is: ``columns``
+        (None before the log has a header), ``rows`` (``{column: list}``, non-finite
+        values as None, drawn as gaps), ``restarted`` (a new run in the file: the page
+        clears what it drew), ``status`` (the status line's text when it changed, at most
+        once per :data:`STATUS_PERIOD_S` but at once while waiting for the log, with its
+        first rows and at the end; else None) and ``end_reason``."""
         feed = self.feed
         now = self.clock()
         self.last_seen = now
@@ -293,8 +295,15 @@ class PageSession:
         rows = None if new is None else {
             c: [v if (type(v) is int or math.isfinite(v)) else None for v in values]
             for c, values in new.items()}
-        return {"columns": None if new is None else list(feed.columns), "rows": rows,
-                "restarted": restarted, "status": status, "end_reason": feed.end_reason}
+        columns = None if new is None else list(feed.columns)
+        if not (status is not None or restarted or (rows and rows["t"])
+                or (columns is not None and not self._said_columns)
+                or feed.end_reason != self._said_end):
+            return None
+        self._said_columns = self._said_columns or columns is not None
+        self._said_end = feed.end_reason
+        return {"columns": columns, "rows": rows, "restarted": restarted, "status": status,
+                "end_reason": feed.end_reason}
 
 
 def page_html(log_path, *, session: str, band_mm: float = BAND_MM,

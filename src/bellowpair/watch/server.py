@@ -169,26 +169,20 @@ class _Handler(BaseHTTPRequestHandler):
             self.end_headers()
             self.wfile.flush()
             period_s = server.page_options["update_ms"] / 1e3
-            said_columns = said_end = False
             last_write = time.monotonic()
             while not server.stopping.is_set():
                 news = session.poll()
-                worth = (news["status"] is not None or news["restarted"]
-                         or bool(news["rows"] and news["rows"]["t"])
-                         or (news["columns"] is not None and not said_columns)
-                         or (news["end_reason"] is not None and not said_end))
-                if worth:
+                if news is not None:
                     data = json.dumps(news, allow_nan=False, separators=(",", ":"))
-                    self.wfile.write(b"data: " + data.encode() + b"\n\n")
-                    said_columns = said_columns or news["columns"] is not None
-                    said_end = news["end_reason"] is not None
+                    line = b"data: " + data.encode() + b"\n\n"
                 elif time.monotonic() - last_write >= HEARTBEAT_S:
-                    self.wfile.write(b": still here\n\n")
+                    line = b": still here\n\n"
                 else:
-                    server.stopping.wait(period_s)
-                    continue
-                self.wfile.flush()
-                last_write = time.monotonic()
+                    line = None
+                if line is not None:
+                    self.wfile.write(line)
+                    self.wfile.flush()
+                    last_write = time.monotonic()
                 server.stopping.wait(period_s)
         except (BrokenPipeError, ConnectionResetError):
             pass  # the page has gone
