@@ -284,7 +284,12 @@ class SerialTransport:
         if remaining <= 0 or self._serial is None:
             return
         try:
-            self._serial.timeout = remaining
+            # pyserial's timeout setter reconfigures the port (tcgetattr, tcsetattr): set
+            # it only where it would overrun the deadline or wake before half of it, which
+            # in a loop's steady state (one deadline after another) is never.
+            timeout = self._serial.timeout
+            if timeout is None or not 0.5 * remaining <= timeout <= remaining:
+                self._serial.timeout = remaining
             data = self._serial.read(1)  # blocks until a byte arrives or the timeout
             if data:
                 waiting = self._serial.in_waiting  # the rest, without waiting

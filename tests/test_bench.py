@@ -94,6 +94,7 @@ def test_bench_quick_writes_every_figure(quick_bench):
     assert f"host loop at {PAPER_RATE_HZ:g} Hz: compute per control cycle" in stdout
     assert "serial link limit: 6 + 23 bytes at 115200 baud" in stdout  # S2526, -32768
     assert "highest rate with < 1% overruns" in stdout
+    assert "one pump's exchange, host / modelled rig / emulator" in stdout
     # The quick run tries the paper's rate, then each sweep rate (no bisection).
     assert [r["rate_hz"] for r in doc["host_loop"]["sweep"]] == [PAPER_RATE_HZ, *SWEEP_RATES_HZ]
     assert stdout.splitlines()[-1].startswith("wrote ")
@@ -170,6 +171,18 @@ def _check_host_loop(hl, extension_ns):
     assert set(hl["compare"]) == set(bench.QUICK_PATHS)
     for run in hl["compare"].values():
         assert run["overrun_fraction"] == run["control_overruns"] / run["control_cycles"]
+    # Where one pump's exchange goes: both pumps', every control cycle's; the modelled part
+    # at least the bytes' time on the wire; no exchange longer than its cycle's io.
+    default = hl["compare"][next(iter(bench.PATHS))]
+    assert hl["exchange"]["compare_rate"] == default["exchange"]
+    for ex, run in ((hl["exchange"]["paper_rate"], paper), (default["exchange"], default)):
+        assert ex["exchanges"] == 2 * run["control_cycles"]
+        for q in (*ex["parts"].values(), *ex["by"].values()):
+            assert q["p50_s"] <= q["p99_s"] <= q["max_s"]
+        assert ex["parts"]["request_wire"]["p50_s"] >= 6 * 10 / BAUDRATE - 1e-12  # S0100\n
+        assert ex["by"]["modelled"]["p50_s"] >= (6 + 14) * 10 / BAUDRATE - 1e-12
+        assert ex["by"]["total"]["p50_s"] <= run["parts"]["io"]["p50_s"]
+        assert set(ex["tail"]) == {"host", "modelled", "emulator", "total"}
     for q in hl["cold_cycle"].values():
         assert 0 < q["p50_s"] <= q["p99_s"] <= q["max_s"]
     # The live page open at the paper's rate (and the highest sustained one), or why not.
@@ -239,3 +252,43 @@ def test_link_limit_refuses_a_step_range_the_protocol_refuses():
 
 def test_harness_source_calls_the_shipped_controller():
     assert "bp_controller(arg, res, iw, w, 0)" in HARNESS_C
+
+
+def test_exchange_parts_split_each_exchange_by_whose_time_it_is():
+    """One pump's exchange, from the host's times and the emulator's records, made up by
+    hand: every part where it belongs, the parts adding up to the exchange."""
+    from types import SimpleNamespace
+
+    from bellowpair.bench import EXCHANGE_OWNERS, EXCHANGE_PARTS, _exchange_parts
+
+    bt = 1e-4  # s a byte
+    sent, received, timing = [], [], []
+    for k in range(100):
+        t0 = 10.0 + 0.01 * k
+        slow = 2e-3 if k == 37 else 0.0  # one exchange: the host's read 2 ms late
+        sent.append((t0, t0 + 40e-6))                            # the host's write call
+        timing.append(("read", t0 + 90e-6, t0 + 90e-6 + 6 * bt, 6))  # read 50 us later
+        due = t0 + 90e-6 + 6 * bt + 14 * bt                      # the reply at once
+        timing.append(("write", due, due + 120e-6, 14))          # written 120 us late
+        received.append(due + 120e-6 + 150e-6 + slow)            # read 150 us later
+    timed = SimpleNamespace(sent={"LHS": sent}, received={"LHS": received})
+    out = _exchange_parts(timed, {"LHS": timing}, range(1, 100), bt)
+    assert out["exchanges"] == 99
+    p50 = {p: q["p50_s"] for p, q in out["parts"].items()}
+    assert p50 == pytest.approx({"host_write": 40e-6, "emulator_read": 50e-6,
+                                 "request_wire": 6 * bt, "answer": 0.0,
+                                 "reply_wire": 14 * bt, "reply_write": 120e-6,
+                                 "host_read": 150e-6}, abs=1e-9)
+    assert set(EXCHANGE_PARTS.values()) == set(EXCHANGE_OWNERS)
+    by = {o: q["p50_s"] for o, q in out["by"].items()}
+    assert by == pytest.approx({"host": 190e-6, "modelled": 20 * bt, "emulator": 170e-6,
+                                "total": 190e-6 + 20 * bt + 170e-6}, abs=1e-9)
+    assert out["parts"]["host_read"]["max_s"] == pytest.approx(2.15e-3)
+    # The slowest 1 % (the one late read) was the host's.
+    assert out["tail"] == pytest.approx({"host": 2e-3, "modelled": 0.0, "emulator": 0.0,
+                                         "total": 2e-3}, abs=1e-9)
+    # An exchange the emulator has no record of is said, not guessed.
+    with pytest.raises(RuntimeError, match="pump LHS's request of cycle 5 is not among"):
+        _exchange_parts(timed, {"LHS": timing[:10] + timing[12:]}, range(1, 100), bt)
+    with pytest.raises(RuntimeError, match="pump LHS's reply of cycle 5 is not among"):
+        _exchange_parts(timed, {"LHS": timing[:11] + timing[12:]}, range(1, 100), bt)

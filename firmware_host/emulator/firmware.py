@@ -115,14 +115,17 @@ from bellowpair.firmware_host.protocol import (BAUDRATE, FIRMWARE_MIN_STEPS, Cal
                                                wrap_pressure_field)
 
 __all__ = ["FirmwareView", "FirmwareVariant", "EARLIER", "NEWER", "VARIANTS", "TICK_HZ",
-           "SENSOR_MAX_DMBAR", "FIRMWARE_OPTIONS", "resolve_variant", "LegacyFirmware",
-           "LegacyFirmwareEmulator"]
+           "SENSOR_MAX_DMBAR", "TIMING_RECORDS", "FIRMWARE_OPTIONS", "resolve_variant",
+           "LegacyFirmware", "LegacyFirmwareEmulator"]
 
 #: The firmware's sample rate: a 125 Hz timer divided by 6 (a 48 ms tick).
 TICK_HZ = 125.0 / 6.0
 #: The MS5803-14BA's full scale, 14 bar [0.1 mbar absolute]: the emulated sensor saturates
 #: there (the field it is printed in wraps far below, at 3276.8 mbar).
 SENSOR_MAX_DMBAR = 140_000
+#: How many of its latest reads and writes a :class:`LegacyFirmwareEmulator` keeps in its
+#: :attr:`~LegacyFirmwareEmulator.timing` (a minute of a 300 Hz loop's exchanges).
+TIMING_RECORDS = 65_536
 
 
 @dataclass(frozen=True)
@@ -1092,6 +1095,16 @@ class LegacyFirmwareEmulator(FirmwareView):
         ``max_steps``, ``period_s``, ...).
     dropped_bytes : int
         Bytes not written because the host did not read them.
+    timing : collections.deque
+        The thread's latest :data:`TIMING_RECORDS` reads and writes on the pty, on the
+        monotonic clock [s], to tell the modelled wire from the emulator's own lateness
+        (``make bench`` does):
+
+        - ``("read", read_s, arrives_s, n)``: ``n`` of the host's bytes read at
+          ``read_s``; on the modelled wire their last arrives at ``arrives_s``;
+        - ``("write", due_s, write_s, n)``: ``n`` bytes whose last is on the modelled
+          wire at ``due_s``, written at ``write_s`` (the thread's lateness:
+          ``write_s - due_s``).
     """
 
     def __init__(self, key: str, *, closed_poll_s: float = 0.01, **firmware_options):
@@ -1117,6 +1130,7 @@ class LegacyFirmwareEmulator(FirmwareView):
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_w, False)
         self.dropped_bytes = 0
+        self.timing: collections.deque = collections.deque(maxlen=TIMING_RECORDS)
         # The host's bytes on their way over the wire: (when the last arrives, bytes).
         self._inbound: collections.deque = collections.deque()
         self._rx_free_s = -math.inf  # when the wire to the board is free again
@@ -1343,6 +1357,7 @@ class LegacyFirmwareEmulator(FirmwareView):
         arrives_s = max(now, self._rx_free_s) + len(data) * fw.byte_time_s
         self._rx_free_s = arrives_s
         self._inbound.append((arrives_s, data))
+        self.timing.append(("read", now, arrives_s, len(data)))
 
     def _deliver(self, data: bytes, done_s: float) -> None:
         """The firmware's sink: a pty delivers at once, so hold the bytes until the UART
@@ -1352,6 +1367,7 @@ class LegacyFirmwareEmulator(FirmwareView):
             time.sleep(delay)
         if self._master is None:
             return
+        self.timing.append(("write", done_s, time.monotonic(), len(data)))
         view = memoryview(data)
         while view:
             try:

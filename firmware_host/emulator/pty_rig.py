@@ -288,6 +288,12 @@ class RigEmulator:
         """The physics state now (SI), for tests and logs."""
         return self._coupling.snapshot()
 
+    def timing(self) -> dict:
+        """``{key: [record, ...]}``: each pump's reads and writes on its pty
+        (:attr:`LegacyFirmwareEmulator.timing`), oldest first.  Call it once the emulator
+        has stopped: while it runs its threads append to them."""
+        return {emu.key: list(emu.timing) for emu in self.pumps.values()}
+
     def _run(self) -> None:
         coupling = self._coupling
         next_t = time.monotonic() + self.period_s

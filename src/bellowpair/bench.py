@@ -30,7 +30,11 @@ Measured (median over repeats after a warm-up, p10-p90 alongside):
   emulator in this process; then a sweep of higher rates and a bisection between the
   highest rate with fewer than 1 % overruns and the lowest with more; the overrun fraction
   of every rate tried.  And the generated cycle's call alone, back to back and after a
-  48 ms sleep (cold caches).
+  48 ms sleep (cold caches).  And where one pump's exchange goes, by the host's times and
+  the emulator's own (:func:`_exchange_parts`): the host's part (its write, its read after
+  the reply was written), the modelled rig's (the bytes on the wire; the firmware's
+  answer) and the emulator's (its process late on that model), at the paper's rate and at
+  :data:`COMPARE_RATE_HZ`, with what made the slowest 1 % of exchanges slow.
   Beside them the serial link's own limit (:func:`serial_link_limit`): exchanges per second
   at 115200 baud for the worst-case request and reply.
 """
@@ -438,7 +442,8 @@ def _host_loop_config(rate_hz: float):
 def _apart_emulator(rate_hz: float, variant: str, conn, shared) -> None:
     """The child process of :class:`_ApartEmulator`: the pty rig emulator, its ports sent
     back over ``conn``, its position published into ``shared`` (a seqlock: ``[seq, t_s,
-    x_m]``) every 0.5 ms until ``conn`` says stop."""
+    x_m]``) every 0.5 ms until ``conn`` says stop; then its pumps' reads and writes
+    (:meth:`~bellowpair.firmware_host.emulator.pty_rig.RigEmulator.timing`)."""
     from bellowpair.firmware_host.emulator.plant import make_rig_emulator
 
     config = _host_loop_config(rate_hz)
@@ -452,6 +457,7 @@ def _apart_emulator(rate_hz: float, variant: str, conn, shared) -> None:
             shared[0] += 1.0
     finally:
         emu.stop()
+    conn.send(emu.timing())
 
 
 class _ApartEmulator:
@@ -473,6 +479,12 @@ class _ApartEmulator:
             self.stop()
             raise RuntimeError("bench: the emulator process did not start within 60 s")
         self.ports = self._conn.recv()
+        self._timing: dict = {}  # the pumps' reads and writes, once stopped
+
+    def timing(self) -> dict:
+        """As :meth:`RigEmulator.timing
+        <bellowpair.firmware_host.emulator.pty_rig.RigEmulator.timing>`, once stopped."""
+        return self._timing
 
     def position_m(self) -> tuple:
         shared = self._shared
@@ -485,7 +497,9 @@ class _ApartEmulator:
     def stop(self) -> None:
         try:
             self._conn.send("stop")
-        except (OSError, ValueError):
+            if self._conn.poll(10.0):
+                self._timing = self._conn.recv()
+        except (OSError, ValueError, EOFError):
             pass
         self._proc.join(10.0)
         if self._proc.is_alive():
@@ -496,6 +510,110 @@ class _ApartEmulator:
 def _pcts(values) -> dict:
     q = percentiles(values, (50, 99, 100)) or (None, None, None)
     return {"p50_s": q[0], "p99_s": q[1], "max_s": q[2]}
+
+
+#: The parts of one pump's exchange (:func:`_exchange_parts`), by whose they are: the
+#: host's (ours); the modelled rig's (the bytes' time on a 115200-baud line and the
+#: firmware's own time to answer, 0 for the earlier firmware: what a real rig takes too);
+#: the emulator's (its process late on that model).
+EXCHANGE_PARTS = {
+    "host_write": "host", "emulator_read": "emulator", "request_wire": "modelled",
+    "answer": "modelled", "reply_wire": "modelled", "reply_write": "emulator",
+    "host_read": "host"}
+EXCHANGE_OWNERS = ("host", "modelled", "emulator")
+
+
+class _TimedPumps:
+    """Each pump's step requests timed on the monotonic clock (the emulator's too): when
+    :meth:`~bellowpair.firmware_host.transport.SerialTransport.send_step` began and
+    returned (the request written), and when
+    :meth:`~bellowpair.firmware_host.transport.SerialTransport.receive_step` returned (the
+    reply read and parsed).  The pumps' own methods, wrapped on the instances."""
+
+    def __init__(self, pumps):
+        self.sent = {p.key: [] for p in pumps.values()}
+        self.received = {p.key: [] for p in pumps.values()}
+        for pump in pumps.values():
+            self._wrap(pump)
+
+    def _wrap(self, pump) -> None:
+        send, receive = pump.send_step, pump.receive_step
+        sent, received = self.sent[pump.key], self.received[pump.key]
+
+        def send_step(steps, timeout_s=0.5):
+            t0 = time.monotonic()
+            request = send(steps, timeout_s)
+            sent.append((t0, time.monotonic()))
+            return request
+
+        def receive_step(request):
+            reply = receive(request)
+            received.append(time.monotonic())
+            return reply
+
+        pump.send_step, pump.receive_step = send_step, receive_step
+
+
+def _exchange_parts(timed: _TimedPumps, timing: dict, cycles, byte_time_s: float) -> dict:
+    """Where each pump's exchange of the ``cycles`` (indices) goes, from the host's times
+    (``timed``) and the emulator's reads and writes (``timing``,
+    :attr:`~bellowpair.firmware_host.emulator.firmware.LegacyFirmwareEmulator.timing`),
+    all on the monotonic clock.  One exchange, from the request's write to its reply
+    read, is, in :data:`EXCHANGE_PARTS`' order: the host's write call; the emulator's
+    read of it after that call returned (below 0 when it read before); the request's
+    time on the modelled wire; the firmware's answer starting after the request arrived
+    (modelled); the reply's time on the wire; the emulator's write after the reply's
+    last byte was due (its thread late); the host's read after that write (the pty, the
+    host's wake-up, pyserial, the parser; the second pump's reply waits for the first's
+    to be read).
+
+    Returns
+    -------
+    dict
+        ``parts``: p50, p99 and max of each part [s]; ``by``: the same of each owner's
+        sum (:data:`EXCHANGE_OWNERS`) and of the whole exchange (``total``); ``tail``: over
+        the slowest 1 % of exchanges (total above its p99), each owner's mean above its
+        median [s]: what made them slow; ``exchanges``: how many.
+    """
+    import bisect
+
+    rows = []
+    for key, sent in timed.sent.items():
+        received = timed.received[key]
+        reads = [r for r in timing.get(key, ()) if r[0] == "read"]
+        writes = [w for w in timing.get(key, ()) if w[0] == "write"]
+        read_s, due_s = [r[1] for r in reads], [w[1] for w in writes]
+        for k in cycles:
+            (t0, t1), got = sent[k], received[k]
+            i = bisect.bisect_left(read_s, t0)
+            mine = reads[i:bisect.bisect_left(read_s, got)]
+            if not mine:
+                raise RuntimeError(f"bench: pump {key}'s request of cycle {k} is not among "
+                                   "the emulator's reads")
+            arrives = max(r[2] for r in mine)
+            j = bisect.bisect_right(due_s, arrives)
+            if j == len(writes) or writes[j][2] > got:
+                raise RuntimeError(f"bench: pump {key}'s reply of cycle {k} is not among "
+                                   "the emulator's writes")
+            _, due, written, n = writes[j]
+            wire = n * byte_time_s
+            rows.append({"host_write": t1 - t0, "emulator_read": mine[0][1] - t1,
+                         "request_wire": arrives - mine[0][1], "answer": due - wire - arrives,
+                         "reply_wire": wire, "reply_write": written - due,
+                         "host_read": got - written})
+    if not rows:
+        return {"exchanges": 0}
+    by = {owner: [sum(r[p] for p, o in EXCHANGE_PARTS.items() if o == owner) for r in rows]
+          for owner in EXCHANGE_OWNERS}
+    by["total"] = [sum(r.values()) for r in rows]
+    cut = percentile(by["total"], 99)
+    slow = [i for i, t in enumerate(by["total"]) if t > cut]
+    tail = {owner: (float(np.mean([v[i] for i in slow])) - percentile(v, 50) if slow else None)
+            for owner, v in by.items()}
+    return {"exchanges": len(rows),
+            "parts": {p: _pcts([r[p] for r in rows]) for p in EXCHANGE_PARTS},
+            "by": {owner: _pcts(v) for owner, v in by.items()},
+            "tail": tail}
 
 
 #: How long the bench lets an opened page settle before its run starts [s].
@@ -521,7 +639,7 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
     from bellowpair.firmware_host.emulator.firmware import VARIANTS
     from bellowpair.firmware_host.loop import CycleRecord, HostLoop
     from bellowpair.firmware_host.position import CallablePosition
-    from bellowpair.firmware_host.protocol import StepReply, encode_frame
+    from bellowpair.firmware_host.protocol import BAUDRATE, StepReply, encode_frame
     from bellowpair.firmware_host.rig import Rig
     from bellowpair.firmware_host.runlog import RunLog
 
@@ -585,6 +703,7 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
                           "log_fsync_s": log_fsync_s, "apart": apart}},
                 fsync_interval_s=log_fsync_s)
             log.spans = []
+            timed = _TimedPumps(rig.pumps)
             result = HostLoop(config, rig.pumps, rig.position, clock=rig.clock, log=log,
                               initial=rig.initial, duration_s=control_s).run()
         if browser is not None:  # the page followed the run: its rows reach the log's
@@ -596,6 +715,7 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
                                    lambda n: n is not None and n >= result.cycles, 10.0)
     finally:
         emu.stop()
+        timing = emu.timing()
         if browser is not None:
             browser.quit()
         if watcher is not None:
@@ -605,10 +725,13 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
     with open(log_path, newline="") as f:
         rows = list(csv.DictReader(f))
     n = len(rows)
-    if not (n == result.cycles == len(log.spans) and len(reads) >= n):
+    requests = sorted({len(v) for v in timed.sent.values()}
+                      | {len(v) for v in timed.received.values()})
+    if not (n == result.cycles == len(log.spans) and len(reads) >= n and requests == [n]):
         raise RuntimeError(f"bench: host loop at {rate_hz:g} Hz: {n} log rows, "
-                           f"{result.cycles} cycles, {len(log.spans)} timed writes and "
-                           f"{len(reads)} position reads do not line up")
+                           f"{result.cycles} cycles, {len(log.spans)} timed writes, "
+                           f"{len(reads)} position reads and {requests} exchanges per pump "
+                           "do not line up")
     # Row k's overrun flag says cycle k-1 ended late; the last cycle's is only counted.
     flags = [int(r["overrun"]) for r in rows]
     late = flags[1:] + [max(0, result.overruns - sum(flags))]
@@ -631,6 +754,7 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
     exchange_bytes = [a + b for a, b in zip(request_bytes, reply_bytes)]
     parts = {"compute": _pcts(compute), "io": _pcts(io), "log_write": _pcts(write),
              "other": _pcts(other)}
+    exchange = _exchange_parts(timed, timing, control, BITS_PER_BYTE / BAUDRATE)
     return {
         "rate_hz": rate_hz, "period_s": 1.0 / rate_hz, "status": result.status,
         "message": result.message, "control_s": control_s, "wall_s": wall_s,
@@ -644,7 +768,7 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
         "dominant": max(parts, key=lambda p: parts[p]["p50_s"] or 0.0),
         "exchange_bytes_median": percentile(exchange_bytes, 50),
         "reply_bytes_median": percentile(reply_bytes, 50),
-        "page_rows": page_rows, "page_cpu_cores": page_cpu,
+        "page_rows": page_rows, "page_cpu_cores": page_cpu, "exchange": exchange,
     }
 
 
@@ -886,8 +1010,12 @@ def _bench_host_loop(quick: bool, workdir: Path, extension_ns: float) -> dict:
         "compare_rate_hz": COMPARE_RATE_HZ,
         "compare": {name: {k: r[k] for k in ("status", "control_cycles", "control_overruns",
                                              "overrun_fraction", "sustained", "busy",
-                                             "parts")}
+                                             "parts", "exchange")}
                     for name, r in compare.items()},
+        # Where one pump's exchange goes, at the paper's rate and on the default path at
+        # the compare rate: the host's part, the modelled rig's, the emulator's.
+        "exchange": {"paper_rate": paper["exchange"],
+                     "compare_rate": compare[next(iter(PATHS))]["exchange"]},
         "cold_cycle": cold,
         "machine_gaps": gaps,
         "page": page,
@@ -897,8 +1025,8 @@ def _bench_host_loop(quick: bool, workdir: Path, extension_ns: float) -> dict:
                   for r in runs],
         "max_overrun_fraction": MAX_OVERRUN_FRACTION,
         "variant": variant,
-        "emulator": "pty rig emulator in real time (firmware threads and physics in this "
-                    "process); logs fsync'ed under the output's folder",
+        "emulator": "pty rig emulator in real time, in a process of its own (firmware "
+                    "threads and physics); logs fsync'ed under the output's folder",
     }
 
 
@@ -1287,6 +1415,18 @@ def _host_loop_rows(hl) -> list:
             note = ", ".join(filter(None, (note, f"{hl['io_p50_over_reply_wire']:.1f} x the "
                                            f"reply's {_ms(hl['reply_wire_s'])} on the wire")))
         rows.append((f"{at}: {label}", _ms(part["p50_s"]), f"p99 {_ms(part['p99_s'])}", note))
+    for where, rate in (("paper_rate", hl["paper_rate_hz"]),
+                        ("compare_rate", hl["compare_rate_hz"])):
+        ex = hl["exchange"][where]
+        if not ex.get("exchanges"):
+            continue
+        by, tail = ex["by"], ex["tail"]
+        rows.append((f"host loop at {rate:g} Hz: one pump's exchange, host / modelled rig / "
+                     "emulator", " / ".join(_us(by[o]["p50_s"]) for o in EXCHANGE_OWNERS),
+                     "p99 " + " / ".join(_us(by[o]["p99_s"]) for o in EXCHANGE_OWNERS),
+                     f"whole {_ms(by['total']['p50_s'])} (p99 {_ms(by['total']['p99_s'])}); "
+                     "its slowest 1 % above the medians: "
+                     + " / ".join(_us(tail[o]) for o in EXCHANGE_OWNERS)))
     rows.append((f"{at}: whole cycle (position read to log written)",
                  _ms(pr["busy"]["p50_s"]), f"p99 {_ms(pr['busy']['p99_s'])}",
                  f"p99 {hl['busy_p99_over_paper_period']:.1%} of the period"))

@@ -479,6 +479,27 @@ def test_a_silent_pump_times_out_within_the_bound(backend):
     assert not pump.is_open
 
 
+def test_a_read_sets_the_ports_timeout_only_where_the_deadline_needs_it(backend):
+    """pyserial's timeout setter reconfigures the port: a read leaves a timeout that can
+    neither overrun its deadline nor wake before half of it, and still keeps the bound."""
+    pump, emu = backend.active()
+    port = pump._serial
+    port.timeout = 0.9
+    assert isinstance(pump.exchange(100, timeout_s=1.0), StepReply)
+    assert port.timeout == 0.9  # within [0.5, 1] of the 1 s deadline: left as it was
+    emu.stop_answering()
+    clock = pump.clock
+    for left in (5.0, 1e-4):  # would overrun the 0.3 s bound / would spin: set
+        port.timeout = left
+        t0 = clock.now()
+        with pytest.raises(PumpTimeout, match=r"within 0.3 s"):
+            pump.exchange(100, timeout_s=0.3)
+        assert 0.3 <= clock.now() - t0 < 0.3 + SLACK_S
+        assert port.timeout != left and port.timeout <= 0.3 + 1e-9
+    emu.resume_answering()
+    assert isinstance(pump.exchange(100, timeout_s=1.0), StepReply)
+
+
 @pytest.mark.parametrize("cause", ["over-pressure", "limit switch"])
 def test_l_frame_is_a_pump_fault_naming_port_and_key(backend, cause):
     pump, emu = backend.active(variant="earlier")

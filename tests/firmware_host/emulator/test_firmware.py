@@ -18,7 +18,7 @@ import pytest
 import serial
 
 from bellowpair.firmware_host.emulator.firmware import (EARLIER, FIRMWARE_OPTIONS, NEWER,
-                                                      SENSOR_MAX_DMBAR, TICK_HZ,
+                                                      SENSOR_MAX_DMBAR, TICK_HZ, TIMING_RECORDS,
                                                       LegacyFirmware, LegacyFirmwareEmulator)
 from bellowpair.firmware_host.emulator.physics import RigPhysics
 from bellowpair.firmware_host.protocol import BAUDRATE, wrap_pressure_field
@@ -794,6 +794,37 @@ def test_pty_the_discard_swallows_a_repeated_key_then_calibration_and_one_line_a
             assert emu.wait_for_state("handshake") and not emu.driver_enabled
         finally:
             port.close()
+
+
+def test_pty_timing_records_each_read_and_write_on_the_modelled_wire():
+    """The emulator's own record of when it read the host's bytes and wrote its replies,
+    beside the modelled wire's times: what ``make bench`` splits an exchange with."""
+    with LegacyFirmwareEmulator("LHS", **PTY) as emu:
+        port = serial.Serial(emu.port, BAUDRATE, timeout=0.05)
+        try:
+            time.sleep(0.1)  # the boot
+            t_write = time.monotonic()
+            port.write(b"LHS\n")
+            read_until(port, rb"^LHS\n")
+            t_read = time.monotonic()
+        finally:
+            port.close()
+    assert emu.timing.maxlen == TIMING_RECORDS
+    bt = emu.byte_time_s
+    reads = [r for r in emu.timing if r[0] == "read"]
+    writes = [w for w in emu.timing if w[0] == "write"]
+    assert sum(n for *_, n in reads) == 4  # every byte of the key line, read once
+    for _, read_s, arrives_s, n in reads:
+        assert t_write <= read_s < t_read
+        # On the wire one byte after another from when they were read, or later.
+        assert arrives_s >= read_s + n * bt - 1e-12
+    arrived_s = max(r[2] for r in reads)
+    (_, due_s, write_s, n), = writes  # the echo; nothing else before the discard ends
+    assert n == 4
+    # The echo goes on the wire once the key has arrived; it is written once it is all
+    # on it (the thread sleeps until then), before the host has read it.
+    assert due_s >= arrived_s + n * bt - 1e-12
+    assert due_s <= write_s < t_read
 
 
 def test_pty_closing_is_not_noticed_and_a_live_board_is_found_as_it_was():
