@@ -124,8 +124,8 @@ TICK_HZ = 125.0 / 6.0
 #: there (the field it is printed in wraps far below, at 3276.8 mbar).
 SENSOR_MAX_DMBAR = 140_000
 #: How many of its latest reads and writes a :class:`LegacyFirmwareEmulator` keeps in its
-#: :attr:`~LegacyFirmwareEmulator.timing` (a minute of a 300 Hz loop's exchanges).
-TIMING_RECORDS = 65_536
+#: :attr:`~LegacyFirmwareEmulator.timing` (27 s of a 300 Hz loop's exchanges, ~2 MB).
+TIMING_RECORDS = 16_384
 
 
 @dataclass(frozen=True)
