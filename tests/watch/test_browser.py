@@ -176,3 +176,81 @@ def test_the_page_draws_a_panel_per_actuator_and_pump_of_any_log(browser, tmp_pa
     finally:
         server.stop()
         thread.join(5)
+
+
+_DRAWN_JS = """
+const s = window.bellowpair;
+const ext = (a) => { const v = a.filter((x) => x !== null); return v.length ?
+  [Math.min(...v), Math.max(...v)] : null; };
+return [s.columns.t.length, s.columns.t[0], s.columns.t[s.columns.t.length - 1],
+        s.charts.map((c) => c.data.map((a) => a.length)),
+        s.charts.map((c) => c.panel.series.map((p, i) => [ext(s.columns[p.col]),
+                                                          ext(c.data[i + 1])])),
+        s.charts.map((c) => [c.data[0][0], c.data[0][c.data[0].length - 1]])];
+"""
+
+
+def test_a_long_log_is_drawn_in_bins_that_keep_every_extreme_and_a_zoom_draws_each_row(
+        browser, tmp_path):
+    """A page holding more rows than a panel draws (``DRAW_ROWS``): every series drawn
+    from at most that many points, from the first row's t to the last's, with the same
+    extremes as its rows (a one-row spike, the one overrun); a zoom into a few rows draws
+    each of them."""
+    import threading
+
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.by import By
+
+    from bellowpair.firmware_host.loop import CycleRecord
+    from bellowpair.firmware_host.runlog import RunLog
+    from bellowpair.watch.page import DRAW_ROWS
+    from bellowpair.watch.server import start_server
+
+    rows = 6 * DRAW_ROWS
+    path = tmp_path / "long.csv"
+    log = RunLog(path, CycleRecord.extra_columns(), overwrite=True)
+    for i in range(rows):
+        row = {c: 0.0 for c in log.columns}
+        row.update(t=0.048 * i, x=1e-4 * (i % 97), x_star=1e-3, period=0.048,
+                   phase="control", overrun=int(i == 1234), P1=100.0 + 50_000.0 * (i == 2000),
+                   P2=-200.0 - (i % 13), steps1=i, steps1_target=i + 1, steps2=-i,
+                   steps2_target=-i)
+        log.write(row)
+    log.close("completed")
+    server = start_server(path, port=0)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        browser.get(f"http://127.0.0.1:{server.port}/")
+        assert poll(lambda: page_end_reason(browser), lambda r: bool(r), 30) == "completed"
+        assert page_rows(browser) == rows
+        held, t0, t1, lengths, extremes, spans = browser.execute_script(_DRAWN_JS)
+        assert held == rows
+        for per_chart in lengths:
+            assert all(n == per_chart[0] for n in per_chart)  # aligned: t and every series
+            assert DRAW_ROWS // 4 <= per_chart[0] <= DRAW_ROWS
+        assert all(span == [pytest.approx(t0), pytest.approx(t1)] for span in spans), spans
+        # Each series drawn keeps its rows' lowest and highest value: the spike of row 2001
+        # in P1, the overrun of row 1235 (its period), the sawtooth of x.
+        for per_chart in extremes:
+            for held_ext, drawn_ext in per_chart:
+                assert drawn_ext == pytest.approx(held_ext), extremes
+        p1 = extremes[2][0][0]
+        assert p1[1] - p1[0] == pytest.approx(50.0)  # kPa: the one-row spike is drawn
+        assert extremes[-1][1][0] is not None  # the overrun's red point
+        # A drag over a 40th of panel (a): every row in it drawn (and one either side).
+        over = browser.find_elements(By.CSS_SELECTOR, ".u-over")[0]
+        width = over.size["width"]
+        (ActionChains(browser).move_to_element(over).click_and_hold()
+         .move_by_offset(width // 40, 0).release().perform())
+        lo, hi, n_in, drawn = browser.execute_script(
+            "const s = window.bellowpair; const z = s.zoom; const t = s.columns.t;"
+            " return [z.min, z.max, t.filter((v) => v >= z.min && v <= z.max).length,"
+            " s.charts.map((c) => c.data[0].length)];")
+        assert 0 < n_in < DRAW_ROWS and t0 < lo < hi < t1
+        assert all(n_in <= d <= n_in + 2 for d in drawn), (n_in, drawn)
+        browser.find_element(By.ID, "follow").click()
+        assert browser.execute_script(_DRAWN_JS)[3] == lengths  # the whole run again
+    finally:
+        server.stop()
+        thread.join(5)

@@ -19,6 +19,9 @@ The page's own data is ``window.bellowpair`` (``columns``, ``lastRow``, ``endRea
 A finished log is drawn whole at once, or replayed at ``replay_speed`` times its own pace
 (the rows revealed as their ``t`` comes due).
 
+A panel draws at most :data:`DRAW_ROWS` points of a series: beyond, bins of rows, each as
+its two extremes (the browser's work then does not grow with the rows the page holds).
+
 The page shows at most :data:`PAGE_RATE_HZ` rows per second of the run: a faster loop's
 rows are thinned before they are sent (each row shown carries the longest period and any
 overrun of the rows it stands for, and the run's last row is always shown).  The browser's
@@ -36,7 +39,7 @@ from pathlib import Path
 
 from bellowpair.firmware_host.runlog import LogTail, RunLogError
 
-__all__ = ["UPDATE_PERIOD_MS", "WINDOW_ROWS", "PAGE_RATE_HZ", "BAND_MM", "PageFeed",
+__all__ = ["UPDATE_PERIOD_MS", "WINDOW_ROWS", "DRAW_ROWS", "PAGE_RATE_HZ", "BAND_MM", "PageFeed",
            "PageSession", "page_html"]
 
 #: How often a page's session is asked for what is new in the log [ms] (5 Hz: every
@@ -47,6 +50,13 @@ STATUS_PERIOD_S = 1.0
 #: The rows a page keeps (older ones scroll out): 30 min at the paper's 20.84 Hz, 20 min
 #: at :data:`PAGE_RATE_HZ`.
 WINDOW_ROWS = 36_000
+#: The most points a panel draws of a series (a panel is 490 px wide).  Beyond, the rows are
+#: drawn in bins, each as its series' two extremes in the order they came (a one-row spike
+#: still shows); a zoom into as few rows draws every one.  What a headless Chromium spends
+#: on a redraw grows with the points drawn (the canvas's rasterization, mostly): a page
+#: holding 16,000-18,000 rows took 0.31-0.37 cores drawing every one, 0.26 with this at
+#: 1,000 (510-610 points drawn), 0.16-0.17 at 500 (256); a page of a few hundred rows 0.10.
+DRAW_ROWS = 500
 #: The most rows per second of the run the page shows (a faster loop's are thinned; the
 #: paper's 20.84 Hz passes whole, its periods' jitter included).
 PAGE_RATE_HZ = 30.0
@@ -307,12 +317,14 @@ class PageSession:
 
 
 def page_html(log_path, *, session: str, band_mm: float = BAND_MM,
-              window_rows: int = WINDOW_ROWS, update_ms: int = UPDATE_PERIOD_MS) -> str:
+              window_rows: int = WINDOW_ROWS, update_ms: int = UPDATE_PERIOD_MS,
+              draw_rows: int = DRAW_ROWS) -> str:
     """The page itself (its script and uPlot come from ``/static/``): for the browser
     session ``session`` (the id its stream claims)."""
     name = Path(log_path).name
     config = json.dumps({"session": session, "band_mm": band_mm, "window_rows": window_rows,
-                         "update_ms": update_ms}).replace("<", "\\u003c")
+                         "update_ms": update_ms, "draw_rows": draw_rows}
+                        ).replace("<", "\\u003c")
     return _PAGE.format(title=html.escape(f"bellowpair watch: {name}"),
                         path=html.escape(str(Path(log_path))), config=config)
 

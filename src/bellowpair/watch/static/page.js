@@ -7,7 +7,7 @@
   "use strict";
   const cfg = JSON.parse(document.getElementById("config").textContent);
   const state = { columns: null, columnNames: null, lastRow: 0, endReason: null, status: "", charts: [],
-                  zoom: null };
+                  zoom: null, dropped: 0, drawn: [] };
   window.bellowpair = state;
   const el = (id) => document.getElementById(id);
 
@@ -47,7 +47,7 @@
   function zoomTo(min, max) {
     state.zoom = { min: min, max: max };
     el("follow").hidden = false;
-    for (const c of state.charts) c.setScale("x", state.zoom);
+    redraw();
   }
 
   function follow() {
@@ -64,7 +64,9 @@
     const holder = el("panels");
     holder.textContent = "";
     state.charts = [];
-    for (const p of panels(n)) {
+    const all = panels(n);
+    state.drawn = [...new Set(all.flatMap((p) => p.series.map((s) => s.col)))];
+    for (const p of all) {
       const opts = {
         title: p.title, width: 490, height: 230,
         scales: { x: { time: false } },
@@ -91,19 +93,110 @@
         },
       };
       if (p.bands) opts.bands = p.bands;
-      const chart = new uPlot(opts, data(p), holder);
+      const chart = new uPlot(opts, data(p, state.columns), holder);
       chart.panel = p;
       state.charts.push(chart);
     }
   }
 
-  function data(p) {
-    return [state.columns.t].concat(p.series.map((s) => state.columns[s.col]));
+  // What the panels draw.  While the rows to draw are at most cfg.draw_rows, every one;
+  // beyond, each bin of consecutive rows as two points, at its first and its last row's t:
+  // each series' extreme that came first, then its other one (a one-row spike still
+  // shows).  Following the run, the bins are a power of two of rows, counted from the log's
+  // first row, and a whole bin is kept from one redraw to the next: a redraw costs the
+  // bins, not the rows.
+  const env = { size: 0, k0: 0, bins: [], dropped: 0, end: 0 };
+
+  function bin(from, to) {  // the held rows [from, to)
+    const cols = state.columns;
+    const b = { t0: cols.t[from], t1: cols.t[to - 1], one: to - from === 1, first: {}, then: {} };
+    for (const c of state.drawn) {
+      const a = cols[c];
+      let lo = null, hi = null, loAt = -1, hiAt = -1;
+      for (let i = from; i < to; i++) {
+        const v = a[i];
+        if (v === null) continue;
+        if (lo === null || v < lo) { lo = v; loAt = i; }
+        if (hi === null || v > hi) { hi = v; hiAt = i; }
+      }
+      b.first[c] = loAt <= hiAt ? lo : hi;
+      b.then[c] = loAt <= hiAt ? hi : lo;
+    }
+    return b;
+  }
+
+  function binSize(n) {  // rows a bin: at most cfg.draw_rows points in all
+    let size = 1;
+    while (Math.ceil(n / size) + 1 > cfg.draw_rows / 2) size *= 2;
+    return size;
+  }
+
+  function following() {  // env's bins brought up to the held rows
+    const n = state.columns.t.length, dropped = state.dropped, end = dropped + n;
+    const size = binSize(n);
+    const k0 = Math.floor(dropped / size), k1 = Math.floor((end - 1) / size);
+    if (size !== env.size || end < env.end || k0 >= env.k0 + env.bins.length) {
+      env.size = size; env.k0 = k0; env.bins = []; env.end = dropped;  // all anew
+    }
+    while (env.k0 < k0) { env.bins.shift(); env.k0++; }  // scrolled out
+    // The last bins were partial (rows came since): again; then the new ones.
+    while (env.bins.length && (env.k0 + env.bins.length) * size > env.end) env.bins.pop();
+    const rel = (k) => Math.max(0, k * size - dropped);
+    if (env.bins.length && dropped !== env.dropped && env.k0 * size < dropped) {
+      env.bins[0] = bin(0, Math.min(n, rel(env.k0 + 1)));  // the first, partial now
+    }
+    for (let k = env.k0 + env.bins.length; k <= k1; k++) {
+      env.bins.push(bin(rel(k), Math.min(n, rel(k + 1))));
+    }
+    env.dropped = dropped;
+    env.end = end;
+    return env.bins;
+  }
+
+  function drawnRows() {  // {t: [...], column: [...]} as the panels draw them
+    const cols = state.columns, n = cols.t.length;
+    let from = 0, to = n;
+    if (state.zoom !== null) {  // the rows in the zoom, and one either side
+      while (from < n && cols.t[from] < state.zoom.min) from++;
+      while (to > from && cols.t[to - 1] > state.zoom.max) to--;
+      from = Math.max(0, from - 1);
+      to = Math.min(n, to + 1);
+    }
+    if (to - from <= cfg.draw_rows) {
+      if (from === 0 && to === n) return cols;
+      const out = {};
+      for (const c of ["t"].concat(state.drawn)) out[c] = cols[c].slice(from, to);
+      return out;
+    }
+    let bins;
+    if (state.zoom === null) {
+      bins = following();
+    } else {
+      const size = binSize(to - from);
+      bins = [];
+      for (let i = from; i < to; i += size) bins.push(bin(i, Math.min(to, i + size)));
+    }
+    const out = { t: [] };
+    for (const c of state.drawn) out[c] = [];
+    for (const b of bins) {
+      out.t.push(b.t0);
+      for (const c of state.drawn) out[c].push(b.first[c]);
+      if (!b.one) {
+        out.t.push(b.t1);
+        for (const c of state.drawn) out[c].push(b.then[c]);
+      }
+    }
+    return out;
+  }
+
+  function data(p, rows) {
+    return [rows.t].concat(p.series.map((s) => rows[s.col]));
   }
 
   function redraw() {
+    const rows = drawnRows();
     for (const c of state.charts) {
-      c.setData(data(c.panel), state.zoom === null);
+      c.setData(data(c.panel, rows), state.zoom === null);
       if (state.zoom !== null) c.setScale("x", state.zoom);
     }
   }
@@ -120,7 +213,10 @@
       cols.overrun_period_ms.push(rows.overrun[i] > 0 ? rows.period_ms[i] : null);
     }
     const extra = cols.t.length - cfg.window_rows;  // older rows scroll out
-    if (extra > 0) for (const c in cols) cols[c].splice(0, extra);
+    if (extra > 0) {
+      for (const c in cols) cols[c].splice(0, extra);
+      state.dropped += extra;
+    }
     state.lastRow = cols.row[cols.row.length - 1];
     return true;
   }
@@ -144,6 +240,8 @@
 
   function clear() {  // a new session (after a broken stream) draws the log from its start
     if (state.columns !== null) for (const c in state.columns) state.columns[c].length = 0;
+    state.dropped = 0;
+    env.size = 0;
     state.lastRow = 0;
     state.endReason = null;
     el("end_reason").hidden = true;
