@@ -7,9 +7,11 @@ The screenshot goes to ``build/watch/page.png`` (the README shows it).
 Without Chromium or ChromeDriver the test is skipped, saying so (``.ci/run`` installs both
 from Debian when they are missing)."""
 
+import contextlib
 import re
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import pytest
@@ -133,15 +135,30 @@ def _zoom_and_follow(driver):
                           for lo, hi in scales), scales
 
 
+@contextlib.contextmanager
+def _finished_log_page(browser, path):
+    """The page of the finished log ``path`` (its own server, in a thread), opened and
+    drawn to its end: it says the log's end reason, "completed"."""
+    from bellowpair.watch.server import start_server
+
+    server = start_server(path, port=0)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        browser.get(f"http://127.0.0.1:{server.port}/")
+        assert poll(lambda: page_end_reason(browser), lambda r: bool(r), 30) == "completed"
+        yield
+    finally:
+        server.stop()
+        thread.join(5)
+
+
 @pytest.mark.parametrize("n", [1, 3])
 def test_the_page_draws_a_panel_per_actuator_and_pump_of_any_log(browser, tmp_path, n):
     """A finished log of N actuators: (a), (b), N pressures, N steppers and the loop's
     panel, each drawing every row; the end reason shown."""
-    import threading
-
     from bellowpair.firmware_host.loop import CycleRecord
     from bellowpair.firmware_host.runlog import RunLog
-    from bellowpair.watch.server import start_server
 
     path = tmp_path / f"n{n}.csv"
     log = RunLog(path, CycleRecord.extra_columns(n_actuators=n), overwrite=True,
@@ -154,13 +171,7 @@ def test_the_page_draws_a_panel_per_actuator_and_pump_of_any_log(browser, tmp_pa
             row.update({f"P{j}": 100.0 * j, f"steps{j}": i + j, f"steps{j}_target": i + j})
         log.write(row)
     log.close("completed")
-    server = start_server(path, port=0)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    try:
-        browser.get(f"http://127.0.0.1:{server.port}/")
-        reason = poll(lambda: page_end_reason(browser), lambda r: bool(r), 30)
-        assert reason == "completed"
+    with _finished_log_page(browser, path):
         assert page_rows(browser) == 50
         titles, charts = browser.execute_script(
             "const s = window.bellowpair; return [s.charts.map(c => c.panel.title),"
@@ -173,9 +184,6 @@ def test_the_page_draws_a_panel_per_actuator_and_pump_of_any_log(browser, tmp_pa
         # The overrun of row 8 is a red point at its period; the others none.
         marks = browser.execute_script("return window.bellowpair.columns.overrun_period_ms;")
         assert [k for k, v in enumerate(marks) if v is not None] == [7]
-    finally:
-        server.stop()
-        thread.join(5)
 
 
 _DRAWN_JS = """
@@ -196,15 +204,12 @@ def test_a_long_log_is_drawn_in_bins_that_keep_every_extreme_and_a_zoom_draws_ea
     from at most that many points, from the first row's t to the last's, with the same
     extremes as its rows (a one-row spike, the one overrun); a zoom into a few rows draws
     each of them."""
-    import threading
-
     from selenium.webdriver.common.action_chains import ActionChains
     from selenium.webdriver.common.by import By
 
     from bellowpair.firmware_host.loop import CycleRecord
     from bellowpair.firmware_host.runlog import RunLog
     from bellowpair.watch.page import DRAW_ROWS
-    from bellowpair.watch.server import start_server
 
     rows = 6 * DRAW_ROWS
     path = tmp_path / "long.csv"
@@ -217,12 +222,7 @@ def test_a_long_log_is_drawn_in_bins_that_keep_every_extreme_and_a_zoom_draws_ea
                    steps2_target=-i)
         log.write(row)
     log.close("completed")
-    server = start_server(path, port=0)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    try:
-        browser.get(f"http://127.0.0.1:{server.port}/")
-        assert poll(lambda: page_end_reason(browser), lambda r: bool(r), 30) == "completed"
+    with _finished_log_page(browser, path):
         assert page_rows(browser) == rows
         held, t0, t1, lengths, extremes, spans = browser.execute_script(_DRAWN_JS)
         assert held == rows
@@ -251,6 +251,3 @@ def test_a_long_log_is_drawn_in_bins_that_keep_every_extreme_and_a_zoom_draws_ea
         assert all(n_in <= d <= n_in + 2 for d in drawn), (n_in, drawn)
         browser.find_element(By.ID, "follow").click()
         assert browser.execute_script(_DRAWN_JS)[3] == lengths  # the whole run again
-    finally:
-        server.stop()
-        thread.join(5)
