@@ -95,6 +95,8 @@ def test_bench_quick_writes_every_figure(quick_bench):
     assert "serial link limit: 6 + 23 bytes at 115200 baud" in stdout  # S2526, -32768
     assert "highest rate with < 1% overruns" in stdout
     assert "one pump's exchange, host / modelled rig / emulator" in stdout
+    assert ("the live page's CPU, holding 100 / 3000 rows" in stdout) == (
+        doc["host_loop"]["page_by_rows"]["measured"])
     # The quick run tries the paper's rate, then each sweep rate (no bisection).
     assert [r["rate_hz"] for r in doc["host_loop"]["sweep"]] == [PAPER_RATE_HZ, *SWEEP_RATES_HZ]
     assert stdout.splitlines()[-1].startswith("wrote ")
@@ -197,6 +199,16 @@ def _check_host_loop(hl, extension_ns):
             assert r["open"]["page_rows"] == r["open"]["cycles"]
     else:
         assert "chromium" in page["why"] or "selenium" in page["why"]
+    # The page's CPU holding a few rows and a long run's worth (3,000 in --quick).
+    by_rows = hl["page_by_rows"]
+    assert by_rows["measured"] == page["measured"]
+    if by_rows["measured"]:
+        assert [r["held_rows"] for r in by_rows["runs"]] == [100, 3000]
+        for r in by_rows["runs"]:
+            assert r["rows"] > r["held_rows"] and r["page_rows"] == r["rows"]  # every row
+            assert r["cores"] > 0
+        short, long = by_rows["runs"]
+        assert by_rows["long_over_short"] == pytest.approx(long["cores"] / short["cores"])
 
 
 def test_link_limit_is_the_worst_case_exchange_on_the_wire():

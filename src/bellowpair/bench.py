@@ -34,7 +34,8 @@ Measured (median over repeats after a warm-up, p10-p90 alongside):
   the emulator's own (:func:`_exchange_parts`): the host's part (its write, its read after
   the reply was written), the modelled rig's (the bytes on the wire; the firmware's
   answer) and the emulator's (its process late on that model), at the paper's rate and at
-  :data:`COMPARE_RATE_HZ`, with what made the slowest 1 % of exchanges slow.
+  :data:`COMPARE_RATE_HZ`, with what made the slowest 1 % of exchanges slow.  And the live
+  page's CPU holding a few rows and a long run's whole window (:func:`_page_cpu_by_rows`).
   Beside them the serial link's own limit (:func:`serial_link_limit`): exchanges per second
   at 115200 baud for the worst-case request and reply.
 """
@@ -809,6 +810,73 @@ def _page_runs(runs, paper, control_s, workdir, variant, quick) -> dict:
     return out
 
 
+def _page_cpu_by_rows(workdir: Path, quick: bool) -> dict:
+    """The live page's CPU (server, driver and browser, every process; in cores) while a
+    paper-rate loop's rows (20.84 a second) come into a log that already holds a few rows,
+    or a long run's whole window (:data:`~bellowpair.watch.page.WINDOW_ROWS`: 29 min of
+    it); no loop running.  What a long run's page costs its machine, beside a short run's
+    (the bench's page runs are short); or why not measured (no Chromium)."""
+    from bellowpair.firmware_host.loop import CycleRecord
+    from bellowpair.firmware_host.runlog import RunLog
+    from bellowpair.watch import browser as pages
+    from bellowpair.watch.page import WINDOW_ROWS
+    from bellowpair.watch.server import WatchProcess
+
+    missing = pages.available()
+    if missing:
+        return {"measured": False, "why": f"no {missing}"}
+    seconds = 3.0 if quick else 15.0
+    out = {"measured": True, "rows_per_s": PAPER_RATE_HZ, "seconds": seconds, "runs": []}
+    for held in (100, 3_000 if quick else WINDOW_ROWS):
+        path = workdir / f"page_holding_{held}_rows.csv"
+        with RunLog(path, CycleRecord.extra_columns(), overwrite=True,
+                    fsync_interval_s=0.1) as log:
+
+            def write(i):  # a settling loop's row, a step now and then, as far as it goes
+                row = {c: 0.0 for c in log.columns}
+                row.update(t=i / PAPER_RATE_HZ, x=1e-3 * ((i // 500) % 2) + 1e-5 * (i % 17),
+                           x_star=1e-3 * ((i // 500) % 2), P1=1500.0 + i % 23,
+                           P2=-500.0 - i % 19, F_tilde=0.4, F_hat=0.3,
+                           period=1 / PAPER_RATE_HZ, steps1=i % 400, steps1_target=i % 400 + 1,
+                           steps2=400 - i % 400, steps2_target=400 - i % 400,
+                           phase="control", overrun=int(i % 1000 == 7))
+                log.write(row)
+                while log.rows_written < i - 128:  # the writer's queue holds 256
+                    time.sleep(0.001)
+
+            watcher = browser = None
+            try:
+                for i in range(held):
+                    write(i)
+                watcher = WatchProcess(path)
+                browser = pages.open_browser()
+                browser.get(watcher.start())
+                pages.poll(lambda: pages.page_rows(browser),
+                           lambda n: n is not None and n >= held, 60.0)
+                time.sleep(PAGE_SETTLE_S)
+                pids = [watcher.proc.pid] + pages.descendants(browser.service.process.pid)
+                cpu0, t0 = pages.cpu_s(pids), time.perf_counter()
+                i = held
+                while time.perf_counter() - t0 < seconds:
+                    write(i)
+                    i += 1
+                    time.sleep(max(0.0, t0 + (i - held) / PAPER_RATE_HZ
+                                   - time.perf_counter()))
+                pids = [watcher.proc.pid] + pages.descendants(browser.service.process.pid)
+                cores = (pages.cpu_s(pids) - cpu0) / (time.perf_counter() - t0)
+                shown = pages.poll(lambda: pages.page_rows(browser),
+                                   lambda n: n is not None and n >= i, 10.0)
+            finally:
+                if browser is not None:
+                    browser.quit()
+                if watcher is not None:
+                    watcher.stop()
+        out["runs"].append({"held_rows": held, "rows": i, "page_rows": shown, "cores": cores})
+    short, long = out["runs"]
+    out["long_over_short"] = long["cores"] / short["cores"]
+    return out
+
+
 def _cold_cycle(n: int) -> dict:
     """The generated cycle's call (the extension's ``eval`` of ``bp_cycle`` at a loop's
     state) back to back and after a 48 ms sleep, as the paper's loop calls it: on a machine
@@ -971,6 +1039,7 @@ def _bench_host_loop(quick: bool, workdir: Path, extension_ns: float) -> dict:
         quiet.setLevel(level)
     cold = _cold_cycle(20 if quick else 200)
     gaps = _machine_gaps(workdir, 0.5 if quick else 2.0)
+    page_by_rows = _page_cpu_by_rows(workdir, quick)
 
     runs.sort(key=lambda r: r["rate_hz"])
     ok = [r["rate_hz"] for r in runs if r["sustained"]]
@@ -1019,6 +1088,7 @@ def _bench_host_loop(quick: bool, workdir: Path, extension_ns: float) -> dict:
         "cold_cycle": cold,
         "machine_gaps": gaps,
         "page": page,
+        "page_by_rows": page_by_rows,
         "sweep": [{k: r[k] for k in ("rate_hz", "status", "control_cycles", "control_overruns",
                                      "overrun_fraction", "sustained", "compute_p50_s",
                                      "compute_p99_s", "busy", "dominant", "message")}
@@ -1380,6 +1450,14 @@ def _host_loop_rows(hl) -> list:
                              f"{every['page_cpu_cores']:.2f} cores"))
     elif page:
         rows.append(("host loop with the live page open", "not measured", "", page["why"]))
+    by_rows = hl.get("page_by_rows") or {}
+    if by_rows.get("measured"):
+        short, long = by_rows["runs"]
+        rows.append((f"the live page's CPU, holding {short['held_rows']} / "
+                     f"{long['held_rows']} rows", f"{short['cores']:.2f} / "
+                     f"{long['cores']:.2f} cores", f"{by_rows['long_over_short']:.1f} x",
+                     f"{by_rows['rows_per_s']:g} rows/s more for {by_rows['seconds']:g} s, "
+                     "every one shown; no loop running"))
     cold = hl["cold_cycle"]
     rows.append(("bp_cycle through the extension: back to back / after a 48 ms sleep",
                  f"{_us(cold['back_to_back']['p50_s'])} / {_us(cold['after_48ms']['p50_s'])}",
