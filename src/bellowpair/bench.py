@@ -621,6 +621,50 @@ def _exchange_parts(timed: _TimedPumps, timing: dict, cycles, byte_time_s: float
 PAGE_SETTLE_S = 2.0
 
 
+class _OpenPage:
+    """A log's live page open in a headless Chromium (``bellowpair watch`` in its own
+    process, the browser in its own), as a user keeps it open: loaded, ``ready(browser)``
+    true (waited for up to ``ready_s``), then :data:`PAGE_SETTLE_S` more; not the
+    browser's start-up.
+    ``page_rate_hz``: as :class:`~bellowpair.watch.server.WatchProcess`.  Closed with
+    :meth:`close`."""
+
+    def __init__(self, log_path, ready, page_rate_hz, ready_s: float):
+        from bellowpair.watch import browser as pages
+        from bellowpair.watch.server import WatchProcess
+
+        self._pages = pages
+        self.watcher = WatchProcess(log_path, page_rate_hz=page_rate_hz)
+        self.browser = None
+        try:
+            url = self.watcher.start()
+            self.browser = pages.open_browser()
+            self.browser.get(url)
+            pages.poll(lambda: ready(self.browser), bool, ready_s)
+            time.sleep(PAGE_SETTLE_S)
+        except BaseException:
+            self.close()
+            raise
+
+    def cpu_s(self) -> float:
+        """The CPU the page's processes (server, driver, browser: every one) have used so
+        far, user and system [s]."""
+        pages = self._pages
+        return pages.cpu_s([self.watcher.proc.pid]
+                           + pages.descendants(self.browser.service.process.pid))
+
+    def rows(self, at_least: int, timeout_s: float = 10.0) -> int | None:
+        """The log's newest row the page holds, once it is ``at_least`` (or the timeout)."""
+        pages = self._pages
+        return pages.poll(lambda: pages.page_rows(self.browser),
+                          lambda n: n is not None and n >= at_least, timeout_s)
+
+    def close(self) -> None:
+        if self.browser is not None:
+            self.browser.quit()
+        self.watcher.stop()
+
+
 def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
                    variant: str = "earlier", *, cycle: str = "compiled",
                    log_fsync_s: float = 0.1, apart: bool = True, page: bool = False,
@@ -672,28 +716,21 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
     log_path = workdir / (f"host_loop_{rate_hz:g}Hz_{cycle}_fsync{log_fsync_s:g}s"
                           f"{'_apart' if apart else ''}{'_page' if page else ''}"
                           f"{'_every_row' if page and page_rate_hz == 0 else ''}.csv")
-    watcher = browser = None
+    opened = None
     page_rows = page_cpu = None
     wall0 = time.perf_counter()
     try:
         if page:
-            from bellowpair.watch import browser as pages
-            from bellowpair.watch.server import WatchProcess
-
+            from bellowpair.watch.browser import page_status
             from bellowpair.watch.page import PAGE_RATE_HZ
 
-            rate = PAGE_RATE_HZ if page_rate_hz is None else (page_rate_hz or None)
-            watcher = WatchProcess(log_path, page_rate_hz=rate)
-            url = watcher.start()
-            browser = pages.open_browser()
-            browser.get(url)
-            # The page as a user keeps it open: loaded, its stream on, its first news
-            # shown, not the browser's start-up.
-            pages.poll(lambda: pages.page_status(browser),
-                       lambda t: bool(t) and not t.startswith("connecting"), 30.0)
-            time.sleep(PAGE_SETTLE_S)
-            page_pids = [watcher.proc.pid] + pages.descendants(browser.service.process.pid)
-            page_cpu = (pages.cpu_s(page_pids), time.perf_counter())
+            def first_news(browser):  # its stream on, its first news shown
+                status = page_status(browser)
+                return bool(status) and not status.startswith("connecting")
+
+            opened = _OpenPage(log_path, first_news, PAGE_RATE_HZ if page_rate_hz is None
+                               else (page_rate_hz or None), 30.0)
+            page_cpu = (opened.cpu_s(), time.perf_counter())
         with Rig(config, position=CallablePosition(read_position, clock.now),
                  ports=list(emu.ports.values()), discovery=_DISCOVERY,
                  calibration_timeout_s=5.0) as rig:
@@ -707,20 +744,15 @@ def _host_loop_run(rate_hz: float, control_s: float, workdir: Path,
             timed = _TimedPumps(rig.pumps)
             result = HostLoop(config, rig.pumps, rig.position, clock=rig.clock, log=log,
                               initial=rig.initial, duration_s=control_s).run()
-        if browser is not None:  # the page followed the run: its rows reach the log's
+        if opened is not None:  # the page followed the run: its rows reach the log's
             # The page's CPU over the run (server and browser, every process), in cores.
-            page_pids = [watcher.proc.pid] + pages.descendants(browser.service.process.pid)
-            page_cpu = ((pages.cpu_s(page_pids) - page_cpu[0])
-                        / (time.perf_counter() - page_cpu[1]))
-            page_rows = pages.poll(lambda: pages.page_rows(browser),
-                                   lambda n: n is not None and n >= result.cycles, 10.0)
+            page_cpu = (opened.cpu_s() - page_cpu[0]) / (time.perf_counter() - page_cpu[1])
+            page_rows = opened.rows(result.cycles)
     finally:
         emu.stop()
         timing = emu.timing()
-        if browser is not None:
-            browser.quit()
-        if watcher is not None:
-            watcher.stop()
+        if opened is not None:
+            opened.close()
     wall_s = time.perf_counter() - wall0
 
     with open(log_path, newline="") as f:
@@ -819,8 +851,7 @@ def _page_cpu_by_rows(workdir: Path, quick: bool) -> dict:
     from bellowpair.firmware_host.loop import CycleRecord
     from bellowpair.firmware_host.runlog import RunLog
     from bellowpair.watch import browser as pages
-    from bellowpair.watch.page import WINDOW_ROWS
-    from bellowpair.watch.server import WatchProcess
+    from bellowpair.watch.page import PAGE_RATE_HZ, WINDOW_ROWS
 
     missing = pages.available()
     if missing:
@@ -844,33 +875,22 @@ def _page_cpu_by_rows(workdir: Path, quick: bool) -> dict:
                 while log.rows_written < i - 128:  # the writer's queue holds 256
                     time.sleep(0.001)
 
-            watcher = browser = None
+            for i in range(held):
+                write(i)
+            opened = _OpenPage(path, lambda b: (pages.page_rows(b) or 0) >= held,
+                               PAGE_RATE_HZ, 60.0)
             try:
-                for i in range(held):
-                    write(i)
-                watcher = WatchProcess(path)
-                browser = pages.open_browser()
-                browser.get(watcher.start())
-                pages.poll(lambda: pages.page_rows(browser),
-                           lambda n: n is not None and n >= held, 60.0)
-                time.sleep(PAGE_SETTLE_S)
-                pids = [watcher.proc.pid] + pages.descendants(browser.service.process.pid)
-                cpu0, t0 = pages.cpu_s(pids), time.perf_counter()
+                cpu0, t0 = opened.cpu_s(), time.perf_counter()
                 i = held
                 while time.perf_counter() - t0 < seconds:
                     write(i)
                     i += 1
                     time.sleep(max(0.0, t0 + (i - held) / PAPER_RATE_HZ
                                    - time.perf_counter()))
-                pids = [watcher.proc.pid] + pages.descendants(browser.service.process.pid)
-                cores = (pages.cpu_s(pids) - cpu0) / (time.perf_counter() - t0)
-                shown = pages.poll(lambda: pages.page_rows(browser),
-                                   lambda n: n is not None and n >= i, 10.0)
+                cores = (opened.cpu_s() - cpu0) / (time.perf_counter() - t0)
+                shown = opened.rows(i)
             finally:
-                if browser is not None:
-                    browser.quit()
-                if watcher is not None:
-                    watcher.stop()
+                opened.close()
         out["runs"].append({"held_rows": held, "rows": i, "page_rows": shown, "cores": cores})
     short, long = out["runs"]
     out["long_over_short"] = long["cores"] / short["cores"]
